@@ -1,0 +1,106 @@
+"""Command-line interface (click). Bad input is refused before any work with one line naming the
+field and what is allowed, exit code 2, no traceback, and no output folder left behind."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from .config import SCENARIOS, Config, ConfigError, load_config
+
+CONTROLLERS = ("m1", "m2", "m3", "m4", "m5")
+
+
+def _parse_cavs(text: str) -> list[int]:
+    try:
+        vals = [int(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise ConfigError(
+            f"field 'cavs': got {text!r}; allowed: comma-separated vehicle indices, e.g. 2,4"
+        ) from None
+    if not vals:
+        raise ConfigError("field 'cavs': empty list; allowed: comma-separated indices in 1..n")
+    return vals
+
+
+def _set(d: dict[str, Any], path: str, value: Any) -> None:
+    if value is None:
+        return
+    keys = path.split(".")
+    for k in keys[:-1]:
+        d = d.setdefault(k, {})
+    d[keys[-1]] = value
+
+
+def resolve_config(config_file: str | None, **flags: Any) -> Config:
+    """Config file (optional) overridden by command-line flags given as ``section.field=value``."""
+    over: dict[str, Any] = {}
+    for path, value in flags.items():
+        _set(over, path, value)
+    return load_config(config_file, over)
+
+
+def _fail(msg: str) -> None:
+    click.echo(f"safeplatoon: error: {msg}", err=True)
+    sys.exit(2)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="safeplatoon")
+def cli() -> None:
+    """Safe multi-agent RL control of mixed-autonomy platoons."""
+
+
+@cli.command()
+@click.option("--scenario", type=click.Choice(SCENARIOS), default=None,
+              help="Disturbance scenario (default: from --config, else training).")
+@click.option("--magnitude", type=float, default=None, help="Disturbance magnitude (m/s^2).")
+@click.option("--duration", type=float, default=None, help="Disturbance duration (s).")
+@click.option("--start", type=float, default=None, help="Disturbance start time (s).")
+@click.option("--vehicle", type=int, default=None, help="Disturbed vehicle index.")
+@click.option("--period", type=float, default=None, help="Sine period (s).")
+@click.option("--trace", type=str, default=None, help="CSV head-velocity trace (replay).")
+@click.option("--controller", type=click.Choice(CONTROLLERS), default="m1", show_default=True)
+@click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps (default 1000).")
+@click.option("--seed", type=click.IntRange(min=0), default=None)
+@click.option("--n", "n_vehicles", type=int, default=None, help="Vehicles behind the head.")
+@click.option("--cavs", type=str, default=None, help="CAV positions, e.g. 2,4.")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
+@click.option("--out", type=str, required=True, help="Output folder.")
+def simulate(**kw: Any) -> None:
+    """Simulate one platoon and write trajectory.csv and metrics.json."""
+    from .simulate import simulate_command
+
+    simulate_command(**kw)
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.exceptions.Abort:
+        _fail("aborted")
+    except click.ClickException as e:
+        _fail(e.format_message().replace("\n", " "))
+    except ConfigError as e:
+        _fail(str(e))
+
+
+def write_trajectory_csv(path: Path, rows: list[list[Any]]) -> None:
+    from .io import atomic_open
+
+    with atomic_open(path) as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "vehicle", "kind", "s", "v", "a", "h"])
+        w.writerows(rows)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,139 @@
+"""Safety and efficiency metrics and the reward (SPEC.md sections 3 and 5), batched.
+
+Conventions: follower arrays are ``(B, n)`` (column ``i-1`` = vehicle ``i``); ``first`` is the
+index of the foremost CAV ``i_first``. System-level safety (paper Definition 2) concerns the
+vehicles at or behind it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .config import PlatoonConfig, RewardConfig
+from .simulator import PlatoonState
+
+
+def cbf_h(s: Tensor, v: Tensor, tau: float) -> Tensor:
+    """``h_i = s_i - tau v_i`` (paper Sec. III-B)."""
+    return s - tau * v
+
+
+def time_headway(s: Tensor, v: Tensor, v_min: float) -> Tensor:
+    """``TH_i = s_i / v_i`` with ``v`` floored at ``v_min`` (config ``th_v_min``)."""
+    return s / v.clamp_min(v_min)
+
+
+def time_to_collision(s: Tensor, v: Tensor, v_prev: Tensor) -> Tensor:
+    """``TTC_i = -s_i / (v_{i-1} - v_i)``; ``+inf`` unless closing in (``v_{i-1} < v_i``)."""
+    closing = v - v_prev
+    return torch.where(closing > 0, s / closing.clamp_min(1e-12), torch.full_like(s, math.inf))
+
+
+def reward(
+    state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Paper Eq. (global reward): ``R = w_g R_global + w_l sum_i R_i,local`` per environment.
+
+    ``R_global = -(v_f - v_{f-1})^2 - sum_{HDV j behind f} (v_j - v_{f-1})^2`` (paper Sec. III-A)
+    and ``R_i,local = w_eff r_eff + w_safe r_safe`` with ``r_eff = -1`` if ``TH_i >= 2.5`` and
+    ``r_safe = log(TTC_i / 4)`` if ``0 <= TTC_i <= 4``; TTC is clamped below at ``ttc_floor``.
+    Returns ``(R, R_global, sum_i R_i,local)``, each ``(B,)``.
+    """
+    f = min(cfg.cavs)
+    v = state.v
+    ref = v[:, f - 1]
+    hdv_behind = [j for j in cfg.hdvs if j > f]
+    r_glob = -((v[:, f] - ref) ** 2)
+    if hdv_behind:
+        r_glob = r_glob - ((v[:, hdv_behind] - ref[:, None]) ** 2).sum(dim=1)
+    cav = torch.tensor(cfg.cavs)
+    s_c, v_c, vp_c = state.s[:, cav - 1], v[:, cav], v[:, cav - 1]
+    th = time_headway(s_c, v_c, cfg.th_v_min)
+    r_eff = -(th >= rc.th_threshold).to(v.dtype)
+    ttc = time_to_collision(s_c, v_c, vp_c)
+    ttc_c = ttc.clamp_min(rc.ttc_floor)
+    r_safe = torch.where(ttc <= rc.ttc_threshold, torch.log(ttc_c / rc.ttc_threshold), torch.zeros_like(ttc))
+    r_loc = (rc.w_efficiency * r_eff + rc.w_safety * r_safe).sum(dim=1)
+    return rc.w_global * r_glob + rc.w_local * r_loc, r_glob, r_loc
+
+
+@dataclass
+class MetricsAccumulator:
+    """Running metrics over a batched run (no trajectory storage, so B can be 100,000).
+
+    Means (time headway, AAVE) run over the states where an action is applied, ``k = 0..T-1``;
+    safety quantities (collision, min spacing, min ``h``) also include the final state ``k = T``.
+    """
+
+    cfg: PlatoonConfig
+    rc: RewardConfig
+    B: int
+    dtype: torch.dtype = torch.float64
+    collision: Tensor = field(init=False)
+    collision_any: Tensor = field(init=False)
+    first_collision_step: Tensor = field(init=False)
+    min_spacing: Tensor = field(init=False)
+    min_h: Tensor = field(init=False)
+    th_sum: Tensor = field(init=False)
+    aave_sum: Tensor = field(init=False)
+    ret: Tensor = field(init=False)
+    steps: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        B, dt = self.B, self.dtype
+        self.f = min(self.cfg.cavs)
+        self.cav = torch.tensor(self.cfg.cavs)
+        self.collision = torch.zeros(B, dtype=torch.bool)
+        self.collision_any = torch.zeros(B, dtype=torch.bool)
+        self.first_collision_step = torch.full((B,), -1, dtype=torch.long)
+        self.min_spacing = torch.full((B,), math.inf, dtype=dt)
+        self.min_h = torch.full((B,), math.inf, dtype=dt)
+        self.th_sum = torch.zeros(B, dtype=dt)
+        self.aave_sum = torch.zeros(B, dtype=dt)
+        self.ret = torch.zeros(B, dtype=dt)
+
+    def observe_safety(self, st: PlatoonState) -> None:
+        sb = st.s[:, self.f - 1 :]
+        hb = cbf_h(sb, st.v[:, self.f :], self.cfg.tau)
+        col = (sb <= 0).any(dim=1)
+        new = col & (self.first_collision_step < 0)
+        self.first_collision_step = torch.where(new, st.k, self.first_collision_step)
+        self.collision |= col
+        self.collision_any |= (st.s <= 0).any(dim=1)
+        self.min_spacing = torch.minimum(self.min_spacing, sb.min(dim=1).values)
+        self.min_h = torch.minimum(self.min_h, hb.min(dim=1).values)
+
+    def observe_action_state(self, st: PlatoonState) -> None:
+        """State ``k`` at which the action ``k -> k+1`` is applied."""
+        self.observe_safety(st)
+        th = time_headway(st.s[:, self.cav - 1], st.v[:, self.cav], self.cfg.th_v_min)
+        self.th_sum += th.mean(dim=1)
+        self.aave_sum += (st.v[:, 1:] - st.v[:, :1]).abs().mean(dim=1)
+        self.steps += 1
+
+    def observe_reward(self, r: Tensor) -> None:
+        self.ret += r
+
+    def summary(self, dt: float) -> dict[str, Tensor]:
+        """Per-environment metrics; ``first_collision_time`` is ``-1`` where none happened."""
+        T = max(self.steps, 1)
+        fct = torch.where(
+            self.first_collision_step >= 0,
+            self.first_collision_step.to(self.dtype) * dt,
+            torch.full_like(self.min_h, -1.0),
+        )
+        return {
+            "collision": self.collision,
+            "collision_any_vehicle": self.collision_any,
+            "first_collision_time": fct,
+            "min_spacing": self.min_spacing,
+            "min_h": self.min_h,
+            "h_nonnegative": self.min_h >= 0,
+            "avg_time_headway": self.th_sum / T,
+            "aave": self.aave_sum / T,
+            "episode_return": self.ret,
+        }

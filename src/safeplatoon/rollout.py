@@ -1,0 +1,82 @@
+"""Closed-loop batched runs: simulator + scenario + controller + metrics.
+
+:func:`run` is the one loop over time steps used by ``simulate``, the safety regions and the
+evaluation; everything inside a step is batched over environments and vehicles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .config import Config
+from .controllers import Controller
+from .metrics import MetricsAccumulator, reward
+from .scenarios import Scenario, make_scenario
+from .simulator import PlatoonSimulator
+from .view import Layout, make_view
+
+
+@dataclass
+class Trajectory:
+    """Recorded run: ``s (T, B, n)`` and ``v, a (T, B, n+1)`` at steps ``k = 0..T-1``, where
+    ``a[k]`` is the acceleration applied from step ``k`` to ``k+1``; ``final_s/final_v`` is step T."""
+
+    s: Tensor
+    v: Tensor
+    a: Tensor
+    final_s: Tensor
+    final_v: Tensor
+    dt: float
+
+
+@dataclass
+class RunResult:
+    metrics: dict[str, Tensor]
+    stats: dict[str, Tensor]
+    trajectory: Trajectory | None
+
+
+def run(
+    cfg: Config,
+    controller: Controller,
+    *,
+    batch_size: int = 1,
+    steps: int | None = None,
+    scenario: Scenario | None = None,
+    record: bool = False,
+    seed: int | None = None,
+) -> RunResult:
+    """Simulate ``batch_size`` platoons for ``steps`` steps (default ``platoon.steps``)."""
+    pc = cfg.platoon
+    T = pc.steps if steps is None else steps
+    seed = cfg.seed if seed is None else seed
+    sim = PlatoonSimulator(pc, batch_size, seed=seed)
+    scen = scenario or make_scenario(cfg.scenario, pc, batch_size, generator=sim.generator, dtype=sim.dtype)
+    layout = Layout.from_config(pc)
+    sim.reset(v0=scen.initial_head_velocity())
+    controller.reset(batch_size)
+    acc = MetricsAccumulator(pc, cfg.reward, batch_size, sim.dtype)
+    rec_s, rec_v, rec_a = [], [], []
+    with torch.no_grad():
+        for _ in range(T):
+            st = sim.state
+            acc.observe_action_state(st)
+            u = controller.act(make_view(layout, st, pc.dt))
+            if record:
+                rec_s.append(st.s)
+                rec_v.append(st.v)
+            new = sim.step(u, scen)
+            if record:
+                rec_a.append(new.a)
+            acc.observe_reward(reward(new, pc, cfg.reward)[0])
+        acc.observe_safety(sim.state)
+    traj = None
+    if record:
+        traj = Trajectory(
+            torch.stack(rec_s), torch.stack(rec_v), torch.stack(rec_a),
+            sim.state.s.clone(), sim.state.v.clone(), pc.dt,
+        )
+    return RunResult(acc.summary(pc.dt), controller.stats(), traj)

@@ -1,0 +1,139 @@
+"""Batched mixed-autonomy platoon simulator (SPEC.md section 1; paper Eqs. (s), (v)).
+
+State of ``B`` platoons at step ``k`` (vehicle ``i`` in ``0..n``, 0 = head):
+
+- ``s (B, n)``: spacing ``s_i`` of followers ``i = 1..n`` (column ``i-1``), bumper to bumper;
+- ``v (B, n+1)``: velocities ``v_0..v_n`` (column ``i``);
+- ``a (B, n+1)``: the acceleration applied from step ``k-1`` to ``k`` (zero after reset).
+
+One step of forward Euler with length ``dt`` (SPEC default)::
+
+    a_i      = u_i (CAV) | F_i(s_i, v_i, v_{i-1}) + noise (HDV) | scenario override
+    a_i      <- clip(a_i, a_min, a_max)
+    v_i(k+1) = max(v_i(k) + dt a_i, 0)        # velocities never go below 0
+    s_i(k+1) = s_i(k) + dt (v_{i-1}(k) - v_i(k))
+
+and the recorded acceleration is the effective one, ``(v_i(k+1) - v_i(k)) / dt``. A collision
+is ``s_i <= 0``; the simulator records it and keeps integrating (vehicles overlap, as in the
+paper's figures); terminating episodes is the environment's business. The simulator knows
+nothing of RL or of safety layers; the CAV accelerations come from outside.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .config import PlatoonConfig
+from .models import CarFollowingParams, build_params, hdv_acceleration
+from .scenarios import Scenario
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass
+class PlatoonState:
+    s: Tensor
+    v: Tensor
+    a: Tensor
+    k: int
+
+    def clone(self) -> PlatoonState:
+        return PlatoonState(self.s.clone(), self.v.clone(), self.a.clone(), self.k)
+
+
+class PlatoonSimulator:
+    """Steps ``batch_size`` platoons of the same layout at once, on tensors (no Python loops)."""
+
+    def __init__(
+        self,
+        cfg: PlatoonConfig,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        self.cfg = cfg
+        self.B = batch_size
+        self.n = cfg.n
+        self.dtype = DTYPES[cfg.dtype]
+        self.device = torch.device(device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.params: CarFollowingParams = build_params(cfg, self.dtype)
+        self.cav_idx = torch.tensor(cfg.cavs, dtype=torch.long)  # vehicle indices 1..n
+        is_cav = torch.zeros(self.n, dtype=torch.bool)
+        is_cav[self.cav_idx - 1] = True
+        self.is_cav = is_cav  # over followers (column i-1)
+        self.first_cav = min(cfg.cavs)
+        self._noisy = bool((self.params.noise_std[~is_cav] > 0).any())
+        self.state = self.equilibrium()
+
+    # ----------------------------------------------------------------- states
+    def equilibrium(self, v0: Tensor | None = None) -> PlatoonState:
+        """Every vehicle at ``(s*, v*)``; the head at ``v0`` if given (else ``v*``)."""
+        s = torch.full((self.B, self.n), self.cfg.s_star, dtype=self.dtype)
+        v = torch.full((self.B, self.n + 1), self.cfg.v_star, dtype=self.dtype)
+        if v0 is not None:
+            v[:, 0] = v0
+        return PlatoonState(s, v, torch.zeros_like(v), 0)
+
+    def reset(
+        self,
+        state: PlatoonState | None = None,
+        mask: Tensor | None = None,
+        v0: Tensor | None = None,
+    ) -> PlatoonState:
+        """Reset all platoons (or those where ``mask (B,)`` is True) to ``state`` or equilibrium."""
+        new = state.clone() if state is not None else self.equilibrium(v0)
+        if mask is None:
+            self.state = new
+        else:
+            m1 = mask[:, None]
+            st = self.state
+            st.s = torch.where(m1, new.s, st.s)
+            st.v = torch.where(m1, new.v, st.v)
+            st.a = torch.where(m1, new.a, st.a)
+            if bool(mask.all()):
+                st.k = new.k
+        return self.state
+
+    # ----------------------------------------------------------------- dynamics
+    def model_acceleration(self, state: PlatoonState | None = None) -> Tensor:
+        """HDV model accelerations ``F_i`` for every follower column ``(B, n)`` (no noise)."""
+        st = state or self.state
+        return hdv_acceleration(st.s, st.v[:, 1:], st.v[:, :-1], self.params)
+
+    def step(self, u_cav: Tensor, scenario: Scenario) -> PlatoonState:
+        """Advance one step with CAV accelerations ``u_cav (B, m)`` (column order = ``cfg.cavs``)."""
+        st = self.state
+        cfg = self.cfg
+        dt = cfg.dt
+        if u_cav.shape != (self.B, len(cfg.cavs)):
+            raise ValueError(f"u_cav has shape {tuple(u_cav.shape)}, expected ({self.B}, {len(cfg.cavs)})")
+        a = self.model_acceleration(st)
+        if self._noisy:
+            a = a + self.params.noise_std * torch.randn(
+                a.shape, generator=self.generator, dtype=self.dtype
+            )
+        a[:, self.cav_idx - 1] = u_cav.to(self.dtype)
+        ov = scenario.override(st.k, st.v)
+        if ov is not None:
+            veh, on, acc = ov
+            a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
+        a = a.clamp(cfg.a_min, cfg.a_max)
+        head = scenario.head(st.k, st.v[:, 0])
+        v0 = st.v[:, 0]
+        if head.mode == "accel":
+            v0_next = (v0 + dt * head.value.clamp(cfg.a_min, cfg.a_max)).clamp_min(0.0)
+        else:
+            v0_next = head.value.clamp_min(0.0)
+        v_f_next = (st.v[:, 1:] + dt * a).clamp_min(0.0)
+        v_next = torch.cat([v0_next[:, None], v_f_next], dim=1)
+        s_next = st.s + dt * (st.v[:, :-1] - st.v[:, 1:])
+        a_eff = (v_next - st.v) / dt
+        self.state = PlatoonState(s_next, v_next, a_eff, st.k + 1)
+        return self.state

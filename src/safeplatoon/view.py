@@ -1,0 +1,94 @@
+"""What a CAV may see: the states of the vehicles within its communication range (paper Sec. II-A).
+
+Each CAV ``j`` sees a fixed-size window of slots with offsets ``-R_ahead..R_behind`` around
+itself (vehicle ``j + offset``); slots outside ``1..n`` are padded and masked. For every valid
+slot it knows the shared spacing ``s``, velocity ``v``, the velocity of that vehicle's
+predecessor ``v_prev`` and the last observed acceleration ``a_last`` (from the shared
+velocities, ``(v(k) - v(k-1)) / dt``). Never the HDV model or its parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .config import PlatoonConfig
+from .simulator import PlatoonState
+
+KIND_PAD, KIND_CAV, KIND_HDV = -1, 1, 2
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Static window geometry of every CAV (shared by the views, the RL observation, the CBF)."""
+
+    n: int
+    cavs: tuple[int, ...]
+    ahead: int
+    behind: int
+    idx: Tensor  # (m, W) vehicle index per slot, 0 where padded
+    mask: Tensor  # (m, W) bool, slot holds a vehicle of 1..n
+    kind: Tensor  # (m, W) KIND_* per slot
+    ego_slot: int  # slot of the ego CAV (= ahead)
+
+    @property
+    def m(self) -> int:
+        return len(self.cavs)
+
+    @property
+    def W(self) -> int:
+        return self.ahead + 1 + self.behind
+
+    @classmethod
+    def from_config(cls, cfg: PlatoonConfig) -> Layout:
+        n = cfg.n
+        ahead = n - 1 if cfg.comm_ahead is None else min(cfg.comm_ahead, n - 1)
+        behind = n - 1 if cfg.comm_behind is None else min(cfg.comm_behind, n - 1)
+        cav = torch.tensor(cfg.cavs, dtype=torch.long)
+        offsets = torch.arange(-ahead, behind + 1, dtype=torch.long)
+        veh = cav[:, None] + offsets[None, :]
+        mask = (veh >= 1) & (veh <= n)
+        idx = torch.where(mask, veh, torch.zeros_like(veh))
+        is_cav = torch.zeros(n + 1, dtype=torch.bool)
+        is_cav[cav] = True
+        kind = torch.where(is_cav[idx], KIND_CAV, KIND_HDV)
+        kind = torch.where(mask, kind, torch.full_like(kind, KIND_PAD))
+        return cls(n, tuple(cfg.cavs), ahead, behind, idx, mask, kind, ahead)
+
+
+@dataclass
+class CAVView:
+    """Per-CAV observations, each ``(B, m, W)``; padded slots hold zeros."""
+
+    layout: Layout
+    s: Tensor
+    v: Tensor
+    v_prev: Tensor
+    a_last: Tensor
+    k: int
+    dt: float
+
+    @property
+    def ego(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``(s, v, v_prev)`` of each ego CAV, ``(B, m)``."""
+        e = self.layout.ego_slot
+        return self.s[..., e], self.v[..., e], self.v_prev[..., e]
+
+
+def make_view(layout: Layout, state: PlatoonState, dt: float) -> CAVView:
+    """Gather the window of every CAV from the full state (one gather, no loops)."""
+    B = state.s.shape[0]
+    zero = torch.zeros(B, 1, dtype=state.s.dtype)
+    s_full = torch.cat([zero, state.s], dim=1)  # column i = vehicle i, column 0 unused
+    v_prev_full = torch.cat([zero, state.v[:, :-1]], dim=1)
+    flat = layout.idx.reshape(-1)
+    mask = layout.mask.to(state.s.dtype)
+
+    def gather(x: Tensor) -> Tensor:
+        return x[:, flat].reshape(B, layout.m, layout.W) * mask
+
+    return CAVView(
+        layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt
+    )
