@@ -42,13 +42,9 @@ def plot_trajectory(traj: Trajectory, cfg: PlatoonConfig, out: str | Path, env: 
         fig, ax = plt.subplots(figsize=(7, 3.6))
         if with_head:
             ax.plot(t, data[:, 0], "k--", lw=1.2, label="head 0")
-            cols = range(1, cfg.n + 1)
-            get = lambda i: data[:, i]  # noqa: E731
-        else:
-            cols = range(1, cfg.n + 1)
-            get = lambda i: data[:, i - 1]  # noqa: E731
-        for i in cols:
-            ax.plot(t, get(i), lw=2.0 if i in cfg.cavs else 1.0, label=_label(i, cfg))
+        shift = 0 if with_head else 1  # velocity has a head column, spacing/h do not
+        for i in range(1, cfg.n + 1):
+            ax.plot(t, data[:, i - shift], lw=2.0 if i in cfg.cavs else 1.0, label=_label(i, cfg))
         if not with_head:
             ax.axhline(0.0, color="r", lw=0.8)
         ax.set_xlabel("t (s)")
