@@ -107,6 +107,23 @@ class PlatoonSimulator:
         st = state or self.state
         return hdv_acceleration(st.s, st.v[:, 1:], st.v[:, :-1], self.params)
 
+    def follower_acceleration(
+        self, scenario: Scenario, u_cav: Tensor | None = None, noise: bool = False
+    ) -> Tensor:
+        """Accelerations ``(B, n)`` the followers apply from the current step: HDV model
+        (+ noise if ``noise``), CAV commands ``u_cav`` (zeros if None), scenario overrides, all
+        clipped to ``[a_min, a_max]`` (before the velocity floor)."""
+        st = self.state
+        a = self.model_acceleration(st)
+        if noise and self._noisy:
+            a = a + self.params.noise_std * torch.randn(a.shape, generator=self.generator, dtype=self.dtype)
+        a[:, self.cav_idx - 1] = 0.0 if u_cav is None else u_cav.to(self.dtype)
+        ov = scenario.override(st.k, st.v)
+        if ov is not None:
+            veh, on, acc = ov
+            a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
+        return a.clamp(self.cfg.a_min, self.cfg.a_max)
+
     def step(self, u_cav: Tensor, scenario: Scenario) -> PlatoonState:
         """Advance one step with CAV accelerations ``u_cav (B, m)`` (column order = ``cfg.cavs``)."""
         st = self.state
@@ -114,17 +131,7 @@ class PlatoonSimulator:
         dt = cfg.dt
         if u_cav.shape != (self.B, len(cfg.cavs)):
             raise ValueError(f"u_cav has shape {tuple(u_cav.shape)}, expected ({self.B}, {len(cfg.cavs)})")
-        a = self.model_acceleration(st)
-        if self._noisy:
-            a = a + self.params.noise_std * torch.randn(
-                a.shape, generator=self.generator, dtype=self.dtype
-            )
-        a[:, self.cav_idx - 1] = u_cav.to(self.dtype)
-        ov = scenario.override(st.k, st.v)
-        if ov is not None:
-            veh, on, acc = ov
-            a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
-        a = a.clamp(cfg.a_min, cfg.a_max)
+        a = self.follower_acceleration(scenario, u_cav, noise=True)
         head = scenario.head(st.k, st.v[:, 0])
         v0 = st.v[:, 0]
         if head.mode == "accel":

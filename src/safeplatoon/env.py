@@ -1,0 +1,108 @@
+"""Batched multi-agent environment over the simulator (Dec-POMDP of paper Sec. III-A).
+
+:class:`PlatoonVecEnv` steps ``num_envs`` platoons at once; the agents are the CAVs. It is the
+fast path used for training; :mod:`safeplatoon.pettingzoo_env` wraps one platoon in the
+PettingZoo ``ParallelEnv`` API for other tools.
+
+Observation of CAV ``j`` [SPEC default, section 5]: for every slot of its communication window
+``(s - s*, v - v*)`` masked to 0 on padded slots, the slot mask, the ego's preceding-vehicle
+velocity ``v_{j-1} - v*``, and a one-hot agent id. The centralised critic's state is
+``(s - s*, v - v*)`` of every follower and ``v_0 - v*``.
+
+Episodes last ``platoon.steps`` steps; a collision of a vehicle at or behind the first CAV
+*terminates* the episode, reaching the step limit *truncates* it. Finished environments reset
+automatically; the observation and state they finished in are returned in ``final_obs`` /
+``final_state`` so that a truncated episode can be bootstrapped from its last state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .config import Config
+from .metrics import reward
+from .scenarios import Scenario, make_scenario
+from .simulator import PlatoonSimulator, PlatoonState
+from .view import CAVView, Layout, make_view
+
+
+@dataclass
+class EnvStep:
+    obs: Tensor  # (E, m, obs_dim) float32, after auto-reset
+    state: Tensor  # (E, state_dim) float32, after auto-reset
+    view: CAVView  # what the CAVs see now (after auto-reset)
+    reward: Tensor  # (E,) shared team reward of the transition
+    reward_global: Tensor
+    reward_local: Tensor
+    terminated: Tensor  # (E,) bool: collision
+    truncated: Tensor  # (E,) bool: step limit
+    final_obs: Tensor  # (E, m, obs_dim): observation reached by the transition (pre-reset)
+    final_state: Tensor  # (E, state_dim)
+    collision: Tensor  # (E,) bool
+
+
+def observation(layout: Layout, view: CAVView, s_star: float, v_star: float) -> Tensor:
+    """Actor observations ``(B, m, 2W + W + 1 + m)`` (see module docstring)."""
+    mask = layout.mask.to(view.s.dtype).expand_as(view.s)
+    ds = (view.s - s_star) * mask
+    dv = (view.v - v_star) * mask
+    e = layout.ego_slot
+    vp = (view.v_prev[..., e : e + 1] - v_star)
+    B = view.s.shape[0]
+    agent = torch.eye(layout.m, dtype=view.s.dtype).expand(B, layout.m, layout.m)
+    return torch.cat([ds, dv, mask, vp, agent], dim=-1).float()
+
+
+def global_state(st: PlatoonState, s_star: float, v_star: float) -> Tensor:
+    return torch.cat([st.s - s_star, st.v - v_star], dim=1).float()
+
+
+class PlatoonVecEnv:
+    """``num_envs`` independent platoons under one scenario (default: training disturbance)."""
+
+    def __init__(self, cfg: Config, num_envs: int, seed: int = 0, scenario: Scenario | None = None):
+        self.cfg = cfg
+        self.pc = cfg.platoon
+        self.E = num_envs
+        self.sim = PlatoonSimulator(self.pc, num_envs, seed=seed)
+        self.scenario = scenario or make_scenario(
+            cfg.scenario, self.pc, num_envs, generator=self.sim.generator, dtype=self.sim.dtype
+        )
+        self.layout = Layout.from_config(self.pc)
+        self.m = self.layout.m
+        self.obs_dim = 3 * self.layout.W + 1 + self.m
+        self.state_dim = 2 * self.pc.n + 1
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.first = min(self.pc.cavs)
+
+    def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
+        view = make_view(self.layout, st, self.pc.dt)
+        return (
+            observation(self.layout, view, self.pc.s_star, self.pc.v_star),
+            global_state(st, self.pc.s_star, self.pc.v_star),
+            view,
+        )
+
+    def reset(self) -> tuple[Tensor, Tensor, CAVView]:
+        st = self.sim.reset(v0=self.scenario.initial_head_velocity())
+        self.t.zero_()
+        return self._obs(st)
+
+    def step(self, u: Tensor) -> EnvStep:
+        """Apply CAV accelerations ``u (E, m)`` (clipped to the physical bounds by the simulator)."""
+        st = self.sim.step(u.detach().to(self.sim.dtype), self.scenario)
+        self.t += 1
+        r, rg, rl = reward(st, self.pc, self.cfg.reward)
+        collision = (st.s[:, self.first - 1 :] <= 0).any(dim=1)
+        truncated = (self.t >= self.pc.steps) & ~collision
+        done = collision | truncated
+        final_obs, final_state, _ = self._obs(st)
+        if bool(done.any()):
+            self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
+            self.t = torch.where(done, torch.zeros_like(self.t), self.t)
+        obs, state, view = self._obs(self.sim.state)
+        return EnvStep(obs, state, view, r.float(), rg.float(), rl.float(), collision, truncated,
+                       final_obs, final_state, collision)
