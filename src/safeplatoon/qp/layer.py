@@ -1,0 +1,345 @@
+"""Public torch API: :func:`solve_qp`, a batched, exact, differentiable QP layer.
+
+The forward pass runs the Goldfarb-Idnani dual active-set kernel
+(:func:`safeplatoon.qp.kernels.qp_forward`), the backward pass the KKT adjoint kernel
+(:func:`safeplatoon.qp.kernels.qp_backward`); both are numba-compiled, parallel over
+instances, and work in float64 whatever the input dtype.
+"""
+
+from __future__ import annotations
+
+import enum
+import warnings
+from typing import Any, Literal, NamedTuple
+
+import numba
+import numpy as np
+import torch
+
+from . import kernels
+
+__all__ = [
+    "STATUS_INFEASIBLE",
+    "STATUS_MAX_ITER",
+    "STATUS_NOT_CONVEX",
+    "STATUS_OPTIMAL",
+    "QPInfo",
+    "QPSolveError",
+    "QPStatus",
+    "solve_qp",
+]
+
+
+class QPStatus(enum.IntEnum):
+    """Per-instance outcome codes found in :attr:`QPInfo.status`."""
+
+    OPTIMAL = kernels.OPTIMAL
+    """Solved: ``w`` is the exact minimiser (KKT conditions hold to rounding)."""
+    INFEASIBLE = kernels.INFEASIBLE
+    """No ``w`` satisfies ``G w <= h`` (proved by the dual method)."""
+    MAX_ITER = kernels.MAX_ITER
+    """The iteration cap was hit (only seen on pathological, near-degenerate data)."""
+    NOT_CONVEX = kernels.NOT_CONVEX
+    """The symmetric part of ``Q`` is not (numerically) positive definite."""
+
+
+STATUS_OPTIMAL = int(QPStatus.OPTIMAL)
+STATUS_INFEASIBLE = int(QPStatus.INFEASIBLE)
+STATUS_MAX_ITER = int(QPStatus.MAX_ITER)
+STATUS_NOT_CONVEX = int(QPStatus.NOT_CONVEX)
+
+
+class QPInfo(NamedTuple):
+    """Per-instance diagnostics returned by ``solve_qp(..., return_info=True)``.
+
+    All fields are tensors with leading batch dimension ``B`` (float64 residuals, int64 codes).
+    """
+
+    status: torch.Tensor
+    """``(B,)`` int64, values of :class:`QPStatus`."""
+    primal_residual: torch.Tensor
+    """``(B,)`` ``max(0, max_j g_j'w - h_j)``: the largest constraint violation."""
+    dual_residual: torch.Tensor
+    """``(B,)`` ``|Q w + p + G' lam|_inf``: stationarity of the Lagrangian."""
+    complementarity: torch.Tensor
+    """``(B,)`` ``max_j lam_j |h_j - g_j'w|``."""
+    iterations: torch.Tensor
+    """``(B,)`` int64, active-set changes (adds plus drops) performed."""
+    lam: torch.Tensor
+    """``(B, nc)`` multipliers (``>= 0``, zero off the active set), in the input dtype, detached."""
+
+
+class QPSolveError(RuntimeError):
+    """Raised by :func:`solve_qp` when instances are infeasible or could not be solved.
+
+    Attributes ``num_infeasible``, ``num_max_iter``, ``num_not_convex`` count the instances per
+    failure kind, ``indices`` lists the failing ones, and ``info`` is the full :class:`QPInfo`.
+    """
+
+    def __init__(self, message: str, info: QPInfo, counts: dict[str, int], indices: list[int]):
+        super().__init__(message)
+        self.info = info
+        self.num_infeasible = counts.get("infeasible", 0)
+        self.num_max_iter = counts.get("max_iter", 0)
+        self.num_not_convex = counts.get("not_convex", 0)
+        self.indices = indices
+
+
+def _num_chunks(batch: int) -> int:
+    if batch <= 0:
+        return 1
+    threads = max(1, numba.get_num_threads())
+    if batch < 64:
+        return 1
+    return min(batch, 8 * threads)
+
+
+def _as_np(t: torch.Tensor) -> np.ndarray:
+    """float64, C-contiguous, CPU numpy view (copy only when needed)."""
+    return t.detach().to(device="cpu", dtype=torch.float64).contiguous().numpy()
+
+
+class _QPFunction(torch.autograd.Function):
+    """``w = argmin 1/2 w'Qw + p'w s.t. Gw <= h``; backward by KKT implicit differentiation."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        Q: torch.Tensor,
+        p: torch.Tensor,
+        G: torch.Tensor,
+        h: torch.Tensor,
+        opts: dict[str, Any],
+    ) -> tuple[torch.Tensor, ...]:
+        Qn = _as_np(Q if Q.dim() == 3 else Q.unsqueeze(0))
+        Gn = _as_np(G if G.dim() == 3 else G.unsqueeze(0))
+        pn = _as_np(p)
+        hn = _as_np(h)
+        B, nz = pn.shape
+        nc = hn.shape[1]
+        x = np.empty((B, nz))
+        lam = np.empty((B, nc))
+        status = np.empty(B, dtype=np.int64)
+        iters = np.empty(B, dtype=np.int64)
+        resid = np.empty((3, B))
+        if B > 0:
+            kernels.qp_forward(
+                Qn, pn, Gn, hn, opts["tol"], opts["dep_tol"], opts["max_iter"],
+                _num_chunks(B), x, lam, status, iters, resid,
+            )
+        ctx.opts = opts
+        ctx.np_saved = (Qn, Gn, pn, x, lam, status)
+        ctx.q_shared = Q.dim() == 2
+        ctx.g_shared = G.dim() == 2
+        dtype, device = p.dtype, p.device
+        out = (
+            torch.from_numpy(x).to(dtype=dtype, device=device),
+            torch.from_numpy(lam).to(dtype=dtype, device=device),
+            torch.from_numpy(status),
+            torch.from_numpy(iters),
+            torch.from_numpy(resid),
+        )
+        ctx.mark_non_differentiable(*out[1:])
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(  # type: ignore[override]
+        ctx: Any, gx: torch.Tensor | None, *unused: Any
+    ) -> tuple[torch.Tensor | None, ...]:
+        Qn, Gn, pn, x, lam, status = ctx.np_saved
+        need_q, need_p, need_g, need_h = ctx.needs_input_grad[:4]
+        B, nz = x.shape
+        nc = lam.shape[1]
+        dtype = ctx.opts["dtype"]
+        device = ctx.opts["device"]
+        if gx is None or B == 0:
+            v = np.zeros((B, nz))
+        else:
+            v = _as_np(gx)
+        nch = _num_chunks(B)
+        gp = np.empty((B, nz))
+        gh = np.empty((B, nc))
+        gG = np.empty(((nch if ctx.g_shared else B) if need_g else 1, nc, nz))
+        gQ = np.empty(((nch if ctx.q_shared else B) if need_q else 1, nz, nz))
+        if B > 0:
+            kernels.qp_backward(
+                Qn, Gn, x, lam, pn, status, v, ctx.opts["active_tol"], bool(need_g),
+                bool(need_q), nch, gp, gh, gG, gQ,
+            )
+        else:
+            gG[:] = 0.0
+            gQ[:] = 0.0
+
+        def out(a: np.ndarray, shared: bool) -> torch.Tensor:
+            t = torch.from_numpy(a.sum(axis=0) if shared else a)
+            return t.to(dtype=dtype, device=device)
+
+        return (
+            out(gQ, ctx.q_shared) if need_q else None,
+            out(gp, False) if need_p else None,
+            out(gG, ctx.g_shared) if need_g else None,
+            out(gh, False) if need_h else None,
+            None,
+        )
+
+
+def _check_tensor(name: str, t: Any) -> torch.Tensor:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"solve_qp: {name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"solve_qp: {name} must be float32 or float64, got {t.dtype}")
+    return t
+
+
+def _validate(
+    Q: torch.Tensor, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor
+) -> tuple[int, int, int]:
+    for name, t in (("Q", Q), ("p", p), ("G", G), ("h", h)):
+        _check_tensor(name, t)
+    if p.dim() != 2:
+        raise ValueError(f"solve_qp: p must have shape (B, nz), got {tuple(p.shape)}")
+    B, nz = p.shape
+    if nz < 1:
+        raise ValueError("solve_qp: p must have shape (B, nz) with nz >= 1, got nz = 0")
+    if h.dim() != 2 or h.shape[0] != B:
+        raise ValueError(
+            f"solve_qp: h must have shape (B, nc) = ({B}, nc) to match p {tuple(p.shape)}, "
+            f"got {tuple(h.shape)}"
+        )
+    nc = h.shape[1]
+    if not (
+        (Q.dim() == 2 and Q.shape == (nz, nz)) or (Q.dim() == 3 and Q.shape == (B, nz, nz))
+    ):
+        raise ValueError(
+            f"solve_qp: Q must have shape (nz, nz) = ({nz}, {nz}) or (B, nz, nz) = "
+            f"({B}, {nz}, {nz}), got {tuple(Q.shape)}"
+        )
+    if not (
+        (G.dim() == 2 and G.shape == (nc, nz)) or (G.dim() == 3 and G.shape == (B, nc, nz))
+    ):
+        raise ValueError(
+            f"solve_qp: G must have shape (nc, nz) = ({nc}, {nz}) or (B, nc, nz) = "
+            f"({B}, {nc}, {nz}), got {tuple(G.shape)}"
+        )
+    dtypes = {t.dtype for t in (Q, p, G, h)}
+    if len(dtypes) != 1:
+        raise ValueError(
+            "solve_qp: Q, p, G and h must share one dtype, got "
+            f"Q {Q.dtype}, p {p.dtype}, G {G.dtype}, h {h.dtype}"
+        )
+    devices = {t.device for t in (Q, p, G, h)}
+    if len(devices) != 1:
+        raise ValueError(f"solve_qp: Q, p, G and h must be on one device, got {devices}")
+    for name, t in (("Q", Q), ("p", p), ("G", G)):
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"solve_qp: {name} contains NaN or inf")
+    if bool(torch.isnan(h).any()) or bool((h == -torch.inf).any()):
+        raise ValueError("solve_qp: h contains NaN or -inf (+inf is allowed: no constraint)")
+    return B, nz, nc
+
+
+def solve_qp(
+    Q: torch.Tensor,
+    p: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    *,
+    return_info: bool = False,
+    on_failure: Literal["raise", "warn", "ignore"] | None = None,
+    tol: float = 1e-12,
+    dep_tol: float = 1e-10,
+    max_iter: int | None = None,
+    active_tol: float = 1e-10,
+) -> torch.Tensor | tuple[torch.Tensor, QPInfo]:
+    r"""Solve a batch of convex QPs exactly; differentiable in ``p``, ``G``, ``h`` and ``Q``.
+
+    For every instance ``b``::
+
+        w_b = argmin_w  1/2 w'Q_b w + p_b'w   subject to   G_b w <= h_b
+
+    Args:
+        Q: ``(B, nz, nz)`` or ``(nz, nz)`` (shared) symmetric positive definite; only its
+            symmetric part ``(Q + Q')/2`` is used.  A diagonal ``Q`` takes a faster path.
+        p: ``(B, nz)`` linear term.
+        G: ``(B, nc, nz)`` or ``(nc, nz)`` (shared) constraint matrix.  Zero rows are allowed
+            (``0'w <= h_j``: void when ``h_j >= 0``, infeasible when ``h_j < 0``), as are
+            duplicated / linearly dependent rows and ``nc > nz``.
+        h: ``(B, nc)`` right-hand side; ``+inf`` entries switch a row off.
+        return_info: also return a :class:`QPInfo` with per-instance status, residuals,
+            iteration counts and multipliers.
+        on_failure: what to do when some instance is not OPTIMAL (infeasible, iteration cap,
+            non-convex ``Q``): ``"raise"`` a :class:`QPSolveError` that counts them,
+            ``"warn"`` (a ``RuntimeWarning``) or ``"ignore"`` (report only, through
+            ``info.status``).  Default: ``"raise"`` when ``return_info`` is false, ``"ignore"``
+            when it is true (the status is then in your hands).
+        tol: relative feasibility tolerance: a constraint counts as violated when
+            ``g_j'w - h_j > tol * (|h_j| + sum_k |g_jk w_k|)``.
+        dep_tol: a candidate constraint is treated as linearly dependent on the active ones
+            when the part of its normal outside their span is below ``dep_tol`` (relative,
+            Q-metric).
+        max_iter: cap on active-set changes per instance (default ``10 (nz + nc) + 50``).
+        active_tol: a constraint is active for the backward pass when
+            ``lam_j |g_j|_inf > active_tol * max(|Q w|_inf, |p|_inf)``.
+
+    Returns:
+        ``w`` of shape ``(B, nz)`` in the dtype and on the device of ``p``, or ``(w, info)``.
+
+    What a failed instance returns: ``w`` is always finite.  For INFEASIBLE and MAX_ITER it is
+    the last iterate of the dual method, i.e. the minimiser of the objective subject to the
+    constraints of the final working set alone (it satisfies those with equality and violates
+    at least one other row); for NOT_CONVEX it is zero.  Its ``lam`` are the working-set
+    multipliers at that point (zero for NOT_CONVEX), and its gradients are zero.
+
+    Gradients come from implicit differentiation of the KKT conditions at the solution (see
+    :func:`safeplatoon.qp.kernels.qp_backward` for the formulas); inactive and weakly active
+    constraints (``lam_j = 0``) get zero gradient.  Only first derivatives are supported.
+    """
+    B, nz, nc = _validate(Q, p, G, h)
+    if max_iter is None:
+        max_iter = 10 * (nz + nc) + 50
+    if on_failure is None:
+        on_failure = "ignore" if return_info else "raise"
+    if on_failure not in ("raise", "warn", "ignore"):
+        raise ValueError(f"solve_qp: on_failure must be 'raise', 'warn' or 'ignore', got {on_failure!r}")
+    opts = {
+        "tol": float(tol),
+        "dep_tol": float(dep_tol),
+        "max_iter": int(max_iter),
+        "active_tol": float(active_tol),
+        "dtype": p.dtype,
+        "device": p.device,
+    }
+    w, lam, status, iters, resid = _QPFunction.apply(Q, p, G, h, opts)
+    info = QPInfo(
+        status=status,
+        primal_residual=resid[0],
+        dual_residual=resid[1],
+        complementarity=resid[2],
+        iterations=iters,
+        lam=lam,
+    )
+    if on_failure != "ignore" and B > 0:
+        bad = status != STATUS_OPTIMAL
+        if bool(bad.any()):
+            counts = {
+                "infeasible": int((status == STATUS_INFEASIBLE).sum()),
+                "max_iter": int((status == STATUS_MAX_ITER).sum()),
+                "not_convex": int((status == STATUS_NOT_CONVEX).sum()),
+            }
+            idx = torch.nonzero(bad).flatten().tolist()
+            shown = ", ".join(str(i) for i in idx[:10]) + (", ..." if len(idx) > 10 else "")
+            parts = [f"{n} {k.replace('_', '-')}" for k, n in counts.items() if n]
+            msg = (
+                f"solve_qp: {len(idx)} of {B} QP instances were not solved ("
+                + ", ".join(parts)
+                + f"; indices {shown}). Their w is finite but not optimal (see solve_qp's "
+                "docstring); pass return_info=True to get per-instance status, or "
+                "on_failure='ignore' / 'warn' to report only."
+            )
+            if on_failure == "raise":
+                raise QPSolveError(msg, info, counts, idx)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    if return_info:
+        return w, info
+    return w
