@@ -59,7 +59,9 @@ class PlatoonConfig(_Strict):
     """The platoon and its physics (SPEC.md section 1)."""
 
     n: int = Field(7, ge=2, le=200)  # [paper Sec. IV] vehicles behind the head vehicle 0
-    cavs: list[int] = [2, 4]  # [paper Sec. IV] CAV positions in 1..n
+    # [paper Sec. IV] CAV positions in 1..n. The simulator also runs an all-HDV platoon (empty
+    # list, e.g. to check it against recorded HDV data); controllers need at least one CAV.
+    cavs: list[int] = [2, 4]
     dt: float = Field(0.1, gt=0, le=1.0)  # [paper Sec. IV-A] step length, forward Euler
     steps: int = Field(1000, ge=1)  # [paper Sec. IV-A] episode length (100 s)
     s_star: float = Field(20.0, gt=0)  # [paper Sec. IV-A] equilibrium spacing (m)
@@ -83,8 +85,6 @@ class PlatoonConfig(_Strict):
     @field_validator("cavs")
     @classmethod
     def _cavs_unique(cls, v: list[int]) -> list[int]:
-        if len(v) == 0:
-            raise ValueError("at least one CAV position is required")
         if len(set(v)) != len(v):
             raise ValueError("CAV positions must be distinct")
         return sorted(v)
@@ -102,6 +102,11 @@ class PlatoonConfig(_Strict):
         if self.a_min >= self.a_max:
             raise ValueError("a_min must be below a_max")
         return self
+
+    @property
+    def first_cav(self) -> int:
+        """``i_first``, the foremost CAV (1 for an all-HDV platoon: every vehicle counts)."""
+        return min(self.cavs) if self.cavs else 1
 
     @property
     def hdvs(self) -> list[int]:

@@ -50,7 +50,7 @@ def observation(layout: Layout, view: CAVView, s_star: float, v_star: float) -> 
     ds = (view.s - s_star) * mask
     dv = (view.v - v_star) * mask
     e = layout.ego_slot
-    vp = (view.v_prev[..., e : e + 1] - v_star)
+    vp = view.v_prev[..., e : e + 1] - v_star
     B = view.s.shape[0]
     agent = torch.eye(layout.m, dtype=view.s.dtype).expand(B, layout.m, layout.m)
     return torch.cat([ds, dv, mask, vp, agent], dim=-1).float()
@@ -76,7 +76,7 @@ class PlatoonVecEnv:
         self.obs_dim = 3 * self.layout.W + 1 + self.m
         self.state_dim = 2 * self.pc.n + 1
         self.t = torch.zeros(num_envs, dtype=torch.long)
-        self.first = min(self.pc.cavs)
+        self.first = self.pc.first_cav
 
     def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
         view = make_view(self.layout, st, self.pc.dt)
@@ -104,5 +104,16 @@ class PlatoonVecEnv:
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)
         obs, state, view = self._obs(self.sim.state)
-        return EnvStep(obs, state, view, r.float(), rg.float(), rl.float(), collision, truncated,
-                       final_obs, final_state, collision)
+        return EnvStep(
+            obs,
+            state,
+            view,
+            r.float(),
+            rg.float(),
+            rl.float(),
+            collision,
+            truncated,
+            final_obs,
+            final_state,
+            collision,
+        )

@@ -33,9 +33,7 @@ def time_to_collision(s: Tensor, v: Tensor, v_prev: Tensor) -> Tensor:
     return torch.where(closing > 0, s / closing.clamp_min(1e-12), torch.full_like(s, math.inf))
 
 
-def reward(
-    state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig
-) -> tuple[Tensor, Tensor, Tensor]:
+def reward(state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig) -> tuple[Tensor, Tensor, Tensor]:
     """Paper Eq. (global reward): ``R = w_g R_global + w_l sum_i R_i,local`` per environment.
 
     ``R_global = -(v_f - v_{f-1})^2 - sum_{HDV j behind f} (v_j - v_{f-1})^2`` (paper Sec. III-A)
@@ -43,7 +41,7 @@ def reward(
     ``r_safe = log(TTC_i / 4)`` if ``0 <= TTC_i <= 4``; TTC is clamped below at ``ttc_floor``.
     Returns ``(R, R_global, sum_i R_i,local)``, each ``(B,)``.
     """
-    f = min(cfg.cavs)
+    f = cfg.first_cav
     v = state.v
     ref = v[:, f - 1]
     hdv_behind = [j for j in cfg.hdvs if j > f]
@@ -85,7 +83,7 @@ class MetricsAccumulator:
 
     def __post_init__(self) -> None:
         B, dt = self.B, self.dtype
-        self.f = min(self.cfg.cavs)
+        self.f = self.cfg.first_cav
         self.cav = torch.tensor(self.cfg.cavs)
         self.collision = torch.zeros(B, dtype=torch.bool)
         self.collision_any = torch.zeros(B, dtype=torch.bool)

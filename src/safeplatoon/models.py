@@ -42,17 +42,39 @@ MODEL_KINDS: tuple[str, ...] = ("fvd", "ovm", "idm")
 FVD_DEFAULTS = {"alpha": 0.6, "beta": 0.9, "s_st": 5.0, "s_go": 35.0, "v_max": 30.0}
 # DeeP-LCC's OVM (Wang et al. 2023) defaults, with its bounds and emergency braking.
 OVM_DEFAULTS = {
-    "alpha": 0.6, "beta": 0.9, "s_st": 5.0, "s_go": 35.0, "v_max": 30.0,
-    "a_lo": -5.0, "a_hi": 2.0, "emergency_braking": 1.0,
+    "alpha": 0.6,
+    "beta": 0.9,
+    "s_st": 5.0,
+    "s_go": 35.0,
+    "v_max": 30.0,
+    "a_lo": -5.0,
+    "a_hi": 2.0,
+    "emergency_braking": 1.0,
 }
 # [ours] T chosen so that the IDM equilibrium at v = 15 m/s is s = 20 m.
 IDM_DEFAULTS = {
-    "v0": 30.0, "T": (20.0 * math.sqrt(1.0 - 0.5**4) - 2.0) / 15.0, "s0": 2.0, "a": 1.0, "b": 1.5,
+    "v0": 30.0,
+    "T": (20.0 * math.sqrt(1.0 - 0.5**4) - 2.0) / 15.0,
+    "s0": 2.0,
+    "a": 1.0,
+    "b": 1.5,
     "delta": 4.0,
 }
 _FIELDS = (
-    "alpha", "beta", "s_st", "s_go", "v_max", "a_lo", "a_hi", "emergency_braking",
-    "v0", "T", "s0", "a", "b", "delta",
+    "alpha",
+    "beta",
+    "s_st",
+    "s_go",
+    "v_max",
+    "a_lo",
+    "a_hi",
+    "emergency_braking",
+    "v0",
+    "T",
+    "s0",
+    "a",
+    "b",
+    "delta",
 )
 _NEUTRAL = {"a_lo": -math.inf, "a_hi": math.inf, "emergency_braking": 0.0}
 

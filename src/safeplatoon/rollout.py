@@ -76,7 +76,11 @@ def run(
     traj = None
     if record:
         traj = Trajectory(
-            torch.stack(rec_s), torch.stack(rec_v), torch.stack(rec_a),
-            sim.state.s.clone(), sim.state.v.clone(), pc.dt,
+            torch.stack(rec_s),
+            torch.stack(rec_v),
+            torch.stack(rec_a),
+            sim.state.s.clone(),
+            sim.state.v.clone(),
+            pc.dt,
         )
     return RunResult(acc.summary(pc.dt), controller.stats(), traj)

@@ -79,9 +79,7 @@ def read_velocity_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"field 'scenario.trace': malformed CSV {str(p)!r}: {exc}") from None
     t, v = np.asarray(ts), np.asarray(vs)
     if len(t) < 2 or not np.all(np.diff(t) > 0) or not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ConfigError(
-            f"field 'scenario.trace': {str(p)!r} needs >= 2 rows, increasing t, finite v >= 0"
-        )
+        raise ConfigError(f"field 'scenario.trace': {str(p)!r} needs >= 2 rows, increasing t, finite v >= 0")
     return t, v
 
 
@@ -120,13 +118,9 @@ class Scenario:
         self.head_noise_std = float(head_noise_std)
         self.generator = generator
         if name == "hdv-accel" and not 1 <= self.vehicle <= platoon.n:
-            raise ConfigError(
-                f"field 'scenario.vehicle': got {self.vehicle}; allowed: 1..{platoon.n}"
-            )
+            raise ConfigError(f"field 'scenario.vehicle': got {self.vehicle}; allowed: 1..{platoon.n}")
         if name == "brake" and not 0 <= self.vehicle <= platoon.n:
-            raise ConfigError(
-                f"field 'scenario.vehicle': got {self.vehicle}; allowed: 0..{platoon.n}"
-            )
+            raise ConfigError(f"field 'scenario.vehicle': got {self.vehicle}; allowed: 0..{platoon.n}")
         self._trace_v: Tensor | None = None
         if name == "replay":
             if trace is None:

@@ -68,7 +68,7 @@ class PlatoonSimulator:
         is_cav = torch.zeros(self.n, dtype=torch.bool)
         is_cav[self.cav_idx - 1] = True
         self.is_cav = is_cav  # over followers (column i-1)
-        self.first_cav = min(cfg.cavs)
+        self.first_cav = cfg.first_cav
         self._noisy = bool((self.params.noise_std[~is_cav] > 0).any())
         self.state = self.equilibrium()
 

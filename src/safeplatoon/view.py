@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import PlatoonConfig
+from .config import ConfigError, PlatoonConfig
 from .simulator import PlatoonState
 
 KIND_PAD, KIND_CAV, KIND_HDV = -1, 1, 2
@@ -43,6 +43,8 @@ class Layout:
 
     @classmethod
     def from_config(cls, cfg: PlatoonConfig) -> Layout:
+        if not cfg.cavs:
+            raise ConfigError("field 'platoon.cavs': controllers need at least one CAV position in 1..n")
         n = cfg.n
         ahead = n - 1 if cfg.comm_ahead is None else min(cfg.comm_ahead, n - 1)
         behind = n - 1 if cfg.comm_behind is None else min(cfg.comm_behind, n - 1)
@@ -89,6 +91,4 @@ def make_view(layout: Layout, state: PlatoonState, dt: float) -> CAVView:
     def gather(x: Tensor) -> Tensor:
         return x[:, flat].reshape(B, layout.m, layout.W) * mask
 
-    return CAVView(
-        layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt
-    )
+    return CAVView(layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt)
