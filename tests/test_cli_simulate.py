@@ -1,0 +1,115 @@
+"""``safeplatoon simulate`` through the real console script."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from cli_helpers import assert_refused, safeplatoon
+
+METRIC_KEYS = {
+    "collision", "first_collision_time", "min_spacing", "min_h", "avg_time_headway", "aave",
+    "relaxed_steps", "episode_return",
+}
+
+
+def test_simulate_writes_trajectory_and_metrics(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = safeplatoon("simulate", "--scenario", "hdv-accel", "--steps", "200", "--plot", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert METRIC_KEYS <= m.keys()
+    assert m["collision"] is True and m["first_collision_time"] == pytest.approx(5.1)
+    assert m["relaxed_steps"] == 0
+    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    assert list(rows[0].keys()) == ["t", "vehicle", "kind", "s", "v", "a", "h"]
+    assert len(rows) == 200 * 8
+    head = [r for r in rows if r["vehicle"] == "0"]
+    assert all(r["kind"] == "head" and r["s"] == "" and r["h"] == "" for r in head)
+    kinds = {r["vehicle"]: r["kind"] for r in rows}
+    assert kinds["2"] == kinds["4"] == "cav" and kinds["5"] == "hdv"
+    # h = s - tau v and a is the acceleration applied to the next step
+    r1 = [r for r in rows if r["vehicle"] == "5"]
+    assert float(r1[20]["h"]) == pytest.approx(float(r1[20]["s"]) - 0.3 * float(r1[20]["v"]))
+    dv = float(r1[21]["v"]) - float(r1[20]["v"])
+    assert dv == pytest.approx(0.1 * float(r1[20]["a"]))
+    assert float(r1[20]["a"]) == pytest.approx(2.5)
+    for name in ("spacing", "velocity", "h"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+
+
+def test_config_file_and_flag_precedence(tmp_path: Path) -> None:
+    yml = tmp_path / "c.yaml"
+    yml.write_text("platoon:\n  n: 5\n  cavs: [1, 3]\n  steps: 50\nscenario:\n  name: brake\n  magnitude: 2.0\n")
+    out = tmp_path / "o"
+    res = safeplatoon("simulate", "--config", str(yml), "--steps", "40", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["platoon"]["n"] == 5 and cfg["platoon"]["cavs"] == [1, 3]
+    assert cfg["platoon"]["steps"] == 40  # the flag overrides the file
+    assert cfg["scenario"]["magnitude"] == 2.0
+    toml = tmp_path / "c.toml"
+    toml.write_text('[platoon]\nn = 3\ncavs = [2]\nsteps = 30\n[scenario]\nname = "sine"\n')
+    res = safeplatoon("simulate", "--config", str(toml), "--out", str(tmp_path / "o2"))
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader((tmp_path / "o2" / "trajectory.csv").open()))
+    assert len(rows) == 30 * 4
+
+
+def test_replay_from_csv(tmp_path: Path) -> None:
+    trace = tmp_path / "lead.csv"
+    trace.write_text("t,velocity\n0,15\n5,10\n10,15\n")
+    out = tmp_path / "o"
+    res = safeplatoon("simulate", "--scenario", "replay", "--trace", str(trace), "--steps", "80", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    rows = [r for r in csv.DictReader((out / "trajectory.csv").open()) if r["vehicle"] == "0"]
+    assert float(rows[50]["v"]) == pytest.approx(10.0)
+
+
+def _bad_config(tmp_path: Path) -> str:
+    p = tmp_path / "bad.yaml"
+    p.write_text("platoon: [unclosed\n")
+    return str(p)
+
+
+def _unknown_field(tmp_path: Path) -> str:
+    p = tmp_path / "unk.yaml"
+    p.write_text("platoon:\n  nn: 3\n")
+    return str(p)
+
+
+def _corrupt_ckpt(tmp_path: Path) -> str:
+    p = tmp_path / "c.pt"
+    p.write_bytes(b"not a checkpoint at all")
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (["--scenario", "teleport"], ["--scenario", "teleport", "brake"]),
+        (["--controller", "m9"], ["--controller", "m1"]),
+        (["--cavs", "2,9"], ["cavs", "1..7"]),
+        (["--cavs", "0"], ["cavs"]),
+        (["--cavs", "a,b"], ["cavs"]),
+        (["--scenario", "brake", "--duration", "-1"], ["scenario.duration", "greater than or equal to 0"]),
+        (["--config", "/nonexistent/c.yaml"], ["config", "cannot read"]),
+        (["--config", "BAD"], ["config", "malformed"]),
+        (["--config", "UNKNOWN"], ["platoon.nn", "unknown field"]),
+        (["--controller", "m5", "--checkpoint", "/nonexistent.pt"], ["checkpoint", "does not exist"]),
+        (["--controller", "m5", "--checkpoint", "CORRUPT"], ["checkpoint", "not a readable"]),
+        (["--scenario", "replay"], ["scenario.trace"]),
+        (["--scenario", "hdv-accel", "--vehicle", "12"], ["scenario.vehicle", "1..7"]),
+        (["--n", "1"], ["platoon.n"]),
+    ],
+)
+def test_bad_input_is_refused(tmp_path: Path, args: list[str], needles: list[str]) -> None:
+    subst = {"BAD": _bad_config, "UNKNOWN": _unknown_field, "CORRUPT": _corrupt_ckpt}
+    args = [subst[a](tmp_path) if a in subst else a for a in args]
+    out = tmp_path / "never"
+    res = safeplatoon("simulate", *args, "--out", str(out))
+    assert_refused(res, *needles)
+    assert not out.exists()
