@@ -80,6 +80,16 @@ def simulate(**kw: Any) -> None:
     simulate_command(**kw)
 
 
+@cli.command()
+@click.option("--out", type=str, default="results", show_default=True, help="Output folder.")
+@click.option("--quick", is_flag=True, help="Tiny budget (tests).")
+def reproduce(out: str, quick: bool) -> None:
+    """Reproduce the paper's evaluation (currently a demo of the simulator, see report.md)."""
+    from .reproduce import reproduce_command
+
+    reproduce_command(out=out, quick=quick)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
