@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 
-def safeplatoon(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+def safeplatoon(
+    *args: str, cwd: Path | None = None, timeout: float = 600
+) -> subprocess.CompletedProcess[str]:
     exe = Path(sys.executable).with_name("safeplatoon")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "safeplatoon"]
     env = dict(os.environ, PYTHONWARNINGS="ignore")

@@ -11,8 +11,14 @@ import pytest
 from cli_helpers import assert_refused, safeplatoon
 
 METRIC_KEYS = {
-    "collision", "first_collision_time", "min_spacing", "min_h", "avg_time_headway", "aave",
-    "relaxed_steps", "episode_return",
+    "collision",
+    "first_collision_time",
+    "min_spacing",
+    "min_h",
+    "avg_time_headway",
+    "aave",
+    "relaxed_steps",
+    "episode_return",
 }
 
 
@@ -43,7 +49,9 @@ def test_simulate_writes_trajectory_and_metrics(tmp_path: Path) -> None:
 
 def test_config_file_and_flag_precedence(tmp_path: Path) -> None:
     yml = tmp_path / "c.yaml"
-    yml.write_text("platoon:\n  n: 5\n  cavs: [1, 3]\n  steps: 50\nscenario:\n  name: brake\n  magnitude: 2.0\n")
+    yml.write_text(
+        "platoon:\n  n: 5\n  cavs: [1, 3]\n  steps: 50\nscenario:\n  name: brake\n  magnitude: 2.0\n"
+    )
     out = tmp_path / "o"
     res = safeplatoon("simulate", "--config", str(yml), "--steps", "40", "--out", str(out))
     assert res.returncode == 0, res.stderr
@@ -63,7 +71,9 @@ def test_replay_from_csv(tmp_path: Path) -> None:
     trace = tmp_path / "lead.csv"
     trace.write_text("t,velocity\n0,15\n5,10\n10,15\n")
     out = tmp_path / "o"
-    res = safeplatoon("simulate", "--scenario", "replay", "--trace", str(trace), "--steps", "80", "--out", str(out))
+    res = safeplatoon(
+        "simulate", "--scenario", "replay", "--trace", str(trace), "--steps", "80", "--out", str(out)
+    )
     assert res.returncode == 0, res.stderr
     rows = [r for r in csv.DictReader((out / "trajectory.csv").open()) if r["vehicle"] == "0"]
     assert float(rows[50]["v"]) == pytest.approx(10.0)
