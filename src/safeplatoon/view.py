@@ -72,6 +72,12 @@ class CAVView:
     k: int
     dt: float
 
+    def batch_slice(self, lo: int, hi: int) -> CAVView:
+        """The views of environments ``lo..hi-1``."""
+        return CAVView(
+            self.layout, self.s[lo:hi], self.v[lo:hi], self.v_prev[lo:hi], self.a_last[lo:hi], self.k, self.dt
+        )
+
     @property
     def ego(self) -> tuple[Tensor, Tensor, Tensor]:
         """``(s, v, v_prev)`` of each ego CAV, ``(B, m)``."""

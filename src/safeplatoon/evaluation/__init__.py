@@ -1,0 +1,1 @@
+"""The paper's evaluation (Sec. IV): safety-guaranteed regions, case studies, the sine table."""

@@ -1,0 +1,68 @@
+"""Command implementations of ``safeplatoon regions`` (and the evaluation parts of reproduce)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+
+from ..config import Config, ConfigError
+from ..controllers import Controller
+from ..io import write_json
+from .regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
+
+CONTROLLER_NAMES = ("m1", "m2", "m3", "m4", "m5")
+
+
+def parse_controllers(text: str) -> list[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in names if x not in CONTROLLER_NAMES]
+    if not names or bad:
+        allowed = ", ".join(CONTROLLER_NAMES)
+        raise ConfigError(f"field 'controllers': got {text!r}; allowed: comma-separated names from {allowed}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"field 'controllers': got {text!r}; names must be distinct")
+    return names
+
+
+def build_controllers(names: list[str], cfg: Config) -> dict[str, Controller]:
+    from ..simulate import make_controller
+
+    return {n: make_controller(n, cfg, None) for n in names}
+
+
+def regions_command(
+    *,
+    scenario: str,
+    controllers: str,
+    grid: int,
+    magnitudes: str | None,
+    durations: str | None,
+    steps: int | None,
+    config_file: str | None,
+    out: str,
+) -> None:
+    from ..cli import resolve_config
+
+    cfg = resolve_config(config_file, **{"platoon.steps": steps})
+    names = parse_controllers(controllers)
+    (m_def, d_def) = DEFAULT_RANGES[scenario]
+    m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
+    d_lo, d_hi = parse_range(durations, "durations", d_def)
+    ctrls = build_controllers(names, cfg)  # refuses unavailable controllers before work
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    mags = torch.linspace(m_lo, m_hi, grid, dtype=torch.float64)
+    durs = torch.linspace(d_lo, d_hi, grid, dtype=torch.float64)
+    t0 = time.perf_counter()
+    regs = safety_regions(cfg, ctrls, scenario, mags, durs)
+    wall = time.perf_counter() - t0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "regions.json", {n: r.to_json() for n, r in regs.items()})
+    plot_regions(regs, scenario, out_dir / "regions.png")
+    summary = ", ".join(
+        f"{n}: {r.safe.sum().item()}/{r.safe.numel()} safe, area {r.area:.2f}" for n, r in regs.items()
+    )
+    print(f"{scenario} {grid}x{grid} in {wall:.1f} s -> {summary} -> {out_dir}")
