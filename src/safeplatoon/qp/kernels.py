@@ -54,12 +54,13 @@ See :func:`qp_backward`.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 OPTIMAL = 0
 INFEASIBLE = 1
 MAX_ITER = 2
 NOT_CONVEX = 3
+BAD_INPUT = 4  # internal: non-finite data, turned into a ValueError by the caller
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -132,282 +133,10 @@ def _upper_t_solve(L: np.ndarray, rhs: np.ndarray, out: np.ndarray) -> None:
         out[i] = s / L[i, i]
 
 
-@njit(**_JIT)
-def _drop(k: int, q: int, J: np.ndarray, R: np.ndarray, u: np.ndarray, act: np.ndarray) -> None:
-    """Remove working-set position ``k`` (of ``q``): shift columns, re-triangularise by Givens."""
-    nz = J.shape[0]
-    for i in range(k, q - 1):
-        act[i] = act[i + 1]
-        u[i] = u[i + 1]
-        for row in range(q):
-            R[row, i] = R[row, i + 1]
-    for row in range(q):
-        R[row, q - 1] = 0.0
-    for i in range(k, q - 1):
-        a = R[i, i]
-        b = R[i + 1, i]
-        if b == 0.0:
-            continue
-        rho = np.hypot(a, b)
-        c = a / rho
-        s = b / rho
-        for col in range(i, q - 1):
-            ri = R[i, col]
-            rj = R[i + 1, col]
-            R[i, col] = c * ri + s * rj
-            R[i + 1, col] = -s * ri + c * rj
-        R[i + 1, i] = 0.0
-        for row in range(nz):
-            ji = J[row, i]
-            jj = J[row, i + 1]
-            J[row, i] = c * ji + s * jj
-            J[row, i + 1] = -s * ji + c * jj
-
-
-@njit(**_JIT)
-def _add(q: int, d: np.ndarray, J: np.ndarray, R: np.ndarray) -> None:
-    """Append the normal whose ``J'n`` is ``d``: rotate ``d[q:]`` onto ``d[q]``, extend ``R``."""
-    nz = J.shape[0]
-    for i in range(nz - 1, q, -1):
-        b = d[i]
-        if b == 0.0:
-            continue
-        a = d[i - 1]
-        rho = np.hypot(a, b)
-        c = a / rho
-        s = b / rho
-        d[i - 1] = rho
-        d[i] = 0.0
-        for row in range(nz):
-            ja = J[row, i - 1]
-            jb = J[row, i]
-            J[row, i - 1] = c * ja + s * jb
-            J[row, i] = -s * ja + c * jb
-    for row in range(q + 1):
-        R[row, q] = d[row]
-
-
-@njit(**_JIT)
-def gi_solve_one(
-    Q: np.ndarray,
-    p: np.ndarray,
-    G: np.ndarray,
-    h: np.ndarray,
-    tol: float,
-    dep_tol: float,
-    max_iter: int,
-    x: np.ndarray,
-    lam: np.ndarray,
-    work: np.ndarray,
-    vec: np.ndarray,
-    act: np.ndarray,
-    active: np.ndarray,
-) -> tuple[int, int]:
-    """Solve one instance in place (``x``, ``lam``); returns ``(status, iterations)``.
-
-    ``work``: ``(3, nz, nz)`` scratch (``L``, ``J``, ``R``); ``vec``: ``(5 + ..., max(nz, nc))``
-    scratch rows (``d``, ``z``, ``r``, ``u``, ``|g_j|``); ``act``: ``(nz,)`` int64 working set;
-    ``active``: ``(nc,)`` bool membership.
-
-    On exit ``x`` is the last iterate (the optimum when the status is OPTIMAL; otherwise the
-    minimiser of the objective over the constraints of the final working set, finite), and
-    ``lam`` holds the working-set multipliers (zero elsewhere).
-    """
-    nz = p.shape[0]
-    nc = h.shape[0]
-    L = work[0]
-    J = work[1]
-    R = work[2]
-    d = vec[0]
-    z = vec[1]
-    r = vec[2]
-    u = vec[3]
-    gnorm = vec[4]
-    for j in range(nc):
-        lam[j] = 0.0
-    pd, diag = _cholesky(Q, L)
-    if not pd:
-        for k in range(nz):
-            x[k] = 0.0
-        return NOT_CONVEX, 0
-    # J = L^{-T}: column i of J' ... row i of L^{-1}; solve L y = e_i for each unit vector.
-    for i in range(nz):
-        for k in range(nz):
-            J[k, i] = 0.0
-            R[k, i] = 0.0
-    if diag:
-        for i in range(nz):
-            J[i, i] = 1.0 / L[i, i]
-    else:
-        for i in range(nz):
-            # column i of L^{-1}: forward substitution with e_i, stored as row i of J
-            for k in range(nz):
-                s = 1.0 if k == i else 0.0
-                for m in range(i, k):
-                    s -= L[k, m] * J[i, m]
-                J[i, k] = s / L[k, k] if k >= i else 0.0
-    # x = -J J' p
-    for i in range(nz):
-        s = 0.0
-        for k in range(nz):
-            s += J[k, i] * p[k]
-        d[i] = s
-    for k in range(nz):
-        s = 0.0
-        for i in range(nz):
-            s += J[k, i] * d[i]
-        x[k] = -s
-    for j in range(nc):
-        s = 0.0
-        for k in range(nz):
-            s += G[j, k] * G[j, k]
-        gnorm[j] = np.sqrt(s)
-        active[j] = False
-    q = 0
-    it = 0
-    status = OPTIMAL
-    finished = False
-    while not finished:
-        # ---- step 1: most violated constraint (scaled by |g_j|) -----------------------------
-        best = -1
-        bestv = 0.0
-        for j in range(nc):
-            if active[j]:
-                continue
-            gx = 0.0
-            sa = 0.0
-            for k in range(nz):
-                t = G[j, k] * x[k]
-                gx += t
-                sa += abs(t)
-            viol = gx - h[j]
-            if viol > tol * (abs(h[j]) + sa):
-                if gnorm[j] == 0.0:
-                    # 0'w <= h_j with h_j < 0: no w satisfies it
-                    status = INFEASIBLE
-                    finished = True
-                    break
-                sc = viol / gnorm[j]
-                if sc > bestv:
-                    bestv = sc
-                    best = j
-        if finished or best < 0:
-            break
-        c = best
-        uc = 0.0
-        # ---- step 2: move towards feasibility of c, dropping blocking constraints -----------
-        while True:
-            if it >= max_iter:
-                status = MAX_ITER
-                finished = True
-                break
-            it += 1
-            dn2 = 0.0
-            d2n2 = 0.0
-            for i in range(nz):
-                s = 0.0
-                for k in range(nz):
-                    s -= J[k, i] * G[c, k]
-                d[i] = s
-                dn2 += s * s
-                if i >= q:
-                    d2n2 += s * s
-            rmax = 0.0
-            for i in range(q - 1, -1, -1):
-                s = d[i]
-                for m in range(i + 1, q):
-                    s -= R[i, m] * r[m]
-                r[i] = s / R[i, i]
-                if abs(r[i]) > rmax:
-                    rmax = abs(r[i])
-            t2 = np.inf
-            if d2n2 > dep_tol * dep_tol * dn2:
-                for k in range(nz):
-                    s = 0.0
-                    for i in range(q, nz):
-                        s += J[k, i] * d[i]
-                    z[k] = s
-                gx = 0.0
-                for k in range(nz):
-                    gx += G[c, k] * x[k]
-                t2 = max(gx - h[c], 0.0) / d2n2
-            t1 = np.inf
-            kdrop = -1
-            for i in range(q):
-                if r[i] > 1e-14 * rmax:
-                    ratio = u[i] / r[i]
-                    if ratio < t1:
-                        t1 = ratio
-                        kdrop = i
-            if kdrop < 0 and t2 == np.inf:
-                status = INFEASIBLE
-                finished = True
-                break
-            if t2 == np.inf:
-                # n_c depends on the active normals: pure dual step, then drop the blocker
-                for i in range(q):
-                    u[i] -= t1 * r[i]
-                uc += t1
-                active[act[kdrop]] = False
-                _drop(kdrop, q, J, R, u, act)
-                q -= 1
-                continue
-            t = t2 if t2 <= t1 else t1
-            for k in range(nz):
-                x[k] += t * z[k]
-            for i in range(q):
-                u[i] -= t * r[i]
-            uc += t
-            if t2 <= t1:
-                _add(q, d, J, R)
-                u[q] = uc
-                act[q] = c
-                active[c] = True
-                q += 1
-                break
-            active[act[kdrop]] = False
-            _drop(kdrop, q, J, R, u, act)
-            q -= 1
-    for i in range(q):
-        lam[act[i]] = u[i] if u[i] > 0.0 else 0.0
-    return status, it
-
-
-@njit(**_JIT)
-def _residuals(
-    Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, x: np.ndarray, lam: np.ndarray
-) -> tuple[float, float, float]:
-    """Absolute KKT residuals ``(max(0, max_j g_j'x - h_j), |Qx + p + G'lam|_inf,
-    max_j lam_j |h_j - g_j'x|)`` (``Q`` through its symmetric part)."""
-    nz = x.shape[0]
-    nc = h.shape[0]
-    pres = 0.0
-    comp = 0.0
-    for j in range(nc):
-        gx = 0.0
-        for k in range(nz):
-            gx += G[j, k] * x[k]
-        v = gx - h[j]
-        if v > pres:
-            pres = v
-        if lam[j] != 0.0:
-            cj = abs(lam[j] * v)
-            if cj > comp:
-                comp = cj
-    dres = 0.0
-    for k in range(nz):
-        s = p[k]
-        for m in range(nz):
-            s += 0.5 * (Q[k, m] + Q[m, k]) * x[m]
-        for j in range(nc):
-            s += G[j, k] * lam[j]
-        if abs(s) > dres:
-            dres = abs(s)
-    return pres, dres, comp
-
-
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(nogil=True, **_JIT)
 def qp_forward(
+    lo: int,
+    hi: int,
     Q: np.ndarray,
     p: np.ndarray,
     G: np.ndarray,
@@ -415,48 +144,291 @@ def qp_forward(
     tol: float,
     dep_tol: float,
     max_iter: int,
-    nchunks: int,
     x: np.ndarray,
     lam: np.ndarray,
     status: np.ndarray,
     iters: np.ndarray,
     resid: np.ndarray,
 ) -> None:
-    """Solve ``B = p.shape[0]`` instances, in parallel over ``nchunks`` contiguous chunks.
+    """Solve instances ``lo..hi-1`` of the batch ``B = p.shape[0]``, releasing the GIL.
 
-    Writes ``x (B, nz)``, ``lam (B, nc)``, ``status (B,)``, ``iters (B,)`` and
-    ``resid (3, B)`` (primal, dual, complementarity residuals; see :func:`_residuals`).
+    Inputs ``Q (1 or B, nz, nz)``, ``p (B, nz)``, ``G (1 or B, nc, nz)``, ``h (B, nc)``.
+    Writes, for those instances, ``x (B, nz)``, ``lam (B, nc)``, ``status (B,)``,
+    ``iters (B,)`` (adds plus drops) and ``resid (3, B)``: the absolute KKT residuals
+    ``max(0, max_j g_j'x - h_j)``, ``|Qx + p + G'lam|_inf`` and ``max_j lam_j |h_j - g_j'x|``.
+    Callers run disjoint ranges in parallel threads.
+
+    On exit ``x`` is the last iterate: the optimum when the status is OPTIMAL, otherwise the
+    minimiser of the objective over the constraints of the final working set (finite); ``lam``
+    holds the working-set multipliers (zero elsewhere).  Instances with non-finite data get
+    status ``BAD_INPUT``, non-positive-definite ``Q`` status ``NOT_CONVEX``; both get zeros.
     """
-    B = p.shape[0]
     nz = p.shape[1]
     nc = h.shape[1]
     shared_q = Q.shape[0] == 1
     shared_g = G.shape[0] == 1
-    nv = max(nz, nc)
-    for ch in prange(nchunks):
-        lo = (B * ch) // nchunks
-        hi = (B * (ch + 1)) // nchunks
-        work = np.empty((3, nz, nz))
-        vec = np.empty((5, nv))
-        act = np.empty(nz, dtype=np.int64)
-        active = np.empty(nc, dtype=np.bool_)
-        for b in range(lo, hi):
-            qb = 0 if shared_q else b
-            gb = 0 if shared_g else b
-            st, it = gi_solve_one(
-                Q[qb], p[b], G[gb], h[b], tol, dep_tol, max_iter, x[b], lam[b], work, vec, act,
-                active,
-            )
-            status[b] = st
-            iters[b] = it
-            pr, dr, cr = _residuals(Q[qb], p[b], G[gb], h[b], x[b], lam[b])
-            resid[0, b] = pr
-            resid[1, b] = dr
-            resid[2, b] = cr
+    L = np.empty((nz, nz))
+    J = np.empty((nz, nz))
+    R = np.empty((nz, nz))
+    d = np.empty(nz)
+    z = np.empty(nz)
+    r = np.empty(nz)
+    u = np.empty(nz)
+    gnorm = np.empty(max(nc, 1))
+    act = np.empty(nz, dtype=np.int64)
+    active = np.empty(max(nc, 1), dtype=np.bool_)
+    for b in range(lo, hi):
+        Qb = Q[0] if shared_q else Q[b]
+        Gb = G[0] if shared_g else G[b]
+        pb = p[b]
+        hb = h[b]
+        xb = x[b]
+        lb = lam[b]
+        for j in range(nc):
+            lb[j] = 0.0
+        for k in range(nz):
+            xb[k] = 0.0
+        resid[0, b] = 0.0
+        resid[1, b] = 0.0
+        resid[2, b] = 0.0
+        iters[b] = 0
+        # ---- input check (non-finite data is reported, never propagated) ----------------
+        finite = True
+        for k in range(nz):
+            if not np.isfinite(pb[k]):
+                finite = False
+            for m in range(nz):
+                if not np.isfinite(Qb[k, m]):
+                    finite = False
+        for j in range(nc):
+            if np.isnan(hb[j]) or hb[j] == -np.inf:
+                finite = False
+            for k in range(nz):
+                if not np.isfinite(Gb[j, k]):
+                    finite = False
+        if not finite:
+            status[b] = BAD_INPUT
+            continue
+        pd, diag = _cholesky(Qb, L)
+        if not pd:
+            status[b] = NOT_CONVEX
+            continue
+        # ---- J = L^{-T}, R = 0, x = -J J' p ----------------------------------------------
+        for i in range(nz):
+            for k in range(nz):
+                J[k, i] = 0.0
+                R[k, i] = 0.0
+        if diag:
+            for i in range(nz):
+                J[i, i] = 1.0 / L[i, i]
+        else:
+            for i in range(nz):
+                # column i of L^{-1} (forward substitution with e_i), stored as row i of J
+                for k in range(i, nz):
+                    s = 1.0 if k == i else 0.0
+                    for m in range(i, k):
+                        s -= L[k, m] * J[i, m]
+                    J[i, k] = s / L[k, k]
+        for i in range(nz):
+            s = 0.0
+            for k in range(nz):
+                s += J[k, i] * pb[k]
+            d[i] = s
+        for k in range(nz):
+            s = 0.0
+            for i in range(nz):
+                s += J[k, i] * d[i]
+            xb[k] = -s
+        for j in range(nc):
+            s = 0.0
+            for k in range(nz):
+                s += Gb[j, k] * Gb[j, k]
+            gnorm[j] = np.sqrt(s)
+            active[j] = False
+        q = 0
+        it = 0
+        st = OPTIMAL
+        finished = False
+        while not finished:
+            # ---- step 1: most violated constraint (scaled by |g_j|) -----------------------
+            best = -1
+            bestv = 0.0
+            for j in range(nc):
+                if active[j]:
+                    continue
+                gx = 0.0
+                sa = 0.0
+                for k in range(nz):
+                    t = Gb[j, k] * xb[k]
+                    gx += t
+                    sa += abs(t)
+                viol = gx - hb[j]
+                if viol > tol * (abs(hb[j]) + sa):
+                    if gnorm[j] == 0.0:
+                        # 0'w <= h_j with h_j < 0: no w satisfies it
+                        st = INFEASIBLE
+                        finished = True
+                        break
+                    sc = viol / gnorm[j]
+                    if sc > bestv:
+                        bestv = sc
+                        best = j
+            if finished or best < 0:
+                break
+            c = best
+            uc = 0.0
+            # ---- step 2: move towards feasibility of c, dropping blocking constraints -----
+            while True:
+                if it >= max_iter:
+                    st = MAX_ITER
+                    finished = True
+                    break
+                it += 1
+                dn2 = 0.0
+                d2n2 = 0.0
+                for i in range(nz):
+                    s = 0.0
+                    for k in range(nz):
+                        s -= J[k, i] * Gb[c, k]
+                    d[i] = s
+                    dn2 += s * s
+                    if i >= q:
+                        d2n2 += s * s
+                rmax = 0.0
+                for i in range(q - 1, -1, -1):
+                    s = d[i]
+                    for m in range(i + 1, q):
+                        s -= R[i, m] * r[m]
+                    r[i] = s / R[i, i]
+                    if abs(r[i]) > rmax:
+                        rmax = abs(r[i])
+                t2 = np.inf
+                if d2n2 > dep_tol * dep_tol * dn2:
+                    for k in range(nz):
+                        s = 0.0
+                        for i in range(q, nz):
+                            s += J[k, i] * d[i]
+                        z[k] = s
+                    gx = 0.0
+                    for k in range(nz):
+                        gx += Gb[c, k] * xb[k]
+                    t2 = max(gx - hb[c], 0.0) / d2n2
+                t1 = np.inf
+                kdrop = -1
+                for i in range(q):
+                    if r[i] > 1e-14 * rmax:
+                        ratio = u[i] / r[i]
+                        if ratio < t1:
+                            t1 = ratio
+                            kdrop = i
+                if kdrop < 0 and t2 == np.inf:
+                    # n_c depends on the active normals with no blocking multiplier:
+                    # the constraints A + {c} are inconsistent
+                    st = INFEASIBLE
+                    finished = True
+                    break
+                if t2 == np.inf:
+                    # n_c depends on the active normals: pure dual step, then drop the blocker
+                    for i in range(q):
+                        u[i] -= t1 * r[i]
+                    uc += t1
+                else:
+                    t = t2 if t2 <= t1 else t1
+                    for k in range(nz):
+                        xb[k] += t * z[k]
+                    for i in range(q):
+                        u[i] -= t * r[i]
+                    uc += t
+                    if t2 <= t1:
+                        # full step: add c.  Rotate d[q:] onto d[q] (Givens on the columns
+                        # of J2; J1 and R are untouched), then d[:q+1] is R's new column.
+                        for i in range(nz - 1, q, -1):
+                            bi = d[i]
+                            if bi == 0.0:
+                                continue
+                            ai = d[i - 1]
+                            rho = np.hypot(ai, bi)
+                            cs = ai / rho
+                            sn = bi / rho
+                            d[i - 1] = rho
+                            d[i] = 0.0
+                            for row in range(nz):
+                                ja = J[row, i - 1]
+                                jb = J[row, i]
+                                J[row, i - 1] = cs * ja + sn * jb
+                                J[row, i] = -sn * ja + cs * jb
+                        for row in range(q + 1):
+                            R[row, q] = d[row]
+                        u[q] = uc
+                        act[q] = c
+                        active[c] = True
+                        q += 1
+                        break
+                # drop working-set position kdrop: delete its column of R, shift the others
+                # left and restore the triangle with Givens rotations on the rows of R and
+                # the columns of J (J' N = [R; 0] is preserved)
+                active[act[kdrop]] = False
+                for i in range(kdrop, q - 1):
+                    act[i] = act[i + 1]
+                    u[i] = u[i + 1]
+                    for row in range(q):
+                        R[row, i] = R[row, i + 1]
+                for row in range(q):
+                    R[row, q - 1] = 0.0
+                for i in range(kdrop, q - 1):
+                    ai = R[i, i]
+                    bi = R[i + 1, i]
+                    if bi == 0.0:
+                        continue
+                    rho = np.hypot(ai, bi)
+                    cs = ai / rho
+                    sn = bi / rho
+                    for col in range(i, q - 1):
+                        ri = R[i, col]
+                        rj = R[i + 1, col]
+                        R[i, col] = cs * ri + sn * rj
+                        R[i + 1, col] = -sn * ri + cs * rj
+                    R[i + 1, i] = 0.0
+                    for row in range(nz):
+                        ji = J[row, i]
+                        jj = J[row, i + 1]
+                        J[row, i] = cs * ji + sn * jj
+                        J[row, i + 1] = -sn * ji + cs * jj
+                q -= 1
+        for i in range(q):
+            lb[act[i]] = u[i] if u[i] > 0.0 else 0.0
+        status[b] = st
+        iters[b] = it
+        # ---- residuals -------------------------------------------------------------------
+        pres = 0.0
+        comp = 0.0
+        for j in range(nc):
+            gx = 0.0
+            for k in range(nz):
+                gx += Gb[j, k] * xb[k]
+            v = gx - hb[j]
+            if v > pres:
+                pres = v
+            if lb[j] != 0.0:
+                comp = max(comp, abs(lb[j] * v))
+        dres = 0.0
+        for k in range(nz):
+            s = pb[k]
+            for m in range(nz):
+                s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
+            for j in range(nc):
+                s += Gb[j, k] * lb[j]
+            dres = max(dres, abs(s))
+        resid[0, b] = pres
+        resid[1, b] = dres
+        resid[2, b] = comp
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(nogil=True, **_JIT)
 def qp_backward(
+    lo: int,
+    hi: int,
+    cid: int,
     Q: np.ndarray,
     G: np.ndarray,
     x: np.ndarray,
@@ -467,7 +439,6 @@ def qp_backward(
     active_tol: float,
     need_g: bool,
     need_q: bool,
-    nchunks: int,
     gp: np.ndarray,
     gh: np.ndarray,
     gG: np.ndarray,
@@ -499,140 +470,129 @@ def qp_backward(
     normal equations) and ``a = L^{-T}(v~ - W b)``; indeed ``Q a + G_A' b = v`` and
     ``G_A a = W'(v~ - W b) = 0``.  Instances whose status is not OPTIMAL get zero gradients.
 
-    ``gG`` / ``gQ`` have a leading axis of ``B`` (per instance) or ``nchunks`` (shared ``G`` /
-    ``Q``: per-chunk partial sums, to be summed by the caller); they are not touched unless
-    ``need_g`` / ``need_q``.
+    Works on instances ``lo..hi-1``, releasing the GIL (callers run disjoint ranges in
+    parallel threads).  ``gG`` / ``gQ`` have a leading axis of ``B`` (per instance) or, for a
+    shared ``G`` / ``Q``, one row per range: this range's partial sum goes to row ``cid`` (the
+    caller sums the rows).  They must come zero-filled and are not touched unless ``need_g`` /
+    ``need_q``.
     """
-    B = x.shape[0]
     nz = x.shape[1]
     nc = lam.shape[1]
     shared_q = Q.shape[0] == 1
     shared_g = G.shape[0] == 1
-    for ch in prange(nchunks):
-        lo = (B * ch) // nchunks
-        hi = (B * (ch + 1)) // nchunks
-        L = np.empty((nz, nz))
-        W = np.empty((nz, nz))
-        tau = np.empty(nz)
-        rdiag = np.empty(nz)
-        vt = np.empty(nz)
-        a = np.empty(nz)
-        bb = np.empty(nz)
-        col = np.empty(nz)
-        acts = np.empty(nz, dtype=np.int64)
-        cid = np.int64(ch)
-        if need_g and shared_g:
-            gG[cid] = 0.0
-        if need_q and shared_q:
-            gQ[cid] = 0.0
-        for b in range(lo, hi):
-            qb = 0 if shared_q else b
-            gb = 0 if shared_g else b
-            ig = cid if shared_g else b
-            iq = cid if shared_q else b
-            for j in range(nc):
-                gh[b, j] = 0.0
-            if need_g and not shared_g:
-                gG[b] = 0.0
-            if need_q and not shared_q:
-                gQ[b] = 0.0
-            if status[b] != OPTIMAL:
+    L = np.empty((nz, nz))
+    W = np.empty((nz, nz))
+    tau = np.empty(nz)
+    rdiag = np.empty(nz)
+    vt = np.empty(nz)
+    a = np.empty(nz)
+    bb = np.empty(nz)
+    col = np.empty(nz)
+    acts = np.empty(nz, dtype=np.int64)
+    for b in range(lo, hi):
+        qb = 0 if shared_q else b
+        gb = 0 if shared_g else b
+        ig = cid if shared_g else b
+        iq = cid if shared_q else b
+        for j in range(nc):
+            gh[b, j] = 0.0
+        if status[b] != OPTIMAL:
+            for k in range(nz):
+                gp[b, k] = 0.0
+            continue
+        Qb = Q[qb]
+        Gb = G[gb]
+        xb = x[b]
+        _cholesky(Qb, L)
+        # scale for the activity test
+        scale = 0.0
+        for k in range(nz):
+            s = 0.0
+            for m in range(nz):
+                s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
+            scale = max(scale, abs(s), abs(p[b, k]))
+        m_act = 0
+        for j in range(nc):
+            lj = lam[b, j]
+            if lj > 0.0 and m_act < nz:
+                gmax = 0.0
                 for k in range(nz):
-                    gp[b, k] = 0.0
+                    gmax = max(gmax, abs(Gb[j, k]))
+                if lj * gmax > active_tol * scale:
+                    acts[m_act] = j
+                    m_act += 1
+        # W = L^{-1} G_A'
+        for cidx in range(m_act):
+            _lower_solve(L, Gb[acts[cidx]], col)
+            for k in range(nz):
+                W[k, cidx] = col[k]
+        _lower_solve(L, v[b], vt)
+        # Householder QR of W, applied to vt on the fly
+        for cidx in range(m_act):
+            xn2 = 0.0
+            for k in range(cidx, nz):
+                xn2 += W[k, cidx] * W[k, cidx]
+            xn = np.sqrt(xn2)
+            if xn == 0.0:
+                tau[cidx] = 0.0
+                rdiag[cidx] = 0.0
                 continue
-            Qb = Q[qb]
-            Gb = G[gb]
-            xb = x[b]
-            _cholesky(Qb, L)
-            # scale for the activity test
-            scale = 0.0
-            for k in range(nz):
+            a0 = W[cidx, cidx]
+            sgn = -xn if a0 >= 0.0 else xn
+            v0 = a0 - sgn
+            W[cidx, cidx] = v0
+            vn2 = xn2 - a0 * a0 + v0 * v0
+            tk = 2.0 / vn2
+            tau[cidx] = tk
+            rdiag[cidx] = sgn
+            for c2 in range(cidx + 1, m_act):
                 s = 0.0
-                for m in range(nz):
-                    s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
-                scale = max(scale, abs(s), abs(p[b, k]))
-            m_act = 0
-            for j in range(nc):
+                for k in range(cidx, nz):
+                    s += W[k, cidx] * W[k, c2]
+                s *= tk
+                for k in range(cidx, nz):
+                    W[k, c2] -= s * W[k, cidx]
+            s = 0.0
+            for k in range(cidx, nz):
+                s += W[k, cidx] * vt[k]
+            s *= tk
+            for k in range(cidx, nz):
+                vt[k] -= s * W[k, cidx]
+        rmax = 0.0
+        for cidx in range(m_act):
+            rmax = max(rmax, abs(rdiag[cidx]))
+        for cidx in range(m_act - 1, -1, -1):
+            s = vt[cidx]
+            for c2 in range(cidx + 1, m_act):
+                s -= W[cidx, c2] * bb[c2]
+            rd = rdiag[cidx]
+            bb[cidx] = s / rd if abs(rd) > 1e-14 * rmax else 0.0
+        # residual v~ - W b = Q_W [0; (Q_W' v~)[m:]]
+        for cidx in range(m_act):
+            vt[cidx] = 0.0
+        for cidx in range(m_act - 1, -1, -1):
+            tk = tau[cidx]
+            if tk == 0.0:
+                continue
+            s = 0.0
+            for k in range(cidx, nz):
+                s += W[k, cidx] * vt[k]
+            s *= tk
+            for k in range(cidx, nz):
+                vt[k] -= s * W[k, cidx]
+        _upper_t_solve(L, vt, a)
+        for k in range(nz):
+            gp[b, k] = -a[k]
+        for cidx in range(m_act):
+            gh[b, acts[cidx]] = bb[cidx]
+        if need_g:
+            for cidx in range(m_act):
+                j = acts[cidx]
                 lj = lam[b, j]
-                if lj > 0.0 and m_act < nz:
-                    gmax = 0.0
-                    for k in range(nz):
-                        gmax = max(gmax, abs(Gb[j, k]))
-                    if lj * gmax > active_tol * scale:
-                        acts[m_act] = j
-                        m_act += 1
-            # W = L^{-1} G_A'
-            for cidx in range(m_act):
-                _lower_solve(L, Gb[acts[cidx]], col)
+                bj = bb[cidx]
                 for k in range(nz):
-                    W[k, cidx] = col[k]
-            _lower_solve(L, v[b], vt)
-            # Householder QR of W, applied to vt on the fly
-            for cidx in range(m_act):
-                xn2 = 0.0
-                for k in range(cidx, nz):
-                    xn2 += W[k, cidx] * W[k, cidx]
-                xn = np.sqrt(xn2)
-                if xn == 0.0:
-                    tau[cidx] = 0.0
-                    rdiag[cidx] = 0.0
-                    continue
-                a0 = W[cidx, cidx]
-                sgn = -xn if a0 >= 0.0 else xn
-                v0 = a0 - sgn
-                W[cidx, cidx] = v0
-                vn2 = xn2 - a0 * a0 + v0 * v0
-                tk = 2.0 / vn2
-                tau[cidx] = tk
-                rdiag[cidx] = sgn
-                for c2 in range(cidx + 1, m_act):
-                    s = 0.0
-                    for k in range(cidx, nz):
-                        s += W[k, cidx] * W[k, c2]
-                    s *= tk
-                    for k in range(cidx, nz):
-                        W[k, c2] -= s * W[k, cidx]
-                s = 0.0
-                for k in range(cidx, nz):
-                    s += W[k, cidx] * vt[k]
-                s *= tk
-                for k in range(cidx, nz):
-                    vt[k] -= s * W[k, cidx]
-            rmax = 0.0
-            for cidx in range(m_act):
-                rmax = max(rmax, abs(rdiag[cidx]))
-            for cidx in range(m_act - 1, -1, -1):
-                s = vt[cidx]
-                for c2 in range(cidx + 1, m_act):
-                    s -= W[cidx, c2] * bb[c2]
-                rd = rdiag[cidx]
-                bb[cidx] = s / rd if abs(rd) > 1e-14 * rmax else 0.0
-            # residual v~ - W b = Q_W [0; (Q_W' v~)[m:]]
-            for cidx in range(m_act):
-                vt[cidx] = 0.0
-            for cidx in range(m_act - 1, -1, -1):
-                tk = tau[cidx]
-                if tk == 0.0:
-                    continue
-                s = 0.0
-                for k in range(cidx, nz):
-                    s += W[k, cidx] * vt[k]
-                s *= tk
-                for k in range(cidx, nz):
-                    vt[k] -= s * W[k, cidx]
-            _upper_t_solve(L, vt, a)
+                    gG[ig, j, k] -= lj * a[k] + bj * xb[k]
+        if need_q:
             for k in range(nz):
-                gp[b, k] = -a[k]
-            for cidx in range(m_act):
-                gh[b, acts[cidx]] = bb[cidx]
-            if need_g:
-                for cidx in range(m_act):
-                    j = acts[cidx]
-                    lj = lam[b, j]
-                    bj = bb[cidx]
-                    for k in range(nz):
-                        gG[ig, j, k] -= lj * a[k] + bj * xb[k]
-            if need_q:
-                for k in range(nz):
-                    for m in range(nz):
-                        gQ[iq, k, m] -= 0.5 * (a[k] * xb[m] + xb[k] * a[m])
+                for m in range(nz):
+                    gQ[iq, k, m] -= 0.5 * (a[k] * xb[m] + xb[k] * a[m])

@@ -9,7 +9,10 @@ instances, and work in float64 whatever the input dtype.
 from __future__ import annotations
 
 import enum
+import threading
 import warnings
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal, NamedTuple
 
 import numba
@@ -85,13 +88,45 @@ class QPSolveError(RuntimeError):
         self.indices = indices
 
 
-def _num_chunks(batch: int) -> int:
-    if batch <= 0:
-        return 1
-    threads = max(1, numba.get_num_threads())
-    if batch < 64:
-        return 1
-    return min(batch, 8 * threads)
+PARALLEL_FROM = 512
+"""Batches at least this large are split over a thread pool; smaller ones run in the caller's
+thread (there, handing work to threads costs more than it saves)."""
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
+_POOL_LOCK = threading.Lock()
+
+
+def _ranges(batch: int) -> list[tuple[int, int]]:
+    """Split ``range(batch)`` into one contiguous range per worker thread.
+
+    The number of workers is numba's thread count (``numba.get_num_threads()``: the number of
+    cores unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` say otherwise).
+    """
+    n = max(1, numba.get_num_threads()) if batch >= PARALLEL_FROM else 1
+    return [((batch * i) // n, (batch * (i + 1)) // n) for i in range(n)]
+
+
+def _run(job: Callable[[int, int, int], None], ranges: list[tuple[int, int]]) -> None:
+    """Run ``job(i, lo, hi)`` for every ``(lo, hi) = ranges[i]``, in parallel threads.
+
+    ``job`` calls a ``nogil`` numba kernel, so the threads really run concurrently.
+    """
+    global _POOL, _POOL_SIZE
+    if len(ranges) == 1:
+        job(0, *ranges[0])
+        return
+    with _POOL_LOCK:
+        if _POOL is None or _POOL_SIZE < len(ranges) - 1:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)
+            _POOL = ThreadPoolExecutor(len(ranges) - 1, thread_name_prefix="safeplatoon-qp")
+            _POOL_SIZE = len(ranges) - 1
+        pool = _POOL
+    futures = [pool.submit(job, i, lo, hi) for i, (lo, hi) in enumerate(ranges) if i > 0]
+    job(0, *ranges[0])  # the calling thread takes the first range
+    for fut in futures:
+        fut.result()
 
 
 def _as_np(t: torch.Tensor) -> np.ndarray:
@@ -122,11 +157,15 @@ class _QPFunction(torch.autograd.Function):
         status = np.empty(B, dtype=np.int64)
         iters = np.empty(B, dtype=np.int64)
         resid = np.empty((3, B))
-        if B > 0:
+        tol, dep_tol, max_iter = opts["tol"], opts["dep_tol"], opts["max_iter"]
+
+        def job(_: int, lo: int, hi: int) -> None:
             kernels.qp_forward(
-                Qn, pn, Gn, hn, opts["tol"], opts["dep_tol"], opts["max_iter"],
-                _num_chunks(B), x, lam, status, iters, resid,
+                lo, hi, Qn, pn, Gn, hn, tol, dep_tol, max_iter, x, lam, status, iters, resid
             )
+
+        if B > 0:
+            _run(job, _ranges(B))
         ctx.opts = opts
         ctx.np_saved = (Qn, Gn, pn, x, lam, status)
         ctx.q_shared = Q.dim() == 2
@@ -157,19 +196,23 @@ class _QPFunction(torch.autograd.Function):
             v = np.zeros((B, nz))
         else:
             v = _as_np(gx)
-        nch = _num_chunks(B)
+        ranges = _ranges(B)
+        nch = len(ranges)
         gp = np.empty((B, nz))
         gh = np.empty((B, nc))
-        gG = np.empty(((nch if ctx.g_shared else B) if need_g else 1, nc, nz))
-        gQ = np.empty(((nch if ctx.q_shared else B) if need_q else 1, nz, nz))
-        if B > 0:
+        gG = np.zeros(((nch if ctx.g_shared else B) if need_g else 1, nc, nz))
+        gQ = np.zeros(((nch if ctx.q_shared else B) if need_q else 1, nz, nz))
+        active_tol = ctx.opts["active_tol"]
+
+        def job(i: int, lo: int, hi: int) -> None:
+            # row i of gG / gQ takes this range's partial sum when G / Q is shared
             kernels.qp_backward(
-                Qn, Gn, x, lam, pn, status, v, ctx.opts["active_tol"], bool(need_g),
-                bool(need_q), nch, gp, gh, gG, gQ,
+                lo, hi, i, Qn, Gn, x, lam, pn, status, v, active_tol, bool(need_g),
+                bool(need_q), gp, gh, gG, gQ,
             )
-        else:
-            gG[:] = 0.0
-            gQ[:] = 0.0
+
+        if B > 0:
+            _run(job, ranges)
 
         def out(a: np.ndarray, shared: bool) -> torch.Tensor:
             t = torch.from_numpy(a.sum(axis=0) if shared else a)
@@ -231,12 +274,24 @@ def _validate(
     devices = {t.device for t in (Q, p, G, h)}
     if len(devices) != 1:
         raise ValueError(f"solve_qp: Q, p, G and h must be on one device, got {devices}")
-    for name, t in (("Q", Q), ("p", p), ("G", G)):
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"solve_qp: {name} contains NaN or inf")
-    if bool(torch.isnan(h).any()) or bool((h == -torch.inf).any()):
-        raise ValueError("solve_qp: h contains NaN or -inf (+inf is allowed: no constraint)")
     return B, nz, nc
+
+
+def _raise_bad_values(
+    Q: torch.Tensor, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor, status: torch.Tensor
+) -> None:
+    """The kernel flagged non-finite data (checked there, at no extra pass over memory)."""
+    idx = torch.nonzero(status == kernels.BAD_INPUT).flatten()
+    names = []
+    for name, t in (("Q", Q), ("p", p), ("G", G)):
+        sub = t[idx] if t.dim() == 3 or name == "p" else t
+        if not bool(torch.isfinite(sub).all()):
+            names.append(f"{name} contains NaN or inf")
+    hs = h[idx]
+    if bool(torch.isnan(hs).any()) or bool((hs == -torch.inf).any()):
+        names.append("h contains NaN or -inf (+inf is allowed: it switches a row off)")
+    shown = ", ".join(str(i) for i in idx[:10].tolist()) + (", ..." if len(idx) > 10 else "")
+    raise ValueError(f"solve_qp: {'; '.join(names)} (instances {shown})")
 
 
 def solve_qp(
@@ -311,6 +366,8 @@ def solve_qp(
         "device": p.device,
     }
     w, lam, status, iters, resid = _QPFunction.apply(Q, p, G, h, opts)
+    if B > 0 and int(status.max()) == kernels.BAD_INPUT:
+        _raise_bad_values(Q, p, G, h, status)
     info = QPInfo(
         status=status,
         primal_residual=resid[0],
