@@ -1,0 +1,310 @@
+r"""Cooperative CBF safety layer (paper Sec. III-B, III-D; SPEC.md section 6), batched.
+
+CBF candidates (paper Eq. before Eq. cbf_CAV, and Eq. cbf_reduced):
+
+.. math::  h_i = s_i - \tau v_i, \qquad h_{i,suf} = h_i - \sum_{j \in S_i} k_i h_j .
+
+Lie derivatives, from :math:`\dot s_i = v_{i-1} - v_i` and :math:`\dot v_i = u_i` (CAV) or
+:math:`F_i` (HDV):
+
+* CAV ``j``: :math:`\dot h_j = (v_{j-1} - v_j) - \tau u_j`, i.e. :math:`L_f h_j = v_{j-1} - v_j`,
+  :math:`L_g h_j u = -\tau u_j`.
+* HDV ``i``: :math:`L_f h_i = v_{i-1} - v_i - \tau \hat F_i`, :math:`L_g h_i u = 0`. By linearity
+
+  .. math::  \dot h_{i,suf} = \dot h_i - \sum_j k_i \dot h_j
+             = \underbrace{v_{i-1} - v_i - \tau \hat F_i - \sum_j k_i (v_{j-1} - v_j)}_{L_f h_{i,suf}}
+               \; \underbrace{+ \sum_j \tau k_i u_j}_{L_g h_{i,suf} u} ,
+
+  because :math:`-k_i \dot h_j = -k_i (v_{j-1} - v_j) + \tau k_i u_j`. The paper prints
+  :math:`-\sum \tau k u_j` (SPEC [correction]); ``SafetyConfig.printed_sign`` reproduces it for
+  the ablation only.
+
+QP of CAV ``j_k`` (paper Eq. control optimization), over
+``w = (u_safe of every CAV in range, sigma_i of every HDV behind j_k in range[, delta_j])``::
+
+    min  sum_j u_safe_j^2 + sum_i b sigma_i^2 [+ sum_j relax_weight delta_j^2]
+    s.t. a_min <= u_hat_j + u_safe_j <= a_max                                       (every CAV j)
+         v_{j-1} - v_j - tau (u_hat_j + u_safe_j) + gamma_cav_j h_j + delta_j >= 0   (every CAV j)
+         L_f h_suf,i + tau sum_{j in S_i} k_i (u_hat_j + u_safe_j) + gamma_hdv_i h_suf,i
+             + sigma_i >= E_con,i                                                   (every HDV i)
+
+with ``u_hat`` = ``u_nom`` for the ego and ``pred.a_hat`` for the other CAVs; the ego applies
+``u_nom + u_safe_ego``. SPEC [correction]: the CAV constraint uses ``gamma (s_j - tau v_j)``.
+``delta_j`` relaxes a CAV constraint that the actuator bounds make infeasible (see
+``SafetyConfig.relaxation``): with ``"exact"`` it is the closed form
+``delta_j = max(0, tau a_min - (v_{j-1} - v_j) - gamma_j h_j)`` (a CAV constraint involves only
+its own ``u_safe_j`` and box, and HDV constraints always have their slack, so this is exactly the
+smallest relaxation that makes the QP feasible); with ``"penalty"`` it is a QP variable.
+
+The layer is a pure function of ``(u_nom, view tensors, prediction, e_con)`` and its gains, so a
+learner can re-run it on stored batches; all ``B x m`` QPs go to one :func:`solve_qp` call.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..config import PlatoonConfig
+from ..prediction import Prediction
+from ..qp import STATUS_OPTIMAL, solve_qp
+from ..view import CAVView, Layout
+from .config import SafetyConfig
+from .structure import QPStructure, build_structure, linear_form
+
+
+def e_con(C: Tensor, c1: Tensor, g: Tensor) -> Tensor:
+    """Conformal margin (paper Eq. represent error bound), the one place the formula lives:
+
+    ``E_con = C |c1|' 1 + C |c1|' |g| 1`` for every HDV constraint.
+
+    ``C (B, m)`` conformal bound per CAV (its QP), ``c1 (m, NH, 2n)`` linear forms of the HDV
+    candidates of each CAV's QP, ``g (2n, M)`` input matrix. Returns ``(B, m, NH)``.
+    """
+    a = c1.abs()
+    coef = a.sum(-1) + (a @ g.abs()).sum(-1)  # (m, NH)
+    return C[..., None] * coef.to(C.dtype)
+
+
+E_CON_FN = e_con  # swap point: safeplatoon.conformal.e_con once it exists (same signature)
+
+
+def _inv_softplus(x: float) -> float:
+    return x + math.log(-math.expm1(-x))  # log(exp(x) - 1), stable
+
+
+@dataclass
+class CBFTerms:
+    """Values entering the QP constraints, per CAV QP (padded entries are 0).
+
+    ``h (B, m, NC)`` and ``dh (B, m, NC)`` = ``L_f h_j + L_g h_j u_hat_j`` of each QP CAV;
+    ``h_suf (B, m, NH)`` and ``dh_suf (B, m, NH)`` = ``L_f h_suf + L_g h_suf u_hat`` of each QP HDV;
+    ``u_hat (B, m, NC)`` the acceleration assumed for each QP CAV (the ego's = ``u_nom``).
+    """
+
+    h: Tensor
+    dh: Tensor
+    h_suf: Tensor
+    dh_suf: Tensor
+    u_hat: Tensor
+
+
+@dataclass
+class SafetyOutput:
+    """Result of :meth:`CBFLayer.forward`, every field ``(B, m)`` (column = CAV number).
+
+    ``u = u_nom + u_safe`` (ego components, differentiable), ``relaxed``: a CAV constraint of the
+    QP needed a relaxation above ``relax_tol``; ``delta``: the largest relaxation; ``slack``: the
+    largest HDV slack ``sigma_i`` of the QP (0 if it has no HDV); ``qp_status``: solver status
+    (``safeplatoon.qp.STATUS_*``). ``w (B, m, nz)`` is the full QP solution (for diagnostics).
+    """
+
+    u: Tensor
+    u_safe: Tensor
+    relaxed: Tensor
+    delta: Tensor
+    slack: Tensor
+    qp_status: Tensor
+    w: Tensor
+
+    @property
+    def qp_failures(self) -> Tensor:
+        """``(B, m)`` bool: the QP was not solved to optimality."""
+        return self.qp_status != STATUS_OPTIMAL
+
+
+class CBFLayer(nn.Module):
+    """Safety layer for any layout and communication range (``mode`` noncoop / coop / coop-cp).
+
+    Trainable gains (paper ``theta_CBF``): ``gamma_cav`` per CAV (``m``) and ``gamma_hdv`` per HDV
+    vehicle (``n - m``, order of :attr:`hdv_vehicles`), both ``softplus`` of raw parameters,
+    initialised to ``gamma_cav_init`` / ``gamma_hdv_init``.
+    """
+
+    def __init__(
+        self,
+        platoon: PlatoonConfig,
+        safety: SafetyConfig,
+        layout: Layout | None = None,
+        *,
+        debug: bool = False,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__()
+        if not safety.enabled:
+            raise ValueError("CBFLayer: safety.mode is 'none'; no layer to build")
+        self.layout = layout if layout is not None else Layout.from_config(platoon)
+        self.cfg = safety
+        self.mode = safety.mode
+        self.tau = float(platoon.tau)
+        self.a_min, self.a_max = float(platoon.a_min), float(platoon.a_max)
+        self.debug = debug
+        self.dtype = dtype
+        st = build_structure(
+            self.layout, safety.mode, tau=self.tau, k=safety.k, k_rule=safety.k_rule,
+            k_cap=safety.k_cap, slack_weight=safety.slack_weight, relax_weight=safety.relax_weight,
+            penalty=safety.relaxation == "penalty", printed_sign=safety.printed_sign,
+        )
+        self.structure: QPStructure = st
+        self.hdv_vehicles = st.hdv_vehicles
+        self.sign = -1.0 if safety.printed_sign else 1.0
+        c1, g = linear_form(st, self.tau)
+        for name, t in (
+            ("_cav_slot", st.cav_slot), ("_cav_ok", st.cav_ok), ("_cav_id", st.cav_id),
+            ("_cav_is_ego", st.cav_is_ego), ("_ego_pos", st.ego_pos), ("_hdv_slot", st.hdv_slot),
+            ("_hdv_ok", st.hdv_ok), ("_hdv_id", st.hdv_id), ("_K", st.K.to(dtype)),
+            ("_G", st.G.to(dtype)), ("_Q", st.Q.to(dtype)), ("_c1", c1.to(dtype)), ("_g", g.to(dtype)),
+        ):
+            self.register_buffer(name, t, persistent=False)
+        m, n_h = self.layout.m, len(self.hdv_vehicles)
+        self.gamma_cav_raw = nn.Parameter(
+            torch.full((m,), _inv_softplus(safety.gamma_cav_init), dtype=dtype)
+        )
+        self.gamma_hdv_raw = nn.Parameter(
+            torch.full((n_h,), _inv_softplus(safety.gamma_hdv_init), dtype=dtype)
+        )
+
+    # ------------------------------------------------------------------ gains
+    @property
+    def gamma_cav(self) -> Tensor:
+        """``(m,)`` positive CAV gains ``gamma_{j,CAV}``."""
+        return nn.functional.softplus(self.gamma_cav_raw)
+
+    @property
+    def gamma_hdv(self) -> Tensor:
+        """``(n - m,)`` positive HDV gains ``gamma_{i,HDV}`` (order of :attr:`hdv_vehicles`)."""
+        return nn.functional.softplus(self.gamma_hdv_raw)
+
+    def linear_form(self) -> tuple[Tensor, Tensor]:
+        """``(c1 (m, NH, 2n), g (2n, m))`` of every HDV constraint, for the conformal margin."""
+        return self._c1, self._g
+
+    # ------------------------------------------------------------------ terms
+    def _check(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> None:
+        lay, mine = view.layout, self.layout
+        if (lay.n, lay.cavs, lay.ahead, lay.behind) != (mine.n, mine.cavs, mine.ahead, mine.behind):
+            raise ValueError(
+                f"CBFLayer: view layout (n={lay.n}, cavs={list(lay.cavs)}, range -{lay.ahead}.."
+                f"+{lay.behind}) differs from the layer's (n={mine.n}, cavs={list(mine.cavs)}, "
+                f"range -{mine.ahead}..+{mine.behind})"
+            )
+        B, m, W = view.s.shape
+        if u_nom.shape != (B, m):
+            raise ValueError(f"CBFLayer: u_nom has shape {tuple(u_nom.shape)}, expected ({B}, {m})")
+        if pred.a_hat.shape != (B, m, W) or pred.bound.shape != (B, m):
+            raise ValueError(
+                f"CBFLayer: prediction shapes a_hat {tuple(pred.a_hat.shape)}, bound "
+                f"{tuple(pred.bound.shape)}; expected ({B}, {m}, {W}) and ({B}, {m})"
+            )
+        for name, t in (
+            ("u_nom", u_nom), ("view.s", view.s), ("view.v", view.v), ("view.v_prev", view.v_prev),
+            ("pred.a_hat", pred.a_hat), ("pred.bound", pred.bound),
+        ):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"CBFLayer: {name} contains NaN or inf")
+        if bool((pred.bound < 0).any()):
+            raise ValueError("CBFLayer: pred.bound must be >= 0")
+
+    def cbf_terms(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> CBFTerms:
+        """``h``, ``h_suf`` and their Lie derivatives along ``u_hat`` for every QP (see module doc)."""
+        dt = self.dtype
+        B, m, _ = view.s.shape
+        s, v, vp = view.s.to(dt), view.v.to(dt), view.v_prev.to(dt)
+        a_hat = pred.a_hat.to(dt)
+        NC, NH = self.structure.NC, self.structure.NH
+        ci = self._cav_slot.expand(B, m, NC)
+        hi = self._hdv_slot.expand(B, m, NH)
+        cav_ok = self._cav_ok.to(dt)
+        hdv_ok = self._hdv_ok.to(dt)
+        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j, L_g h_j u = -tau u_j
+        u_hat = torch.where(self._cav_is_ego, u_nom.to(dt)[..., None], a_hat.gather(2, ci)) * cav_ok
+        h_c = (s.gather(2, ci) - self.tau * v.gather(2, ci)) * cav_ok
+        lf_c = (vp.gather(2, ci) - v.gather(2, ci)) * cav_ok
+        dh_c = lf_c - self.tau * u_hat
+        # HDVs of each QP: L_f h_i = v_{i-1} - v_i - tau F_hat_i
+        h_i = s.gather(2, hi) - self.tau * v.gather(2, hi)
+        lf_i = vp.gather(2, hi) - v.gather(2, hi) - self.tau * a_hat.gather(2, hi)
+        K = self._K  # (m, NH, NC)
+        h_suf = (h_i - torch.einsum("khc,bkc->bkh", K, h_c)) * hdv_ok
+        lf_suf = lf_i - torch.einsum("khc,bkc->bkh", K, lf_c)
+        lg_suf = self.sign * self.tau * torch.einsum("khc,bkc->bkh", K, u_hat)
+        dh_suf = (lf_suf + lg_suf) * hdv_ok
+        return CBFTerms(h_c, dh_c, h_suf, dh_suf, u_hat)
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None = None
+    ) -> SafetyOutput:
+        """Safe accelerations of every CAV (paper Eq. control optimization), see module doc.
+
+        ``e_con (B, m, NH)`` overrides the HDV margins; default 0 (noncoop, coop) or, for
+        coop-cp, :func:`e_con` of ``pred.bound`` and :meth:`linear_form`.
+        """
+        self._check(u_nom, view, pred)
+        st = self.structure
+        dt = self.dtype
+        B, m, _ = view.s.shape
+        NC, NH = st.NC, st.NH
+        T = self.cbf_terms(u_nom, view, pred)
+        cav_ok, hdv_ok = self._cav_ok, self._hdv_ok
+        g_cav = self.gamma_cav[self._cav_id]  # (m, NC)
+        g_hdv = self.gamma_hdv[self._hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
+        # actuator bounds
+        up = self.a_max - T.u_hat
+        lo = T.u_hat - self.a_min
+        # CAV constraint: tau u_safe_j [- delta_j] <= L_f h_j - tau u_hat_j + gamma_j h_j
+        r_cav = T.dh + g_cav * T.h
+        brake = self.tau * (self.a_min - T.u_hat)  # tau u_safe_j at full braking
+        delta_min = (brake - r_cav).clamp_min(0.0) * cav_ok
+        if not st.penalty:
+            r_cav = torch.maximum(r_cav, brake)  # exact relaxation: r_cav + delta_min
+        # HDV constraint: -tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
+        if e_con is None:
+            if self.mode == "coop-cp" and NH:
+                e_con = E_CON_FN(pred.bound.to(dt), self._c1, self._g)
+            else:
+                e_con = torch.zeros(B, m, NH, dtype=dt)
+        elif e_con.shape != (B, m, NH) or not bool(torch.isfinite(e_con).all()):
+            raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
+        r_hdv = T.dh_suf + g_hdv * T.h_suf - e_con.to(dt)
+        one = torch.ones((), dtype=dt)
+        rhs = torch.cat(
+            [torch.where(cav_ok, up, one), torch.where(cav_ok, lo, one),
+             torch.where(cav_ok, r_cav, one), torch.where(hdv_ok, r_hdv, one)],
+            dim=2,
+        ).reshape(B * m, st.nc)
+        G = self._G.expand(B, m, st.nc, st.nz).reshape(B * m, st.nc, st.nz)
+        Q = self._Q.expand(B, m, st.nz, st.nz).reshape(B * m, st.nz, st.nz)
+        p = torch.zeros(B * m, st.nz, dtype=dt)
+        w, info = solve_qp(Q, p, G, rhs, return_info=True)
+        w = w.reshape(B, m, st.nz)
+        status = info.status.reshape(B, m)
+        u_safe = w.gather(2, self._ego_pos.expand(B, m)[..., None])[..., 0]
+        u = u_nom + u_safe.to(u_nom.dtype)
+        sig = w[..., st.sig0 : st.sig0 + NH]
+        slack = (sig.clamp_min(0.0) * hdv_ok).amax(dim=2) if NH else torch.zeros(B, m, dtype=dt)
+        if st.penalty:
+            delta = (w[..., st.del0 : st.del0 + NC].clamp_min(0.0) * cav_ok).amax(dim=2)
+        else:
+            delta = delta_min.amax(dim=2)
+        delta = delta.detach()
+        out = SafetyOutput(u, u_safe, delta > self.cfg.relax_tol, delta, slack.detach(), status, w)
+        n_bad = int((status != STATUS_OPTIMAL).sum())
+        if n_bad:
+            msg = (
+                f"CBFLayer: {n_bad} of {B * m} safety QPs were not solved to optimality "
+                f"(status {sorted(set(status[status != STATUS_OPTIMAL].tolist()))}); their u is the "
+                "solver's finite last iterate. Counted in SafetyOutput.qp_status / stats()['qp_failures']."
+            )
+            if self.debug:
+                raise RuntimeError(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        if self.debug:
+            for name, t in (("u", u), ("w", w)):
+                if not bool(torch.isfinite(t).all()):
+                    raise RuntimeError(f"CBFLayer: non-finite {name} in the output")
+        return out
