@@ -11,6 +11,7 @@ from typing import Any
 import click
 
 from .config import SCENARIOS, Config, ConfigError, load_config
+from .safety.config import SAFETY_MODES
 
 CONTROLLERS = ("m1", "m2", "m3", "m4", "m5")
 
@@ -66,6 +67,8 @@ def cli() -> None:
 @click.option("--trace", type=str, default=None, help="CSV head-velocity trace (replay).")
 @click.option("--controller", type=click.Choice(CONTROLLERS), default="m1", show_default=True)
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
+@click.option("--safety", type=click.Choice(SAFETY_MODES), default=None,
+              help="CBF safety layer behind the controller (default: from --config, else none).")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps (default 1000).")
 @click.option("--seed", type=click.IntRange(min=0), default=None)
 @click.option("--n", "n_vehicles", type=int, default=None, help="Vehicles behind the head.")

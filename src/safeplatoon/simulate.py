@@ -11,6 +11,7 @@ from .config import Config, ConfigError
 from .controllers import CarFollowingController, Controller
 from .io import write_json
 from .rollout import RunResult, run
+from .safety.config import safety_config
 from .scenarios import make_scenario
 
 
@@ -83,6 +84,7 @@ def simulate_command(
     *, scenario: str | None, magnitude: float | None, duration: float | None,
     start: float | None, vehicle: int | None, period: float | None, trace: str | None,
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
+    safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
 ) -> None:
     from .cli import _parse_cavs, resolve_config, write_trajectory_csv
@@ -95,10 +97,23 @@ def simulate_command(
             "scenario.period": period, "scenario.trace": trace, "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
             "platoon.cavs": _parse_cavs(cavs) if cavs is not None else None,
+            "safety.mode": safety,
         },
     )
+    sc = safety_config(cfg)  # validates the safety section now
+    own = {"m3": "noncoop", "m4": "coop", "m5": "coop-cp"}.get(controller)  # policy's own layer
+    if own is not None and safety not in (None, "none"):
+        raise ConfigError(
+            f"field 'safety': controller {controller} carries its own {own} layer; "
+            "--safety applies to m1 and m2"
+        )
+    safety_mode = own or sc.mode
     ck = check_checkpoint(checkpoint)
     ctrl = make_controller(controller, cfg, ck)
+    if own is None and sc.enabled:
+        from .safety import with_safety
+
+        ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
     scen = make_scenario(cfg.scenario, cfg.platoon, 1, dtype=torch.float64)  # validates now
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
@@ -110,6 +125,7 @@ def simulate_command(
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))
     metrics = metrics_to_json(res)
     metrics.update({"controller": controller, "scenario": cfg.scenario.name, "steps": cfg.platoon.steps})
+    metrics["safety"] = safety_mode
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
     if plot:
@@ -117,6 +133,9 @@ def simulate_command(
 
         assert res.trajectory is not None
         plot_trajectory(res.trajectory, cfg.platoon, out_dir)
+    if own is None and sc.mode == "coop-cp":
+        print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
+              "predictor gives bound C = 0, so E_con = 0 (same as coop)")
     print(
         f"{controller} on {cfg.scenario.name}: collision={metrics['collision']} "
         f"min_h={metrics['min_h']:.3f} aave={metrics['aave']:.3f} -> {out_dir}"
