@@ -93,6 +93,24 @@ def reproduce(out: str, quick: bool) -> None:
     reproduce_command(out=out, quick=quick)
 
 
+@cli.command()
+@click.option("--method", type=click.Choice(("m2", "m3", "m4", "m5")), required=True,
+              help="m2: no safety layer; m3/m4/m5: non-cooperative / cooperative / cooperative + CP.")
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Episodes over all envs (default 450, paper IV-A).")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed (default 0).")
+@click.option("--envs", type=click.IntRange(min=1), default=None,
+              help="Parallel environments, a divisor of the batch (default 8).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
+@click.option("--out", type=str, required=True, help="Output folder.")
+def train(**kw: Any) -> None:
+    """Train a MAPPO policy (M2-M5) and write checkpoint.pt, policy.pt and log.csv."""
+    from .marl.cli import train_command
+
+    train_command(**kw)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)

@@ -40,10 +40,10 @@ def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None) -
         if checkpoint is not None:
             raise ConfigError("field 'checkpoint': controller m1 takes no checkpoint")
         return CarFollowingController(cfg.platoon)
-    raise ConfigError(
-        f"field 'controller': {name!r} is a MAPPO policy, which is not available in this "
-        "version yet; allowed: m1"
-    )
+    from .marl.policy import PolicyController, load_policy
+
+    # m2..m5: a MAPPO policy from --checkpoint, else the shipped one (safeplatoon/data/policies)
+    return PolicyController(checkpoint if checkpoint is not None else load_policy(name), cfg, name)
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:

@@ -1,0 +1,27 @@
+"""MAPPO with the differentiable CBF safety layer in the loop (benchmarks M2-M5).
+
+- :mod:`.config`: :class:`MAPPOConfig` (config section ``mappo``) and the methods;
+- :mod:`.mappo`: the algorithm (:class:`MAPPOTrainer`, :func:`train`), one file top to bottom;
+- :mod:`.networks`, :mod:`.normalizers`, :mod:`.buffer`: actor/critic, running normalisers,
+  rollout storage and GAE;
+- :mod:`.safety_head`: the method's CBF layer and predictor between actor mean and distribution;
+- :mod:`.checkpoint`, :mod:`.policy`: checkpoints and the evaluation controller;
+- :mod:`.logs`: ``log.csv`` and the training-curve figure (paper Fig. 7);
+- :mod:`.cli`: the ``safeplatoon train`` command.
+"""
+
+from .config import METHODS, SAFETY_MODE, MAPPOConfig, mappo_config
+from .mappo import MAPPOTrainer, train
+from .policy import PolicyController, load_policy, shipped_policy_path
+
+__all__ = [
+    "METHODS",
+    "SAFETY_MODE",
+    "MAPPOConfig",
+    "MAPPOTrainer",
+    "PolicyController",
+    "load_policy",
+    "mappo_config",
+    "shipped_policy_path",
+    "train",
+]

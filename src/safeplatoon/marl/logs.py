@@ -1,0 +1,66 @@
+"""``log.csv`` of a training run (one row per PPO update) and the training-curve figure
+(paper Fig. 7, "accumulated training rewards per episode")."""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from ..io import atomic_open
+
+
+def _fmt(v: object) -> object:
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.9g}"
+    return v
+
+
+def write_log_csv(path: str | Path, rows: Sequence[Mapping[str, object]], columns: Sequence[str]) -> None:
+    """Rewrite the whole log atomically (a few hundred rows: cheap, and never half-written)."""
+    with atomic_open(path) as fh:
+        w = csv.writer(fh)
+        w.writerow(columns)
+        for r in rows:
+            w.writerow([_fmt(r.get(c, "")) for c in columns])
+
+
+def read_log_csv(path: str | Path) -> dict[str, list[float]]:
+    """Columns of a ``log.csv`` as float lists (blank cells -> NaN)."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    return {k: [float(r[k]) if r[k] not in ("", None) else math.nan for r in rows] for k in rows[0]}
+
+
+def plot_training_curves(logs: Mapping[str, str | Path], out: str | Path) -> Path:
+    """Episode return during training vs episodes for each method (paper Fig. 7).
+
+    ``logs`` maps a label (e.g. ``"M2"``) to a ``log.csv``. The x axis is the training progress
+    in episodes (environment steps / episode length, over all environments); each point is the
+    mean return of the episodes that finished in one update.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..plotting import save
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    for label, path in logs.items():
+        d = read_log_csv(path)
+        pts = [(x, y) for x, y in zip(d.get("episode", []), d.get("ep_return", []), strict=True)
+               if math.isfinite(y)]
+        if not pts:
+            continue
+        xs, ys = zip(*pts, strict=True)
+        ax.plot(xs, ys, label=label, lw=1.4)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("episode return")
+    ax.set_title("Accumulated training reward per episode")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return save(fig, out)

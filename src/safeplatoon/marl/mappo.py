@@ -1,0 +1,431 @@
+"""MAPPO for mixed-autonomy platoons with the differentiable CBF safety layer in the loop.
+
+One file, top to bottom, CleanRL style: :class:`MAPPOTrainer` collects a batch from the batched
+:class:`~safeplatoon.env.PlatoonVecEnv` (paper Sec. III-A, Dec-POMDP) and runs PPO epochs on it
+(paper Eqs. (critic loss), (L^clip)); :func:`train` drives it, logs and checkpoints.
+
+Actor, critic (CTDE, paper Sec. II-A): one actor shared by the CAVs on their local observations
+(the one-hot agent id is in the observation), a centralised critic ``V_phi(x)`` on the full state.
+
+Safe policy (SPEC.md section 7, paper Sec. III-D.3, Eqs. partial_RL / partial_CBF)::
+
+    u_RL   = actor(obs)                                  # nominal mean
+    mean   = layer(u_RL, view, pred).u                   # u_RL + u_safe(u_RL, theta_CBF)
+    a      ~ N(mean, std),  log_prob = log N(a; mean, std)    # stored
+    env.step(a)                                          # simulator clips a to [a_min, a_max]
+
+The update recomputes ``mean`` through the same layer on the *stored* inputs (obs, view,
+prediction), and evaluates ``log N(a; mean', std')`` for the *stored* ``a``: the ratio and the
+stored log-probability belong to the same action under the same family of distributions, and
+the gradient reaches the actor (through ``du/du_RL``) and the CBF gains (through
+``du/dtheta_CBF``). The sampled ``a`` is never projected again. The log-probability and the
+gradient use the unclipped ``a``; only the simulator clips it to the physical bounds
+(``platoon.a_min/a_max``), so the clip is part of the environment. Evaluation
+(:class:`~safeplatoon.marl.policy.PolicyController`) applies the deterministic mean.
+
+Optimisers: Adam for the actor with two param groups, ``actor`` (network + log-std, ``actor_lr``)
+and ``cbf`` (the layer's gains, ``cbf_lr``, default ``actor_lr``); Adam for the critic
+(``critic_lr``). All learning rates decay linearly to 0 over the run [paper IV-A].
+
+Bootstrapping: see :mod:`safeplatoon.marl.buffer` (truncation bootstraps ``V(final_state)``, a
+collision terminates without bootstrap; verified against the env's auto-reset in the tests).
+
+Reproducibility: the environment's generator (simulator and head disturbance) is seeded with
+``seed``, network initialisation with ``seed + 1``, action sampling and minibatch shuffling
+with ``seed + 2``; torch runs with ``threads`` threads and deterministic algorithms. A
+checkpoint holds every piece of state, so a resumed run ends bitwise where an uninterrupted one
+ends.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..config import Config
+from ..env import PlatoonVecEnv
+from ..prediction import Prediction
+from ..simulator import PlatoonState
+from ..view import CAVView
+from .buffer import Rollout, compute_gae
+from .config import MAPPOConfig
+from .networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
+from .normalizers import RunningMeanStd, ValueNorm
+from .safety_head import SafetyHead
+
+# Columns of log.csv, one row per update (see :meth:`MAPPOTrainer.iterate`).
+LOG_COLUMNS: tuple[str, ...] = (
+    "update", "env_steps", "episode", "episodes_done", "ep_return", "ep_return_global",
+    "ep_return_local", "reward_mean", "reward_global_mean", "reward_local_mean", "interventions",
+    "intervention_rate", "relaxed_steps", "collisions", "gamma_cav", "gamma_hdv", "pg_loss",
+    "value_loss", "entropy", "approx_kl", "clipfrac", "explained_var", "std", "actor_lr",
+    "env_steps_per_s", "wall_s",
+)
+
+
+@contextmanager
+def reproducible(threads: int) -> Iterator[None]:
+    """Fixed thread count and deterministic torch algorithms; restored on exit."""
+    old_threads = torch.get_num_threads()
+    old_det = torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old_threads)
+        torch.use_deterministic_algorithms(old_det)
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed))
+
+
+class MAPPOTrainer:
+    """State of one training run; :meth:`iterate` = one rollout + one PPO update."""
+
+    def __init__(self, cfg: Config, mcfg: MAPPOConfig, method: str, seed: int) -> None:
+        self.cfg, self.mcfg, self.method, self.seed = cfg, mcfg, method, int(seed)
+        pc = cfg.platoon
+        self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed)
+        self.layout = self.env.layout
+        self.m, self.W = self.env.m, self.layout.W
+        self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
+        self.T = mcfg.rollout_steps
+        self.num_updates = mcfg.num_updates(pc.steps)
+        init_gen = _gen(self.seed + 1)
+        self.sample_gen = _gen(self.seed + 2)
+        self.actor = Actor(self.obs_dim, mcfg.hidden, mcfg.activation, mcfg.init_log_std, init_gen)
+        self.critic = Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen)
+        self.head = SafetyHead(method, cfg)
+        groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
+                                         "name": "actor", "lr0": mcfg.actor_lr}]
+        cbf = list(self.head.parameters())
+        if cbf:
+            lr = mcfg.cbf_lr or mcfg.actor_lr
+            groups.append({"params": cbf, "lr": lr, "name": "cbf", "lr0": lr})
+        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps)
+        self.critic_opt = torch.optim.Adam(
+            [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
+              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps)
+        self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
+        self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
+        self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
+        # progress and episode bookkeeping
+        self.update = 0
+        self.env_steps = 0
+        self.episodes_done = 0
+        E = mcfg.envs
+        self.ep_ret = torch.zeros(E, dtype=torch.float64)
+        self.ep_ret_g = torch.zeros(E, dtype=torch.float64)
+        self.ep_ret_l = torch.zeros(E, dtype=torch.float64)
+        self.log: list[dict[str, float]] = []
+        obs, state, view = self.env.reset()
+        self._observe(obs, state, view)
+
+    # ------------------------------------------------------------------ policy
+    def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
+        """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7)."""
+        return self._safe(self.actor(obs_n), view, pred)
+
+    def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
+        out = self.head(u_rl, view, pred)
+        return out.u, out
+
+    def _observe(self, obs: Tensor, state: Tensor, view: CAVView) -> None:
+        """Fold the observations the policy acts on next into the normalisers; normalise them."""
+        self.obs_rms.update(obs)
+        self.state_rms.update(state)
+        self.obs_n = self.obs_rms.normalize(obs)
+        self.state_n = self.state_rms.normalize(state)
+        self.view = view
+
+    # ------------------------------------------------------------------ rollout
+    @torch.no_grad()
+    def collect(self) -> tuple[Rollout, dict[str, Any]]:
+        """``T`` steps of every environment with the current (stochastic) safe policy."""
+        T, E, m = self.T, self.mcfg.envs, self.m
+        buf = Rollout.allocate(T, E, m, self.obs_dim, self.state_dim, self.W, self.env.sim.dtype)
+        finished: list[Tensor] = []
+        n_int = n_rel = n_col = 0
+        r_g = r_l = 0.0
+        tol = self.mcfg.intervention_tol
+        log_std = self.actor.log_std
+        for t in range(T):
+            view = self.view
+            pred = self.head.predict(view)
+            mean, out = self.safe_mean(self.obs_n, view, pred)
+            noise = torch.randn((E, m), generator=self.sample_gen)
+            a = mean + log_std.exp() * noise
+            buf.obs[t], buf.state[t], buf.action[t] = self.obs_n, self.state_n, a
+            buf.log_prob[t] = gaussian_log_prob(a, mean, log_std)
+            buf.view_s[t], buf.view_v[t] = view.s, view.v
+            buf.view_v_prev[t], buf.view_a_last[t] = view.v_prev, view.a_last
+            buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
+            n_int += int((out.u_safe.abs() > tol).sum())
+            n_rel += int(out.relaxed.sum())
+
+            es = self.env.step(a)
+            buf.reward[t] = es.reward
+            buf.terminated[t], buf.truncated[t] = es.terminated, es.truncated
+            self._observe(es.obs, es.state, es.view)
+            buf.final_state[t] = self.state_rms.normalize(es.final_state)
+            # episode bookkeeping
+            r_g += float(es.reward_global.double().sum())
+            r_l += float(es.reward_local.double().sum())
+            self.ep_ret += es.reward.double()
+            self.ep_ret_g += es.reward_global.double()
+            self.ep_ret_l += es.reward_local.double()
+            done = es.terminated | es.truncated
+            n_col += int(es.terminated.sum())
+            if bool(done.any()):
+                finished.append(torch.stack([self.ep_ret[done], self.ep_ret_g[done], self.ep_ret_l[done]], 1))
+                self.ep_ret[done] = 0.0
+                self.ep_ret_g[done] = 0.0
+                self.ep_ret_l[done] = 0.0
+        self.env_steps += T * E
+        fin = torch.cat(finished) if finished else torch.zeros(0, 3, dtype=torch.float64)
+        self.episodes_done += fin.shape[0]
+        n = T * E
+        stats = {
+            "ep_return": float(fin[:, 0].mean()) if len(fin) else math.nan,
+            "ep_return_global": float(fin[:, 1].mean()) if len(fin) else math.nan,
+            "ep_return_local": float(fin[:, 2].mean()) if len(fin) else math.nan,
+            "reward_mean": float(buf.reward.double().mean()),
+            "reward_global_mean": r_g / n,
+            "reward_local_mean": r_l / n,
+            "interventions": n_int,
+            "intervention_rate": n_int / (n * m),
+            "relaxed_steps": n_rel,
+            "collisions": n_col,
+        }
+        return buf, stats
+
+    # ------------------------------------------------------------------ PPO update
+    def _set_lr(self) -> float:
+        frac = 1.0 - self.update / self.num_updates if self.mcfg.lr_decay == "linear" else 1.0
+        for opt in (self.actor_opt, self.critic_opt):
+            for g in opt.param_groups:
+                g["lr"] = g["lr0"] * frac
+        return float(self.actor_opt.param_groups[0]["lr"])
+
+    def minibatch_loss(
+        self, d: dict[str, Tensor], idx: Tensor, adv: Tensor, ret_n: Tensor, old_v_n: Tensor
+    ) -> dict[str, Tensor]:
+        """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
+
+        The mean is recomputed through the safety layer on the stored inputs and the stored action
+        is scored under it, so ``ratio`` compares the same action under the new and the old policy.
+        Works in the dtype of the actor's weights (tests run it in float64).
+        """
+        mc = self.mcfg
+        wdt = self.actor.log_std.dtype
+        view = CAVView(self.layout, d["view_s"][idx], d["view_v"][idx], d["view_v_prev"][idx],
+                       d["view_a_last"][idx], 0, self.cfg.platoon.dt)
+        pred = Prediction(d["pred_a_hat"][idx], d["pred_bound"][idx])
+        mean, _ = self.safe_mean(d["obs"][idx].to(wdt), view, pred)
+        log_std = self.actor.log_std
+        logp = gaussian_log_prob(d["action"][idx].to(wdt), mean, log_std)
+        log_ratio = logp - d["log_prob"][idx].to(wdt)
+        ratio = log_ratio.exp()
+        a_mb = adv[idx][:, None].to(wdt)  # team advantage, shared by the agents of an env step
+        pg = -torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb).mean()
+        ent = gaussian_entropy(log_std).mean()
+        v = self.critic(d["state"][idx].to(next(self.critic.parameters()).dtype)).to(wdt)
+        ret = ret_n[idx].to(wdt)
+        err = (v - ret) ** 2
+        if mc.value_clip is not None:
+            old = old_v_n[idx].to(wdt)
+            v_c = old + (v - old).clamp(-mc.value_clip, mc.value_clip)
+            err = torch.max(err, (v_c - ret) ** 2)
+        return {"pg": pg, "entropy": ent, "value": 0.5 * err.mean(), "ratio": ratio, "log_ratio": log_ratio}
+
+    def prepare(self, buf: Rollout) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor, float]:
+        """GAE on the batch, ValueNorm update (MAPPO), advantage normalisation.
+
+        Returns the flat batch, advantages ``(N,)``, normalised value targets and old values
+        ``(N,)`` (in the updated ValueNorm's units) and the explained variance.
+        """
+        mc = self.mcfg
+        with torch.no_grad():
+            values = self.value_norm.denormalize(self.critic(buf.state))
+            next_values = self.value_norm.denormalize(self.critic(buf.final_state))
+            adv, returns = compute_gae(buf.reward, values, next_values, buf.terminated,
+                                       buf.terminated | buf.truncated, mc.gamma, mc.gae_lambda)
+            self.value_norm.update(returns)
+            ret_n = self.value_norm.normalize(returns).reshape(-1)
+            old_v_n = self.value_norm.normalize(values).reshape(-1)
+            adv = adv.reshape(-1)
+            if mc.adv_norm:
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
+        return buf.flat(), adv, ret_n, old_v_n, ev
+
+    def ppo_update(self, buf: Rollout) -> dict[str, float]:
+        """Paper Eqs. (critic loss) and (L^clip) on the batch, ``epochs`` x ``minibatches``."""
+        mc = self.mcfg
+        d, adv, ret_n, old_v_n, ev = self.prepare(buf)
+        N = adv.shape[0]
+        actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]
+        critic_params = list(self.critic.parameters())
+        sums = {"pg_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+        count = 0
+        for _ in range(mc.epochs):
+            perm = torch.randperm(N, generator=self.sample_gen)
+            for idx in perm.chunk(mc.minibatches):
+                L = self.minibatch_loss(d, idx, adv, ret_n, old_v_n)
+                pg, ent, v_loss = L["pg"], L["entropy"], L["value"]
+                ratio, log_ratio = L["ratio"], L["log_ratio"]
+                self.actor_opt.zero_grad(set_to_none=True)
+                self.critic_opt.zero_grad(set_to_none=True)
+                (pg - mc.entropy_coef * ent + mc.value_coef * v_loss).backward()
+                if mc.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
+                    torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
+                self.actor_opt.step()
+                self.critic_opt.step()
+                with torch.no_grad():
+                    sums["pg_loss"] += float(pg)
+                    sums["value_loss"] += float(v_loss)
+                    sums["entropy"] += float(ent)
+                    sums["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
+                    sums["clipfrac"] += float(((ratio - 1).abs() > mc.clip).float().mean())
+                count += 1
+        out = {k: v / count for k, v in sums.items()}
+        out["explained_var"] = ev
+        return out
+
+    def iterate(self) -> dict[str, float]:
+        """One rollout and one PPO update; returns the log row of this update."""
+        t0 = time.perf_counter()
+        lr = self._set_lr()
+        buf, stats = self.collect()
+        losses = self.ppo_update(buf)
+        self.update += 1
+        dt = time.perf_counter() - t0
+        g = self.head.gains()
+        row: dict[str, float] = {
+            "update": self.update, "env_steps": self.env_steps,
+            "episode": self.env_steps / self.cfg.platoon.steps, "episodes_done": self.episodes_done,
+            **stats, "gamma_cav": g.get("gamma_cav", math.nan), "gamma_hdv": g.get("gamma_hdv", math.nan),
+            **losses, "std": float(self.actor.log_std.detach().exp().mean()), "actor_lr": lr,
+            "env_steps_per_s": self.T * self.mcfg.envs / dt, "wall_s": dt,
+        }
+        self.log.append(row)
+        return row
+
+    # ------------------------------------------------------------------ checkpoint state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resume needs (plain tensors / containers: ``weights_only`` loadable)."""
+        st = self.env.sim.state
+        return {
+            "method": self.method,
+            "seed": self.seed,
+            "config": self.cfg.model_dump(mode="json"),
+            "mappo": self.mcfg.model_dump(mode="json"),
+            "predictor": dict(self.head.predictor_info),
+            "dims": {"obs_dim": self.obs_dim, "state_dim": self.state_dim, "m": self.m, "W": self.W},
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "safety": self.head.state_dict(),
+            "obs_rms": self.obs_rms.state_dict(),
+            "state_rms": self.state_rms.state_dict(),
+            "value_norm": self.value_norm.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "progress": {"update": self.update, "num_updates": self.num_updates,
+                         "env_steps": self.env_steps, "episodes_done": self.episodes_done},
+            "env": {"s": st.s.clone(), "v": st.v.clone(), "a": st.a.clone(), "k": st.k,
+                    "t": self.env.t.clone(), "generator": self.env.sim.generator.get_state(),
+                    "ep_ret": self.ep_ret.clone(), "ep_ret_g": self.ep_ret_g.clone(),
+                    "ep_ret_l": self.ep_ret_l.clone()},
+            "sample_generator": self.sample_gen.get_state(),
+            "log": [dict(r) for r in self.log],
+            "torch_version": str(torch.__version__),
+        }
+
+    def load_state_dict(self, ck: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (the trainer must be built with the same settings)."""
+        self.actor.load_state_dict(ck["actor"])
+        self.critic.load_state_dict(ck["critic"])
+        self.head.load_state_dict(ck["safety"])
+        self.obs_rms.load_state_dict(ck["obs_rms"])
+        self.state_rms.load_state_dict(ck["state_rms"])
+        self.value_norm.load_state_dict(ck["value_norm"])
+        self.actor_opt.load_state_dict(ck["actor_opt"])
+        self.critic_opt.load_state_dict(ck["critic_opt"])
+        p = ck["progress"]
+        self.update, self.env_steps, self.episodes_done = p["update"], p["env_steps"], p["episodes_done"]
+        e = ck["env"]
+        self.env.sim.state = PlatoonState(e["s"].clone(), e["v"].clone(), e["a"].clone(), int(e["k"]))
+        self.env.t = e["t"].clone()
+        self.env.sim.generator.set_state(e["generator"])
+        self.ep_ret, self.ep_ret_g = e["ep_ret"].clone(), e["ep_ret_g"].clone()
+        self.ep_ret_l = e["ep_ret_l"].clone()
+        self.sample_gen.set_state(ck["sample_generator"])
+        self.log = [dict(r) for r in ck["log"]]
+        obs, state, view = self.env._obs(self.env.sim.state)
+        # the normalisers already hold these observations (saved after _observe): only normalise
+        self.obs_n = self.obs_rms.normalize(obs)
+        self.state_n = self.state_rms.normalize(state)
+        self.view = view
+
+
+def train(
+    cfg: Config, mcfg: MAPPOConfig, method: str, seed: int, out: str | Path, *,
+    resume: bool = False, progress: bool = True,
+) -> Path:
+    """Train ``method`` and write ``out/{checkpoint.pt, policy.pt, log.csv, tb/}``.
+
+    ``checkpoint.pt`` (everything a resume needs) is written atomically every
+    ``checkpoint_every`` updates and at the end; ``policy.pt`` (weights, normalisers, gains and
+    metadata only) at the end. Returns the path of ``policy.pt``.
+    """
+    from tqdm import tqdm
+
+    from .checkpoint import export_policy, load_checkpoint, save_checkpoint
+    from .logs import write_log_csv
+
+    out = Path(out)
+    ck_path = out / "checkpoint.pt"
+    with reproducible(mcfg.threads):
+        trainer = MAPPOTrainer(cfg, mcfg, method, seed)
+        if resume:
+            trainer.load_state_dict(load_checkpoint(ck_path, kind="train"))
+        out.mkdir(parents=True, exist_ok=True)
+        writer = None
+        if mcfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tb"), purge_step=trainer.update + 1 if resume else None)
+        bar = tqdm(total=trainer.num_updates, initial=trainer.update, disable=not progress,
+                   desc=f"train {method}", unit="upd", dynamic_ncols=True)
+        try:
+            while trainer.update < trainer.num_updates:
+                row = trainer.iterate()
+                write_log_csv(out / "log.csv", trainer.log, LOG_COLUMNS)
+                if writer is not None:
+                    for k, v in row.items():
+                        if k != "update" and isinstance(v, int | float) and math.isfinite(v):
+                            writer.add_scalar(f"{method}/{k}", v, trainer.update)
+                last = next((r["ep_return"] for r in reversed(trainer.log) if math.isfinite(r["ep_return"])),
+                            math.nan)
+                bar.set_postfix(episode=f"{row['episode']:.1f}/{mcfg.episodes}", ret=f"{last:.1f}",
+                                interv=row["interventions"], refresh=False)
+                bar.update(1)
+                if trainer.update % mcfg.checkpoint_every == 0 or trainer.update == trainer.num_updates:
+                    save_checkpoint(ck_path, trainer.state_dict(), kind="train")
+        finally:
+            bar.close()
+            if writer is not None:
+                writer.close()
+        policy_path = out / "policy.pt"
+        save_checkpoint(policy_path, export_policy(trainer.state_dict()), kind="policy")
+    return policy_path

@@ -1,0 +1,111 @@
+"""A trained MAPPO policy as a :class:`~safeplatoon.controllers.Controller` (benchmarks M2-M5).
+
+It acts with the deterministic mean through its own safety layer (SPEC.md section 7:
+evaluation uses the deterministic mean), ``u = layer(actor(norm(obs)), view, pred).u``, and
+counts per environment the steps where the layer intervened (``|u_safe| > intervention_tol``
+for some CAV) and where its QP had to be relaxed, in :meth:`PolicyController.stats`.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..config import Config, ConfigError, PlatoonConfig
+from ..env import observation
+from ..view import CAVView, Layout
+from .checkpoint import load_checkpoint, validate_checkpoint
+from .config import METHODS, MAPPOConfig
+from .networks import Actor
+from .normalizers import RunningMeanStd
+from .safety_head import SafetyHead
+
+# Platoon fields a policy depends on: a different value changes what the actor sees.
+_LAYOUT_FIELDS = ("n", "cavs", "comm_ahead", "comm_behind", "s_star", "v_star", "dt")
+
+
+def shipped_policy_path(method: str) -> Path:
+    """Path of the shipped policy of ``method`` in the package data."""
+    return Path(str(resources.files("safeplatoon") / "data" / "policies" / f"{method}.pt"))
+
+
+def load_policy(method: str, path: str | Path | None = None) -> dict[str, Any]:
+    """Load ``path`` (default: the shipped policy of ``method``) and validate it."""
+    if path is None:
+        path = shipped_policy_path(method)
+        if not path.is_file():
+            raise ConfigError(
+                f"field 'checkpoint': no shipped {method} policy ({path.name}); pass --checkpoint"
+            )
+    return load_checkpoint(path)
+
+
+class PolicyController:
+    """Deterministic safe MAPPO policy; ``name`` is the method (m2..m5)."""
+
+    def __init__(self, ck: dict[str, Any], cfg: Config, method: str | None = None) -> None:
+        ck = validate_checkpoint(ck, "the checkpoint")
+        got = ck["method"]
+        if got not in METHODS:
+            raise ConfigError(f"field 'checkpoint': unknown method {got!r} in the checkpoint")
+        if method is not None and got != method:
+            raise ConfigError(f"field 'checkpoint': the checkpoint holds a {got} policy, not {method}")
+        check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon)
+        self.name = got
+        self.cfg = cfg
+        mcfg = MAPPOConfig.model_validate(ck["mappo"])
+        self.layout = Layout.from_config(cfg.platoon)
+        dims = ck["dims"]
+        self.actor = Actor(
+            dims["obs_dim"], mcfg.hidden, mcfg.activation, mcfg.init_log_std, torch.Generator()
+        )
+        # the layer is built for the *current* config (scenario, safety settings) with the trained gains
+        self.head = SafetyHead(got, cfg)
+        try:
+            self.actor.load_state_dict(ck["actor"])
+            self.head.load_state_dict(ck["safety"])
+            self.obs_rms = RunningMeanStd(dims["obs_dim"], mcfg.obs_clip, enabled=mcfg.obs_norm)
+            self.obs_rms.load_state_dict(ck["obs_rms"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            one = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f"field 'checkpoint': weights do not fit this policy ({one})") from None
+        self.actor.eval()
+        self.tol = mcfg.intervention_tol
+        self.trained_predictor = ck["predictor"]
+        self._B = 0
+        self._relaxed = torch.zeros(0, dtype=torch.long)
+        self._interv = torch.zeros(0, dtype=torch.long)
+
+    def reset(self, batch_size: int) -> None:
+        self._B = batch_size
+        self._relaxed = torch.zeros(batch_size, dtype=torch.long)
+        self._interv = torch.zeros(batch_size, dtype=torch.long)
+
+    @torch.no_grad()
+    def act(self, view: CAVView) -> Tensor:
+        pc = self.cfg.platoon
+        obs = observation(self.layout, view, pc.s_star, pc.v_star)
+        u_rl = self.actor(self.obs_rms.normalize(obs))
+        out = self.head(u_rl.to(view.s.dtype), view, self.head.predict(view))
+        if self._relaxed.shape[0] != u_rl.shape[0]:
+            self.reset(u_rl.shape[0])
+        self._relaxed += out.relaxed.any(dim=1).long()
+        self._interv += (out.u_safe.abs() > self.tol).any(dim=1).long()
+        return out.u
+
+    def stats(self) -> dict[str, Tensor]:
+        return {"relaxed_steps": self._relaxed.clone(), "interventions": self._interv.clone()}
+
+
+def check_layout(trained: PlatoonConfig, now: PlatoonConfig) -> None:
+    """Refuse a policy trained on another platoon layout (its observations would not fit)."""
+    for f in _LAYOUT_FIELDS:
+        a, b = getattr(trained, f), getattr(now, f)
+        if a != b:
+            raise ConfigError(
+                f"field 'checkpoint': policy was trained with platoon.{f}={a!r}, the config has {b!r}"
+            )

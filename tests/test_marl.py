@@ -1,0 +1,347 @@
+"""MAPPO with the safety layer in the loop (safeplatoon.marl): GAE, env semantics, gradients to the
+CBF gains, learning, determinism and resume, checkpoints, the policy controller and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from safeplatoon.cli import main
+from safeplatoon.config import Config, ConfigError, build_config
+from safeplatoon.env import PlatoonVecEnv
+from safeplatoon.marl import MAPPOConfig, MAPPOTrainer, PolicyController, mappo_config, train
+from safeplatoon.marl.buffer import compute_gae
+from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_checkpoint
+from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
+from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
+from safeplatoon.view import make_view
+
+
+def _has_layer() -> bool:
+    try:
+        import safeplatoon.safety.layer  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+needs_layer = pytest.mark.skipif(not _has_layer(), reason="safety layer not available")
+
+TINY: dict[str, Any] = {
+    "episodes": 6, "envs": 4, "batch_size": 64, "minibatches": 2, "epochs": 2, "hidden": [16, 16],
+    "tensorboard": False, "checkpoint_every": 2,
+}
+
+
+def tiny(steps: int = 50, **mappo: Any) -> tuple[Config, MAPPOConfig]:
+    cfg = build_config({"platoon": {"steps": steps}, "mappo": {**TINY, **mappo}})
+    return cfg, mappo_config(cfg)
+
+
+# ---------------------------------------------------------------------------------------- GAE
+def test_gae_hand_computed_with_termination_and_truncation() -> None:
+    # env 0: step 1 terminates (collision: no bootstrap), step 3 is truncated (bootstrap V=2.0)
+    # env 1: no episode end; the rollout end bootstraps from V(final_state[3]) = 1.0
+    r = torch.tensor([[1.0, 1.0], [2.0, 0.0], [3.0, 0.0], [4.0, 1.0]])
+    v = torch.tensor([[0.5, 0.0], [0.6, 0.0], [0.7, 0.0], [0.8, 0.0]])
+    nv = torch.tensor([[0.6, 0.0], [9.0, 0.0], [0.8, 0.0], [2.0, 1.0]])
+    term = torch.tensor([[False, False], [True, False], [False, False], [False, False]])
+    trunc = torch.tensor([[False, False], [False, False], [False, False], [True, False]])
+    adv, ret = compute_gae(r, v, nv, term, term | trunc, gamma=0.9, lam=0.8)
+    # deltas env 0: 1 + .9*.6 - .5 = 1.04; 2 - .6 = 1.4; 3 + .9*.8 - .7 = 3.02; 4 + .9*2 - .8 = 5.0
+    a3 = 5.0
+    a2 = 3.02 + 0.72 * a3
+    a1 = 1.4  # the recursion stops at the termination
+    a0 = 1.04 + 0.72 * a1
+    torch.testing.assert_close(adv[:, 0], torch.tensor([a0, a1, a2, a3]))
+    # env 1: deltas 1, 0, 0, 1 + .9 * 1
+    b3 = 1.9
+    b2 = 0.72 * b3
+    b1 = 0.72 * b2
+    b0 = 1.0 + 0.72 * b1
+    torch.testing.assert_close(adv[:, 1], torch.tensor([b0, b1, b2, b3]))
+    torch.testing.assert_close(ret, adv + v)
+
+
+def test_env_auto_reset_semantics_used_for_bootstrapping() -> None:
+    """Truncation: final_state is the pre-reset state, the next obs is the reset one; a collision
+    terminates (not truncated); otherwise final_state equals the next stored state."""
+    cfg, mc = tiny(steps=10, envs=2, batch_size=32)
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        buf, _ = tr.collect()
+    T = buf.reward.shape[0]
+    assert T == 16
+    assert bool(buf.truncated[9].all()) and not bool(buf.truncated[:9].any())
+    assert not bool(buf.terminated.any())
+    for t in range(T - 1):
+        same = torch.equal(buf.final_state[t], buf.state[t + 1])
+        assert same == (t != 9), t
+    # a collision terminates: the CAVs accelerate into the vehicles ahead
+    env = PlatoonVecEnv(build_config({"platoon": {"steps": 100}}), 2, seed=0)
+    env.reset()
+    for _ in range(60):
+        es = env.step(torch.full((2, 2), 5.0))
+        if bool(es.terminated.any()):
+            break
+    assert bool(es.terminated.any()) and not bool((es.terminated & es.truncated).any())
+    e = int(es.terminated.nonzero()[0])
+    n = env.pc.n
+    s_final = es.final_state[e, :n] + env.pc.s_star
+    assert float(s_final[env.first - 1 :].min()) <= 0.0  # the collision state, kept for the record
+    assert torch.allclose(es.state[e], torch.zeros_like(es.state[e]))  # reset to equilibrium
+
+
+# ------------------------------------------------------------------------------ normalisers
+def test_running_mean_std_matches_batch_statistics() -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 2.0, 5.0]) + 3.0
+    rms = RunningMeanStd(3)
+    for chunk in x.split(37):
+        rms.update(chunk)
+    torch.testing.assert_close(rms.mean, x.mean(0), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(rms.var, x.var(0, unbiased=False), rtol=1e-4, atol=1e-4)
+    vn = ValueNorm(beta=0.9)
+    vn.update(torch.tensor([10.0, 12.0]))
+    y = torch.tensor([10.0, 11.0, 12.0], dtype=torch.float64)
+    torch.testing.assert_close(vn.denormalize(vn.normalize(y)), y)
+
+
+# ------------------------------------------------------------------------ gradient to the gains
+@needs_layer
+def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -> None:
+    cfg, mc = tiny(envs=4, batch_size=32, minibatches=1)
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, "m4", 0)
+        buf, _ = tr.collect()
+        d, adv, ret_n, old_v_n, _ = tr.prepare(buf)
+    tr.actor.double()
+    layer = tr.head.layer
+    assert layer is not None
+    # make the CBF constraints bind: spacings shrunk so that h < 0 for many slots
+    d = dict(d)
+    d["view_s"] = d["view_s"] * 0.2
+    idx = torch.arange(adv.shape[0])
+    from safeplatoon.marl.networks import gaussian_log_prob
+    from safeplatoon.prediction import Prediction
+    from safeplatoon.view import CAVView
+
+    with torch.no_grad():  # re-score the stored actions under the current policy: ratio = 1
+        view = CAVView(tr.layout, d["view_s"], d["view_v"], d["view_v_prev"], d["view_a_last"], 0, 0.1)
+        mean, out = tr.safe_mean(d["obs"].double(), view, Prediction(d["pred_a_hat"], d["pred_bound"]))
+        d["log_prob"] = gaussian_log_prob(d["action"].double(), mean, tr.actor.log_std)
+        assert float(out.u_safe.abs().max()) > 0.1  # the layer intervenes
+
+    def loss() -> torch.Tensor:
+        L = tr.minibatch_loss(d, idx, adv.double(), ret_n, old_v_n)
+        return L["pg"] - mc.entropy_coef * L["entropy"]
+
+    params = [layer.gamma_cav_raw, layer.gamma_hdv_raw]
+    grads = torch.autograd.grad(loss(), params)
+    total = sum(float(g.abs().sum()) for g in grads)
+    assert total > 1e-6, grads
+    eps = 1e-6
+    for p, g in zip(params, grads, strict=True):
+        for i in range(p.numel()):
+            with torch.no_grad():
+                p[i] += eps
+                up = float(loss())
+                p[i] -= 2 * eps
+                down = float(loss())
+                p[i] += eps
+            fd = (up - down) / (2 * eps)
+            assert fd == pytest.approx(float(g[i]), rel=1e-4, abs=1e-9), (i, fd, float(g[i]))
+    # and the actor's weights get a gradient through du/du_RL as well
+    ga = torch.autograd.grad(loss(), [tr.actor.net[0].weight])[0]
+    assert float(ga.abs().sum()) > 0
+
+
+# ------------------------------------------------------------------------------- learning
+def test_short_training_improves_return() -> None:
+    """15 updates of one 200-step episode per env: the episode return at least halves its gap
+    (the first update's policy is the freshly initialised one, std 1 m/s^2)."""
+    cfg, mc = tiny(steps=200, episodes=60, envs=4, batch_size=800, minibatches=4, epochs=10,
+                   hidden=[32, 32])
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        rows = [tr.iterate() for _ in range(tr.num_updates)]
+    assert all(math.isfinite(r["ep_return"]) for r in rows)  # every update ends 4 episodes
+    first = rows[0]["ep_return"]
+    last = sum(r["ep_return"] for r in rows[-3:]) / 3
+    assert last > 0.5 * first, (first, last)
+
+
+# ---------------------------------------------------------------------- determinism and resume
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    ck = load_checkpoint(path, kind="train")
+    out = {f"actor.{k}": v for k, v in ck["actor"].items()}
+    out.update({f"critic.{k}": v for k, v in ck["critic"].items()})
+    out.update({f"safety.{k}": v for k, v in ck["safety"].items()})
+    for name in ("obs_rms", "state_rms", "value_norm"):
+        out.update({f"{name}.{k}": v for k, v in ck[name].items()})
+    return out
+
+
+def _log_rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    return [{k: v for k, v in r.items() if k not in ("env_steps_per_s", "wall_s")} for r in rows]
+
+
+@pytest.mark.parametrize("method", ["m2", pytest.param("m4", marks=needs_layer)])
+def test_resume_equals_uninterrupted_run_and_same_seed_same_result(
+    tmp_path: Path, method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg, mc = tiny(episodes=6)  # 300 transitions / 64 = 5 updates, checkpoints at 2 and 4
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    train(cfg, mc, method, 3, a, progress=False)
+    train(cfg, mc, method, 3, c, progress=False)
+    wa, wc = _weights(a / "checkpoint.pt"), _weights(c / "checkpoint.pt")
+    assert wa.keys() == wc.keys() and all(torch.equal(wa[k], wc[k]) for k in wa)
+
+    real = MAPPOTrainer.iterate
+    calls = {"n": 0}
+
+    def interrupted(self: MAPPOTrainer) -> dict[str, float]:
+        calls["n"] += 1
+        if calls["n"] == 4:  # dies during update 4: update 3 (after the checkpoint at 2) is lost
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(MAPPOTrainer, "iterate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, mc, method, 3, b, progress=False)
+    monkeypatch.setattr(MAPPOTrainer, "iterate", real)
+    assert load_checkpoint(b / "checkpoint.pt", kind="train")["progress"]["update"] == 2
+    train(cfg, mc, method, 3, b, resume=True, progress=False)
+    wb = _weights(b / "checkpoint.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wb[k])]
+    assert _log_rows(a / "log.csv") == _log_rows(b / "log.csv")
+    ck = load_checkpoint(b / "checkpoint.pt", kind="train")
+    assert ck["progress"]["update"] == 5 and ck["predictor"]["kind"] in (
+        "none", "conformal", "last-acceleration")
+    header = (a / "log.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == LOG_COLUMNS
+
+
+# ------------------------------------------------------------------ checkpoints and the policy
+def test_checkpoint_round_trip_keeps_normalisers_and_policy_acts_like_trainer(tmp_path: Path) -> None:
+    cfg, mc = tiny()
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr.iterate()
+        save_checkpoint(tmp_path / "ck.pt", tr.state_dict(), kind="train")
+        save_checkpoint(tmp_path / "pol.pt", export_policy(tr.state_dict()), kind="policy")
+        tr2 = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr2.load_state_dict(load_checkpoint(tmp_path / "ck.pt", kind="train"))
+    for name in ("obs_rms", "state_rms", "value_norm"):
+        s1, s2 = getattr(tr, name).state_dict(), getattr(tr2, name).state_dict()
+        assert all(torch.equal(s1[k], s2[k]) for k in s1), name
+    assert not torch.equal(tr.obs_rms.mean, torch.zeros_like(tr.obs_rms.mean))  # it did learn stats
+    assert torch.equal(tr.obs_n, tr2.obs_n) and torch.equal(tr.env.sim.state.s, tr2.env.sim.state.s)
+    pol = load_checkpoint(tmp_path / "pol.pt", kind="policy")
+    assert (tmp_path / "pol.pt").stat().st_size < 100_000
+    ctrl = PolicyController(pol, cfg, "m2")
+    ctrl.reset(mc.envs)
+    view = make_view(tr.layout, tr.env.sim.state, cfg.platoon.dt)
+    with torch.no_grad():
+        u_tr, _ = tr.safe_mean(tr.obs_rms.normalize(tr.env._obs(tr.env.sim.state)[0]), view,
+                               tr.head.predict(view))
+    torch.testing.assert_close(ctrl.act(view).float(), u_tr.float())
+    assert set(ctrl.stats()) == {"relaxed_steps", "interventions"}
+
+
+def test_policy_refuses_mismatched_or_corrupt_checkpoint(tmp_path: Path) -> None:
+    cfg, mc = tiny()
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+    pol = export_policy(tr.state_dict())
+    pol = {"format": "safeplatoon.mappo/1", "kind": "policy", **pol}
+    with pytest.raises(ConfigError, match="holds a m2 policy, not m3"):
+        PolicyController(pol, cfg, "m3")
+    other = build_config({"platoon": {"n": 5, "cavs": [1, 3]}})
+    with pytest.raises(ConfigError, match=r"platoon\.n=7"):
+        PolicyController(pol, other, "m2")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not a readable checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(ConfigError, match="not a safeplatoon MAPPO checkpoint"):
+        PolicyController({"format": "x"}, cfg)
+
+
+# ------------------------------------------------------------------------------------- CLI
+def _run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+        raise SystemExit(0)
+    out, err = capsys.readouterr()
+    code = exc.value.code if isinstance(exc.value.code, int) else 0
+    return code, out, err
+
+
+def _refused(res: tuple[int, str, str], *needles: str) -> None:
+    code, _, err = res
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1, (code, err)
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+def test_cli_train_refuses_bad_inputs_before_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    _refused(_run_cli(capsys, "train", "--method", "m9", "--out", str(out)), "m9")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--envs", "3", "--out", str(out)),
+             "mappo.envs", "divide")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--episodes", "0", "--out", str(out)), "episodes")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--resume", "--out", str(out)), "resume")
+    yml = tmp_path / "c.yaml"
+    yml.write_text("mappo:\n  lr: 0.1\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "mappo.lr", "unknown field")
+    yml.write_text("mappo:\n  clip: -1\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "mappo.clip")
+    assert not out.exists()
+    out.mkdir()
+    (out / "log.csv").write_text("update\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--out", str(out)), "already holds", "--resume")
+
+
+def test_cli_train_then_simulate_and_resume_checks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    yml = tmp_path / "tiny.yaml"
+    yml.write_text(
+        "platoon:\n  steps: 40\nmappo:\n  batch_size: 64\n  minibatches: 2\n  epochs: 1\n"
+        "  hidden: [8]\n  tensorboard: true\n"
+    )
+    out = tmp_path / "run"
+    code, _, err = _run_cli(capsys, "train", "--method", "m2", "--episodes", "2", "--envs", "4",
+                                 "--config", str(yml), "--out", str(out))
+    assert code == 0, err
+    assert (out / "policy.pt").is_file() and (out / "checkpoint.pt").is_file()
+    assert any((out / "tb").iterdir())
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert len(rows) == math.ceil(2 * 40 / 64) and rows[-1]["update"] == "2"
+    # a resume with other settings is refused
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--seed", "5", "--resume", "--out", str(out)),
+             "seed")
+    _refused(_run_cli(capsys, "train", "--method", "m3", "--resume", "--out", str(out)), "method")
+    sim = tmp_path / "sim"
+    code, _, err = _run_cli(capsys, "simulate", "--controller", "m2", "--checkpoint", str(out / "policy.pt"),
+                            "--steps", "30", "--out", str(sim))
+    assert code == 0, err
+    assert (sim / "metrics.json").is_file()
+    _refused(_run_cli(capsys, "simulate", "--controller", "m3", "--checkpoint", str(out / "policy.pt"),
+                      "--steps", "30", "--out", str(tmp_path / "s2")), "m2 policy, not m3")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    _refused(_run_cli(capsys, "simulate", "--controller", "m2", "--checkpoint", str(bad),
+                      "--out", str(tmp_path / "s3")), "checkpoint")
+    assert not (tmp_path / "s2").exists() and not (tmp_path / "s3").exists()
