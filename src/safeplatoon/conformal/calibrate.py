@@ -1,0 +1,411 @@
+"""Collect -> train -> calibrate -> check coverage: the conformal pipeline (paper Sec. III-C).
+
+- :func:`fit_predictor`: one call from a config and a CAV controller to a calibrated
+  :class:`~safeplatoon.conformal.predictor.ConformalPredictor` and its held-out coverage report.
+- :func:`recalibrate_for_controller`: the same with fresh data from a *changed* CAV controller
+  (e.g. the MAPPO nominal policy after training), warm-starting from the previous predictor.
+- :func:`coverage_report`: empirical coverage on held-out rollouts (SPEC 8).
+- :func:`bound_trace`: ``C`` over time in a closed-loop run (static vs adaptive conformal).
+- :func:`calibrate_command`: ``safeplatoon calibrate``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .. import __version__
+from ..config import Config, ConfigError, ScenarioConfig
+from ..controllers import Controller
+from ..io import write_json
+from ..rollout import run
+from ..view import CAVView, Layout
+from .config import QUICK, ConformalConfig, conformal_config
+from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
+from .nets import EnsembleMLP, TrainData, train_ensemble
+from .predictor import ConformalPredictor
+from .threshold import conformal_index, nonconformity_scores, window_gather
+
+
+@dataclass
+class CalibrationResult:
+    predictor: ConformalPredictor
+    coverage: dict[str, Any]
+    data: RolloutData
+    splits: dict[str, Tensor]
+    seconds: dict[str, float]
+
+
+def _seed(cfg: Config, ccfg: ConformalConfig) -> int:
+    return ccfg.seed if ccfg.seed is not None else cfg.seed
+
+
+def _xy(
+    data: RolloutData, layout: Layout, vs: VehicleSet, envs: Tensor, cols: Tensor, d: int, share: str
+) -> tuple[Tensor, Tensor]:
+    """Inputs ``(N, K, d)`` and targets ``(N, K)`` of the vehicles ``cols`` over ``envs``
+    (per-type sharing stacks the vehicles into rows of one net, ``K = 1``)."""
+    valid = data.flat_valid(envs)
+    x = vs.features(data.flat_view(layout, envs))[valid][:, cols, :d].to(torch.float32)
+    y = data.flat_target(envs)[valid][:, vs.vehicles[cols]].to(torch.float32)
+    if share == "type":
+        x, y = x.reshape(-1, 1, d), y.reshape(-1, 1)
+    return x, y
+
+
+def calibration_scores(pred: ConformalPredictor, data: RolloutData, envs: Tensor) -> Tensor:
+    """Nonconformity scores ``R`` of every valid ``(step, env, CAV)`` of ``envs``, flattened: the
+    pooled ``D_cal = U_i D_i,cal`` of paper Sec. III-C.2."""
+    lay = pred.layout
+    a_hat = pred.predict_static(data.flat_view(lay, envs)).a_hat
+    R = nonconformity_scores(window_gather(lay, data.flat_target(envs)), a_hat, lay)
+    return R[data.flat_valid(envs)].reshape(-1)
+
+
+@contextmanager
+def _threads(n: int) -> Iterator[None]:
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def fit_predictor(
+    cfg: Config,
+    controller: Controller,
+    ccfg: ConformalConfig | None = None,
+    *,
+    data: RolloutData | None = None,
+    init: ConformalPredictor | None = None,
+) -> CalibrationResult:
+    """Collect rollouts with ``controller`` (unless ``data`` is given), train one net per vehicle
+    (or per type), calibrate ``C`` on the calibration rollouts, measure coverage on the test ones.
+
+    ``init``: warm start from this predictor's nets (same layout and sharing)."""
+    ccfg = ccfg or conformal_config(cfg)
+    with _threads(ccfg.threads):
+        return _fit(cfg, controller, ccfg, data, init)
+
+
+def _fit(
+    cfg: Config,
+    controller: Controller,
+    ccfg: ConformalConfig,
+    data: RolloutData | None,
+    init: ConformalPredictor | None,
+) -> CalibrationResult:
+    seed = _seed(cfg, ccfg)
+    gen = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    if data is None:
+        data = collect_rollouts(cfg, controller, ccfg, seed=seed)
+    t1 = time.perf_counter()
+    splits = split_envs(data.E, ccfg, gen)
+    layout = Layout.from_config(cfg.platoon)
+    vs = VehicleSet.from_layout(layout)
+    nets: dict[str, EnsembleMLP | None] = {"hdv": None, "cav": None}
+    reports: dict[str, Any] = {}
+    for kind, cols, d in (("hdv", vs.hdv_cols, HDV_INPUTS), ("cav", vs.cav_cols, CAV_INPUTS)):
+        if cols.numel() == 0:
+            continue
+        xt, yt = _xy(data, layout, vs, splits["train"], cols, d, ccfg.share)
+        xv, yv = _xy(data, layout, vs, splits["val"], cols, d, ccfg.share)
+        prev = None if init is None else getattr(init, f"{kind}_net")
+        if prev is not None and (prev.K, prev.hidden, prev.activation) == (
+            xt.shape[1],
+            ccfg.hidden,
+            ccfg.activation,
+        ):
+            net = EnsembleMLP.from_dict(prev.to_dict())
+        else:
+            net = EnsembleMLP(xt.shape[1], d, ccfg.hidden, ccfg.activation, generator=gen)
+        rep = train_ensemble(
+            net,
+            TrainData(xt, yt, xv, yv),
+            lr=ccfg.lr,
+            batch_size=ccfg.batch_size,
+            max_epochs=ccfg.max_epochs,
+            patience=ccfg.patience,
+            generator=gen,
+        )
+        nets[kind] = net
+        reports[kind] = {
+            "epochs": rep.epochs,
+            "val_mse_normalised": rep.best_val_mse.tolist(),
+            "train_rows": int(xt.shape[0]),
+        }
+    t2 = time.perf_counter()
+    draft = ConformalPredictor(cfg.platoon, nets["hdv"], nets["cav"], ccfg.share, torch.zeros(0), ccfg.eps)
+    scores = calibration_scores(draft, data, splits["cal"])
+    n_rows = {k: int(data.flat_valid(v).sum()) for k, v in splits.items()}
+    eff = cfg.model_dump(mode="json")
+    eff["conformal"] = ccfg.model_dump(mode="json")
+    prov = {
+        "config": eff,
+        "seed": seed,
+        "controller": data.provenance["controller"],
+        "data": dict(data.provenance),
+        "rollouts": {k: int(v.numel()) for k, v in splits.items()},
+        "samples": n_rows,
+        "n_cal_scores": int(scores.numel()),
+        "training": reports,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "safeplatoon_version": __version__,
+        "torch_version": str(torch.__version__),
+    }
+    pred = ConformalPredictor(
+        cfg.platoon,
+        nets["hdv"],
+        nets["cav"],
+        ccfg.share,
+        scores,
+        ccfg.eps,
+        adaptive=ccfg.adaptive,
+        aci_gamma=ccfg.aci_gamma,
+        provenance=prov,
+    )
+    t3 = time.perf_counter()
+    cov = coverage_report(pred, data, splits["test"])
+    cov["by_eps"] = {
+        str(e): coverage_report(pred.with_eps(e), data, splits["test"])["test"]
+        for e in sorted({ccfg.eps, 0.01, 0.05, 0.1})
+    }
+    secs = {"collect": t1 - t0, "train": t2 - t1, "calibrate": t3 - t2, "test": time.perf_counter() - t3}
+    return CalibrationResult(pred, cov, data, splits, secs)
+
+
+def recalibrate_for_controller(
+    cfg: Config,
+    controller: Controller,
+    previous: ConformalPredictor | None = None,
+    ccfg: ConformalConfig | None = None,
+) -> CalibrationResult:
+    """Re-collect CAV-behaviour data after the CAV controller changed and refit everything.
+
+    For the MAPPO engineer: call this with the trained *nominal* policy (a ``Controller`` whose
+    ``act`` returns ``u_RL``; what the CBF layer replaces by ``u_hat_j`` for the other CAVs) once
+    training has changed it, e.g. every few hundred episodes or once at the end. All nets are
+    retrained, not only the CAV ones: a new CAV behaviour also moves the HDVs' state
+    distribution; the threshold ``C`` is recalibrated on fresh calibration rollouts (an old ``C``
+    is not valid for new behaviour). ``previous`` warm-starts the nets. Save the result with
+    ``result.predictor.save(path)``; its provenance records ``controller.name``.
+    """
+    return fit_predictor(cfg, controller, ccfg, init=previous)
+
+
+def coverage_report(pred: ConformalPredictor, data: RolloutData, envs: Tensor) -> dict[str, Any]:
+    """Empirical coverage of ``C`` on the rollouts ``envs`` (through ``predict_static(view)``).
+
+    ``test.coverage``: fraction of scores ``R <= C`` (the guaranteed event, one score per valid
+    step and CAV); ``per_type`` / ``per_vehicle``: fraction of single errors ``|a_j - a_hat_j| <= C``
+    over the neighbours of each type (each vehicle counted once per step).
+    """
+    lay, vs = pred.layout, pred.vs
+    view = data.flat_view(lay, envs)
+    valid = data.flat_valid(envs)
+    target = data.flat_target(envs)
+    R = nonconformity_scores(window_gather(lay, target), pred.predict_static(view).a_hat, lay)[valid]
+    C, eps = pred.threshold, pred.eps
+    err = (target[:, vs.vehicles] - pred.predict_vehicles(vs.features(view))).abs()[valid]
+    N = R.numel()
+    sd = math.sqrt(eps * (1 - eps) / max(N, 1))
+    cov = float((R <= C).to(torch.float64).mean()) if N else math.nan
+
+    def summary(e: Tensor) -> dict[str, Any]:
+        if e.numel() == 0:
+            return {"n": 0}
+        return {
+            "n": int(e.numel()),
+            "coverage": float((e <= C).to(torch.float64).mean()),
+            "mae": float(e.mean()),
+            "rmse": float(e.pow(2).mean().sqrt()),
+            "max_abs_error": float(e.max()),
+        }
+
+    n_cal = pred.cal_scores.numel()
+    return {
+        "eps": eps,
+        "target_coverage": 1 - eps,
+        "threshold": C,
+        "n_cal": int(n_cal),
+        "rank_p": conformal_index(n_cal, eps),
+        "threshold_infinite": conformal_index(n_cal, eps) > n_cal,
+        "test": {
+            "n": int(N),
+            "coverage": cov,
+            "binomial_std": sd,
+            "lower_3sigma": 1 - eps - 3 * sd,
+            "mean_score": float(R.mean()) if N else math.nan,
+        },
+        "per_type": {
+            "hdv": summary(err[:, vs.scored & ~vs.is_cav].reshape(-1)),
+            "cav": summary(err[:, vs.scored & vs.is_cav].reshape(-1)),
+        },
+        "per_vehicle": {
+            str(int(v)): {"kind": "cav" if bool(c) else "hdv", **summary(err[:, j])}
+            for j, (v, c) in enumerate(zip(vs.vehicles, vs.is_cav, strict=True))
+            if bool(vs.scored[j])
+        },
+    }
+
+
+class _Probe:
+    """Wraps a controller; at every step asks the predictor first and records what it said."""
+
+    def __init__(self, controller: Controller, predictor: ConformalPredictor) -> None:
+        self.inner, self.pred = controller, predictor
+        self.name = getattr(controller, "name", "controller")
+        self.a_hat: list[Tensor] = []
+        self.bound: list[Tensor] = []
+
+    def reset(self, batch_size: int) -> None:
+        self.inner.reset(batch_size)
+        self.pred.reset(batch_size)
+        self.a_hat, self.bound = [], []
+
+    def act(self, view: CAVView) -> Tensor:
+        p = self.pred.predict(view)
+        self.a_hat.append(p.a_hat)
+        self.bound.append(p.bound)
+        return self.inner.act(view)
+
+    def stats(self) -> dict[str, Tensor]:
+        return self.inner.stats()
+
+
+def bound_trace(
+    pred: ConformalPredictor,
+    cfg: Config,
+    controller: Controller,
+    scenario: ScenarioConfig,
+    *,
+    steps: int | None = None,
+    seed: int = 0,
+) -> dict[str, Tensor]:
+    """Closed-loop run of one platoon under ``scenario``: ``C`` per step and CAV, the scores ``R``
+    and whether they were covered, with the predictor as configured (static or adaptive)."""
+    probe = _Probe(controller, pred)
+    res = run(
+        cfg.model_copy(update={"scenario": scenario}),
+        probe,
+        batch_size=1,
+        steps=steps,
+        record=True,
+        seed=seed,
+    )
+    tr = res.trajectory
+    assert tr is not None
+    a_hat = torch.stack(probe.a_hat)[:, 0]  # (T, m, W)
+    C = torch.stack(probe.bound)[:, 0]  # (T, m)
+    R = nonconformity_scores(window_gather(pred.layout, tr.a[:, 0]), a_hat, pred.layout)
+    return {
+        "t": torch.arange(C.shape[0]) * cfg.platoon.dt,
+        "C": C,
+        "R": R,
+        "covered": R <= C,
+        "collision": res.metrics["collision"][0],
+    }
+
+
+def plot_conformal(
+    pred: ConformalPredictor, data: RolloutData, env: int, vehicle: int, seconds: float, path: Path
+) -> None:
+    """Paper Fig. 2: truth, prediction and ``a_hat +- C`` for one vehicle of one held-out rollout,
+    with the absolute error against ``C`` below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..plotting import save
+
+    vs, lay = pred.vs, pred.layout
+    j = int(torch.nonzero(vs.vehicles == vehicle)[0, 0])
+    T = min(data.T, max(2, round(seconds / data.dt)))
+    envs = torch.tensor([env])
+    feats = vs.features(data.flat_view(lay, envs))[:T]
+    a_hat = pred.predict_vehicles(feats)[:, j].numpy()
+    truth = data.flat_target(envs)[:T, vehicle].numpy()
+    t = torch.arange(T).numpy() * data.dt
+    C = pred.threshold
+    kind = "CAV" if bool(vs.is_cav[j]) else "HDV"
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    ax.fill_between(t, a_hat - C, a_hat + C, color="tab:orange", alpha=0.3, label=f"a_hat ± C (C = {C:.3g})")
+    ax.plot(t, truth, color="k", lw=1.2, label="true acceleration")
+    ax.plot(t, a_hat, color="tab:orange", lw=1.0, ls="--", label="prediction a_hat")
+    ax.set_ylabel("acceleration (m/s²)")
+    ax.set_title(f"Conformal prediction, {kind} {vehicle}, held-out rollout (eps = {pred.eps:g})")
+    ax.legend(loc="upper right", fontsize=8)
+    ax2.plot(t, abs(truth - a_hat), color="tab:blue", lw=1.0, label="|a - a_hat|")
+    ax2.axhline(C, color="tab:red", lw=1.0, ls=":", label="C")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("abs. error (m/s²)")
+    ax2.legend(loc="upper right", fontsize=8)
+    save(fig, path)
+
+
+def calibrate_command(
+    *,
+    out: str,
+    config_file: str | None,
+    seed: int | None,
+    controller: str,
+    checkpoint: str | None,
+    quick: bool,
+) -> None:
+    """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
+    ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
+    from ..cli import resolve_config
+    from ..scenarios import make_scenario
+    from ..simulate import check_checkpoint, make_controller
+
+    cfg = resolve_config(config_file, seed=seed)
+    ccfg = conformal_config(cfg, QUICK if quick else None)
+    ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
+    make_scenario(ccfg.scenario, cfg.platoon, 1)  # validates the data scenario now
+    vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
+    if ccfg.plot_vehicle not in vs.vehicles.tolist():
+        raise ConfigError(
+            f"field 'conformal.plot_vehicle': got {ccfg.plot_vehicle}; allowed: vehicles in range "
+            f"{vs.vehicles.tolist()}"
+        )
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    # ---- all input validated: work starts here
+    res = fit_predictor(cfg, ctrl, ccfg)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        res.predictor.save(out_dir / "predictor.pt")
+        cov = dict(res.coverage)
+        cov["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
+        cov["provenance"] = {k: v for k, v in res.predictor.provenance.items() if k != "config"}
+        write_json(out_dir / "coverage.json", cov)
+        test_env = int(res.splits["test"][0])
+        plot_conformal(
+            res.predictor, res.data, test_env, ccfg.plot_vehicle, ccfg.plot_seconds, out_dir / "conformal.png"
+        )
+    except BaseException:
+        if created:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    t = res.coverage["test"]
+    print(
+        f"calibrated ({controller}, seed {res.predictor.provenance['seed']}): "
+        f"C = {res.predictor.threshold:.4g} "
+        f"at eps = {ccfg.eps:g} from N = {res.coverage['n_cal']}; test coverage {t['coverage']:.4f} "
+        f"(N = {t['n']}) -> {out_dir}"
+    )
