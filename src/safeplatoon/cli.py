@@ -111,6 +111,22 @@ def train(**kw: Any) -> None:
     train_command(**kw)
 
 
+@cli.command()
+@click.option("--out", type=str, required=True, help="Output folder.")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--seed", type=click.IntRange(min=0), default=None)
+@click.option("--controller", type=click.Choice(CONTROLLERS), default="m1", show_default=True,
+              help="CAV behaviour the data is collected with.")
+@click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
+@click.option("--quick", is_flag=True, help="Tiny data and training (seconds; smoke tests).")
+def calibrate(**kw: Any) -> None:
+    """Train the acceleration predictors and calibrate the conformal bound (paper Sec. III-C):
+    writes predictor.pt, coverage.json and conformal.png."""
+    from .conformal.calibrate import calibrate_command
+
+    calibrate_command(**kw)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
