@@ -112,6 +112,23 @@ def train(**kw: Any) -> None:
 
 
 @cli.command()
+@click.option("--scenario", type=click.Choice(("brake", "hdv-accel")), required=True)
+@click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m1,m2,m5.")
+@click.option("--grid", type=click.IntRange(min=2, max=400), default=25, show_default=True,
+              help="Points per axis.")
+@click.option("--magnitudes", type=str, default=None, help="LO:HI in m/s^2 (default per scenario).")
+@click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps per run (default 1000).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--out", type=str, required=True, help="Output folder.")
+def regions(**kw: Any) -> None:
+    """Safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""
+    from .evaluation.commands import regions_command
+
+    regions_command(**kw)
+
+
+@cli.command()
 @click.option("--out", type=str, required=True, help="Output folder.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--seed", type=click.IntRange(min=0), default=None)

@@ -1,0 +1,86 @@
+"""Safety-guaranteed regions: one batched run equals independent single runs; CLI schema."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from cli_helpers import assert_refused, safeplatoon
+from safeplatoon.config import build_config
+from safeplatoon.controllers import CarFollowingController
+from safeplatoon.evaluation.regions import safety_regions
+from safeplatoon.rollout import run
+from safeplatoon.scenarios import Scenario
+
+
+def test_batched_region_equals_single_runs() -> None:
+    cfg = build_config({"platoon": {"steps": 250}})
+    pc = cfg.platoon
+    mags = torch.tensor([1.0, 2.5, 4.0], dtype=torch.float64)
+    durs = torch.tensor([1.0, 3.0, 5.0, 7.0], dtype=torch.float64)
+    regs = safety_regions(
+        cfg, {"a": CarFollowingController(pc), "b": CarFollowingController(pc)}, "hdv-accel", mags, durs
+    )
+    for name in ("a", "b"):
+        r = regs[name]
+        assert r.safe.shape == (3, 4)
+        for i, m in enumerate(mags.tolist()):
+            for j, d in enumerate(durs.tolist()):
+                one = run(
+                    cfg,
+                    CarFollowingController(pc),
+                    scenario=Scenario("hdv-accel", pc, 1, magnitude=m, duration=d, start=1.0, vehicle=5),
+                )
+                assert bool(r.safe[i, j]) == (not bool(one.metrics["collision"][0]))
+                assert r.min_h[i, j].item() == one.metrics["min_h"][0].item()
+    # both blocks are the same controller: identical regions; area = safe points x cell size
+    assert torch.equal(regs["a"].safe, regs["b"].safe)
+    assert regs["a"].area == regs["a"].safe.sum().item() * 1.5 * 2.0
+    assert 0 < regs["a"].safe.sum().item() < 12  # the grid spans safe and unsafe cells
+
+
+def test_regions_cli_schema(tmp_path: Path) -> None:
+    out = tmp_path / "reg"
+    res = safeplatoon(
+        "regions",
+        "--scenario",
+        "brake",
+        "--controllers",
+        "m1",
+        "--grid",
+        "3",
+        "--steps",
+        "150",
+        "--out",
+        str(out),
+    )
+    assert res.returncode == 0, res.stderr
+    d = json.loads((out / "regions.json").read_text())
+    assert set(d) == {"m1"}
+    r = d["m1"]
+    assert r["magnitudes"] == [1.0, 4.5, 8.0] and r["durations"] == [1.0, 4.5, 8.0]
+    assert len(r["safe"]) == 3 and all(len(row) == 3 for row in r["safe"])
+    assert r["area"] == sum(map(sum, r["safe"])) * 3.5 * 3.5
+    assert (out / "regions.png").stat().st_size > 1000
+
+
+def test_regions_cli_bad_input(tmp_path: Path) -> None:
+    out = tmp_path / "never"
+    assert_refused(
+        safeplatoon("regions", "--scenario", "brake", "--controllers", "m1,m9", "--out", str(out)),
+        "controllers",
+        "m1, m2",
+    )
+    assert_refused(
+        safeplatoon("regions", "--scenario", "sine", "--controllers", "m1", "--out", str(out)), "--scenario"
+    )
+    assert_refused(
+        safeplatoon(
+            "regions", "--scenario", "brake", "--controllers", "m1", "--durations", "5", "--out", str(out)
+        ),
+        "durations",
+        "LO:HI",
+    )
+    assert not out.exists()
