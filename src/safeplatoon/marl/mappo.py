@@ -72,15 +72,26 @@ LOG_COLUMNS: tuple[str, ...] = (
 
 @contextmanager
 def reproducible(threads: int) -> Iterator[None]:
-    """Fixed thread count and deterministic torch algorithms; restored on exit."""
+    """Fixed thread counts (torch and the numba QP solver's pool) and deterministic torch
+    algorithms; restored on exit.
+
+    The QP solver splits large batches over ``numba.get_num_threads()`` threads; on a small shared
+    machine those threads compete with the training loop (measured on 2 busy cores: an M4 update
+    took 9 s with 2 solver threads, under 1 s with 1), so training gives the solver ``threads``.
+    """
+    import numba
+
     old_threads = torch.get_num_threads()
+    old_numba = numba.get_num_threads()
     old_det = torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(threads)
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     torch.use_deterministic_algorithms(True)
     try:
         yield
     finally:
         torch.set_num_threads(old_threads)
+        numba.set_num_threads(old_numba)
         torch.use_deterministic_algorithms(old_det)
 
 
