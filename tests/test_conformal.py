@@ -262,6 +262,11 @@ def test_save_load_predict_identical(fitted, tmp_path) -> None:
         assert torch.equal(q1.bound, q2.bound)
         sim.step(ctrl.act(view), scen)
     assert back.threshold == pred.threshold and back.eps == pred.eps
+    c = pred.with_eps(0.1, adaptive=True)
+    c.aci_max_bound = 2.5
+    c.save(tmp_path / "aci.pt")
+    back_c = load_predictor(tmp_path / "aci.pt")
+    assert back_c.adaptive and back_c.aci_max_bound == 2.5 and back_c.aci_gamma == c.aci_gamma
     prov = back.provenance
     assert prov["controller"] == "m1" and prov["seed"] == 3 and prov["samples"]["cal"] > 0
     assert prov["config"]["platoon"]["hdv_noise_std"] == 0.1 and "created" in prov
@@ -364,6 +369,10 @@ def test_adaptive_bound_widens_in_scenario_2(fitted) -> None:
     assert adaptive["C"][on].max() == pytest.approx(pred.cap)  # ACI widens up to the whole range
     assert adaptive["covered"][on].float().mean() > static["covered"][on].float().mean()
     assert torch.all(adaptive["C"][:10] <= pred.threshold + 1e-12)  # no misses yet: not wider
+    capped = pred.with_eps(pred.eps, adaptive=True)
+    capped.aci_max_bound = 1.0
+    c1 = bound_trace(capped, cfg, ctrl, scen, steps=120)["C"]
+    assert c1.max() == pytest.approx(1.0) and torch.equal(c1[:10], adaptive["C"][:10])
 
 
 def test_type_sharing_builds_one_net_per_type() -> None:

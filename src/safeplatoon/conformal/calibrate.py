@@ -174,6 +174,7 @@ def _fit(
         ccfg.eps,
         adaptive=ccfg.adaptive,
         aci_gamma=ccfg.aci_gamma,
+        aci_max_bound=ccfg.aci_max_bound,
         provenance=prov,
     )
     t3 = time.perf_counter()
@@ -194,13 +195,19 @@ def recalibrate_for_controller(
 ) -> CalibrationResult:
     """Re-collect CAV-behaviour data after the CAV controller changed and refit everything.
 
-    For the MAPPO engineer: call this with the trained *nominal* policy (a ``Controller`` whose
-    ``act`` returns ``u_RL``; what the CBF layer replaces by ``u_hat_j`` for the other CAVs) once
-    training has changed it, e.g. every few hundred episodes or once at the end. All nets are
-    retrained, not only the CAV ones: a new CAV behaviour also moves the HDVs' state
-    distribution; the threshold ``C`` is recalibrated on fresh calibration rollouts (an old ``C``
-    is not valid for new behaviour). ``previous`` warm-starts the nets. Save the result with
-    ``result.predictor.save(path)``; its provenance records ``controller.name``.
+    For the MAPPO engineer: call this with the trained policy as a ``Controller`` once training
+    has changed it (e.g. every few hundred episodes, or once at the end), then save
+    ``result.predictor.save(path)`` (its provenance records ``controller.name``).
+
+    - The target of every CAV net is the acceleration that CAV *applies* (the simulator's
+      effective acceleration), and the scores ``R`` compare against it. Collect with the
+      controller whose applied inputs the other CAVs must predict: the bare nominal policy gives
+      ``u_RL`` (clipped); the policy behind its safety layer (``with_safety(policy, cfg,
+      predictor=...)``) gives ``u_RL + u_safe``. With the layer intervening, data from the bare
+      policy under-covers (the corrections become prediction errors).
+    - All nets are retrained, not only the CAV ones: a new CAV behaviour also moves the HDVs'
+      state distribution; ``C`` is recalibrated on fresh calibration rollouts (an old ``C`` is
+      not valid for a new behaviour). ``previous`` warm-starts the nets.
     """
     return fit_predictor(cfg, controller, ccfg, init=previous)
 

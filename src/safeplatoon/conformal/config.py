@@ -48,6 +48,9 @@ class ConformalConfig(BaseModel):
     # ---- online adaptive conformal inference (Gibbs & Candes 2021), off by default [ours]
     adaptive: bool = False
     aci_gamma: float = Field(0.005, gt=0, lt=1)  # [Gibbs & Candes 2021, Sec. 4] step size
+    # [ours] largest adaptive bound (m/s^2); None = a_max - a_min, the trivial bound that covers
+    # every outcome (Gibbs & Candes' "whole space" when alpha_t <= 0).
+    aci_max_bound: float | None = Field(None, gt=0)
     # ---- figure (paper Fig. 2)
     plot_vehicle: int = Field(1, ge=1)  # [paper Fig. 2] HDV 1
     plot_seconds: float = Field(30.0, gt=0)  # [ours] time span shown

@@ -62,6 +62,7 @@ class ConformalPredictor:
         *,
         adaptive: bool = False,
         aci_gamma: float = 0.005,
+        aci_max_bound: float | None = None,
         provenance: dict[str, Any] | None = None,
     ) -> None:
         self.layout = Layout.from_config(platoon)
@@ -83,6 +84,8 @@ class ConformalPredictor:
         self.threshold = min(conformal_threshold(self.cal_scores, self.eps), self.cap)
         self.adaptive = bool(adaptive)
         self.aci_gamma = float(aci_gamma)
+        # Largest adaptive bound; None = the trivial bound a_max - a_min (Gibbs & Candes' whole space).
+        self.aci_max_bound = None if aci_max_bound is None else min(float(aci_max_bound), self.cap)
         self.provenance = dict(provenance or {})
         self.reset()
 
@@ -128,7 +131,8 @@ class ConformalPredictor:
             err = (R > self._prev_C).to(torch.float64)
             step = self.aci_gamma * (self.eps - err)
             self.alpha = torch.where(self._has_prev[:, None], self.alpha + step, self.alpha)
-        C = threshold_at_levels(self.cal_scores, self.alpha, self.cap).to(pred.a_hat.dtype)
+        cap = self.cap if self.aci_max_bound is None else self.aci_max_bound
+        C = threshold_at_levels(self.cal_scores, self.alpha, cap).to(pred.a_hat.dtype)
         self._prev_a_hat, self._prev_C = pred.a_hat, C
         self._has_prev = torch.ones(B, dtype=torch.bool)
         self._last_k = view.k
@@ -161,6 +165,7 @@ class ConformalPredictor:
             eps,
             adaptive=self.adaptive if adaptive is None else adaptive,
             aci_gamma=self.aci_gamma,
+            aci_max_bound=self.aci_max_bound,
             provenance=self.provenance,
         )
 
@@ -206,7 +211,7 @@ class ConformalPredictor:
             "threshold": self.threshold,
             "cal_scores": self.cal_scores.clone(),  # float64: the threshold is exact after loading
             "n_cal": int(self.cal_scores.numel()),
-            "adaptive": {"enabled": self.adaptive, "gamma": self.aci_gamma},
+            "adaptive": {"enabled": self.adaptive, "gamma": self.aci_gamma, "max_bound": self.aci_max_bound},
             "provenance": self.provenance,
         }
 
@@ -224,8 +229,12 @@ class ConformalPredictor:
         source: str = "checkpoint",
         adaptive: bool | None = None,
         aci_gamma: float | None = None,
+        aci_max_bound: float | None = None,
     ) -> ConformalPredictor:
-        """Rebuild a predictor; refuse another format, a malformed file or another layout."""
+        """Rebuild a predictor; refuse another format, a malformed file or another layout.
+
+        ``adaptive`` / ``aci_gamma`` / ``aci_max_bound``: override the stored ACI settings (None
+        keeps what the checkpoint says)."""
         where = f"field 'predictor': {source}"
         if not isinstance(ck, dict) or ck.get("format") != FORMAT:
             got = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
@@ -261,6 +270,7 @@ class ConformalPredictor:
                 float(ck["eps"]),
                 adaptive=bool(ad["enabled"]) if adaptive is None else adaptive,
                 aci_gamma=float(ad["gamma"]) if aci_gamma is None else aci_gamma,
+                aci_max_bound=ad.get("max_bound") if aci_max_bound is None else aci_max_bound,
                 provenance=dict(ck["provenance"]),
             )
         except ConfigError:
@@ -295,6 +305,7 @@ def load_predictor(
     *,
     adaptive: bool | None = None,
     aci_gamma: float | None = None,
+    aci_max_bound: float | None = None,
 ) -> ConformalPredictor:
     """Load a checkpoint written by :meth:`ConformalPredictor.save` (``weights_only=True``)."""
     p = Path(path)
@@ -307,7 +318,7 @@ def load_predictor(
             f"field 'predictor': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"
         ) from None
     return ConformalPredictor.from_checkpoint(
-        ck, platoon, source=repr(str(p)), adaptive=adaptive, aci_gamma=aci_gamma
+        ck, platoon, source=repr(str(p)), adaptive=adaptive, aci_gamma=aci_gamma, aci_max_bound=aci_max_bound
     )
 
 
@@ -316,9 +327,20 @@ def default_predictor_path() -> Path:
 
 
 def load_default_predictor(
-    platoon_cfg: PlatoonConfig, *, adaptive: bool = False, aci_gamma: float | None = None
+    platoon_cfg: PlatoonConfig,
+    *,
+    adaptive: bool = False,
+    aci_gamma: float | None = None,
+    aci_max_bound: float | None = None,
 ) -> ConformalPredictor:
     """The shipped predictor used by M3/M4/M5 (``safeplatoon/data/predictors/default.pt``, made for
     the paper's platoon: n=7, CAVs 2 and 4, whole-platoon range, dt 0.1). A platoon of another
-    layout is refused with a one-line ConfigError."""
-    return load_predictor(default_predictor_path(), platoon_cfg, adaptive=adaptive, aci_gamma=aci_gamma)
+    layout is refused with a one-line ConfigError. ``adaptive=True`` switches on online adaptive
+    conformal inference (off in the shipped file)."""
+    return load_predictor(
+        default_predictor_path(),
+        platoon_cfg,
+        adaptive=adaptive,
+        aci_gamma=aci_gamma,
+        aci_max_bound=aci_max_bound,
+    )
