@@ -100,7 +100,7 @@ def reproduce(out: str, quick: bool) -> None:
               help="Episodes over all envs (default 450, paper IV-A).")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed (default 0).")
 @click.option("--envs", type=click.IntRange(min=1), default=None,
-              help="Parallel environments, a divisor of the batch (default 8).")
+              help="Parallel environments, a divisor of the batch (default 16).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
 @click.option("--out", type=str, required=True, help="Output folder.")

@@ -36,7 +36,7 @@ class MAPPOConfig(BaseModel):
 
     # ---- budget and data collection
     episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see module docstring)
-    envs: int = Field(8, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
+    envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
     batch_size: int = Field(2048, ge=2)  # [paper IV-A] transitions (env steps) per PPO update
     # ---- PPO
     actor_lr: float = Field(3e-4, gt=0)  # [paper IV-A]
