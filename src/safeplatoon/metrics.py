@@ -102,8 +102,8 @@ class MetricsAccumulator:
         self.first_collision_step = torch.where(new, st.k, self.first_collision_step)
         self.collision |= col
         self.collision_any |= (st.s <= 0).any(dim=1)
-        self.min_spacing = torch.minimum(self.min_spacing, sb.min(dim=1).values)
-        self.min_h = torch.minimum(self.min_h, hb.min(dim=1).values)
+        self.min_spacing = torch.minimum(self.min_spacing, sb.amin(dim=1))
+        self.min_h = torch.minimum(self.min_h, hb.amin(dim=1))
 
     def observe_action_state(self, st: PlatoonState) -> None:
         """State ``k`` at which the action ``k -> k+1`` is applied."""
