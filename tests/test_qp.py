@@ -189,13 +189,49 @@ def test_shared_and_batched_Q_G_agree() -> None:
 
 
 def test_parallel_and_serial_paths_agree() -> None:
-    batch = ref.random_planted_qps(3 * qp_layer.PARALLEL_FROM, 6, 9, 51)
+    batch = ref.random_planted_qps(8 * qp_layer.CHUNK, 6, 9, 51)
     w_all = solve_qp(*batch[:4])  # parallel kernel
     parts = [
         solve_qp(batch.Q[s], batch.p[s], batch.G[s], batch.h[s])  # serial kernel
         for s in torch.split(torch.arange(batch.p.shape[0]), 100)
     ]
     assert torch.equal(w_all, torch.cat(parts))
+
+
+def test_thread_pool_survives_fork() -> None:
+    """A child forked after the pool started (e.g. vectorised-env workers) still solves."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    batch = ref.random_planted_qps(8 * qp_layer.CHUNK, 4, 6, 52)
+    w = solve_qp(*batch[:4])  # starts the pool in the parent
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_solve_in_child, args=(batch, queue))
+    proc.start()
+    try:
+        w_child = queue.get(timeout=60)
+    finally:
+        proc.join(timeout=10)
+        if proc.is_alive():
+            proc.kill()
+    assert proc.exitcode == 0
+    assert np.array_equal(w_child, w.numpy())
+
+
+def _solve_in_child(batch: ref.QPBatch, queue: object) -> None:
+    queue.put(solve_qp(*batch[:4]).numpy())  # type: ignore[attr-defined]
+
+
+def test_inplace_modification_before_backward_is_caught() -> None:
+    batch = ref.random_planted_qps(4, 3, 4, 53)
+    p = batch.p.clone().requires_grad_()
+    G = batch.G.clone()
+    w = solve_qp(batch.Q, p, G, batch.h)
+    G.mul_(2.0)  # the backward pass would silently use the modified G
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        w.sum().backward()
 
 
 def test_unconstrained_and_empty_batch() -> None:

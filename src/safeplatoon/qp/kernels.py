@@ -42,9 +42,11 @@ for the same ``c``.  When ``n_c`` depends linearly on the active normals (``|d2|
 only the dual step exists; when additionally no ``r_i > 0`` there is no ``t`` at all, which
 proves the constraints ``A + {c}`` inconsistent: the instance is *infeasible*.
 
-Each iteration (an add or a drop) strictly increases the dual objective, so the method ends
-after finitely many iterations, with an exact (to rounding) solution: the final ``w`` makes
-its active constraints tight by construction.  Cost per iteration: ``O(nc nz + nz^2)``.
+Each step increases the dual objective (strictly, unless it is a degenerate zero step) and
+no working set repeats, so the method ends after finitely many iterations (adds and drops),
+with an exact (to rounding) solution: the final ``w`` makes its active constraints tight by
+construction.  ``max_iter`` only guards against cycling caused by rounding on pathological
+data.  Cost per iteration: ``O(nc nz + nz^2)``.
 
 Backward: implicit differentiation of the KKT conditions
 ---------------------------------------------------------

@@ -2,13 +2,16 @@
 
 The forward pass runs the Goldfarb-Idnani dual active-set kernel
 (:func:`safeplatoon.qp.kernels.qp_forward`), the backward pass the KKT adjoint kernel
-(:func:`safeplatoon.qp.kernels.qp_backward`); both are numba-compiled, parallel over
-instances, and work in float64 whatever the input dtype.
+(:func:`safeplatoon.qp.kernels.qp_backward`); both are numba-compiled ``nogil`` kernels over
+chunks of instances, run in parallel by a small thread pool (numba's thread count), and
+work in float64 whatever the input dtype.
 """
 
 from __future__ import annotations
 
 import enum
+import itertools
+import os
 import threading
 import warnings
 from collections.abc import Callable
@@ -88,45 +91,78 @@ class QPSolveError(RuntimeError):
         self.indices = indices
 
 
-PARALLEL_FROM = 512
-"""Batches at least this large are split over a thread pool; smaller ones run in the caller's
-thread (there, handing work to threads costs more than it saves)."""
+CHUNK = 256
+"""Smallest number of instances handed to a thread at a time."""
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 
 
-def _ranges(batch: int) -> list[tuple[int, int]]:
-    """Split ``range(batch)`` into one contiguous range per worker thread.
+def _forget_pool_after_fork() -> None:
+    """A forked child inherits the executor object but not its threads: start afresh."""
+    global _POOL, _POOL_SIZE, _POOL_LOCK
+    _POOL, _POOL_SIZE, _POOL_LOCK = None, 0, threading.Lock()
 
-    The number of workers is numba's thread count (``numba.get_num_threads()``: the number of
-    cores unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` say otherwise).
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
+def _ranges(batch: int) -> list[tuple[int, int]]:
+    """Split ``range(batch)`` into contiguous chunks for the worker threads.
+
+    One chunk when the batch is small (or numba is set to one thread), else about
+    ``8 * numba.get_num_threads()`` chunks of at least :data:`CHUNK` instances: small enough
+    that a thread which starts late (a busy machine) is not waited for, large enough that the
+    per-chunk dispatch (~20 us) is noise.
     """
-    n = max(1, numba.get_num_threads()) if batch >= PARALLEL_FROM else 1
+    threads = max(1, numba.get_num_threads())
+    n = 1 if threads == 1 else max(1, min(8 * threads, batch // CHUNK))
     return [((batch * i) // n, (batch * (i + 1)) // n) for i in range(n)]
 
 
 def _run(job: Callable[[int, int, int], None], ranges: list[tuple[int, int]]) -> None:
     """Run ``job(i, lo, hi)`` for every ``(lo, hi) = ranges[i]``, in parallel threads.
 
-    ``job`` calls a ``nogil`` numba kernel, so the threads really run concurrently.
+    ``job`` calls a ``nogil`` numba kernel, so the threads really run concurrently.  The
+    calling thread works too, and chunks are claimed dynamically: the call returns as soon as
+    every chunk is done, without waiting for helper threads that have not started yet (they
+    then find nothing left to do).  Thread count: ``numba.get_num_threads()``.
     """
     global _POOL, _POOL_SIZE
-    if len(ranges) == 1:
+    n = len(ranges)
+    if n == 1:
         job(0, *ranges[0])
         return
+    helpers = min(n, max(1, numba.get_num_threads())) - 1
     with _POOL_LOCK:
-        if _POOL is None or _POOL_SIZE < len(ranges) - 1:
+        if _POOL is None or _POOL_SIZE < helpers:
             if _POOL is not None:
                 _POOL.shutdown(wait=False)
-            _POOL = ThreadPoolExecutor(len(ranges) - 1, thread_name_prefix="safeplatoon-qp")
-            _POOL_SIZE = len(ranges) - 1
+            _POOL = ThreadPoolExecutor(helpers, thread_name_prefix="safeplatoon-qp")
+            _POOL_SIZE = helpers
         pool = _POOL
-    futures = [pool.submit(job, i, lo, hi) for i, (lo, hi) in enumerate(ranges) if i > 0]
-    job(0, *ranges[0])  # the calling thread takes the first range
-    for fut in futures:
-        fut.result()
+    claim = itertools.count()  # next() on it is atomic under the GIL
+    done = threading.Semaphore(0)
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        while (i := next(claim)) < n:
+            try:
+                job(i, *ranges[i])
+            except BaseException as exc:  # re-raised in the calling thread
+                errors.append(exc)
+            finally:
+                done.release()
+
+    for _ in range(helpers):
+        pool.submit(work)
+    work()
+    for _ in range(n):
+        done.acquire()
+    if errors:
+        raise errors[0]
 
 
 def _as_np(t: torch.Tensor) -> np.ndarray:
@@ -167,6 +203,9 @@ class _QPFunction(torch.autograd.Function):
         if B > 0:
             _run(job, _ranges(B))
         ctx.opts = opts
+        # the tensors are saved for autograd's in-place-modification check; the kernels use
+        # the float64 arrays (views of the same memory for float64 inputs)
+        ctx.save_for_backward(Q, p, G)
         ctx.np_saved = (Qn, Gn, pn, x, lam, status)
         ctx.q_shared = Q.dim() == 2
         ctx.g_shared = G.dim() == 2
@@ -186,6 +225,7 @@ class _QPFunction(torch.autograd.Function):
     def backward(  # type: ignore[override]
         ctx: Any, gx: torch.Tensor | None, *unused: Any
     ) -> tuple[torch.Tensor | None, ...]:
+        ctx.saved_tensors  # noqa: B018  (raises if an input was modified in place)
         Qn, Gn, pn, x, lam, status = ctx.np_saved
         need_q, need_p, need_g, need_h = ctx.needs_input_grad[:4]
         B, nz = x.shape
