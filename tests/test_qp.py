@@ -128,6 +128,31 @@ def test_tighter_duplicate_rows_dependent_step() -> None:
     assert _max_err(w[feas], w_ref[feas]) < EXACT
 
 
+def _grid_qps(B: int, nz: int, nc: int, seed: int, kmax: int) -> ref.QPBatch:
+    """Feasible QPs with integer rows in [-kmax, kmax]: degenerate vertices everywhere
+    (exact duplicates, zero rows, many rows tight at once), Q diagonal in {0.5 .. 2e4}."""
+    rng = np.random.default_rng(seed)
+    G = rng.integers(-kmax, kmax + 1, size=(B, nc, nz)).astype(np.float64)
+    w0 = rng.integers(-4, 5, size=(B, nz)) * 0.5
+    h = np.einsum("bij,bj->bi", G, w0) + rng.choice([0.0, 0.0, 0.5, 2.0], size=(B, nc))
+    p = rng.integers(-8, 9, size=(B, nz)).astype(np.float64)
+    Q = np.zeros((B, nz, nz))
+    Q[:, np.arange(nz), np.arange(nz)] = rng.choice([0.5, 1.0, 2.0, 200.0, 2e4], size=(B, nz))
+    return ref.QPBatch(*(torch.from_numpy(a) for a in (Q, p, G, h)))
+
+
+@pytest.mark.parametrize(("B", "nz", "nc", "kmax"), [(3000, 2, 8, 1), (800, 3, 12, 2)])
+def test_degenerate_grid_vertices(B: int, nz: int, nc: int, kmax: int) -> None:
+    """Rounding must not turn a tight dependent row at a degenerate vertex into a false
+    'infeasible' (a bug caught by this family: 0'x = 4e-16 > 0 at x = 0)."""
+    batch = _grid_qps(B, nz, nc, 33, kmax)
+    w, info = _solve(batch)
+    w_ref, _, feas = ref.solve_enumerate(*batch[:4])
+    assert feas.all()
+    assert (info.status == STATUS_OPTIMAL).all(), torch.bincount(info.status)
+    assert _max_err(w, w_ref) < EXACT
+
+
 def test_zero_padding_rows() -> None:
     """Zero rows 0'w <= c with c >= 0 pad a batch of different sizes without changing it."""
     base = ref.random_planted_qps(50, 4, 5, 31)

@@ -24,7 +24,8 @@ for the constraints in ``A``, starting from the unconstrained minimum ``w = -Q^{
     J' N = [R; 0],   so   J J' = Q^{-1},   N'Q^{-1}N = R'R,   J = [J1 J2]  (q | nz-q columns).
 
 Step 1: pick the most violated constraint ``c`` (largest ``(g_c'w - h_c)/|g_c|`` above the
-tolerance ``tol * (|h_c| + sum_k |g_ck w_k|)``).  None: ``w`` is optimal.
+tolerance ``tol * (|h_c| + |g_c|_1 xscale)``, ``xscale`` the largest ``|w|_inf`` of the
+iterates so far, the scale of the rounding error in ``g_c'w``).  None: ``w`` is optimal.
 
 Step 2: with ``d = J' n_c`` the primal direction is ``z = J2 d2`` (the Q-metric projection of
 ``n_c`` on the null space of the active normals, ``N'z = 0``, ``n_c'z = |d2|^2``) and the dual
@@ -62,6 +63,10 @@ OPTIMAL = 0
 INFEASIBLE = 1
 MAX_ITER = 2
 NOT_CONVEX = 3
+ROUNDING_MARGIN = 1e-9
+"""Relative violation below which a row is taken as satisfied at the point where the method
+would otherwise declare infeasibility (a degenerate vertex, where rounding makes a tight
+dependent row look violated)."""
 BAD_INPUT = 4  # internal: non-finite data, turned into a ValueError by the caller
 
 _JIT = {"cache": True, "error_model": "numpy"}
@@ -177,6 +182,7 @@ def qp_forward(
     r = np.empty(nz)
     u = np.empty(nz)
     gnorm = np.empty(max(nc, 1))
+    g1 = np.empty(max(nc, 1))
     act = np.empty(nz, dtype=np.int64)
     active = np.empty(max(nc, 1), dtype=np.bool_)
     for b in range(lo, hi):
@@ -241,16 +247,25 @@ def qp_forward(
             for i in range(nz):
                 s += J[k, i] * d[i]
             xb[k] = -s
+        # xscale: largest |x|_inf met so far, the scale of the rounding error in g_j'x
+        xscale = 0.0
+        for k in range(nz):
+            xscale = max(xscale, abs(xb[k]))
         for j in range(nc):
             s = 0.0
+            s1 = 0.0
             for k in range(nz):
                 s += Gb[j, k] * Gb[j, k]
+                s1 += abs(Gb[j, k])
             gnorm[j] = np.sqrt(s)
+            g1[j] = s1
             active[j] = False
         q = 0
         it = 0
         st = OPTIMAL
         finished = False
+        c_extra = -1
+        uc_extra = 0.0
         while not finished:
             # ---- step 1: most violated constraint (scaled by |g_j|) -----------------------
             best = -1
@@ -259,13 +274,10 @@ def qp_forward(
                 if active[j]:
                     continue
                 gx = 0.0
-                sa = 0.0
                 for k in range(nz):
-                    t = Gb[j, k] * xb[k]
-                    gx += t
-                    sa += abs(t)
+                    gx += Gb[j, k] * xb[k]
                 viol = gx - hb[j]
-                if viol > tol * (abs(hb[j]) + sa):
+                if viol > tol * (abs(hb[j]) + g1[j] * xscale):
                     if gnorm[j] == 0.0:
                         # 0'w <= h_j with h_j < 0: no w satisfies it
                         st = INFEASIBLE
@@ -324,9 +336,18 @@ def qp_forward(
                             t1 = ratio
                             kdrop = i
                 if kdrop < 0 and t2 == np.inf:
-                    # n_c depends on the active normals with no blocking multiplier:
-                    # the constraints A + {c} are inconsistent
-                    st = INFEASIBLE
+                    # n_c depends on the active normals with no blocking multiplier: the
+                    # constraints A + {c} are inconsistent -- unless c's violation is at the
+                    # rounding level (a degenerate vertex where c is tight too): then the
+                    # point is optimal, with c's accumulated multiplier kept
+                    gx = 0.0
+                    for k in range(nz):
+                        gx += Gb[c, k] * xb[k]
+                    if gx - hb[c] <= ROUNDING_MARGIN * (abs(hb[c]) + g1[c] * xscale):
+                        c_extra = c
+                        uc_extra = uc
+                    else:
+                        st = INFEASIBLE
                     finished = True
                     break
                 if t2 == np.inf:
@@ -338,6 +359,7 @@ def qp_forward(
                     t = t2 if t2 <= t1 else t1
                     for k in range(nz):
                         xb[k] += t * z[k]
+                        xscale = max(xscale, abs(xb[k]))
                     for i in range(q):
                         u[i] -= t * r[i]
                     uc += t
@@ -399,6 +421,8 @@ def qp_forward(
                 q -= 1
         for i in range(q):
             lb[act[i]] = u[i] if u[i] > 0.0 else 0.0
+        if c_extra >= 0:
+            lb[c_extra] += uc_extra
         status[b] = st
         iters[b] = it
         # ---- residuals -------------------------------------------------------------------

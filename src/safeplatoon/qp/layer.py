@@ -369,7 +369,8 @@ def solve_qp(
             ``info.status``).  Default: ``"raise"`` when ``return_info`` is false, ``"ignore"``
             when it is true (the status is then in your hands).
         tol: relative feasibility tolerance: a constraint counts as violated when
-            ``g_j'w - h_j > tol * (|h_j| + sum_k |g_jk w_k|)``.
+            ``g_j'w - h_j > tol * (|h_j| + |g_j|_1 * xscale)``, ``xscale`` being the largest
+            ``|w|_inf`` among the iterates (the unconstrained minimum included).
         dep_tol: a candidate constraint is treated as linearly dependent on the active ones
             when the part of its normal outside their span is below ``dep_tol`` (relative,
             Q-metric).

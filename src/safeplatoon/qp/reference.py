@@ -9,13 +9,14 @@ References
 * :func:`solve_enumerate` — active-set enumeration.  A strictly convex QP has a unique
   minimiser ``w*`` and, by Caratheodory, a set ``S`` of linearly independent constraints with
   multipliers ``lam_S >= 0`` such that ``w*`` solves the equality-constrained problem on
-  ``S``.  For each subset ``S`` with ``|S| <= nz`` solve that problem in closed form,
+  ``S``.  For each subset ``S`` with ``|S| <= nz`` solve that problem in closed form: with
+  ``Q = L L'``, ``y = L'w``, ``c = L^{-1}p`` and ``E = G L^{-T}``,
 
-      lam_S = -(G_S Q^{-1} G_S')^{-1} (h_S + G_S Q^{-1} p),   w = -Q^{-1}(p + G_S' lam_S),
+      y = -c + E_S^+ (h_S + E_S c),   lam_S = -(E_S E_S')^{-1} (h_S + E_S c),   w = L^{-T} y
 
-  (skipping subsets whose ``G_S Q^{-1} G_S'`` is singular) and keep the ``(w, lam)`` that is
-  primal feasible (``G w <= h``) and dual feasible (``lam >= 0``).  No subset passes exactly
-  when the instance is infeasible.  Exponential in ``nc`` (fine up to about 14 rows).
+  (through an SVD of ``E_S``; subsets with rank-deficient ``E_S`` are skipped) and keep the
+  ``(w, lam)`` that is primal feasible (``G w <= h``) and dual feasible (``lam >= 0``).  No
+  subset passes exactly when the instance is infeasible.  Exponential in ``nc`` (fine up to about 14 rows).
 * :func:`solve_ldp_nnls` — Lawson & Hanson's reduction of the QP to least-distance programming
   solved by non-negative least squares (``scipy.optimize.nnls``): with ``Q = L L'`` and
   ``y = L'w + L^{-1}p`` the QP is ``min 1/2 |y|^2 s.t. E y <= f``, ``E = G L^{-T}``,
@@ -111,8 +112,11 @@ def solve_enumerate(
     Qn, pn, Gn, hn = _batched(Q, p, G, h)
     B, nz = pn.shape
     nc = hn.shape[1]
-    Qinv = np.linalg.inv(Qn)
-    Qinv_p = np.einsum("bij,bj->bi", Qinv, pn)
+    # work in y = L'w (Q = L L'): 1/2|y|^2 + c'y, c = L^{-1}p, rows E = G L^{-T}
+    L = np.linalg.cholesky(Qn)
+    Linv = np.linalg.inv(L)
+    c = np.einsum("bij,bj->bi", Linv, pn)
+    E = np.einsum("bij,bkj->bik", Gn, Linv)  # G L^{-T}
     best = np.full(B, np.inf)
     w_best = np.full((B, nz), np.nan)
     lam_best = np.full((B, nc), np.nan)
@@ -124,30 +128,32 @@ def solve_enumerate(
                 lam = np.zeros((B, nc))
                 ok = np.ones(B, dtype=bool)
                 if k == 0:
-                    w = -Qinv_p
+                    y = -c
                 else:
-                    GS = Gn[:, idx, :]
-                    M = GS @ Qinv @ np.swapaxes(GS, 1, 2)
-                    rhs = hn[:, idx] + np.einsum("bkj,bj->bk", GS, Qinv_p)
-                    ev, V = np.linalg.eigh(M)
-                    ok = (ev[:, 0] > 1e-11 * np.maximum(ev[:, -1], 1e-300)) & np.isfinite(
+                    # y = -c + E_S^+ (h_S + E_S c), lam_S = -(E_S E_S')^{-1}(h_S + E_S c),
+                    # through the SVD E_S = U diag(sv) V' (no normal equations)
+                    ES = E[:, idx, :]
+                    rhs = hn[:, idx] + np.einsum("bkj,bj->bk", ES, c)
+                    U, sv, Vt = np.linalg.svd(ES, full_matrices=False)
+                    ok = (sv[:, -1] > 1e-10 * np.maximum(sv[:, 0], 1e-300)) & np.isfinite(
                         rhs
                     ).all(axis=1)
-                    ev_safe = np.where(ok[:, None], ev, 1.0)
-                    rhs_safe = np.where(ok[:, None], rhs, 0.0)
-                    coef = np.einsum("bji,bj->bi", V, rhs_safe) / ev_safe
-                    lam_S = -np.einsum("bij,bj->bi", V, coef)
-                    lam[:, idx] = lam_S
-                    w = -np.einsum("bij,bj->bi", Qinv, pn + np.einsum("bkj,bk->bj", GS, lam_S))
+                    sv = np.where(ok[:, None], sv, 1.0)
+                    coef = np.einsum("bji,bj->bi", U, np.where(ok[:, None], rhs, 0.0)) / sv
+                    y = -c + np.einsum("bji,bj->bi", Vt, coef)
+                    lam[:, idx] = -np.einsum("bij,bj->bi", U, coef / sv)
+                w = np.einsum("bji,bj->bi", Linv, y)  # L^{-T} y
                 Gw = np.einsum("bij,bj->bi", Gn, w)
                 scale = 1.0 + np.abs(hn) + np.einsum("bij,bj->bi", absG, np.abs(w))
                 if nc:
                     viol = np.where(np.isfinite(hn), (Gw - hn) / scale, -np.inf)
                     pviol = np.maximum(viol.max(axis=1), 0.0)
                     dviol = np.maximum(-lam.min(axis=1), 0.0) / (1.0 + np.abs(lam).max(axis=1))
+                    # rows of S must hold with equality (a check of the solve's accuracy)
+                    eq = np.abs(viol[:, idx]).max(axis=1) if k else np.zeros(B)
                 else:
-                    pviol = dviol = np.zeros(B)
-                score = np.where(ok, np.maximum(pviol, dviol), np.inf)
+                    pviol = dviol = eq = np.zeros(B)
+                score = np.where(ok, np.maximum(np.maximum(pviol, dviol), eq), np.inf)
                 better = score < best
                 best = np.where(better, score, best)
                 w_best[better] = w[better]
