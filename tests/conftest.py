@@ -1,8 +1,7 @@
 from __future__ import annotations
 
-import os
-
 import torch
 
-# keep the suite deterministic and friendly to a 2-core machine
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# one intra-op thread, as the CLI uses (safeplatoon.cli._set_threads): the tensors are small and
+# more threads only compete with the QP solver's pool on a 2-core machine
+torch.set_num_threads(1)

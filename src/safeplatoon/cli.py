@@ -4,6 +4,7 @@ field and what is allowed, exit code 2, no traceback, and no output folder left 
 from __future__ import annotations
 
 import csv
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -144,7 +145,23 @@ def calibrate(**kw: Any) -> None:
     calibrate_command(**kw)
 
 
+def _set_threads() -> None:
+    """PyTorch intra-op threads for the commands (default 1, env ``SAFEPLATOON_TORCH_THREADS``).
+
+    Our tensors are small (platoons x vehicles); extra intra-op threads only compete with the
+    QP solver's thread pool: on the 2-core machine a 25 x 25 region run of M1 + the cooperative
+    layer took 7 s with 1 torch thread and 48-108 s with 2.
+    """
+    import torch
+
+    raw = os.environ.get("SAFEPLATOON_TORCH_THREADS", "1")
+    if not raw.isdigit() or int(raw) < 1:
+        _fail(f"field 'SAFEPLATOON_TORCH_THREADS': got {raw!r}; allowed: a positive integer")
+    torch.set_num_threads(int(raw))
+
+
 def main(argv: list[str] | None = None) -> None:
+    _set_threads()
     try:
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
     except click.exceptions.Exit as e:
