@@ -329,6 +329,9 @@ def test_cli_train_then_simulate_and_resume_checks(
     assert any((out / "tb").iterdir())
     rows = list(csv.DictReader((out / "log.csv").open()))
     assert len(rows) == math.ceil(2 * 40 / 64) and rows[-1]["update"] == "2"
+    from safeplatoon.marl.logs import plot_training_curves
+
+    assert plot_training_curves({"M2": out / "log.csv"}, tmp_path / "fig7.png").stat().st_size > 1000
     # a resume with other settings is refused
     _refused(_run_cli(capsys, "train", "--method", "m2", "--seed", "5", "--resume", "--out", str(out)),
              "seed")

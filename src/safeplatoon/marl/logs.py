@@ -35,6 +35,15 @@ def read_log_csv(path: str | Path) -> dict[str, list[float]]:
     return {k: [float(r[k]) if r[k] not in ("", None) else math.nan for r in rows] for k in rows[0]}
 
 
+def shipped_logs() -> dict[str, Path]:
+    """``{"M2": path, ...}``: the training logs shipped with the policies (for Fig. 7)."""
+    from importlib import resources
+
+    base = Path(str(resources.files("safeplatoon") / "data" / "policies"))
+    paths = {m.upper(): base / f"{m}.log.csv" for m in ("m2", "m3", "m4", "m5")}
+    return {k: p for k, p in paths.items() if p.is_file()}
+
+
 def plot_training_curves(logs: Mapping[str, str | Path], out: str | Path) -> Path:
     """Episode return during training vs episodes for each method (paper Fig. 7).
 

@@ -22,7 +22,7 @@ from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import METHODS, MAPPOConfig
 from .networks import Actor
 from .normalizers import RunningMeanStd
-from .safety_head import SafetyHead
+from .safety_head import SafeAction, SafetyHead
 
 # Platoon fields a policy depends on: a different value changes what the actor sees.
 _LAYOUT_FIELDS = ("n", "cavs", "comm_ahead", "comm_behind", "s_star", "v_star", "dt")
@@ -79,6 +79,7 @@ class PolicyController:
         self._B = 0
         self._relaxed = torch.zeros(0, dtype=torch.long)
         self._interv = torch.zeros(0, dtype=torch.long)
+        self.last: SafeAction | None = None  # the last step's layer output (per-CAV diagnostics)
 
     def reset(self, batch_size: int) -> None:
         self._B = batch_size
@@ -95,6 +96,7 @@ class PolicyController:
             self.reset(u_rl.shape[0])
         self._relaxed += out.relaxed.any(dim=1).long()
         self._interv += (out.u_safe.abs() > self.tol).any(dim=1).long()
+        self.last = out
         return out.u
 
     def stats(self) -> dict[str, Tensor]:

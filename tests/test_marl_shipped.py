@@ -1,0 +1,78 @@
+"""The shipped MAPPO policies (safeplatoon/data/policies): they load, are small, match their logs,
+M2 beats M1 on the training disturbance over unseen seeds, and M5 keeps every CAV's ``h >= 0``
+after every step its QP was not relaxed in scenarios 1 and 2."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from safeplatoon.config import build_config
+from safeplatoon.controllers import CarFollowingController
+from safeplatoon.marl import METHODS, PolicyController, load_policy, shipped_policy_path
+from safeplatoon.metrics import cbf_h
+from safeplatoon.rollout import run
+from safeplatoon.scenarios import make_scenario
+from safeplatoon.simulator import PlatoonSimulator
+from safeplatoon.view import Layout, make_view
+
+pytestmark = pytest.mark.skipif(
+    not all(shipped_policy_path(m).is_file() for m in METHODS), reason="policies not shipped"
+)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
+    path = shipped_policy_path(method)
+    assert path.stat().st_size < 100_000
+    ck = load_policy(method)
+    assert ck["kind"] == "policy" and ck["method"] == method and ck["seed"] == 0
+    assert ck["mappo"]["episodes"] == 450 and ck["config"]["platoon"]["steps"] == 1000
+    assert ck["progress"]["update"] == ck["progress"]["num_updates"] == 220
+    assert ck["predictor"]["kind"] == ("none" if method == "m2" else "conformal")
+    rows = list(csv.DictReader(path.with_suffix(".log.csv").open()))
+    assert len(rows) == 220 and float(rows[-1]["episode"]) >= 450
+    ctrl = PolicyController(ck, build_config({}), method)
+    assert ctrl.name == method
+
+
+def test_shipped_m2_beats_m1_on_the_training_disturbance_unseen_seed() -> None:
+    cfg = build_config({"platoon": {"steps": 1000}})
+    seed = 777_001  # not a training seed (training used seed 0)
+    m1 = run(cfg, CarFollowingController(cfg.platoon), batch_size=24, seed=seed)
+    m2 = run(cfg, PolicyController(load_policy("m2"), cfg, "m2"), batch_size=24, seed=seed)
+    r1, r2 = m1.metrics["episode_return"], m2.metrics["episode_return"]
+    assert not bool(m2.metrics["collision"].any())
+    assert float(r2.mean()) > float(r1.mean()), (float(r2.mean()), float(r1.mean()))
+
+
+@pytest.mark.parametrize("scenario", ["brake", "hdv-accel"])
+def test_shipped_m5_keeps_cav_h_nonnegative_whenever_unrelaxed(scenario: str) -> None:
+    """Scenario 1 / 2 (paper case studies): for every CAV and step k with ``h_j(k) >= 0`` whose QP
+    was not relaxed, ``h_j(k+1) >= 0``; and no collision."""
+    cfg = build_config({"scenario": {"name": scenario}})
+    pc = cfg.platoon
+    ctrl = PolicyController(load_policy("m5"), cfg, "m5")
+    sim = PlatoonSimulator(pc, 1, seed=0)
+    scen = make_scenario(cfg.scenario, pc, 1, generator=sim.generator, dtype=sim.dtype)
+    lay = Layout.from_config(pc)
+    sim.reset(v0=scen.initial_head_velocity())
+    ctrl.reset(1)
+    cav = torch.tensor(pc.cavs)
+    tol = 1e-9
+    h = cbf_h(sim.state.s[:, cav - 1], sim.state.v[:, cav], pc.tau)
+    checked = 0
+    with torch.no_grad():
+        for _ in range(pc.steps):
+            u = ctrl.act(make_view(lay, sim.state, pc.dt))
+            assert ctrl.last is not None
+            unrelaxed = ~ctrl.last.relaxed & (h >= -tol)
+            st = sim.step(u, scen)
+            h_next = cbf_h(st.s[:, cav - 1], st.v[:, cav], pc.tau)
+            assert bool((h_next[unrelaxed] >= -tol).all()), (st.k, h, h_next)
+            assert float(st.s[:, pc.first_cav - 1 :].min()) > 0.0, st.k
+            checked += int(unrelaxed.sum())
+            h = h_next
+    assert checked > 0.9 * pc.steps * len(pc.cavs)
