@@ -257,6 +257,10 @@ def test_inplace_modification_before_backward_is_caught() -> None:
     G.mul_(2.0)  # the backward pass would silently use the modified G
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):
         w.sum().backward()
+    w = solve_qp(batch.Q, p, batch.G, batch.h)
+    w.add_(1.0)  # nor may the solution it differentiates at change
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        w.sum().backward()
 
 
 def test_unconstrained_and_empty_batch() -> None:

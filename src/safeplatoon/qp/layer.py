@@ -202,13 +202,6 @@ class _QPFunction(torch.autograd.Function):
 
         if B > 0:
             _run(job, _ranges(B))
-        ctx.opts = opts
-        # the tensors are saved for autograd's in-place-modification check; the kernels use
-        # the float64 arrays (views of the same memory for float64 inputs)
-        ctx.save_for_backward(Q, p, G)
-        ctx.np_saved = (Qn, Gn, pn, x, lam, status)
-        ctx.q_shared = Q.dim() == 2
-        ctx.g_shared = G.dim() == 2
         dtype, device = p.dtype, p.device
         out = (
             torch.from_numpy(x).to(dtype=dtype, device=device),
@@ -218,6 +211,14 @@ class _QPFunction(torch.autograd.Function):
             torch.from_numpy(resid),
         )
         ctx.mark_non_differentiable(*out[1:])
+        ctx.opts = opts
+        # Inputs and outputs are saved for autograd's in-place-modification check only: the
+        # backward kernel reads the float64 arrays, which share memory with them (float64
+        # inputs, and the returned w and lam).
+        ctx.save_for_backward(Q, p, G, out[0], out[1])
+        ctx.np_saved = (Qn, Gn, pn, x, lam, status)
+        ctx.q_shared = Q.dim() == 2
+        ctx.g_shared = G.dim() == 2
         return out
 
     @staticmethod
