@@ -318,17 +318,18 @@ def test_cli_train_then_simulate_and_resume_checks(
 ) -> None:
     yml = tmp_path / "tiny.yaml"
     yml.write_text(
-        "platoon:\n  steps: 40\nmappo:\n  batch_size: 64\n  minibatches: 2\n  epochs: 1\n"
+        "platoon:\n  steps: 10\nmappo:\n  batch_size: 64\n  minibatches: 2\n  epochs: 1\n"
         "  hidden: [8]\n  tensorboard: true\n"
     )
     out = tmp_path / "run"
-    code, _, err = _run_cli(capsys, "train", "--method", "m2", "--episodes", "2", "--envs", "4",
+    code, _, err = _run_cli(capsys, "train", "--method", "m2", "--episodes", "8", "--envs", "4",
                                  "--config", str(yml), "--out", str(out))
     assert code == 0, err
     assert (out / "policy.pt").is_file() and (out / "checkpoint.pt").is_file()
     assert any((out / "tb").iterdir())
     rows = list(csv.DictReader((out / "log.csv").open()))
-    assert len(rows) == math.ceil(2 * 40 / 64) and rows[-1]["update"] == "2"
+    assert len(rows) == math.ceil(8 * 10 / 64) and rows[-1]["update"] == "2"
+    assert rows[-1]["ep_return"] != ""  # episodes of 10 steps ended within the 16-step rollouts
     from safeplatoon.marl.logs import plot_training_curves
 
     assert plot_training_curves({"M2": out / "log.csv"}, tmp_path / "fig7.png").stat().st_size > 1000

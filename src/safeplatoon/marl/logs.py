@@ -71,5 +71,6 @@ def plot_training_curves(logs: Mapping[str, str | Path], out: str | Path) -> Pat
     ax.set_ylabel("episode return")
     ax.set_title("Accumulated training reward per episode")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
     return save(fig, out)
