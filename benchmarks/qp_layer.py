@@ -25,6 +25,10 @@ Usage::
 
     python benchmarks/qp_layer.py                       # B = 1, 100, 1000, 10000, 100000
     python benchmarks/qp_layer.py --batches 1,100 --variants small --peers ours,moreau
+
+Note: torch's OpenMP threads busy-wait after each parallel torch op, and on a small machine
+that steals CPU from the numba kernels that run next (here up to 3x at B = 10,000);
+``OMP_WAIT_POLICY=PASSIVE`` in the environment avoids it.  The header prints the setting.
 """
 
 from __future__ import annotations
@@ -389,15 +393,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--ref-max", type=int, default=20000, help="instances checked per cell")
     ap.add_argument("--json", default="", help="also write the rows to this JSON file")
+    ap.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: keep)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", UserWarning)  # peers' chatter (moreau, cvxpy)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     batches = [int(b) for b in args.batches.split(",")]
     peers = [PEERS[name]() for name in args.peers.split(",")]
     load0 = os.getloadavg()
     print(
         f"# safeplatoon.qp benchmark: {os.cpu_count()} CPUs, numba threads "
         f"{numba.get_num_threads()}, torch threads {torch.get_num_threads()}, "
-        f"torch {torch.__version__}, load average at start {load0[0]:.2f}"
+        f"torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+        f"load average at start {load0[0]:.2f}"
     )
     rows: list[Row] = []
     for variant in args.variants.split(","):
