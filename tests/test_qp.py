@@ -518,3 +518,29 @@ def test_property_feasible_and_exact(batch: ref.QPBatch) -> None:
     w_ref, _, feas = ref.solve_enumerate(*batch[:4])
     assert feas.all()
     assert _max_err(w, w_ref) < EXACT * (1.0 + float(np.abs(w_ref).max()))
+
+
+# ------------------------------------------------------------------------------------------
+# benchmark script (ours only: the peers are an optional extra)
+# ------------------------------------------------------------------------------------------
+
+
+def test_benchmark_script_runs(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "qp_layer.py"
+    spec = importlib.util.spec_from_file_location("qp_layer_bench", path)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, bench)  # dataclasses look their module up
+    spec.loader.exec_module(bench)
+    argv = ["--batches", "1,300", "--variants", "small", "--peers", "ours", "--min-time", "0.01"]
+    assert bench.main(argv) == 0
+    out = capsys.readouterr().out
+    import re
+
+    assert re.search(r"\| small +\| +300 \| ours +\|", out) and "0/300" in out
+    assert "raises QPSolveError" in out

@@ -408,7 +408,8 @@ def solve_qp(
         "device": p.device,
     }
     w, lam, status, iters, resid = _QPFunction.apply(Q, p, G, h, opts)
-    if B > 0 and int(status.max()) == kernels.BAD_INPUT:
+    st = status.numpy()  # numpy reductions: single-threaded, no torch thread-pool wake-up
+    if B > 0 and int(st.max()) == kernels.BAD_INPUT:
         _raise_bad_values(Q, p, G, h, status)
     info = QPInfo(
         status=status,
@@ -419,14 +420,14 @@ def solve_qp(
         lam=lam,
     )
     if on_failure != "ignore" and B > 0:
-        bad = status != STATUS_OPTIMAL
+        bad = st != STATUS_OPTIMAL
         if bool(bad.any()):
             counts = {
-                "infeasible": int((status == STATUS_INFEASIBLE).sum()),
-                "max_iter": int((status == STATUS_MAX_ITER).sum()),
-                "not_convex": int((status == STATUS_NOT_CONVEX).sum()),
+                "infeasible": int((st == STATUS_INFEASIBLE).sum()),
+                "max_iter": int((st == STATUS_MAX_ITER).sum()),
+                "not_convex": int((st == STATUS_NOT_CONVEX).sum()),
             }
-            idx = torch.nonzero(bad).flatten().tolist()
+            idx = np.flatnonzero(bad).tolist()
             shown = ", ".join(str(i) for i in idx[:10]) + (", ..." if len(idx) > 10 else "")
             parts = [f"{n} {k.replace('_', '-')}" for k, n in counts.items() if n]
             msg = (
