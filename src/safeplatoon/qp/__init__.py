@@ -29,10 +29,12 @@ method per instance, run in compiled code across instances, not for a batched it
   returning garbage.  Degenerate data — duplicated rows, zero padding rows, rows linearly
   dependent on the active ones, weakly active rows, more rows than variables — are handled
   by the dependence test of the add step.
-* Interior-point methods (qpth, diffcp/SCS behind cvxpylayers, Moreau's IPM) are inexact
-  (1e-4 to 1e-8 depending on settings and conditioning), need tens of Newton iterations,
-  each a dense ``(nz + nc)``-sized factorisation, and batched on a CPU they are one to three
-  orders of magnitude slower at these sizes (``benchmarks/qp_layer.py``).
+* Interior-point and operator-splitting methods (qpth's batched PDIPM, diffcp/SCS behind
+  cvxpylayers) are inexact at their default settings (here up to 0.1 to 1 absolute error on
+  a few instances in 10^4 for qpth, 1e-2 typical for SCS), need tens of iterations each with a
+  dense ``(nz + nc)``-sized factorisation, and at these sizes run two to three orders of
+  magnitude slower on a CPU.  Moreau's dual active-set solver (the closest peer) is exact as
+  well, but 10-25x slower here fwd+bwd (``benchmarks/qp_layer.py``).
 * **Backward: one equality-constrained KKT solve per instance** on the final active set,
   ``[Q G_A'; G_A 0]``, done through ``W = L^{-1} G_A'`` and a Householder QR of ``W``
   (no normal equations): ``O(nz^2 |A|)`` per instance.  The formulas and their derivation
