@@ -12,5 +12,9 @@ import os as _os
 # numba's parallel layer (they run on their own thread pool), so the workqueue layer is enough.
 # An explicit NUMBA_THREADING_LAYER from the user wins.
 _os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+# OpenMP worker threads that spin after each op steal the cores the QP kernels need (measured 3x
+# slower QP at B = 10,000); passive waiting costs nothing here. Only effective when safeplatoon is
+# imported before torch (as the CLI does); a user's own setting wins.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
