@@ -115,25 +115,40 @@ def safety_regions(
 
 
 def plot_regions(regions: dict[str, Region], scenario: str, path: str | Path) -> Path:
-    """Overlay of the safe sets (paper Fig. 3): one filled contour per controller."""
+    """Overlay of the safe sets (paper Fig. 3). Regions are filled largest first, so nested
+    regions read as layers (the paper's light M5 region around the dark M2 one), and every
+    boundary is drawn on top as a line in its controller's colour."""
     import matplotlib.patches as mpatches
 
     from ..plotting import plt, save
 
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    colors = ["#08306b", "#6baed6", "#fd8d3c", "#74c476", "#9e9ac8", "#969696"]
+    colors = dict(
+        zip(regions, ["#08306b", "#6baed6", "#fd8d3c", "#74c476", "#9e9ac8", "#969696"], strict=False)
+    )
+    order = sorted(regions, key=lambda n: -regions[n].area)
     handles = []
-    for i, (name, r) in enumerate(regions.items()):
-        col = colors[i % len(colors)]
-        z = r.safe.T.to(torch.float64).numpy()  # rows: durations, cols: magnitudes
-        x, y = r.magnitudes.numpy(), r.durations.numpy()
-        if z.max() > 0 and min(z.shape) > 1:
-            ax.contourf(x, y, z, levels=[0.5, 1.5], colors=[col], alpha=0.45)
-            ax.contour(x, y, z, levels=[0.5], colors=[col], linewidths=1.5)
-        handles.append(mpatches.Patch(color=col, alpha=0.6, label=f"{name} (area {r.area:.1f})"))
+    for layer, draw_fill in ((0, True), (1, False)):
+        for name in order:
+            r = regions[name]
+            z = r.safe.T.to(torch.float64).numpy()  # rows: durations, cols: magnitudes
+            x, y = r.magnitudes.numpy(), r.durations.numpy()
+            if not (z.max() > 0 and min(z.shape) > 1):
+                continue
+            if draw_fill:
+                ax.contourf(x, y, z, levels=[0.5, 1.5], colors=[colors[name]], alpha=0.85)
+            else:
+                ax.contour(
+                    x, y, z, levels=[0.5], colors=[colors[name]], linewidths=2.0 - 0.2 * order.index(name)
+                )
+        if layer == 0:
+            handles = [
+                mpatches.Patch(color=colors[n], label=f"{n.upper()} (area {regions[n].area:.1f})")
+                for n in regions
+            ]
     ax.set_xlabel("disturbance magnitude (m/s^2)")
     ax.set_ylabel("disturbance duration (s)")
     ax.set_title(f"safety-guaranteed regions, {scenario}")
-    ax.legend(handles=handles, fontsize=8, loc="upper right")
+    ax.legend(handles=handles, fontsize=8, loc="upper right", framealpha=0.9)
     ax.grid(alpha=0.3)
     return save(fig, path)

@@ -1,0 +1,61 @@
+"""``safeplatoon reproduce --quick`` end to end, with the schema of every output file."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from cli_helpers import assert_refused, safeplatoon
+
+METHODS = ["m1", "m2", "m3", "m4", "m5"]
+
+
+def test_reproduce_quick_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    res = safeplatoon("reproduce", "--quick", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    # table.csv: method, avg_time_headway, aave for M1..M5
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [r["method"] for r in rows] == METHODS
+    assert list(rows[0]) == ["method", "avg_time_headway", "aave"]
+    for r in rows:
+        assert float(r["avg_time_headway"]) > 0 and float(r["aave"]) >= 0
+    # regions.json: {scenario: {controller: {area, safe, magnitudes, durations}}}
+    reg = json.loads((out / "regions.json").read_text())
+    assert set(reg) == {"brake", "hdv-accel"}
+    for scen in reg.values():
+        assert set(scen) == set(METHODS)
+        for r in scen.values():
+            M, D = len(r["magnitudes"]), len(r["durations"])
+            assert len(r["safe"]) == M and all(len(row) == D for row in r["safe"])
+            assert all(c in (0, 1) for row in r["safe"] for c in row)
+            cell = (r["magnitudes"][1] - r["magnitudes"][0]) * (r["durations"][1] - r["durations"][0])
+            assert abs(r["area"] - sum(map(sum, r["safe"])) * cell) < 1e-9
+    # claims.json: list of claims with measured numbers and a boolean verdict
+    claims = json.loads((out / "claims.json").read_text())
+    assert len(claims) >= 12
+    ids = {c["id"] for c in claims}
+    assert {
+        "sc1_m2_collides",
+        "sc2_m4_m5_h_nonnegative",
+        "region_sc1_m5_over_m2",
+        "table_th_m5_near_m2",
+    } <= ids
+    for c in claims:
+        assert set(c) >= {"id", "claim", "paper", "measured", "reproduced", "test"}
+        assert isinstance(c["reproduced"], bool)
+    # report.md embeds the figures, which exist
+    report = (out / "report.md").read_text()
+    figs = [ln.split("](")[1].rstrip(")\n") for ln in report.splitlines() if ln.startswith("![")]
+    assert len(figs) >= 10
+    for f in figs:
+        assert (out / f).stat().st_size > 1000, f
+    for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83"):
+        assert needle in report
+
+
+def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert_refused(safeplatoon("reproduce", "--quick", "--out", str(f)), "out")
