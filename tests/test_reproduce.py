@@ -59,3 +59,19 @@ def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:
     f = tmp_path / "file"
     f.write_text("x")
     assert_refused(safeplatoon("reproduce", "--quick", "--out", str(f)), "out")
+
+
+def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
+    import torch
+
+    out = tmp_path / "results"
+    res = safeplatoon("reproduce", "--quick", "--retrain", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    work = out / "retrain"
+    assert (work / "predictor.pt").is_file()
+    for m in METHODS[1:]:
+        pol = torch.load(work / m / "policy.pt", map_location="cpu", weights_only=True)
+        assert pol["method"] == m
+        assert pol["config"]["mappo"]["predictor_file"] == str(work / "predictor.pt")
+    assert "Retraining log" in (out / "report.md").read_text()
+    assert len(json.loads((out / "claims.json").read_text())) >= 12

@@ -86,12 +86,13 @@ def simulate(**kw: Any) -> None:
 
 @cli.command()
 @click.option("--out", type=str, default="results", show_default=True, help="Output folder.")
-@click.option("--quick", is_flag=True, help="Tiny budget (tests).")
-def reproduce(out: str, quick: bool) -> None:
-    """Reproduce the paper's evaluation (currently a demo of the simulator, see report.md)."""
+@click.option("--quick", is_flag=True, help="Tiny budget: small grids, short runs (tests).")
+@click.option("--retrain", is_flag=True, help="Retrain the predictor and M2-M5 from scratch first.")
+def reproduce(out: str, quick: bool, retrain: bool) -> None:
+    """Reproduce the paper's Section IV (Figs. 2-7, Table I, claims) into --out."""
     from .reproduce import reproduce_command
 
-    reproduce_command(out=out, quick=quick)
+    reproduce_command(out=out, quick=quick, retrain=retrain)
 
 
 @cli.command()

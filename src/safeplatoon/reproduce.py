@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from .config import Config, ConfigError, build_config
-from .controllers import Controller
+from .controllers import CarFollowingController, Controller
 from .evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
 from .evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from .evaluation.figures import conformal_figure, training_figure, training_summary
@@ -42,6 +42,33 @@ NAMES = {
 }
 
 
+def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict[str, Path]:
+    """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
+    M2-M5 with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``)."""
+    from .conformal import conformal_config, fit_predictor
+    from .conformal.config import QUICK
+    from .marl.config import mappo_config
+    from .marl.mappo import train
+
+    t0 = time.perf_counter()
+    ccfg = conformal_config(cfg, QUICK if quick else None)
+    res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
+    pfile = work / "predictor.pt"
+    res.predictor.save(pfile)
+    log.append(
+        f"predictor: C = {res.predictor.threshold:.4g} (eps {res.predictor.eps}) in "
+        f"{time.perf_counter() - t0:.0f} s -> {pfile}"
+    )
+    tcfg = cfg.model_copy(update={"mappo": {**cfg.mappo, "predictor_file": str(pfile)}})
+    mcfg = mappo_config(tcfg, {"episodes": 7 if quick else None, "tensorboard": False})
+    paths = {}
+    for m in METHODS[1:]:
+        t0 = time.perf_counter()
+        paths[m] = train(tcfg, mcfg, m, 0, work / m, progress=False)
+        log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {paths[m]}")
+    return paths
+
+
 def _controllers(
     cfg: Config, retrain: bool, quick: bool, work: Path, log: list[str]
 ) -> dict[str, Controller]:
@@ -49,8 +76,6 @@ def _controllers(
 
     if not retrain:
         return {m: make_controller(m, cfg, None) for m in METHODS}
-    from .marl.cli import retrain_all
-
     paths = retrain_all(cfg, work, quick=quick, log=log)
     out: dict[str, Controller] = {"m1": make_controller("m1", cfg, None)}
     for m in METHODS[1:]:

@@ -64,6 +64,10 @@ class MAPPOConfig(BaseModel):
     init_log_std: float = 0.0  # [MAPPO] state-independent log-std, std = 1 m/s^2 at start
     obs_norm: bool = True  # [ours/MAPPO feature norm] running mean/std of obs and critic state
     obs_clip: float = Field(10.0, gt=0)  # [ours, CleanRL] clip of normalised inputs
+    # ---- predictor
+    # conformal predictor file for M3-M5; None = the shipped default (data/predictors/default.pt)
+    # [ours: `reproduce --retrain` trains its own and points here]
+    predictor_file: str | None = None
     # ---- bookkeeping
     checkpoint_every: int = Field(10, ge=1)  # [ours] updates between checkpoints
     threads: int = Field(1, ge=1, le=64)  # [ours] torch threads (part of the reproducibility)

@@ -83,6 +83,13 @@ class SafetyHead(nn.Module):
             from ..conformal import default_predictor_path, load_default_predictor
         except ImportError:  # pragma: no cover - only before the conformal package exists
             load_default_predictor = None
+        from .config import mappo_config
+
+        pfile = mappo_config(cfg).predictor_file
+        if pfile is not None:  # an explicit file must load: no silent fallback
+            from ..conformal import load_predictor
+
+            return load_predictor(pfile, cfg.platoon), {"kind": "conformal", **_file_info(pfile)}
         if load_default_predictor is not None:
             try:
                 return load_default_predictor(cfg.platoon), {
