@@ -5,11 +5,16 @@ qualitative statement (who collides, who keeps ``h >= 0``, which region is large
 headway is lower); where the paper gives a number we print it beside ours and, for the
 region ratios, require only the direction (the paper's absolute numbers depend on settings it
 does not give; SPEC section 9). Nothing here is tuned to make a claim pass.
+
+``h >= 0`` is checked up to :data:`H_TOL` (1e-9 m): a CBF constraint that holds with equality
+leaves ``h`` at 0 up to floating-point rounding (measured: -2.7e-15 m).
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+H_TOL = 1e-9  # m, rounding tolerance of "h >= 0"
 
 # Paper Table I (Sec. IV-C)
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -80,8 +85,8 @@ def check_claims(
                 "m5_min_spacing": c1["m5"]["min_spacing"],
                 "m5_relaxed_steps": c1["m5"].get("relaxed_steps", 0),
             },
-            c1["m5"]["min_h"] >= 0 and c1["m5"]["min_spacing"] > 0,
-            "min h >= 0 and min spacing > 0 over the vehicles at or behind the first CAV",
+            c1["m5"]["min_h"] >= -H_TOL and c1["m5"]["min_spacing"] > 0,
+            "min h >= -1e-9 m (rounding) and min spacing > 0, vehicles at or behind the first CAV",
         )
     )
     out.append(
@@ -132,8 +137,8 @@ def check_claims(
                 "m4_collision": c2["m4"]["collision"],
                 "m5_collision": c2["m5"]["collision"],
             },
-            c2["m4"]["min_h"] >= 0 and c2["m5"]["min_h"] >= 0,
-            "min h >= 0 for both",
+            c2["m4"]["min_h"] >= -H_TOL and c2["m5"]["min_h"] >= -H_TOL,
+            "min h >= -1e-9 m (rounding) for both",
         )
     )
     out.append(
