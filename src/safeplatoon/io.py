@@ -17,16 +17,14 @@ from typing import IO, Any
 
 
 @contextmanager
-def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
-    """Open a temporary sibling of ``path`` for writing; rename it onto ``path`` on success."""
+def _atomic_target(path: str | Path, suffix: str) -> Iterator[tuple[Path, int]]:
+    """A temporary sibling of ``path`` (yielded with its open descriptor); on success it is
+    renamed onto ``path``, on any error it is removed and ``path`` is left untouched."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix, dir=target.parent)
     try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
+        yield Path(tmp), fd
         os.replace(tmp, target)
     except BaseException:
         try:
@@ -34,6 +32,16 @@ def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
         except FileNotFoundError:
             pass
         raise
+
+
+@contextmanager
+def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
+    """Open a temporary sibling of ``path`` for writing; rename it onto ``path`` on success."""
+    with _atomic_target(path, ".tmp") as (_, fd):
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
 
 
 def _clean(obj: Any) -> Any:
@@ -56,18 +64,26 @@ def write_json(path: str | Path, obj: Any) -> None:
 def write_with(path: str | Path, writer: Callable[[str], None]) -> None:
     """Atomically produce ``path`` with a library writer that takes a file name
     (e.g. ``torch.save``, ``fig.savefig``): it writes a temp file that is then renamed."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    try:
-        writer(tmp)
+    with _atomic_target(path, Path(path).suffix) as (tmp, fd):
+        os.close(fd)
+        writer(str(tmp))
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+
+
+def load_torch_file(path: str | Path, field: str = "checkpoint") -> Any:
+    """``torch.load(..., weights_only=True)`` of a safeplatoon file, refusing a missing or
+    unreadable one with one :class:`~safeplatoon.config.ConfigError` line naming ``field``."""
+    import torch
+
+    from .config import ConfigError
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"field '{field}': file {str(p)!r} does not exist")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise ConfigError(
+            f"field '{field}': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"
+        ) from None

@@ -9,7 +9,7 @@ import torch
 
 from .config import Config, ConfigError
 from .controllers import CarFollowingController, Controller
-from .io import write_json
+from .io import load_torch_file, write_json
 from .rollout import RunResult, run
 from .safety.config import safety_config
 from .scenarios import make_scenario
@@ -19,18 +19,9 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
     """Load a policy checkpoint, refusing missing or corrupt files with one clear line."""
     if path is None:
         return None
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"field 'checkpoint': file {str(p)!r} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise ConfigError(
-            f"field 'checkpoint': {str(p)!r} is not a readable safeplatoon checkpoint "
-            f"({type(exc).__name__})"
-        ) from None
+    ck = load_torch_file(path)
     if not isinstance(ck, dict) or "format" not in ck:
-        raise ConfigError(f"field 'checkpoint': {str(p)!r} is not a safeplatoon checkpoint")
+        raise ConfigError(f"field 'checkpoint': {str(path)!r} is not a safeplatoon checkpoint")
     return ck
 
 

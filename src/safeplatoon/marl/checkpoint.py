@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from ..config import ConfigError
-from ..io import write_with
+from ..io import load_torch_file, write_with
 
 FORMAT = "safeplatoon.mappo/1"
 _REQUIRED = {
@@ -53,16 +53,7 @@ def validate_checkpoint(ck: Any, where: str, kind: str | None = None) -> dict[st
 
 def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]:
     """Load and validate a checkpoint file; one clear :class:`ConfigError` line otherwise."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"field 'checkpoint': file {str(p)!r} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise ConfigError(
-            f"field 'checkpoint': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"
-        ) from None
-    return validate_checkpoint(ck, repr(str(p)), kind)
+    return validate_checkpoint(load_torch_file(path), repr(str(path)), kind)
 
 
 def export_policy(state: dict[str, Any]) -> dict[str, Any]:
