@@ -46,6 +46,7 @@ import math
 import warnings
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -71,6 +72,7 @@ def e_con(C: Tensor, c1: Tensor, g: Tensor) -> Tensor:
 
 
 E_CON_FN = e_con  # swap point: safeplatoon.conformal.e_con once it exists (same signature)
+_OWN_E_CON = e_con  # while E_CON_FN is this one, forward uses its cached C-independent factor
 
 
 def _inv_softplus(x: float) -> float:
@@ -153,14 +155,35 @@ class CBFLayer(nn.Module):
         self.hdv_vehicles = st.hdv_vehicles
         self.sign = -1.0 if safety.printed_sign else 1.0
         c1, g = linear_form(st, self.tau)
+        m, n_h, W = self.layout.m, len(self.hdv_vehicles), self.layout.W
+        # Constants of every call, built once (the hot path only indexes them):
+        # - _pick: flat positions, in the (B, m * (4W + 2)) input table of :meth:`_table`
+        #   (row of CAV k: [h | lf | lf - tau a_hat | a_hat] per slot, then u_nom, sqrt(bound)), of
+        #   [h, lf, a_hat at the QP's CAV slots | h, lf - tau a_hat at its HDV slots], k by k;
+        # - _ego_flat: position of u_safe_ego in the (B, m * nz) solution;
+        # - _row_ok: rows of real (not padded) constraints, (m, nc);
+        # - _econ_coef: |c1|'1 + |c1|'|g|1 of :func:`e_con` (its C-independent factor);
+        # - Q and G are passed to the solver as one shared (nz, nz) / (nc, nz) matrix when every
+        #   CAV's QP has the same (layout-only) Q / G, else expanded per instance.
+        row = 4 * W + 2
+        cs, hs = st.cav_slot, st.hdv_slot
+        pick = torch.cat([cs, W + cs, 3 * W + cs, hs, 2 * W + hs], dim=1)
+        a1 = c1.abs()
+        econ_coef = a1.sum(-1) + (a1 @ g.abs()).sum(-1)  # as e_con() computes it, (m, NH)
+        self._shared_q = bool((st.Q == st.Q[:1]).all())
+        self._shared_g = bool((st.G == st.G[:1]).all())
         for name, t in (
             ("_cav_slot", st.cav_slot), ("_cav_ok", st.cav_ok), ("_cav_id", st.cav_id),
             ("_cav_is_ego", st.cav_is_ego), ("_ego_pos", st.ego_pos), ("_hdv_slot", st.hdv_slot),
             ("_hdv_ok", st.hdv_ok), ("_hdv_id", st.hdv_id), ("_K", st.K.to(dtype)),
             ("_G", st.G.to(dtype)), ("_Q", st.Q.to(dtype)), ("_c1", c1.to(dtype)), ("_g", g.to(dtype)),
+            ("_cav_okf", st.cav_ok.to(dtype)), ("_hdv_okf", st.hdv_ok.to(dtype)),
+            ("_row_ok", torch.cat([st.cav_ok, st.cav_ok, st.cav_ok, st.hdv_ok], dim=1)),
+            ("_pick", (torch.arange(m)[:, None] * row + pick).reshape(-1)),
+            ("_ego_flat", torch.arange(m) * st.nz + st.ego_pos),
+            ("_econ_coef", econ_coef.to(dtype)),
         ):
             self.register_buffer(name, t, persistent=False)
-        m, n_h = self.layout.m, len(self.hdv_vehicles)
         self.gamma_cav_raw = nn.Parameter(
             torch.full((m,), _inv_softplus(safety.gamma_cav_init), dtype=dtype)
         )
@@ -183,23 +206,37 @@ class CBFLayer(nn.Module):
         """``(c1 (m, NH, 2n), g (2n, m))`` of every HDV constraint, for the conformal margin."""
         return self._c1, self._g
 
-    # ------------------------------------------------------------------ terms
-    def _check(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> None:
+    # ------------------------------------------------------------------ checks
+    def _check_shapes(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> None:
         lay, mine = view.layout, self.layout
-        if (lay.n, lay.cavs, lay.ahead, lay.behind) != (mine.n, mine.cavs, mine.ahead, mine.behind):
+        if lay is not mine and (lay.n, lay.cavs, lay.ahead, lay.behind) != (
+            mine.n, mine.cavs, mine.ahead, mine.behind
+        ):
             raise ValueError(
                 f"CBFLayer: view layout (n={lay.n}, cavs={list(lay.cavs)}, range -{lay.ahead}.."
                 f"+{lay.behind}) differs from the layer's (n={mine.n}, cavs={list(mine.cavs)}, "
                 f"range -{mine.ahead}..+{mine.behind})"
             )
-        B, m, W = view.s.shape
+        shape = view.s.shape
+        B, m, W = shape
+        if view.v.shape != shape or view.v_prev.shape != shape:
+            raise ValueError(
+                f"CBFLayer: view.v {tuple(view.v.shape)} and view.v_prev {tuple(view.v_prev.shape)} "
+                f"must have the shape of view.s ({B}, {m}, {W})"
+            )
         if u_nom.shape != (B, m):
             raise ValueError(f"CBFLayer: u_nom has shape {tuple(u_nom.shape)}, expected ({B}, {m})")
-        if pred.a_hat.shape != (B, m, W) or pred.bound.shape != (B, m):
+        if pred.a_hat.shape != shape or pred.bound.shape != (B, m):
             raise ValueError(
                 f"CBFLayer: prediction shapes a_hat {tuple(pred.a_hat.shape)}, bound "
                 f"{tuple(pred.bound.shape)}; expected ({B}, {m}, {W}) and ({B}, {m})"
             )
+
+    def _check_values(
+        self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None
+    ) -> None:
+        """The precise value checks, in order; run only when the fused check of :meth:`forward`
+        saw a non-finite sum (a NaN / inf / negative bound, or an overflow: then this passes)."""
         for name, t in (
             ("u_nom", u_nom), ("view.s", view.s), ("view.v", view.v), ("view.v_prev", view.v_prev),
             ("pred.a_hat", pred.a_hat), ("pred.bound", pred.bound),
@@ -208,32 +245,63 @@ class CBFLayer(nn.Module):
                 raise ValueError(f"CBFLayer: {name} contains NaN or inf")
         if bool((pred.bound < 0).any()):
             raise ValueError("CBFLayer: pred.bound must be >= 0")
+        if e_con is not None and not bool(torch.isfinite(e_con).all()):
+            B, m, _ = view.s.shape
+            raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {self.structure.NH})")
+
+    def _check(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> None:
+        """Every input check of :meth:`forward` (shapes, layout, finiteness, ``bound >= 0``)."""
+        self._check_shapes(u_nom, view, pred)
+        self._check_values(u_nom, view, pred, None)
+
+    # ------------------------------------------------------------------ terms
+    def _table(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> Tensor:
+        """``(B, m, 4W + 2)``: per window slot ``h = s - tau v``, ``lf = v_prev - v``,
+        ``lf - tau a_hat``, ``a_hat``; then ``u_nom`` and ``sqrt(bound)`` (detached).
+
+        Every input element enters it through operations that keep NaN / inf (and a negative
+        bound becomes NaN), so its sum is finite exactly when all inputs are valid (barring an
+        overflow): the fused value check of :meth:`forward`. The terms are elementwise, so
+        computing them before the slot selection gives the same numbers as after it.
+        """
+        dt = self.dtype
+        tau = self.tau
+        s, v, vp = view.s.to(dt), view.v.to(dt), view.v_prev.to(dt)
+        a_hat = pred.a_hat.to(dt)
+        lf = vp - v
+        return torch.cat(
+            [s - tau * v, lf, lf - tau * a_hat, a_hat, u_nom.detach().to(dt)[..., None],
+             pred.bound.detach().to(dt).sqrt()[..., None]],
+            dim=2,
+        )
+
+    def _kdot(self, x: Tensor) -> Tensor:
+        """``einsum("khc,bkc->bkh", K, x)``, as the very ``bmm`` einsum reduces it to."""
+        return torch.bmm(x.transpose(0, 1), self._K.transpose(1, 2)).transpose(0, 1)
+
+    def _terms(self, table: Tensor, u_nom: Tensor) -> CBFTerms:
+        dt = self.dtype
+        B, m, R = table.shape
+        NC, NH = self.structure.NC, self.structure.NH
+        sel = table.reshape(B, m * R).index_select(1, self._pick).reshape(B, m, 3 * NC + 2 * NH)
+        cav_ok, hdv_ok = self._cav_okf, self._hdv_okf
+        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j, L_g h_j u = -tau u_j
+        h_c = sel[..., :NC] * cav_ok
+        lf_c = sel[..., NC : 2 * NC] * cav_ok
+        u_hat = torch.where(self._cav_is_ego, u_nom.to(dt)[..., None], sel[..., 2 * NC : 3 * NC]) * cav_ok
+        dh_c = lf_c - self.tau * u_hat
+        # HDVs of each QP: L_f h_i = v_{i-1} - v_i - tau F_hat_i
+        h_i = sel[..., 3 * NC : 3 * NC + NH]
+        lf_i = sel[..., 3 * NC + NH :]
+        h_suf = (h_i - self._kdot(h_c)) * hdv_ok
+        lf_suf = lf_i - self._kdot(lf_c)
+        lg_suf = self.sign * self.tau * self._kdot(u_hat)
+        dh_suf = (lf_suf + lg_suf) * hdv_ok
+        return CBFTerms(h_c, dh_c, h_suf, dh_suf, u_hat)
 
     def cbf_terms(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> CBFTerms:
         """``h``, ``h_suf`` and their Lie derivatives along ``u_hat`` for every QP (see module doc)."""
-        dt = self.dtype
-        B, m, _ = view.s.shape
-        s, v, vp = view.s.to(dt), view.v.to(dt), view.v_prev.to(dt)
-        a_hat = pred.a_hat.to(dt)
-        NC, NH = self.structure.NC, self.structure.NH
-        ci = self._cav_slot.expand(B, m, NC)
-        hi = self._hdv_slot.expand(B, m, NH)
-        cav_ok = self._cav_ok.to(dt)
-        hdv_ok = self._hdv_ok.to(dt)
-        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j, L_g h_j u = -tau u_j
-        u_hat = torch.where(self._cav_is_ego, u_nom.to(dt)[..., None], a_hat.gather(2, ci)) * cav_ok
-        h_c = (s.gather(2, ci) - self.tau * v.gather(2, ci)) * cav_ok
-        lf_c = (vp.gather(2, ci) - v.gather(2, ci)) * cav_ok
-        dh_c = lf_c - self.tau * u_hat
-        # HDVs of each QP: L_f h_i = v_{i-1} - v_i - tau F_hat_i
-        h_i = s.gather(2, hi) - self.tau * v.gather(2, hi)
-        lf_i = vp.gather(2, hi) - v.gather(2, hi) - self.tau * a_hat.gather(2, hi)
-        K = self._K  # (m, NH, NC)
-        h_suf = (h_i - torch.einsum("khc,bkc->bkh", K, h_c)) * hdv_ok
-        lf_suf = lf_i - torch.einsum("khc,bkc->bkh", K, lf_c)
-        lg_suf = self.sign * self.tau * torch.einsum("khc,bkc->bkh", K, u_hat)
-        dh_suf = (lf_suf + lg_suf) * hdv_ok
-        return CBFTerms(h_c, dh_c, h_suf, dh_suf, u_hat)
+        return self._terms(self._table(u_nom, view, pred), u_nom)
 
     # ------------------------------------------------------------------ forward
     def forward(
@@ -244,13 +312,21 @@ class CBFLayer(nn.Module):
         ``e_con (B, m, NH)`` overrides the HDV margins; default 0 (noncoop, coop) or, for
         coop-cp, :func:`e_con` of ``pred.bound`` and :meth:`linear_form`.
         """
-        self._check(u_nom, view, pred)
+        self._check_shapes(u_nom, view, pred)
         st = self.structure
         dt = self.dtype
         B, m, _ = view.s.shape
-        NC, NH = st.NC, st.NH
-        T = self.cbf_terms(u_nom, view, pred)
-        cav_ok, hdv_ok = self._cav_ok, self._hdv_ok
+        NC, NH, nz, nc = st.NC, st.NH, st.nz, st.nc
+        table = self._table(u_nom, view, pred)
+        # fused value check: one reduction and one host read instead of a scan per input
+        total = table.detach().sum()
+        if e_con is not None:
+            total = total + e_con.detach().sum()
+        if not math.isfinite(float(total)):
+            self._check_values(u_nom, view, pred, e_con)
+        if e_con is not None and e_con.shape != (B, m, NH):
+            raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
+        T = self._terms(table, u_nom)
         g_cav = self.gamma_cav[self._cav_id]  # (m, NC)
         g_hdv = self.gamma_hdv[self._hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
         # actuator bounds
@@ -259,41 +335,47 @@ class CBFLayer(nn.Module):
         # CAV constraint: tau u_safe_j [- delta_j] <= L_f h_j - tau u_hat_j + gamma_j h_j
         r_cav = T.dh + g_cav * T.h
         brake = self.tau * (self.a_min - T.u_hat)  # tau u_safe_j at full braking
-        delta_min = (brake - r_cav).clamp_min(0.0) * cav_ok
+        delta_min = (brake.detach() - r_cav.detach()).clamp_min(0.0) * self._cav_okf
         if not st.penalty:
             r_cav = torch.maximum(r_cav, brake)  # exact relaxation: r_cav + delta_min
         # HDV constraint: -tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
+        r_hdv = T.dh_suf + g_hdv * T.h_suf
         if e_con is None:
             if self.mode == "coop-cp" and NH:
-                e_con = E_CON_FN(pred.bound.to(dt), self._c1, self._g)
-            else:
-                e_con = torch.zeros(B, m, NH, dtype=dt)
-        elif e_con.shape != (B, m, NH) or not bool(torch.isfinite(e_con).all()):
-            raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
-        r_hdv = T.dh_suf + g_hdv * T.h_suf - e_con.to(dt)
-        one = torch.ones((), dtype=dt)
-        rhs = torch.cat(
-            [torch.where(cav_ok, up, one), torch.where(cav_ok, lo, one),
-             torch.where(cav_ok, r_cav, one), torch.where(hdv_ok, r_hdv, one)],
-            dim=2,
-        ).reshape(B * m, st.nc)
-        G = self._G.expand(B, m, st.nc, st.nz).reshape(B * m, st.nc, st.nz)
-        Q = self._Q.expand(B, m, st.nz, st.nz).reshape(B * m, st.nz, st.nz)
-        p = torch.zeros(B * m, st.nz, dtype=dt)
+                C = pred.bound.to(dt)
+                if E_CON_FN is _OWN_E_CON:
+                    r_hdv = r_hdv - C[..., None] * self._econ_coef  # = e_con(C, c1, g), cached factor
+                else:
+                    r_hdv = r_hdv - E_CON_FN(C, self._c1, self._g).to(dt)
+            # else E_con = 0: "- 0" changes no value
+        else:
+            r_hdv = r_hdv - e_con.to(dt)
+        rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0).reshape(B * m, nc)
+        if self._shared_g:
+            G = self._G[0]
+        else:
+            G = self._G.expand(B, m, nc, nz).reshape(B * m, nc, nz)
+        if self._shared_q:
+            Q = self._Q[0]
+        else:
+            Q = self._Q.expand(B, m, nz, nz).reshape(B * m, nz, nz)
+        p = torch.zeros(B * m, nz, dtype=dt)
         w, info = solve_qp(Q, p, G, rhs, return_info=True)
-        w = w.reshape(B, m, st.nz)
+        u_safe = w.reshape(B, m * nz).index_select(1, self._ego_flat)
+        w = w.reshape(B, m, nz)
         status = info.status.reshape(B, m)
-        u_safe = w.gather(2, self._ego_pos.expand(B, m)[..., None])[..., 0]
         u = u_nom + u_safe.to(u_nom.dtype)
-        sig = w[..., st.sig0 : st.sig0 + NH]
-        slack = (sig.clamp_min(0.0) * hdv_ok).amax(dim=2) if NH else torch.zeros(B, m, dtype=dt)
+        wd = w.detach()
+        if NH:
+            slack = (wd[..., st.sig0 : st.sig0 + NH].clamp_min(0.0) * self._hdv_okf).amax(dim=2)
+        else:
+            slack = torch.zeros(B, m, dtype=dt)
         if st.penalty:
-            delta = (w[..., st.del0 : st.del0 + NC].clamp_min(0.0) * cav_ok).amax(dim=2)
+            delta = (wd[..., st.del0 : st.del0 + NC].clamp_min(0.0) * self._cav_okf).amax(dim=2)
         else:
             delta = delta_min.amax(dim=2)
-        delta = delta.detach()
-        out = SafetyOutput(u, u_safe, delta > self.cfg.relax_tol, delta, slack.detach(), status, w)
-        n_bad = int((status != STATUS_OPTIMAL).sum())
+        out = SafetyOutput(u, u_safe, delta > self.cfg.relax_tol, delta, slack, status, w)
+        n_bad = int(np.count_nonzero(status.numpy() != STATUS_OPTIMAL)) if B else 0
         if n_bad:
             msg = (
                 f"CBFLayer: {n_bad} of {B * m} safety QPs were not solved to optimality "
@@ -308,3 +390,4 @@ class CBFLayer(nn.Module):
                 if not bool(torch.isfinite(t).all()):
                     raise RuntimeError(f"CBFLayer: non-finite {name} in the output")
         return out
+
