@@ -6,16 +6,21 @@
 old path against the new one and, in ``tests/test_safety_fastpath.py``, to check that the new
 one returns the same numbers.
 
-For every batch size ``B`` (environments; the layer solves ``B x m`` QPs) three cases are timed,
+Inputs (``--states``): ``random`` -- uniform random states, gains and nominal actions (most QPs
+have an active constraint); ``mappo`` -- ``(u_RL, view, prediction)`` sampled from a rollout of
+the M5 trainer after one update (its own layer and gains), i.e. what training hands the layer
+(most QPs are inactive there).
+
+For every batch size ``B`` (environments; the layer solves ``B x m`` QPs) two cases are timed,
 old and new round-robin so that the noise of a shared machine hits both alike, median reported:
 
 * ``fwd+bwd``: ``out = layer(u_nom, view, pred); out.u @ weights`` backward to ``u_nom`` and the
   gains (what a PPO minibatch does);
 * ``no_grad``: forward only under ``torch.no_grad()`` (what a rollout step does).
 
-The largest difference between old and new outputs and gradients is printed as well.
+The largest relative difference between old and new outputs and gradients is printed as well.
 
-    .venv/bin/python benchmarks/safety_layer.py [--batches 16,512,10000] [--mode coop-cp]
+    .venv/bin/python benchmarks/safety_layer.py [--batches 16,512,10000] [--states random,mappo]
 """
 
 from __future__ import annotations
@@ -207,20 +212,25 @@ def new_forward(layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Predi
 
 
 def max_difference(layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction) -> float:
-    """Largest |old - new| over every output field and the gradients of ``u @ weights``."""
+    """Largest ``|old - new| / (1 + max |old|)`` over every output field and the gradients of
+    ``u @ weights`` (inf if a status or flag differs)."""
     weights = torch.randn(u_nom.shape, generator=torch.Generator().manual_seed(7), dtype=u_nom.dtype)
     o_old, g_old = _fwd_bwd(legacy_forward, layer, u_nom, view, pred, weights)
     o_new, g_new = _fwd_bwd(new_forward, layer, u_nom, view, pred, weights)
     diff = 0.0
     for name in ("u", "u_safe", "delta", "slack", "w"):
-        a, b = getattr(o_old, name).detach(), getattr(o_new, name).detach()
-        diff = max(diff, float((a.double() - b.double()).abs().max()) if a.numel() else 0.0)
+        a, b = getattr(o_old, name).detach().double(), getattr(o_new, name).detach().double()
+        diff = max(diff, _rel(a, b))
     for name in ("relaxed", "qp_status"):
         if not torch.equal(getattr(o_old, name), getattr(o_new, name)):
             diff = float("inf")
     for a, b in zip(g_old, g_new, strict=True):
-        diff = max(diff, float((a - b).abs().max()) if a.numel() else 0.0)
+        diff = max(diff, _rel(a, b))
     return diff
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / (1.0 + a.abs().max())) if a.numel() else 0.0
 
 
 def _time(fns: dict[str, Callable[[], object]], min_time: float, min_reps: int = 5) -> dict[str, float]:
@@ -237,8 +247,38 @@ def _time(fns: dict[str, Callable[[], object]], min_time: float, min_reps: int =
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def measure(layer: CBFLayer, B: int, min_time: float) -> dict[str, float]:
-    u_nom, view, pred = random_inputs(layer, B, seed=B)
+def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Callable[[int], tuple[torch.Tensor, CAVView, Prediction]]]:
+    """The M5 trainer's layer and a sampler of ``B`` (u_RL, view, prediction) triples drawn from
+    one of its rollouts (after one update), i.e. what a PPO minibatch hands the layer."""
+    from safeplatoon.config import build_config
+    from safeplatoon.marl import mappo_config
+    from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
+
+    cfg = build_config({"mappo": {"tensorboard": False, "threads": torch.get_num_threads()}})
+    mc = mappo_config(cfg)
+    with reproducible(mc.threads), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = MAPPOTrainer(cfg, mc, "m5", seed)
+        tr.iterate()
+        buf, _ = tr.collect()
+    d = buf.flat()
+    layer = tr.head.layer
+    assert isinstance(layer, CBFLayer)
+
+    def sample(B: int) -> tuple[torch.Tensor, CAVView, Prediction]:
+        idx = torch.randint(d["obs"].shape[0], (B,), generator=torch.Generator().manual_seed(B))
+        with torch.no_grad():
+            u_rl = tr.actor(d["obs"][idx].to(tr.actor.log_std.dtype)).to(d["view_s"].dtype)
+        view = CAVView(layer.layout, d["view_s"][idx], d["view_v"][idx], d["view_v_prev"][idx],
+                       d["view_a_last"][idx], 0, cfg.platoon.dt)
+        return u_rl, view, Prediction(d["pred_a_hat"][idx], d["pred_bound"][idx])
+
+    return layer, sample
+
+
+def measure(layer: CBFLayer, inputs: tuple[torch.Tensor, CAVView, Prediction],
+            min_time: float) -> dict[str, float]:
+    u_nom, view, pred = inputs
     weights = torch.randn(u_nom.shape, generator=torch.Generator().manual_seed(1), dtype=u_nom.dtype)
 
     def nograd(fwd: Forward) -> Callable[[], object]:
@@ -257,29 +297,46 @@ def measure(layer: CBFLayer, B: int, min_time: float) -> dict[str, float]:
         warnings.simplefilter("ignore", RuntimeWarning)
         res = _time(fns, min_time)
         res["max |old - new|"] = max_difference(layer, u_nom, view, pred)
+        with torch.no_grad():
+            out = legacy_forward(layer, u_nom, view, pred)
+    res["hard"] = float((out.w.detach() != 0).any(dim=2).double().mean()) if u_nom.numel() else 0.0
     return res
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", default="16,512,10000", help="comma-separated environment counts B")
-    ap.add_argument("--mode", default="coop-cp", choices=["noncoop", "coop", "coop-cp"])
+    ap.add_argument("--states", default="random,mappo",
+                    help="random: uniform random states (most QPs active); mappo: inputs taken from an "
+                         "M5 training rollout (most QPs inactive)")
+    ap.add_argument("--mode", default="coop-cp", choices=["noncoop", "coop", "coop-cp"],
+                    help="layer mode for --states random (mappo: M5's coop-cp)")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds of timing per batch size")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode=args.mode))
-    st = layer.structure
-    print(f"CBFLayer mode {args.mode}: m = {st.m} QPs per env, nz = {st.nz}, nc = {st.nc}; "
-          f"torch threads {torch.get_num_threads()}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
-    print("    B |  old fwd+bwd |  new fwd+bwd | ratio |  old no_grad |  new no_grad | ratio | max|diff|")
-    for B in (int(b) for b in args.batches.split(",")):
-        r = measure(layer, B, args.min_time)
-        fb = r["old fwd+bwd"] / r["new fwd+bwd"]
-        ng = r["old no_grad"] / r["new no_grad"]
-        print(f"{B:5d} | {r['old fwd+bwd'] * 1e3:9.3f} ms | {r['new fwd+bwd'] * 1e3:9.3f} ms | {fb:4.2f}x "
-              f"| {r['old no_grad'] * 1e3:9.3f} ms | {r['new no_grad'] * 1e3:9.3f} ms | {ng:4.2f}x "
-              f"| {r['max |old - new|']:.1e}")
+    print(f"torch threads {torch.get_num_threads()}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; "
+          "median per call; ratio = old / new; hard = share of QPs with w != 0")
+    for states in args.states.split(","):
+        if states == "random":
+            layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode=args.mode))
+            sample = lambda B, layer=layer: random_inputs(layer, B, seed=B)  # noqa: E731
+        elif states == "mappo":
+            layer, sample = mappo_inputs()
+        else:
+            raise SystemExit(f"--states: unknown {states!r}")
+        st = layer.structure
+        print(f"\n{states} states, mode {layer.mode}: m = {st.m} QPs per env, nz = {st.nz}, nc = {st.nc}")
+        print("    B |  old fwd+bwd |  new fwd+bwd | ratio |  old no_grad |  new no_grad | ratio "
+              "| hard | max|diff|")
+        for B in (int(b) for b in args.batches.split(",")):
+            r = measure(layer, sample(B), args.min_time)
+            fb = r["old fwd+bwd"] / r["new fwd+bwd"]
+            ng = r["old no_grad"] / r["new no_grad"]
+            ms = {k: f"{r[k] * 1e3:9.3f} ms" for k in ("old fwd+bwd", "new fwd+bwd", "old no_grad",
+                                                        "new no_grad")}
+            print(f"{B:5d} | {ms['old fwd+bwd']} | {ms['new fwd+bwd']} | {fb:4.2f}x | {ms['old no_grad']} "
+                  f"| {ms['new no_grad']} | {ng:4.2f}x | {r['hard']:4.2f} | {r['max |old - new|']:.1e}")
     return 0
 
 

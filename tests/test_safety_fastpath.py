@@ -2,10 +2,13 @@
 
 The reference is ``legacy_forward`` of ``benchmarks/safety_layer.py``: a frozen copy of the layer's
 ``forward`` before the overhead work (commit fa02e84), run on the same layer (structure, gains).
+It is held to the last bit (``TOL = 0``: values compare equal, gradients included; training and
+evaluation then reproduce earlier runs exactly).
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import math
 import sys
@@ -26,7 +29,19 @@ LAYOUTS = [
     {"n": 5, "cavs": [3]},
     {"n": 8, "cavs": [1, 5], "comm_ahead": 1, "comm_behind": 2},
 ]
-TOL = 1e-12
+TOL = 0.0  # |new - old| <= TOL (1 + max |old|); the brief allowed 1e-12
+
+
+@pytest.fixture(params=["torch"])
+def path(request: pytest.FixtureRequest) -> str:
+    """The layer's path a test runs on (one so far: tensor operations)."""
+    return request.param
+
+
+def _run(path: str, layer: CBFLayer, *args: object, **kw: object) -> object:
+    """``layer(*args)`` as the path wants it called."""
+    with contextlib.nullcontext():
+        return layer(*args, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +75,6 @@ def _compare(bench: ModuleType, layer: CBFLayer, u_nom: torch.Tensor, view: CAVV
         out = fwd(layer, u, view, pred, e_con)
         params = (u, layer.gamma_cav_raw, layer.gamma_hdv_raw)
         grads = torch.autograd.grad((out.u * weights).sum(), params, allow_unused=True)
-        grads = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True))
         res.append((out, grads))
     (old, g_old), (new, g_new) = res
     for name in ("u", "u_safe", "delta", "slack", "w"):
@@ -69,7 +83,8 @@ def _compare(bench: ModuleType, layer: CBFLayer, u_nom: torch.Tensor, view: CAVV
     assert torch.equal(new.relaxed, old.relaxed)
     assert torch.equal(new.qp_status, old.qp_status)
     for i, (a, b) in enumerate(zip(g_new, g_old, strict=True)):
-        assert _close(a, b), f"gradient {i}"
+        assert (a is None) == (b is None), f"gradient {i}"  # a zero gradient stays a tensor
+        assert a is None or _close(a, b), f"gradient {i}"
     with torch.no_grad():  # the rollout path (no graph) gives the same numbers as well
         ng = bench.new_forward(layer, u_nom, view, pred, e_con)
     for name in ("u", "u_safe", "delta", "slack", "w"):
@@ -80,7 +95,7 @@ def _compare(bench: ModuleType, layer: CBFLayer, u_nom: torch.Tensor, view: CAVV
 @pytest.mark.parametrize("mode", ["noncoop", "coop", "coop-cp"])
 @pytest.mark.parametrize("relaxation", ["exact", "penalty"])
 def test_same_results_as_the_frozen_implementation(
-    bench: ModuleType, pckw: dict, mode: str, relaxation: str
+    bench: ModuleType, path: str, pckw: dict, mode: str, relaxation: str
 ) -> None:
     sc = SafetyConfig(mode=mode, relaxation=relaxation, k_rule="scale")
     layer = CBFLayer(PlatoonConfig(**pckw), sc)
@@ -89,7 +104,7 @@ def test_same_results_as_the_frozen_implementation(
         _compare(bench, layer, u_nom, view, pred)
 
 
-def test_same_results_printed_sign_float32_inputs_and_e_con(bench: ModuleType) -> None:
+def test_same_results_printed_sign_float32_inputs_and_e_con(bench: ModuleType, path: str) -> None:
     layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop", printed_sign=True))
     u_nom, view, pred = bench.random_inputs(layer, 40, 5)
     _compare(bench, layer, u_nom, view, pred)
@@ -102,11 +117,11 @@ def test_same_results_printed_sign_float32_inputs_and_e_con(bench: ModuleType) -
     _compare(bench, lay_cp, u_nom, view, pred, e_con=e)
 
 
-def test_same_results_on_an_empty_batch(bench: ModuleType) -> None:
+def test_same_results_on_an_empty_batch(bench: ModuleType, path: str) -> None:
     layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp"))
     u_nom, view, pred = bench.random_inputs(layer, 3, 0)
     empty = CAVView(view.layout, view.s[:0], view.v[:0], view.v_prev[:0], view.a_last[:0], 0, 0.1)
-    out = layer(u_nom[:0], empty, Prediction(pred.a_hat[:0], pred.bound[:0]))
+    out = _run(path, layer, u_nom[:0], empty, Prediction(pred.a_hat[:0], pred.bound[:0]))
     old = bench.legacy_forward(layer, u_nom[:0], empty, Prediction(pred.a_hat[:0], pred.bound[:0]))
     assert out.u.shape == old.u.shape == (0, 2) and out.w.shape == old.w.shape
 
@@ -115,7 +130,7 @@ def test_same_results_on_an_empty_batch(bench: ModuleType) -> None:
     "where", ["u_nom", "view.s", "view.v", "view.v_prev", "pred.a_hat", "pred.bound"]
 )
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-def test_every_non_finite_input_is_refused(bench: ModuleType, where: str, value: float) -> None:
+def test_every_non_finite_input_is_refused(bench: ModuleType, path: str, where: str, value: float) -> None:
     """The fused check misses nothing: any NaN / inf anywhere in any input (padded slots too)."""
     layer = CBFLayer(PlatoonConfig(comm_ahead=1, comm_behind=2), SafetyConfig(mode="coop-cp"))
     u_nom, view, pred = bench.random_inputs(layer, 4, 0)
@@ -127,35 +142,104 @@ def test_every_non_finite_input_is_refused(bench: ModuleType, where: str, value:
         v = CAVView(view.layout, bad["view.s"], bad["view.v"], bad["view.v_prev"], view.a_last, 0, 0.1)
         p = Prediction(bad["pred.a_hat"], bad["pred.bound"])
         with pytest.raises(ValueError, match=rf"{where.replace('.', '[.]')} contains NaN or inf"):
-            layer(bad["u_nom"], v, p)
+            _run(path, layer, bad["u_nom"], v, p)
 
 
-def test_negative_bound_bad_e_con_and_overflow(bench: ModuleType) -> None:
+def test_negative_bound_bad_e_con_and_overflow(bench: ModuleType, path: str) -> None:
     layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp"))
     u_nom, view, pred = bench.random_inputs(layer, 4, 0)
     b = pred.bound.clone()
     b[2, 1] = -1e-300
     with pytest.raises(ValueError, match=r"pred\.bound must be >= 0"):
-        layer(u_nom, view, Prediction(pred.a_hat, b))
+        _run(path, layer, u_nom, view, Prediction(pred.a_hat, b))
     NH = layer.structure.NH
     e = torch.zeros(4, 2, NH, dtype=torch.float64)
     e[3, 1, 0] = math.nan
     with pytest.raises(ValueError, match="e_con must be finite"):
-        layer(u_nom, view, pred, e_con=e)
+        _run(path, layer, u_nom, view, pred, e_con=e)
     with pytest.raises(ValueError, match="e_con must be finite"):
-        layer(u_nom, view, pred, e_con=torch.zeros(4, 2, NH + 1, dtype=torch.float64))
+        _run(path, layer, u_nom, view, pred, e_con=torch.zeros(4, 2, NH + 1, dtype=torch.float64))
     # huge but finite inputs whose sum overflows are not refused (the fused check re-checks)
     big = view.s.clone()
     big[:, :, :] = 1e308
     v = CAVView(view.layout, big, view.v, view.v_prev, view.a_last, 0, 0.1)
-    out = layer(u_nom, v, pred)
+    out = _run(path, layer, u_nom, v, pred)
     old = bench.legacy_forward(layer, u_nom, v, pred)
     assert torch.equal(out.u, old.u)
     with pytest.raises(ValueError, match=r"shape of view\.s"):
-        layer(u_nom, CAVView(view.layout, view.s, view.v[:, :, :-1], view.v_prev, view.a_last, 0, 0.1), pred)
+        _run(path, layer, u_nom, CAVView(view.layout, view.s, view.v[:, :, :-1], view.v_prev, view.a_last, 0,
+                                         0.1), pred)
+
+
+def test_gradients_through_w_and_u_safe(bench: ModuleType, path: str) -> None:
+    """Every differentiable output (``u``, ``u_safe``, ``w``) back-propagates as before."""
+    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp", relaxation="penalty"))
+    u_nom, view, pred = bench.random_inputs(layer, 30, 4)
+    gen = torch.Generator().manual_seed(5)
+    a = torch.randn(30, 2, generator=gen, dtype=torch.float64)
+    c = torch.randn(30, 2, layer.structure.nz, generator=gen, dtype=torch.float64)
+    grads = []
+    for fwd in (bench.legacy_forward, bench.new_forward):
+        u = u_nom.clone().requires_grad_(True)
+        out = fwd(layer, u, view, pred)
+        loss = (out.u_safe * a).sum() + (out.w * c).sum()
+        grads.append(torch.autograd.grad(loss, (u, layer.gamma_cav_raw, layer.gamma_hdv_raw)))
+    for g_old, g_new in zip(*grads, strict=True):
+        assert _close(g_new, g_old)
+
+
+def test_no_hard_qp(bench: ModuleType, path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Far from every constraint all QPs are solved by w = 0: no solver call without gradients;
+    with them the gains still get (zero) gradients, not None, as before."""
+    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp"))
+    u_nom, view, pred = bench.random_inputs(layer, 5, 0)
+    s = torch.full_like(view.s, 40.0) * view.layout.mask
+    v = torch.full_like(view.v, 10.0) * view.layout.mask
+    view = CAVView(view.layout, s, v, v.clone(), view.a_last, 0, 0.1)
+    pred = Prediction(torch.zeros_like(pred.a_hat), torch.zeros_like(pred.bound))
+    u_nom = torch.zeros_like(u_nom)
+    old = bench.legacy_forward(layer, u_nom, view, pred)
+    assert bool((old.w == 0).all())
+    import safeplatoon.safety.layer as layer_mod
+
+    calls: list[int] = []
+    real = layer_mod.solve_qp
+
+    def spy(Q: torch.Tensor, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor, **kw: object) -> object:
+        calls.append(h.shape[0])
+        return real(Q, p, G, h, **kw)
+
+    monkeypatch.setattr(layer_mod, "solve_qp", spy)
+    with torch.no_grad():
+        new = layer(u_nom, view, pred)
+    assert calls == []
+    for name in ("u", "u_safe", "w", "delta", "slack", "relaxed", "qp_status"):
+        assert torch.equal(getattr(new, name), getattr(old, name)), name
+    _compare(bench, layer, u_nom, view, pred)
+
+
+def test_gradients_to_views_predictions_and_e_con(bench: ModuleType) -> None:
+    """Inputs that require grad take the tensor path: their gradients are those of before."""
+    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp"))
+    u_nom, view, pred = bench.random_inputs(layer, 20, 8)
+    e = 0.2 * torch.rand(20, 2, layer.structure.NH, generator=torch.Generator().manual_seed(1),
+                         dtype=torch.float64)
+    grads = []
+    for fwd in (bench.legacy_forward, bench.new_forward):
+        s, a_hat, b = (t.clone().requires_grad_(True) for t in (view.s, pred.a_hat, pred.bound))
+        v = CAVView(view.layout, s, view.v, view.v_prev, view.a_last, 0, 0.1)
+        out = fwd(layer, u_nom, v, Prediction(a_hat, b))
+        ee = e.clone().requires_grad_(True)
+        out2 = fwd(layer, u_nom, view, pred, ee)
+        loss = out.u.sum() + (out2.u ** 2).sum()
+        grads.append(torch.autograd.grad(loss, (s, a_hat, b, ee), allow_unused=True))
+    for g_old, g_new in zip(*grads, strict=True):
+        assert (g_old is None) == (g_new is None)
+        if g_old is not None:
+            assert _close(g_new, g_old)
 
 
 def test_benchmark_script_runs(bench: ModuleType, capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench.main(["--batches", "3", "--min-time", "0.01"]) == 0
+    assert bench.main(["--batches", "3", "--states", "random", "--min-time", "0.01"]) == 0
     out = capsys.readouterr().out
     assert "new fwd+bwd" in out and "x |" in out

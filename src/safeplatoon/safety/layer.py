@@ -37,7 +37,9 @@ its own ``u_safe_j`` and box, and HDV constraints always have their slack, so th
 smallest relaxation that makes the QP feasible); with ``"penalty"`` it is a QP variable.
 
 The layer is a pure function of ``(u_nom, view tensors, prediction, e_con)`` and its gains, so a
-learner can re-run it on stored batches; all ``B x m`` QPs go to one :func:`solve_qp` call.
+learner can re-run it on stored batches. Of the ``B x m`` QPs, those with a negative right-hand
+side go to one :func:`solve_qp` call; ``w = 0`` solves the others (``p = 0``), which is what the
+solver would return for them.
 """
 
 from __future__ import annotations
@@ -164,7 +166,7 @@ class CBFLayer(nn.Module):
         # - _row_ok: rows of real (not padded) constraints, (m, nc);
         # - _econ_coef: |c1|'1 + |c1|'|g|1 of :func:`e_con` (its C-independent factor);
         # - Q and G are passed to the solver as one shared (nz, nz) / (nc, nz) matrix when every
-        #   CAV's QP has the same (layout-only) Q / G, else expanded per instance.
+        #   CAV's QP has the same (layout-only) Q / G, else gathered per QP solved.
         row = 4 * W + 2
         cs, hs = st.cav_slot, st.hdv_slot
         pick = torch.cat([cs, W + cs, 3 * W + cs, hs, 2 * W + hs], dim=1)
@@ -303,6 +305,33 @@ class CBFLayer(nn.Module):
         """``h``, ``h_suf`` and their Lie derivatives along ``u_hat`` for every QP (see module doc)."""
         return self._terms(self._table(u_nom, view, pred), u_nom)
 
+    # ------------------------------------------------------------------ QPs
+    def _solve(self, rhs: Tensor) -> tuple[Tensor, Tensor]:
+        """``w (B m, nz)`` and ``status (B m,)`` of the QPs with right-hand sides ``rhs``.
+
+        Only the *hard* QPs (some right-hand side negative) go to :func:`solve_qp`: with
+        ``p = 0`` the unconstrained minimum ``w = 0`` satisfies every row of the others, where
+        the solver stops at once (``w = -0.0``, optimal, no active row, zero gradient). Those
+        are most of the QPs of a rollout (a platoon is safe most of the time), yet each costs
+        the solver almost as much as a hard one; they get the solver's answer here directly."""
+        st = self.structure
+        n_all, nz = rhs.shape[0], st.nz
+        idx = torch.nonzero((rhs.detach() < 0).any(dim=1)).flatten()
+        n = idx.shape[0]
+        if n == 0 and not rhs.requires_grad:
+            w = torch.full((n_all, nz), -0.0, dtype=rhs.dtype, device=rhs.device)
+            return w, torch.zeros(n_all, dtype=torch.long)
+        k = idx % st.m  # CAV of each QP solved: its Q and G
+        Q = self._Q[0] if self._shared_q else self._Q.index_select(0, k)
+        G = self._G[0] if self._shared_g else self._G.index_select(0, k)
+        p = torch.zeros(n, nz, dtype=rhs.dtype, device=rhs.device)
+        if n == n_all:
+            return _qp(Q, p, G, rhs)
+        w_hard, status_hard = _qp(Q, p, G, rhs.index_select(0, idx))
+        w = torch.full((n_all, nz), -0.0, dtype=rhs.dtype, device=rhs.device).index_copy(0, idx, w_hard)
+        status = torch.zeros(n_all, dtype=status_hard.dtype).index_copy_(0, idx.cpu(), status_hard)
+        return w, status
+
     # ------------------------------------------------------------------ forward
     def forward(
         self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None = None
@@ -316,7 +345,7 @@ class CBFLayer(nn.Module):
         st = self.structure
         dt = self.dtype
         B, m, _ = view.s.shape
-        NC, NH, nz, nc = st.NC, st.NH, st.nz, st.nc
+        NC, NH, nz = st.NC, st.NH, st.nz
         table = self._table(u_nom, view, pred)
         # fused value check: one reduction and one host read instead of a scan per input
         total = table.detach().sum()
@@ -350,20 +379,11 @@ class CBFLayer(nn.Module):
             # else E_con = 0: "- 0" changes no value
         else:
             r_hdv = r_hdv - e_con.to(dt)
-        rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0).reshape(B * m, nc)
-        if self._shared_g:
-            G = self._G[0]
-        else:
-            G = self._G.expand(B, m, nc, nz).reshape(B * m, nc, nz)
-        if self._shared_q:
-            Q = self._Q[0]
-        else:
-            Q = self._Q.expand(B, m, nz, nz).reshape(B * m, nz, nz)
-        p = torch.zeros(B * m, nz, dtype=dt)
-        w, info = solve_qp(Q, p, G, rhs, return_info=True)
+        rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0).reshape(B * m, st.nc)
+        w, status = self._solve(rhs)
         u_safe = w.reshape(B, m * nz).index_select(1, self._ego_flat)
         w = w.reshape(B, m, nz)
-        status = info.status.reshape(B, m)
+        status = status.reshape(B, m)
         u = u_nom + u_safe.to(u_nom.dtype)
         wd = w.detach()
         if NH:
@@ -391,3 +411,7 @@ class CBFLayer(nn.Module):
                     raise RuntimeError(f"CBFLayer: non-finite {name} in the output")
         return out
 
+
+def _qp(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+    w, info = solve_qp(Q, p, G, h, return_info=True)
+    return w, info.status
