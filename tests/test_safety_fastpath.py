@@ -2,7 +2,9 @@
 
 The reference is ``legacy_forward`` of ``benchmarks/safety_layer.py``: a frozen copy of the layer's
 ``forward`` before the overhead work (commit fa02e84), run on the same layer (structure, gains).
-It is held to the last bit (``TOL = 0``: values compare equal, gradients included; training and
+Both of the layer's paths are held to it -- the fused one (numba kernels; float64 CPU, gradients
+w.r.t. ``u_nom`` and the gains only: rollouts and PPO updates) and the tensor one (everything
+else) -- to the last bit (``TOL = 0``: values compare equal, gradients included; training and
 evaluation then reproduce earlier runs exactly).
 """
 
@@ -32,15 +34,22 @@ LAYOUTS = [
 TOL = 0.0  # |new - old| <= TOL (1 + max |old|); the brief allowed 1e-12
 
 
-@pytest.fixture(params=["torch"])
-def path(request: pytest.FixtureRequest) -> str:
-    """The layer's path a test runs on (one so far: tensor operations)."""
+@pytest.fixture(params=["fused", "torch"])
+def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test on the fused path (and check that it is taken) or on the tensor path."""
+    if request.param == "torch":
+        monkeypatch.setattr(CBFLayer, "_fusable", lambda *a: False)
+    else:
+        def refuse(*a: object) -> None:
+            raise AssertionError("the tensor path ran where the fused one applies")
+
+        monkeypatch.setattr(CBFLayer, "_forward_torch", refuse)
     return request.param
 
 
 def _run(path: str, layer: CBFLayer, *args: object, **kw: object) -> object:
-    """``layer(*args)`` as the path wants it called."""
-    with contextlib.nullcontext():
+    """``layer(*args)``, without gradients for the fused path's kernel-only branch."""
+    with torch.no_grad() if path == "fused" else contextlib.nullcontext():
         return layer(*args, **kw)
 
 

@@ -39,7 +39,11 @@ smallest relaxation that makes the QP feasible); with ``"penalty"`` it is a QP v
 The layer is a pure function of ``(u_nom, view tensors, prediction, e_con)`` and its gains, so a
 learner can re-run it on stored batches. Of the ``B x m`` QPs, those with a negative right-hand
 side go to one :func:`solve_qp` call; ``w = 0`` solves the others (``p = 0``), which is what the
-solver would return for them.
+solver would return for them. Two paths give the same numbers, to the last bit: tensor
+operations (any dtype / device, differentiable in every input), and, for float64 CPU calls that
+want gradients w.r.t. ``u_nom`` and the gains at most (rollouts, evaluation, PPO updates), numba
+kernels (:mod:`.fused`) for the input checks and every state-only term, with the differentiable
+terms (if gradients are wanted) built from those by the tensor path's own operations.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ from ..config import PlatoonConfig
 from ..prediction import Prediction
 from ..qp import STATUS_OPTIMAL, solve_qp
 from ..view import CAVView, Layout
+from . import fused
 from .config import SafetyConfig
 from .structure import QPStructure, build_structure, linear_form
 
@@ -186,6 +191,14 @@ class CBFLayer(nn.Module):
             ("_econ_coef", econ_coef.to(dtype)),
         ):
             self.register_buffer(name, t, persistent=False)
+        # the same constants as numpy arrays, for the fused kernels of :mod:`.fused`
+        self._np: dict[str, np.ndarray] = {
+            "cav_slot": st.cav_slot.numpy().copy(), "cav_is_ego": st.cav_is_ego.numpy().copy(),
+            "hdv_slot": st.hdv_slot.numpy().copy(), "ego_pos": st.ego_pos.numpy().copy(),
+            "hdv_okf": st.hdv_ok.to(torch.float64).numpy().copy(),
+            "cav_okf": st.cav_ok.to(torch.float64).numpy().copy(),
+            "Q": st.Q.to(torch.float64).numpy().copy(), "G": st.G.to(torch.float64).numpy().copy(),
+        }
         self.gamma_cav_raw = nn.Parameter(
             torch.full((m,), _inv_softplus(safety.gamma_cav_init), dtype=dtype)
         )
@@ -278,45 +291,112 @@ class CBFLayer(nn.Module):
         )
 
     def _kdot(self, x: Tensor) -> Tensor:
-        """``einsum("khc,bkc->bkh", K, x)``, as the very ``bmm`` einsum reduces it to."""
-        return torch.bmm(x.transpose(0, 1), self._K.transpose(1, 2)).transpose(0, 1)
+        """``einsum("khc,bkc->bkh", K, x)`` of ``x (B, m, NC)``, as the very ``bmm`` einsum
+        reduces it to (so with its rounding, which for large batches is BLAS's)."""
+        return self._kdot_mbh(x).transpose(0, 1)
+
+    def _kdot_mbh(self, x: Tensor) -> Tensor:
+        """:meth:`_kdot` before its final transpose: ``(m, B, NH)``, contiguous."""
+        return torch.bmm(x.transpose(0, 1), self._K.transpose(1, 2))
 
     def _terms(self, table: Tensor, u_nom: Tensor) -> CBFTerms:
-        dt = self.dtype
         B, m, R = table.shape
         NC, NH = self.structure.NC, self.structure.NH
         sel = table.reshape(B, m * R).index_select(1, self._pick).reshape(B, m, 3 * NC + 2 * NH)
         cav_ok, hdv_ok = self._cav_okf, self._hdv_okf
-        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j, L_g h_j u = -tau u_j
+        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j
         h_c = sel[..., :NC] * cav_ok
         lf_c = sel[..., NC : 2 * NC] * cav_ok
-        u_hat = torch.where(self._cav_is_ego, u_nom.to(dt)[..., None], sel[..., 2 * NC : 3 * NC]) * cav_ok
-        dh_c = lf_c - self.tau * u_hat
         # HDVs of each QP: L_f h_i = v_{i-1} - v_i - tau F_hat_i
         h_i = sel[..., 3 * NC : 3 * NC + NH]
         lf_i = sel[..., 3 * NC + NH :]
         h_suf = (h_i - self._kdot(h_c)) * hdv_ok
         lf_suf = lf_i - self._kdot(lf_c)
+        return self._u_terms(u_nom, sel[..., 2 * NC : 3 * NC], h_c, lf_c, h_suf, lf_suf)
+
+    def _u_terms(
+        self, u_nom: Tensor, a_c: Tensor, h_c: Tensor, lf_c: Tensor, h_suf: Tensor, lf_suf: Tensor
+    ) -> CBFTerms:
+        """The terms that depend on ``u_nom`` (the differentiable ones), from ``a_hat`` at the
+        QPs' CAV slots and the state-only terms: ``u_hat``, ``L_g h`` and ``L_g h_suf``."""
+        cav_ok = self._cav_okf
+        # L_g h_j u = -tau u_j; L_g h_suf u = s tau sum_j k u_j
+        u_hat = torch.where(self._cav_is_ego, u_nom.to(self.dtype)[..., None], a_c) * cav_ok
+        dh_c = lf_c - self.tau * u_hat
         lg_suf = self.sign * self.tau * self._kdot(u_hat)
-        dh_suf = (lf_suf + lg_suf) * hdv_ok
+        dh_suf = (lf_suf + lg_suf) * self._hdv_okf
         return CBFTerms(h_c, dh_c, h_suf, dh_suf, u_hat)
 
     def cbf_terms(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> CBFTerms:
         """``h``, ``h_suf`` and their Lie derivatives along ``u_hat`` for every QP (see module doc)."""
         return self._terms(self._table(u_nom, view, pred), u_nom)
 
-    # ------------------------------------------------------------------ QPs
-    def _solve(self, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    # ------------------------------------------------------------------ right-hand sides
+    def _margin(self, pred: Prediction, e_con: Tensor | None) -> Tensor | None:
+        """``E_con (B, m, NH)`` of the HDV rows (``None``: 0)."""
+        dt = self.dtype
+        if e_con is not None:
+            return e_con.to(dt)
+        if self.mode == "coop-cp" and self.structure.NH:
+            C = pred.bound.to(dt)
+            if E_CON_FN is _OWN_E_CON:
+                return C[..., None] * self._econ_coef  # = e_con(C, c1, g), cached factor
+            return E_CON_FN(C, self._c1, self._g).to(dt)
+        return None
+
+    def _rhs(self, T: CBFTerms, E: Tensor | None, want_delta: bool) -> tuple[Tensor, Tensor | None]:
+        """``rhs (B m, nc)`` of every QP from its terms and margin (differentiable), and the exact
+        relaxation ``delta (B, m)`` if ``want_delta``."""
+        st = self.structure
+        dt = self.dtype
+        B, m, _ = T.h.shape
+        NH = st.NH
+        g_cav = self.gamma_cav[self._cav_id]  # (m, NC)
+        g_hdv = self.gamma_hdv[self._hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
+        # actuator bounds
+        up = self.a_max - T.u_hat
+        lo = T.u_hat - self.a_min
+        # CAV constraint: tau u_safe_j [- delta_j] <= L_f h_j - tau u_hat_j + gamma_j h_j
+        r_cav = T.dh + g_cav * T.h
+        brake = self.tau * (self.a_min - T.u_hat)  # tau u_safe_j at full braking
+        delta = None
+        if want_delta:
+            delta = ((brake.detach() - r_cav.detach()).clamp_min(0.0) * self._cav_okf).amax(dim=2)
+        if not st.penalty:
+            r_cav = torch.maximum(r_cav, brake)  # exact relaxation: r_cav + delta_min
+        # HDV constraint: -tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
+        r_hdv = T.dh_suf + g_hdv * T.h_suf
+        if E is not None:  # (E_con = 0: "- 0" changes no value)
+            r_hdv = r_hdv - E
+        rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0)
+        return rhs.reshape(B * m, st.nc), delta
+
+    def _fusable(self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None) -> bool:
+        """The fused path applies: a float64 CPU layer, CPU inputs, and no gradient asked with
+        respect to the views, the predictions or ``e_con`` (``u_nom`` and the gains may have)."""
+        if self.dtype != torch.float64 or self.gamma_cav_raw.dtype != torch.float64:
+            return False
+        ts = (view.s, view.v, view.v_prev, pred.a_hat, pred.bound)
+        if not (u_nom.is_cpu and self.gamma_cav_raw.is_cpu and all(t.is_cpu for t in ts)):
+            return False
+        if torch.is_grad_enabled() and (
+            any(t.requires_grad for t in ts) or (e_con is not None and e_con.requires_grad)
+        ):
+            return False
+        return True
+
+    def _solve(self, rhs: Tensor, hard: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``w (B m, nz)`` and ``status (B m,)`` of the QPs with right-hand sides ``rhs``.
 
         Only the *hard* QPs (some right-hand side negative) go to :func:`solve_qp`: with
         ``p = 0`` the unconstrained minimum ``w = 0`` satisfies every row of the others, where
         the solver stops at once (``w = -0.0``, optimal, no active row, zero gradient). Those
         are most of the QPs of a rollout (a platoon is safe most of the time), yet each costs
-        the solver almost as much as a hard one; they get the solver's answer here directly."""
+        the solver almost as much as a hard one; they get the solver's answer here directly.
+        ``hard``: the hard QPs' numbers, if known."""
         st = self.structure
         n_all, nz = rhs.shape[0], st.nz
-        idx = torch.nonzero((rhs.detach() < 0).any(dim=1)).flatten()
+        idx = torch.nonzero((rhs.detach() < 0).any(dim=1)).flatten() if hard is None else hard
         n = idx.shape[0]
         if n == 0 and not rhs.requires_grad:
             w = torch.full((n_all, nz), -0.0, dtype=rhs.dtype, device=rhs.device)
@@ -332,6 +412,112 @@ class CBFLayer(nn.Module):
         status = torch.zeros(n_all, dtype=status_hard.dtype).index_copy_(0, idx.cpu(), status_hard)
         return w, status
 
+    def _forward_torch(
+        self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None
+    ) -> tuple[Tensor, ...]:
+        """``(u_safe, w, delta, slack, status)`` with tensor operations only (any dtype and
+        device, differentiable with respect to every input)."""
+        table = self._table(u_nom, view, pred)
+        # fused value check: one reduction and one host read instead of a scan per input
+        total = table.detach().sum()
+        if e_con is not None:
+            total = total + e_con.detach().sum()
+        if not math.isfinite(float(total)):
+            self._check_values(u_nom, view, pred, e_con)
+        rhs, delta = self._rhs(self._terms(table, u_nom), self._margin(pred, e_con), True)
+        assert delta is not None
+        return self._finish(rhs, None, delta)
+
+    def _finish(self, rhs: Tensor, hard: Tensor | None, delta: Tensor) -> tuple[Tensor, ...]:
+        """``(u_safe, w, delta, slack, status)`` from the right-hand sides (and the hard QPs'
+        numbers, if known) with tensor operations."""
+        st = self.structure
+        B, m = delta.shape
+        NC, NH, nz = st.NC, st.NH, st.nz
+        w, status = self._solve(rhs, hard)
+        u_safe = w.reshape(B, m * nz).index_select(1, self._ego_flat)
+        w = w.reshape(B, m, nz)
+        wd = w.detach()
+        if NH:
+            slack = (wd[..., st.sig0 : st.sig0 + NH].clamp_min(0.0) * self._hdv_okf).amax(dim=2)
+        else:
+            slack = torch.zeros(B, m, dtype=self.dtype)
+        if st.penalty:
+            delta = (wd[..., st.del0 : st.del0 + NC].clamp_min(0.0) * self._cav_okf).amax(dim=2)
+        return u_safe, w, delta, slack, status.reshape(B, m)
+
+    def _forward_fused(
+        self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None
+    ) -> tuple[Tensor, ...] | None:
+        """:meth:`_forward_torch` with the same arithmetic (bitwise the same numbers) but the
+        tensor work done by numba kernels on numpy arrays: the CAV rows of every QP in one pass
+        that also checks every input value (:func:`.fused.cav_terms`), the three ``K`` sums by the
+        tensor path's own ``bmm`` calls, the HDV rows and the packing of the hard QPs (see
+        :meth:`_solve`) in a second pass (:func:`.fused.hdv_rows`).
+
+        Without gradients :func:`solve_qp` then runs on the packed hard QPs and their solutions are
+        spread back (:func:`.fused.expand_solution`). With gradients (w.r.t. ``u_nom`` and the
+        gains only, see :meth:`_fusable`) the differentiable terms and the assembly are the tensor
+        path's own operations, in its order, on the kernels' state-only terms: the same autograd
+        graph, hence the same gradients, without the tensor path's work on the rest.
+
+        ``None`` if the kernel saw a bad value that the precise checks then pass (cannot happen:
+        both test every element): the caller falls back on the tensor path."""
+        st = self.structure
+        B, m, _ = view.s.shape
+        NC, NH, nz = st.NC, st.NH, st.nz
+        c = self._np
+        grad = torch.is_grad_enabled() and (
+            u_nom.requires_grad or self.gamma_cav_raw.requires_grad or self.gamma_hdv_raw.requires_grad
+        )
+        E_t = self._margin(pred, e_con)
+        use_e = E_t is not None
+        E = _np64(E_t) if use_e else np.zeros((B, m, NH))
+        with torch.no_grad():
+            g_cav = _np64(self.gamma_cav[self._cav_id])  # (m, NC)
+            g_hdv = _np64(self.gamma_hdv[self._hdv_id]) if NH else np.zeros((m, 0))
+        s, v, vp, a = _np64(view.s), _np64(view.v), _np64(view.v_prev), _np64(pred.a_hat)
+        a_c, h_c, lf_c, u_hat = (np.empty((B, m, NC)) for _ in range(4))
+        rows = np.empty((B * m, 3 * NC))
+        delta = np.empty((B, m))
+        code = fused.cav_terms(
+            s, v, vp, a, _np64(u_nom), _np64(pred.bound), E, use_e, g_cav, c["cav_slot"], c["cav_okf"],
+            c["cav_is_ego"], self.tau, self.a_min, self.a_max, st.penalty, a_c, h_c, lf_c, u_hat, rows,
+            delta,
+        )
+        if code == fused.BAD_VALUE:
+            self._check_values(u_nom, view, pred, e_con)
+            return None
+        kh, kl, ku = (self._kdot_mbh(torch.from_numpy(x)).numpy() for x in (h_c, lf_c, u_hat))
+        h_suf, lf_suf = np.empty((B, m, NH)), np.empty((B, m, NH))
+        rhs = np.empty((B * m, st.nc))
+        hard = np.empty(B * m, dtype=np.int64)
+        n = fused.hdv_rows(
+            s, v, vp, a, E, use_e, g_hdv, c["hdv_slot"], c["hdv_okf"], kh, kl, ku, self.tau,
+            self.sign * self.tau, rows, h_suf, lf_suf, rhs, hard,
+        )
+        hard = hard[:n]
+        if grad:
+            t = torch.from_numpy
+            T = self._u_terms(u_nom, t(a_c), t(h_c), t(lf_c), t(h_suf), t(lf_suf))
+            rhs_t, _ = self._rhs(T, E_t, False)
+            return self._finish(rhs_t, t(hard), t(delta))
+        status = np.zeros(B * m, dtype=np.int64)
+        if n:
+            k = hard % m  # CAV of each QP solved: its Q and G
+            Q = self._Q[0] if self._shared_q else torch.from_numpy(c["Q"][k])
+            G = self._G[0] if self._shared_g else torch.from_numpy(c["G"][k])
+            w_hard, status_hard = _qp(Q, torch.from_numpy(np.zeros((n, nz))), G, torch.from_numpy(rhs[:n]))
+            w_hard_np = _np64(w_hard)
+            status[hard] = status_hard.numpy()
+        else:
+            w_hard_np = np.zeros((0, nz))
+        w, u_safe, slack = np.empty((B, m, nz)), np.empty((B, m)), np.empty((B, m))
+        fused.expand_solution(w_hard_np, hard, c["ego_pos"], st.sig0, c["hdv_okf"], st.del0, c["cav_okf"],
+                              st.penalty, w, u_safe, slack, delta)
+        return (torch.from_numpy(u_safe), torch.from_numpy(w), torch.from_numpy(delta),
+                torch.from_numpy(slack), torch.from_numpy(status.reshape(B, m)))
+
     # ------------------------------------------------------------------ forward
     def forward(
         self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None = None
@@ -342,58 +528,18 @@ class CBFLayer(nn.Module):
         coop-cp, :func:`e_con` of ``pred.bound`` and :meth:`linear_form`.
         """
         self._check_shapes(u_nom, view, pred)
-        st = self.structure
-        dt = self.dtype
         B, m, _ = view.s.shape
-        NC, NH, nz = st.NC, st.NH, st.nz
-        table = self._table(u_nom, view, pred)
-        # fused value check: one reduction and one host read instead of a scan per input
-        total = table.detach().sum()
-        if e_con is not None:
-            total = total + e_con.detach().sum()
-        if not math.isfinite(float(total)):
-            self._check_values(u_nom, view, pred, e_con)
+        NH = self.structure.NH
         if e_con is not None and e_con.shape != (B, m, NH):
+            self._check_values(u_nom, view, pred, None)  # a bad input is reported first
             raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
-        T = self._terms(table, u_nom)
-        g_cav = self.gamma_cav[self._cav_id]  # (m, NC)
-        g_hdv = self.gamma_hdv[self._hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
-        # actuator bounds
-        up = self.a_max - T.u_hat
-        lo = T.u_hat - self.a_min
-        # CAV constraint: tau u_safe_j [- delta_j] <= L_f h_j - tau u_hat_j + gamma_j h_j
-        r_cav = T.dh + g_cav * T.h
-        brake = self.tau * (self.a_min - T.u_hat)  # tau u_safe_j at full braking
-        delta_min = (brake.detach() - r_cav.detach()).clamp_min(0.0) * self._cav_okf
-        if not st.penalty:
-            r_cav = torch.maximum(r_cav, brake)  # exact relaxation: r_cav + delta_min
-        # HDV constraint: -tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
-        r_hdv = T.dh_suf + g_hdv * T.h_suf
-        if e_con is None:
-            if self.mode == "coop-cp" and NH:
-                C = pred.bound.to(dt)
-                if E_CON_FN is _OWN_E_CON:
-                    r_hdv = r_hdv - C[..., None] * self._econ_coef  # = e_con(C, c1, g), cached factor
-                else:
-                    r_hdv = r_hdv - E_CON_FN(C, self._c1, self._g).to(dt)
-            # else E_con = 0: "- 0" changes no value
-        else:
-            r_hdv = r_hdv - e_con.to(dt)
-        rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0).reshape(B * m, st.nc)
-        w, status = self._solve(rhs)
-        u_safe = w.reshape(B, m * nz).index_select(1, self._ego_flat)
-        w = w.reshape(B, m, nz)
-        status = status.reshape(B, m)
+        res = None
+        if self._fusable(u_nom, view, pred, e_con):
+            res = self._forward_fused(u_nom, view, pred, e_con)
+        if res is None:
+            res = self._forward_torch(u_nom, view, pred, e_con)
+        u_safe, w, delta, slack, status = res
         u = u_nom + u_safe.to(u_nom.dtype)
-        wd = w.detach()
-        if NH:
-            slack = (wd[..., st.sig0 : st.sig0 + NH].clamp_min(0.0) * self._hdv_okf).amax(dim=2)
-        else:
-            slack = torch.zeros(B, m, dtype=dt)
-        if st.penalty:
-            delta = (wd[..., st.del0 : st.del0 + NC].clamp_min(0.0) * self._cav_okf).amax(dim=2)
-        else:
-            delta = delta_min.amax(dim=2)
         out = SafetyOutput(u, u_safe, delta > self.cfg.relax_tol, delta, slack, status, w)
         n_bad = int(np.count_nonzero(status.numpy() != STATUS_OPTIMAL)) if B else 0
         if n_bad:
@@ -415,3 +561,8 @@ class CBFLayer(nn.Module):
 def _qp(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
     w, info = solve_qp(Q, p, G, h, return_info=True)
     return w, info.status
+
+
+def _np64(t: Tensor) -> np.ndarray:
+    """float64, C-contiguous, CPU numpy view of ``t`` (a copy only when needed)."""
+    return np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)
