@@ -264,11 +264,6 @@ class CBFLayer(nn.Module):
             B, m, _ = view.s.shape
             raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {self.structure.NH})")
 
-    def _check(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> None:
-        """Every input check of :meth:`forward` (shapes, layout, finiteness, ``bound >= 0``)."""
-        self._check_shapes(u_nom, view, pred)
-        self._check_values(u_nom, view, pred, None)
-
     # ------------------------------------------------------------------ terms
     def _table(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> Tensor:
         """``(B, m, 4W + 2)``: per window slot ``h = s - tau v``, ``lf = v_prev - v``,
