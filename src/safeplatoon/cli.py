@@ -11,10 +11,8 @@ from typing import Any
 
 import click
 
-from .config import SCENARIOS, Config, ConfigError, load_config
+from .config import CONTROLLERS, SCENARIOS, Config, ConfigError, load_config
 from .safety.config import SAFETY_MODES
-
-CONTROLLERS = ("m1", "m2", "m3", "m4", "m5")
 
 
 def _parse_cavs(text: str) -> list[int]:

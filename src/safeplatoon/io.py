@@ -71,6 +71,16 @@ def write_with(path: str | Path, writer: Callable[[str], None]) -> None:
             os.fsync(fh.fileno())
 
 
+def check_output_folder(path: str | Path) -> Path:
+    """The ``--out`` folder as a Path; refused (one ConfigError line) if it exists as a file."""
+    from .config import ConfigError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"field 'out': {str(p)!r} exists and is not a folder")
+    return p
+
+
 def load_torch_file(path: str | Path, field: str = "checkpoint") -> Any:
     """``torch.load(..., weights_only=True)`` of a safeplatoon file, refusing a missing or
     unreadable one with one :class:`~safeplatoon.config.ConfigError` line naming ``field``."""

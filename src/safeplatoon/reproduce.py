@@ -23,15 +23,15 @@ from typing import Any
 
 import torch
 
-from .config import Config, ConfigError, build_config
+from .config import CONTROLLERS, Config, build_config
 from .controllers import CarFollowingController, Controller
 from .evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
 from .evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from .evaluation.figures import conformal_figure, training_figure, training_summary
 from .evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
-from .io import atomic_open, write_json
+from .io import atomic_open, check_output_folder, write_json
 
-METHODS = ("m1", "m2", "m3", "m4", "m5")
+METHODS = CONTROLLERS
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
 NAMES = {
     "m1": "pure car-following",
@@ -91,8 +91,7 @@ def _shipped_logs() -> dict[str, Path]:
 
 def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    check_output_folder(out_dir)
     t_start = time.perf_counter()
     steps = 300 if quick else 1000
     grid = 4 if quick else 25

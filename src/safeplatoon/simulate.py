@@ -9,7 +9,7 @@ import torch
 
 from .config import Config, ConfigError
 from .controllers import CarFollowingController, Controller
-from .io import load_torch_file, write_json
+from .io import check_output_folder, load_torch_file, write_json
 from .rollout import RunResult, run
 from .safety.config import safety_config
 from .scenarios import make_scenario
@@ -107,8 +107,7 @@ def simulate_command(
         ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
     scen = make_scenario(cfg.scenario, cfg.platoon, 1, dtype=torch.float64)  # validates now
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    check_output_folder(out_dir)
     # ---- all input validated: work starts here
     del scen  # run() rebuilds it on the simulator's seeded generator
     res = run(cfg, ctrl, batch_size=1, record=True)

@@ -27,7 +27,7 @@ from torch import Tensor
 from .. import __version__
 from ..config import Config, ConfigError, ScenarioConfig
 from ..controllers import Controller
-from ..io import write_json
+from ..io import check_output_folder, write_json
 from ..rollout import run
 from ..view import CAVView, Layout
 from .config import QUICK, ConformalConfig, conformal_config
@@ -389,8 +389,7 @@ def calibrate_command(
             f"{vs.vehicles.tolist()}"
         )
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    check_output_folder(out_dir)
     # ---- all input validated: work starts here
     res = fit_predictor(cfg, ctrl, ccfg)
     created = not out_dir.exists()

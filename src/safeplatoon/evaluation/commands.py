@@ -7,19 +7,17 @@ from pathlib import Path
 
 import torch
 
-from ..config import Config, ConfigError
+from ..config import CONTROLLERS, Config, ConfigError
 from ..controllers import Controller
-from ..io import write_json
+from ..io import check_output_folder, write_json
 from .regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
-
-CONTROLLER_NAMES = ("m1", "m2", "m3", "m4", "m5")
 
 
 def parse_controllers(text: str) -> list[str]:
     names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in names if x not in CONTROLLER_NAMES]
+    bad = [x for x in names if x not in CONTROLLERS]
     if not names or bad:
-        allowed = ", ".join(CONTROLLER_NAMES)
+        allowed = ", ".join(CONTROLLERS)
         raise ConfigError(f"field 'controllers': got {text!r}; allowed: comma-separated names from {allowed}")
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {text!r}; names must be distinct")
@@ -52,8 +50,7 @@ def regions_command(
     d_lo, d_hi = parse_range(durations, "durations", d_def)
     ctrls = build_controllers(names, cfg)  # refuses unavailable controllers before work
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    check_output_folder(out_dir)
     mags = torch.linspace(m_lo, m_hi, grid, dtype=torch.float64)
     durs = torch.linspace(d_lo, d_hi, grid, dtype=torch.float64)
     t0 = time.perf_counter()

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, build_config
+from ..io import check_output_folder
 from .checkpoint import load_checkpoint
 from .config import mappo_config
 
@@ -31,8 +32,7 @@ def train_command(
     from .mappo import MAPPOTrainer, train
 
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"field 'out': {str(out_dir)!r} exists and is not a folder")
+    check_output_folder(out_dir)
     ck_path = out_dir / "checkpoint.pt"
     if resume:
         if not ck_path.is_file():
