@@ -1,47 +1,21 @@
-"""Command-line interface (click). Bad input is refused before any work with one line naming the
-field and what is allowed, exit code 2, no traceback, and no output folder left behind."""
+"""Command-line interface: only the click wiring of the commands in :mod:`safeplatoon.commands`.
+
+Bad input is refused before any work with one line naming the field and what is allowed, exit
+code 2, no traceback, and no output folder left behind. Each command's module is imported when
+that command runs (a deferred import, not a cycle: ``--help`` and argument errors then answer
+without loading torch, numba and matplotlib).
+"""
 
 from __future__ import annotations
 
-import csv
 import os
 import sys
-from pathlib import Path
 from typing import Any
 
 import click
 
-from .config import CONTROLLERS, SCENARIOS, Config, ConfigError, load_config
+from .config import CONTROLLERS, SCENARIOS, ConfigError
 from .safety.config import SAFETY_MODES
-
-
-def _parse_cavs(text: str) -> list[int]:
-    try:
-        vals = [int(x) for x in text.replace(" ", "").split(",") if x != ""]
-    except ValueError:
-        raise ConfigError(
-            f"field 'cavs': got {text!r}; allowed: comma-separated vehicle indices, e.g. 2,4"
-        ) from None
-    if not vals:
-        raise ConfigError("field 'cavs': empty list; allowed: comma-separated indices in 1..n")
-    return vals
-
-
-def _set(d: dict[str, Any], path: str, value: Any) -> None:
-    if value is None:
-        return
-    keys = path.split(".")
-    for k in keys[:-1]:
-        d = d.setdefault(k, {})
-    d[keys[-1]] = value
-
-
-def resolve_config(config_file: str | None, **flags: Any) -> Config:
-    """Config file (optional) overridden by command-line flags given as ``section.field=value``."""
-    over: dict[str, Any] = {}
-    for path, value in flags.items():
-        _set(over, path, value)
-    return load_config(config_file, over)
 
 
 def _fail(msg: str) -> None:
@@ -77,7 +51,7 @@ def cli() -> None:
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""
-    from .simulate import simulate_command
+    from .commands.simulate import simulate_command  # deferred (module docstring)
 
     simulate_command(**kw)
 
@@ -88,7 +62,7 @@ def simulate(**kw: Any) -> None:
 @click.option("--retrain", is_flag=True, help="Retrain the predictor and M2-M5 from scratch first.")
 def reproduce(out: str, quick: bool, retrain: bool) -> None:
     """Reproduce the paper's Section IV (Figs. 2-7, Table I, claims) into --out."""
-    from .reproduce import reproduce_command
+    from .commands.reproduce import reproduce_command  # deferred (module docstring)
 
     reproduce_command(out=out, quick=quick, retrain=retrain)
 
@@ -106,7 +80,7 @@ def reproduce(out: str, quick: bool, retrain: bool) -> None:
 @click.option("--out", type=str, required=True, help="Output folder.")
 def train(**kw: Any) -> None:
     """Train a MAPPO policy (M2-M5) and write checkpoint.pt, policy.pt and log.csv."""
-    from .marl.cli import train_command
+    from .commands.train import train_command  # deferred (module docstring)
 
     train_command(**kw)
 
@@ -123,7 +97,7 @@ def train(**kw: Any) -> None:
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:
     """Safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""
-    from .evaluation.commands import regions_command
+    from .commands.regions import regions_command  # deferred (module docstring)
 
     regions_command(**kw)
 
@@ -139,7 +113,7 @@ def regions(**kw: Any) -> None:
 def calibrate(**kw: Any) -> None:
     """Train the acceleration predictors and calibrate the conformal bound (paper Sec. III-C):
     writes predictor.pt, coverage.json and conformal.png."""
-    from .conformal.calibrate import calibrate_command
+    from .commands.calibrate import calibrate_command  # deferred (module docstring)
 
     calibrate_command(**kw)
 
@@ -171,15 +145,6 @@ def main(argv: list[str] | None = None) -> None:
         _fail(e.format_message().replace("\n", " "))
     except ConfigError as e:
         _fail(str(e))
-
-
-def write_trajectory_csv(path: Path, rows: list[list[Any]]) -> None:
-    from .io import atomic_open
-
-    with atomic_open(path) as fh:
-        w = csv.writer(fh)
-        w.writerow(["t", "vehicle", "kind", "s", "v", "a", "h"])
-        w.writerows(rows)
 
 
 if __name__ == "__main__":  # pragma: no cover

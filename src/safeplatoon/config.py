@@ -236,6 +236,37 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     return build_config(data, overrides)
 
 
+def _set(d: dict[str, Any], path: str, value: Any) -> None:
+    if value is None:
+        return
+    keys = path.split(".")
+    for k in keys[:-1]:
+        d = d.setdefault(k, {})
+    d[keys[-1]] = value
+
+
+def resolve_config(config_file: str | Path | None, **flags: Any) -> Config:
+    """Config file (optional) overridden by command-line flags given as ``section.field=value``
+    (a flag left ``None`` keeps the file's value)."""
+    over: dict[str, Any] = {}
+    for path, value in flags.items():
+        _set(over, path, value)
+    return load_config(config_file, over)
+
+
+def parse_cavs(text: str) -> list[int]:
+    """``"2,4"`` -> ``[2, 4]`` (the ``--cavs`` flag); the positions are checked by :class:`PlatoonConfig`."""
+    try:
+        vals = [int(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise ConfigError(
+            f"field 'cavs': got {text!r}; allowed: comma-separated vehicle indices, e.g. 2,4"
+        ) from None
+    if not vals:
+        raise ConfigError("field 'cavs': empty list; allowed: comma-separated indices in 1..n")
+    return vals
+
+
 def scenario_value(cfg: ScenarioConfig, field: str) -> float | None:
     """The scenario's value for ``field``: the user's, else the scenario default."""
     val = getattr(cfg, field)

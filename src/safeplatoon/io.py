@@ -15,6 +15,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+from .config import ConfigError
+
 
 @contextmanager
 def _atomic_target(path: str | Path, suffix: str) -> Iterator[tuple[Path, int]]:
@@ -73,8 +75,6 @@ def write_with(path: str | Path, writer: Callable[[str], None]) -> None:
 
 def check_output_folder(path: str | Path) -> Path:
     """The ``--out`` folder as a Path; refused (one ConfigError line) if it exists as a file."""
-    from .config import ConfigError
-
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"field 'out': {str(p)!r} exists and is not a folder")
@@ -85,8 +85,6 @@ def load_torch_file(path: str | Path, field: str = "checkpoint") -> Any:
     """``torch.load(..., weights_only=True)`` of a safeplatoon file, refusing a missing or
     unreadable one with one :class:`~safeplatoon.config.ConfigError` line naming ``field``."""
     import torch
-
-    from .config import ConfigError
 
     p = Path(path)
     if not p.is_file():

@@ -7,7 +7,8 @@ regions) and the CBF margin ``E_con`` (paper Eq. represent error bound).
 Modules: :mod:`.config` (section ``conformal``), :mod:`.threshold` (scores, ``C``, ``E_con``),
 :mod:`.data` (rollout data), :mod:`.nets` (ensembles of fully connected nets and their
 training), :mod:`.predictor` (the predictor, checkpoints, the shipped default),
-:mod:`.calibrate` (the pipeline and ``safeplatoon calibrate``).
+:mod:`.calibrate` (the pipeline; the ``safeplatoon calibrate`` command is
+:mod:`safeplatoon.commands.calibrate`).
 """
 
 from .calibrate import (

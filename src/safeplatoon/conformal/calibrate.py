@@ -6,14 +6,12 @@
   (e.g. the MAPPO nominal policy after training), warm-starting from the previous predictor.
 - :func:`coverage_report`: empirical coverage on held-out rollouts (SPEC 8).
 - :func:`bound_trace`: ``C`` over time in a closed-loop run (static vs adaptive conformal).
-- :func:`calibrate_command`: ``safeplatoon calibrate``.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import math
-import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -25,12 +23,11 @@ import torch
 from torch import Tensor
 
 from .. import __version__
-from ..config import Config, ConfigError, ScenarioConfig
+from ..config import Config, ScenarioConfig
 from ..controllers import Controller
-from ..io import check_output_folder, write_json
 from ..rollout import run
 from ..view import CAVView, Layout
-from .config import QUICK, ConformalConfig, conformal_config
+from .config import ConformalConfig, conformal_config
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
 from .nets import EnsembleMLP, TrainData, train_ensemble
 from .predictor import ConformalPredictor
@@ -361,57 +358,3 @@ def plot_conformal(
     ax2.set_ylabel("abs. error (m/s²)")
     ax2.legend(loc="upper right", fontsize=8)
     save(fig, path)
-
-
-def calibrate_command(
-    *,
-    out: str,
-    config_file: str | None,
-    seed: int | None,
-    controller: str,
-    checkpoint: str | None,
-    quick: bool,
-) -> None:
-    """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
-    ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
-    from ..cli import resolve_config
-    from ..scenarios import make_scenario
-    from ..simulate import check_checkpoint, make_controller
-
-    cfg = resolve_config(config_file, seed=seed)
-    ccfg = conformal_config(cfg, QUICK if quick else None)
-    ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
-    make_scenario(ccfg.scenario, cfg.platoon, 1)  # validates the data scenario now
-    vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
-    if ccfg.plot_vehicle not in vs.vehicles.tolist():
-        raise ConfigError(
-            f"field 'conformal.plot_vehicle': got {ccfg.plot_vehicle}; allowed: vehicles in range "
-            f"{vs.vehicles.tolist()}"
-        )
-    out_dir = Path(out)
-    check_output_folder(out_dir)
-    # ---- all input validated: work starts here
-    res = fit_predictor(cfg, ctrl, ccfg)
-    created = not out_dir.exists()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        res.predictor.save(out_dir / "predictor.pt")
-        cov = dict(res.coverage)
-        cov["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
-        cov["provenance"] = {k: v for k, v in res.predictor.provenance.items() if k != "config"}
-        write_json(out_dir / "coverage.json", cov)
-        test_env = int(res.splits["test"][0])
-        plot_conformal(
-            res.predictor, res.data, test_env, ccfg.plot_vehicle, ccfg.plot_seconds, out_dir / "conformal.png"
-        )
-    except BaseException:
-        if created:
-            shutil.rmtree(out_dir, ignore_errors=True)
-        raise
-    t = res.coverage["test"]
-    print(
-        f"calibrated ({controller}, seed {res.predictor.provenance['seed']}): "
-        f"C = {res.predictor.threshold:.4g} "
-        f"at eps = {ccfg.eps:g} from N = {res.coverage['n_cal']}; test coverage {t['coverage']:.4f} "
-        f"(N = {t['n']}) -> {out_dir}"
-    )

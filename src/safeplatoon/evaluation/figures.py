@@ -10,7 +10,11 @@ from typing import Any
 import torch
 
 from ..config import Config
+from ..conformal import collect_rollouts, conformal_config, coverage_report, load_predictor
+from ..conformal.calibrate import plot_conformal
+from ..conformal.predictor import default_predictor_path
 from ..controllers import CarFollowingController
+from ..marl.logs import plot_training_curves, read_log_csv
 
 
 def conformal_figure(
@@ -18,10 +22,6 @@ def conformal_figure(
 ) -> tuple[Path, dict[str, Any]]:
     """Paper Fig. 2 (prediction, bounds and truth for HDV 1) on *fresh* rollouts (a seed the
     predictor never saw), with the empirical coverage of its bound on them."""
-    from ..conformal import collect_rollouts, conformal_config, coverage_report, load_predictor
-    from ..conformal.calibrate import plot_conformal
-    from ..conformal.predictor import default_predictor_path
-
     pfile = predictor_file or default_predictor_path()
     pred = load_predictor(pfile, cfg.platoon)
     ccfg = conformal_config(cfg)
@@ -47,8 +47,6 @@ def training_summary(logs: Mapping[str, Path], window: float = 0.1) -> dict[str,
     """Convergence of each training log: mean episode return of the last ``window`` of updates
     against the preceding ``window``; *converged* when the change is within 5 % of the total
     gain from the first to the last window (paper Fig. 7 claims convergence by 450 episodes)."""
-    from ..marl.logs import read_log_csv
-
     out: dict[str, dict[str, Any]] = {}
     for name, p in logs.items():
         if not Path(p).is_file():
@@ -74,8 +72,6 @@ def training_summary(logs: Mapping[str, Path], window: float = 0.1) -> dict[str,
 
 
 def training_figure(logs: Mapping[str, Path], path: Path) -> Path | None:
-    from ..marl.logs import plot_training_curves
-
     present = {k.upper(): v for k, v in logs.items() if Path(v).is_file()}
     if not present:
         return None

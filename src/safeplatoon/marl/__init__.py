@@ -6,8 +6,9 @@
   rollout storage and GAE;
 - :mod:`.safety_head`: the method's CBF layer and predictor between actor mean and distribution;
 - :mod:`.checkpoint`, :mod:`.policy`: checkpoints and the evaluation controller;
-- :mod:`.logs`: ``log.csv`` and the training-curve figure (paper Fig. 7);
-- :mod:`.cli`: the ``safeplatoon train`` command.
+- :mod:`.logs`: ``log.csv`` and the training-curve figure (paper Fig. 7).
+
+The ``safeplatoon train`` command is :mod:`safeplatoon.commands.train`.
 """
 
 from .config import METHODS, SAFETY_MODE, MAPPOConfig, mappo_config

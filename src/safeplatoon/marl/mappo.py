@@ -55,7 +55,9 @@ from ..prediction import Prediction
 from ..simulator import PlatoonState
 from ..view import CAVView
 from .buffer import Rollout, compute_gae
+from .checkpoint import export_policy, load_checkpoint, save_checkpoint
 from .config import MAPPOConfig
+from .logs import write_log_csv
 from .networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
 from .safety_head import SafetyHead
@@ -400,9 +402,6 @@ def train(
     metadata only) at the end. Returns the path of ``policy.pt``.
     """
     from tqdm import tqdm
-
-    from .checkpoint import export_policy, load_checkpoint, save_checkpoint
-    from .logs import write_log_csv
 
     out = Path(out)
     ck_path = out / "checkpoint.pt"

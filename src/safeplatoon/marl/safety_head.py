@@ -28,9 +28,11 @@ import torch
 from torch import Tensor, nn
 
 from ..config import Config, ConfigError
+from ..conformal import default_predictor_path, load_default_predictor, load_predictor
 from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
+from ..safety import CBFLayer, safety_config
 from ..view import CAVView
-from .config import SAFETY_MODE
+from .config import SAFETY_MODE, mappo_config
 
 
 @dataclass
@@ -66,42 +68,21 @@ class SafetyHead(nn.Module):
         self.predictor: AccelerationPredictor = predictor
         self.predictor_info: dict[str, Any] = info
         if self.mode is not None:
-            try:
-                from ..safety import CBFLayer, safety_config
-            except ImportError as exc:  # pragma: no cover - only before the layer exists
-                raise ConfigError(
-                    f"field 'method': {method} needs the CBF safety layer (safeplatoon.safety), "
-                    f"which is not importable ({exc})"
-                ) from None
             self.layer = CBFLayer(cfg.platoon, safety_config({**cfg.safety, "mode": self.mode}))
 
     # ------------------------------------------------------------------ predictor
     def _predictor(self, cfg: Config) -> tuple[AccelerationPredictor, dict[str, Any]]:
         if self.mode is None:
             return LastAccelerationPredictor(), {"kind": "none", **_file_info(None)}
-        try:
-            from ..conformal import default_predictor_path, load_default_predictor
-        except ImportError:  # pragma: no cover - only before the conformal package exists
-            load_default_predictor = None
-        from .config import mappo_config
-
         pfile = mappo_config(cfg).predictor_file
         if pfile is not None:  # an explicit file must load: no silent fallback
-            from ..conformal import load_predictor
-
             return load_predictor(pfile, cfg.platoon), {"kind": "conformal", **_file_info(pfile)}
-        if load_default_predictor is not None:
-            try:
-                return load_default_predictor(cfg.platoon), {
-                    "kind": "conformal", **_file_info(default_predictor_path())}
-            except ConfigError as exc:
-                if self.method == "m5":
-                    raise ConfigError(f"field 'method': m5 needs the shipped predictor: {exc}") from None
-        if self.method == "m5":
-            raise ConfigError(
-                "field 'method': m5 needs the conformal predictor (safeplatoon.conformal), "
-                "which is not available"
-            )
+        try:
+            return load_default_predictor(cfg.platoon), {
+                "kind": "conformal", **_file_info(default_predictor_path())}
+        except ConfigError as exc:
+            if self.method == "m5":
+                raise ConfigError(f"field 'method': m5 needs the shipped predictor: {exc}") from None
         return LastAccelerationPredictor(), {"kind": "last-acceleration", **_file_info(None)}
 
     def predict(self, view: CAVView) -> Prediction:

@@ -2,39 +2,18 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from .config import Config, ConfigError
-from .controllers import CarFollowingController, Controller
-from .io import check_output_folder, load_torch_file, write_json
-from .rollout import RunResult, run
-from .safety.config import safety_config
-from .scenarios import make_scenario
-
-
-def check_checkpoint(path: str | None) -> dict[str, Any] | None:
-    """Load a policy checkpoint, refusing missing or corrupt files with one clear line."""
-    if path is None:
-        return None
-    ck = load_torch_file(path)
-    if not isinstance(ck, dict) or "format" not in ck:
-        raise ConfigError(f"field 'checkpoint': {str(path)!r} is not a safeplatoon checkpoint")
-    return ck
-
-
-def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None) -> Controller:
-    """The controller ``name`` (m1..m5) for this config."""
-    if name == "m1":
-        if checkpoint is not None:
-            raise ConfigError("field 'checkpoint': controller m1 takes no checkpoint")
-        return CarFollowingController(cfg.platoon)
-    from .marl.policy import PolicyController, load_policy
-
-    # m2..m5: a MAPPO policy from --checkpoint, else the shipped one (safeplatoon/data/policies)
-    return PolicyController(checkpoint if checkpoint is not None else load_policy(name), cfg, name)
+from ..config import Config, ConfigError, parse_cavs, resolve_config
+from ..evaluation.controllers import check_checkpoint, make_controller
+from ..io import atomic_open, check_output_folder, write_json
+from ..rollout import RunResult, run
+from ..safety.config import safety_config
+from ..scenarios import make_scenario
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -71,6 +50,13 @@ def trajectory_rows(res: RunResult, cfg: Config, env: int = 0) -> list[list[Any]
     return rows
 
 
+def write_trajectory_csv(path: Path, rows: list[list[Any]]) -> None:
+    with atomic_open(path) as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "vehicle", "kind", "s", "v", "a", "h"])
+        w.writerows(rows)
+
+
 def simulate_command(
     *, scenario: str | None, magnitude: float | None, duration: float | None,
     start: float | None, vehicle: int | None, period: float | None, trace: str | None,
@@ -78,8 +64,6 @@ def simulate_command(
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
 ) -> None:
-    from .cli import _parse_cavs, resolve_config, write_trajectory_csv
-
     cfg = resolve_config(
         config_file,
         **{
@@ -87,7 +71,7 @@ def simulate_command(
             "scenario.duration": duration, "scenario.start": start, "scenario.vehicle": vehicle,
             "scenario.period": period, "scenario.trace": trace, "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
-            "platoon.cavs": _parse_cavs(cavs) if cavs is not None else None,
+            "platoon.cavs": parse_cavs(cavs) if cavs is not None else None,
             "safety.mode": safety,
         },
     )
@@ -102,7 +86,7 @@ def simulate_command(
     ck = check_checkpoint(checkpoint)
     ctrl = make_controller(controller, cfg, ck)
     if own is None and sc.enabled:
-        from .safety import with_safety
+        from ..safety import with_safety  # deferred: the numba QP solver loads only with a layer
 
         ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
     scen = make_scenario(cfg.scenario, cfg.platoon, 1, dtype=torch.float64)  # validates now
@@ -119,7 +103,7 @@ def simulate_command(
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
     if plot:
-        from .plotting import plot_trajectory
+        from ..plotting import plot_trajectory  # deferred: matplotlib loads only for --plot
 
         assert res.trajectory is not None
         plot_trajectory(res.trajectory, cfg.platoon, out_dir)

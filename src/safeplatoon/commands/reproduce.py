@@ -23,13 +23,19 @@ from typing import Any
 
 import torch
 
-from .config import CONTROLLERS, Config, build_config
-from .controllers import CarFollowingController, Controller
-from .evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
-from .evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
-from .evaluation.figures import conformal_figure, training_figure, training_summary
-from .evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
-from .io import atomic_open, check_output_folder, write_json
+from ..config import CONTROLLERS, Config, build_config
+from ..conformal import conformal_config, fit_predictor
+from ..conformal.config import QUICK
+from ..controllers import CarFollowingController, Controller
+from ..evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
+from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
+from ..evaluation.controllers import check_checkpoint, make_controller
+from ..evaluation.figures import conformal_figure, training_figure, training_summary
+from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
+from ..io import atomic_open, check_output_folder, write_json
+from ..marl.config import mappo_config
+from ..marl.mappo import train
+from ..marl.policy import shipped_policy_path
 
 METHODS = CONTROLLERS
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
@@ -45,11 +51,6 @@ NAMES = {
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict[str, Path]:
     """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
     M2-M5 with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``)."""
-    from .conformal import conformal_config, fit_predictor
-    from .conformal.config import QUICK
-    from .marl.config import mappo_config
-    from .marl.mappo import train
-
     t0 = time.perf_counter()
     ccfg = conformal_config(cfg, QUICK if quick else None)
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
@@ -72,8 +73,6 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
 def _controllers(
     cfg: Config, retrain: bool, quick: bool, work: Path, log: list[str]
 ) -> dict[str, Controller]:
-    from .simulate import check_checkpoint, make_controller
-
     if not retrain:
         return {m: make_controller(m, cfg, None) for m in METHODS}
     paths = retrain_all(cfg, work, quick=quick, log=log)
@@ -84,8 +83,6 @@ def _controllers(
 
 
 def _shipped_logs() -> dict[str, Path]:
-    from .marl.policy import shipped_policy_path
-
     return {m: shipped_policy_path(m).with_name(f"{m}.log.csv") for m in METHODS[1:]}
 
 

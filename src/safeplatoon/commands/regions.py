@@ -1,4 +1,4 @@
-"""Command implementations of ``safeplatoon regions`` (and the evaluation parts of reproduce)."""
+"""``safeplatoon regions``: safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ from pathlib import Path
 
 import torch
 
-from ..config import CONTROLLERS, Config, ConfigError
+from ..config import CONTROLLERS, Config, ConfigError, resolve_config
 from ..controllers import Controller
+from ..evaluation.controllers import make_controller
+from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_output_folder, write_json
-from .regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -25,8 +26,6 @@ def parse_controllers(text: str) -> list[str]:
 
 
 def build_controllers(names: list[str], cfg: Config) -> dict[str, Controller]:
-    from ..simulate import make_controller
-
     return {n: make_controller(n, cfg, None) for n in names}
 
 
@@ -41,8 +40,6 @@ def regions_command(
     config_file: str | None,
     out: str,
 ) -> None:
-    from ..cli import resolve_config
-
     cfg = resolve_config(config_file, **{"platoon.steps": steps})
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]

@@ -10,10 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, build_config
+from ..config import ConfigError, build_config, resolve_config
 from ..io import check_output_folder
-from .checkpoint import load_checkpoint
-from .config import mappo_config
+from ..marl.checkpoint import load_checkpoint
+from ..marl.config import mappo_config
+from ..marl.mappo import MAPPOTrainer, train
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -28,9 +29,6 @@ def train_command(
     *, method: str, episodes: int | None, seed: int | None, envs: int | None, config_file: str | None,
     resume: bool, out: str, progress: bool = True,
 ) -> None:
-    from ..cli import resolve_config
-    from .mappo import MAPPOTrainer, train
-
     out_dir = Path(out)
     check_output_folder(out_dir)
     ck_path = out_dir / "checkpoint.pt"

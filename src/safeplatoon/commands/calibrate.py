@@ -1,0 +1,66 @@
+"""``safeplatoon calibrate``: train the acceleration predictors and calibrate the conformal bound
+(paper Sec. III-C) with :func:`safeplatoon.conformal.fit_predictor`."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from ..config import ConfigError, resolve_config
+from ..conformal.calibrate import fit_predictor, plot_conformal
+from ..conformal.config import QUICK, conformal_config
+from ..conformal.data import VehicleSet
+from ..evaluation.controllers import check_checkpoint, make_controller
+from ..io import check_output_folder, write_json
+from ..scenarios import make_scenario
+from ..view import Layout
+
+
+def calibrate_command(
+    *,
+    out: str,
+    config_file: str | None,
+    seed: int | None,
+    controller: str,
+    checkpoint: str | None,
+    quick: bool,
+) -> None:
+    """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
+    ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
+    cfg = resolve_config(config_file, seed=seed)
+    ccfg = conformal_config(cfg, QUICK if quick else None)
+    ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
+    make_scenario(ccfg.scenario, cfg.platoon, 1)  # validates the data scenario now
+    vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
+    if ccfg.plot_vehicle not in vs.vehicles.tolist():
+        raise ConfigError(
+            f"field 'conformal.plot_vehicle': got {ccfg.plot_vehicle}; allowed: vehicles in range "
+            f"{vs.vehicles.tolist()}"
+        )
+    out_dir = Path(out)
+    check_output_folder(out_dir)
+    # ---- all input validated: work starts here
+    res = fit_predictor(cfg, ctrl, ccfg)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        res.predictor.save(out_dir / "predictor.pt")
+        cov = dict(res.coverage)
+        cov["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
+        cov["provenance"] = {k: v for k, v in res.predictor.provenance.items() if k != "config"}
+        write_json(out_dir / "coverage.json", cov)
+        test_env = int(res.splits["test"][0])
+        plot_conformal(
+            res.predictor, res.data, test_env, ccfg.plot_vehicle, ccfg.plot_seconds, out_dir / "conformal.png"
+        )
+    except BaseException:
+        if created:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    t = res.coverage["test"]
+    print(
+        f"calibrated ({controller}, seed {res.predictor.provenance['seed']}): "
+        f"C = {res.predictor.threshold:.4g} "
+        f"at eps = {ccfg.eps:g} from N = {res.coverage['n_cal']}; test coverage {t['coverage']:.4f} "
+        f"(N = {t['n']}) -> {out_dir}"
+    )
