@@ -51,6 +51,7 @@ DEFERRABLE: tuple[tuple[str, str], ...] = (
     ("safeplatoon.cli", "safeplatoon.commands"),  # torch/numba/matplotlib only for the command run
     # the MAPPO stack and the numba QP solver only when a learned method or a layer is asked for
     ("safeplatoon.evaluation.controllers", "safeplatoon.marl"),
+    ("safeplatoon.evaluation.controllers", "safeplatoon.safety"),
     ("safeplatoon.commands.simulate", "safeplatoon.safety"),
 )
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import click
 
-from .config import CONTROLLERS, SCENARIOS, ConfigError
-from .safety.config import SAFETY_MODES
+from .config import SAFETY_MODES, SCENARIOS, ConfigError
+from .methods import METHOD_IDS, TRAINABLE
 
 
 def _fail(msg: str) -> None:
@@ -38,7 +38,7 @@ def cli() -> None:
 @click.option("--vehicle", type=int, default=None, help="Disturbed vehicle index.")
 @click.option("--period", type=float, default=None, help="Sine period (s).")
 @click.option("--trace", type=str, default=None, help="CSV head-velocity trace (replay).")
-@click.option("--controller", type=click.Choice(CONTROLLERS), default="m1", show_default=True)
+@click.option("--controller", type=click.Choice(METHOD_IDS), default="m1", show_default=True)
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
 @click.option("--safety", type=click.Choice(SAFETY_MODES), default=None,
               help="CBF safety layer behind the controller (default: from --config, else none).")
@@ -68,7 +68,7 @@ def reproduce(out: str, quick: bool, retrain: bool) -> None:
 
 
 @cli.command()
-@click.option("--method", type=click.Choice(("m2", "m3", "m4", "m5")), required=True,
+@click.option("--method", type=click.Choice(TRAINABLE), required=True,
               help="m2: no safety layer; m3/m4/m5: non-cooperative / cooperative / cooperative + CP.")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes over all envs (default 450, paper IV-A).")
@@ -106,7 +106,7 @@ def regions(**kw: Any) -> None:
 @click.option("--out", type=str, required=True, help="Output folder.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--seed", type=click.IntRange(min=0), default=None)
-@click.option("--controller", type=click.Choice(CONTROLLERS), default="m1", show_default=True,
+@click.option("--controller", type=click.Choice(METHOD_IDS), default="m1", show_default=True,
               help="CAV behaviour the data is collected with.")
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
 @click.option("--quick", is_flag=True, help="Tiny data and training (seconds; smoke tests).")

@@ -21,8 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
 SCENARIOS: tuple[str, ...] = ("training", "brake", "hdv-accel", "sine", "replay")
-# The paper's benchmarks M1-M5 (Sec. IV; SPEC section 4)
-CONTROLLERS: tuple[str, ...] = ("m1", "m2", "m3", "m4", "m5")
+SafetyMode = Literal["none", "noncoop", "coop", "coop-cp"]
+SAFETY_MODES: tuple[str, ...] = ("none", "noncoop", "coop", "coop-cp")
 
 
 class ConfigError(ValueError):

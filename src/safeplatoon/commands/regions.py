@@ -7,18 +7,19 @@ from pathlib import Path
 
 import torch
 
-from ..config import CONTROLLERS, Config, ConfigError, resolve_config
+from ..config import Config, ConfigError, resolve_config
 from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_output_folder, write_json
+from ..methods import METHOD_IDS
 
 
 def parse_controllers(text: str) -> list[str]:
     names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in names if x not in CONTROLLERS]
+    bad = [x for x in names if x not in METHOD_IDS]
     if not names or bad:
-        allowed = ", ".join(CONTROLLERS)
+        allowed = ", ".join(METHOD_IDS)
         raise ConfigError(f"field 'controllers': got {text!r}; allowed: comma-separated names from {allowed}")
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {text!r}; names must be distinct")

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from ..config import CONTROLLERS, Config, build_config
+from ..config import Config, build_config
 from ..conformal import conformal_config, fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
@@ -35,17 +35,12 @@ from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
 from ..io import atomic_open, check_output_folder, write_json
 from ..marl.config import mappo_config
 from ..marl.mappo import train
-from ..marl.policy import shipped_policy_path
+from ..marl.policy import shipped_log_path
+from ..methods import BENCHMARK, REGISTRY
 
-METHODS = CONTROLLERS
+METHODS = BENCHMARK  # M1-M5, the rows of every table
+LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
-NAMES = {
-    "m1": "pure car-following",
-    "m2": "MARL w/o safety",
-    "m3": "safe-MARL non-cooperative",
-    "m4": "safe-MARL w/o CP",
-    "m5": "safe-MARL with CP",
-}
 
 
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict[str, Path]:
@@ -63,7 +58,7 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     tcfg = cfg.model_copy(update={"mappo": {**cfg.mappo, "predictor_file": str(pfile)}})
     mcfg = mappo_config(tcfg, {"episodes": 7 if quick else None, "tensorboard": False})
     paths = {}
-    for m in METHODS[1:]:
+    for m in LEARNED:
         t0 = time.perf_counter()
         paths[m] = train(tcfg, mcfg, m, 0, work / m, progress=False)
         log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {paths[m]}")
@@ -76,14 +71,13 @@ def _controllers(
     if not retrain:
         return {m: make_controller(m, cfg, None) for m in METHODS}
     paths = retrain_all(cfg, work, quick=quick, log=log)
-    out: dict[str, Controller] = {"m1": make_controller("m1", cfg, None)}
-    for m in METHODS[1:]:
-        out[m] = make_controller(m, cfg, check_checkpoint(str(paths[m])))
-    return out
+    return {
+        m: make_controller(m, cfg, check_checkpoint(str(paths[m])) if m in paths else None) for m in METHODS
+    }
 
 
 def _shipped_logs() -> dict[str, Path]:
-    return {m: shipped_policy_path(m).with_name(f"{m}.log.csv") for m in METHODS[1:]}
+    return {m: shipped_log_path(m) for m in LEARNED}
 
 
 def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
@@ -142,7 +136,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     t0 = time.perf_counter()
     pfile = work / "predictor.pt" if retrain else None
     fig2, coverage = conformal_figure(cfg, fig_dir / "fig2_conformal.png", pfile, quick=quick)
-    logs = {m: work / m / "log.csv" for m in METHODS[1:]} if retrain else _shipped_logs()
+    logs = {m: work / m / "log.csv" for m in LEARNED} if retrain else _shipped_logs()
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
@@ -248,7 +242,7 @@ def _report(
     for m in METHODS:
         p = PAPER_TABLE[m]
         L.append(
-            f"| {m.upper()} {NAMES[m]} | {p['avg_time_headway']:.2f} | {table[m]['avg_time_headway']:.2f} "
+            f"| {REGISTRY[m].label} | {p['avg_time_headway']:.2f} | {table[m]['avg_time_headway']:.2f} "
             f"| {p['aave']:.2f} | {table[m]['aave']:.2f} |"
         )
     L += [

@@ -11,6 +11,7 @@ import torch
 from ..config import Config, ConfigError, parse_cavs, resolve_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
+from ..methods import METHOD_IDS, get_method
 from ..rollout import RunResult, run
 from ..safety.config import safety_config
 from ..scenarios import make_scenario
@@ -76,11 +77,12 @@ def simulate_command(
         },
     )
     sc = safety_config(cfg)  # validates the safety section now
-    own = {"m3": "noncoop", "m4": "coop", "m5": "coop-cp"}.get(controller)  # policy's own layer
+    own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):
+        bare = ", ".join(m for m in METHOD_IDS if get_method(m).layer is None)
         raise ConfigError(
             f"field 'safety': controller {controller} carries its own {own} layer; "
-            "--safety applies to m1 and m2"
+            f"--safety applies to {bare}"
         )
     safety_mode = own or sc.mode
     ck = check_checkpoint(checkpoint)

@@ -1,4 +1,5 @@
-"""The controller of a benchmark method (m1..m5), from the shipped files or a checkpoint."""
+"""The controller of a registered method (:mod:`safeplatoon.methods`), from the shipped files or a
+checkpoint."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from typing import Any
 from ..config import Config, ConfigError
 from ..controllers import CarFollowingController, Controller
 from ..io import load_torch_file
+from ..methods import get_method
 
 
 def check_checkpoint(path: str | None) -> dict[str, Any] | None:
@@ -19,15 +21,23 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
     return ck
 
 
-def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None) -> Controller:
-    """The controller ``name`` (m1..m5) for this config."""
-    if name == "m1":
+def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
+    """The controller of method ``name`` for this config: the car-following CAVs (behind the
+    method's layer, if it has one), or the method's MAPPO policy from ``checkpoint``, else the
+    shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer."""
+    method = get_method(name, "controller")
+    if not method.learned:
         if checkpoint is not None:
-            raise ConfigError("field 'checkpoint': controller m1 takes no checkpoint")
-        return CarFollowingController(cfg.platoon)
+            raise ConfigError(f"field 'checkpoint': controller {name} takes no checkpoint")
+        ctrl: Controller = CarFollowingController(cfg.platoon)
+        if method.layer is None:
+            return ctrl
+        # deferred: the numba QP solver loads only for a method with a layer
+        from ..safety import with_safety
+
+        return with_safety(ctrl, cfg, cfg.safety.model_copy(update={"mode": method.safety}))
     # deferred: the MAPPO stack (and the numba QP solver behind its layer) loads only for a learned
     # method, so an m1 command starts ~0.15 s faster
     from ..marl.policy import PolicyController, load_policy
 
-    # m2..m5: a MAPPO policy from --checkpoint, else the shipped one (safeplatoon/data/policies)
     return PolicyController(checkpoint if checkpoint is not None else load_policy(name), cfg, name)

@@ -1,6 +1,7 @@
 """MAPPO with the differentiable CBF safety layer in the loop (benchmarks M2-M5).
 
-- :mod:`.config`: :class:`MAPPOConfig` (config section ``mappo``) and the methods;
+- :mod:`.config`: :class:`MAPPOConfig` (config section ``mappo``); the methods M2-M5 are in
+  :mod:`safeplatoon.methods`;
 - :mod:`.mappo`: the algorithm (:class:`MAPPOTrainer`, :func:`train`), one file top to bottom;
 - :mod:`.networks`, :mod:`.normalizers`, :mod:`.buffer`: actor/critic, running normalisers,
   rollout storage and GAE;
@@ -11,18 +12,17 @@
 The ``safeplatoon train`` command is :mod:`safeplatoon.commands.train`.
 """
 
-from .config import METHODS, SAFETY_MODE, MAPPOConfig, mappo_config
+from .config import MAPPOConfig, mappo_config
 from .mappo import MAPPOTrainer, train
-from .policy import PolicyController, load_policy, shipped_policy_path
+from .policy import PolicyController, load_policy, shipped_log_path, shipped_policy_path
 
 __all__ = [
-    "METHODS",
-    "SAFETY_MODE",
     "MAPPOConfig",
     "MAPPOTrainer",
     "PolicyController",
     "load_policy",
     "mappo_config",
+    "shipped_log_path",
     "shipped_policy_path",
     "train",
 ]

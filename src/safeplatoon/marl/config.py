@@ -1,4 +1,5 @@
-"""The ``mappo`` config section (:class:`MAPPOConfig`) and the four trained methods M2-M5.
+"""The ``mappo`` config section (:class:`MAPPOConfig`); the trained methods are in
+:mod:`safeplatoon.methods`.
 
 Every field says where its default comes from: ``[paper IV-A]`` (the paper's MARL training
 settings), ``[SPEC default]`` (SPEC.md section 5), ``[MAPPO]`` (Yu et al. 2022, "The Surprising
@@ -22,11 +23,6 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from ..config import Config, ConfigError, format_validation_error
-
-Method = Literal["m2", "m3", "m4", "m5"]
-METHODS: tuple[str, ...] = ("m2", "m3", "m4", "m5")
-# Safety-layer mode of each method (SPEC.md section 4): None = no layer.
-SAFETY_MODE: dict[str, str | None] = {"m2": None, "m3": "noncoop", "m4": "coop", "m5": "coop-cp"}
 
 
 class MAPPOConfig(BaseModel):

@@ -9,6 +9,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from ..io import atomic_open
+from ..methods import BENCHMARK, REGISTRY
+from .policy import shipped_log_path
 
 
 def _fmt(v: object) -> object:
@@ -36,11 +38,9 @@ def read_log_csv(path: str | Path) -> dict[str, list[float]]:
 
 
 def shipped_logs() -> dict[str, Path]:
-    """``{"M2": path, ...}``: the training logs shipped with the policies (for Fig. 7)."""
-    from importlib import resources
-
-    base = Path(str(resources.files("safeplatoon") / "data" / "policies"))
-    paths = {m.upper(): base / f"{m}.log.csv" for m in ("m2", "m3", "m4", "m5")}
+    """``{"M2": path, ...}``: the training logs shipped with the learned benchmark policies
+    (for Fig. 7)."""
+    paths = {m.upper(): shipped_log_path(m) for m in BENCHMARK if REGISTRY[m].learned}
     return {k: p for k, p in paths.items() if p.is_file()}
 
 

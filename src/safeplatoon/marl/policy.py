@@ -17,9 +17,10 @@ from torch import Tensor
 
 from ..config import Config, ConfigError, PlatoonConfig
 from ..env import observation
+from ..methods import LEARNED, get_method
 from ..view import CAVView, Layout
 from .checkpoint import load_checkpoint, validate_checkpoint
-from .config import METHODS, MAPPOConfig
+from .config import MAPPOConfig
 from .networks import Actor
 from .normalizers import RunningMeanStd
 from .safety_head import SafeAction, SafetyHead
@@ -28,13 +29,26 @@ from .safety_head import SafeAction, SafetyHead
 _LAYOUT_FIELDS = ("n", "cavs", "comm_ahead", "comm_behind", "s_star", "v_star", "dt")
 
 
+def _shipped(name: str) -> Path:
+    return Path(str(resources.files("safeplatoon") / "data" / "policies" / name))
+
+
 def shipped_policy_path(method: str) -> Path:
-    """Path of the shipped policy of ``method`` in the package data."""
-    return Path(str(resources.files("safeplatoon") / "data" / "policies" / f"{method}.pt"))
+    """Path of the shipped policy of the learned ``method`` (registry ``policy_file``)."""
+    m = get_method(method)
+    if m.policy_file is None:
+        raise ConfigError(f"field 'method': {method} is not a learned method; allowed: {', '.join(LEARNED)}")
+    return _shipped(m.policy_file)
+
+
+def shipped_log_path(method: str) -> Path:
+    """Path of the shipped training log (``log.csv``) of the learned ``method``'s policy."""
+    return shipped_policy_path(method).with_name(get_method(method).log_file or "")
 
 
 def load_policy(method: str, path: str | Path | None = None) -> dict[str, Any]:
-    """Load ``path`` (default: the shipped policy of ``method``) and validate it."""
+    """Load ``path`` (default: the shipped policy of ``method``, registry ``policy_file``) and
+    validate it."""
     if path is None:
         path = shipped_policy_path(method)
         if not path.is_file():
@@ -45,17 +59,22 @@ def load_policy(method: str, path: str | Path | None = None) -> dict[str, Any]:
 
 
 class PolicyController:
-    """Deterministic safe MAPPO policy; ``name`` is the method (m2..m5)."""
+    """Deterministic safe MAPPO policy of a learned method (registry: m2..m5 and their variants).
+
+    ``method``: the registered method it runs as (default: the checkpoint's); the checkpoint must
+    hold that method's ``policy``, and the layer is the method's (a variant may run another
+    method's weights behind another layer)."""
 
     def __init__(self, ck: dict[str, Any], cfg: Config, method: str | None = None) -> None:
         ck = validate_checkpoint(ck, "the checkpoint")
         got = ck["method"]
-        if got not in METHODS:
+        if got not in LEARNED:
             raise ConfigError(f"field 'checkpoint': unknown method {got!r} in the checkpoint")
-        if method is not None and got != method:
+        name = got if method is None else method
+        if get_method(name).policy != got:
             raise ConfigError(f"field 'checkpoint': the checkpoint holds a {got} policy, not {method}")
         check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon)
-        self.name = got
+        self.name = name
         self.cfg = cfg
         mcfg = MAPPOConfig.model_validate(ck["mappo"])
         self.layout = Layout.from_config(cfg.platoon)
@@ -64,7 +83,7 @@ class PolicyController:
             dims["obs_dim"], mcfg.hidden, mcfg.activation, mcfg.init_log_std, torch.Generator()
         )
         # the layer is built for the *current* config (scenario, safety settings) with the trained gains
-        self.head = SafetyHead(got, cfg)
+        self.head = SafetyHead(name, cfg)
         try:
             self.actor.load_state_dict(ck["actor"])
             self.head.load_state_dict(ck["safety"])

@@ -29,10 +29,11 @@ from torch import Tensor, nn
 
 from ..config import Config, ConfigError
 from ..conformal import default_predictor_path, load_default_predictor, load_predictor
+from ..methods import get_method
 from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
 from ..safety import CBFLayer, safety_config
 from ..view import CAVView
-from .config import SAFETY_MODE, mappo_config
+from .config import mappo_config
 
 
 @dataclass
@@ -62,7 +63,7 @@ class SafetyHead(nn.Module):
     def __init__(self, method: str, cfg: Config) -> None:
         super().__init__()
         self.method = method
-        self.mode = SAFETY_MODE[method]
+        self.mode = get_method(method).layer  # None: no layer
         self.layer: nn.Module | None = None
         predictor, info = self._predictor(cfg)
         self.predictor: AccelerationPredictor = predictor
@@ -81,8 +82,10 @@ class SafetyHead(nn.Module):
             return load_default_predictor(cfg.platoon), {
                 "kind": "conformal", **_file_info(default_predictor_path())}
         except ConfigError as exc:
-            if self.method == "m5":
-                raise ConfigError(f"field 'method': m5 needs the shipped predictor: {exc}") from None
+            if self.mode == "coop-cp":
+                raise ConfigError(
+                    f"field 'method': {self.method} needs the shipped predictor: {exc}"
+                ) from None
         return LastAccelerationPredictor(), {"kind": "last-acceleration", **_file_info(None)}
 
     def predict(self, view: CAVView) -> Prediction:

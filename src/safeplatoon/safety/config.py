@@ -12,10 +12,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from ..config import Config, ConfigError, format_validation_error
+from ..config import SAFETY_MODES, Config, ConfigError, SafetyMode, format_validation_error
 
-SafetyMode = Literal["none", "noncoop", "coop", "coop-cp"]
-SAFETY_MODES: tuple[str, ...] = ("none", "noncoop", "coop", "coop-cp")
+__all__ = ["SAFETY_MODES", "SafetyConfig", "SafetyMode", "safety_config"]
 
 
 class SafetyConfig(BaseModel):

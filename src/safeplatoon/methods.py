@@ -1,0 +1,128 @@
+"""The benchmark methods (paper Sec. IV; SPEC.md section 4): the one registry every command,
+the evaluation, the training logs and the figures read.
+
+A :class:`Method` says what a method *is*: its id and name, the safety layer behind its nominal
+controller, whether that controller is a learned (MAPPO) policy and which policy it runs. The
+CLI choices, ``reproduce``'s tables, the shipped files and the training-curve labels all come
+from :data:`REGISTRY`.
+
+Adding a method is one entry in :data:`REGISTRY`. A *variant* of an existing method is
+``base.variant(id, ...)``: the same method with some fields changed, e.g.
+
+- an ablation that runs M5's trained policy behind the layer without the conformal margin:
+  ``M5.variant("m5-no-econ", name="safe-MARL with CP, layer w/o E_con", safety="coop")``
+  (``policy`` stays ``"m5"``: it loads ``m5.pt``);
+- a separately trained policy: ``M5.variant("m5-robust", name="...", policy="m5-robust")``
+  (``safeplatoon train --method m5-robust`` trains it; it ships as ``m5-robust.pt``).
+
+Variants are not part of the paper's benchmark set (:data:`BENCHMARK`, the M1-M5 rows of
+``reproduce``) unless they say ``benchmark=True``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from .config import SAFETY_MODES, ConfigError
+
+ControllerKind = Literal["car-following", "mappo"]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One benchmark method.
+
+    ``safety``: the CBF layer behind the nominal controller (``none`` / ``noncoop`` / ``coop`` /
+    ``coop-cp``, :class:`~safeplatoon.config.SafetyConfig` ``mode``); for a learned method it is
+    also the layer it is trained with (SPEC 4: M2-M5 are each trained with their own layer).
+    ``controller``: ``car-following`` (CAVs drive the HDV model, M1) or ``mappo`` (a trained
+    policy). ``policy``: id of the trained policy it runs (its checkpoint's ``method`` and the
+    shipped ``data/policies/<policy>.pt``); ``None`` for an unlearned method.
+    """
+
+    id: str
+    name: str
+    safety: str
+    controller: ControllerKind
+    policy: str | None = None
+    benchmark: bool = False  # one of the paper's M1-M5 (the rows of reproduce's tables)
+    base: str | None = None  # the method this one is a variant of
+
+    def __post_init__(self) -> None:
+        if self.safety not in SAFETY_MODES:
+            raise ValueError(f"method {self.id}: safety {self.safety!r} not in {SAFETY_MODES}")
+        if (self.controller == "mappo") != (self.policy is not None):
+            raise ValueError(f"method {self.id}: a policy is given exactly for a learned method")
+
+    @property
+    def label(self) -> str:
+        """``"M1 pure car-following"``: id and name, as the report and the figures print them."""
+        return f"{self.id.upper()} {self.name}"
+
+    @property
+    def learned(self) -> bool:
+        return self.controller == "mappo"
+
+    @property
+    def trainable(self) -> bool:
+        """``safeplatoon train --method`` trains it (its policy is its own)."""
+        return self.learned and self.policy == self.id
+
+    @property
+    def layer(self) -> str | None:
+        """The safety mode, ``None`` for no layer."""
+        return None if self.safety == "none" else self.safety
+
+    @property
+    def policy_file(self) -> str | None:
+        """File name of the shipped policy (under ``safeplatoon/data/policies``)."""
+        return None if self.policy is None else f"{self.policy}.pt"
+
+    @property
+    def log_file(self) -> str | None:
+        """File name of the shipped training log of the policy (paper Fig. 7)."""
+        return None if self.policy is None else f"{self.policy}.log.csv"
+
+    def variant(self, id: str, **changes: object) -> Method:
+        """This method with ``changes`` (not a benchmark method unless ``benchmark=True``)."""
+        return dataclasses.replace(self, id=id, base=self.id, **{"benchmark": False, **changes})
+
+
+M1 = Method("m1", "pure car-following", "none", "car-following", benchmark=True)
+M2 = Method("m2", "MARL w/o safety", "none", "mappo", policy="m2", benchmark=True)
+M3 = Method("m3", "safe-MARL non-cooperative", "noncoop", "mappo", policy="m3", benchmark=True)
+M4 = Method("m4", "safe-MARL w/o CP", "coop", "mappo", policy="m4", benchmark=True)
+M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmark=True)
+
+
+def _index(*methods: Method) -> dict[str, Method]:
+    out: dict[str, Method] = {}
+    for m in methods:
+        if m.id in out:
+            raise ValueError(f"method id {m.id!r} registered twice")
+        out[m.id] = m
+    for m in out.values():
+        if m.policy is not None and m.policy not in out:
+            raise ValueError(f"method {m.id}: runs the policy of unknown method {m.policy!r}")
+    return out
+
+
+# Every method, in the order the CLI and the report list them. One entry per method or variant.
+REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5)
+
+METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)
+BENCHMARK: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.benchmark)
+LEARNED: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.learned)
+TRAINABLE: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.trainable)
+
+
+def get_method(method_id: str, field: str = "method") -> Method:
+    """The registered method ``method_id``; an unknown id is one :class:`ConfigError` line."""
+    try:
+        return REGISTRY[method_id]
+    except KeyError:
+        raise ConfigError(
+            f"field '{field}': got {method_id!r}; allowed: {', '.join(METHOD_IDS)}"
+        ) from None

@@ -1,0 +1,56 @@
+"""The method registry (safeplatoon.methods): SPEC section 4, and a variant is one entry."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from safeplatoon.config import build_config
+from safeplatoon.evaluation.controllers import make_controller
+from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_policy_path
+from safeplatoon.methods import BENCHMARK, LEARNED, M1, M5, METHOD_IDS, REGISTRY, TRAINABLE, Method, _index
+from safeplatoon.rollout import run
+
+
+def test_registry_is_the_spec_table() -> None:
+    # SPEC section 4 / paper Sec. IV, written out independently of the registry
+    spec = {"m1": ("none", False), "m2": ("none", True), "m3": ("noncoop", True),
+            "m4": ("coop", True), "m5": ("coop-cp", True)}
+    assert BENCHMARK == tuple(spec) and METHOD_IDS[:5] == tuple(spec)
+    assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
+    assert LEARNED == TRAINABLE == ("m2", "m3", "m4", "m5")
+    assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
+    for m in LEARNED:
+        assert shipped_policy_path(m).name == f"{m}.pt" and shipped_log_path(m).name == f"{m}.log.csv"
+
+
+def test_bad_entries_are_refused() -> None:
+    with pytest.raises(ValueError, match="safety"):
+        Method("x", "x", "fast", "car-following")
+    with pytest.raises(ValueError, match="policy"):
+        Method("x", "x", "none", "mappo")
+    with pytest.raises(ValueError, match="twice"):
+        _index(M1, M1)
+    with pytest.raises(ValueError, match="unknown method"):
+        _index(M1, M5.variant("m5-x"))  # its policy m5 is not registered
+
+
+def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
+    """M5's trained policy behind the layer without the conformal margin (the E_con ablation)."""
+    v = M5.variant("m5-no-econ", name="safe-MARL with CP, layer w/o E_con", safety="coop")
+    assert (v.base, v.policy, v.benchmark, v.trainable, v.policy_file) == ("m5", "m5", False, False, "m5.pt")
+    monkeypatch.setitem(REGISTRY, v.id, v)
+    cfg = build_config({"platoon": {"steps": 60}, "scenario": {"name": "brake"}})
+    ctrl = make_controller(v.id, cfg)
+    assert isinstance(ctrl, PolicyController) and ctrl.name == v.id and ctrl.head.mode == "coop"
+    m5 = make_controller("m5", cfg)
+    assert m5.head.mode == "coop-cp"
+    # same weights, only the margin differs: the bound the ablation's layer sees is zero
+    assert all(torch.equal(a, b) for a, b in zip(ctrl.actor.state_dict().values(),
+                                                 m5.actor.state_dict().values(), strict=True))
+    view = run(cfg, ctrl, batch_size=1, record=True)
+    assert view.trajectory is not None
+    # M1 behind a layer is one entry too: the factory wraps the car-following CAVs
+    c = M1.variant("m1-coop", name="car-following + cooperative layer", safety="coop")
+    monkeypatch.setitem(REGISTRY, c.id, c)
+    assert make_controller(c.id, cfg).layer.mode == "coop"
