@@ -251,11 +251,10 @@ def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Callable[[int], tuple[torch.T
     """The M5 trainer's layer and a sampler of ``B`` (u_RL, view, prediction) triples drawn from
     one of its rollouts (after one update), i.e. what a PPO minibatch hands the layer."""
     from safeplatoon.config import build_config
-    from safeplatoon.marl import mappo_config
     from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
 
     cfg = build_config({"mappo": {"tensorboard": False, "threads": torch.get_num_threads()}})
-    mc = mappo_config(cfg)
+    mc = cfg.mappo
     with reproducible(mc.threads), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = MAPPOTrainer(cfg, mc, "m5", seed)

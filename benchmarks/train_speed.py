@@ -18,14 +18,13 @@ import json
 import time
 
 from safeplatoon.config import build_config
-from safeplatoon.marl import mappo_config
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
 
 
 def measure(method: str, updates: int, envs: int | None, threads: int) -> dict[str, float]:
     over = {"tensorboard": False, "threads": threads, **({"envs": envs} if envs else {})}
     cfg = build_config({"mappo": over})
-    mc = mappo_config(cfg)
+    mc = cfg.mappo
     with reproducible(mc.threads):
         t0 = time.perf_counter()
         tr = MAPPOTrainer(cfg, mc, method, 0)

@@ -1,10 +1,16 @@
-"""Run the real ``safeplatoon`` console script as a user would."""
+"""Run ``safeplatoon`` as a user would: the real console script in a subprocess
+(:func:`safeplatoon`), or its entry point :func:`safeplatoon.cli.main` in this process
+(:func:`safeplatoon_inprocess`: the same code path minus the ~1 s of interpreter and torch start-up,
+for the many refusal checks)."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -17,6 +23,21 @@ def safeplatoon(
     return subprocess.run(
         [*cmd, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout, env=env, check=False
     )
+
+
+def safeplatoon_inprocess(*args: str) -> subprocess.CompletedProcess[str]:
+    """``safeplatoon.cli.main(args)`` with stdout/stderr captured and the exit code it gives."""
+    from safeplatoon.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # as PYTHONWARNINGS=ignore does for the subprocess
+        try:
+            main(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess(["safeplatoon", *args], code, out.getvalue(), err.getvalue())
 
 
 def assert_refused(res: subprocess.CompletedProcess[str], *needles: str) -> None:

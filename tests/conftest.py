@@ -1,7 +1,47 @@
+"""Shared fixtures: platoon layouts and the CLI runners of ``cli_helpers``.
+
+Thread settings are not made here: importing ``safeplatoon`` applies them
+(:mod:`safeplatoon.threads`, one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS``).
+"""
+
 from __future__ import annotations
 
-import torch
+from collections.abc import Callable
+from subprocess import CompletedProcess
+from typing import Any
 
-# one intra-op thread, as the CLI uses (safeplatoon.cli._set_threads): the tensors are small and
-# more threads only compete with the QP solver's pool on a 2-core machine
-torch.set_num_threads(1)
+import pytest
+
+import safeplatoon  # noqa: F401  (applies the package's thread settings before any test runs)
+from cli_helpers import safeplatoon as run_subprocess
+from cli_helpers import safeplatoon_inprocess
+from safeplatoon.config import PlatoonConfig
+
+# Layouts the layer, the predictor and the CLI are checked on: the paper's, several CAVs with a
+# limited range, a single CAV, a CAV in front with an asymmetric range.
+LAYOUTS: dict[str, dict[str, Any]] = {
+    "paper": {},  # n = 7, CAVs {2, 4}, whole-platoon range
+    "four-cavs-range": {"n": 9, "cavs": [2, 4, 5, 8], "comm_ahead": 2, "comm_behind": 3},
+    "one-cav": {"n": 5, "cavs": [3]},
+    "front-cav": {"n": 8, "cavs": [1, 5], "comm_ahead": 1, "comm_behind": 2},
+}
+
+Runner = Callable[..., CompletedProcess[str]]
+
+
+@pytest.fixture(params=list(LAYOUTS), ids=list(LAYOUTS))
+def layout(request: pytest.FixtureRequest) -> PlatoonConfig:
+    """Each of :data:`LAYOUTS` as a validated :class:`PlatoonConfig`."""
+    return PlatoonConfig(**LAYOUTS[request.param])
+
+
+@pytest.fixture
+def cli() -> Runner:
+    """``cli("simulate", ...)``: the CLI entry point in this process (refusal checks)."""
+    return safeplatoon_inprocess
+
+
+@pytest.fixture
+def cli_subprocess() -> Runner:
+    """``cli_subprocess("simulate", ...)``: the installed console script, as a user runs it."""
+    return run_subprocess

@@ -16,7 +16,6 @@ from safeplatoon.conformal import (
     ConformalPredictor,
     bound_trace,
     collect_rollouts,
-    conformal_config,
     conformal_index,
     conformal_threshold,
     coverage_report,
@@ -150,7 +149,7 @@ def test_oracle_predictor_gives_zero_scores_and_zero_margin() -> None:
 
 
 def test_conformal_config_defaults_and_one_line_errors() -> None:
-    c = conformal_config(Config())
+    c = Config().conformal
     assert (c.eps, c.lr, c.share) == (0.01, 1e-3, "vehicle")
     assert c.scenario.name == "training"
     for bad, field in (
@@ -161,7 +160,7 @@ def test_conformal_config_defaults_and_one_line_errors() -> None:
         ({"scenario": {"name": "nope"}}, "conformal.scenario.name"),
     ):
         with pytest.raises(ConfigError) as ei:
-            conformal_config(build_config({"conformal": bad}))
+            build_config({"conformal": bad})
         msg = str(ei.value)
         assert field in msg and "\n" not in msg
 
@@ -187,7 +186,7 @@ TINY = {
 @pytest.fixture(scope="module")
 def fitted() -> tuple[Config, ConformalConfig, ConformalPredictor]:
     cfg = build_config({**NOISY, "conformal": TINY})
-    ccfg = conformal_config(cfg)
+    ccfg = cfg.conformal
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
     return cfg, ccfg, res.predictor
 

@@ -14,7 +14,7 @@ import torch
 from safeplatoon.cli import main
 from safeplatoon.config import Config, ConfigError, build_config
 from safeplatoon.env import PlatoonVecEnv
-from safeplatoon.marl import MAPPOConfig, MAPPOTrainer, PolicyController, mappo_config, train
+from safeplatoon.marl import MAPPOConfig, MAPPOTrainer, PolicyController, train
 from safeplatoon.marl.buffer import compute_gae
 from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_checkpoint
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
@@ -40,7 +40,7 @@ TINY: dict[str, Any] = {
 
 def tiny(steps: int = 50, **mappo: Any) -> tuple[Config, MAPPOConfig]:
     cfg = build_config({"platoon": {"steps": steps}, "mappo": {**TINY, **mappo}})
-    return cfg, mappo_config(cfg)
+    return cfg, cfg.mappo
 
 
 # ---------------------------------------------------------------------------------------- GAE

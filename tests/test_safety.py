@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig
+from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.prediction import OraclePredictor, Prediction
 from safeplatoon.qp import STATUS_MAX_ITER
@@ -18,7 +18,6 @@ from safeplatoon.safety import (
     SafeController,
     SafetyConfig,
     e_con,
-    safety_config,
     share_nominal_actions,
 )
 from safeplatoon.safety import layer as layer_mod
@@ -356,13 +355,13 @@ def test_inputs_are_validated() -> None:
 
 # --------------------------------------------------------------------------- config and layouts
 def test_safety_config_validation_one_line() -> None:
-    assert safety_config({}).mode == "none"
+    assert build_config({}).safety.mode == "none"
     with pytest.raises(ConfigError, match=r"^field 'safety.mode': got 'fast'; allowed values"):
-        safety_config({"mode": "fast"})
+        build_config({"safety": {"mode": "fast"}})
     with pytest.raises(ConfigError, match=r"^field 'safety.bogus': unknown field$"):
-        safety_config({"bogus": 1})
+        build_config({"safety": {"bogus": 1}})
     with pytest.raises(ConfigError, match=r"^field 'safety.k_cap'"):
-        safety_config({"k_cap": 1.5})
+        build_config({"safety": {"k_cap": 1.5}})
 
 
 def test_gains_are_softplus_initialised() -> None:

@@ -12,7 +12,7 @@ from safeplatoon.cli import main
 from safeplatoon.config import Config, build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.prediction import OraclePredictor
-from safeplatoon.safety import CBFLayer, SafeController, e_con, safety_config
+from safeplatoon.safety import CBFLayer, SafeController, SafetyConfig, e_con
 from safeplatoon.scenarios import make_scenario
 from safeplatoon.simulator import PlatoonSimulator
 from safeplatoon.view import Layout, make_view
@@ -30,7 +30,7 @@ def _scenario2(mode: str, printed_sign: bool = False) -> dict[str, float | bool 
     lay = Layout.from_config(pc)
     ctrl = CarFollowingController(pc)
     if mode != "none":
-        layer = CBFLayer(pc, safety_config(cfg), debug=True)
+        layer = CBFLayer(pc, cfg.safety, debug=True)
         ctrl = SafeController(ctrl, layer, OraclePredictor(sim, scen), share_nominal=True)
     ctrl.reset(1)
     min_h5 = min_s = float("inf")
@@ -84,7 +84,7 @@ def test_e_con_agrees_with_conformal_module() -> None:
     """The layer's E_con formula is the conformal module's, once that module is importable."""
     threshold = pytest.importorskip("safeplatoon.conformal.threshold")
     pc = build_config({}).platoon
-    layer = CBFLayer(pc, safety_config({"mode": "coop-cp"}))
+    layer = CBFLayer(pc, SafetyConfig(mode="coop-cp"))
     c1, g = layer.linear_form()
     C = torch.tensor([[0.3, 0.8], [0.0, 1.0]], dtype=torch.float64)
     assert torch.allclose(e_con(C, c1, g), threshold.e_con(C, c1, g))

@@ -11,9 +11,10 @@ field and what is allowed (:class:`ConfigError`).
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -30,7 +31,14 @@ class ConfigError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # Every section: unknown fields refused, assignments validated, and no NaN or +-inf in any
+    # float field ("Input should be a finite number", one line naming the field).
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
+
+
+# A seed: a strict int (``true`` is refused, not read as 1) in 0..2**32 - 1, the range numpy's
+# and every other generator's seeding accepts [ours].
+Seed = Annotated[int, Field(ge=0, le=2**32 - 1, strict=True)]
 
 
 class HDVParams(_Strict):
@@ -153,18 +161,220 @@ class RewardConfig(_Strict):
     ttc_floor: float = Field(1e-3, gt=0)  # [SPEC default] TTC clamped below so log is finite
 
 
+# ---------------------------------------------------------------------------- safety (SPEC 6)
+# Every field says where its default comes from. ``tau``, ``a_min`` and ``a_max`` are *not*
+# repeated here: the layer reads them from ``platoon.tau`` / ``platoon.a_min`` / ``platoon.a_max``.
+class SafetyConfig(_Strict):
+    """Cooperative CBF safety layer (paper Sec. III-B, III-D; SPEC.md section 6)."""
+
+    # [SPEC 4] none = no layer (M1/M2); noncoop = M3 (each CAV protects itself and the HDVs up to
+    # the next CAV with its own input only); coop = M4 (E_con = 0); coop-cp = M5 (conformal margin
+    # E_con on the HDV constraints, paper Eq. represent error bound).
+    mode: SafetyMode = "none"
+    # [paper Sec. IV-A] k_{i,j,CBF} of h_suf = h_i - sum_j k h_j (Eq. cbf_reduced).
+    k: float = Field(0.4, ge=0)
+    # [SPEC default] initial value of every trainable CAV gain gamma_{j,CAV} (Eq. cbf_CAV_expand).
+    gamma_cav_init: float = Field(1.0, gt=0)
+    # [SPEC default] initial value of every trainable HDV gain gamma_{i,HDV} (Eq. cbf_HDV).
+    gamma_hdv_init: float = Field(1.0, gt=0)
+    # [SPEC default] b_i, weight of sigma_i^2 in the objective (Eq. optimization objective).
+    slack_weight: float = Field(100.0, gt=0)
+    # [ours] How a CAV constraint that the actuator bounds make infeasible (hard braking ahead) is
+    # relaxed (SPEC 6 asks for a documented relaxation):
+    #  "exact"   (default): delta_j = max(0, tau a_min - (v_{j-1} - v_j) - gamma_j h_j), the
+    #            smallest shift that makes "full braking" admissible, is added to the constraint's
+    #            right-hand side in closed form. The CAV constraint stays hard otherwise, so h_j >= 0
+    #            is kept exactly whenever delta_j = 0.
+    #  "penalty": delta_j is a QP variable with cost relax_weight delta_j^2. Always feasible too,
+    #            but the constraint becomes soft: whenever it is active (even when it could be
+    #            met) delta_j = lambda_j / (2 relax_weight) > 0 leaks through, and HDV slack
+    #            pressure can push a CAV slightly into its own unsafe set.
+    relaxation: Literal["exact", "penalty"] = "exact"
+    # [ours] weight of delta_j^2 for relaxation = "penalty": 1e4 = 100 x b, so a CAV constraint
+    # yields about 100 times less than an HDV constraint (|delta| ~ |u_safe| / (tau 1e4) ~ 1e-3).
+    relax_weight: float = Field(1e4, gt=0)
+    # [ours] a step counts as relaxed for a CAV when the largest delta_j of its QP exceeds this.
+    relax_tol: float = Field(1e-6, ge=0)
+    # [SPEC 6] what to do when k |S_i| >= 1 for some HDV constraint (h_suf starts unsafe at
+    # equilibrium, h_suf* = h*(1 - k |S_i|)): "refuse" raises an error naming the layout; "scale"
+    # uses k_i = min(k, k_cap / |S_i|) for every constraint (rule applied uniformly).
+    k_rule: Literal["refuse", "scale"] = "refuse"
+    # [ours] cap on k_i |S_i| under k_rule = "scale": 0.8 = the paper's own largest value
+    # (k = 0.4, two CAVs ahead of HDVs 5-7), keeping h_suf* = 0.2 h* > 0.
+    k_cap: float = Field(0.8, gt=0, lt=1)
+    # [SPEC correction] The paper prints L_g h_suf u = - sum tau k u_j; the derivative of -k h_j with
+    # dh_j/dt = v_{j-1} - v_j - tau u_j is + tau k u_j. True reproduces the printed (wrong) sign,
+    # for the ablation only.
+    printed_sign: bool = False
+    # [ours] |u_safe| (m/s^2) of a CAV above which its step counts as an intervention: one value for
+    # the layer's counters (SafeController, PolicyController) and training's log.csv, so the counts
+    # compare. 1e-3 m/s^2 changes a velocity by 0.1 mm/s per 0.1 s step (no visible effect on the
+    # motion) and lies far above the solver's rounding (QPs with an inactive constraint return
+    # exactly 0). It is the value the shipped policies' logs and evaluation counters were made with
+    # (formerly mappo.intervention_tol; the layer's own counters used 1e-6).
+    intervention_tol: float = Field(1e-3, ge=0)
+    # [ours] CAV slots of the prediction are replaced by the other CAVs' current nominal actions
+    # (V2V intention sharing). Off by default: the paper predicts other CAVs (Sec. III-C).
+    share_nominal: bool = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "none"
+
+
+# ---------------------------------------------------------------------------- conformal (SPEC 8)
+# Predictor networks, their training, the data they are trained on and the conformal step.
+# ``[paper ...]`` printed in the paper, ``[SPEC default]`` fixed by SPEC.md, ``[ours]`` ours.
+class ConformalConfig(_Strict):
+    """Predictor networks, their training, the data they are trained on and the conformal step."""
+
+    # ---- conformal prediction (paper Sec. III-C.2)
+    eps: float = Field(0.01, gt=0, lt=1)  # [paper Sec. IV-A] failure probability eps_con
+    # ---- predictor networks (paper Sec. III-C.1, IV-A "fully connected neural networks")
+    # "vehicle": one net xi_i per vehicle in range [paper Sec. III-C.1 "for each vehicle"];
+    # "type": one net shared by all HDVs and one by all CAVs [SPEC 8 allows it].
+    share: Literal["vehicle", "type"] = "vehicle"
+    hidden: list[int] = [64, 64]  # [ours] hidden layer widths (paper gives none)
+    activation: Literal["tanh", "relu", "silu"] = "tanh"  # [ours] smooth, like the FVD law
+    lr: float = Field(1e-3, gt=0)  # [paper Sec. IV-A] Adam learning rate
+    batch_size: int = Field(512, ge=1)  # [ours]
+    max_epochs: int = Field(100, ge=1)  # [ours]
+    patience: int = Field(10, ge=1)  # [ours] epochs without validation improvement, per net
+    # ---- data (SPEC 8: rollouts under the training disturbance)
+    scenario: ScenarioConfig = ScenarioConfig()  # [SPEC 8] training disturbance by default
+    envs: int = Field(40, ge=4)  # [ours] rollouts collected (sized for a few CPU minutes)
+    steps: int | None = Field(None, ge=2)  # [SPEC 1] steps per rollout; None = platoon.steps
+    # Fractions of the rollouts per split; split by rollout, never by time step [ours].
+    train_frac: float = Field(0.6, gt=0, lt=1)  # [ours] network training
+    val_frac: float = Field(0.1, gt=0, lt=1)  # [ours] early stopping
+    cal_frac: float = Field(0.2, gt=0, lt=1)  # [paper Sec. III-C.1] D_cal
+    test_frac: float = Field(0.1, gt=0, lt=1)  # [SPEC 8] held-out coverage check
+    seed: Seed | None = None  # [ours] None = the top-level ``seed``
+    # [ours] torch intra-op threads while collecting and training (restored afterwards): these
+    # tensors are tiny, and on a loaded machine 2 threads made an Adam step 25x slower than 1.
+    threads: int = Field(1, ge=1)
+    # ---- online adaptive conformal inference (Gibbs & Candes 2021), off by default [ours]
+    adaptive: bool = False
+    aci_gamma: float = Field(0.005, gt=0, lt=1)  # [Gibbs & Candes 2021, Sec. 4] step size
+    # [ours] largest adaptive bound (m/s^2); None = a_max - a_min, the trivial bound that covers
+    # every outcome (Gibbs & Candes' "whole space" when alpha_t <= 0).
+    aci_max_bound: float | None = Field(None, gt=0)
+    # ---- figure (paper Fig. 2)
+    plot_vehicle: int = Field(1, ge=1)  # [paper Fig. 2] HDV 1
+    plot_seconds: float = Field(30.0, gt=0)  # [ours] time span shown
+
+    @field_validator("hidden")
+    @classmethod
+    def _hidden_ok(cls, v: list[int]) -> list[int]:
+        if not v or any(h < 1 for h in v):
+            raise ValueError("needs at least one hidden width, each >= 1")
+        return v
+
+    @model_validator(mode="after")
+    def _fractions(self) -> ConformalConfig:
+        total = self.train_frac + self.val_frac + self.cal_frac + self.test_frac
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"train_frac: train/val/cal/test fractions sum to {total:g}; they must sum to 1")
+        return self
+
+
+# ---------------------------------------------------------------------------- mappo (SPEC 5)
+# Every field says where its default comes from: ``[paper IV-A]`` (the paper's MARL training
+# settings), ``[SPEC default]`` (SPEC.md section 5), ``[MAPPO]`` (Yu et al. 2022, "The Surprising
+# Effectiveness of PPO in Cooperative Multi-Agent Games", for what the paper does not say) or
+# ``[ours]``.
+#
+# Budget and episode counting: an *episode* is ``platoon.steps`` (1000) steps of one environment.
+# ``episodes`` counts episodes over **all** parallel environments together, so the budget is
+# ``episodes * platoon.steps`` environment transitions (450 x 1000 = 450,000 for the paper),
+# whatever ``envs`` is. Each PPO update consumes ``batch_size`` transitions (``batch_size / envs``
+# steps of each environment), so a run makes ``ceil(episodes * steps / batch_size)`` updates
+# (220 for the paper's budget). A collision ends an episode early; the freed steps go to the next
+# episode (the budget is in transitions, not in finished episodes).
+class MAPPOConfig(_Strict):
+    """MAPPO hyper-parameters (paper Sec. III-A, IV-A; SPEC.md section 5)."""
+
+    # ---- budget and data collection
+    episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see above)
+    envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
+    batch_size: int = Field(2048, ge=2)  # [paper IV-A] transitions (env steps) per PPO update
+    # ---- PPO
+    actor_lr: float = Field(3e-4, gt=0)  # [paper IV-A]
+    critic_lr: float = Field(3e-4, gt=0)  # [paper IV-A]
+    lr_decay: Literal["linear", "none"] = "linear"  # [paper IV-A] linear decay to 0 over the run
+    # CBF gains' learning rate; they are their own param group in the actor's Adam and decay with
+    # it. None = actor_lr [ours].
+    cbf_lr: float | None = Field(None, gt=0)
+    gamma: float = Field(0.99, gt=0, le=1)  # [SPEC default] discount (paper silent)
+    gae_lambda: float = Field(0.95, ge=0, le=1)  # [paper IV-A] "decay factor for the advantage"
+    clip: float = Field(0.2, gt=0)  # [paper IV-A] PPO ratio clip epsilon
+    epochs: int = Field(10, ge=1)  # [SPEC default] paper's "experience replay buffer size 10"
+    minibatches: int = Field(4, ge=1)  # [ours; MAPPO uses 1-4] minibatches per epoch
+    value_norm: bool = True  # [MAPPO] ValueNorm (running mean/std of returns, debiased EMA)
+    value_norm_beta: float = Field(0.99999, gt=0, lt=1)  # [MAPPO] ValueNorm EMA factor
+    adv_norm: bool = True  # [MAPPO] advantage normalisation over the batch
+    entropy_coef: float = Field(0.01, ge=0)  # [MAPPO] entropy bonus
+    value_coef: float = Field(1.0, gt=0)  # [MAPPO] value_loss_coef
+    value_clip: float | None = Field(0.2, gt=0)  # [MAPPO] value clipping (= clip); None = off
+    max_grad_norm: float | None = Field(10.0, gt=0)  # [MAPPO] grad-norm clipping; None = off
+    adam_eps: float = Field(1e-5, gt=0)  # [MAPPO] opti_eps
+    # ---- networks
+    hidden: list[int] = Field(default_factory=lambda: [64, 64])  # [MAPPO] hidden_size 64
+    activation: Literal["tanh", "relu"] = "tanh"  # [ours] (MAPPO: ReLU; CleanRL: tanh)
+    init_log_std: float = 0.0  # [MAPPO] state-independent log-std, std = 1 m/s^2 at start
+    obs_norm: bool = True  # [ours/MAPPO feature norm] running mean/std of obs and critic state
+    obs_clip: float = Field(10.0, gt=0)  # [ours, CleanRL] clip of normalised inputs
+    # ---- predictor
+    # conformal predictor file for M3-M5; None = the shipped default (data/predictors/default.pt)
+    # [ours: `reproduce --retrain` trains its own and points here]
+    predictor_file: str | None = None
+    # ---- bookkeeping
+    checkpoint_every: int = Field(10, ge=1)  # [ours] updates between checkpoints
+    threads: int = Field(1, ge=1, le=64)  # [ours] torch threads (part of the reproducibility)
+    tensorboard: bool = True  # [ours] also write TensorBoard events
+
+    @model_validator(mode="after")
+    def _check(self) -> MAPPOConfig:
+        if self.batch_size % self.envs:
+            raise ValueError(
+                f"envs: {self.envs} does not divide batch_size {self.batch_size}; "
+                "allowed: a divisor of batch_size, e.g. 1, 2, 4, 8, 16"
+            )
+        if (self.batch_size // self.envs) < 1:
+            raise ValueError("envs: more environments than batch_size")
+        if self.minibatches > self.batch_size:
+            raise ValueError(f"minibatches: at most batch_size ({self.batch_size})")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError("hidden: a non-empty list of positive layer widths")
+        return self
+
+    @property
+    def rollout_steps(self) -> int:
+        """Steps of each environment per update (``batch_size / envs``)."""
+        return self.batch_size // self.envs
+
+    def num_updates(self, episode_steps: int) -> int:
+        """PPO updates of the whole run: ``ceil(episodes * episode_steps / batch_size)``."""
+        return math.ceil(self.episodes * episode_steps / self.batch_size)
+
+    @classmethod
+    def from_checkpoint(cls, data: dict[str, Any]) -> MAPPOConfig:
+        """The ``mappo`` section stored in a checkpoint. Checkpoints written before the one
+        ``safety.intervention_tol`` still hold ``intervention_tol`` (1e-3, today's default there)."""
+        return cls.model_validate({k: v for k, v in data.items() if k != "intervention_tol"})
+
+
 class Config(_Strict):
-    """Top-level configuration; later modules add their own sections."""
+    """Top-level configuration: every section is a typed model, validated once by
+    :func:`build_config` (there are no free-form sections to check later)."""
 
     platoon: PlatoonConfig = PlatoonConfig()
     scenario: ScenarioConfig = ScenarioConfig()
     reward: RewardConfig = RewardConfig()
-    seed: int = Field(0, ge=0)
-    # Extension sections (safety, conformal, mappo, ...) are free-form here and validated by
-    # the module that owns them, so this file never needs to know their fields.
-    safety: dict[str, Any] = {}
-    conformal: dict[str, Any] = {}
-    mappo: dict[str, Any] = {}
+    seed: Seed = 0  # [ours] 0..2**32 - 1, a strict int
+    safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
+    conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
+    mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training
 
 
 def format_validation_error(err: ValidationError, prefix: str = "") -> str:

@@ -8,11 +8,10 @@ from pathlib import Path
 
 from ..config import ConfigError, resolve_config
 from ..conformal.calibrate import fit_predictor, plot_conformal
-from ..conformal.config import QUICK, conformal_config
+from ..conformal.config import QUICK
 from ..conformal.data import VehicleSet
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import check_output_folder, write_json
-from ..scenarios import make_scenario
 from ..view import Layout
 
 
@@ -27,10 +26,10 @@ def calibrate_command(
 ) -> None:
     """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
     ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
-    cfg = resolve_config(config_file, seed=seed)
-    ccfg = conformal_config(cfg, QUICK if quick else None)
+    quick_flags = {f"conformal.{k}": v for k, v in QUICK.items()} if quick else {}
+    cfg = resolve_config(config_file, seed=seed, **quick_flags)
+    ccfg = cfg.conformal
     ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
-    make_scenario(ccfg.scenario, cfg.platoon, 1)  # validates the data scenario now
     vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
     if ccfg.plot_vehicle not in vs.vehicles.tolist():
         raise ConfigError(
@@ -39,7 +38,8 @@ def calibrate_command(
         )
     out_dir = Path(out)
     check_output_folder(out_dir)
-    # ---- all input validated: work starts here
+    # ---- all input validated (fit_predictor builds the data scenario before its first step and
+    # refuses a bad one before any work): work starts here
     res = fit_predictor(cfg, ctrl, ccfg)
     created = not out_dir.exists()
     try:

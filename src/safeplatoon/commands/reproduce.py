@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from ..config import Config, build_config
-from ..conformal import conformal_config, fit_predictor
+from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
 from ..evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
@@ -33,7 +33,6 @@ from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
 from ..io import atomic_open, check_output_folder, write_json
-from ..marl.config import mappo_config
 from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
 from ..methods import BENCHMARK, REGISTRY
@@ -47,7 +46,7 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
     M2-M5 with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``)."""
     t0 = time.perf_counter()
-    ccfg = conformal_config(cfg, QUICK if quick else None)
+    ccfg = cfg.conformal.model_validate({**cfg.conformal.model_dump(), **QUICK}) if quick else cfg.conformal
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
     pfile = work / "predictor.pt"
     res.predictor.save(pfile)
@@ -55,8 +54,8 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
         f"predictor: C = {res.predictor.threshold:.4g} (eps {res.predictor.eps}) in "
         f"{time.perf_counter() - t0:.0f} s -> {pfile}"
     )
-    tcfg = cfg.model_copy(update={"mappo": {**cfg.mappo, "predictor_file": str(pfile)}})
-    mcfg = mappo_config(tcfg, {"episodes": 7 if quick else None, "tensorboard": False})
+    tcfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(pfile)})})
+    mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
     paths = {}
     for m in LEARNED:
         t0 = time.perf_counter()

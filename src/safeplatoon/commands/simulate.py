@@ -13,8 +13,6 @@ from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
 from ..methods import METHOD_IDS, get_method
 from ..rollout import RunResult, run
-from ..safety.config import safety_config
-from ..scenarios import make_scenario
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -76,7 +74,7 @@ def simulate_command(
             "safety.mode": safety,
         },
     )
-    sc = safety_config(cfg)  # validates the safety section now
+    sc = cfg.safety
     own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):
         bare = ", ".join(m for m in METHOD_IDS if get_method(m).layer is None)
@@ -91,11 +89,10 @@ def simulate_command(
         from ..safety import with_safety  # deferred: the numba QP solver loads only with a layer
 
         ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
-    scen = make_scenario(cfg.scenario, cfg.platoon, 1, dtype=torch.float64)  # validates now
     out_dir = Path(out)
     check_output_folder(out_dir)
-    # ---- all input validated: work starts here
-    del scen  # run() rebuilds it on the simulator's seeded generator
+    # ---- the config is validated; run() refuses a bad scenario (e.g. a replay trace) before its
+    # first step, and nothing is written before it returns
     res = run(cfg, ctrl, batch_size=1, record=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))

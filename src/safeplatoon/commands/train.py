@@ -13,8 +13,7 @@ from typing import Any
 from ..config import ConfigError, build_config, resolve_config
 from ..io import check_output_folder
 from ..marl.checkpoint import load_checkpoint
-from ..marl.config import mappo_config
-from ..marl.mappo import MAPPOTrainer, train
+from ..marl.mappo import train
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -39,12 +38,12 @@ def train_command(
         cfg = build_config(ck["config"])
         if config_file is not None:
             given = resolve_config(config_file, seed=cfg.seed)
-            if given.model_dump(mode="json") != ck["config"]:
+            if given.model_dump(mode="json") != cfg.model_dump(mode="json"):
                 raise ConfigError(
                     f"field 'config': differs from the configuration of the run in {str(out_dir)!r} "
                     "(a resumed run keeps its settings)"
                 )
-        mcfg = mappo_config(cfg)
+        mcfg = cfg.mappo
         _check_same("method", method, ck["method"], out_dir)
         _check_same("seed", seed, ck["seed"], out_dir)
         _check_same("episodes", episodes, mcfg.episodes, out_dir)
@@ -56,9 +55,9 @@ def train_command(
                 f"field 'out': {str(out_dir)!r} already holds a training run; use --resume or another --out"
             )
         cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
-        mcfg = mappo_config(cfg)
+        mcfg = cfg.mappo
         run_seed = cfg.seed
-        MAPPOTrainer(cfg, mcfg, method, run_seed)  # builds env, layer, predictor: refuses now
-    # ---- all input validated: work starts here
+    # ---- the config is validated; train() builds the trainer (environments, layer, predictor),
+    # which refuses a bad layout or predictor file, before it creates or writes anything in out
     path = train(cfg, mcfg, method, run_seed, out_dir, resume=resume, progress=progress)
     print(f"{method}: trained {mcfg.episodes} episodes (seed {run_seed}, {mcfg.envs} envs) -> {path}")

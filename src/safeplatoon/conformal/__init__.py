@@ -18,7 +18,7 @@ from .calibrate import (
     fit_predictor,
     recalibrate_for_controller,
 )
-from .config import ConformalConfig, conformal_config
+from .config import ConformalConfig
 from .data import RolloutData, VehicleSet, collect_rollouts, split_envs
 from .predictor import (
     ConformalPredictor,
@@ -43,7 +43,6 @@ __all__ = [
     "VehicleSet",
     "bound_trace",
     "collect_rollouts",
-    "conformal_config",
     "conformal_index",
     "conformal_threshold",
     "coverage_report",

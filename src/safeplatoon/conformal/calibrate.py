@@ -27,7 +27,7 @@ from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..rollout import run
 from ..view import CAVView, Layout
-from .config import ConformalConfig, conformal_config
+from .config import ConformalConfig
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
 from .nets import EnsembleMLP, TrainData, train_ensemble
 from .predictor import ConformalPredictor
@@ -91,7 +91,7 @@ def fit_predictor(
     (or per type), calibrate ``C`` on the calibration rollouts, measure coverage on the test ones.
 
     ``init``: warm start from this predictor's nets (same layout and sharing)."""
-    ccfg = ccfg or conformal_config(cfg)
+    ccfg = ccfg or cfg.conformal
     with _threads(ccfg.threads):
         return _fit(cfg, controller, ccfg, data, init)
 

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from ..config import Config
-from ..conformal import collect_rollouts, conformal_config, coverage_report, load_predictor
+from ..conformal import collect_rollouts, coverage_report, load_predictor
 from ..conformal.calibrate import plot_conformal
 from ..conformal.predictor import default_predictor_path
 from ..controllers import CarFollowingController
@@ -24,7 +24,7 @@ def conformal_figure(
     predictor never saw), with the empirical coverage of its bound on them."""
     pfile = predictor_file or default_predictor_path()
     pred = load_predictor(pfile, cfg.platoon)
-    ccfg = conformal_config(cfg)
+    ccfg = cfg.conformal
     envs = 2 if quick else 8
     data = collect_rollouts(
         cfg, CarFollowingController(cfg.platoon), ccfg, envs=envs, steps=cfg.platoon.steps, seed=seed

@@ -12,6 +12,7 @@ in m/s^2 x s.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,8 @@ def parse_range(text: str | None, field: str, default: tuple[float, float]) -> t
         lo, hi = float(lo_s), float(hi_s)
     except ValueError:
         raise ConfigError(f"field '{field}': got {text!r}; allowed: LO:HI with numbers, e.g. 1:8") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ConfigError(f"field '{field}': got {text!r}; allowed: LO:HI with finite numbers")
     if not (0 <= lo < hi):
         raise ConfigError(f"field '{field}': got {text!r}; allowed: 0 <= LO < HI")
     return lo, hi

@@ -12,7 +12,7 @@
 The ``safeplatoon train`` command is :mod:`safeplatoon.commands.train`.
 """
 
-from .config import MAPPOConfig, mappo_config
+from .config import MAPPOConfig
 from .mappo import MAPPOTrainer, train
 from .policy import PolicyController, load_policy, shipped_log_path, shipped_policy_path
 
@@ -21,7 +21,6 @@ __all__ = [
     "MAPPOTrainer",
     "PolicyController",
     "load_policy",
-    "mappo_config",
     "shipped_log_path",
     "shipped_policy_path",
     "train",

@@ -169,7 +169,7 @@ class MAPPOTrainer:
         finished: list[Tensor] = []
         n_int = n_rel = n_col = 0
         r_g = r_l = 0.0
-        tol = self.mcfg.intervention_tol
+        tol = self.cfg.safety.intervention_tol
         log_std = self.actor.log_std
         for t in range(T):
             view = self.view

@@ -76,7 +76,7 @@ class PolicyController:
         check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon)
         self.name = name
         self.cfg = cfg
-        mcfg = MAPPOConfig.model_validate(ck["mappo"])
+        mcfg = MAPPOConfig.from_checkpoint(ck["mappo"])
         self.layout = Layout.from_config(cfg.platoon)
         dims = ck["dims"]
         self.actor = Actor(
@@ -93,7 +93,7 @@ class PolicyController:
             one = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise ConfigError(f"field 'checkpoint': weights do not fit this policy ({one})") from None
         self.actor.eval()
-        self.tol = mcfg.intervention_tol
+        self.tol = cfg.safety.intervention_tol
         self.trained_predictor = ck["predictor"]
         self._B = 0
         self._relaxed = torch.zeros(0, dtype=torch.long)

@@ -31,9 +31,8 @@ from ..config import Config, ConfigError
 from ..conformal import default_predictor_path, load_default_predictor, load_predictor
 from ..methods import get_method
 from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
-from ..safety import CBFLayer, safety_config
+from ..safety import CBFLayer
 from ..view import CAVView
-from .config import mappo_config
 
 
 @dataclass
@@ -69,13 +68,13 @@ class SafetyHead(nn.Module):
         self.predictor: AccelerationPredictor = predictor
         self.predictor_info: dict[str, Any] = info
         if self.mode is not None:
-            self.layer = CBFLayer(cfg.platoon, safety_config({**cfg.safety, "mode": self.mode}))
+            self.layer = CBFLayer(cfg.platoon, cfg.safety.model_copy(update={"mode": self.mode}))
 
     # ------------------------------------------------------------------ predictor
     def _predictor(self, cfg: Config) -> tuple[AccelerationPredictor, dict[str, Any]]:
         if self.mode is None:
             return LastAccelerationPredictor(), {"kind": "none", **_file_info(None)}
-        pfile = mappo_config(cfg).predictor_file
+        pfile = cfg.mappo.predictor_file
         if pfile is not None:  # an explicit file must load: no silent fallback
             return load_predictor(pfile, cfg.platoon), {"kind": "conformal", **_file_info(pfile)}
         try:

@@ -1,13 +1,13 @@
 """Cooperative CBF safety layer (paper Sec. III-B, III-D; SPEC.md section 6).
 
-- :class:`SafetyConfig` / :func:`safety_config`: the ``safety`` config section;
+- :class:`SafetyConfig`: the ``safety`` config section (defined in :mod:`safeplatoon.config`);
 - :class:`CBFLayer`: batched differentiable safety QPs of every CAV (modes noncoop, coop,
   coop-cp), returning a :class:`SafetyOutput`;
 - :class:`SafeController` / :func:`with_safety`: a nominal controller behind the layer;
 - :func:`e_con`: the conformal margin of paper Eq. (represent error bound).
 
-The layer modules (which load the numba QP solver) are imported on first use, so reading or
-validating a config through :mod:`safeplatoon.safety.config` stays cheap.
+The layer modules (which load the numba QP solver) are imported on first use, so importing the
+package for :class:`SafetyConfig` stays cheap.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from .config import SAFETY_MODES, SafetyConfig, SafetyMode, safety_config
+from .config import SAFETY_MODES, SafetyConfig, SafetyMode
 
 _LAZY = {
     "CBFLayer": "layer", "CBFTerms": "layer", "SafetyOutput": "layer", "e_con": "layer",
@@ -35,7 +35,6 @@ __all__ = [
     "build_structure",
     "e_con",
     "linear_form",
-    "safety_config",
     "share_nominal_actions",
     "with_safety",
 ]

@@ -9,7 +9,7 @@ from ..config import Config
 from ..controllers import Controller
 from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
 from ..view import KIND_CAV, CAVView, Layout
-from .config import SafetyConfig, safety_config
+from .config import SafetyConfig
 from .layer import CBFLayer, SafetyOutput
 
 
@@ -91,7 +91,7 @@ def with_safety(
     predictor: AccelerationPredictor | None = None,
 ) -> Controller:
     """``nominal`` behind the layer of ``cfg.safety`` (or ``safety``); unchanged for mode none."""
-    sc = safety if safety is not None else safety_config(cfg)
+    sc = safety if safety is not None else cfg.safety
     if not sc.enabled:
         return nominal
     return SafeController(nominal, CBFLayer(cfg.platoon, sc), predictor)
