@@ -110,6 +110,7 @@ def main() -> None:
             check=True,
         )
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(f"torch threads per measurement: {sorted({r['threads'] for r in rows})} (safeplatoon.threads)")
     print(
         f"{'B':>8} {'batched veh-steps/s':>20} {'python loop':>14} {'ratio':>8} {'peak MiB':>9} {'diff':>8}"
     )

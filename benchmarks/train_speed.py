@@ -19,6 +19,7 @@ import time
 
 from safeplatoon.config import build_config
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
+from safeplatoon.threads import describe
 
 
 def measure(method: str, updates: int, envs: int | None, threads: int) -> dict[str, float]:
@@ -57,6 +58,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch / solver threads")
     ap.add_argument("--json", type=str, default=None, help="also write the results here")
     args = ap.parse_args()
+    print(f"{describe()}; training runs with --threads {args.threads} (mappo.threads)")
     res = [measure(m, args.updates, args.envs, args.threads) for m in ("m2", "m5")]
     for r in res:
         print(

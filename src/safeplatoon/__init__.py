@@ -2,19 +2,16 @@
 
 Implements "Enforcing Cooperative Safety for Reinforcement Learning-based Mixed-Autonomy
 Platoon Control" (Zhou, Yan, Liang, Yang) as specified in SPEC.md.
+
+Side effect of importing the package (see :mod:`safeplatoon.threads`): torch is set to one
+intra-op thread (``SAFEPLATOON_TORCH_THREADS`` overrides), and ``NUMBA_THREADING_LAYER`` /
+``OMP_WAIT_POLICY`` get defaults (``workqueue`` / ``PASSIVE``) unless already set.
 """
 
-import os as _os
+from . import threads as _threads
 
-# numba's default OpenMP threading layer shares libgomp with PyTorch: launching it sets PyTorch's
-# intra-op thread count to the core count, and on a busy 2-core machine small torch ops then ran
-# ~1000x slower (measured: torch.cos on 625x8 went from 6 us to 7 ms). The QP kernels do not use
-# numba's parallel layer (they run on their own thread pool), so the workqueue layer is enough.
-# An explicit NUMBA_THREADING_LAYER from the user wins.
-_os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-# OpenMP worker threads that spin after each op steal the cores the QP kernels need (measured 3x
-# slower QP at B = 10,000); passive waiting costs nothing here. Only effective when safeplatoon is
-# imported before torch (as the CLI does); a user's own setting wins.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# before torch loads (apply() imports it), so that OpenMP still reads OMP_WAIT_POLICY
+_threads.set_environment_defaults()
+_threads.apply()
 
 __version__ = "0.1.0"

@@ -8,12 +8,12 @@ without loading torch, numba and matplotlib).
 
 from __future__ import annotations
 
-import os
 import sys
 from typing import Any
 
 import click
 
+from . import threads
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
 from .methods import METHOD_IDS, TRAINABLE
 
@@ -118,23 +118,11 @@ def calibrate(**kw: Any) -> None:
     calibrate_command(**kw)
 
 
-def _set_threads() -> None:
-    """PyTorch intra-op threads for the commands (default 1, env ``SAFEPLATOON_TORCH_THREADS``).
-
-    Our tensors are small (platoons x vehicles); extra intra-op threads only compete with the
-    QP solver's thread pool: on the 2-core machine a 25 x 25 region run of M1 + the cooperative
-    layer took 7 s with 1 torch thread and 48-108 s with 2.
-    """
-    import torch
-
-    raw = os.environ.get("SAFEPLATOON_TORCH_THREADS", "1")
-    if not raw.isdigit() or int(raw) < 1:
-        _fail(f"field 'SAFEPLATOON_TORCH_THREADS': got {raw!r}; allowed: a positive integer")
-    torch.set_num_threads(int(raw))
-
-
 def main(argv: list[str] | None = None) -> None:
-    _set_threads()
+    try:
+        threads.check()  # the package applied the thread settings on import (safeplatoon.threads)
+    except ValueError as e:
+        _fail(str(e))
     try:
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
     except click.exceptions.Exit as e:

@@ -250,9 +250,10 @@ class ConformalConfig(_Strict):
     cal_frac: float = Field(0.2, gt=0, lt=1)  # [paper Sec. III-C.1] D_cal
     test_frac: float = Field(0.1, gt=0, lt=1)  # [SPEC 8] held-out coverage check
     seed: Seed | None = None  # [ours] None = the top-level ``seed``
-    # [ours] torch intra-op threads while collecting and training (restored afterwards): these
-    # tensors are tiny, and on a loaded machine 2 threads made an Adam step 25x slower than 1.
-    threads: int = Field(1, ge=1)
+    # [ours] torch (and numba QP-pool) threads while collecting and training, applied by
+    # safeplatoon.threads.limited and restored afterwards; part of the calibration's recorded
+    # settings. These tensors are tiny: on a loaded machine 2 threads made an Adam step 25x slower.
+    threads: int = Field(1, ge=1, le=64)
     # ---- online adaptive conformal inference (Gibbs & Candes 2021), off by default [ours]
     adaptive: bool = False
     aci_gamma: float = Field(0.005, gt=0, lt=1)  # [Gibbs & Candes 2021, Sec. 4] step size
@@ -330,7 +331,9 @@ class MAPPOConfig(_Strict):
     predictor_file: str | None = None
     # ---- bookkeeping
     checkpoint_every: int = Field(10, ge=1)  # [ours] updates between checkpoints
-    threads: int = Field(1, ge=1, le=64)  # [ours] torch threads (part of the reproducibility)
+    # [ours] torch and numba QP-pool threads of the training loop (safeplatoon.threads.limited):
+    # part of the reproducibility (the shipped weights were trained with 1, bit for bit).
+    threads: int = Field(1, ge=1, le=64)
     tensorboard: bool = True  # [ours] also write TensorBoard events
 
     @model_validator(mode="after")

@@ -13,8 +13,6 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from .. import __version__
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..rollout import run
+from ..threads import limited
 from ..view import CAVView, Layout
 from .config import ConformalConfig
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
@@ -69,16 +68,6 @@ def calibration_scores(pred: ConformalPredictor, data: RolloutData, envs: Tensor
     return R[data.flat_valid(envs)].reshape(-1)
 
 
-@contextmanager
-def _threads(n: int) -> Iterator[None]:
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def fit_predictor(
     cfg: Config,
     controller: Controller,
@@ -92,7 +81,7 @@ def fit_predictor(
 
     ``init``: warm start from this predictor's nets (same layout and sharing)."""
     ccfg = ccfg or cfg.conformal
-    with _threads(ccfg.threads):
+    with limited(ccfg.threads):
         return _fit(cfg, controller, ccfg, data, init)
 
 

@@ -53,6 +53,7 @@ from ..config import Config
 from ..env import PlatoonVecEnv
 from ..prediction import Prediction
 from ..simulator import PlatoonState
+from ..threads import limited
 from ..view import CAVView
 from .buffer import Rollout, compute_gae
 from .checkpoint import export_policy, load_checkpoint, save_checkpoint
@@ -81,20 +82,13 @@ def reproducible(threads: int) -> Iterator[None]:
     machine those threads compete with the training loop (measured on 2 busy cores: an M4 update
     took 9 s with 2 solver threads, under 1 s with 1), so training gives the solver ``threads``.
     """
-    import numba
-
-    old_threads = torch.get_num_threads()
-    old_numba = numba.get_num_threads()
     old_det = torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(threads)
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    torch.use_deterministic_algorithms(True)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old_threads)
-        numba.set_num_threads(old_numba)
-        torch.use_deterministic_algorithms(old_det)
+    with limited(threads):
+        torch.use_deterministic_algorithms(True)
+        try:
+            yield
+        finally:
+            torch.use_deterministic_algorithms(old_det)
 
 
 def _gen(seed: int) -> torch.Generator:
