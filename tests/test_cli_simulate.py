@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli_helpers import assert_refused, safeplatoon
+from conftest import Runner
 
 METRIC_KEYS = {
     "collision",
@@ -22,6 +23,7 @@ METRIC_KEYS = {
 }
 
 
+@pytest.mark.slow
 def test_simulate_writes_trajectory_and_metrics(tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = safeplatoon("simulate", "--scenario", "hdv-accel", "--steps", "200", "--plot", "--out", str(out))
@@ -116,10 +118,10 @@ def _corrupt_ckpt(tmp_path: Path) -> str:
         (["--n", "1"], ["platoon.n"]),
     ],
 )
-def test_bad_input_is_refused(tmp_path: Path, args: list[str], needles: list[str]) -> None:
+def test_bad_input_is_refused(tmp_path: Path, cli: Runner, args: list[str], needles: list[str]) -> None:
     subst = {"BAD": _bad_config, "UNKNOWN": _unknown_field, "CORRUPT": _corrupt_ckpt}
     args = [subst[a](tmp_path) if a in subst else a for a in args]
     out = tmp_path / "never"
-    res = safeplatoon("simulate", *args, "--out", str(out))
+    res = cli("simulate", *args, "--out", str(out))
     assert_refused(res, *needles)
     assert not out.exists()

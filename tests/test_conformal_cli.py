@@ -14,6 +14,7 @@ from safeplatoon.config import PlatoonConfig
 from safeplatoon.conformal import load_predictor
 
 
+@pytest.mark.slow
 def test_calibrate_quick_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cal"
     main(["calibrate", "--quick", "--out", str(out), "--seed", "4"])

@@ -162,6 +162,7 @@ def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -
 
 
 # ------------------------------------------------------------------------------- learning
+@pytest.mark.slow
 def test_short_training_improves_return() -> None:
     """15 updates of one 200-step episode per env: the episode return at least halves its gap
     (the first update's policy is the freshly initialised one, std 1 m/s^2)."""
@@ -313,6 +314,7 @@ def test_cli_train_refuses_bad_inputs_before_work(tmp_path: Path, capsys: pytest
     _refused(_run_cli(capsys, "train", "--method", "m2", "--out", str(out)), "already holds", "--resume")
 
 
+@pytest.mark.slow
 def test_cli_train_then_simulate_and_resume_checks(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

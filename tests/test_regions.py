@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 from cli_helpers import assert_refused, safeplatoon
+from conftest import Runner
 from safeplatoon.config import build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.regions import safety_regions
@@ -41,6 +43,7 @@ def test_batched_region_equals_single_runs() -> None:
     assert 0 < regs["a"].safe.sum().item() < 12  # the grid spans safe and unsafe cells
 
 
+@pytest.mark.slow
 def test_regions_cli_schema(tmp_path: Path) -> None:
     out = tmp_path / "reg"
     res = safeplatoon(
@@ -66,18 +69,18 @@ def test_regions_cli_schema(tmp_path: Path) -> None:
     assert (out / "regions.png").stat().st_size > 1000
 
 
-def test_regions_cli_bad_input(tmp_path: Path) -> None:
+def test_regions_cli_bad_input(tmp_path: Path, cli: Runner) -> None:
     out = tmp_path / "never"
     assert_refused(
-        safeplatoon("regions", "--scenario", "brake", "--controllers", "m1,m9", "--out", str(out)),
+        cli("regions", "--scenario", "brake", "--controllers", "m1,m9", "--out", str(out)),
         "controllers",
         "m1, m2",
     )
     assert_refused(
-        safeplatoon("regions", "--scenario", "sine", "--controllers", "m1", "--out", str(out)), "--scenario"
+        cli("regions", "--scenario", "sine", "--controllers", "m1", "--out", str(out)), "--scenario"
     )
     assert_refused(
-        safeplatoon(
+        cli(
             "regions", "--scenario", "brake", "--controllers", "m1", "--durations", "5", "--out", str(out)
         ),
         "durations",

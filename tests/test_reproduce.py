@@ -6,11 +6,14 @@ import csv
 import json
 from pathlib import Path
 
+import pytest
+
 from cli_helpers import assert_refused, safeplatoon
 
 METHODS = ["m1", "m2", "m3", "m4", "m5"]
 
 
+@pytest.mark.slow
 def test_reproduce_quick_outputs(tmp_path: Path) -> None:
     out = tmp_path / "results"
     res = safeplatoon("reproduce", "--quick", "--out", str(out))
@@ -61,6 +64,7 @@ def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:
     assert_refused(safeplatoon("reproduce", "--quick", "--out", str(f)), "out")
 
 
+@pytest.mark.slow
 def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
     import torch
 
