@@ -6,7 +6,9 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from cli_helpers import assert_refused, safeplatoon
 
@@ -123,3 +125,29 @@ def test_bad_input_is_refused(tmp_path: Path, args: list[str], needles: list[str
     res = safeplatoon("simulate", *args, "--out", str(out))
     assert_refused(res, *needles)
     assert not out.exists()
+
+
+def _red_pixels(frame: Image.Image) -> int:
+    rgb = np.asarray(frame.convert("RGB"), dtype=np.int32)
+    return int(((rgb[..., 0] > 200) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60)).sum())
+
+
+def test_simulate_animate_writes_gif(tmp_path: Path) -> None:
+    """``--animate``: a GIF, one frame per step up to 100 steps, boxes coloured by kind, and the
+    collision of HDV 5 (at 5.1 s, spacing <= 0 after it) outlined in red."""
+    out = tmp_path / "run"
+    res = safeplatoon("simulate", "--scenario", "hdv-accel", "--steps", "100", "--animate", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    with Image.open(out / "animation.gif") as im:
+        assert im.format == "GIF"
+        assert im.n_frames == 101  # states 0..100, stride ceil(100 / 100) = 1
+        assert im.info["duration"] == 100  # 10 frames per second
+        im.seek(0)
+        first = im.convert("RGB")
+        rgb = np.asarray(first, dtype=np.int32)
+        cav = np.abs(rgb - np.array([0x1F, 0x77, 0xB4])).sum(-1) < 30
+        assert cav.sum() > 200  # the two CAV boxes (and the legend patch) in the CAV colour
+        red0 = _red_pixels(first)  # the legend's red outline only
+        im.seek(80)  # t = 8 s: HDV 5 has run into CAV 4
+        assert _red_pixels(im) > red0 + 20
+        assert np.asarray(im.convert("RGB")).tobytes() != first.tobytes()

@@ -74,6 +74,8 @@ def cli() -> None:
 @click.option("--cavs", type=str, default=None, help="CAV positions, e.g. 2,4.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
+@click.option("--animate", is_flag=True,
+              help="Also write animation.gif: the platoon on the road (at most 100 frames, 10 s).")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""

@@ -25,7 +25,7 @@ import torch
 
 from .config import CONTROLLERS, Config, build_config
 from .controllers import CarFollowingController, Controller
-from .evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
+from .evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
 from .evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from .evaluation.figures import conformal_figure, training_figure, training_summary
 from .evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
@@ -115,6 +115,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     figs = plot_case(case1, cfg, fig_dir, "fig4a5a_scenario1")
     figs += plot_case(case2, cfg, fig_dir, "fig4b5b_scenario2")
     figs.append(plot_positions(case2, cfg, ["m5", "m3"], fig_dir / "fig6_positions.png"))
+    for k, case in ((1, case1), (2, case2)):  # one animated GIF per case study (quick: fewer frames)
+        figs.append(animate_case(case, cfg, fig_dir / f"anim_scenario{k}.gif", stride=10 if quick else None))
     c1 = {m: case1.metrics(m) for m in case1.names}
     c2 = {m: case2.metrics(m) for m in case2.names}
     lap("case_studies", t0)
@@ -290,6 +292,9 @@ def _report(
     L += [
         "## Fig. 6: positions relative to the head in scenario 2 (M5, M3)\n",
         img(fig_dir / "fig6_positions.png", "fig6"),
+        "## Animations of the case studies (one lane per method; red outline: spacing <= 0)\n",
+        img(fig_dir / "anim_scenario1.gif", "scenario 1 animation"),
+        img(fig_dir / "anim_scenario2.gif", "scenario 2 animation"),
     ]
     L += ["## Fig. 2: conformal prediction for HDV 1\n", img(fig2, "fig2")]
     if coverage:

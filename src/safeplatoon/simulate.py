@@ -77,6 +77,7 @@ def simulate_command(
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
+    animate: bool = False,
 ) -> None:
     from .cli import _parse_cavs, resolve_config, write_trajectory_csv
 
@@ -123,6 +124,12 @@ def simulate_command(
 
         assert res.trajectory is not None
         plot_trajectory(res.trajectory, cfg.platoon, out_dir)
+    if animate:
+        from .plotting import animate_trajectory
+
+        assert res.trajectory is not None
+        animate_trajectory(res.trajectory, cfg.platoon, out_dir / "animation.gif", lanes=[controller],
+                           title=f"{controller.upper()}, {cfg.scenario.name}")
     if own is None and sc.mode == "coop-cp":
         print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
               "predictor gives bound C = 0, so E_con = 0 (same as coop)")

@@ -28,6 +28,7 @@ from .. import __version__
 from ..config import Config, ConfigError, ScenarioConfig
 from ..controllers import Controller
 from ..io import check_output_folder, write_json
+from ..plotting import draw_conformal
 from ..rollout import run
 from ..view import CAVView, Layout
 from .config import QUICK, ConformalConfig, conformal_config
@@ -331,13 +332,6 @@ def plot_conformal(
 ) -> None:
     """Paper Fig. 2: truth, prediction and ``a_hat +- C`` for one vehicle of one held-out rollout,
     with the absolute error against ``C`` below."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..plotting import save
-
     vs, lay = pred.vs, pred.layout
     j = int(torch.nonzero(vs.vehicles == vehicle)[0, 0])
     T = min(data.T, max(2, round(seconds / data.dt)))
@@ -346,21 +340,8 @@ def plot_conformal(
     a_hat = pred.predict_vehicles(feats)[:, j].numpy()
     truth = data.flat_target(envs)[:T, vehicle].numpy()
     t = torch.arange(T).numpy() * data.dt
-    C = pred.threshold
     kind = "CAV" if bool(vs.is_cav[j]) else "HDV"
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    ax.fill_between(t, a_hat - C, a_hat + C, color="tab:orange", alpha=0.3, label=f"a_hat ± C (C = {C:.3g})")
-    ax.plot(t, truth, color="k", lw=1.2, label="true acceleration")
-    ax.plot(t, a_hat, color="tab:orange", lw=1.0, ls="--", label="prediction a_hat")
-    ax.set_ylabel("acceleration (m/s²)")
-    ax.set_title(f"Conformal prediction, {kind} {vehicle}, held-out rollout (eps = {pred.eps:g})")
-    ax.legend(loc="upper right", fontsize=8)
-    ax2.plot(t, abs(truth - a_hat), color="tab:blue", lw=1.0, label="|a - a_hat|")
-    ax2.axhline(C, color="tab:red", lw=1.0, ls=":", label="C")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("abs. error (m/s²)")
-    ax2.legend(loc="upper right", fontsize=8)
-    save(fig, path)
+    draw_conformal(t, truth, a_hat, pred.threshold, kind=kind, vehicle=vehicle, eps=pred.eps, path=path)
 
 
 def calibrate_command(

@@ -12,6 +12,7 @@ import torch
 
 from ..config import Config
 from ..controllers import Controller
+from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
 from ..rollout import RunResult, run
 from ..scenarios import make_scenario
 from .stacked import StackedController
@@ -58,8 +59,6 @@ def run_case(cfg: Config, scenario: str, controllers: dict[str, Controller], foc
 
 def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
     """``h`` and spacing of the focus vehicle for every controller (paper Figs. 4 and 5)."""
-    from ..plotting import plt, save
-
     tr = case.result.trajectory
     assert tr is not None
     T = tr.s.shape[0]
@@ -67,43 +66,37 @@ def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
     f = case.focus
     paths = []
     for kind, ylabel in (("h", f"h_{f} = s_{f} - tau v_{f} (m)"), ("spacing", f"spacing s_{f} (m)")):
-        fig, ax = plt.subplots(figsize=(6.5, 3.6))
+        series = {}
         for b, name in enumerate(case.names):
             s = tr.s[:, b, f - 1].numpy()
-            y = s - cfg.platoon.tau * tr.v[:, b, f].numpy() if kind == "h" else s
-            ax.plot(t, y, label=name.upper(), lw=1.6)
-        ax.axhline(0.0, color="r", lw=0.8)
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"{case.scenario}: vehicle {f}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        paths.append(save(fig, out / f"{stem}_{kind}.png"))
+            series[name] = s - cfg.platoon.tau * tr.v[:, b, f].numpy() if kind == "h" else s
+        title = f"{case.scenario}: vehicle {f}"
+        paths.append(draw_focus(t, series, ylabel=ylabel, title=title, path=out / f"{stem}_{kind}.png"))
     return paths
 
 
 def plot_positions(case: CaseStudy, cfg: Config, names: list[str], path: Path) -> Path:
     """Positions of every vehicle relative to the head (paper Fig. 6), one panel per controller."""
-    from ..plotting import plt, save
-
     tr = case.result.trajectory
     assert tr is not None
     t = np.arange(tr.s.shape[0]) * tr.dt
-    fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 3.8), sharey=True)
-    axes = np.atleast_1d(axes)
-    for ax, name in zip(axes, names, strict=True):
+    panels = {}
+    for name in names:
         b = case.names.index(name)
-        rel = -np.cumsum(tr.s[:, b].numpy(), axis=1)  # x_i - x_0 = -(s_1 + ... + s_i)
-        ax.plot(t, np.zeros_like(t), "k--", lw=1.0, label="head 0")
-        for i in range(1, cfg.platoon.n + 1):
-            cav = i in cfg.platoon.cavs
-            ax.plot(t, rel[:, i - 1], lw=2.0 if cav else 1.0, label=("CAV " if cav else "HDV ") + str(i))
-        ax.set_title(f"{name.upper()}, {case.scenario}")
-        ax.set_xlabel("t (s)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("position relative to the head (m)")
-    axes[-1].legend(fontsize=7, ncol=2)
-    return save(fig, path)
+        # x_i - x_0 = -(s_1 + ... + s_i)
+        panels[f"{name.upper()}, {case.scenario}"] = -np.cumsum(tr.s[:, b].numpy(), axis=1)
+    return draw_positions(t, panels, vehicle_kinds(cfg.platoon), path)
+
+
+def animate_case(case: CaseStudy, cfg: Config, path: Path, *, stride: int | None = None) -> Path:
+    """Animated GIF of the case study: one lane per controller (see
+    :func:`~safeplatoon.plotting.animate_platoon`)."""
+    tr = case.result.trajectory
+    assert tr is not None
+    return animate_trajectory(
+        tr, cfg.platoon, path, envs=range(len(case.names)), lanes=case.names, title=case.scenario,
+        stride=stride,
+    )
 
 
 def sine_table(cfg: Config, controllers: dict[str, Controller]) -> dict[str, dict[str, float]]:

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from ..config import Config, ConfigError
 from ..controllers import Controller
+from ..plotting import SafeSet, draw_regions
 from ..rollout import run
 from ..scenarios import make_scenario
 from .stacked import StackedController
@@ -115,40 +116,9 @@ def safety_regions(
 
 
 def plot_regions(regions: dict[str, Region], scenario: str, path: str | Path) -> Path:
-    """Overlay of the safe sets (paper Fig. 3). Regions are filled largest first, so nested
-    regions read as layers (the paper's light M5 region around the dark M2 one), and every
-    boundary is drawn on top as a line in its controller's colour."""
-    import matplotlib.patches as mpatches
-
-    from ..plotting import plt, save
-
-    fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    colors = dict(
-        zip(regions, ["#08306b", "#6baed6", "#fd8d3c", "#74c476", "#9e9ac8", "#969696"], strict=False)
-    )
-    order = sorted(regions, key=lambda n: -regions[n].area)
-    handles = []
-    for layer, draw_fill in ((0, True), (1, False)):
-        for name in order:
-            r = regions[name]
-            z = r.safe.T.to(torch.float64).numpy()  # rows: durations, cols: magnitudes
-            x, y = r.magnitudes.numpy(), r.durations.numpy()
-            if not (z.max() > 0 and min(z.shape) > 1):
-                continue
-            if draw_fill:
-                ax.contourf(x, y, z, levels=[0.5, 1.5], colors=[colors[name]], alpha=0.85)
-            else:
-                ax.contour(
-                    x, y, z, levels=[0.5], colors=[colors[name]], linewidths=2.0 - 0.2 * order.index(name)
-                )
-        if layer == 0:
-            handles = [
-                mpatches.Patch(color=colors[n], label=f"{n.upper()} (area {regions[n].area:.1f})")
-                for n in regions
-            ]
-    ax.set_xlabel("disturbance magnitude (m/s^2)")
-    ax.set_ylabel("disturbance duration (s)")
-    ax.set_title(f"safety-guaranteed regions, {scenario}")
-    ax.legend(handles=handles, fontsize=8, loc="upper right", framealpha=0.9)
-    ax.grid(alpha=0.3)
-    return save(fig, path)
+    """Overlay of the safe sets (paper Fig. 3); see :func:`~safeplatoon.plotting.draw_regions`."""
+    sets = {
+        n: SafeSet(r.magnitudes.numpy(), r.durations.numpy(), r.safe.to(torch.float64).numpy(), r.area)
+        for n, r in regions.items()
+    }
+    return draw_regions(sets, scenario, path)

@@ -9,6 +9,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from ..io import atomic_open
+from ..plotting import draw_training_curves
 
 
 def _fmt(v: object) -> object:
@@ -51,26 +52,12 @@ def plot_training_curves(logs: Mapping[str, str | Path], out: str | Path) -> Pat
     in episodes (environment steps / episode length, over all environments); each point is the
     mean return of the episodes that finished in one update.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..plotting import save
-
-    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    curves = {}
     for label, path in logs.items():
         d = read_log_csv(path)
         pts = [(x, y) for x, y in zip(d.get("episode", []), d.get("ep_return", []), strict=True)
                if math.isfinite(y)]
-        if not pts:
-            continue
-        xs, ys = zip(*pts, strict=True)
-        ax.plot(xs, ys, label=label, lw=1.4)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("episode return")
-    ax.set_title("Accumulated training reward per episode")
-    ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend()
-    return save(fig, out)
+        if pts:
+            xs, ys = zip(*pts, strict=True)
+            curves[label] = (xs, ys)
+    return draw_training_curves(curves, out)
