@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from .config import CONTROLLERS, SCENARIOS, Config, ConfigError, load_config
+from .progress import progress_enabled
 from .safety.config import SAFETY_MODES
 
 
@@ -164,6 +165,7 @@ def _set_threads() -> None:
 def main(argv: list[str] | None = None) -> None:
     _set_threads()
     try:
+        progress_enabled()  # refuses a bad SAFEPLATOON_PROGRESS before any work
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)

@@ -30,6 +30,7 @@ from .evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from .evaluation.figures import conformal_figure, training_figure, training_summary
 from .evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
 from .io import atomic_open, check_output_folder, write_json
+from .progress import progress_bar
 
 METHODS = CONTROLLERS
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
@@ -102,9 +103,12 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
+    stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
+        stages.set_postfix_str(f"{name} done", refresh=False)
+        stages.update()
 
     # ---- case studies (Figs. 4-6)
     t0 = time.perf_counter()
@@ -151,6 +155,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
+    stages.close()
 
     claims = check_claims(c1, c2, areas, table, training)
     write_json(out_dir / "claims.json", claims)

@@ -14,6 +14,7 @@ from torch import Tensor
 from .config import Config
 from .controllers import Controller
 from .metrics import MetricsAccumulator, reward
+from .progress import progress_bar
 from .scenarios import Scenario, make_scenario
 from .simulator import PlatoonSimulator
 from .view import Layout, make_view
@@ -48,8 +49,12 @@ def run(
     scenario: Scenario | None = None,
     record: bool = False,
     seed: int | None = None,
+    progress: str | None = None,
 ) -> RunResult:
-    """Simulate ``batch_size`` platoons for ``steps`` steps (default ``platoon.steps``)."""
+    """Simulate ``batch_size`` platoons for ``steps`` steps (default ``platoon.steps``).
+
+    ``progress``: label of a bar over the steps (:func:`~safeplatoon.progress.progress_bar`: shown
+    on a terminal only, removed when done); ``None`` (default): no bar, no per-step cost."""
     pc = cfg.platoon
     T = pc.steps if steps is None else steps
     seed = cfg.seed if seed is None else seed
@@ -60,6 +65,9 @@ def run(
     controller.reset(batch_size)
     acc = MetricsAccumulator(pc, cfg.reward, batch_size, sim.dtype)
     rec_s, rec_v, rec_a = [], [], []
+    bar = progress_bar(T, progress, unit="step", leave=False) if progress is not None else None
+    if bar is not None and bar.disable:
+        bar = None
     with torch.no_grad():
         for _ in range(T):
             st = sim.state
@@ -72,7 +80,11 @@ def run(
             if record:
                 rec_a.append(new.a)
             acc.observe_reward(reward(new, pc, cfg.reward)[0])
+            if bar is not None:
+                bar.update()
         acc.observe_safety(sim.state)
+    if bar is not None:
+        bar.close()
     traj = None
     if record:
         traj = Trajectory(

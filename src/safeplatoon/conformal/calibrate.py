@@ -140,6 +140,7 @@ def _fit(
             max_epochs=ccfg.max_epochs,
             patience=ccfg.patience,
             generator=gen,
+            progress=f"calibrate: fit {kind} nets",
         )
         nets[kind] = net
         reports[kind] = {

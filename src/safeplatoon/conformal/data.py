@@ -156,7 +156,7 @@ def collect_rollouts(
     T = (ccfg.steps or cfg.platoon.steps) if steps is None else steps
     seed = (ccfg.seed if ccfg.seed is not None else cfg.seed) if seed is None else seed
     run_cfg = cfg.model_copy(update={"scenario": ccfg.scenario})
-    res = run(run_cfg, controller, batch_size=E, steps=T, record=True, seed=seed)
+    res = run(run_cfg, controller, batch_size=E, steps=T, record=True, seed=seed, progress="collect rollouts")
     tr = res.trajectory
     assert tr is not None
     a_last = torch.cat([torch.zeros_like(tr.a[:1]), tr.a[:-1]], dim=0)

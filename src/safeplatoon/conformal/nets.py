@@ -21,6 +21,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..progress import progress_bar
+
 ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu, "silu": nn.functional.silu}
 STD_FLOOR = 1e-6  # [ours] normalisation never divides by a (near-)constant feature's std
 
@@ -132,9 +134,11 @@ def train_ensemble(
     max_epochs: int,
     patience: int,
     generator: torch.Generator,
+    progress: str | None = None,
 ) -> TrainReport:
     """Adam on the sum of the ``K`` nets' MSEs (the nets share no parameter, so each gets its own
-    MSE gradient); per-net early stopping on the validation MSE, best epoch restored."""
+    MSE gradient); per-net early stopping on the validation MSE, best epoch restored.
+    ``progress``: label of a bar over the epochs (terminal only; ends early with early stopping)."""
     net.set_normalisation(data.x_train, data.y_train)
     N = data.x_train.shape[0]
     opt = torch.optim.Adam(net.parameters(), lr=lr)
@@ -142,6 +146,8 @@ def train_ensemble(
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     bad = torch.zeros(net.K, dtype=torch.long)
     epoch = 0
+    bar = progress_bar(max_epochs, progress or "", unit="epoch", leave=False,
+                       force=None if progress else False)
     for epoch in range(1, max_epochs + 1):  # noqa: B007  (reported below)
         perm = torch.randperm(N, generator=generator)
         for start in range(0, N, batch_size):
@@ -157,8 +163,12 @@ def train_ensemble(
             bad = torch.where(better, 0, bad + 1)
             for k, v in net.state_dict().items():  # every tensor has the net axis first
                 best_state[k][better] = v[better]
+        if not bar.disable:
+            bar.set_postfix(best_val_mse=f"{float(best.mean()):.4g}", refresh=False)
+            bar.update()
         if bool((bad >= patience).all()):
             break
+    bar.close()
     with torch.no_grad():
         net.load_state_dict(best_state)
         train_mse = _mse(net, data.x_train, data.y_train)

@@ -99,7 +99,7 @@ def safety_regions(
     B = C * cells
     scen = make_scenario(scfg, cfg.platoon, B, magnitude=mag, duration=dur)
     stacked = StackedController(list(controllers.values()), [cells] * C)
-    res = run(cfg, stacked, batch_size=B, scenario=scen)
+    res = run(cfg, stacked, batch_size=B, scenario=scen, progress=f"regions {scenario} ({B} runs)")
     safe = ~res.metrics["collision"]
     relaxed = res.stats.get("relaxed_steps", torch.zeros(B))
     out: dict[str, Region] = {}

@@ -52,6 +52,7 @@ from torch import Tensor
 from ..config import Config
 from ..env import PlatoonVecEnv
 from ..prediction import Prediction
+from ..progress import progress_bar
 from ..simulator import PlatoonState
 from ..view import CAVView
 from .buffer import Rollout, compute_gae
@@ -397,10 +398,9 @@ def train(
 
     ``checkpoint.pt`` (everything a resume needs) is written atomically every
     ``checkpoint_every`` updates and at the end; ``policy.pt`` (weights, normalisers, gains and
-    metadata only) at the end. Returns the path of ``policy.pt``.
+    metadata only) at the end. Returns the path of ``policy.pt``. ``progress``: a bar over the
+    updates where :func:`~safeplatoon.progress.progress_enabled` allows one (``False``: never).
     """
-    from tqdm import tqdm
-
     from .checkpoint import export_policy, load_checkpoint, save_checkpoint
     from .logs import write_log_csv
 
@@ -416,8 +416,8 @@ def train(
             from torch.utils.tensorboard import SummaryWriter
 
             writer = SummaryWriter(str(out / "tb"), purge_step=trainer.update + 1 if resume else None)
-        bar = tqdm(total=trainer.num_updates, initial=trainer.update, disable=not progress,
-                   desc=f"train {method}", unit="upd", dynamic_ncols=True)
+        bar = progress_bar(trainer.num_updates, f"train {method}", unit="upd", initial=trainer.update,
+                           force=None if progress else False)
         try:
             while trainer.update < trainer.num_updates:
                 row = trainer.iterate()
