@@ -15,7 +15,7 @@ from safeplatoon.cli import main
 from safeplatoon.config import Config, ConfigError, build_config
 from safeplatoon.env import PlatoonVecEnv
 from safeplatoon.marl import MAPPOConfig, MAPPOTrainer, PolicyController, mappo_config, train
-from safeplatoon.marl.buffer import compute_gae
+from safeplatoon.marl.buffer import PPOBatch, compute_gae
 from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_checkpoint
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
 from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
@@ -119,7 +119,7 @@ def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -
     with reproducible(1):
         tr = MAPPOTrainer(cfg, mc, "m4", 0)
         buf, _ = tr.collect()
-        d, adv, ret_n, old_v_n, _ = tr.prepare(buf)
+        d, adv, ret_n, old_v_n, ev = tr.prepare(buf)
     tr.actor.double()
     layer = tr.head.layer
     assert layer is not None
@@ -138,8 +138,8 @@ def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -
         assert float(out.u_safe.abs().max()) > 0.1  # the layer intervenes
 
     def loss() -> torch.Tensor:
-        L = tr.minibatch_loss(d, idx, adv.double(), ret_n, old_v_n)
-        return L["pg"] - mc.entropy_coef * L["entropy"]
+        L = tr.minibatch_loss(PPOBatch(d, adv.double(), ret_n, old_v_n, ev).minibatch(idx))
+        return L.pg - mc.entropy_coef * L.entropy
 
     params = [layer.gamma_cav_raw, layer.gamma_hdv_raw]
     grads = torch.autograd.grad(loss(), params)

@@ -19,6 +19,7 @@ Time-major tensors ``(T, E, ...)``. Truncation vs termination (PPO bootstrap):
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -92,3 +93,41 @@ class Rollout:
             x: Tensor = getattr(self, f.name)
             out[f.name] = x.reshape(-1, *x.shape[2:])
         return out
+
+
+class Minibatch(NamedTuple):
+    """Rows ``idx`` of a :class:`PPOBatch`: the stored inputs of one PPO step (``(B, ...)``)."""
+
+    obs: Tensor  # (B, m, obs_dim) normalised observations
+    state: Tensor  # (B, S) normalised critic input
+    action: Tensor  # (B, m) stored sampled action
+    log_prob: Tensor  # (B, m) its log-probability at collection
+    view_s: Tensor  # (B, m, W) safety-layer inputs
+    view_v: Tensor
+    view_v_prev: Tensor
+    view_a_last: Tensor
+    pred_a_hat: Tensor  # (B, m, W)
+    pred_bound: Tensor  # (B, m)
+    adv: Tensor  # (B,) team advantage
+    ret_n: Tensor  # (B,) value target, ValueNorm units
+    old_v_n: Tensor  # (B,) value at collection, ValueNorm units
+
+
+class PPOBatch(NamedTuple):
+    """One update's batch: the flat rollout (:meth:`Rollout.flat`, ``N = T*E`` rows), the
+    advantages, the normalised value targets and old values ``(N,)``, the explained variance."""
+
+    data: dict[str, Tensor]
+    adv: Tensor
+    ret_n: Tensor
+    old_v_n: Tensor
+    explained_var: float
+
+    def minibatch(self, idx: Tensor) -> Minibatch:
+        d = self.data
+        return Minibatch(
+            d["obs"][idx], d["state"][idx], d["action"][idx], d["log_prob"][idx],
+            d["view_s"][idx], d["view_v"][idx], d["view_v_prev"][idx], d["view_a_last"][idx],
+            d["pred_a_hat"][idx], d["pred_bound"][idx],
+            self.adv[idx], self.ret_n[idx], self.old_v_n[idx],
+        )

@@ -44,7 +44,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -55,7 +55,7 @@ from ..prediction import Prediction
 from ..progress import progress_bar
 from ..simulator import PlatoonState
 from ..view import CAVView
-from .buffer import Rollout, compute_gae
+from .buffer import Minibatch, PPOBatch, Rollout, compute_gae
 from .config import MAPPOConfig
 from .networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
@@ -69,6 +69,27 @@ LOG_COLUMNS: tuple[str, ...] = (
     "value_loss", "entropy", "approx_kl", "clipfrac", "explained_var", "std", "actor_lr",
     "env_steps_per_s", "wall_s",
 )
+
+
+class PPOLoss(NamedTuple):
+    """The loss terms of one minibatch (:meth:`MAPPOTrainer.minibatch_loss`)."""
+
+    pg: Tensor  # clipped surrogate, to minimise (paper Eq. L^clip, negated)
+    entropy: Tensor  # mean Gaussian entropy of the actor
+    value: Tensor  # 0.5 x (clipped) squared value error (paper Eq. critic loss)
+    ratio: Tensor  # (B, m) pi_new(a) / pi_old(a)
+    log_ratio: Tensor  # (B, m)
+
+
+class UpdateInfo(NamedTuple):
+    """Means over the minibatches of one PPO update (the loss columns of ``log.csv``)."""
+
+    pg_loss: float
+    value_loss: float
+    entropy: float
+    approx_kl: float  # mean of (ratio - 1) - log ratio: a non-negative estimate of KL(old || new)
+    clipfrac: float  # fraction of |ratio - 1| > clip
+    explained_var: float  # of the value targets by the critic at collection
 
 
 @contextmanager
@@ -228,9 +249,7 @@ class MAPPOTrainer:
                 g["lr"] = g["lr0"] * frac
         return float(self.actor_opt.param_groups[0]["lr"])
 
-    def minibatch_loss(
-        self, d: dict[str, Tensor], idx: Tensor, adv: Tensor, ret_n: Tensor, old_v_n: Tensor
-    ) -> dict[str, Tensor]:
+    def minibatch_loss(self, mb: Minibatch) -> PPOLoss:
         """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
 
         The mean is recomputed through the safety layer on the stored inputs and the stored action
@@ -239,27 +258,27 @@ class MAPPOTrainer:
         """
         mc = self.mcfg
         wdt = self.actor.log_std.dtype
-        view = CAVView(self.layout, d["view_s"][idx], d["view_v"][idx], d["view_v_prev"][idx],
-                       d["view_a_last"][idx], 0, self.cfg.platoon.dt)
-        pred = Prediction(d["pred_a_hat"][idx], d["pred_bound"][idx])
-        mean, _ = self.safe_mean(d["obs"][idx].to(wdt), view, pred)
+        view = CAVView(self.layout, mb.view_s, mb.view_v, mb.view_v_prev, mb.view_a_last, 0,
+                       self.cfg.platoon.dt)
+        pred = Prediction(mb.pred_a_hat, mb.pred_bound)
+        mean, _ = self.safe_mean(mb.obs.to(wdt), view, pred)
         log_std = self.actor.log_std
-        logp = gaussian_log_prob(d["action"][idx].to(wdt), mean, log_std)
-        log_ratio = logp - d["log_prob"][idx].to(wdt)
+        logp = gaussian_log_prob(mb.action.to(wdt), mean, log_std)
+        log_ratio = logp - mb.log_prob.to(wdt)
         ratio = log_ratio.exp()
-        a_mb = adv[idx][:, None].to(wdt)  # team advantage, shared by the agents of an env step
+        a_mb = mb.adv[:, None].to(wdt)  # team advantage, shared by the agents of an env step
         pg = -torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb).mean()
         ent = gaussian_entropy(log_std).mean()
-        v = self.critic(d["state"][idx].to(next(self.critic.parameters()).dtype)).to(wdt)
-        ret = ret_n[idx].to(wdt)
+        v = self.critic(mb.state.to(next(self.critic.parameters()).dtype)).to(wdt)
+        ret = mb.ret_n.to(wdt)
         err = (v - ret) ** 2
         if mc.value_clip is not None:
-            old = old_v_n[idx].to(wdt)
+            old = mb.old_v_n.to(wdt)
             v_c = old + (v - old).clamp(-mc.value_clip, mc.value_clip)
             err = torch.max(err, (v_c - ret) ** 2)
-        return {"pg": pg, "entropy": ent, "value": 0.5 * err.mean(), "ratio": ratio, "log_ratio": log_ratio}
+        return PPOLoss(pg, ent, 0.5 * err.mean(), ratio, log_ratio)
 
-    def prepare(self, buf: Rollout) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor, float]:
+    def prepare(self, buf: Rollout) -> PPOBatch:
         """GAE on the batch, ValueNorm update (MAPPO), advantage normalisation.
 
         Returns the flat batch, advantages ``(N,)``, normalised value targets and old values
@@ -278,13 +297,13 @@ class MAPPOTrainer:
             if mc.adv_norm:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
-        return buf.flat(), adv, ret_n, old_v_n, ev
+        return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
 
-    def ppo_update(self, buf: Rollout) -> dict[str, float]:
+    def ppo_update(self, buf: Rollout) -> UpdateInfo:
         """Paper Eqs. (critic loss) and (L^clip) on the batch, ``epochs`` x ``minibatches``."""
         mc = self.mcfg
-        d, adv, ret_n, old_v_n, ev = self.prepare(buf)
-        N = adv.shape[0]
+        batch = self.prepare(buf)
+        N = batch.adv.shape[0]
         actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]
         critic_params = list(self.critic.parameters())
         sums = {"pg_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
@@ -292,34 +311,30 @@ class MAPPOTrainer:
         for _ in range(mc.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
             for idx in perm.chunk(mc.minibatches):
-                L = self.minibatch_loss(d, idx, adv, ret_n, old_v_n)
-                pg, ent, v_loss = L["pg"], L["entropy"], L["value"]
-                ratio, log_ratio = L["ratio"], L["log_ratio"]
+                L = self.minibatch_loss(batch.minibatch(idx))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
-                (pg - mc.entropy_coef * ent + mc.value_coef * v_loss).backward()
+                (L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value).backward()
                 if mc.max_grad_norm is not None:
                     torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
                     torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
                 self.actor_opt.step()
                 self.critic_opt.step()
                 with torch.no_grad():
-                    sums["pg_loss"] += float(pg)
-                    sums["value_loss"] += float(v_loss)
-                    sums["entropy"] += float(ent)
-                    sums["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
-                    sums["clipfrac"] += float(((ratio - 1).abs() > mc.clip).float().mean())
+                    sums["pg_loss"] += float(L.pg)
+                    sums["value_loss"] += float(L.value)
+                    sums["entropy"] += float(L.entropy)
+                    sums["approx_kl"] += float(((L.ratio - 1) - L.log_ratio).mean())
+                    sums["clipfrac"] += float(((L.ratio - 1).abs() > mc.clip).float().mean())
                 count += 1
-        out = {k: v / count for k, v in sums.items()}
-        out["explained_var"] = ev
-        return out
+        return UpdateInfo(**{k: v / count for k, v in sums.items()}, explained_var=batch.explained_var)
 
     def iterate(self) -> dict[str, float]:
         """One rollout and one PPO update; returns the log row of this update."""
         t0 = time.perf_counter()
         lr = self._set_lr()
         buf, stats = self.collect()
-        losses = self.ppo_update(buf)
+        losses = self.ppo_update(buf)._asdict()
         self.update += 1
         dt = time.perf_counter() - t0
         g = self.head.gains()
