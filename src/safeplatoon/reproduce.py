@@ -166,7 +166,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         for m in METHODS:
             w.writerow([m, f"{table[m]['avg_time_headway']:.6f}", f"{table[m]['aave']:.6f}"])
     timings["total"] = round(time.perf_counter() - t_start, 2)
-    write_json(out_dir / "cases.json", {"scenario1": c1, "scenario2": c2, "timings_s": timings})
+    cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in ((1, c1), (2, c2))}
+    write_json(out_dir / "cases.json", {**cases, "timings_s": timings})
     report = _report(
         cfg,
         c1,
@@ -287,8 +288,8 @@ def _report(
     for label, cs in (("1", c1), ("2", c2)):
         for m, v in cs.items():
             L.append(
-                f"| {label} | {m.upper()} | {_fmt(v['collision'])} | {_fmt(v['first_collision_time'], 1)} | "
-                f"{v['min_h']:.2f} | {v['min_spacing']:.2f} | {_fmt(v.get('relaxed_steps', 0.0), 0)} |"
+                f"| {label} | {m.upper()} | {_fmt(v.collision)} | {_fmt(v.first_collision_time, 1)} | "
+                f"{v.min_h:.2f} | {v.min_spacing:.2f} | {_fmt(v.stats.get('relaxed_steps', 0.0), 0)} |"
             )
     L.append("")
     for stem in ("fig4a5a_scenario1", "fig4b5b_scenario2"):

@@ -3,7 +3,7 @@ table (paper Sec. IV-C, Table I). Each runs all its controllers in one batched, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,31 @@ from ..scenarios import make_scenario
 from .stacked import StackedController
 
 
+@dataclass(frozen=True)
+class CaseMetrics:
+    """Metrics of one controller in one case study (safety metrics over the vehicles at or behind
+    the first CAV, :class:`~safeplatoon.metrics.MetricsAccumulator`), its focus vehicle's minima
+    and the controller's statistics. :meth:`to_json` is its record in ``cases.json``."""
+
+    collision: bool
+    collision_any_vehicle: bool
+    first_collision_time: float | None  # s; None: no collision
+    min_spacing: float  # m
+    min_h: float  # m, h = s - tau v (paper Eq. (h))
+    h_nonnegative: bool
+    avg_time_headway: float  # s
+    aave: float  # m/s
+    episode_return: float
+    focus_vehicle: int
+    focus_min_h: float  # m
+    focus_min_spacing: float  # m
+    stats: dict[str, float] = field(default_factory=dict)  # e.g. interventions, relaxed_steps
+
+    def to_json(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "stats"}
+        return {**out, **self.stats}
+
+
 @dataclass
 class CaseStudy:
     scenario: str
@@ -26,7 +51,7 @@ class CaseStudy:
     focus: int  # vehicle whose h and spacing the paper plots
     tau: float
 
-    def metrics(self, name: str) -> dict[str, Any]:
+    def metrics(self, name: str) -> CaseMetrics:
         b = self.names.index(name)
         out: dict[str, Any] = {}
         for k, v in self.result.metrics.items():
@@ -38,12 +63,13 @@ class CaseStudy:
         s = torch.cat([tr.s[:, b], tr.final_s[b : b + 1]])
         v = torch.cat([tr.v[:, b], tr.final_v[b : b + 1]])
         f = self.focus
-        out["focus_vehicle"] = f
-        out["focus_min_h"] = (s[:, f - 1] - self.tau * v[:, f]).min().item()
-        out["focus_min_spacing"] = s[:, f - 1].min().item()
-        for k, val in self.result.stats.items():
-            out[k] = float(val[b].item())
-        return out
+        return CaseMetrics(
+            **out,
+            focus_vehicle=f,
+            focus_min_h=(s[:, f - 1] - self.tau * v[:, f]).min().item(),
+            focus_min_spacing=s[:, f - 1].min().item(),
+            stats={k: float(val[b].item()) for k, val in self.result.stats.items()},
+        )
 
 
 def run_case(cfg: Config, scenario: str, controllers: dict[str, Controller], focus: int) -> CaseStudy:
@@ -105,10 +131,6 @@ def sine_table(cfg: Config, controllers: dict[str, Controller]) -> dict[str, dic
     out = {}
     for name in case.names:
         m = case.metrics(name)
-        out[name] = {
-            "avg_time_headway": m["avg_time_headway"],
-            "aave": m["aave"],
-            "collision": m["collision"],
-            "min_h": m["min_h"],
-        }
+        out[name] = {"avg_time_headway": m.avg_time_headway, "aave": m.aave, "collision": m.collision,
+                     "min_h": m.min_h}
     return out
