@@ -16,6 +16,7 @@ import click
 from . import threads
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
 from .methods import METHOD_IDS, TRAINABLE
+from .progress import progress_enabled
 
 
 def _fail(msg: str) -> None:
@@ -48,6 +49,8 @@ def cli() -> None:
 @click.option("--cavs", type=str, default=None, help="CAV positions, e.g. 2,4.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
+@click.option("--animate", is_flag=True,
+              help="Also write animation.gif: the platoon on the road (at most 100 frames, 10 s).")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""
@@ -124,6 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as e:
         _fail(str(e))
     try:
+        progress_enabled()  # refuses a bad SAFEPLATOON_PROGRESS before any work
         cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)

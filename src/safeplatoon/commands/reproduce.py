@@ -27,7 +27,7 @@ from ..config import Config, build_config
 from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
-from ..evaluation.case_studies import plot_case, plot_positions, run_case, sine_table
+from ..evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
 from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
@@ -36,6 +36,7 @@ from ..io import atomic_open, check_output_folder, write_json
 from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
 from ..methods import BENCHMARK, REGISTRY
+from ..progress import progress_bar
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
 LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
@@ -92,9 +93,12 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
+    stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
+        stages.set_postfix_str(f"{name} done", refresh=False)
+        stages.update()
 
     # ---- case studies (Figs. 4-6)
     t0 = time.perf_counter()
@@ -105,6 +109,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     figs = plot_case(case1, cfg, fig_dir, "fig4a5a_scenario1")
     figs += plot_case(case2, cfg, fig_dir, "fig4b5b_scenario2")
     figs.append(plot_positions(case2, cfg, ["m5", "m3"], fig_dir / "fig6_positions.png"))
+    for k, case in ((1, case1), (2, case2)):  # one animated GIF per case study (quick: fewer frames)
+        figs.append(animate_case(case, cfg, fig_dir / f"anim_scenario{k}.gif", stride=10 if quick else None))
     c1 = {m: case1.metrics(m) for m in case1.names}
     c2 = {m: case2.metrics(m) for m in case2.names}
     lap("case_studies", t0)
@@ -139,6 +145,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
+    stages.close()
 
     claims = check_claims(c1, c2, areas, table, training)
     write_json(out_dir / "claims.json", claims)
@@ -149,7 +156,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         for m in METHODS:
             w.writerow([m, f"{table[m]['avg_time_headway']:.6f}", f"{table[m]['aave']:.6f}"])
     timings["total"] = round(time.perf_counter() - t_start, 2)
-    write_json(out_dir / "cases.json", {"scenario1": c1, "scenario2": c2, "timings_s": timings})
+    cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in ((1, c1), (2, c2))}
+    write_json(out_dir / "cases.json", {**cases, "timings_s": timings})
     report = _report(
         cfg,
         c1,
@@ -270,8 +278,8 @@ def _report(
     for label, cs in (("1", c1), ("2", c2)):
         for m, v in cs.items():
             L.append(
-                f"| {label} | {m.upper()} | {_fmt(v['collision'])} | {_fmt(v['first_collision_time'], 1)} | "
-                f"{v['min_h']:.2f} | {v['min_spacing']:.2f} | {_fmt(v.get('relaxed_steps', 0.0), 0)} |"
+                f"| {label} | {m.upper()} | {_fmt(v.collision)} | {_fmt(v.first_collision_time, 1)} | "
+                f"{v.min_h:.2f} | {v.min_spacing:.2f} | {_fmt(v.stats.get('relaxed_steps', 0.0), 0)} |"
             )
     L.append("")
     for stem in ("fig4a5a_scenario1", "fig4b5b_scenario2"):
@@ -280,6 +288,9 @@ def _report(
     L += [
         "## Fig. 6: positions relative to the head in scenario 2 (M5, M3)\n",
         img(fig_dir / "fig6_positions.png", "fig6"),
+        "## Animations of the case studies (one lane per method; red outline: spacing <= 0)\n",
+        img(fig_dir / "anim_scenario1.gif", "scenario 1 animation"),
+        img(fig_dir / "anim_scenario2.gif", "scenario 2 animation"),
     ]
     L += ["## Fig. 2: conformal prediction for HDV 1\n", img(fig2, "fig2")]
     if coverage:

@@ -23,6 +23,7 @@ from torch import Tensor
 from .. import __version__
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
+from ..plotting import draw_conformal
 from ..rollout import run
 from ..threads import limited
 from ..view import CAVView, Layout
@@ -125,6 +126,7 @@ def _fit(
             max_epochs=ccfg.max_epochs,
             patience=ccfg.patience,
             generator=gen,
+            progress=f"calibrate: fit {kind} nets",
         )
         nets[kind] = net
         reports[kind] = {
@@ -317,13 +319,6 @@ def plot_conformal(
 ) -> None:
     """Paper Fig. 2: truth, prediction and ``a_hat +- C`` for one vehicle of one held-out rollout,
     with the absolute error against ``C`` below."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..plotting import save
-
     vs, lay = pred.vs, pred.layout
     j = int(torch.nonzero(vs.vehicles == vehicle)[0, 0])
     T = min(data.T, max(2, round(seconds / data.dt)))
@@ -332,18 +327,5 @@ def plot_conformal(
     a_hat = pred.predict_vehicles(feats)[:, j].numpy()
     truth = data.flat_target(envs)[:T, vehicle].numpy()
     t = torch.arange(T).numpy() * data.dt
-    C = pred.threshold
     kind = "CAV" if bool(vs.is_cav[j]) else "HDV"
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    ax.fill_between(t, a_hat - C, a_hat + C, color="tab:orange", alpha=0.3, label=f"a_hat ± C (C = {C:.3g})")
-    ax.plot(t, truth, color="k", lw=1.2, label="true acceleration")
-    ax.plot(t, a_hat, color="tab:orange", lw=1.0, ls="--", label="prediction a_hat")
-    ax.set_ylabel("acceleration (m/s²)")
-    ax.set_title(f"Conformal prediction, {kind} {vehicle}, held-out rollout (eps = {pred.eps:g})")
-    ax.legend(loc="upper right", fontsize=8)
-    ax2.plot(t, abs(truth - a_hat), color="tab:blue", lw=1.0, label="|a - a_hat|")
-    ax2.axhline(C, color="tab:red", lw=1.0, ls=":", label="C")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("abs. error (m/s²)")
-    ax2.legend(loc="upper right", fontsize=8)
-    save(fig, path)
+    draw_conformal(t, truth, a_hat, pred.threshold, kind=kind, vehicle=vehicle, eps=pred.eps, path=path)
