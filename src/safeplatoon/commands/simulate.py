@@ -108,7 +108,7 @@ def simulate_command(
         assert res.trajectory is not None
         plot_trajectory(res.trajectory, cfg.platoon, out_dir)
     if animate:
-        from .plotting import animate_trajectory
+        from ..plotting import animate_trajectory  # deferred: matplotlib loads only for --animate
 
         assert res.trajectory is not None
         animate_trajectory(res.trajectory, cfg.platoon, out_dir / "animation.gif", lanes=[controller],
