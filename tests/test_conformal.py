@@ -269,7 +269,7 @@ def test_save_load_predict_identical(fitted, tmp_path) -> None:
     assert back_c.adaptive and back_c.aci_max_bound == 2.5 and back_c.aci_gamma == c.aci_gamma
     prov = back.provenance
     assert prov["controller"] == "m1" and prov["seed"] == 3 and prov["samples"]["cal"] > 0
-    assert prov["config"]["platoon"]["hdv_noise_std"] == 0.1 and "created" in prov
+    assert prov["config"]["platoon"]["hdv_noise_std"] == 0.1 and prov["torch_version"] == torch.__version__
     ck = torch.load(path, weights_only=True)
     assert ck["format"] == "safeplatoon.conformal_predictor" and ck["version"] == 1
 

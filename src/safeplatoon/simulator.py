@@ -29,6 +29,7 @@ from torch import Tensor
 from .config import PlatoonConfig
 from .models import CarFollowingParams, build_params, hdv_acceleration
 from .scenarios import Scenario
+from .seeding import torch_generator
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -62,7 +63,7 @@ class PlatoonSimulator:
         self.n = cfg.n
         self.dtype = DTYPES[cfg.dtype]
         self.device = torch.device(device)
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.generator = torch_generator(seed, device=self.device)
         self.params: CarFollowingParams = build_params(cfg, self.dtype)
         self.cav_idx = torch.tensor(cfg.cavs, dtype=torch.long)  # vehicle indices 1..n
         is_cav = torch.zeros(self.n, dtype=torch.bool)

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 import math
 import shutil
 import time
@@ -29,6 +28,7 @@ from ..config import Config, ConfigError, ScenarioConfig
 from ..controllers import Controller
 from ..io import check_output_folder, write_json
 from ..rollout import run
+from ..seeding import torch_generator
 from ..view import CAVView, Layout
 from .config import QUICK, ConformalConfig, conformal_config
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
@@ -107,7 +107,7 @@ def _fit(
     init: ConformalPredictor | None,
 ) -> CalibrationResult:
     seed = _seed(cfg, ccfg)
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch_generator(seed)
     t0 = time.perf_counter()
     if data is None:
         data = collect_rollouts(cfg, controller, ccfg, seed=seed)
@@ -161,7 +161,6 @@ def _fit(
         "samples": n_rows,
         "n_cal_scores": int(scores.numel()),
         "training": reports,
-        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "safeplatoon_version": __version__,
         "torch_version": str(torch.__version__),
     }

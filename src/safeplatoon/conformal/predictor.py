@@ -16,7 +16,10 @@ xi_i(y_i^{t-1})`` of every window slot (the ego's own slot included, padded slot
   step ``k`` is read at step ``k+1`` from the view's ``a_last`` (shared velocities), so nothing
   outside the CAV's view is used. Call :meth:`predict` once per simulated step.
 
-Checkpoints are one ``torch.save`` file of plain tensors / dicts (``weights_only=True``).
+Checkpoints are one ``torch.save`` file of plain tensors / dicts (``weights_only=True``), with
+deterministic bytes (serialised in memory under a fixed archive name,
+:func:`safeplatoon.io.save_torch_file`); a file holding a non-finite tensor is refused on load and
+never written.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import torch
 from torch import Tensor
 
 from ..config import ConfigError, PlatoonConfig
-from ..io import write_with
+from ..io import find_nonfinite, load_torch_file, save_torch_file
 from ..prediction import Prediction
 from ..view import CAVView, Layout
 from .data import CAV_INPUTS, HDV_INPUTS, VehicleSet
@@ -216,9 +219,9 @@ class ConformalPredictor:
         }
 
     def save(self, path: str | Path) -> None:
-        """Write the checkpoint atomically (:func:`safeplatoon.io.write_with`)."""
-        ck = self.to_checkpoint()
-        write_with(path, lambda tmp: torch.save(ck, tmp))
+        """Write the checkpoint atomically with deterministic bytes
+        (:func:`safeplatoon.io.save_torch_file`; refuses non-finite tensors)."""
+        save_torch_file(path, self.to_checkpoint())
 
     @classmethod
     def from_checkpoint(
@@ -245,6 +248,9 @@ class ConformalPredictor:
             raise ConfigError(
                 f"{where} has format version {ck.get('version')!r}; this safeplatoon reads {VERSION}"
             )
+        bad = find_nonfinite(ck)
+        if bad is not None:
+            raise ConfigError(f"{where} holds a non-finite tensor (NaN or inf) at {bad!r}")
         try:
             sig = dict(ck["layout"])
             a_min, a_max = (float(x) for x in ck["a_bounds"])
@@ -307,16 +313,10 @@ def load_predictor(
     aci_gamma: float | None = None,
     aci_max_bound: float | None = None,
 ) -> ConformalPredictor:
-    """Load a checkpoint written by :meth:`ConformalPredictor.save` (``weights_only=True``)."""
+    """Load a checkpoint written by :meth:`ConformalPredictor.save` (``weights_only=True``); a
+    missing, unreadable or non-finite file is refused (:func:`safeplatoon.io.load_torch_file`)."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"field 'predictor': file {str(p)!r} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt or foreign files
-        raise ConfigError(
-            f"field 'predictor': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"
-        ) from None
+    ck = load_torch_file(p, field="predictor")
     return ConformalPredictor.from_checkpoint(
         ck, platoon, source=repr(str(p)), adaptive=adaptive, aci_gamma=aci_gamma, aci_max_bound=aci_max_bound
     )

@@ -8,7 +8,13 @@ Two kinds share one format tag (``format = "safeplatoon.mappo/1"``):
   metadata (method, seed, config, predictor file, training progress). This is what ships in
   ``safeplatoon/data/policies/`` (a few tens of KB).
 
-Both load with ``torch.load(weights_only=True)`` (plain tensors and containers only).
+Both load with ``torch.load(weights_only=True)`` (plain tensors and containers only); a file
+holding a NaN or an infinity in any tensor is refused on load, and never written.
+
+Bytes are deterministic: the data holds no wall-clock value (the update timings live in
+``log.csv`` only) and it is serialised in memory under a fixed archive name
+(:func:`safeplatoon.io.save_torch_file`), so the same seed, settings and code give byte-identical
+``checkpoint.pt`` and ``policy.pt``.
 """
 
 from __future__ import annotations
@@ -16,10 +22,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ..config import ConfigError
-from ..io import load_torch_file, write_with
+from ..io import find_nonfinite, load_torch_file, save_torch_file
 
 FORMAT = "safeplatoon.mappo/1"
 _REQUIRED = {
@@ -32,13 +36,15 @@ _POLICY_KEYS = ("method", "seed", "config", "mappo", "predictor", "dims", "actor
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any], kind: str) -> None:
-    """Write ``state`` tagged with the format and ``kind`` atomically (``io.write_with``)."""
+    """Write ``state`` tagged with the format and ``kind`` atomically, with deterministic bytes
+    (:func:`safeplatoon.io.save_torch_file`). A state holding a non-finite tensor is refused
+    (ValueError naming the tensor) and nothing is written."""
     data = {"format": FORMAT, "kind": kind, **state}
-    write_with(path, lambda tmp: torch.save(data, tmp))
+    save_torch_file(path, data)
 
 
 def validate_checkpoint(ck: Any, where: str, kind: str | None = None) -> dict[str, Any]:
-    """Refuse anything that is not a complete MAPPO checkpoint (of ``kind`` if given)."""
+    """Refuse anything that is not a complete, finite MAPPO checkpoint (of ``kind`` if given)."""
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise ConfigError(f"field 'checkpoint': {where} is not a safeplatoon MAPPO checkpoint ({FORMAT})")
     got = ck.get("kind")
@@ -48,6 +54,9 @@ def validate_checkpoint(ck: Any, where: str, kind: str | None = None) -> dict[st
     missing = [k for k in _REQUIRED[got] if k not in ck]
     if missing:
         raise ConfigError(f"field 'checkpoint': {where} is incomplete (missing {', '.join(missing)})")
+    bad = find_nonfinite(ck)
+    if bad is not None:
+        raise ConfigError(f"field 'checkpoint': {where} holds a non-finite tensor (NaN or inf) at {bad!r}")
     return ck
 
 

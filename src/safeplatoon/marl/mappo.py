@@ -32,26 +32,45 @@ collision terminates without bootstrap; verified against the env's auto-reset in
 
 Reproducibility: the environment's generator (simulator and head disturbance) is seeded with
 ``seed``, network initialisation with ``seed + 1``, action sampling and minibatch shuffling
-with ``seed + 2``; torch runs with ``threads`` threads and deterministic algorithms. A
-checkpoint holds every piece of state, so a resumed run ends bitwise where an uninterrupted one
-ends.
+with ``seed + 2`` (:func:`safeplatoon.seeding.stream_seed`); torch runs with ``threads`` threads
+and deterministic algorithms. A checkpoint holds every piece of state, so a resumed run ends
+bitwise where an uninterrupted one ends; it holds no wall-clock value (the timing columns
+:data:`TIMING_COLUMNS` are in ``log.csv`` only), so the same seed, settings and code give
+byte-identical ``checkpoint.pt`` and ``policy.pt``.
+
+Faults: a non-finite action, loss, gradient or parameter stops training with
+:class:`TrainingDivergedError` before anything non-finite is stored or written (the checks only
+read tensors: no random number is drawn and no state changes, so a healthy run is unchanged).
+
+Run folder (:func:`train`, :func:`prepare_run_dir`): ``out/`` is live while training runs. Each
+file in it is written atomically: ``log.csv`` after every update, ``checkpoint.pt`` after the
+first update, every ``checkpoint_every`` updates and after the last, then ``policy.pt`` and,
+last of all, the completion marker :data:`RUN_COMPLETE`. A folder without the marker holds an
+interrupted run: resumable from ``checkpoint.pt`` if there is one, otherwise started again from
+scratch.
 """
 
 from __future__ import annotations
 
+import csv
+import hashlib
 import math
+import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..env import PlatoonVecEnv
+from ..io import check_output_folder, find_nonfinite, write_json
 from ..prediction import Prediction
+from ..seeding import torch_generator
 from ..simulator import PlatoonState
 from ..view import CAVView
 from .buffer import Rollout, compute_gae
@@ -68,6 +87,19 @@ LOG_COLUMNS: tuple[str, ...] = (
     "value_loss", "entropy", "approx_kl", "clipfrac", "explained_var", "std", "actor_lr",
     "env_steps_per_s", "wall_s",
 )
+# Wall-clock columns: in log.csv, never in a checkpoint (the checkpoint bytes stay deterministic).
+TIMING_COLUMNS: tuple[str, ...] = ("env_steps_per_s", "wall_s")
+# Written last into a run folder by :func:`train`: the run finished.
+RUN_COMPLETE = "complete.json"
+RUN_FORMAT = "safeplatoon.run/1"
+# What a run writes into its folder besides checkpoint.pt and the marker.
+_RUN_LEFTOVERS = ("log.csv", "tb", "policy.pt")
+
+
+class TrainingDivergedError(ConfigError):
+    """Training produced a non-finite action, loss, gradient or parameter. ``str(err)`` is one
+    line. A subclass of :class:`~safeplatoon.config.ConfigError` so that a command that does not
+    know it still reports one line; the CLI maps it to its own non-zero exit code."""
 
 
 @contextmanager
@@ -95,8 +127,13 @@ def reproducible(threads: int) -> Iterator[None]:
         torch.use_deterministic_algorithms(old_det)
 
 
-def _gen(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(seed))
+def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
+    """Name of the first parameter (``grad``: gradient) that holds a NaN or an infinity."""
+    for name, p in named:
+        t = p.grad if grad else p
+        if t is not None and not bool(torch.isfinite(t).all()):
+            return name
+    return None
 
 
 class MAPPOTrainer:
@@ -111,8 +148,8 @@ class MAPPOTrainer:
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
         self.T = mcfg.rollout_steps
         self.num_updates = mcfg.num_updates(pc.steps)
-        init_gen = _gen(self.seed + 1)
-        self.sample_gen = _gen(self.seed + 2)
+        init_gen = torch_generator(self.seed, 1)
+        self.sample_gen = torch_generator(self.seed, 2)
         self.actor = Actor(self.obs_dim, mcfg.hidden, mcfg.activation, mcfg.init_log_std, init_gen)
         self.critic = Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen)
         self.head = SafetyHead(method, cfg)
@@ -129,6 +166,11 @@ class MAPPOTrainer:
         self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
+        self.named_params: list[tuple[str, Tensor]] = [
+            *((f"actor.{k}", p) for k, p in self.actor.named_parameters()),
+            *((f"safety.{k}", p) for k, p in self.head.named_parameters()),
+            *((f"critic.{k}", p) for k, p in self.critic.named_parameters()),
+        ]
         # progress and episode bookkeeping
         self.update = 0
         self.env_steps = 0
@@ -175,6 +217,12 @@ class MAPPOTrainer:
             mean, out = self.safe_mean(self.obs_n, view, pred)
             noise = torch.randn((E, m), generator=self.sample_gen)
             a = mean + log_std.exp() * noise
+            if not bool(torch.isfinite(a).all()):
+                raise TrainingDivergedError(
+                    f"training diverged in update {self.update + 1}: non-finite action at rollout step {t} "
+                    f"(policy mean finite: {bool(torch.isfinite(mean).all())}, "
+                    f"std finite: {bool(torch.isfinite(log_std).all())})"
+                )
             buf.obs[t], buf.state[t], buf.action[t] = self.obs_n, self.state_n, a
             buf.log_prob[t] = gaussian_log_prob(a, mean, log_std)
             buf.view_s[t], buf.view_v[t] = view.s, view.v
@@ -288,20 +336,34 @@ class MAPPOTrainer:
         critic_params = list(self.critic.parameters())
         sums = {"pg_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
         count = 0
-        for _ in range(mc.epochs):
+        for epoch in range(mc.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
-            for idx in perm.chunk(mc.minibatches):
+            for mb, idx in enumerate(perm.chunk(mc.minibatches)):
+                where = f"update {self.update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
                 L = self.minibatch_loss(d, idx, adv, ret_n, old_v_n)
                 pg, ent, v_loss = L["pg"], L["entropy"], L["value"]
                 ratio, log_ratio = L["ratio"], L["log_ratio"]
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
-                (pg - mc.entropy_coef * ent + mc.value_coef * v_loss).backward()
+                loss = pg - mc.entropy_coef * ent + mc.value_coef * v_loss
+                if not bool(torch.isfinite(loss)):
+                    bad = [k for k, v in (("policy", pg), ("entropy", ent), ("value", v_loss))
+                           if not bool(torch.isfinite(v))]
+                    raise TrainingDivergedError(
+                        f"training diverged ({where}): non-finite loss ({', '.join(bad)} term)")
+                loss.backward()
+                name = _nonfinite(self.named_params, grad=True)
+                if name is not None:
+                    raise TrainingDivergedError(f"training diverged ({where}): non-finite gradient of {name}")
                 if mc.max_grad_norm is not None:
                     torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
                     torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
                 self.actor_opt.step()
                 self.critic_opt.step()
+                name = _nonfinite(self.named_params, grad=False)
+                if name is not None:
+                    raise TrainingDivergedError(
+                        f"training diverged ({where}): non-finite parameter {name} after the optimiser step")
                 with torch.no_grad():
                     sums["pg_loss"] += float(pg)
                     sums["value_loss"] += float(v_loss)
@@ -358,7 +420,7 @@ class MAPPOTrainer:
                     "ep_ret": self.ep_ret.clone(), "ep_ret_g": self.ep_ret_g.clone(),
                     "ep_ret_l": self.ep_ret_l.clone()},
             "sample_generator": self.sample_gen.get_state(),
-            "log": [dict(r) for r in self.log],
+            "log": [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in self.log],
             "torch_version": str(torch.__version__),
         }
 
@@ -389,15 +451,111 @@ class MAPPOTrainer:
         self.view = view
 
 
+@dataclass(frozen=True)
+class RunPlan:
+    """What :func:`prepare_run_dir` decided for a run folder.
+
+    ``resume``: load ``out/checkpoint.pt`` and continue; otherwise start from scratch (pass
+    ``resume=False`` to :func:`train`, which first removes the leftovers of the earlier attempt).
+    ``note``: one line for the user when the decision differs from what was asked (``--resume`` on
+    a folder without a checkpoint) or leftovers are replaced; ``None`` otherwise.
+    """
+
+    out: Path
+    resume: bool
+    note: str | None = None
+
+
+def prepare_run_dir(out: str | Path, resume: bool) -> RunPlan:
+    """Decide, before any work, how ``train`` may use the run folder ``out``; creates nothing.
+
+    ========================================  ====================  =================================
+    folder holds                              ``resume=False``      ``resume=True``
+    ========================================  ====================  =================================
+    nothing (or does not exist)               fresh start           fresh start, with a note
+    leftovers of a run killed before its      fresh start (the      fresh start, with a note
+    first checkpoint (log.csv, tb/, no        leftovers are
+    checkpoint.pt, no marker)                 replaced), a note
+    ``checkpoint.pt`` (finished or not)       refused               resume
+    the marker but no ``checkpoint.pt``       refused               refused
+    ========================================  ====================  =================================
+
+    Refusals are one :class:`~safeplatoon.config.ConfigError` line naming ``out`` (also an empty
+    path, a file, an unwritable place: :func:`safeplatoon.io.check_output_folder`). The caller still
+    checks that a resumed run's settings match its checkpoint.
+    """
+    p = check_output_folder(out)
+    ck, done = p / "checkpoint.pt", p / RUN_COMPLETE
+    if ck.is_file():
+        if resume:
+            return RunPlan(p, True)
+        state = "a finished" if done.is_file() else "an unfinished"
+        raise ConfigError(
+            f"field 'out': {str(p)!r} already holds {state} training run (checkpoint.pt); "
+            "use --resume or another --out"
+        )
+    if done.is_file():
+        raise ConfigError(
+            f"field 'out': {str(p)!r} holds a finished training run ({RUN_COMPLETE}) without its "
+            "checkpoint.pt; use another --out"
+        )
+    left = [n for n in _RUN_LEFTOVERS if (p / n).exists()]
+    if resume:
+        why = "the run stopped before its first checkpoint" if left else "nothing to resume"
+        return RunPlan(p, False, f"no checkpoint.pt in {str(p)!r} ({why}): starting from scratch")
+    if left:
+        return RunPlan(p, False, f"{str(p)!r} holds {', '.join(left)} of a run that stopped before its "
+                                 "first checkpoint: starting from scratch")
+    return RunPlan(p, False)
+
+
+def _clear_run(out: Path) -> None:
+    """Remove an earlier attempt's run files (the marker first), leaving anything else alone."""
+    for name in (RUN_COMPLETE, "checkpoint.pt", *_RUN_LEFTOVERS):
+        f = out / name
+        if f.is_dir():
+            shutil.rmtree(f)
+        elif f.exists():
+            f.unlink()
+
+
+def _restore_timings(trainer: MAPPOTrainer, log_path: Path) -> None:
+    """Put the timing columns of the updates a resumed checkpoint holds back from ``log.csv``."""
+    if not log_path.is_file():
+        return
+    try:
+        with log_path.open(newline="", encoding="utf-8") as fh:
+            old = {r.get("update"): r for r in csv.DictReader(fh)}
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return
+    for row in trainer.log:
+        r = old.get(str(row["update"]))
+        for c in TIMING_COLUMNS:
+            if c not in row:
+                try:
+                    row[c] = float(r[c]) if r and r.get(c) else math.nan
+                except ValueError:
+                    row[c] = math.nan
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def train(
     cfg: Config, mcfg: MAPPOConfig, method: str, seed: int, out: str | Path, *,
     resume: bool = False, progress: bool = True,
 ) -> Path:
-    """Train ``method`` and write ``out/{checkpoint.pt, policy.pt, log.csv, tb/}``.
+    """Train ``method`` and write ``out/{log.csv, checkpoint.pt, policy.pt, complete.json, tb/}``.
 
-    ``checkpoint.pt`` (everything a resume needs) is written atomically every
-    ``checkpoint_every`` updates and at the end; ``policy.pt`` (weights, normalisers, gains and
-    metadata only) at the end. Returns the path of ``policy.pt``.
+    ``log.csv`` is rewritten after every update; ``checkpoint.pt`` (everything a resume needs) after
+    the first update, every ``checkpoint_every`` updates and after the last; then ``policy.pt``
+    (weights, normalisers, gains and metadata only) and last the marker :data:`RUN_COMPLETE`
+    (method, seed, updates and the sha256 of both files). Each file is written atomically.
+    ``resume=False`` first removes an earlier attempt's run files (:func:`prepare_run_dir` decides
+    whether that is allowed). A non-finite action, loss, gradient or parameter raises
+    :class:`TrainingDivergedError` naming what diverged and the last good checkpoint kept; nothing
+    non-finite is ever written. Returns the path of ``policy.pt``.
     """
     from tqdm import tqdm
 
@@ -410,7 +568,30 @@ def train(
         trainer = MAPPOTrainer(cfg, mcfg, method, seed)
         if resume:
             trainer.load_state_dict(load_checkpoint(ck_path, kind="train"))
+            _restore_timings(trainer, out / "log.csv")
         out.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            _clear_run(out)
+        else:
+            (out / RUN_COMPLETE).unlink(missing_ok=True)
+        saved = trainer.update if resume else None  # update of the checkpoint on disk
+
+        def kept() -> str:
+            if saved is None:
+                return (f"no checkpoint was written (it diverged before the first); {str(out)!r} "
+                        "can be started again")
+            return f"kept the last good checkpoint {str(ck_path)!r} (update {saved})"
+
+        def save_train_checkpoint() -> None:
+            nonlocal saved
+            state = trainer.state_dict()
+            bad = find_nonfinite(state)
+            if bad is not None:
+                raise TrainingDivergedError(
+                    f"training diverged (update {trainer.update}): non-finite {bad}; {kept()}")
+            save_checkpoint(ck_path, state, kind="train")
+            saved = trainer.update
+
         writer = None
         if mcfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -420,7 +601,10 @@ def train(
                    desc=f"train {method}", unit="upd", dynamic_ncols=True)
         try:
             while trainer.update < trainer.num_updates:
-                row = trainer.iterate()
+                try:
+                    row = trainer.iterate()
+                except TrainingDivergedError as exc:
+                    raise TrainingDivergedError(f"{exc}; {kept()}") from None
                 write_log_csv(out / "log.csv", trainer.log, LOG_COLUMNS)
                 if writer is not None:
                     for k, v in row.items():
@@ -431,12 +615,18 @@ def train(
                 bar.set_postfix(episode=f"{row['episode']:.1f}/{mcfg.episodes}", ret=f"{last:.1f}",
                                 interv=row["interventions"], refresh=False)
                 bar.update(1)
-                if trainer.update % mcfg.checkpoint_every == 0 or trainer.update == trainer.num_updates:
-                    save_checkpoint(ck_path, trainer.state_dict(), kind="train")
+                u = trainer.update
+                if u == 1 or u % mcfg.checkpoint_every == 0 or u == trainer.num_updates:
+                    save_train_checkpoint()
         finally:
             bar.close()
             if writer is not None:
                 writer.close()
         policy_path = out / "policy.pt"
         save_checkpoint(policy_path, export_policy(trainer.state_dict()), kind="policy")
+        write_json(out / RUN_COMPLETE, {
+            "format": RUN_FORMAT, "method": method, "seed": trainer.seed, "updates": trainer.update,
+            "episodes": mcfg.episodes, "policy_sha256": _sha256(policy_path),
+            "checkpoint_sha256": _sha256(ck_path),
+        })
     return policy_path
