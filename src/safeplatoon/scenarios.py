@@ -49,11 +49,37 @@ def _as_batch(x: float | Tensor | np.ndarray, batch: int, dtype: torch.dtype) ->
     return t.clone()
 
 
+# Largest |value| a trace may hold [ours]: 150 m/s (540 km/h) is above any road vehicle's speed,
+# so a larger velocity is a unit or parsing error, not a recording; the same cap bounds |t| in
+# units of 1e6 s (about 11.6 days), far beyond any replayed horizon.
+TRACE_V_MAX = 150.0
+TRACE_T_MAX = 1e6
+
+
+def _trace_number(p: Path, raw: str | None, row: int, line: int, col: str) -> float:
+    where = f"field 'scenario.trace': {str(p)!r} row {row} (line {line}), column {col!r}"
+    if raw is None or raw.strip() == "":
+        raise ConfigError(f"{where}: missing value")
+    try:
+        x = float(raw)
+    except ValueError:
+        raise ConfigError(f"{where}: {raw.strip()[:40]!r} is not a number") from None
+    if not np.isfinite(x):
+        raise ConfigError(f"{where}: {raw.strip()!r} is not finite")
+    return x
+
+
 def read_velocity_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read ``(t, v)`` of a head-vehicle trace.
 
     Accepted CSV layouts: columns ``t`` and ``v`` (or ``velocity``); or a platoon recording with
     columns ``t, vehicle, velocity`` (rows of vehicle 0 are used), like the DeeP-LCC data.
+
+    Refused with one :class:`~safeplatoon.config.ConfigError` line naming the file, and the row
+    (1-based data row, with its line in the file) and column where it applies: a missing column;
+    a missing, non-numeric, NaN or infinite value; a velocity outside ``[0, TRACE_V_MAX]`` m/s or
+    a time outside ``[-TRACE_T_MAX, TRACE_T_MAX]`` s; ``t`` not strictly increasing; fewer than two
+    rows (of vehicle 0).
     """
     p = Path(path)
     if not p.is_file():
@@ -67,20 +93,36 @@ def read_velocity_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
                 raise ConfigError(
                     f"field 'scenario.trace': {str(p)!r} needs columns 't' and 'v' (or 'velocity')"
                 )
-            ts, vs = [], []
-            for row in reader:
-                if "vehicle" in cols and int(float(row["vehicle"])) != 0:
-                    continue
-                ts.append(float(row["t"]))
-                vs.append(float(row[vcol]))
-    except (ValueError, KeyError, csv.Error) as exc:
-        if isinstance(exc, ConfigError):
-            raise
+            ts: list[float] = []
+            vs: list[float] = []
+            for i, row in enumerate(reader, start=1):
+                line = reader.line_num
+                if "vehicle" in cols:
+                    veh = _trace_number(p, row["vehicle"], i, line, "vehicle")
+                    if veh != 0:
+                        continue
+                t = _trace_number(p, row["t"], i, line, "t")
+                v = _trace_number(p, row[vcol], i, line, vcol)
+                where = f"field 'scenario.trace': {str(p)!r} row {i} (line {line})"
+                if abs(t) > TRACE_T_MAX:
+                    raise ConfigError(f"{where}, column 't': {t:g} s; allowed: |t| <= {TRACE_T_MAX:g} s")
+                if not 0.0 <= v <= TRACE_V_MAX:
+                    raise ConfigError(
+                        f"{where}, column {vcol!r}: {v:g} m/s; allowed: 0..{TRACE_V_MAX:g} m/s"
+                    )
+                if ts and t <= ts[-1]:
+                    raise ConfigError(
+                        f"{where}, column 't': {t:g} s after {ts[-1]:g} s; allowed: strictly increasing t"
+                    )
+                ts.append(t)
+                vs.append(v)
+    except (UnicodeDecodeError, csv.Error) as exc:
         raise ConfigError(f"field 'scenario.trace': malformed CSV {str(p)!r}: {exc}") from None
-    t, v = np.asarray(ts), np.asarray(vs)
-    if len(t) < 2 or not np.all(np.diff(t) > 0) or not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ConfigError(f"field 'scenario.trace': {str(p)!r} needs >= 2 rows, increasing t, finite v >= 0")
-    return t, v
+    if len(ts) < 2:
+        raise ConfigError(
+            f"field 'scenario.trace': {str(p)!r} has {len(ts)} row(s) (of vehicle 0); allowed: at least 2"
+        )
+    return np.asarray(ts), np.asarray(vs)
 
 
 class Scenario:
