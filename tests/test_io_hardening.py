@@ -240,6 +240,21 @@ def test_torch_bytes_are_deterministic_and_name_no_temporary_file(tmp_path: Path
     assert torch.equal(back["w"], data["w"]) and back["meta"]["k"] == [1, 2.5, "s"]
 
 
+def test_torch_bytes_do_not_depend_on_object_identity() -> None:
+    """Equal data built from shared objects or from separate copies (as after a resume) pickles
+    to the same bytes."""
+    key, betas = "ep_return", (0.9, 0.999)
+    shared = {"log": [{key: 1.0}, {key: 2.0}], "groups": [{"betas": betas}, {"betas": betas}]}
+    copies = {"log": [{"".join(["ep_", "return"]): 1.0}, {"".join(["ep", "_return"]): 2.0}],
+              "groups": [{"betas": tuple([0.9, 0.999])}, {"betas": tuple([0.9, 0.999])}]}
+    assert shared == copies
+    raw = [io.BytesIO(), io.BytesIO()]
+    torch.save(shared, raw[0])
+    torch.save(copies, raw[1])
+    assert raw[0].getvalue() != raw[1].getvalue()  # plain torch.save depends on identity
+    assert torch_bytes(shared) == torch_bytes(copies)
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_non_finite_tensors_are_refused_on_save_and_on_load(tmp_path: Path, bad: float) -> None:
     data = {"actor": {"net.0.weight": torch.ones(2, 2), "log_std": torch.tensor([0.0, bad])},

@@ -38,8 +38,10 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -147,12 +149,37 @@ def find_nonfinite(obj: Any, prefix: str = "") -> str | None:
     return None
 
 
+def _canonical(obj: Any, tuples: dict[Any, tuple[Any, ...]]) -> Any:
+    """A copy of the containers of ``obj`` whose pickle does not depend on object identity.
+
+    Pickle writes an object that occurs twice once and then a reference to it, so two equal
+    states can pickle differently: e.g. the same key string shared by all rows of a fresh log, but
+    separate objects in rows loaded from a checkpoint. Here every ``str`` is interned and equal
+    tuples are one object, while dicts and lists are rebuilt (never shared); tensors and other
+    leaves are kept as they are (torch writes a tensor's data once per storage)."""
+    if type(obj) is str:
+        return sys.intern(obj)
+    if isinstance(obj, dict):
+        cls = OrderedDict if isinstance(obj, OrderedDict) else dict  # (module state dicts are ordered)
+        return cls((_canonical(k, tuples), _canonical(v, tuples)) for k, v in obj.items())
+    if isinstance(obj, list):
+        return [_canonical(v, tuples) for v in obj]
+    if type(obj) is tuple:
+        t = tuple(_canonical(v, tuples) for v in obj)
+        try:
+            return tuples.setdefault(t, t)
+        except TypeError:  # unhashable content
+            return t
+    return obj
+
+
 def torch_bytes(obj: Any) -> bytes:
-    """``torch.save(obj)`` into memory: the same data always gives the same bytes."""
+    """``torch.save(obj)`` into memory (the archive inside is always named ``archive``), after
+    :func:`_canonical`: equal data gives the same bytes, however its objects were made."""
     import torch
 
     buf = io.BytesIO()
-    torch.save(obj, buf)
+    torch.save(_canonical(obj, {}), buf)
     return buf.getvalue()
 
 
