@@ -72,24 +72,25 @@ def test_same_seed_gives_byte_identical_files(reference: Path, tmp_path: Path) -
     assert (done["method"], done["seed"], done["updates"]) == ("m2", 3, 5)
 
 
-@pytest.mark.parametrize(("field", "value", "needles"), [
-    ("init_log_std", math.nan, ("update 1: non-finite action", "std finite: False")),
-    ("actor_lr", math.inf, ("update 1, epoch 1, minibatch 1", "non-finite parameter actor.")),
+@pytest.mark.parametrize(("method", "field", "value", "needles"), [
+    ("m2", "init_log_std", math.nan, ("update 1: non-finite action", "std finite: False")),
+    ("m4", "init_log_std", math.nan, ("update 1: non-finite action", "policy mean finite: True")),
+    ("m2", "actor_lr", math.inf, ("update 1, epoch 1, minibatch 1", "non-finite parameter actor.")),
 ])
 def test_non_finite_setting_stops_with_one_line_and_writes_nothing(
-    tmp_path: Path, field: str, value: float, needles: tuple[str, ...]
+    tmp_path: Path, method: str, field: str, value: float, needles: tuple[str, ...]
 ) -> None:
     cfg, mc = tiny()
     bad = mc.model_copy(update={field: value})  # no validation: the config may refuse it one day
     out = tmp_path / "run"
     with pytest.raises(TrainingDivergedError) as exc:
-        train(cfg, bad, "m2", 0, out, progress=False)
+        train(cfg, bad, method, 0, out, progress=False)
     _assert_one_line(exc, *needles, "no checkpoint was written", "can be started again")
     assert isinstance(exc.value, ConfigError)
     assert not any((out / n).exists() for n in ("policy.pt", "checkpoint.pt", RUN_COMPLETE))
     plan = prepare_run_dir(out, resume=False)
     assert plan.resume is False
-    train(cfg, mc, "m2", 0, out, progress=False)  # the same folder starts again
+    train(cfg, mc.model_copy(update={"episodes": 2}), method, 0, out, progress=False)  # starts again
     assert (out / RUN_COMPLETE).is_file()
 
 
