@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 import math
 import time
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..plotting import draw_conformal
 from ..rollout import run
+from ..seeding import torch_generator
 from ..threads import limited
 from ..view import CAVView, Layout
 from .config import ConformalConfig
@@ -94,7 +94,7 @@ def _fit(
     init: ConformalPredictor | None,
 ) -> CalibrationResult:
     seed = _seed(cfg, ccfg)
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch_generator(seed)
     t0 = time.perf_counter()
     if data is None:
         data = collect_rollouts(cfg, controller, ccfg, seed=seed)
@@ -149,7 +149,6 @@ def _fit(
         "samples": n_rows,
         "n_cal_scores": int(scores.numel()),
         "training": reports,
-        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "safeplatoon_version": __version__,
         "torch_version": str(torch.__version__),
     }
