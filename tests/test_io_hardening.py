@@ -331,11 +331,11 @@ def test_stream_seeds_keep_small_values_and_stay_valid_at_the_top() -> None:
 
 def test_seed_at_the_top_of_the_range_runs_everything() -> None:
     from safeplatoon.controllers import CarFollowingController
-    from safeplatoon.marl import MAPPOTrainer, mappo_config
+    from safeplatoon.marl import MAPPOTrainer
     from safeplatoon.rollout import run
 
     cfg = build_config({"platoon": {"steps": 5}, "mappo": {"envs": 2, "batch_size": 4, "hidden": [4]}})
     res = run(cfg, CarFollowingController(cfg.platoon), batch_size=2, seed=SEED_MAX)
     assert bool(torch.isfinite(res.metrics["episode_return"]).all())
-    tr = MAPPOTrainer(cfg, mappo_config(cfg), "m2", 2**64 - 1)  # offsets wrap instead of overflowing
+    tr = MAPPOTrainer(cfg, cfg.mappo, "m2", 2**64 - 1)  # offsets wrap instead of overflowing
     assert tr.sample_gen.initial_seed() == 1

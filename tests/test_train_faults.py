@@ -16,9 +16,15 @@ import torch
 
 from safeplatoon.config import ConfigError, build_config
 from safeplatoon.io import find_nonfinite
-from safeplatoon.marl import MAPPOTrainer, mappo_config, train
+from safeplatoon.marl import MAPPOTrainer, train
 from safeplatoon.marl.checkpoint import load_checkpoint
-from safeplatoon.marl.mappo import RUN_COMPLETE, TIMING_COLUMNS, TrainingDivergedError, prepare_run_dir
+from safeplatoon.marl.mappo import (
+    RUN_COMPLETE,
+    TIMING_COLUMNS,
+    PPOLoss,
+    TrainingDivergedError,
+    prepare_run_dir,
+)
 
 # 5 updates of 64 transitions (6 episodes of 50 steps); checkpoints after updates 1, 2, 4 and 5
 TINY: dict[str, Any] = {
@@ -29,7 +35,7 @@ TINY: dict[str, Any] = {
 
 def tiny(**mappo: Any):
     cfg = build_config({"platoon": {"steps": 50}, "mappo": {**TINY, **mappo}})
-    return cfg, mappo_config(cfg)
+    return cfg, cfg.mappo
 
 
 def sha(path: Path) -> str:
@@ -97,13 +103,13 @@ def test_non_finite_setting_stops_with_one_line_and_writes_nothing(
 def _fault_at(monkeypatch: pytest.MonkeyPatch, update: int, kind: str) -> None:
     real = MAPPOTrainer.minibatch_loss
 
-    def faulty(self: MAPPOTrainer, *args: Any) -> dict[str, torch.Tensor]:
+    def faulty(self: MAPPOTrainer, *args: Any) -> PPOLoss:
         L = real(self, *args)
         if self.update + 1 == update:
             if kind == "loss":
-                L = {**L, "pg": L["pg"] * math.nan}
+                L = L._replace(pg=L.pg * math.nan)
             else:  # finite loss, NaN gradient: d/dx sqrt(0 * x) = inf * 0
-                L = {**L, "pg": L["pg"] + torch.sqrt(self.actor.log_std.sum() * 0.0)}
+                L = L._replace(pg=L.pg + torch.sqrt(self.actor.log_std.sum() * 0.0))
         return L
 
     monkeypatch.setattr(MAPPOTrainer, "minibatch_loss", faulty)
