@@ -18,6 +18,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .drivers import DriversConfig, V2VConfig
+
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
 SCENARIOS: tuple[str, ...] = ("training", "brake", "hdv-accel", "sine", "replay")
@@ -160,6 +162,8 @@ class Config(_Strict):
     scenario: ScenarioConfig = ScenarioConfig()
     reward: RewardConfig = RewardConfig()
     seed: int = Field(0, ge=0)
+    drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
+    v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
     # Extension sections (safety, conformal, mappo, ...) are free-form here and validated by
     # the module that owns them, so this file never needs to know their fields.
     safety: dict[str, Any] = {}

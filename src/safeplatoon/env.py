@@ -9,6 +9,11 @@ Observation of CAV ``j`` [SPEC default, section 5]: for every slot of its commun
 velocity ``v_{j-1} - v*``, and a one-hot agent id. The centralised critic's state is
 ``(s - s*, v - v*)`` of every follower and ``v_0 - v*``.
 
+Driver populations (``cfg.drivers``) are redrawn by the simulator at every episode reset; with
+``cfg.v2v`` on, the actors' observations and the views (safety layer, predictors) come from the
+:class:`~safeplatoon.observation.ObservationFilter`'s observed state, reset with each episode,
+while the reward, the collision check and the critic's state use the truth.
+
 Episodes last ``platoon.steps`` steps; a collision of a vehicle at or behind the first CAV
 *terminates* the episode, reaching the step limit *truncates* it. Finished environments reset
 automatically; the observation and state they finished in are returned in ``final_obs`` /
@@ -24,6 +29,7 @@ from torch import Tensor
 
 from .config import Config
 from .metrics import reward
+from .observation import make_observation_filter
 from .scenarios import Scenario, make_scenario
 from .simulator import PlatoonSimulator, PlatoonState
 from .view import CAVView, Layout, make_view
@@ -67,7 +73,10 @@ class PlatoonVecEnv:
         self.cfg = cfg
         self.pc = cfg.platoon
         self.E = num_envs
-        self.sim = PlatoonSimulator(self.pc, num_envs, seed=seed)
+        self.sim = PlatoonSimulator(self.pc, num_envs, seed=seed, drivers=cfg.drivers)
+        self.obs_filter = make_observation_filter(
+            cfg.v2v, num_envs, self.pc.n, seed=seed, dtype=self.sim.dtype
+        )
         self.scenario = scenario or make_scenario(
             cfg.scenario, self.pc, num_envs, generator=self.sim.generator, dtype=self.sim.dtype
         )
@@ -79,7 +88,10 @@ class PlatoonVecEnv:
         self.first = self.pc.first_cav
 
     def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
-        view = make_view(self.layout, st, self.pc.dt)
+        """Observations, critic state and view at the true state ``st``: the view comes from
+        ``st`` itself, or (V2V on) from the filter's current observed state of it."""
+        seen = st if self.obs_filter is None or self.obs_filter.observed is None else self.obs_filter.observed
+        view = make_view(self.layout, seen, self.pc.dt)
         return (
             observation(self.layout, view, self.pc.s_star, self.pc.v_star),
             global_state(st, self.pc.s_star, self.pc.v_star),
@@ -88,6 +100,8 @@ class PlatoonVecEnv:
 
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
         st = self.sim.reset(v0=self.scenario.initial_head_velocity())
+        if self.obs_filter is not None:
+            self.obs_filter.reset(st)
         self.t.zero_()
         return self._obs(st)
 
@@ -99,9 +113,13 @@ class PlatoonVecEnv:
         collision = (st.s[:, self.first - 1 :] <= 0).any(dim=1)
         truncated = (self.t >= self.pc.steps) & ~collision
         done = collision | truncated
+        if self.obs_filter is not None:
+            self.obs_filter.observe(st)
         final_obs, final_state, _ = self._obs(st)
         if bool(done.any()):
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
+            if self.obs_filter is not None:
+                self.obs_filter.reset(self.sim.state, mask=done)
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)
         obs, state, view = self._obs(self.sim.state)
         return EnvStep(

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -81,18 +82,22 @@ _NEUTRAL = {"a_lo": -math.inf, "a_hi": math.inf, "emergency_braking": 0.0}
 
 @dataclass(frozen=True)
 class CarFollowingParams:
-    """Per-vehicle model parameters, each a ``(n,)`` tensor (column ``i-1`` = vehicle ``i``).
+    """Per-vehicle model parameters (column ``i-1`` = vehicle ``i``).
 
-    ``kind[i]`` indexes :data:`MODEL_KINDS`. Entries of CAV columns are ignored by the simulator.
+    Each tensor is ``(n,)`` (one platoon of parameters shared by the batch, as built by
+    :func:`build_params`) or ``(B, n)`` (per environment and vehicle, as drawn by
+    :mod:`safeplatoon.population`); the models broadcast either against ``(B, n)`` states.
+    ``kind`` indexes :data:`MODEL_KINDS`. Entries of CAV columns are ignored by the simulator.
     """
 
     kind: Tensor
     values: dict[str, Tensor]
     noise_std: Tensor
 
-    @property
+    @cached_property
     def kinds_present(self) -> list[int]:
-        return sorted(set(self.kind.tolist()))
+        """Model kinds that occur (computed once: the parameters are immutable)."""
+        return sorted(set(self.kind.reshape(-1).tolist()))
 
     def __getitem__(self, name: str) -> Tensor:
         return self.values[name]
@@ -178,6 +183,28 @@ def hdv_acceleration(s: Tensor, v: Tensor, v_prev: Tensor, p: CarFollowingParams
     if len(present) == 1:
         return _MODELS[present[0]](s, v, v_prev, p)
     out = torch.zeros_like(s)
-    for k in present:  # at most three model kinds, not a loop over vehicles
+    for k in present:  # at most three model kinds (each on the whole batch, selected by mask)
         out = torch.where(p.kind == k, _MODELS[k](s, v, v_prev, p), out)
     return out
+
+
+PARAM_FIELDS: tuple[str, ...] = _FIELDS
+
+
+def default_values(kind: str) -> dict[str, float]:
+    """Every parameter field for a vehicle of model ``kind``: its defaults, finite placeholders
+    for the fields other models use (so every model can be evaluated on every column)."""
+    return _defaults(kind)
+
+
+def equilibrium_spacing(p: CarFollowingParams, v: float) -> Tensor:
+    """Spacing ``s_e`` with ``F(s_e, v, v) = 0`` for every column of ``p`` (closed forms):
+
+    - FVD / OVM: ``V(s_e) = v``, ``s_e = s_st + (s_go - s_st) arccos(1 - 2 v / v_max) / pi``
+      (needs ``0 <= v <= v_max``; OVM's saturation and emergency braking are inactive at
+      ``v_prev = v``);
+    - IDM: ``s_e = (s0 + v T) / sqrt(1 - (v / v0)^delta)`` (needs ``v < v0``).
+    """
+    fv = p["s_st"] + (p["s_go"] - p["s_st"]) * torch.arccos(1.0 - 2.0 * v / p["v_max"]) / math.pi
+    iv = (p["s0"] + v * p["T"]) / torch.sqrt(1.0 - (v / p["v0"]) ** p["delta"])
+    return torch.where(p.kind == MODEL_KINDS.index("idm"), iv, fv)

@@ -2,6 +2,12 @@
 
 :func:`run` is the one loop over time steps used by ``simulate``, the safety regions and the
 evaluation; everything inside a step is batched over environments and vehicles.
+
+It builds the simulator with ``cfg.drivers`` (driver population, drawn afresh for the run by
+the simulator's reset; :mod:`safeplatoon.population`) and, when ``cfg.v2v`` is on, puts an
+:class:`~safeplatoon.observation.ObservationFilter` between the true state and the CAVs' view;
+its counters then join the metrics (``v2v_delayed_steps``, ``v2v_dropped``, ``v2v_noisy``: only
+present when the filter is, so that default runs report exactly the same keys as before).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from torch import Tensor
 from .config import Config
 from .controllers import Controller
 from .metrics import MetricsAccumulator, reward
+from .observation import make_observation_filter
 from .scenarios import Scenario, make_scenario
 from .simulator import PlatoonSimulator
 from .view import Layout, make_view
@@ -30,6 +37,11 @@ class Trajectory:
     final_s: Tensor
     final_v: Tensor
     dt: float
+    # what the CAVs observed at each step (only with V2V imperfections; else None = the truth):
+    # obs_s (T, B, n), obs_v and obs_a (T, B, n+1), obs_a[k] = observed a_last at step k
+    obs_s: Tensor | None = None
+    obs_v: Tensor | None = None
+    obs_a: Tensor | None = None
 
 
 @dataclass
@@ -53,18 +65,26 @@ def run(
     pc = cfg.platoon
     T = pc.steps if steps is None else steps
     seed = cfg.seed if seed is None else seed
-    sim = PlatoonSimulator(pc, batch_size, seed=seed)
+    sim = PlatoonSimulator(pc, batch_size, seed=seed, drivers=cfg.drivers)
     scen = scenario or make_scenario(cfg.scenario, pc, batch_size, generator=sim.generator, dtype=sim.dtype)
     layout = Layout.from_config(pc)
     sim.reset(v0=scen.initial_head_velocity())
+    filt = make_observation_filter(cfg.v2v, batch_size, pc.n, seed=seed, dtype=sim.dtype)
+    seen = None if filt is None else filt.reset(sim.state)
     controller.reset(batch_size)
     acc = MetricsAccumulator(pc, cfg.reward, batch_size, sim.dtype)
     rec_s, rec_v, rec_a = [], [], []
+    rec_o: list[tuple[Tensor, Tensor, Tensor]] = []
     with torch.no_grad():
-        for _ in range(T):
+        for k in range(T):
             st = sim.state
             acc.observe_action_state(st)
-            u = controller.act(make_view(layout, st, pc.dt))
+            if seen is None:
+                u = controller.act(make_view(layout, st, pc.dt))
+            else:
+                u = controller.act(make_view(layout, seen, pc.dt))
+                if record:
+                    rec_o.append((seen.s, seen.v, seen.a))
             if record:
                 rec_s.append(st.s)
                 rec_v.append(st.v)
@@ -72,6 +92,8 @@ def run(
             if record:
                 rec_a.append(new.a)
             acc.observe_reward(reward(new, pc, cfg.reward)[0])
+            if filt is not None and k + 1 < T:
+                seen = filt.observe(new)
         acc.observe_safety(sim.state)
     traj = None
     if record:
@@ -83,4 +105,9 @@ def run(
             sim.state.v.clone(),
             pc.dt,
         )
-    return RunResult(acc.summary(pc.dt), controller.stats(), traj)
+        if rec_o:
+            traj.obs_s, traj.obs_v, traj.obs_a = (torch.stack(x) for x in zip(*rec_o, strict=True))
+    metrics = acc.summary(pc.dt)
+    if filt is not None:
+        metrics |= filt.counts()
+    return RunResult(metrics, controller.stats(), traj)

@@ -27,7 +27,9 @@ import torch
 from torch import Tensor
 
 from .config import PlatoonConfig
-from .models import CarFollowingParams, build_params, hdv_acceleration
+from .drivers import DriversConfig
+from .models import CarFollowingParams, equilibrium_spacing, hdv_acceleration
+from .population import build_hdv_params, select_rows
 from .scenarios import Scenario
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -54,6 +56,7 @@ class PlatoonSimulator:
         *,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        drivers: DriversConfig | None = None,
     ) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -63,19 +66,50 @@ class PlatoonSimulator:
         self.dtype = DTYPES[cfg.dtype]
         self.device = torch.device(device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.params: CarFollowingParams = build_params(cfg, self.dtype)
+        self.seed = seed
+        # HDV parameters from the driver population (None / paper: the platoon config as before)
+        self.drivers = drivers if drivers is not None and drivers.drawn else None
+        self._draws = 0
+        self.params: CarFollowingParams = build_hdv_params(
+            drivers, cfg, batch_size, seed=seed, dtype=self.dtype
+        )
+        self._s_init: Tensor | None = None
         self.cav_idx = torch.tensor(cfg.cavs, dtype=torch.long)  # vehicle indices 1..n
         is_cav = torch.zeros(self.n, dtype=torch.bool)
         is_cav[self.cav_idx - 1] = True
         self.is_cav = is_cav  # over followers (column i-1)
         self.first_cav = cfg.first_cav
-        self._noisy = bool((self.params.noise_std[~is_cav] > 0).any())
+        self._noisy = bool((self.params.noise_std[..., ~is_cav] > 0).any())
+        if self.drivers is not None:
+            self._s_init = self._drawn_equilibrium_spacing(self.params)
         self.state = self.equilibrium()
 
     # ----------------------------------------------------------------- states
+    def _drawn_equilibrium_spacing(self, p: CarFollowingParams) -> Tensor:
+        """``(B, n)``: each HDV at the equilibrium spacing of its drawn parameters at ``v*``,
+        CAVs at ``s*`` (see :mod:`safeplatoon.population`)."""
+        s_e = equilibrium_spacing(p, self.cfg.v_star).to(self.dtype)
+        return torch.where(self.is_cav, torch.full_like(s_e, self.cfg.s_star), s_e)
+
+    def redraw(self, mask: Tensor | None = None) -> None:
+        """New drivers for every environment (or those where ``mask (B,)`` is True); a no-op
+        unless the driver population draws parameters."""
+        if self.drivers is None:
+            return
+        self._draws += 1
+        new = build_hdv_params(
+            self.drivers, self.cfg, self.B, seed=self.seed, draw=self._draws, dtype=self.dtype
+        )
+        self.params = new if mask is None else select_rows(mask, new, self.params)
+        self._s_init = self._drawn_equilibrium_spacing(self.params)
+
     def equilibrium(self, v0: Tensor | None = None) -> PlatoonState:
-        """Every vehicle at ``(s*, v*)``; the head at ``v0`` if given (else ``v*``)."""
-        s = torch.full((self.B, self.n), self.cfg.s_star, dtype=self.dtype)
+        """Every vehicle at ``(s*, v*)`` (drawn populations: each HDV at the equilibrium spacing of
+        its parameters at ``v*``); the head at ``v0`` if given (else ``v*``)."""
+        if self._s_init is not None:
+            s = self._s_init.clone()
+        else:
+            s = torch.full((self.B, self.n), self.cfg.s_star, dtype=self.dtype)
         v = torch.full((self.B, self.n + 1), self.cfg.v_star, dtype=self.dtype)
         if v0 is not None:
             v[:, 0] = v0
@@ -87,7 +121,10 @@ class PlatoonSimulator:
         mask: Tensor | None = None,
         v0: Tensor | None = None,
     ) -> PlatoonState:
-        """Reset all platoons (or those where ``mask (B,)`` is True) to ``state`` or equilibrium."""
+        """Reset all platoons (or those where ``mask (B,)`` is True) to ``state`` or equilibrium.
+
+        A drawn driver population redraws the drivers of the platoons that reset first."""
+        self.redraw(mask)
         new = state.clone() if state is not None else self.equilibrium(v0)
         if mask is None:
             self.state = new

@@ -1,0 +1,154 @@
+"""V2V and sensing imperfections: a batched filter between the simulator's truth and the CAVs' view.
+
+:func:`make_observation_filter` returns ``None`` when ``cfg.v2v`` is all off (the default), and
+then the callers build the view from the true state exactly as before. Otherwise the filter
+turns each true :class:`~safeplatoon.simulator.PlatoonState` into the *observed* one, from which
+:func:`~safeplatoon.view.make_view` builds what the CAVs see: the policy input and the safety
+layer's state (and the predictors' input). The simulator, the metrics and the reward keep the
+truth; the centralised critic's state (training only, CTDE) stays the truth too.
+
+Model (decisions)
+-----------------
+- One shared picture of the platoon: the packet of vehicle ``i`` at step ``k`` carries
+  ``(s_i, v_i, a_i)`` (``a_i`` = the acceleration applied from ``k-1`` to ``k``, the view's
+  ``a_last``); the head vehicle 0 sends ``(v_0, a_0)``. Every CAV receives the same packet or
+  none (loss per environment, observed vehicle and step), so all windows agree on a vehicle,
+  as the predictors' :class:`~safeplatoon.conformal.data.VehicleSet` assumes. A CAV's own slot
+  is part of that picture: its own state is delayed / lost / noised like any other.
+- Order: delay -> sensor noise -> loss. ``delay_steps = d``: the packet sent at step ``k`` holds
+  the true state of step ``k - d``; before ``d`` steps of the episode have passed it holds the
+  episode's initial state (the ring buffer starts full of it). Sensor noise ``N(0, std^2)`` is
+  added to ``s`` and ``v`` of every packet (``a`` is not noised). A lost packet (probability
+  ``p``) leaves the receiver with the last received values, noise included, exactly.
+- At a reset (episode start) the observed state is the true initial state, noise-free and
+  received: the picture is correct when an episode starts.
+- Random numbers come from the filter's own generator (seed ``derive_seed(seed, "v2v")``); the
+  simulator's generator is never touched, so the truth does not depend on the filter.
+
+Counters (per environment, over every observation the filter produced since it was built):
+``v2v_delayed_steps`` observations delayed (``d > 0``), ``v2v_dropped`` lost packets,
+``v2v_noisy`` received packets carrying sensor noise.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .drivers import V2VConfig
+from .population import derive_seed
+from .simulator import PlatoonState
+
+
+class ObservationFilter:
+    """Delay ring buffer, sensor noise and packet loss for ``B`` platoons (module docstring)."""
+
+    def __init__(
+        self, cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64
+    ) -> None:
+        self.cfg = cfg
+        self.B, self.n, self.dtype = batch, n, dtype
+        self.d = int(cfg.delay_steps)
+        self.generator = torch.Generator().manual_seed(derive_seed(seed, "v2v"))
+        L = self.d + 1
+        self._s = torch.zeros(L, batch, n, dtype=dtype)
+        self._v = torch.zeros(L, batch, n + 1, dtype=dtype)
+        self._a = torch.zeros(L, batch, n + 1, dtype=dtype)
+        self._ptr = 0
+        self.observed: PlatoonState | None = None
+        self.delayed_steps = torch.zeros(batch, dtype=torch.long)
+        self.dropped = torch.zeros(batch, dtype=torch.long)
+        self.noisy = torch.zeros(batch, dtype=torch.long)
+
+    def reset(self, state: PlatoonState, mask: Tensor | None = None) -> PlatoonState:
+        """Start new episodes (all, or where ``mask (B,)`` is True) from ``state``: the buffer is
+        filled with it and the observed state of those environments is ``state`` itself."""
+        if mask is None or self.observed is None:
+            self._s[:] = state.s
+            self._v[:] = state.v
+            self._a[:] = state.a
+            self.observed = state.clone()
+            return self.observed
+        m1 = mask[:, None]
+        self._s = torch.where(m1, state.s, self._s)
+        self._v = torch.where(m1, state.v, self._v)
+        self._a = torch.where(m1, state.a, self._a)
+        ob = self.observed
+        self.observed = PlatoonState(
+            torch.where(m1, state.s, ob.s),
+            torch.where(m1, state.v, ob.v),
+            torch.where(m1, state.a, ob.a),
+            state.k,
+        )
+        return self.observed
+
+    def observe(self, state: PlatoonState) -> PlatoonState:
+        """Push the true state of a new step; return what the CAVs observe at it."""
+        if self.observed is None:
+            raise RuntimeError("ObservationFilter.observe before reset")
+        cfg, L = self.cfg, self.d + 1
+        self._ptr = (self._ptr + 1) % L
+        self._s[self._ptr] = state.s
+        self._v[self._ptr] = state.v
+        self._a[self._ptr] = state.a
+        old = (self._ptr + 1) % L  # the slot written d steps ago (= _ptr when d = 0)
+        s, v, a = self._s[old].clone(), self._v[old].clone(), self._a[old].clone()
+        if self.d > 0:
+            self.delayed_steps += 1
+        noised = cfg.noise_std_s > 0 or cfg.noise_std_v > 0
+        if cfg.noise_std_s > 0:
+            s = s + cfg.noise_std_s * torch.randn(s.shape, generator=self.generator, dtype=self.dtype)
+        if cfg.noise_std_v > 0:
+            v = v + cfg.noise_std_v * torch.randn(v.shape, generator=self.generator, dtype=self.dtype)
+        ob = self.observed
+        if cfg.loss_prob > 0:
+            u = torch.rand((self.B, self.n + 1), generator=self.generator, dtype=self.dtype)
+            got = u >= cfg.loss_prob
+            self.dropped += (~got).sum(dim=1)
+            s = torch.where(got[:, 1:], s, ob.s)
+            v = torch.where(got, v, ob.v)
+            a = torch.where(got, a, ob.a)
+            if noised:
+                self.noisy += got.sum(dim=1)
+        elif noised:
+            self.noisy += self.n + 1
+        self.observed = PlatoonState(s, v, a, state.k)
+        return self.observed
+
+    def counts(self) -> dict[str, Tensor]:
+        """Per-environment counters (module docstring)."""
+        return {
+            "v2v_delayed_steps": self.delayed_steps.clone(),
+            "v2v_dropped": self.dropped.clone(),
+            "v2v_noisy": self.noisy.clone(),
+        }
+
+    def state_dict(self) -> dict[str, object]:
+        """Everything needed to resume the filter exactly (plain tensors)."""
+        ob = self.observed
+        return {
+            "s": self._s.clone(), "v": self._v.clone(), "a": self._a.clone(), "ptr": self._ptr,
+            "observed": None if ob is None else (ob.s.clone(), ob.v.clone(), ob.a.clone(), ob.k),
+            "generator": self.generator.get_state(),
+            "counts": self.counts(),
+        }
+
+    def load_state_dict(self, sd: dict[str, object]) -> None:
+        self._s, self._v, self._a = sd["s"], sd["v"], sd["a"]  # type: ignore[assignment]
+        self._ptr = int(sd["ptr"])  # type: ignore[arg-type]
+        ob = sd["observed"]
+        self.observed = None if ob is None else PlatoonState(*ob)  # type: ignore[misc]
+        self.generator.set_state(sd["generator"])  # type: ignore[arg-type]
+        c = sd["counts"]
+        self.delayed_steps = c["v2v_delayed_steps"]  # type: ignore[index]
+        self.dropped = c["v2v_dropped"]  # type: ignore[index]
+        self.noisy = c["v2v_noisy"]  # type: ignore[index]
+
+
+def make_observation_filter(
+    cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64
+) -> ObservationFilter | None:
+    """The filter for ``cfg`` (``cfg = Config.v2v``), or ``None`` when every imperfection is off."""
+    if not cfg.active:
+        return None
+    return ObservationFilter(cfg, batch, n, seed=seed, dtype=dtype)
