@@ -36,7 +36,7 @@ import hashlib
 import torch
 from torch import Tensor
 
-from .config import ConfigError, PlatoonConfig
+from .config import Config, ConfigError, PlatoonConfig
 from .drivers import DriversConfig, FVDRanges, IDMRanges, OVMRanges
 from .models import MODEL_KINDS, PARAM_FIELDS, CarFollowingParams, build_params, default_values
 
@@ -169,3 +169,9 @@ def select_rows(mask: Tensor, new: CarFollowingParams, old: CarFollowingParams) 
         values={k: torch.where(m, new.values[k], old.values[k]) for k in new.values},
         noise_std=torch.where(m, new.noise_std, old.noise_std),
     )
+
+
+def check_config(cfg: Config) -> None:
+    """:func:`check_drivers` on a whole config: what a command calls right after building it,
+    so that a bad combination is refused before any work (the simulator calls it again)."""
+    check_drivers(cfg.drivers, cfg.platoon)
