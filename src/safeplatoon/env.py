@@ -98,6 +98,19 @@ class PlatoonVecEnv:
             view,
         )
 
+    def extra_state(self) -> dict[str, object]:
+        """What a resume needs beyond the simulator's state and generator: the drawn drivers and
+        the observation filter (both empty / None by default)."""
+        return {
+            "drivers": self.sim.drivers_state(),
+            "v2v": None if self.obs_filter is None else self.obs_filter.state_dict(),
+        }
+
+    def load_extra_state(self, sd: dict[str, object]) -> None:
+        self.sim.load_drivers_state(sd.get("drivers") or {})  # type: ignore[arg-type]
+        if self.obs_filter is not None and sd.get("v2v") is not None:
+            self.obs_filter.load_state_dict(sd["v2v"])  # type: ignore[arg-type]
+
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
         st = self.sim.reset(v0=self.scenario.initial_head_velocity())
         if self.obs_filter is not None:

@@ -103,6 +103,21 @@ class PlatoonSimulator:
         self.params = new if mask is None else select_rows(mask, new, self.params)
         self._s_init = self._drawn_equilibrium_spacing(self.params)
 
+    def drivers_state(self) -> dict[str, object]:
+        """The drawn drivers and the draw counter (to resume a run exactly; empty for paper/noisy)."""
+        if self.drivers is None:
+            return {}
+        p = self.params
+        return {"draws": self._draws, "kind": p.kind.clone(), "noise_std": p.noise_std.clone(),
+                "values": {k: t.clone() for k, t in p.values.items()}}
+
+    def load_drivers_state(self, sd: dict[str, object]) -> None:
+        if self.drivers is None or not sd:
+            return
+        self._draws = int(sd["draws"])  # type: ignore[call-overload]
+        self.params = CarFollowingParams(sd["kind"], dict(sd["values"]), sd["noise_std"])  # type: ignore[arg-type, call-overload]
+        self._s_init = self._drawn_equilibrium_spacing(self.params)
+
     def equilibrium(self, v0: Tensor | None = None) -> PlatoonState:
         """Every vehicle at ``(s*, v*)`` (drawn populations: each HDV at the equilibrium spacing of
         its parameters at ``v*``); the head at ``v0`` if given (else ``v*``)."""

@@ -1,0 +1,262 @@
+"""V2V / sensing imperfections (safeplatoon.observation): exact delay and hold semantics,
+frequencies and noise statistics within binomial / chi-square tolerances, truth untouched."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from cli_helpers import assert_refused, safeplatoon
+from safeplatoon.config import ConfigError, build_config
+from safeplatoon.controllers import CarFollowingController
+from safeplatoon.drivers import V2VConfig
+from safeplatoon.env import PlatoonVecEnv, global_state
+from safeplatoon.observation import ObservationFilter, make_observation_filter
+from safeplatoon.rollout import run
+from safeplatoon.simulator import PlatoonState
+from safeplatoon.view import CAVView, Layout, make_view
+
+D = torch.float64
+V2V_KEYS = {"v2v_delayed_steps", "v2v_dropped", "v2v_noisy"}
+
+
+def _random_states(T: int, B: int, n: int, seed: int = 0) -> list[PlatoonState]:
+    g = torch.Generator().manual_seed(seed)
+    return [
+        PlatoonState(
+            torch.rand((B, n), generator=g, dtype=D) * 30,
+            torch.rand((B, n + 1), generator=g, dtype=D) * 20,
+            torch.randn((B, n + 1), generator=g, dtype=D),
+            k,
+        )
+        for k in range(T)
+    ]
+
+
+class OpenLoop:
+    """Ignores what it observes (except the clock): a fixed acceleration schedule."""
+
+    name = "open-loop"
+
+    def reset(self, batch_size: int) -> None:
+        self.B = batch_size
+
+    def act(self, view: CAVView) -> torch.Tensor:
+        return torch.full((view.s.shape[0], view.layout.m), 0.8 * math.sin(0.05 * view.k), dtype=D)
+
+    def stats(self) -> dict[str, torch.Tensor]:
+        return {}
+
+
+def test_default_is_off_and_reports_no_new_keys() -> None:
+    cfg = build_config({})
+    assert make_observation_filter(cfg.v2v, 2, 7) is None
+    res = run(cfg, CarFollowingController(cfg.platoon), batch_size=2, steps=10, record=True)
+    assert not V2V_KEYS & set(res.metrics)
+    assert res.trajectory is not None and res.trajectory.obs_s is None
+
+
+@settings(max_examples=15, deadline=None)
+@given(d=st.integers(0, 8))
+def test_delay_is_the_true_state_d_steps_ago_exactly(d: int) -> None:
+    states = _random_states(20, 3, 5)
+    f = ObservationFilter(V2VConfig(delay_steps=d), 3, 5)
+    seen = [f.reset(states[0])]
+    seen += [f.observe(s) for s in states[1:]]
+    for k, ob in enumerate(seen):
+        ref = states[max(k - d, 0)]  # before d steps have passed: the initial state is held
+        assert torch.equal(ob.s, ref.s) and torch.equal(ob.v, ref.v) and torch.equal(ob.a, ref.a)
+        assert ob.k == k
+    assert f.counts()["v2v_delayed_steps"].tolist() == [19 * (d > 0)] * 3
+
+
+def test_delay_in_a_closed_loop_rollout() -> None:
+    d = 4
+    cfg = build_config({"v2v": {"delay_steps": d}, "platoon": {"hdv_noise_std": 0.3}})
+    res = run(cfg, CarFollowingController(cfg.platoon), batch_size=3, steps=60, record=True)
+    tr = res.trajectory
+    assert tr is not None and tr.obs_s is not None and tr.obs_v is not None and tr.obs_a is not None
+    a_last = torch.cat([torch.zeros_like(tr.a[:1]), tr.a[:-1]])
+    for k in range(60):
+        j = max(k - d, 0)
+        assert torch.equal(tr.obs_s[k], tr.s[j]) and torch.equal(tr.obs_v[k], tr.v[j])
+        assert torch.equal(tr.obs_a[k], a_last[j])
+    assert res.metrics["v2v_delayed_steps"].tolist() == [59] * 3
+
+
+def test_packet_loss_holds_the_last_received_values_and_drops_at_rate_p() -> None:
+    p, T, B, n = 0.3, 200, 20, 6
+    states = _random_states(T, B, n, seed=1)
+    f = ObservationFilter(V2VConfig(loss_prob=p), B, n, seed=3)
+    prev = f.reset(states[0])
+    held_total = 0
+    for st_ in states[1:]:
+        before = f.counts()["v2v_dropped"]
+        ob = f.observe(st_)
+        got = ob.v == st_.v  # continuous random states: equal only if received
+        held = ob.v == prev.v
+        assert bool((got ^ held).all())  # every packet is either received or held, exactly
+        assert torch.equal(ob.a, torch.where(got, st_.a, prev.a))
+        assert torch.equal(ob.s, torch.where(got[:, 1:], st_.s, prev.s))
+        assert torch.equal(f.counts()["v2v_dropped"] - before, held.sum(dim=1))
+        held_total += int(held.sum())
+        prev = ob
+    N = (T - 1) * B * (n + 1)
+    lo, hi = stats.binom.ppf([1e-6, 1 - 1e-6], N, p)
+    assert lo <= held_total <= hi
+    assert int(f.counts()["v2v_dropped"].sum()) == held_total
+
+
+@pytest.mark.parametrize(("std_s", "std_v"), [(0.5, 0.0), (0.0, 0.2), (1.0, 0.3)])
+def test_sensor_noise_statistics(std_s: float, std_v: float) -> None:
+    B, n, T = 400, 7, 30
+    f = ObservationFilter(V2VConfig(noise_std_s=std_s, noise_std_v=std_v), B, n, seed=7)
+    truth = _random_states(1, B, n, seed=2)[0]
+    assert torch.equal(f.reset(truth).s, truth.s)  # episode start: the correct picture
+    es, ev = [], []
+    for k in range(1, T):
+        ob = f.observe(PlatoonState(truth.s, truth.v, truth.a, k))
+        assert torch.equal(ob.a, truth.a)  # accelerations are not noised
+        es.append(ob.s - truth.s)
+        ev.append(ob.v - truth.v)
+    for err, std in ((torch.stack(es).reshape(-1), std_s), (torch.stack(ev).reshape(-1), std_v)):
+        if std == 0:
+            assert bool((err == 0).all())
+            continue
+        N = err.numel()
+        lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], N - 1) / (N - 1)
+        assert lo < float(err.var()) / std**2 < hi
+        assert abs(float(err.mean())) < 5 * std / math.sqrt(N)
+    assert f.counts()["v2v_noisy"].tolist() == [(T - 1) * (n + 1)] * B
+
+
+def test_lost_packets_hold_their_noise_and_the_delay_still_holds() -> None:
+    cfg = V2VConfig(delay_steps=2, loss_prob=0.4, noise_std_s=0.5, noise_std_v=0.5)
+    states = _random_states(50, 8, 4, seed=4)
+    f = ObservationFilter(cfg, 8, 4, seed=1)
+    prev = f.reset(states[0])
+    n_held = 0
+    for k in range(1, 50):
+        ob = f.observe(states[k])
+        ref = states[max(k - 2, 0)]
+        if k <= 2:  # the delayed packet still carries the initial state: held == received
+            assert torch.equal(ob.a, states[0].a)
+            prev = ob
+            continue
+        held = ob.a == prev.a
+        got = ob.a == ref.a
+        assert bool((held | got).all())
+        # a held packet repeats the previous observation, noise included; a received one is the
+        # delayed truth plus fresh noise (never equal to the truth or the previous value)
+        assert torch.equal(torch.where(held, ob.v, prev.v), prev.v)
+        assert bool((ob.v[~held] != ref.v[~held]).all())
+        n_held += int(held.sum())
+        prev = ob
+    assert n_held > 0
+
+
+def test_truth_untouched_when_the_controller_ignores_observations() -> None:
+    base = {"platoon": {"hdv_noise_std": 0.2}, "scenario": {"name": "training"}, "seed": 3}
+    on = build_config(base | {"v2v": {"delay_steps": 5, "loss_prob": 0.2, "noise_std_s": 1.0,
+                                      "noise_std_v": 0.5}})
+    off = build_config(base)
+    a = run(on, OpenLoop(), batch_size=4, steps=120, record=True)
+    b = run(off, OpenLoop(), batch_size=4, steps=120, record=True)
+    assert a.trajectory is not None and b.trajectory is not None
+    assert torch.equal(a.trajectory.s, b.trajectory.s) and torch.equal(a.trajectory.v, b.trajectory.v)
+    assert a.trajectory.obs_s is not None and not torch.equal(a.trajectory.obs_s, a.trajectory.s)
+    for k in ("collision", "min_h", "aave", "avg_time_headway", "episode_return"):
+        assert torch.equal(a.metrics[k], b.metrics[k])
+    assert bool((a.metrics["v2v_dropped"] > 0).all())
+    # M1 reads its own observation (s, v, v_prev of the ego): the imperfections reach it
+    m1_on = run(on, CarFollowingController(on.platoon), batch_size=4, steps=120).metrics["aave"]
+    m1_off = run(off, CarFollowingController(off.platoon), batch_size=4, steps=120).metrics["aave"]
+    assert not torch.equal(m1_on, m1_off)
+
+
+def test_observations_reproducible_from_the_seed() -> None:
+    cfg = build_config({"v2v": {"loss_prob": 0.3, "noise_std_v": 0.3}})
+    tr = [run(cfg, OpenLoop(), batch_size=2, steps=30, record=True, seed=s).trajectory for s in (1, 1, 2)]
+    assert all(t is not None and t.obs_v is not None for t in tr)
+    assert torch.equal(tr[0].obs_v, tr[1].obs_v)  # type: ignore[union-attr]
+    assert not torch.equal(tr[0].obs_v, tr[2].obs_v)  # type: ignore[union-attr]
+
+
+def test_env_policy_input_and_view_are_observed_critic_is_truth() -> None:
+    d = 3
+    cfg = build_config({"v2v": {"delay_steps": d}, "platoon": {"steps": 8}})
+    env = PlatoonVecEnv(cfg, 2, seed=0)
+    env.reset()
+    lay = Layout.from_config(cfg.platoon)
+    truths = [env.sim.state.clone()]
+    u = torch.tensor([[1.0, -1.0], [0.5, 0.2]])
+    for k in range(1, 12):
+        es = env.step(u)
+        if k < 8:
+            truths.append(env.sim.state.clone())
+            ref = truths[max(k - d, 0)]
+            assert torch.equal(es.view.s, make_view(lay, ref, 0.1).s)
+            assert torch.equal(es.view.v, make_view(lay, ref, 0.1).v)
+            assert torch.equal(es.state, global_state(env.sim.state, 20.0, 15.0))
+        elif k == 8:  # both truncated and reset: the new episode starts with the correct picture
+            assert bool(es.truncated.all())
+            assert torch.equal(es.view.s, make_view(lay, env.sim.state, 0.1).s)
+            truths = [env.sim.state.clone()]
+        else:
+            truths.append(env.sim.state.clone())
+            assert torch.equal(es.view.v, make_view(lay, truths[0], 0.1).v)  # k - 8 < d: held
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        ({"delay_steps": 51}, "v2v.delay_steps"),
+        ({"delay_steps": -1}, "v2v.delay_steps"),
+        ({"loss_prob": 1.0}, "v2v.loss_prob"),
+        ({"loss_prob": -0.1}, "v2v.loss_prob"),
+        ({"loss_prob": float("nan")}, "v2v.loss_prob"),
+        ({"noise_std_s": -1.0}, "v2v.noise_std_s"),
+        ({"noise_std_v": float("inf")}, "v2v.noise_std_v"),
+        ({"jitter": 1}, "v2v.jitter"),
+    ],
+)
+def test_bad_values_refused_with_one_line(data: dict[str, object], needle: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        build_config({"v2v": data})
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"field '{needle}'"), msg
+
+
+def test_cli_refuses_bad_delay(tmp_path: Path) -> None:
+    cfgf = tmp_path / "c.toml"
+    cfgf.write_text("[v2v]\ndelay_steps = 99\n")
+    out = tmp_path / "never"
+    res = safeplatoon("simulate", "--config", str(cfgf), "--out", str(out))
+    assert_refused(res, "v2v.delay_steps", "50")
+    assert not out.exists()
+
+
+def test_env_extra_state_resumes_drivers_and_filter_exactly() -> None:
+    cfg = build_config({"drivers": {"population": "mixed"}, "platoon": {"steps": 5, "hdv_noise_std": 0.1},
+                        "v2v": {"delay_steps": 2, "loss_prob": 0.3, "noise_std_v": 0.2}})
+    a = PlatoonVecEnv(cfg, 3, seed=1)
+    a.reset()
+    u = torch.full((3, 2), 0.3)
+    for _ in range(7):  # across one auto-reset (redraw)
+        a.step(u)
+    b = PlatoonVecEnv(cfg, 3, seed=1)
+    b.reset()
+    b.sim.state = a.sim.state.clone()
+    b.t = a.t.clone()
+    b.sim.generator.set_state(a.sim.generator.get_state())
+    b.load_extra_state(a.extra_state())
+    for _ in range(6):
+        ea, eb = a.step(u), b.step(u)
+        assert torch.equal(ea.obs, eb.obs) and torch.equal(ea.state, eb.state)
+    assert torch.equal(a.sim.params["alpha"], b.sim.params["alpha"])
