@@ -19,6 +19,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .drivers import DriversConfig, V2VConfig
+
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
 SCENARIOS: tuple[str, ...] = ("training", "brake", "hdv-accel", "sine", "replay")
@@ -375,6 +377,8 @@ class Config(_Strict):
     scenario: ScenarioConfig = ScenarioConfig()
     reward: RewardConfig = RewardConfig()
     seed: Seed = 0  # [ours] 0..2**32 - 1, a strict int
+    drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
+    v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
     safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
     conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
     mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training
