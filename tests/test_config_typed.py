@@ -43,7 +43,9 @@ def _float_paths(model: type[BaseModel], prefix: str = "") -> list[str]:
             continue
         args = typing.get_args(ann) or (ann,)
         path = f"{prefix}{name}"
-        if float in args:
+        if typing.get_origin(ann) is tuple and float in args:  # a (lo, hi) range: its first bound
+            out.append(path + ".0")
+        elif float in args:
             out.append(path)
         for a in args:
             if isinstance(a, type) and issubclass(a, BaseModel):
@@ -53,6 +55,8 @@ def _float_paths(model: type[BaseModel], prefix: str = "") -> list[str]:
 
 def _nest(path: str, value: Any) -> dict[str, Any]:
     d: Any = value
+    if path.endswith(".0"):  # a (lo, hi) range with a bad lower bound
+        path, d = path[:-2], [value, 1.0]
     for k in reversed(path.split(".")):
         d = {k: d}
     return d
