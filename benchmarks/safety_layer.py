@@ -1,203 +1,85 @@
-"""Forward+backward time of ``CBFLayer`` against its pre-optimisation implementation, same run.
+"""Forward+backward time of ``CBFLayer`` against today's code and the frozen first layer, same run.
 
-``legacy_forward`` below is a frozen copy of ``CBFLayer.forward`` as of commit fa02e84 (one
-``torch.isfinite`` scan per input, eleven gathers, three einsums, ``Q`` and ``G`` expanded to
-``(B m, ...)`` copies, four ``where`` s before the concatenation, ...), kept here only to time the
-old path against the new one and, in ``tests/test_safety_fastpath.py``, to check that the new
-one returns the same numbers.
+Three implementations run on the same inputs, round-robin so that the noise of a shared machine
+hits them alike (median reported):
+
+* ``new`` -- the working tree's :class:`CBFLayer` (the CBF maths written once, safety/cbf.py);
+* ``today`` -- the package at git revision ``--baseline`` (default: the last commit before that
+  change), imported beside it as ``safeplatoon_base`` (:mod:`baseline`) with the same gains;
+  ``today / new >= 1`` means no slowdown (the thing this benchmark checks);
+* ``legacy`` -- ``legacy_forward`` of ``tests/reference_layer.py``, the frozen layer of commit
+  fa02e84 that the exactness tests hold both paths to.
 
 Inputs (``--states``): ``random`` -- uniform random states, gains and nominal actions (most QPs
 have an active constraint); ``mappo`` -- ``(u_RL, view, prediction)`` sampled from a rollout of
 the M5 trainer after one update (its own layer and gains), i.e. what training hands the layer
 (most QPs are inactive there).
 
-For every batch size ``B`` (environments; the layer solves ``B x m`` QPs) two cases are timed,
-old and new round-robin so that the noise of a shared machine hits both alike, median reported:
+For every batch size ``B`` (environments; the layer solves ``B x m`` QPs) two cases are timed:
 
 * ``fwd+bwd``: ``out = layer(u_nom, view, pred); out.u @ weights`` backward to ``u_nom`` and the
   gains (what a PPO minibatch does);
 * ``no_grad``: forward only under ``torch.no_grad()`` (what a rollout step does).
 
-The largest relative difference between old and new outputs and gradients is printed as well.
+The largest relative difference of ``new`` against ``legacy`` and ``today`` over every output and
+gradient is printed as well (0 = bitwise equal).
 
     .venv/bin/python benchmarks/safety_layer.py [--batches 16,512,10000] [--states random,mappo]
+        [--baseline REV] [--threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import math
 import os
 import statistics
+import sys
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+from typing import Any
 
+import numba
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from baseline import DEFAULT_REF, baseline_module, load_baseline
 from safeplatoon.config import PlatoonConfig
 from safeplatoon.prediction import Prediction
-from safeplatoon.qp import STATUS_OPTIMAL, solve_qp
 from safeplatoon.safety import CBFLayer, SafetyConfig, SafetyOutput
-from safeplatoon.safety import layer as layer_mod
-from safeplatoon.simulator import PlatoonState
-from safeplatoon.view import CAVView, make_view
+from safeplatoon.view import CAVView
 
 D = torch.float64
 
 
-# ------------------------------------------------------------------------------------------
-# frozen copy of the old implementation (commit fa02e84), for comparison only
-# ------------------------------------------------------------------------------------------
+def _load_reference() -> ModuleType:
+    """``tests/reference_layer.py`` (the frozen first layer), imported by path."""
+    path = Path(__file__).resolve().parents[1] / "tests" / "reference_layer.py"
+    spec = importlib.util.spec_from_file_location("safeplatoon_reference_layer", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def _legacy_check(layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction) -> None:
-    lay, mine = view.layout, layer.layout
-    if (lay.n, lay.cavs, lay.ahead, lay.behind) != (mine.n, mine.cavs, mine.ahead, mine.behind):
-        raise ValueError("CBFLayer: view layout differs from the layer's")
-    B, m, W = view.s.shape
-    if u_nom.shape != (B, m):
-        raise ValueError(f"CBFLayer: u_nom has shape {tuple(u_nom.shape)}, expected ({B}, {m})")
-    if pred.a_hat.shape != (B, m, W) or pred.bound.shape != (B, m):
-        raise ValueError("CBFLayer: prediction shapes")
-    for name, t in (
-        ("u_nom", u_nom), ("view.s", view.s), ("view.v", view.v), ("view.v_prev", view.v_prev),
-        ("pred.a_hat", pred.a_hat), ("pred.bound", pred.bound),
-    ):
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"CBFLayer: {name} contains NaN or inf")
-    if bool((pred.bound < 0).any()):
-        raise ValueError("CBFLayer: pred.bound must be >= 0")
-
-
-def legacy_cbf_terms(
-    layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction
-) -> tuple[torch.Tensor, ...]:
-    """``(h, dh, h_suf, dh_suf, u_hat)`` as the old ``CBFLayer.cbf_terms`` computed them."""
-    st = layer.structure
-    dt = layer.dtype
-    B, m, _ = view.s.shape
-    s, v, vp = view.s.to(dt), view.v.to(dt), view.v_prev.to(dt)
-    a_hat = pred.a_hat.to(dt)
-    NC, NH = st.NC, st.NH
-    ci = st.cav_slot.expand(B, m, NC)
-    hi = st.hdv_slot.expand(B, m, NH)
-    cav_ok = st.cav_ok.to(dt)
-    hdv_ok = st.hdv_ok.to(dt)
-    tau = layer.tau
-    u_hat = torch.where(st.cav_is_ego, u_nom.to(dt)[..., None], a_hat.gather(2, ci)) * cav_ok
-    h_c = (s.gather(2, ci) - tau * v.gather(2, ci)) * cav_ok
-    lf_c = (vp.gather(2, ci) - v.gather(2, ci)) * cav_ok
-    dh_c = lf_c - tau * u_hat
-    h_i = s.gather(2, hi) - tau * v.gather(2, hi)
-    lf_i = vp.gather(2, hi) - v.gather(2, hi) - tau * a_hat.gather(2, hi)
-    K = st.K.to(dt)
-    h_suf = (h_i - torch.einsum("khc,bkc->bkh", K, h_c)) * hdv_ok
-    lf_suf = lf_i - torch.einsum("khc,bkc->bkh", K, lf_c)
-    lg_suf = layer.sign * tau * torch.einsum("khc,bkc->bkh", K, u_hat)
-    dh_suf = (lf_suf + lg_suf) * hdv_ok
-    return h_c, dh_c, h_suf, dh_suf, u_hat
-
-
-def legacy_forward(
-    layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction,
-    e_con: torch.Tensor | None = None,
-) -> SafetyOutput:
-    """The old ``CBFLayer.forward`` (same arithmetic, same order), on ``layer``'s structure/gains."""
-    _legacy_check(layer, u_nom, view, pred)
-    st = layer.structure
-    dt = layer.dtype
-    B, m, _ = view.s.shape
-    NC, NH = st.NC, st.NH
-    h, dh, h_suf, dh_suf, u_hat = legacy_cbf_terms(layer, u_nom, view, pred)
-    cav_ok, hdv_ok = st.cav_ok, st.hdv_ok
-    g_cav = layer.gamma_cav[st.cav_id]
-    g_hdv = layer.gamma_hdv[st.hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
-    up = layer.a_max - u_hat
-    lo = u_hat - layer.a_min
-    r_cav = dh + g_cav * h
-    brake = layer.tau * (layer.a_min - u_hat)
-    delta_min = (brake - r_cav).clamp_min(0.0) * cav_ok
-    if not st.penalty:
-        r_cav = torch.maximum(r_cav, brake)
-    if e_con is None:
-        if layer.mode == "coop-cp" and NH:
-            c1, g = layer.linear_form()
-            e_con = layer_mod.e_con(pred.bound.to(dt), c1, g)
-        else:
-            e_con = torch.zeros(B, m, NH, dtype=dt)
-    elif e_con.shape != (B, m, NH) or not bool(torch.isfinite(e_con).all()):
-        raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
-    r_hdv = dh_suf + g_hdv * h_suf - e_con.to(dt)
-    one = torch.ones((), dtype=dt)
-    rhs = torch.cat(
-        [torch.where(cav_ok, up, one), torch.where(cav_ok, lo, one),
-         torch.where(cav_ok, r_cav, one), torch.where(hdv_ok, r_hdv, one)],
-        dim=2,
-    ).reshape(B * m, st.nc)
-    G = st.G.to(dt).expand(B, m, st.nc, st.nz).reshape(B * m, st.nc, st.nz)
-    Q = st.Q.to(dt).expand(B, m, st.nz, st.nz).reshape(B * m, st.nz, st.nz)
-    p = torch.zeros(B * m, st.nz, dtype=dt)
-    w, info = solve_qp(Q, p, G, rhs, return_info=True)
-    w = w.reshape(B, m, st.nz)
-    status = info.status.reshape(B, m)
-    u_safe = w.gather(2, st.ego_pos.expand(B, m)[..., None])[..., 0]
-    u = u_nom + u_safe.to(u_nom.dtype)
-    sig = w[..., st.sig0 : st.sig0 + NH]
-    slack = (sig.clamp_min(0.0) * hdv_ok).amax(dim=2) if NH else torch.zeros(B, m, dtype=dt)
-    if st.penalty:
-        delta = (w[..., st.del0 : st.del0 + NC].clamp_min(0.0) * cav_ok).amax(dim=2)
-    else:
-        delta = delta_min.amax(dim=2)
-    delta = delta.detach()
-    out = SafetyOutput(u, u_safe, delta > layer.cfg.relax_tol, delta, slack.detach(), status, w)
-    n_bad = int((status != STATUS_OPTIMAL).sum())
-    if n_bad:
-        warnings.warn(f"CBFLayer: {n_bad} of {B * m} safety QPs were not solved to optimality",
-                      RuntimeWarning, stacklevel=2)
-    return out
-
-
-# ------------------------------------------------------------------------------------------
-# inputs
-# ------------------------------------------------------------------------------------------
-
-
-def random_inputs(
-    layer: CBFLayer, B: int, seed: int, dtype: torch.dtype = D
-) -> tuple[torch.Tensor, CAVView, Prediction]:
-    """Random gains (set on ``layer``), states, predictions and nominal actions of ``B`` envs.
-
-    Spacings 3-40 m, speeds 5-25 m/s, accelerations -4..4 (predictions) and -6..6 (nominal):
-    a mix of inactive, active, relaxed and slack-using QPs."""
-    pc_n, lay = layer.layout.n, layer.layout
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        layer.gamma_cav_raw.copy_(-1.0 + 2.5 * torch.rand(lay.m, generator=gen, dtype=D))
-        layer.gamma_hdv_raw.copy_(-1.0 + 2.5 * torch.rand(layer.gamma_hdv_raw.shape[0], generator=gen,
-                                                          dtype=D))
-    s = 3.0 + 37.0 * torch.rand(B, pc_n, generator=gen, dtype=D)
-    v = 5.0 + 20.0 * torch.rand(B, pc_n + 1, generator=gen, dtype=D)
-    a = -4.0 + 8.0 * torch.rand(B, pc_n + 1, generator=gen, dtype=D)
-    view = make_view(lay, PlatoonState(s, v, a, 3), 0.1)
-    view = CAVView(lay, view.s.to(dtype), view.v.to(dtype), view.v_prev.to(dtype),
-                   view.a_last.to(dtype), view.k, view.dt)
-    a_full = -4.0 + 8.0 * torch.rand(B, pc_n + 1, generator=gen, dtype=D)
-    a_hat = a_full[:, lay.idx.reshape(-1)].reshape(B, lay.m, lay.W) * lay.mask.to(D)
-    bound = 0.5 * torch.rand(B, lay.m, generator=gen, dtype=D)
-    if layer.mode != "coop-cp":
-        bound = torch.zeros_like(bound)
-    u_nom = -6.0 + 12.0 * torch.rand(B, lay.m, generator=gen, dtype=D)
-    return u_nom.to(dtype), view, Prediction(a_hat.to(dtype), bound.to(dtype))
-
-
-# ------------------------------------------------------------------------------------------
-# measurement
-# ------------------------------------------------------------------------------------------
+reference = _load_reference()
+random_inputs = reference.random_inputs
+legacy_forward = reference.legacy_forward
 
 Forward = Callable[..., SafetyOutput]
 
 
-def _fwd_bwd(fwd: Forward, layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction,
+def new_forward(layer: Any, u_nom: torch.Tensor, view: CAVView, pred: Prediction,
+                e_con: torch.Tensor | None = None) -> SafetyOutput:
+    return layer(u_nom, view, pred, e_con)
+
+
+def _fwd_bwd(fwd: Forward, layer: Any, u_nom: torch.Tensor, view: CAVView, pred: Prediction,
              weights: torch.Tensor) -> tuple[SafetyOutput, tuple[torch.Tensor, ...]]:
     u = u_nom.detach().clone().requires_grad_(True)
     out = fwd(layer, u, view, pred)
@@ -206,26 +88,21 @@ def _fwd_bwd(fwd: Forward, layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, 
     return out, tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True))
 
 
-def new_forward(layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction,
-                e_con: torch.Tensor | None = None) -> SafetyOutput:
-    return layer(u_nom, view, pred, e_con)
-
-
-def max_difference(layer: CBFLayer, u_nom: torch.Tensor, view: CAVView, pred: Prediction) -> float:
-    """Largest ``|old - new| / (1 + max |old|)`` over every output field and the gradients of
-    ``u @ weights`` (inf if a status or flag differs)."""
+def max_difference(a: tuple[Forward, Any], b: tuple[Forward, Any], u_nom: torch.Tensor, view: CAVView,
+                   pred: Prediction) -> float:
+    """Largest ``|a - b| / (1 + max |a|)`` over every output field and the gradients of
+    ``u @ weights`` (inf if a status or flag differs); ``a``, ``b``: ``(forward, layer)``."""
     weights = torch.randn(u_nom.shape, generator=torch.Generator().manual_seed(7), dtype=u_nom.dtype)
-    o_old, g_old = _fwd_bwd(legacy_forward, layer, u_nom, view, pred, weights)
-    o_new, g_new = _fwd_bwd(new_forward, layer, u_nom, view, pred, weights)
+    o_a, g_a = _fwd_bwd(a[0], a[1], u_nom, view, pred, weights)
+    o_b, g_b = _fwd_bwd(b[0], b[1], u_nom, view, pred, weights)
     diff = 0.0
     for name in ("u", "u_safe", "delta", "slack", "w"):
-        a, b = getattr(o_old, name).detach().double(), getattr(o_new, name).detach().double()
-        diff = max(diff, _rel(a, b))
+        diff = max(diff, _rel(getattr(o_a, name).detach().double(), getattr(o_b, name).detach().double()))
     for name in ("relaxed", "qp_status"):
-        if not torch.equal(getattr(o_old, name), getattr(o_new, name)):
+        if not torch.equal(getattr(o_a, name), getattr(o_b, name)):
             diff = float("inf")
-    for a, b in zip(g_old, g_new, strict=True):
-        diff = max(diff, _rel(a, b))
+    for x, y in zip(g_a, g_b, strict=True):
+        diff = max(diff, _rel(x, y))
     return diff
 
 
@@ -247,7 +124,10 @@ def _time(fns: dict[str, Callable[[], object]], min_time: float, min_reps: int =
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Callable[[int], tuple[torch.Tensor, CAVView, Prediction]]]:
+Sampler = Callable[[int], tuple[torch.Tensor, CAVView, Prediction]]
+
+
+def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Sampler, PlatoonConfig]:
     """The M5 trainer's layer and a sampler of ``B`` (u_RL, view, prediction) triples drawn from
     one of its rollouts (after one update), i.e. what a PPO minibatch hands the layer."""
     from safeplatoon.config import build_config
@@ -273,30 +153,56 @@ def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Callable[[int], tuple[torch.T
                        d["view_a_last"][idx], 0, cfg.platoon.dt)
         return u_rl, view, Prediction(d["pred_a_hat"][idx], d["pred_bound"][idx])
 
-    return layer, sample
+    return layer, sample, cfg.platoon
 
 
-def measure(layer: CBFLayer, inputs: tuple[torch.Tensor, CAVView, Prediction],
+def baseline_layer(base: ModuleType, layer: CBFLayer, platoon: PlatoonConfig) -> Any:
+    """Today's ``CBFLayer`` (package ``base``) for the same platoon, safety section and gains."""
+    bcfg = baseline_module(base, "config")
+    bsafety = baseline_module(base, "safety")
+    fields = bsafety.SafetyConfig.model_fields
+    sc = bsafety.SafetyConfig(**{k: v for k, v in layer.cfg.model_dump().items() if k in fields})
+    old = bsafety.CBFLayer(bcfg.PlatoonConfig(**platoon.model_dump()), sc)
+    sync_gains(old, layer)
+    return old
+
+
+def sync_gains(old: Any, layer: CBFLayer) -> None:
+    with torch.no_grad():
+        old.gamma_cav_raw.copy_(layer.gamma_cav_raw)
+        old.gamma_hdv_raw.copy_(layer.gamma_hdv_raw)
+
+
+IMPLS = ("legacy", "today", "new")
+
+
+def measure(layer: CBFLayer, old: Any | None, inputs: tuple[torch.Tensor, CAVView, Prediction],
             min_time: float) -> dict[str, float]:
     u_nom, view, pred = inputs
     weights = torch.randn(u_nom.shape, generator=torch.Generator().manual_seed(1), dtype=u_nom.dtype)
+    impls: dict[str, tuple[Forward, Any]] = {"legacy": (legacy_forward, layer), "new": (new_forward, layer)}
+    if old is not None:
+        impls["today"] = (new_forward, old)
 
-    def nograd(fwd: Forward) -> Callable[[], object]:
+    def grad(f: Forward, lay: Any) -> Callable[[], object]:
+        return lambda: _fwd_bwd(f, lay, u_nom, view, pred, weights)
+
+    def nograd(f: Forward, lay: Any) -> Callable[[], object]:
         def run() -> object:
             with torch.no_grad():
-                return fwd(layer, u_nom, view, pred)
+                return f(lay, u_nom, view, pred)
         return run
 
-    fns: dict[str, Callable[[], object]] = {
-        "old fwd+bwd": lambda: _fwd_bwd(legacy_forward, layer, u_nom, view, pred, weights),
-        "new fwd+bwd": lambda: _fwd_bwd(new_forward, layer, u_nom, view, pred, weights),
-        "old no_grad": nograd(legacy_forward),
-        "new no_grad": nograd(new_forward),
-    }
+    fns: dict[str, Callable[[], object]] = {}
+    for name, (f, lay) in impls.items():
+        fns[f"{name} fwd+bwd"] = grad(f, lay)
+        fns[f"{name} no_grad"] = nograd(f, lay)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         res = _time(fns, min_time)
-        res["max |old - new|"] = max_difference(layer, u_nom, view, pred)
+        res["diff legacy"] = max_difference(impls["legacy"], impls["new"], u_nom, view, pred)
+        if old is not None:
+            res["diff today"] = max_difference(impls["today"], impls["new"], u_nom, view, pred)
         with torch.no_grad():
             out = legacy_forward(layer, u_nom, view, pred)
     res["hard"] = float((out.w.detach() != 0).any(dim=2).double().mean()) if u_nom.numel() else 0.0
@@ -313,30 +219,42 @@ def main(argv: list[str] | None = None) -> int:
                     help="layer mode for --states random (mappo: M5's coop-cp)")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds of timing per batch size")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--baseline", default=DEFAULT_REF,
+                    help="git revision whose layer is 'today' ('none': time new and legacy only)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"torch threads {torch.get_num_threads()}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; "
-          "median per call; ratio = old / new; hard = share of QPs with w != 0")
+    base = None if args.baseline == "none" else load_baseline(args.baseline)
+    print(f"torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; today = git {args.baseline}; median per "
+          "call; t/n = today / new, l/n = legacy / new (> 1: new faster); hard = share of QPs with w != 0; "
+          "diff = max relative |new - x| over outputs and gradients")
     for states in args.states.split(","):
         if states == "random":
-            layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode=args.mode))
+            pc = PlatoonConfig()
+            layer = CBFLayer(pc, SafetyConfig(mode=args.mode))
             sample = lambda B, layer=layer: random_inputs(layer, B, seed=B)  # noqa: E731
         elif states == "mappo":
-            layer, sample = mappo_inputs()
+            layer, sample, pc = mappo_inputs()
         else:
             raise SystemExit(f"--states: unknown {states!r}")
+        old = None if base is None else baseline_layer(base, layer, pc)
         st = layer.structure
         print(f"\n{states} states, mode {layer.mode}: m = {st.m} QPs per env, nz = {st.nz}, nc = {st.nc}")
-        print("    B |  old fwd+bwd |  new fwd+bwd | ratio |  old no_grad |  new no_grad | ratio "
-              "| hard | max|diff|")
+        print("      |            fwd+bwd (ms)            |            no_grad (ms)            |")
+        print("    B |  legacy   today     new   t/n   l/n |  legacy   today     new   t/n   l/n "
+              "| hard | diff legacy, today")
         for B in (int(b) for b in args.batches.split(",")):
-            r = measure(layer, sample(B), args.min_time)
-            fb = r["old fwd+bwd"] / r["new fwd+bwd"]
-            ng = r["old no_grad"] / r["new no_grad"]
-            ms = {k: f"{r[k] * 1e3:9.3f} ms" for k in ("old fwd+bwd", "new fwd+bwd", "old no_grad",
-                                                        "new no_grad")}
-            print(f"{B:5d} | {ms['old fwd+bwd']} | {ms['new fwd+bwd']} | {fb:4.2f}x | {ms['old no_grad']} "
-                  f"| {ms['new no_grad']} | {ng:4.2f}x | {r['hard']:4.2f} | {r['max |old - new|']:.1e}")
+            inputs = sample(B)  # (random: sets the gains of ``layer``)
+            if old is not None:
+                sync_gains(old, layer)
+            r = measure(layer, old, inputs, args.min_time)
+            cols = []
+            for case in ("fwd+bwd", "no_grad"):
+                t = {k: r.get(f"{k} {case}", math.nan) for k in IMPLS}
+                cols.append(f"{t['legacy'] * 1e3:7.2f} {t['today'] * 1e3:7.2f} {t['new'] * 1e3:7.2f} "
+                            f"{t['today'] / t['new']:5.2f} {t['legacy'] / t['new']:5.2f}")
+            d_today = f"{r['diff today']:.1e}" if "diff today" in r else "-"
+            print(f"{B:5d} | {cols[0]} | {cols[1]} | {r['hard']:4.2f} | {r['diff legacy']:.1e}, {d_today}")
     return 0
 
 

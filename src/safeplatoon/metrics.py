@@ -9,16 +9,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from .config import PlatoonConfig, RewardConfig
 from .simulator import PlatoonState
 
+_X = TypeVar("_X", Tensor, np.ndarray, float)
 
-def cbf_h(s: Tensor, v: Tensor, tau: float) -> Tensor:
-    """``h_i = s_i - tau v_i`` (paper Sec. III-B)."""
+
+def cbf_h(s: _X, v: _X, tau: float) -> _X:
+    """``h_i = s_i - tau v_i`` (paper Sec. III-B, the candidate of Eq. cbf_CAV; SPEC 6), the one
+    definition: metrics, trajectories, case studies and the safety layer (tensor path, and its
+    numba kernels, which compile this very function) all call it. Plain arithmetic, so it takes
+    tensors, numpy arrays and floats alike."""
     return s - tau * v
 
 

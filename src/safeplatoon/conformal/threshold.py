@@ -5,7 +5,8 @@
 - :func:`conformal_threshold`: paper Eq. (prediction error regions), ``C = R_(p)`` with
   ``p = ceil((N+1)(1-eps))`` on the sorted calibration scores with ``R_(N+1) = +inf`` appended.
 - :func:`threshold_at_levels`: the same quantile for a tensor of levels (online adaptive CI).
-- :func:`e_con`: paper Eq. (represent error bound), ``E_con = C |c_1|^T 1 + C |c_1|^T |g| 1``.
+- :func:`e_con`: paper Eq. (represent error bound), ``E_con = C |c_1|^T 1 + C |c_1|^T |g| 1``;
+  defined once in :mod:`safeplatoon.safety.cbf` (the safety layer applies it), re-exported here.
 """
 
 from __future__ import annotations
@@ -15,7 +16,11 @@ import math
 import torch
 from torch import Tensor
 
+from ..safety.cbf import e_con
 from ..view import Layout
+
+__all__ = ["conformal_index", "conformal_threshold", "e_con", "nonconformity_scores", "score_mask",
+           "threshold_at_levels", "window_gather"]
 
 
 def _check_eps(eps: float) -> None:
@@ -86,31 +91,3 @@ def nonconformity_scores(a_true: Tensor, a_hat: Tensor, layout: Layout) -> Tenso
     """
     err = (a_true - a_hat).abs() * score_mask(layout).to(a_true.dtype)
     return err.amax(dim=-1)
-
-
-def e_con(C: Tensor, c1: Tensor, g: Tensor, constraint_dims: int = 1) -> Tensor:
-    """Conformal margin of paper Eq. (represent error bound), batched.
-
-    ``E_con = C |c_1|^T 1_{2n} + C |c_1|^T |g| 1_m`` for every constraint.
-
-    Args:
-        C: ``(B, m)`` conformal bound of each CAV's QP (e.g. ``Prediction.bound``).
-        c1: ``(..., 2n)`` linear form ``h = c_1^T x + c_2`` of each constraint's candidate on
-            ``x = [s_1, v_1, ..., s_n, v_n]`` (any ordering shared with ``g``), e.g. ``(m, NH, 2n)``
-            for ``NH`` HDV constraints in each CAV's QP, or batched ``(B, m, NH, 2n)``.
-        g: ``(2n, m_cav)`` input matrix, or batched ``(..., 2n, m_cav)`` broadcastable with ``c1``.
-        constraint_dims: how many axes of ``c1.shape[:-1]`` follow the CAV axis (1 for ``NH``);
-            ``C`` is broadcast as ``(B, m, 1, ...)`` against ``c1.shape[:-1]``.
-
-    Returns:
-        ``E_con`` of the broadcast shape, e.g. ``(B, m, NH)``.
-
-    Note: as printed, the first term bounds every entry of ``e_f`` by ``C``, spacing entries
-    (whose dynamics ``v_{i-1} - v_i`` are known) included; this is the paper's margin, kept.
-    """
-    if C.ndim != 2:
-        raise ValueError(f"C must be (B, m), got shape {tuple(C.shape)}")
-    a1 = c1.abs()
-    coef = a1.sum(dim=-1) + torch.matmul(a1.unsqueeze(-2), g.abs().to(a1.dtype)).squeeze(-2).sum(dim=-1)
-    Cx = C.reshape(C.shape + (1,) * constraint_dims)
-    return Cx * coef.to(C.dtype)

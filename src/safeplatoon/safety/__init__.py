@@ -4,7 +4,9 @@
 - :class:`CBFLayer`: batched differentiable safety QPs of every CAV (modes noncoop, coop,
   coop-cp), returning a :class:`SafetyOutput`;
 - :class:`SafeController` / :func:`with_safety`: a nominal controller behind the layer;
-- :func:`e_con`: the conformal margin of paper Eq. (represent error bound).
+- :mod:`.cbf`: the CBF maths, written once (``h``, ``h_suf``, Lie derivatives, row right-hand
+  sides, exact relaxation, :func:`e_con` of paper Eq. represent error bound) and the pluggable CAV
+  barrier (:class:`CAVBarrier`, :class:`CAVRows`, :class:`PaperBarrier`; :data:`CAV_BARRIERS`).
 
 The layer modules (which load the numba QP solver) are imported on first use, so reading or
 validating a config through :mod:`safeplatoon.safety.config` stays cheap.
@@ -18,15 +20,20 @@ from typing import Any
 from .config import SAFETY_MODES, SafetyConfig, SafetyMode, safety_config
 
 _LAZY = {
-    "CBFLayer": "layer", "CBFTerms": "layer", "SafetyOutput": "layer", "e_con": "layer",
+    "CBFLayer": "layer", "CBFTerms": "layer", "SafetyOutput": "layer", "CAV_BARRIERS": "layer",
+    "e_con": "cbf", "CAVBarrier": "cbf", "CAVRows": "cbf", "PaperBarrier": "cbf",
     "SafeController": "controller", "share_nominal_actions": "controller", "with_safety": "controller",
     "QPStructure": "structure", "build_structure": "structure", "linear_form": "structure",
 }
 
 __all__ = [
+    "CAV_BARRIERS",
     "SAFETY_MODES",
+    "CAVBarrier",
+    "CAVRows",
     "CBFLayer",
     "CBFTerms",
+    "PaperBarrier",
     "QPStructure",
     "SafeController",
     "SafetyConfig",

@@ -1,40 +1,30 @@
 r"""Cooperative CBF safety layer (paper Sec. III-B, III-D; SPEC.md section 6), batched.
 
-CBF candidates (paper Eq. before Eq. cbf_CAV, and Eq. cbf_reduced):
-
-.. math::  h_i = s_i - \tau v_i, \qquad h_{i,suf} = h_i - \sum_{j \in S_i} k_i h_j .
-
-Lie derivatives, from :math:`\dot s_i = v_{i-1} - v_i` and :math:`\dot v_i = u_i` (CAV) or
-:math:`F_i` (HDV):
-
-* CAV ``j``: :math:`\dot h_j = (v_{j-1} - v_j) - \tau u_j`, i.e. :math:`L_f h_j = v_{j-1} - v_j`,
-  :math:`L_g h_j u = -\tau u_j`.
-* HDV ``i``: :math:`L_f h_i = v_{i-1} - v_i - \tau \hat F_i`, :math:`L_g h_i u = 0`. By linearity
-
-  .. math::  \dot h_{i,suf} = \dot h_i - \sum_j k_i \dot h_j
-             = \underbrace{v_{i-1} - v_i - \tau \hat F_i - \sum_j k_i (v_{j-1} - v_j)}_{L_f h_{i,suf}}
-               \; \underbrace{+ \sum_j \tau k_i u_j}_{L_g h_{i,suf} u} ,
-
-  because :math:`-k_i \dot h_j = -k_i (v_{j-1} - v_j) + \tau k_i u_j`. The paper prints
-  :math:`-\sum \tau k u_j` (SPEC [correction]); ``SafetyConfig.printed_sign`` reproduces it for
-  the ablation only.
+The maths -- ``h = s - tau v``, ``h_suf``, the Lie derivatives, the row right-hand sides, the
+exact relaxation and ``E_con`` -- is written once, in :mod:`.cbf` (formulas and paper equations
+there); this module selects the window slots, assembles the QPs and solves them.
 
 QP of CAV ``j_k`` (paper Eq. control optimization), over
 ``w = (u_safe of every CAV in range, sigma_i of every HDV behind j_k in range[, delta_j])``::
 
     min  sum_j u_safe_j^2 + sum_i b sigma_i^2 [+ sum_j relax_weight delta_j^2]
     s.t. a_min <= u_hat_j + u_safe_j <= a_max                                       (every CAV j)
-         v_{j-1} - v_j - tau (u_hat_j + u_safe_j) + gamma_cav_j h_j + delta_j >= 0   (every CAV j)
-         L_f h_suf,i + tau sum_{j in S_i} k_i (u_hat_j + u_safe_j) + gamma_hdv_i h_suf,i
+         L_f h_j + L_g h_j (u_hat_j + u_safe_j) + gamma_cav_j h_j + delta_j >= 0    (every CAV j)
+         L_f h_suf,i + s tau sum_{j in S_i} k_i (u_hat_j + u_safe_j) + gamma_hdv_i h_suf,i
              + sigma_i >= E_con,i                                                   (every HDV i)
 
 with ``u_hat`` = ``u_nom`` for the ego and ``pred.a_hat`` for the other CAVs; the ego applies
-``u_nom + u_safe_ego``. SPEC [correction]: the CAV constraint uses ``gamma (s_j - tau v_j)``.
-``delta_j`` relaxes a CAV constraint that the actuator bounds make infeasible (see
+``u_nom + u_safe_ego``. The CAV rows ``(h_j, L_f h_j, L_g h_j)`` come from the layer's CAV barrier
+(:class:`.cbf.CAVBarrier`, chosen by ``safety.cav_barrier`` from :data:`CAV_BARRIERS`; the paper's
+``h_j = s_j - tau v_j``, ``L_f h_j = v_{j-1} - v_j``, ``L_g h_j = -tau`` by default, with the SPEC
+correction ``gamma (s_j - tau v_j)``); the HDV rows keep the paper's ``h_suf``. A barrier with a
+constant ``L_g h_j = -tau`` shares one ``G`` across QPs; any other ``L_g h_j < 0`` sets the CAV rows
+of ``G`` per QP. ``delta_j`` relaxes a CAV constraint that the actuator bounds make infeasible (see
 ``SafetyConfig.relaxation``): with ``"exact"`` it is the closed form
-``delta_j = max(0, tau a_min - (v_{j-1} - v_j) - gamma_j h_j)`` (a CAV constraint involves only
-its own ``u_safe_j`` and box, and HDV constraints always have their slack, so this is exactly the
-smallest relaxation that makes the QP feasible); with ``"penalty"`` it is a QP variable.
+``delta_j = max(0, -(L_f h_j + L_g h_j a_min + gamma_j h_j))`` (:func:`.cbf.full_braking`; a CAV
+constraint involves only its own ``u_safe_j`` and box, and HDV constraints always have their slack,
+so this is exactly the smallest relaxation that makes the QP feasible); with ``"penalty"`` it is a
+QP variable.
 
 The layer is a pure function of ``(u_nom, view tensors, prediction, e_con)`` and its gains, so a
 learner can re-run it on stored batches. Of the ``B x m`` QPs, those with a negative right-hand
@@ -43,13 +33,16 @@ solver would return for them. Two paths give the same numbers, to the last bit: 
 operations (any dtype / device, differentiable in every input), and, for float64 CPU calls that
 want gradients w.r.t. ``u_nom`` and the gains at most (rollouts, evaluation, PPO updates), numba
 kernels (:mod:`.fused`) for the input checks and every state-only term, with the differentiable
-terms (if gradients are wanted) built from those by the tensor path's own operations.
+terms (if gradients are wanted) built from those by the tensor path's own operations. Both
+evaluate the functions of :mod:`.cbf` (numba compiles the same function objects), which is why
+they agree.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,26 +53,28 @@ from ..config import PlatoonConfig
 from ..prediction import Prediction
 from ..qp import STATUS_OPTIMAL, solve_qp
 from ..view import CAVView, Layout
-from . import fused
+from . import cbf, fused
+from .cbf import CAVBarrier, CAVRows, PaperBarrier, e_con
 from .config import SafetyConfig
 from .structure import QPStructure, build_structure, linear_form
 
+__all__ = ["CAV_BARRIERS", "CBFLayer", "CBFTerms", "SafetyOutput", "cav_barrier", "e_con"]
 
-def e_con(C: Tensor, c1: Tensor, g: Tensor) -> Tensor:
-    """Conformal margin (paper Eq. represent error bound), the one place the formula lives:
+BarrierFactory = Callable[[PlatoonConfig, SafetyConfig], CAVBarrier]
 
-    ``E_con = C |c1|' 1 + C |c1|' |g| 1`` for every HDV constraint.
-
-    ``C (B, m)`` conformal bound per CAV (its QP), ``c1 (m, NH, 2n)`` linear forms of the HDV
-    candidates of each CAV's QP, ``g (2n, M)`` input matrix. Returns ``(B, m, NH)``.
-    """
-    a = c1.abs()
-    coef = a.sum(-1) + (a @ g.abs()).sum(-1)  # (m, NH)
-    return C[..., None] * coef.to(C.dtype)
+CAV_BARRIERS: dict[str, BarrierFactory] = {
+    "paper": lambda platoon, safety: PaperBarrier(float(platoon.tau)),
+}
+"""CAV barriers by ``safety.cav_barrier`` name; a new barrier is one entry (the QP assembly takes
+its :class:`.cbf.CAVRows` whatever they are)."""
 
 
-E_CON_FN = e_con  # swap point: safeplatoon.conformal.e_con once it exists (same signature)
-_OWN_E_CON = e_con  # while E_CON_FN is this one, forward uses its cached C-independent factor
+def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
+    """The CAV barrier that ``safety.cav_barrier`` names (``"paper"`` where the field is absent)."""
+    name = getattr(safety, "cav_barrier", "paper")
+    if name not in CAV_BARRIERS:
+        raise ValueError(f"field 'safety.cav_barrier': {name!r}; allowed: {', '.join(CAV_BARRIERS)}")
+    return CAV_BARRIERS[name](platoon, safety)
 
 
 def _inv_softplus(x: float) -> float:
@@ -90,9 +85,10 @@ def _inv_softplus(x: float) -> float:
 class CBFTerms:
     """Values entering the QP constraints, per CAV QP (padded entries are 0).
 
-    ``h (B, m, NC)`` and ``dh (B, m, NC)`` = ``L_f h_j + L_g h_j u_hat_j`` of each QP CAV;
-    ``h_suf (B, m, NH)`` and ``dh_suf (B, m, NH)`` = ``L_f h_suf + L_g h_suf u_hat`` of each QP HDV;
-    ``u_hat (B, m, NC)`` the acceleration assumed for each QP CAV (the ego's = ``u_nom``).
+    ``h (B, m, NC)`` and ``dh (B, m, NC)`` = ``L_f h_j + L_g h_j u_hat_j`` of each QP CAV (its CAV
+    barrier's); ``h_suf (B, m, NH)`` and ``dh_suf (B, m, NH)`` = ``L_f h_suf + L_g h_suf u_hat`` of
+    each QP HDV; ``u_hat (B, m, NC)`` the acceleration assumed for each QP CAV (the ego's =
+    ``u_nom``); ``lg`` = ``L_g h_j`` of the CAV rows (a float, or ``(B, m, NC)``).
     """
 
     h: Tensor
@@ -100,6 +96,7 @@ class CBFTerms:
     h_suf: Tensor
     dh_suf: Tensor
     u_hat: Tensor
+    lg: Tensor | float
 
 
 @dataclass
@@ -142,6 +139,7 @@ class CBFLayer(nn.Module):
         *,
         debug: bool = False,
         dtype: torch.dtype = torch.float64,
+        barrier: CAVBarrier | None = None,
     ) -> None:
         super().__init__()
         if not safety.enabled:
@@ -153,6 +151,10 @@ class CBFLayer(nn.Module):
         self.a_min, self.a_max = float(platoon.a_min), float(platoon.a_max)
         self.debug = debug
         self.dtype = dtype
+        # the CAV rows' barrier (default: the one safety.cav_barrier names); the paper's is
+        # evaluated inside the fused kernels, any other one by its own tensor code
+        self.barrier: CAVBarrier = barrier if barrier is not None else cav_barrier(platoon, safety)
+        self._paper_rows = isinstance(self.barrier, PaperBarrier) and self.barrier.tau == self.tau
         st = build_structure(
             self.layout, safety.mode, tau=self.tau, k=safety.k, k_rule=safety.k_rule,
             k_cap=safety.k_cap, slack_weight=safety.slack_weight, relax_weight=safety.relax_weight,
@@ -160,7 +162,7 @@ class CBFLayer(nn.Module):
         )
         self.structure: QPStructure = st
         self.hdv_vehicles = st.hdv_vehicles
-        self.sign = -1.0 if safety.printed_sign else 1.0
+        self.lg_gain = cbf.lg_suf_gain(self.tau, safety.printed_sign)  # L_g h_suf u = lg_gain sum k u
         c1, g = linear_form(st, self.tau)
         m, n_h, W = self.layout.m, len(self.hdv_vehicles), self.layout.W
         # Constants of every call, built once (the hot path only indexes them):
@@ -169,14 +171,13 @@ class CBFLayer(nn.Module):
         #   [h, lf, a_hat at the QP's CAV slots | h, lf - tau a_hat at its HDV slots], k by k;
         # - _ego_flat: position of u_safe_ego in the (B, m * nz) solution;
         # - _row_ok: rows of real (not padded) constraints, (m, nc);
-        # - _econ_coef: |c1|'1 + |c1|'|g|1 of :func:`e_con` (its C-independent factor);
+        # - _econ_coef: |c1|'1 + |c1|'|g|1 of :func:`.cbf.e_con` (its C-independent factor);
         # - Q and G are passed to the solver as one shared (nz, nz) / (nc, nz) matrix when every
         #   CAV's QP has the same (layout-only) Q / G, else gathered per QP solved.
         row = 4 * W + 2
         cs, hs = st.cav_slot, st.hdv_slot
         pick = torch.cat([cs, W + cs, 3 * W + cs, hs, 2 * W + hs], dim=1)
-        a1 = c1.abs()
-        econ_coef = a1.sum(-1) + (a1 @ g.abs()).sum(-1)  # as e_con() computes it, (m, NH)
+        econ_coef = cbf.e_con_coef(c1, g)  # (m, NH)
         self._shared_q = bool((st.Q == st.Q[:1]).all())
         self._shared_g = bool((st.G == st.G[:1]).all())
         for name, t in (
@@ -197,7 +198,6 @@ class CBFLayer(nn.Module):
             "hdv_slot": st.hdv_slot.numpy().copy(), "ego_pos": st.ego_pos.numpy().copy(),
             "hdv_okf": st.hdv_ok.to(torch.float64).numpy().copy(),
             "cav_okf": st.cav_ok.to(torch.float64).numpy().copy(),
-            "Q": st.Q.to(torch.float64).numpy().copy(), "G": st.G.to(torch.float64).numpy().copy(),
         }
         self.gamma_cav_raw = nn.Parameter(
             torch.full((m,), _inv_softplus(safety.gamma_cav_init), dtype=dtype)
@@ -266,8 +266,9 @@ class CBFLayer(nn.Module):
 
     # ------------------------------------------------------------------ terms
     def _table(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> Tensor:
-        """``(B, m, 4W + 2)``: per window slot ``h = s - tau v``, ``lf = v_prev - v``,
-        ``lf - tau a_hat``, ``a_hat``; then ``u_nom`` and ``sqrt(bound)`` (detached).
+        """``(B, m, 4W + 2)``: per window slot ``h`` (:func:`.cbf.h`), ``lf`` (:func:`.cbf.lf_h`),
+        the HDV ``L_f h`` (:func:`.cbf.lf_hdv`), ``a_hat``; then ``u_nom`` and ``sqrt(bound)``
+        (detached).
 
         Every input element enters it through operations that keep NaN / inf (and a negative
         bound becomes NaN), so its sum is finite exactly when all inputs are valid (barring an
@@ -278,12 +279,51 @@ class CBFLayer(nn.Module):
         tau = self.tau
         s, v, vp = view.s.to(dt), view.v.to(dt), view.v_prev.to(dt)
         a_hat = pred.a_hat.to(dt)
-        lf = vp - v
+        lf = cbf.lf_h(vp, v)
         return torch.cat(
-            [s - tau * v, lf, lf - tau * a_hat, a_hat, u_nom.detach().to(dt)[..., None],
+            [cbf.h(s, v, tau), lf, cbf.lf_hdv(lf, a_hat, tau), a_hat, u_nom.detach().to(dt)[..., None],
              pred.bound.detach().to(dt).sqrt()[..., None]],
             dim=2,
         )
+
+    def _barrier_rows(
+        self, u_nom: Tensor, view: CAVView, pred: Prediction, e_con: Tensor | None
+    ) -> CAVRows | None:
+        """The CAV rows ``(h_j, L_f h_j, L_g h_j)`` of a barrier other than the paper's, at the
+        QPs' CAV slots ``(B, m, NC)`` (``h`` and ``L_f h`` 0 where padded); ``None`` for the
+        paper's, whose rows are the paper's ``h_j`` and ``L_f h_j`` that the HDV rows need anyway.
+
+        A non-finite row (for valid inputs) or an ``L_g h_j >= 0`` of a real CAV is refused: the
+        QP would be meaningless and the exact relaxation assumes ``L_g h_j < 0``."""
+        if self._paper_rows:
+            return None
+        dt = self.dtype
+        B, m, _ = view.s.shape
+        idx = self._cav_slot.expand(B, m, self.structure.NC)
+        s, v, vp = (t.to(dt).gather(2, idx) for t in (view.s, view.v, view.v_prev))
+        r = self.barrier(s, v, vp)
+        ok = self._cav_okf
+        lg = float(r.lg) if isinstance(r.lg, float | int) else r.lg.to(dt).expand(B, m, self.structure.NC)
+        rows = CAVRows(r.h.to(dt) * ok, r.lf.to(dt) * ok, lg)
+        lg_t = torch.as_tensor(lg, dtype=dt)
+        total = rows.h.detach().sum() + rows.lf.detach().sum() + (lg_t.detach() * ok).sum()
+        name = getattr(self.barrier, "name", type(self.barrier).__name__)
+        if not math.isfinite(float(total)):
+            self._check_values(u_nom, view, pred, e_con)  # a bad input is reported as such
+            raise ValueError(f"CBFLayer: CAV barrier {name!r} gave NaN or inf rows")
+        if bool(((lg_t.detach() >= 0) & self._cav_ok).any()):
+            raise ValueError(f"CBFLayer: CAV barrier {name!r} gave L_g h_j >= 0; it must be < 0")
+        return rows
+
+    def _lg_rows(self, lg: Tensor | float, n: int) -> Tensor | None:
+        """``L_g h_j`` of the CAV rows as ``(n, NC)`` (``n = B m`` QPs) where the CAV rows of ``G``
+        must be set per QP, ``None`` where the structure's ``G`` (built for the paper's constant
+        ``L_g h_j = -tau``) holds."""
+        if isinstance(lg, float):
+            if lg == cbf.lg_cav(self.tau):
+                return None
+            return torch.full((n, self.structure.NC), lg, dtype=self.dtype)
+        return lg.reshape(n, self.structure.NC)
 
     def _kdot(self, x: Tensor) -> Tensor:
         """``einsum("khc,bkc->bkh", K, x)`` of ``x (B, m, NC)``, as the very ``bmm`` einsum
@@ -294,37 +334,39 @@ class CBFLayer(nn.Module):
         """:meth:`_kdot` before its final transpose: ``(m, B, NH)``, contiguous."""
         return torch.bmm(x.transpose(0, 1), self._K.transpose(1, 2))
 
-    def _terms(self, table: Tensor, u_nom: Tensor) -> CBFTerms:
+    def _terms(self, table: Tensor, u_nom: Tensor, rows: CAVRows | None) -> CBFTerms:
         B, m, R = table.shape
         NC, NH = self.structure.NC, self.structure.NH
         sel = table.reshape(B, m * R).index_select(1, self._pick).reshape(B, m, 3 * NC + 2 * NH)
         cav_ok, hdv_ok = self._cav_okf, self._hdv_okf
-        # CAVs of each QP: h_j = s_j - tau v_j, L_f h_j = v_{j-1} - v_j
+        # CAVs of each QP: the paper's h_j and L_f h_j (for h_suf)
         h_c = sel[..., :NC] * cav_ok
         lf_c = sel[..., NC : 2 * NC] * cav_ok
-        # HDVs of each QP: L_f h_i = v_{i-1} - v_i - tau F_hat_i
+        # HDVs of each QP: h_i, L_f h_i
         h_i = sel[..., 3 * NC : 3 * NC + NH]
         lf_i = sel[..., 3 * NC + NH :]
-        h_suf = (h_i - self._kdot(h_c)) * hdv_ok
-        lf_suf = lf_i - self._kdot(lf_c)
-        return self._u_terms(u_nom, sel[..., 2 * NC : 3 * NC], h_c, lf_c, h_suf, lf_suf)
+        h_suf = cbf.h_suf(h_i, self._kdot(h_c)) * hdv_ok
+        lf_suf = cbf.lf_suf(lf_i, self._kdot(lf_c))
+        return self._u_terms(u_nom, sel[..., 2 * NC : 3 * NC], h_c, lf_c, h_suf, lf_suf, rows)
 
     def _u_terms(
-        self, u_nom: Tensor, a_c: Tensor, h_c: Tensor, lf_c: Tensor, h_suf: Tensor, lf_suf: Tensor
+        self, u_nom: Tensor, a_c: Tensor, h_c: Tensor, lf_c: Tensor, h_suf: Tensor, lf_suf: Tensor,
+        rows: CAVRows | None,
     ) -> CBFTerms:
         """The terms that depend on ``u_nom`` (the differentiable ones), from ``a_hat`` at the
-        QPs' CAV slots and the state-only terms: ``u_hat``, ``L_g h`` and ``L_g h_suf``."""
+        QPs' CAV slots, the state-only terms and the CAV rows (``None``: the paper's, from
+        ``h_c``, ``lf_c``): ``u_hat``, ``dh = L_f h + L_g h u_hat`` and ``dh_suf``."""
         cav_ok = self._cav_okf
-        # L_g h_j u = -tau u_j; L_g h_suf u = s tau sum_j k u_j
         u_hat = torch.where(self._cav_is_ego, u_nom.to(self.dtype)[..., None], a_c) * cav_ok
-        dh_c = lf_c - self.tau * u_hat
-        lg_suf = self.sign * self.tau * self._kdot(u_hat)
-        dh_suf = (lf_suf + lg_suf) * self._hdv_okf
-        return CBFTerms(h_c, dh_c, h_suf, dh_suf, u_hat)
+        if rows is None:
+            rows = CAVRows(h_c, lf_c, cbf.lg_cav(self.tau))
+        dh_c = cbf.lie(rows.lf, rows.lg, u_hat)
+        dh_suf = cbf.lie(lf_suf, self.lg_gain, self._kdot(u_hat)) * self._hdv_okf
+        return CBFTerms(rows.h, dh_c, h_suf, dh_suf, u_hat, rows.lg)
 
     def cbf_terms(self, u_nom: Tensor, view: CAVView, pred: Prediction) -> CBFTerms:
         """``h``, ``h_suf`` and their Lie derivatives along ``u_hat`` for every QP (see module doc)."""
-        return self._terms(self._table(u_nom, view, pred), u_nom)
+        return self._terms(self._table(u_nom, view, pred), u_nom, self._barrier_rows(u_nom, view, pred, None))
 
     # ------------------------------------------------------------------ right-hand sides
     def _margin(self, pred: Prediction, e_con: Tensor | None) -> Tensor | None:
@@ -333,10 +375,7 @@ class CBFLayer(nn.Module):
         if e_con is not None:
             return e_con.to(dt)
         if self.mode == "coop-cp" and self.structure.NH:
-            C = pred.bound.to(dt)
-            if E_CON_FN is _OWN_E_CON:
-                return C[..., None] * self._econ_coef  # = e_con(C, c1, g), cached factor
-            return E_CON_FN(C, self._c1, self._g).to(dt)
+            return cbf.scale_e_con(pred.bound.to(dt), self._econ_coef)  # = e_con(C, c1, g), cached factor
         return None
 
     def _rhs(self, T: CBFTerms, E: Tensor | None, want_delta: bool) -> tuple[Tensor, Tensor | None]:
@@ -351,16 +390,16 @@ class CBFLayer(nn.Module):
         # actuator bounds
         up = self.a_max - T.u_hat
         lo = T.u_hat - self.a_min
-        # CAV constraint: tau u_safe_j [- delta_j] <= L_f h_j - tau u_hat_j + gamma_j h_j
-        r_cav = T.dh + g_cav * T.h
-        brake = self.tau * (self.a_min - T.u_hat)  # tau u_safe_j at full braking
+        # CAV row: -L_g h_j u_safe_j [- delta_j] <= L_f h_j + L_g h_j u_hat_j + gamma_j h_j
+        r_cav = cbf.cbf_rhs(T.dh, g_cav, T.h)
+        brake = cbf.full_braking(T.lg, T.u_hat, self.a_min)  # -L_g h_j u_safe_j at full braking
         delta = None
         if want_delta:
             delta = ((brake.detach() - r_cav.detach()).clamp_min(0.0) * self._cav_okf).amax(dim=2)
         if not st.penalty:
             r_cav = torch.maximum(r_cav, brake)  # exact relaxation: r_cav + delta_min
-        # HDV constraint: -tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
-        r_hdv = T.dh_suf + g_hdv * T.h_suf
+        # HDV row: -s tau sum k u_safe - sigma <= L_f h_suf + L_g h_suf u_hat + gamma h_suf - E_con
+        r_hdv = cbf.cbf_rhs(T.dh_suf, g_hdv, T.h_suf)
         if E is not None:  # (E_con = 0: "- 0" changes no value)
             r_hdv = r_hdv - E
         rhs = torch.where(self._row_ok, torch.cat([up, lo, r_cav, r_hdv], dim=2), 1.0)
@@ -380,7 +419,23 @@ class CBFLayer(nn.Module):
             return False
         return True
 
-    def _solve(self, rhs: Tensor, hard: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def _matrices(self, idx: Tensor, lg_rows: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``Q`` and ``G`` of the QPs numbered ``idx`` (one shared matrix where the layout allows),
+        the CAV rows of ``G`` set to ``-L_g h_j`` from ``lg_rows (B m, NC)`` if given."""
+        st = self.structure
+        k = idx % st.m  # CAV of each QP solved: its Q and G
+        Q = self._Q[0] if self._shared_q else self._Q.index_select(0, k)
+        G = self._G[0] if self._shared_g else self._G.index_select(0, k)
+        if lg_rows is not None:
+            NC, n = st.NC, idx.shape[0]
+            G = G.expand(n, st.nc, st.nz).clone()
+            c = torch.arange(NC)
+            neg_lg = torch.where(self._cav_ok.index_select(0, k), -lg_rows.index_select(0, idx), 0.0)
+            G[:, 2 * NC + c, c] = neg_lg.to(G.dtype)
+        return Q, G
+
+    def _solve(self, rhs: Tensor, hard: Tensor | None = None,
+               lg_rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``w (B m, nz)`` and ``status (B m,)`` of the QPs with right-hand sides ``rhs``.
 
         Only the *hard* QPs (some right-hand side negative) go to :func:`solve_qp`: with
@@ -388,7 +443,7 @@ class CBFLayer(nn.Module):
         the solver stops at once (``w = -0.0``, optimal, no active row, zero gradient). Those
         are most of the QPs of a rollout (a platoon is safe most of the time), yet each costs
         the solver almost as much as a hard one; they get the solver's answer here directly.
-        ``hard``: the hard QPs' numbers, if known."""
+        ``hard``: the hard QPs' numbers, if known; ``lg_rows``: see :meth:`_matrices`."""
         st = self.structure
         n_all, nz = rhs.shape[0], st.nz
         idx = torch.nonzero((rhs.detach() < 0).any(dim=1)).flatten() if hard is None else hard
@@ -396,9 +451,7 @@ class CBFLayer(nn.Module):
         if n == 0 and not rhs.requires_grad:
             w = torch.full((n_all, nz), -0.0, dtype=rhs.dtype, device=rhs.device)
             return w, torch.zeros(n_all, dtype=torch.long)
-        k = idx % st.m  # CAV of each QP solved: its Q and G
-        Q = self._Q[0] if self._shared_q else self._Q.index_select(0, k)
-        G = self._G[0] if self._shared_g else self._G.index_select(0, k)
+        Q, G = self._matrices(idx, lg_rows)
         p = torch.zeros(n, nz, dtype=rhs.dtype, device=rhs.device)
         if n == n_all:
             return _qp(Q, p, G, rhs)
@@ -419,17 +472,19 @@ class CBFLayer(nn.Module):
             total = total + e_con.detach().sum()
         if not math.isfinite(float(total)):
             self._check_values(u_nom, view, pred, e_con)
-        rhs, delta = self._rhs(self._terms(table, u_nom), self._margin(pred, e_con), True)
+        T = self._terms(table, u_nom, self._barrier_rows(u_nom, view, pred, e_con))
+        rhs, delta = self._rhs(T, self._margin(pred, e_con), True)
         assert delta is not None
-        return self._finish(rhs, None, delta)
+        return self._finish(rhs, None, delta, self._lg_rows(T.lg, rhs.shape[0]))
 
-    def _finish(self, rhs: Tensor, hard: Tensor | None, delta: Tensor) -> tuple[Tensor, ...]:
+    def _finish(self, rhs: Tensor, hard: Tensor | None, delta: Tensor,
+                lg_rows: Tensor | None) -> tuple[Tensor, ...]:
         """``(u_safe, w, delta, slack, status)`` from the right-hand sides (and the hard QPs'
         numbers, if known) with tensor operations."""
         st = self.structure
         B, m = delta.shape
         NC, NH, nz = st.NC, st.NH, st.nz
-        w, status = self._solve(rhs, hard)
+        w, status = self._solve(rhs, hard, lg_rows)
         u_safe = w.reshape(B, m * nz).index_select(1, self._ego_flat)
         w = w.reshape(B, m, nz)
         wd = w.detach()
@@ -448,7 +503,8 @@ class CBFLayer(nn.Module):
         tensor work done by numba kernels on numpy arrays: the CAV rows of every QP in one pass
         that also checks every input value (:func:`.fused.cav_terms`), the three ``K`` sums by the
         tensor path's own ``bmm`` calls, the HDV rows and the packing of the hard QPs (see
-        :meth:`_solve`) in a second pass (:func:`.fused.hdv_rows`).
+        :meth:`_solve`) in a second pass (:func:`.fused.hdv_rows`). A CAV barrier other than the
+        paper's gives its rows by its own tensor code (:meth:`_barrier_rows`), handed to the kernel.
 
         Without gradients :func:`solve_qp` then runs on the packed hard QPs and their solutions are
         spread back (:func:`.fused.expand_solution`). With gradients (w.r.t. ``u_nom`` and the
@@ -471,14 +527,21 @@ class CBFLayer(nn.Module):
         with torch.no_grad():
             g_cav = _np64(self.gamma_cav[self._cav_id])  # (m, NC)
             g_hdv = _np64(self.gamma_hdv[self._hdv_id]) if NH else np.zeros((m, 0))
+        rows_t = None if self._paper_rows else self._barrier_rows(u_nom, view, pred, e_con)
+        if rows_t is None:
+            h_row = lf_row = lg_row = np.zeros((0, 0, 0))
+        else:
+            h_row, lf_row = _np64(rows_t.h), _np64(rows_t.lf)
+            lg_row = _np64(torch.as_tensor(rows_t.lg, dtype=torch.float64).expand(B, m, NC))
+        lg_rows = None if rows_t is None else self._lg_rows(rows_t.lg, B * m)
         s, v, vp, a = _np64(view.s), _np64(view.v), _np64(view.v_prev), _np64(pred.a_hat)
         a_c, h_c, lf_c, u_hat = (np.empty((B, m, NC)) for _ in range(4))
         rows = np.empty((B * m, 3 * NC))
         delta = np.empty((B, m))
         code = fused.cav_terms(
             s, v, vp, a, _np64(u_nom), _np64(pred.bound), E, use_e, g_cav, c["cav_slot"], c["cav_okf"],
-            c["cav_is_ego"], self.tau, self.a_min, self.a_max, st.penalty, a_c, h_c, lf_c, u_hat, rows,
-            delta,
+            c["cav_is_ego"], self.tau, cbf.lg_cav(self.tau), rows_t is not None, h_row, lf_row, lg_row,
+            self.a_min, self.a_max, st.penalty, a_c, h_c, lf_c, u_hat, rows, delta,
         )
         if code == fused.BAD_VALUE:
             self._check_values(u_nom, view, pred, e_con)
@@ -489,19 +552,18 @@ class CBFLayer(nn.Module):
         hard = np.empty(B * m, dtype=np.int64)
         n = fused.hdv_rows(
             s, v, vp, a, E, use_e, g_hdv, c["hdv_slot"], c["hdv_okf"], kh, kl, ku, self.tau,
-            self.sign * self.tau, rows, h_suf, lf_suf, rhs, hard,
+            self.lg_gain, rows, h_suf, lf_suf, rhs, hard,
         )
         hard = hard[:n]
         if grad:
             t = torch.from_numpy
-            T = self._u_terms(u_nom, t(a_c), t(h_c), t(lf_c), t(h_suf), t(lf_suf))
+            T = self._u_terms(u_nom, t(a_c), t(h_c), t(lf_c), t(h_suf), t(lf_suf), rows_t)
             rhs_t, _ = self._rhs(T, E_t, False)
-            return self._finish(rhs_t, t(hard), t(delta))
+            return self._finish(rhs_t, t(hard), t(delta), lg_rows)
         status = np.zeros(B * m, dtype=np.int64)
         if n:
-            k = hard % m  # CAV of each QP solved: its Q and G
-            Q = self._Q[0] if self._shared_q else torch.from_numpy(c["Q"][k])
-            G = self._G[0] if self._shared_g else torch.from_numpy(c["G"][k])
+            hard_t = torch.from_numpy(hard)
+            Q, G = self._matrices(hard_t, lg_rows)
             w_hard, status_hard = _qp(Q, torch.from_numpy(np.zeros((n, nz))), G, torch.from_numpy(rhs[:n]))
             w_hard_np = _np64(w_hard)
             status[hard] = status_hard.numpy()

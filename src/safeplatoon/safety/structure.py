@@ -8,9 +8,13 @@ and ``NH`` (HDVs per QP) over all CAVs of the layout::
     w = [u_safe_c (c < NC) | sigma_h (h < NH) | delta_c (c < NC, relaxation="penalty" only)]
     rows: u_safe_c <= a_max - u_hat_c                      (NC, actuator upper bound)
           -u_safe_c <= u_hat_c - a_min                     (NC, actuator lower bound)
-          tau u_safe_c [- delta_c] <= rhs_cav_c            (NC, CAV constraint)
+          tau u_safe_c [- delta_c] <= rhs_cav_c            (NC, CAV constraint: -L_g h_c = tau)
           -s tau sum_c K_hc u_safe_c - sigma_h <= rhs_hdv_h (NH, HDV constraint; s = +1, or -1
                                                             for the paper's printed sign)
+
+The coefficients are the Lie derivatives of :mod:`.cbf` (``-L_g h_j`` of the paper's CAV barrier,
+``-L_g h_suf``); a CAV barrier with another ``L_g h_j`` has the CAV rows of ``G`` set per QP by the
+layer.
 
 Padded variables get ``Q = 1`` and appear in no row; padded rows are ``0'w <= 1`` (the right-hand
 side is set by the layer). Only the right-hand sides depend on the state, the nominal action
@@ -30,6 +34,7 @@ from torch import Tensor
 
 from ..config import ConfigError
 from ..view import KIND_CAV, KIND_HDV, Layout
+from . import cbf
 
 
 @dataclass(frozen=True)
@@ -159,7 +164,8 @@ def build_structure(
     penalty_vars = NC if penalty else 0
     nz = 2 * NC + NH if penalty else NC + NH
     nc = 3 * NC + NH
-    sign = -1.0 if printed_sign else 1.0
+    lg_gain = cbf.lg_suf_gain(tau, printed_sign)  # L_g h_suf u = lg_gain sum_c K_hc u_c
+    neg_lg_cav = -cbf.lg_cav(tau)  # -L_g h_j of the paper's CAV barrier, tau
     G = torch.zeros(m, nc, nz, dtype=torch.float64)
     qdiag = torch.ones(m, nz, dtype=torch.float64)
     for kk in range(m):
@@ -168,7 +174,7 @@ def build_structure(
                 continue
             G[kk, c, c] = 1.0
             G[kk, NC + c, c] = -1.0
-            G[kk, 2 * NC + c, c] = tau
+            G[kk, 2 * NC + c, c] = neg_lg_cav
             qdiag[kk, c] = 2.0
             if penalty_vars:
                 G[kk, 2 * NC + c, NC + NH + c] = -1.0
@@ -176,7 +182,7 @@ def build_structure(
         for h in range(NH):
             if not hdv_ok[kk, h]:
                 continue
-            G[kk, 3 * NC + h, :NC] = -sign * tau * K[kk, h]
+            G[kk, 3 * NC + h, :NC] = -lg_gain * K[kk, h]
             G[kk, 3 * NC + h, NC + h] = -1.0
             qdiag[kk, NC + h] = 2.0 * slack_weight
     Q = torch.diag_embed(qdiag)
@@ -188,27 +194,29 @@ def build_structure(
 
 def linear_form(st: QPStructure, tau: float) -> tuple[Tensor, Tensor]:
     """Linear form of every HDV candidate (paper Eq. before Eq. original CBF): ``h_suf = c1' x``
-    with ``x = [s_1, v_1, ..., s_n, v_n]`` (``c2 = 0``), and the input matrix ``g = B``.
+    with ``x = [s_1, v_1, ..., s_n, v_n]`` (``c2 = 0``), and the input matrix ``g = B``. The
+    coefficients of ``h_i = s_i - tau v_i`` are read off :func:`.cbf.h` itself (it is linear).
 
     Returns ``c1 (m, NH, 2n)`` (zero rows where padded) and ``g (2n, m)`` with
     ``g[2 i_l - 1, l] = 1`` (0-based row of ``v_{i_l}``; paper: ``B = [e^{2 i_1}, ..., e^{2 i_m}]``).
     """
     lay = st.layout
     n, m = lay.n, lay.m
+    c_s, c_v = cbf.h(1.0, 0.0, tau), cbf.h(0.0, 1.0, tau)  # dh/ds = 1, dh/dv = -tau
     c1 = torch.zeros(m, st.NH, 2 * n, dtype=torch.float64)
     for kk in range(m):
         for h in range(st.NH):
             if not st.hdv_ok[kk, h]:
                 continue
             i = int(st.hdv_vehicle[kk, h])
-            c1[kk, h, 2 * (i - 1)] += 1.0
-            c1[kk, h, 2 * (i - 1) + 1] -= tau
+            c1[kk, h, 2 * (i - 1)] += c_s
+            c1[kk, h, 2 * (i - 1) + 1] += c_v
             for c in range(st.NC):
                 kij = float(st.K[kk, h, c])
                 if kij != 0.0:
                     j = int(st.cav_vehicle[kk, c])
-                    c1[kk, h, 2 * (j - 1)] -= kij
-                    c1[kk, h, 2 * (j - 1) + 1] += kij * tau
+                    c1[kk, h, 2 * (j - 1)] -= kij * c_s
+                    c1[kk, h, 2 * (j - 1) + 1] -= kij * c_v
     g = torch.zeros(2 * n, m, dtype=torch.float64)
     for col, veh in enumerate(lay.cavs):
         g[2 * (veh - 1) + 1, col] = 1.0
