@@ -11,11 +11,11 @@ import torch
 from safeplatoon.cli import main
 from safeplatoon.config import Config, build_config
 from safeplatoon.controllers import CarFollowingController
-from safeplatoon.prediction import OraclePredictor
+from safeplatoon.prediction import OraclePredictor, Prediction
 from safeplatoon.safety import CBFLayer, SafeController, e_con, safety_config
 from safeplatoon.scenarios import make_scenario
 from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import Layout, make_view
+from safeplatoon.view import CAVView, Layout, make_view
 
 
 def _scenario2(mode: str, printed_sign: bool = False) -> dict[str, float | bool | int]:
@@ -80,14 +80,29 @@ def test_scenario2_printed_sign_is_worse(scenario2: dict) -> None:
     assert printed["collision"]
 
 
-def test_e_con_agrees_with_conformal_module() -> None:
-    """The layer's E_con formula is the conformal module's, once that module is importable."""
-    threshold = pytest.importorskip("safeplatoon.conformal.threshold")
+def test_layer_applies_the_one_e_con() -> None:
+    """E_con has one definition (conformal re-exports it), and the margin the coop-cp layer applies
+    by default (its cached C-independent factor) is that function's value, to the last bit."""
+    from safeplatoon.conformal import threshold
+    from safeplatoon.safety import cbf
+
+    assert threshold.e_con is cbf.e_con is e_con
     pc = build_config({}).platoon
     layer = CBFLayer(pc, safety_config({"mode": "coop-cp"}))
     c1, g = layer.linear_form()
-    C = torch.tensor([[0.3, 0.8], [0.0, 1.0]], dtype=torch.float64)
-    assert torch.allclose(e_con(C, c1, g), threshold.e_con(C, c1, g))
+    gen = torch.Generator().manual_seed(0)
+    B, W = 6, layer.layout.W
+    s = 2.0 + 10.0 * torch.rand(B, 2, W, generator=gen, dtype=torch.float64)
+    v = 5.0 + 10.0 * torch.rand(B, 2, W, generator=gen, dtype=torch.float64)
+    view = CAVView(layer.layout, s, v, v + 3.0 * torch.rand(B, 2, W, generator=gen, dtype=torch.float64),
+                   torch.zeros(B, 2, W, dtype=torch.float64), 0, pc.dt)
+    pred = Prediction(torch.zeros(B, 2, W, dtype=torch.float64),
+                      torch.rand(B, 2, generator=gen, dtype=torch.float64))
+    u = torch.zeros(B, 2, dtype=torch.float64)
+    default = layer(u, view, pred)
+    given = layer(u, view, pred, e_con(pred.bound, c1, g))
+    assert torch.equal(default.w, given.w) and torch.equal(default.slack, given.slack)
+    assert bool((default.slack > 0).any())  # the margin is active somewhere
 
 
 # --------------------------------------------------------------------------- CLI

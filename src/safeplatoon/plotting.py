@@ -12,6 +12,7 @@ import numpy as np
 
 from .config import PlatoonConfig
 from .io import write_with
+from .metrics import cbf_h
 from .rollout import Trajectory
 
 
@@ -32,7 +33,7 @@ def plot_trajectory(traj: Trajectory, cfg: PlatoonConfig, out: str | Path, env: 
     t = np.arange(T) * traj.dt
     s = traj.s[:, env].numpy()
     v = traj.v[:, env].numpy()
-    h = s - cfg.tau * v[:, 1:]
+    h = cbf_h(s, v[:, 1:], cfg.tau)
     paths = []
     for name, data, ylabel, with_head in (
         ("spacing", s, "spacing s_i (m)", False),

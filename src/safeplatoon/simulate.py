@@ -10,6 +10,7 @@ import torch
 from .config import Config, ConfigError
 from .controllers import CarFollowingController, Controller
 from .io import check_output_folder, load_torch_file, write_json
+from .metrics import cbf_h
 from .rollout import RunResult, run
 from .safety.config import safety_config
 from .scenarios import make_scenario
@@ -67,7 +68,7 @@ def trajectory_rows(res: RunResult, cfg: Config, env: int = 0) -> list[list[Any]
         rows.append([t, 0, "head", "", v[k][0], a[k][0], ""])
         for i in range(1, pc.n + 1):
             si = s[k][i - 1]
-            rows.append([t, i, kinds[i], si, v[k][i], a[k][i], si - pc.tau * v[k][i]])
+            rows.append([t, i, kinds[i], si, v[k][i], a[k][i], cbf_h(si, v[k][i], pc.tau)])
     return rows
 
 

@@ -12,6 +12,7 @@ import torch
 
 from ..config import Config
 from ..controllers import Controller
+from ..metrics import cbf_h
 from ..rollout import RunResult, run
 from ..scenarios import make_scenario
 from .stacked import StackedController
@@ -38,7 +39,7 @@ class CaseStudy:
         v = torch.cat([tr.v[:, b], tr.final_v[b : b + 1]])
         f = self.focus
         out["focus_vehicle"] = f
-        out["focus_min_h"] = (s[:, f - 1] - self.tau * v[:, f]).min().item()
+        out["focus_min_h"] = cbf_h(s[:, f - 1], v[:, f], self.tau).min().item()
         out["focus_min_spacing"] = s[:, f - 1].min().item()
         for k, val in self.result.stats.items():
             out[k] = float(val[b].item())
@@ -70,7 +71,7 @@ def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6.5, 3.6))
         for b, name in enumerate(case.names):
             s = tr.s[:, b, f - 1].numpy()
-            y = s - cfg.platoon.tau * tr.v[:, b, f].numpy() if kind == "h" else s
+            y = cbf_h(s, tr.v[:, b, f].numpy(), cfg.platoon.tau) if kind == "h" else s
             ax.plot(t, y, label=name.upper(), lw=1.6)
         ax.axhline(0.0, color="r", lw=0.8)
         ax.set_xlabel("t (s)")
