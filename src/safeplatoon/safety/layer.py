@@ -198,6 +198,7 @@ class CBFLayer(nn.Module):
             "hdv_slot": st.hdv_slot.numpy().copy(), "ego_pos": st.ego_pos.numpy().copy(),
             "hdv_okf": st.hdv_ok.to(torch.float64).numpy().copy(),
             "cav_okf": st.cav_ok.to(torch.float64).numpy().copy(),
+            "Q": st.Q.to(torch.float64).numpy().copy(), "G": st.G.to(torch.float64).numpy().copy(),
         }
         self.gamma_cav_raw = nn.Parameter(
             torch.full((m,), _inv_softplus(safety.gamma_cav_init), dtype=dtype)
@@ -424,8 +425,8 @@ class CBFLayer(nn.Module):
         the CAV rows of ``G`` set to ``-L_g h_j`` from ``lg_rows (B m, NC)`` if given."""
         st = self.structure
         k = idx % st.m  # CAV of each QP solved: its Q and G
-        Q = self._Q[0] if self._shared_q else self._Q.index_select(0, k)
-        G = self._G[0] if self._shared_g else self._G.index_select(0, k)
+        Q = self._Q[0] if self._shared_q else self._gather(self._Q, "Q", k)
+        G = self._G[0] if self._shared_g else self._gather(self._G, "G", k)
         if lg_rows is not None:
             NC, n = st.NC, idx.shape[0]
             G = G.expand(n, st.nc, st.nz).clone()
@@ -433,6 +434,14 @@ class CBFLayer(nn.Module):
             neg_lg = torch.where(self._cav_ok.index_select(0, k), -lg_rows.index_select(0, idx), 0.0)
             G[:, 2 * NC + c, c] = neg_lg.to(G.dtype)
         return Q, G
+
+    def _gather(self, M: Tensor, name: str, k: Tensor) -> Tensor:
+        """``M[k]``, the per-CAV ``Q`` or ``G`` (``name``) of the QPs solved (a copy): numpy's gather
+        for float64 CPU tensors, where ``torch.index_select`` of these small matrices was measured
+        some 10x slower (B = 512); the values are the same."""
+        if M.is_cpu and k.is_cpu and M.dtype == torch.float64:
+            return torch.from_numpy(self._np[name][k.numpy()])
+        return M.index_select(0, k)
 
     def _solve(self, rhs: Tensor, hard: Tensor | None = None,
                lg_rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
