@@ -216,4 +216,5 @@ def e_con(C: Tensor, c1: Tensor, g: Tensor, constraint_dims: int = 1) -> Tensor:
 
 def scale_e_con(C: Tensor, coef: Tensor, constraint_dims: int = 1) -> Tensor:
     """``E_con = C coef`` from :func:`e_con_coef` (the layer caches ``coef``, a layout constant)."""
-    return C.reshape(C.shape + (1,) * constraint_dims) * coef.to(C.dtype)
+    Cx = C[(..., *([None] * constraint_dims))]
+    return Cx * (coef if coef.dtype == C.dtype else coef.to(C.dtype))

@@ -13,7 +13,7 @@ large batches, whose rounding only the same call reproduces).
 
 The CAV rows come from the layer's CAV barrier: the paper's (:class:`.cbf.PaperBarrier`) is
 evaluated inside :func:`cav_terms`; any other barrier's rows ``(h_j, L_f h_j, L_g h_j)`` are
-handed in as arrays (``given``).
+handed in as arrays to :func:`cav_terms_given`, the same kernel compiled for given rows.
 
 Only the *hard* QPs -- a negative right-hand side -- are kept for the solver: with ``p = 0`` the
 unconstrained minimum ``w = 0`` satisfies the others, and :func:`expand_solution` gives them the
@@ -50,6 +50,7 @@ _INLINE = {"inline": "always", "error_model": "numpy"}  # compiled into the kern
 _h = njit(**_INLINE)(cbf.h)
 _lf_h = njit(**_INLINE)(cbf.lf_h)
 _lf_hdv = njit(**_INLINE)(cbf.lf_hdv)
+_lg_cav = njit(**_INLINE)(cbf.lg_cav)
 _h_suf = njit(**_INLINE)(cbf.h_suf)
 _lf_suf = njit(**_INLINE)(cbf.lf_suf)
 _lie = njit(**_INLINE)(cbf.lie)
@@ -57,8 +58,10 @@ _cbf_rhs = njit(**_INLINE)(cbf.cbf_rhs)
 _full_braking = njit(**_INLINE)(cbf.full_braking)
 
 
-def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
-    """Build :func:`cav_terms` and :func:`hdv_rows`, closing over ``stamp`` (module doc)."""
+def _cav_kernel(stamp: int, given: bool) -> Callable[..., int]:
+    """Build :func:`cav_terms` (``given = False``: the paper's barrier) or :func:`cav_terms_given`
+    (another barrier's rows), closing over ``stamp`` (module doc) and ``given`` (a compile-time
+    constant for numba, so neither kernel carries the other's branch)."""
 
     @njit(**_JIT)
     def cav_terms(
@@ -75,11 +78,7 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
         cav_okf: np.ndarray,
         cav_is_ego: np.ndarray,
         tau: float,
-        lg0: float,
-        given: bool,
-        h_row: np.ndarray,
-        lf_row: np.ndarray,
-        lg_row: np.ndarray,
+        given_rows: np.ndarray,
         a_min: float,
         a_max: float,
         penalty: bool,
@@ -95,9 +94,9 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
         Inputs ``s, v, vp, a (B, m, W)`` (window views and predictions), ``u_nom, bound (B, m)``,
         ``e_ext (B, m, NH)`` (checked when ``use_e``), per-QP gains ``g_cav (m, NC)``, the structure
         (``cav_okf``: 1.0 / 0.0 for real / padded CAVs). The CAV rows are those of the paper's
-        barrier (``L_g h_j = lg0``) unless ``given``: then ``h_row, lf_row, lg_row (B, m, NC)``
-        (another barrier's :class:`~.cbf.CAVRows` at the QPs' CAV slots, ``h`` and ``L_f h`` 0 where
-        padded; ``lg_row < 0``). Writes
+        barrier (:func:`.cbf.lg_cav`; ``given_rows`` unused) unless ``given``: then ``given_rows`` is
+        ``(3, B, m, NC)``, another barrier's :class:`~.cbf.CAVRows` ``h, L_f h, L_g h`` at the QPs'
+        CAV slots (``h`` and ``L_f h`` 0 where padded; ``L_g h < 0``). Writes
         ``a_c`` (``a`` at the QPs' CAV slots), the paper's ``h_c`` and ``lf_c`` (``L_f h``, for the
         HDV rows) and ``u_hat`` ``(B, m, NC)``, the right-hand sides of the up | lo | cav rows
         ``rows (B m, 3 NC)`` (padded rows 1) and the exact relaxation ``delta (B, m)``; returns 0,
@@ -107,6 +106,7 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
         B, m, W = s.shape
         NC = cav_slot.shape[1]
         NH = e_ext.shape[2]
+        lg0 = _lg_cav(tau)
         for b in range(B):
             for k in range(m):
                 if not (np.isfinite(u_nom[b, k]) and np.isfinite(bound[b, k])) or bound[b, k] < 0.0:
@@ -134,9 +134,9 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
                     lf_c[b, k, c] = lf
                     u_hat[b, k, c] = u
                     if given:
-                        hr = h_row[b, k, c]  # (0 where padded, as given)
-                        lfr = lf_row[b, k, c]
-                        lg = lg_row[b, k, c]
+                        hr = given_rows[0, b, k, c]  # (0 where padded, as given)
+                        lfr = given_rows[1, b, k, c]
+                        lg = given_rows[2, b, k, c]
                     else:
                         hr, lfr, lg = hc, lf, lg0
                     r0 = _cbf_rhs(_lie(lfr, lg, u), g_cav[k, c], hr)
@@ -157,6 +157,12 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
                         rows[i, 2 * NC + c] = 1.0
                 delta[b, k] = dmax
         return 0
+
+    return cav_terms
+
+
+def _hdv_kernel(stamp: int) -> Callable[..., int]:
+    """Build :func:`hdv_rows`, closing over ``stamp`` (module doc)."""
 
     @njit(**_JIT)
     def hdv_rows(
@@ -228,10 +234,12 @@ def _kernels(stamp: int) -> tuple[Callable[..., int], Callable[..., int]]:
                     n += 1
         return n
 
-    return cav_terms, hdv_rows
+    return hdv_rows
 
 
-cav_terms, hdv_rows = _kernels(MATHS_STAMP)
+cav_terms = _cav_kernel(MATHS_STAMP, False)
+cav_terms_given = _cav_kernel(MATHS_STAMP, True)
+hdv_rows = _hdv_kernel(MATHS_STAMP)
 
 
 @njit(**_JIT)

@@ -420,13 +420,27 @@ class CBFLayer(nn.Module):
             return False
         return True
 
-    def _matrices(self, idx: Tensor, lg_rows: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _matrices(self, idx: Tensor | np.ndarray, lg_rows: Tensor | None) -> tuple[Tensor, Tensor]:
         """``Q`` and ``G`` of the QPs numbered ``idx`` (one shared matrix where the layout allows),
-        the CAV rows of ``G`` set to ``-L_g h_j`` from ``lg_rows (B m, NC)`` if given."""
+        the CAV rows of ``G`` set to ``-L_g h_j`` from ``lg_rows (B m, NC)`` if given.
+
+        Per-CAV matrices are gathered by numpy for a float64 CPU layer (``torch.index_select`` of
+        these small matrices was measured some 10x slower at B = 512; the values are the same)."""
         st = self.structure
-        k = idx % st.m  # CAV of each QP solved: its Q and G
-        Q = self._Q[0] if self._shared_q else self._gather(self._Q, "Q", k)
-        G = self._G[0] if self._shared_g else self._gather(self._G, "G", k)
+        if self._shared_q and self._shared_g and lg_rows is None:
+            return self._Q[0], self._G[0]
+        if isinstance(idx, np.ndarray) or (idx.is_cpu and self._G.is_cpu and self.dtype == torch.float64):
+            kn = (idx if isinstance(idx, np.ndarray) else idx.numpy()) % st.m  # CAV of each QP: its Q, G
+            Q = self._Q[0] if self._shared_q else torch.from_numpy(self._np["Q"][kn])
+            G = self._G[0] if self._shared_g else torch.from_numpy(self._np["G"][kn])
+            if lg_rows is None:
+                return Q, G
+            k = torch.from_numpy(kn)
+            idx = torch.from_numpy(idx) if isinstance(idx, np.ndarray) else idx
+        else:
+            k = idx % st.m
+            Q = self._Q[0] if self._shared_q else self._Q.index_select(0, k)
+            G = self._G[0] if self._shared_g else self._G.index_select(0, k)
         if lg_rows is not None:
             NC, n = st.NC, idx.shape[0]
             G = G.expand(n, st.nc, st.nz).clone()
@@ -434,14 +448,6 @@ class CBFLayer(nn.Module):
             neg_lg = torch.where(self._cav_ok.index_select(0, k), -lg_rows.index_select(0, idx), 0.0)
             G[:, 2 * NC + c, c] = neg_lg.to(G.dtype)
         return Q, G
-
-    def _gather(self, M: Tensor, name: str, k: Tensor) -> Tensor:
-        """``M[k]``, the per-CAV ``Q`` or ``G`` (``name``) of the QPs solved (a copy): numpy's gather
-        for float64 CPU tensors, where ``torch.index_select`` of these small matrices was measured
-        some 10x slower (B = 512); the values are the same."""
-        if M.is_cpu and k.is_cpu and M.dtype == torch.float64:
-            return torch.from_numpy(self._np[name][k.numpy()])
-        return M.index_select(0, k)
 
     def _solve(self, rhs: Tensor, hard: Tensor | None = None,
                lg_rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -538,19 +544,19 @@ class CBFLayer(nn.Module):
             g_hdv = _np64(self.gamma_hdv[self._hdv_id]) if NH else np.zeros((m, 0))
         rows_t = None if self._paper_rows else self._barrier_rows(u_nom, view, pred, e_con)
         if rows_t is None:
-            h_row = lf_row = lg_row = np.zeros((0, 0, 0))
+            given, lg_rows = _NO_ROWS, None
         else:
-            h_row, lf_row = _np64(rows_t.h), _np64(rows_t.lf)
-            lg_row = _np64(torch.as_tensor(rows_t.lg, dtype=torch.float64).expand(B, m, NC))
-        lg_rows = None if rows_t is None else self._lg_rows(rows_t.lg, B * m)
+            lg_full = torch.as_tensor(rows_t.lg, dtype=torch.float64).expand(B, m, NC)
+            given = _np64(torch.stack([rows_t.h.detach(), rows_t.lf.detach(), lg_full.detach()]))
+            lg_rows = self._lg_rows(rows_t.lg, B * m)
         s, v, vp, a = _np64(view.s), _np64(view.v), _np64(view.v_prev), _np64(pred.a_hat)
         a_c, h_c, lf_c, u_hat = (np.empty((B, m, NC)) for _ in range(4))
         rows = np.empty((B * m, 3 * NC))
         delta = np.empty((B, m))
-        code = fused.cav_terms(
+        code = (fused.cav_terms if rows_t is None else fused.cav_terms_given)(
             s, v, vp, a, _np64(u_nom), _np64(pred.bound), E, use_e, g_cav, c["cav_slot"], c["cav_okf"],
-            c["cav_is_ego"], self.tau, cbf.lg_cav(self.tau), rows_t is not None, h_row, lf_row, lg_row,
-            self.a_min, self.a_max, st.penalty, a_c, h_c, lf_c, u_hat, rows, delta,
+            c["cav_is_ego"], self.tau, given, self.a_min, self.a_max, st.penalty, a_c, h_c, lf_c, u_hat,
+            rows, delta,
         )
         if code == fused.BAD_VALUE:
             self._check_values(u_nom, view, pred, e_con)
@@ -571,8 +577,7 @@ class CBFLayer(nn.Module):
             return self._finish(rhs_t, t(hard), t(delta), lg_rows)
         status = np.zeros(B * m, dtype=np.int64)
         if n:
-            hard_t = torch.from_numpy(hard)
-            Q, G = self._matrices(hard_t, lg_rows)
+            Q, G = self._matrices(hard, lg_rows)
             w_hard, status_hard = _qp(Q, torch.from_numpy(np.zeros((n, nz))), G, torch.from_numpy(rhs[:n]))
             w_hard_np = _np64(w_hard)
             status[hard] = status_hard.numpy()
@@ -627,6 +632,9 @@ class CBFLayer(nn.Module):
 def _qp(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
     w, info = solve_qp(Q, p, G, h, return_info=True)
     return w, info.status
+
+
+_NO_ROWS = np.zeros((3, 0, 0, 0))  # given_rows of :func:`.fused.cav_terms` for the paper's barrier
 
 
 def _np64(t: Tensor) -> np.ndarray:
