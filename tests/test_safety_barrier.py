@@ -180,3 +180,20 @@ def test_bad_barriers_are_refused() -> None:
     with pytest.raises(ValueError, match=r"field 'safety.cav_barrier'.*allowed: paper"):
         cav_barrier(pc, SimpleNamespace(cav_barrier="nope"))  # type: ignore[arg-type]
     assert cav_barrier(pc, SafetyConfig(mode="coop")).name == "paper"
+
+
+def test_fused_kernels_are_keyed_on_the_maths_source() -> None:
+    """numba keys a cached kernel on its own code and closure values only: the kernels that inline
+    the maths of safety/cbf.py and metrics.py close over a hash of those sources, so editing the
+    maths recompiles them (a stale cache would silently keep the old formulas)."""
+    import hashlib
+    from pathlib import Path
+
+    from safeplatoon import metrics
+    from safeplatoon.safety import cbf, fused
+
+    src = Path(cbf.__file__).read_bytes() + Path(metrics.__file__).read_bytes()
+    stamp = int(hashlib.sha256(src).hexdigest()[:15], 16)
+    for kernel in (fused.cav_terms, fused.cav_terms_given, fused.hdv_rows):
+        cells = [c.cell_contents for c in kernel.py_func.__closure__ or ()]
+        assert stamp in cells, kernel
