@@ -1,7 +1,7 @@
 """Forward+backward time of ``CBFLayer`` against today's code and the frozen first layer, same run.
 
 Three implementations run on the same inputs, round-robin so that the noise of a shared machine
-hits them alike (median reported):
+hits them alike (the fastest call of each is reported):
 
 * ``new`` -- the working tree's :class:`CBFLayer` (the CBF maths written once, safety/cbf.py);
 * ``today`` -- the package at git revision ``--baseline`` (default: the last commit before that
@@ -34,7 +34,6 @@ import argparse
 import importlib.util
 import math
 import os
-import statistics
 import sys
 import time
 import warnings
@@ -111,7 +110,9 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def _time(fns: dict[str, Callable[[], object]], min_time: float, min_reps: int = 5) -> dict[str, float]:
-    """Median seconds per call of each function, timed round-robin."""
+    """Seconds per call of each function, timed round-robin: the fastest call (on a machine shared
+    with other jobs the minimum is the least noisy estimate of the cost; medians there swung by
+    up to 6x between runs)."""
     for f in fns.values():  # warm-up
         f()
     times: dict[str, list[float]] = {k: [] for k in fns}
@@ -121,7 +122,7 @@ def _time(fns: dict[str, Callable[[], object]], min_time: float, min_reps: int =
             t = time.perf_counter()
             f()
             times[k].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return {k: min(v) for k, v in times.items()}
 
 
 Sampler = Callable[[int], tuple[torch.Tensor, CAVView, Prediction]]
@@ -225,9 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     base = None if args.baseline == "none" else load_baseline(args.baseline)
     print(f"torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; today = git {args.baseline}; median per "
-          "call; t/n = today / new, l/n = legacy / new (> 1: new faster); hard = share of QPs with w != 0; "
-          "diff = max relative |new - x| over outputs and gradients")
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; today = git {args.baseline}; fastest of "
+          "the round-robin calls; t/n = today / new, l/n = legacy / new (> 1: new faster); hard = share "
+          "of QPs with w != 0; diff = max relative |new - x| over outputs and gradients")
     for states in args.states.split(","):
         if states == "random":
             pc = PlatoonConfig()

@@ -65,8 +65,10 @@ BarrierFactory = Callable[[PlatoonConfig, SafetyConfig], CAVBarrier]
 CAV_BARRIERS: dict[str, BarrierFactory] = {
     "paper": lambda platoon, safety: PaperBarrier(float(platoon.tau)),
 }
-"""CAV barriers by ``safety.cav_barrier`` name; a new barrier is one entry (the QP assembly takes
-its :class:`.cbf.CAVRows` whatever they are)."""
+"""CAV barriers by ``safety.cav_barrier`` name: ``factory(platoon, safety) -> CAVBarrier``. A new
+barrier is one entry: a callable ``(s_j, v_j, v_{j-1}) -> CAVRows(h_j, L_f h_j, L_g h_j)`` with
+``L_g h_j < 0`` (a float or a tensor); the QP assembly, the exact relaxation and both paths take
+its rows whatever they are (tests/test_safety_barrier.py)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
