@@ -12,6 +12,7 @@ from ..config import Config, ConfigError, parse_cavs, resolve_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
 from ..methods import METHOD_IDS, get_method
+from ..metrics import cbf_h
 from ..rollout import RunResult, run
 
 
@@ -45,7 +46,7 @@ def trajectory_rows(res: RunResult, cfg: Config, env: int = 0) -> list[list[Any]
         rows.append([t, 0, "head", "", v[k][0], a[k][0], ""])
         for i in range(1, pc.n + 1):
             si = s[k][i - 1]
-            rows.append([t, i, kinds[i], si, v[k][i], a[k][i], si - pc.tau * v[k][i]])
+            rows.append([t, i, kinds[i], si, v[k][i], a[k][i], cbf_h(si, v[k][i], pc.tau)])
     return rows
 
 

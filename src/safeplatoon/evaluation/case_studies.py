@@ -12,6 +12,7 @@ import torch
 
 from ..config import Config
 from ..controllers import Controller
+from ..metrics import cbf_h
 from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
 from ..rollout import RunResult, run
 from ..scenarios import make_scenario
@@ -66,7 +67,7 @@ class CaseStudy:
         return CaseMetrics(
             **out,
             focus_vehicle=f,
-            focus_min_h=(s[:, f - 1] - self.tau * v[:, f]).min().item(),
+            focus_min_h=cbf_h(s[:, f - 1], v[:, f], self.tau).min().item(),
             focus_min_spacing=s[:, f - 1].min().item(),
             stats={k: float(val[b].item()) for k, val in self.result.stats.items()},
         )
@@ -95,7 +96,7 @@ def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
         series = {}
         for b, name in enumerate(case.names):
             s = tr.s[:, b, f - 1].numpy()
-            series[name] = s - cfg.platoon.tau * tr.v[:, b, f].numpy() if kind == "h" else s
+            series[name] = cbf_h(s, tr.v[:, b, f].numpy(), cfg.platoon.tau) if kind == "h" else s
         title = f"{case.scenario}: vehicle {f}"
         paths.append(draw_focus(t, series, ylabel=ylabel, title=title, path=out / f"{stem}_{kind}.png"))
     return paths
