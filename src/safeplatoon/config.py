@@ -18,6 +18,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .backends.sumo_config import SumoConfig
 from .drivers import DriversConfig, V2VConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
@@ -66,7 +67,9 @@ class PlatoonConfig(_Strict):
     # [paper Sec. IV] CAV positions in 1..n. The simulator also runs an all-HDV platoon (empty
     # list, e.g. to check it against recorded HDV data); controllers need at least one CAV.
     cavs: list[int] = [2, 4]
-    dt: float = Field(0.1, gt=0, le=1.0)  # [paper Sec. IV-A] step length, forward Euler
+    dt: float = Field(0.1, gt=0, le=1.0)  # [paper Sec. IV-A] step length
+    # [SPEC default] forward Euler; "semi-implicit" = SUMO's default update (safeplatoon.simulator)
+    integrator: Literal["euler", "semi-implicit"] = "euler"
     steps: int = Field(1000, ge=1)  # [paper Sec. IV-A] episode length (100 s)
     s_star: float = Field(20.0, gt=0)  # [paper Sec. IV-A] equilibrium spacing (m)
     v_star: float = Field(15.0, gt=0)  # [paper Sec. IV-A] equilibrium velocity (m/s)
@@ -164,6 +167,7 @@ class Config(_Strict):
     seed: int = Field(0, ge=0)
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
     v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
+    sumo: SumoConfig = SumoConfig()  # SUMO backend (safeplatoon.backends.sumo_config)
     # Extension sections (safety, conformal, mappo, ...) are free-form here and validated by
     # the module that owns them, so this file never needs to know their fields.
     safety: dict[str, Any] = {}

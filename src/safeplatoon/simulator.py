@@ -6,17 +6,22 @@ State of ``B`` platoons at step ``k`` (vehicle ``i`` in ``0..n``, 0 = head):
 - ``v (B, n+1)``: velocities ``v_0..v_n`` (column ``i``);
 - ``a (B, n+1)``: the acceleration applied from step ``k-1`` to ``k`` (zero after reset).
 
-One step of forward Euler with length ``dt`` (SPEC default)::
+One step of length ``dt`` with the integrator ``platoon.integrator``::
 
     a_i      = u_i (CAV) | F_i(s_i, v_i, v_{i-1}) + noise (HDV) | scenario override
     a_i      <- clip(a_i, a_min, a_max)
     v_i(k+1) = max(v_i(k) + dt a_i, 0)        # velocities never go below 0
-    s_i(k+1) = s_i(k) + dt (v_{i-1}(k) - v_i(k))
+    s_i(k+1) = s_i(k) + dt (v_{i-1}(k) - v_i(k))          # "euler" (forward Euler, SPEC default)
+    s_i(k+1) = s_i(k) + dt (v_{i-1}(k+1) - v_i(k+1))      # "semi-implicit"
 
-and the recorded acceleration is the effective one, ``(v_i(k+1) - v_i(k)) / dt``. A collision
-is ``s_i <= 0``; the simulator records it and keeps integrating (vehicles overlap, as in the
-paper's figures); terminating episodes is the environment's business. The simulator knows
-nothing of RL or of safety layers; the CAV accelerations come from outside.
+``semi-implicit`` (symplectic Euler: the positions advance with the *new* velocities,
+``x_i(k+1) = x_i(k) + dt v_i(k+1)``) is SUMO's default position update, so that the SUMO backend
+(:mod:`safeplatoon.backends.sumo`) and this simulator can be compared step by step; the
+velocity update is the same in both. The recorded acceleration is the effective one,
+``(v_i(k+1) - v_i(k)) / dt``. A collision is ``s_i <= 0``; the simulator records it and keeps
+integrating (vehicles overlap, as in the paper's figures); terminating episodes is the
+environment's business. The simulator knows nothing of RL or of safety layers; the CAV
+accelerations come from outside.
 """
 
 from __future__ import annotations
@@ -192,7 +197,10 @@ class PlatoonSimulator:
             v0_next = head.value.clamp_min(0.0)
         v_f_next = (st.v[:, 1:] + dt * a).clamp_min(0.0)
         v_next = torch.cat([v0_next[:, None], v_f_next], dim=1)
-        s_next = st.s + dt * (st.v[:, :-1] - st.v[:, 1:])
+        if cfg.integrator == "euler":
+            s_next = st.s + dt * (st.v[:, :-1] - st.v[:, 1:])
+        else:  # semi-implicit: positions move with the new velocities (SUMO's default)
+            s_next = st.s + dt * (v_next[:, :-1] - v_next[:, 1:])
         a_eff = (v_next - st.v) / dt
         self.state = PlatoonState(s_next, v_next, a_eff, st.k + 1)
         return self.state
