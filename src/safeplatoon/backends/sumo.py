@@ -388,6 +388,7 @@ def run(
     T = pc.steps if steps is None else steps
     seed = cfg.seed if seed is None else seed
     check_sumo_config(cfg.model_copy(update={"platoon": pc.model_copy(update={"steps": T})}))
+    import_libsumo()  # refused (one line) before any work
     envs = list(range(batch_size)) if envs is None else list(envs)
     bad = [b for b in envs if not 0 <= b < batch_size]
     if bad:

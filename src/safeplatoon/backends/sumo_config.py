@@ -70,8 +70,8 @@ class SumoConfig(BaseModel):
         bad = [k for k in v if not k.isidentifier() or k in MAPPED_ATTRIBUTES]
         if bad:
             raise ValueError(
-                f"hdv_type_params: {bad} not allowed (names must be SUMO vType attributes other than "
-                f"the mapped {', '.join(MAPPED_ATTRIBUTES)})"
+                f"{bad} not allowed (names must be SUMO vType attributes other than the mapped "
+                f"{', '.join(MAPPED_ATTRIBUTES)})"
             )
         return v
 
