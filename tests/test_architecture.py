@@ -41,10 +41,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("safeplatoon.marl",),
     ("safeplatoon.conformal",),
     ("safeplatoon.safety",),
-    ("<core>",),
+    ("<core>", "safeplatoon.backends"),  # backends: the SUMO simulator beside the native one
     ("safeplatoon.qp",),
 )
-CORE = LAYERS.index(("<core>",))
+CORE = next(i for i, layer in enumerate(LAYERS) if "<core>" in layer)
 # (importer prefix, imported prefix) pairs allowed inside a function: deferred heavy imports.
 DEFERRABLE: tuple[tuple[str, str], ...] = (
     ("safeplatoon", "safeplatoon.plotting"),  # matplotlib only when a figure is drawn
