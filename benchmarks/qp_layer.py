@@ -25,6 +25,13 @@ Usage::
 
     python benchmarks/qp_layer.py                       # B = 1, 100, 1000, 10000, 100000
     python benchmarks/qp_layer.py --batches 1,100 --variants small --peers ours,moreau
+    python benchmarks/qp_layer.py --compare-old --batches 100,1000,10000   # kernels vs frozen
+
+``--compare-old`` times today's kernels (:mod:`safeplatoon.qp.kernels`) against the frozen
+pre-split copy ``tests/qp_frozen_kernels.py``, back to back on the same data and the same thread
+pool (``safeplatoon.qp.layer._run``), forward and backward separately, and prints new/old ratios
+of the median and of the fastest call (below 1: the new kernels are faster; the minimum is the
+least disturbed by other processes on a shared machine).
 
 Note: torch's OpenMP threads busy-wait after each parallel torch op, and on a small machine
 that steals CPU from the numba kernels that run next (here up to 3x at B = 10,000);
@@ -375,6 +382,99 @@ def fmt_table(rows: list[Row]) -> str:
     return "\n".join([line(cols), sep, *(line(b) for b in body)])
 
 
+def _frozen_kernels() -> Any:
+    """The pre-split kernels, ``tests/qp_frozen_kernels.py``, as a module."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "qp_frozen_kernels.py")
+    spec = importlib.util.spec_from_file_location("qp_frozen_kernels", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # numba's cache looks the module up by name
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _kernel_calls(frozen: Any, batch: QPBatch, old: bool) -> tuple[float, float, list[np.ndarray]]:
+    """One forward and one backward pass of the new (``old=False``) or frozen kernels over the
+    layer's thread pool: ``(forward seconds, backward seconds, outputs)``."""
+    from safeplatoon.qp import kernels, layer
+
+    # plain numpy copies (no views of torch tensors inside the closures below)
+    Q = batch.Q.numpy().copy()[None] if batch.Q.dim() == 2 else batch.Q.numpy().copy()
+    G = batch.G.numpy().copy()[None] if batch.G.dim() == 2 else batch.G.numpy().copy()
+    p, h = batch.p.numpy().copy(), batch.h.numpy().copy()
+    (B, nz), nc = p.shape, h.shape[1]
+    v = np.random.default_rng(B).standard_normal((B, nz))
+    ranges = layer._ranges(B)
+    max_iter = 10 * (nz + nc) + 50
+    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3, B))
+    st, it = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+    gp, gh = np.empty((B, nz)), np.empty((B, nc))
+    # gG: one partial sum per range for a shared G, else per instance (as the layer allocates)
+    gG = np.zeros((len(ranges) if G.shape[0] == 1 else B, nc, nz))
+    gQ = np.zeros((1, nz, nz))  # not needed (need_q = False), as in the safety layer
+
+    def fwd(_: int, lo: int, hi: int) -> None:
+        if old:
+            frozen.qp_forward(lo, hi, Q, p, G, h, 1e-12, 1e-10, max_iter, x, lam, st, it, resid)
+        else:
+            kernels.qp_forward(lo, hi, Q, p, G, h, (1e-12, 1e-10, max_iter), (x, lam, st, it, resid))
+
+    def bwd(i: int, lo: int, hi: int) -> None:
+        if old:
+            frozen.qp_backward(lo, hi, i, Q, G, x, lam, p, st, v, 1e-10, True, False, gp, gh, gG, gQ)
+        else:
+            sol, opts, grads = (x, lam, st), (1e-10, True, False), (gp, gh, gG, gQ)
+            kernels.qp_backward(lo, hi, i, Q, p, G, sol, v, opts, grads)
+
+    t0 = time.perf_counter()
+    layer._run(fwd, ranges)
+    t1 = time.perf_counter()
+    layer._run(bwd, ranges)
+    t2 = time.perf_counter()
+    return t1 - t0, t2 - t1, [x, lam, st, it, resid, gp, gh, gG]
+
+
+def compare_old(batches: list[int], variants: list[str], args: argparse.Namespace) -> str:
+    """Median forward / backward kernel time, new over frozen, interleaved call by call (the
+    order alternates), on the same data and thread pool; the outputs are checked identical."""
+    frozen = _frozen_kernels()
+    for variant in variants:  # compile (or load from numba's cache) in this thread, B = 1
+        for old in (False, True):
+            _kernel_calls(frozen, random_structured_qps(1, seed=0, variant=variant), old)
+    lines = [
+        "| variant | B | median: fwd new/old | bwd new/old | fwd+bwd new/old | min: fwd new/old "
+        "| bwd new/old | fwd+bwd new/old | min fwd new (ms) | min bwd new (ms) | calls |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for variant in variants:
+        for B in batches:
+            batch = random_structured_qps(B, seed=1000 + B, variant=variant)
+            times: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+            outs: dict[bool, list[np.ndarray]] = {}
+            for rep in range(args.max_reps + 1):
+                for old in (False, True) if rep % 2 == 0 else (True, False):
+                    tf, tb, outs[old] = _kernel_calls(frozen, batch, old)
+                    if rep > 0:  # rep 0 compiles / warms up
+                        times[old].append((tf, tb))
+                if rep >= args.min_reps and sum(map(sum, times[False])) >= args.min_time:
+                    break
+            for a, b in zip(outs[False], outs[True], strict=True):
+                assert a.tobytes() == b.tobytes(), f"new and frozen kernels disagree at {variant} B={B}"
+            cells = []
+            for stat in (statistics.median, min):  # min: least disturbed by other processes
+                f = {o: stat(t[0] for t in times[o]) for o in times}
+                bw = {o: stat(t[1] for t in times[o]) for o in times}
+                tot = {o: stat(t[0] + t[1] for t in times[o]) for o in times}
+                cells.append(
+                    f"{f[False] / f[True]:.3f} | {bw[False] / bw[True]:.3f} | {tot[False] / tot[True]:.3f}"
+                )
+                if stat is min:
+                    cells.append(f"{1e3 * f[False]:.3f} | {1e3 * bw[False]:.3f}")
+            lines.append(f"| {variant} | {B:,} | {' | '.join(cells)} | {len(times[False])} |")
+            print(f"  [compare-old {variant} B={B}] done", file=sys.stderr, flush=True)
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--batches", default="1,100,1000,10000,100000")
@@ -394,6 +494,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ref-max", type=int, default=20000, help="instances checked per cell")
     ap.add_argument("--json", default="", help="also write the rows to this JSON file")
     ap.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: keep)")
+    ap.add_argument(
+        "--compare-old", action="store_true",
+        help="time the kernels against the frozen pre-split copy (tests/qp_frozen_kernels.py) instead",
+    )
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", UserWarning)  # peers' chatter (moreau, cvxpy)
     if args.torch_threads:
@@ -407,6 +511,13 @@ def main(argv: list[str] | None = None) -> int:
         f"torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
         f"load average at start {load0[0]:.2f}"
     )
+    if args.compare_old:
+        print("# new kernels over the frozen pre-split kernels: per-call time ratios of the median and "
+              "of the fastest call (< 1: new is faster); outputs checked equal")
+        print(compare_old(batches, args.variants.split(","), args))
+        load1 = os.getloadavg()
+        print(f"# load average at end {load1[0]:.2f} (shared machine: timings are noisy)")
+        return 0
     rows: list[Row] = []
     for variant in args.variants.split(","):
         rows += run_variant(variant, batches, peers, args)

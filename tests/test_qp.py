@@ -286,6 +286,77 @@ def test_structured_generator_activity() -> None:
 
 
 # ------------------------------------------------------------------------------------------
+# the split kernels against the frozen pre-split ones (tests/qp_frozen_kernels.py), bit for bit
+# ------------------------------------------------------------------------------------------
+
+
+def _run_kernels(batch: ref.QPBatch, old: bool, max_iter: int = 200, v_seed: int = 0) -> list[np.ndarray]:
+    """Forward and backward kernels on one range, called directly (as the layer calls them)."""
+    import qp_frozen_kernels as frozen
+    from safeplatoon.qp import kernels
+
+    Q, G = (t.numpy() if t.dim() == 3 else t.numpy()[None] for t in (batch.Q, batch.G))
+    p, h = batch.p.numpy(), batch.h.numpy()
+    B, nz = p.shape
+    nc = h.shape[1]
+    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3, B))
+    status, iters = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+    if old:
+        frozen.qp_forward(0, B, Q, p, G, h, 1e-12, 1e-10, max_iter, x, lam, status, iters, resid)
+    else:
+        kernels.qp_forward(0, B, Q, p, G, h, (1e-12, 1e-10, max_iter), (x, lam, status, iters, resid))
+    v = np.random.default_rng(v_seed).standard_normal((B, nz))
+    gp, gh = np.empty((B, nz)), np.empty((B, nc))
+    gG, gQ = np.zeros((G.shape[0], nc, nz)), np.zeros((Q.shape[0], nz, nz))
+    if old:
+        frozen.qp_backward(0, B, 0, Q, G, x, lam, p, status, v, 1e-10, True, True, gp, gh, gG, gQ)
+    else:
+        kernels.qp_backward(0, B, 0, Q, p, G, (x, lam, status), v, (1e-10, True, True), (gp, gh, gG, gQ))
+    return [x, lam, status, iters, resid, gp, gh, gG, gQ]
+
+
+def _bitwise_equal(a: np.ndarray, b: np.ndarray) -> bool:
+    """Same shape and the same bits (so -0.0 differs from 0.0, and NaN equals itself)."""
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _nonconvex_and_nonfinite(seed: int) -> ref.QPBatch:
+    base = ref.random_planted_qps(40, 4, 6, seed, diag_Q=False)
+    Q, p, h = base.Q.clone(), base.p.clone(), base.h.clone()
+    Q[3] = -Q[3]  # not convex
+    p[5, 1] = torch.nan  # bad input
+    h[7, 2] = torch.inf  # a switched-off row
+    return ref.QPBatch(Q, p, base.G, h)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: ref.random_structured_qps(400, 100),
+        lambda: ref.random_structured_qps(300, 101, variant="small", shared=True),
+        lambda: ref.random_planted_qps(300, 8, 12, 102, n_active=8),
+        lambda: ref.random_planted_qps(300, 6, 12, 103, degenerate=True),
+        lambda: ref.random_planted_qps(300, 5, 10, 104, diag_Q=False, degenerate=True),
+        lambda: _grid_qps(1500, 2, 8, 105, 1),
+        lambda: _grid_qps(600, 3, 12, 106, 2),
+        lambda: ref.make_infeasible(ref.random_planted_qps(60, 5, 8, 107), list(range(0, 60, 3))),
+        lambda: _nonconvex_and_nonfinite(108),
+    ],
+)
+def test_split_kernels_match_frozen_kernels_bitwise(make) -> None:
+    """Every output of the forward and backward kernels (w, lam, status, iterations, residuals,
+    all four gradients) has the same bits as the pre-split kernels."""
+    batch = make()
+    for max_iter in (200, 3):  # 3: the iteration cap hits mid-way on the harder instances
+        new = _run_kernels(batch, old=False, max_iter=max_iter)
+        old = _run_kernels(batch, old=True, max_iter=max_iter)
+        for name, a, b in zip(
+            ("x", "lam", "status", "iters", "resid", "gp", "gh", "gG", "gQ"), new, old, strict=True
+        ):
+            assert _bitwise_equal(a, b), name
+
+
+# ------------------------------------------------------------------------------------------
 # KKT residuals
 # ------------------------------------------------------------------------------------------
 

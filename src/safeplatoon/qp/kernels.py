@@ -140,6 +140,289 @@ def _upper_t_solve(L: np.ndarray, rhs: np.ndarray, out: np.ndarray) -> None:
         out[i] = s / L[i, i]
 
 
+@njit(**_JIT)
+def _upper_solve(
+    U: np.ndarray,
+    rhs: np.ndarray,
+    n: int,
+    out: np.ndarray,
+    diag: np.ndarray | None,
+    cutoff: float | None,
+) -> float:
+    """``out[:n] = U^{-1} rhs[:n]`` for the leading ``n x n`` upper triangle of ``U``; returns
+    ``max_i |out_i|``.
+
+    Back substitution, reading only the strict upper triangle of ``U`` and the diagonal
+    ``diag[:n]`` (``None``: ``U``'s own diagonal).  With a ``cutoff``, a pivot of modulus not
+    above it gives ``out_i = 0`` (the least-squares convention for a rank-deficient column).
+    The forward pass solves ``R r = d1`` with it, the backward pass ``R_W b = (Q_W' v~)[:m]``.
+    """
+    omax = 0.0
+    for i in range(n - 1, -1, -1):
+        s = rhs[i]
+        for m in range(i + 1, n):
+            s -= U[i, m] * out[m]
+        di = U[i, i] if diag is None else diag[i]
+        if cutoff is None:
+            out[i] = s / di
+        else:
+            out[i] = s / di if abs(di) > cutoff else 0.0
+        if abs(out[i]) > omax:
+            omax = abs(out[i])
+    return omax
+
+
+@njit(**_JIT)
+def _row_dot(Gb: np.ndarray, j: int, x: np.ndarray) -> float:
+    """``g_j'x``, summed in index order."""
+    s = 0.0
+    for k in range(x.shape[0]):
+        s += Gb[j, k] * x[k]
+    return s
+
+
+@njit(**_JIT)
+def _all_finite(Qb: np.ndarray, pb: np.ndarray, Gb: np.ndarray, hb: np.ndarray) -> bool:
+    """``Q``, ``p``, ``G`` finite and ``h`` neither NaN nor ``-inf`` (``+inf`` switches a row off).
+
+    No early exit: the branch-free loops vectorise, and finite data (the common case) reads
+    everything anyway."""
+    nz = pb.shape[0]
+    finite = True
+    for k in range(nz):
+        if not np.isfinite(pb[k]):
+            finite = False
+        for m in range(nz):
+            if not np.isfinite(Qb[k, m]):
+                finite = False
+    for j in range(hb.shape[0]):
+        if np.isnan(hb[j]) or hb[j] == -np.inf:
+            finite = False
+        for k in range(nz):
+            if not np.isfinite(Gb[j, k]):
+                finite = False
+    return finite
+
+
+@njit(**_JIT)
+def _start(
+    L: np.ndarray, diag: bool, pb: np.ndarray, J: np.ndarray, R: np.ndarray, d: np.ndarray,
+    xb: np.ndarray,
+) -> None:
+    """Empty working set: ``J = L^{-T}``, ``R = 0`` and the unconstrained minimum
+    ``x = -J J' p`` (``d`` is left holding ``J'p``)."""
+    nz = pb.shape[0]
+    for k in range(nz):
+        for i in range(nz):
+            J[k, i] = 0.0
+            R[k, i] = 0.0
+    if diag:
+        for i in range(nz):
+            J[i, i] = 1.0 / L[i, i]
+    else:
+        for i in range(nz):
+            # column i of L^{-1} (forward substitution with e_i), stored as row i of J
+            for k in range(i, nz):
+                s = 1.0 if k == i else 0.0
+                for m in range(i, k):
+                    s -= L[k, m] * J[i, m]
+                J[i, k] = s / L[k, k]
+    for i in range(nz):
+        s = 0.0
+        for k in range(nz):
+            s += J[k, i] * pb[k]
+        d[i] = s
+    for k in range(nz):
+        s = 0.0
+        for i in range(nz):
+            s += J[k, i] * d[i]
+        xb[k] = -s
+
+
+@njit(**_JIT)
+def _init_rows(Gb: np.ndarray, gnorm: np.ndarray, g1: np.ndarray, active: np.ndarray) -> None:
+    """``gnorm_j = |g_j|_2`` (violations are compared in this metric), ``g1_j = |g_j|_1`` (the
+    rounding scale of ``g_j'x``) and ``active_j = False`` (empty working set)."""
+    for j in range(Gb.shape[0]):
+        s = 0.0
+        s1 = 0.0
+        for k in range(Gb.shape[1]):
+            s += Gb[j, k] * Gb[j, k]
+            s1 += abs(Gb[j, k])
+        gnorm[j] = np.sqrt(s)
+        g1[j] = s1
+        active[j] = False
+
+
+NONE_VIOLATED = -1
+""":func:`_most_violated`: every inactive row holds (to ``tol``): the iterate is optimal."""
+ZERO_ROW_VIOLATED = -2
+""":func:`_most_violated`: a violated row ``0'w <= h_j`` (``h_j < 0``): no ``w`` satisfies it."""
+
+
+@njit(**_JIT)
+def _most_violated(
+    Gb: np.ndarray, hb: np.ndarray, xb: np.ndarray, active: np.ndarray, gnorm: np.ndarray,
+    g1: np.ndarray, tol: float, xscale: float,
+) -> int:
+    """Step 1: the inactive row with the largest ``(g_j'x - h_j) / |g_j|`` among those violated
+    beyond ``tol * (|h_j| + |g_j|_1 xscale)``, or :data:`NONE_VIOLATED` /
+    :data:`ZERO_ROW_VIOLATED` (the first violated zero row met, in row order)."""
+    best = NONE_VIOLATED
+    bestv = 0.0
+    for j in range(hb.shape[0]):
+        if active[j]:
+            continue
+        viol = _row_dot(Gb, j, xb) - hb[j]
+        if viol > tol * (abs(hb[j]) + g1[j] * xscale):
+            if gnorm[j] == 0.0:
+                return ZERO_ROW_VIOLATED
+            sc = viol / gnorm[j]
+            if sc > bestv:
+                bestv = sc
+                best = j
+    return best
+
+
+@njit(**_JIT)
+def _directions(
+    J: np.ndarray, R: np.ndarray, Gb: np.ndarray, c: int, q: int, d: np.ndarray, r: np.ndarray
+) -> tuple[float, float, float]:
+    """Step 2's directions for row ``c``: ``d = J' n_c`` (``n_c = -g_c``) and the dual direction
+    ``r = R^{-1} d[:q]``.  Returns ``(|d|^2, |d[q:]|^2, max_i |r_i|)``."""
+    nz = d.shape[0]
+    dn2 = 0.0
+    d2n2 = 0.0
+    for i in range(nz):
+        s = 0.0
+        for k in range(nz):
+            s -= J[k, i] * Gb[c, k]
+        d[i] = s
+        dn2 += s * s
+        if i >= q:
+            d2n2 += s * s
+    rmax = _upper_solve(R, d, q, r, None, None)
+    return dn2, d2n2, rmax
+
+
+@njit(**_JIT)
+def _primal_direction(J: np.ndarray, d: np.ndarray, q: int, z: np.ndarray) -> None:
+    """``z = J2 d2`` (columns ``q:`` of ``J``): the Q-metric projection of ``n_c`` on the null
+    space of the active normals."""
+    nz = d.shape[0]
+    for k in range(nz):
+        s = 0.0
+        for i in range(q, nz):
+            s += J[k, i] * d[i]
+        z[k] = s
+
+
+@njit(**_JIT)
+def _ratio_test(u: np.ndarray, r: np.ndarray, q: int, rmax: float) -> tuple[float, int]:
+    """Partial step ``t1 = min_{r_i > 0} u_i / r_i`` (``r_i`` above ``1e-14 max|r|``) and the
+    blocking working-set position (``-1``, ``t1 = inf`` when none)."""
+    t1 = np.inf
+    kdrop = -1
+    for i in range(q):
+        if r[i] > 1e-14 * rmax:
+            ratio = u[i] / r[i]
+            if ratio < t1:
+                t1 = ratio
+                kdrop = i
+    return t1, kdrop
+
+
+@njit(**_JIT)
+def _add_constraint(J: np.ndarray, R: np.ndarray, d: np.ndarray, q: int) -> None:
+    """Append the candidate (``d = J' n_c``) as working-set position ``q``: Givens rotations on
+    the columns of ``J2`` rotate ``d[q:]`` onto ``d[q]`` (``J1`` and ``R`` are untouched), then
+    ``d[:q+1]`` is ``R``'s new column."""
+    nz = d.shape[0]
+    for i in range(nz - 1, q, -1):
+        bi = d[i]
+        if bi == 0.0:
+            continue
+        ai = d[i - 1]
+        rho = np.hypot(ai, bi)
+        cs = ai / rho
+        sn = bi / rho
+        d[i - 1] = rho
+        d[i] = 0.0
+        for row in range(nz):
+            ja = J[row, i - 1]
+            jb = J[row, i]
+            J[row, i - 1] = cs * ja + sn * jb
+            J[row, i] = -sn * ja + cs * jb
+    for row in range(q + 1):
+        R[row, q] = d[row]
+
+
+@njit(**_JIT)
+def _drop_constraint(
+    J: np.ndarray, R: np.ndarray, act: np.ndarray, u: np.ndarray, active: np.ndarray,
+    kdrop: int, q: int,
+) -> None:
+    """Remove working-set position ``kdrop`` of ``q``: delete its column of ``R`` (and its entry
+    of ``act`` / ``u``), shift the others left and restore the triangle with Givens rotations on
+    the rows of ``R`` and the columns of ``J`` (``J' N = [R; 0]`` is preserved)."""
+    nz = J.shape[0]
+    active[act[kdrop]] = False
+    for i in range(kdrop, q - 1):
+        act[i] = act[i + 1]
+        u[i] = u[i + 1]
+        for row in range(q):
+            R[row, i] = R[row, i + 1]
+    for row in range(q):
+        R[row, q - 1] = 0.0
+    for i in range(kdrop, q - 1):
+        ai = R[i, i]
+        bi = R[i + 1, i]
+        if bi == 0.0:
+            continue
+        rho = np.hypot(ai, bi)
+        cs = ai / rho
+        sn = bi / rho
+        for col in range(i, q - 1):
+            ri = R[i, col]
+            rj = R[i + 1, col]
+            R[i, col] = cs * ri + sn * rj
+            R[i + 1, col] = -sn * ri + cs * rj
+        R[i + 1, i] = 0.0
+        for row in range(nz):
+            ji = J[row, i]
+            jj = J[row, i + 1]
+            J[row, i] = cs * ji + sn * jj
+            J[row, i + 1] = -sn * ji + cs * jj
+
+
+@njit(**_JIT)
+def _kkt_residuals(
+    Qb: np.ndarray, pb: np.ndarray, Gb: np.ndarray, hb: np.ndarray, xb: np.ndarray,
+    lb: np.ndarray,
+) -> tuple[float, float, float]:
+    """Absolute KKT residuals ``(max(0, max_j g_j'x - h_j), |Qx + p + G'lam|_inf,
+    max_j lam_j |h_j - g_j'x|)``."""
+    nz = xb.shape[0]
+    nc = hb.shape[0]
+    pres = 0.0
+    comp = 0.0
+    for j in range(nc):
+        v = _row_dot(Gb, j, xb) - hb[j]
+        if v > pres:
+            pres = v
+        if lb[j] != 0.0:
+            comp = max(comp, abs(lb[j] * v))
+    dres = 0.0
+    for k in range(nz):
+        s = pb[k]
+        for m in range(nz):
+            s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
+        for j in range(nc):
+            s += Gb[j, k] * lb[j]
+        dres = max(dres, abs(s))
+    return pres, dres, comp
+
+
 @njit(nogil=True, **_JIT)
 def qp_forward(
     lo: int,
@@ -148,19 +431,14 @@ def qp_forward(
     p: np.ndarray,
     G: np.ndarray,
     h: np.ndarray,
-    tol: float,
-    dep_tol: float,
-    max_iter: int,
-    x: np.ndarray,
-    lam: np.ndarray,
-    status: np.ndarray,
-    iters: np.ndarray,
-    resid: np.ndarray,
+    settings: tuple[float, float, int],
+    out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> None:
     """Solve instances ``lo..hi-1`` of the batch ``B = p.shape[0]``, releasing the GIL.
 
-    Inputs ``Q (1 or B, nz, nz)``, ``p (B, nz)``, ``G (1 or B, nc, nz)``, ``h (B, nc)``.
-    Writes, for those instances, ``x (B, nz)``, ``lam (B, nc)``, ``status (B,)``,
+    Inputs ``Q (1 or B, nz, nz)``, ``p (B, nz)``, ``G (1 or B, nc, nz)``, ``h (B, nc)`` and
+    ``settings = (tol, dep_tol, max_iter)``.  Writes, for those instances, into
+    ``out = (x, lam, status, iters, resid)``: ``x (B, nz)``, ``lam (B, nc)``, ``status (B,)``,
     ``iters (B,)`` (adds plus drops) and ``resid (3, B)``: the absolute KKT residuals
     ``max(0, max_j g_j'x - h_j)``, ``|Qx + p + G'lam|_inf`` and ``max_j lam_j |h_j - g_j'x|``.
     Callers run disjoint ranges in parallel threads.
@@ -170,6 +448,8 @@ def qp_forward(
     holds the working-set multipliers (zero elsewhere).  Instances with non-finite data get
     status ``BAD_INPUT``, non-positive-definite ``Q`` status ``NOT_CONVEX``; both get zeros.
     """
+    x, lam, status, iters, resid = out
+    tol, dep_tol, max_iter = settings
     nz = p.shape[1]
     nc = h.shape[1]
     shared_q = Q.shape[0] == 1
@@ -200,224 +480,79 @@ def qp_forward(
         resid[1, b] = 0.0
         resid[2, b] = 0.0
         iters[b] = 0
-        # ---- input check (non-finite data is reported, never propagated) ----------------
-        finite = True
-        for k in range(nz):
-            if not np.isfinite(pb[k]):
-                finite = False
-            for m in range(nz):
-                if not np.isfinite(Qb[k, m]):
-                    finite = False
-        for j in range(nc):
-            if np.isnan(hb[j]) or hb[j] == -np.inf:
-                finite = False
-            for k in range(nz):
-                if not np.isfinite(Gb[j, k]):
-                    finite = False
-        if not finite:
+        if not _all_finite(Qb, pb, Gb, hb):  # non-finite data is reported, never propagated
             status[b] = BAD_INPUT
             continue
         pd, diag = _cholesky(Qb, L)
         if not pd:
             status[b] = NOT_CONVEX
             continue
-        # ---- J = L^{-T}, R = 0, x = -J J' p ----------------------------------------------
-        for i in range(nz):
-            for k in range(nz):
-                J[k, i] = 0.0
-                R[k, i] = 0.0
-        if diag:
-            for i in range(nz):
-                J[i, i] = 1.0 / L[i, i]
-        else:
-            for i in range(nz):
-                # column i of L^{-1} (forward substitution with e_i), stored as row i of J
-                for k in range(i, nz):
-                    s = 1.0 if k == i else 0.0
-                    for m in range(i, k):
-                        s -= L[k, m] * J[i, m]
-                    J[i, k] = s / L[k, k]
-        for i in range(nz):
-            s = 0.0
-            for k in range(nz):
-                s += J[k, i] * pb[k]
-            d[i] = s
-        for k in range(nz):
-            s = 0.0
-            for i in range(nz):
-                s += J[k, i] * d[i]
-            xb[k] = -s
+        _start(L, diag, pb, J, R, d, xb)
         # xscale: largest |x|_inf met so far, the scale of the rounding error in g_j'x
         xscale = 0.0
         for k in range(nz):
             xscale = max(xscale, abs(xb[k]))
-        for j in range(nc):
-            s = 0.0
-            s1 = 0.0
-            for k in range(nz):
-                s += Gb[j, k] * Gb[j, k]
-                s1 += abs(Gb[j, k])
-            gnorm[j] = np.sqrt(s)
-            g1[j] = s1
-            active[j] = False
+        _init_rows(Gb, gnorm, g1, active)
         q = 0
         it = 0
         st = OPTIMAL
-        finished = False
         c_extra = -1
         uc_extra = 0.0
+        finished = False
         while not finished:
-            # ---- step 1: most violated constraint (scaled by |g_j|) -----------------------
-            best = -1
-            bestv = 0.0
-            for j in range(nc):
-                if active[j]:
-                    continue
-                gx = 0.0
-                for k in range(nz):
-                    gx += Gb[j, k] * xb[k]
-                viol = gx - hb[j]
-                if viol > tol * (abs(hb[j]) + g1[j] * xscale):
-                    if gnorm[j] == 0.0:
-                        # 0'w <= h_j with h_j < 0: no w satisfies it
-                        st = INFEASIBLE
-                        finished = True
-                        break
-                    sc = viol / gnorm[j]
-                    if sc > bestv:
-                        bestv = sc
-                        best = j
-            if finished or best < 0:
+            # step 1: the most violated constraint
+            c = _most_violated(Gb, hb, xb, active, gnorm, g1, tol, xscale)
+            if c == ZERO_ROW_VIOLATED:
+                st = INFEASIBLE
                 break
-            c = best
+            if c == NONE_VIOLATED:
+                break
             uc = 0.0
-            # ---- step 2: move towards feasibility of c, dropping blocking constraints -----
+            # step 2: move towards feasibility of c, dropping blocking constraints
             while True:
                 if it >= max_iter:
                     st = MAX_ITER
                     finished = True
                     break
                 it += 1
-                dn2 = 0.0
-                d2n2 = 0.0
-                for i in range(nz):
-                    s = 0.0
-                    for k in range(nz):
-                        s -= J[k, i] * Gb[c, k]
-                    d[i] = s
-                    dn2 += s * s
-                    if i >= q:
-                        d2n2 += s * s
-                rmax = 0.0
-                for i in range(q - 1, -1, -1):
-                    s = d[i]
-                    for m in range(i + 1, q):
-                        s -= R[i, m] * r[m]
-                    r[i] = s / R[i, i]
-                    if abs(r[i]) > rmax:
-                        rmax = abs(r[i])
+                dn2, d2n2, rmax = _directions(J, R, Gb, c, q, d, r)
                 t2 = np.inf
                 if d2n2 > dep_tol * dep_tol * dn2:
-                    for k in range(nz):
-                        s = 0.0
-                        for i in range(q, nz):
-                            s += J[k, i] * d[i]
-                        z[k] = s
-                    gx = 0.0
-                    for k in range(nz):
-                        gx += Gb[c, k] * xb[k]
-                    t2 = max(gx - hb[c], 0.0) / d2n2
-                t1 = np.inf
-                kdrop = -1
-                for i in range(q):
-                    if r[i] > 1e-14 * rmax:
-                        ratio = u[i] / r[i]
-                        if ratio < t1:
-                            t1 = ratio
-                            kdrop = i
+                    _primal_direction(J, d, q, z)
+                    t2 = max(_row_dot(Gb, c, xb) - hb[c], 0.0) / d2n2
+                t1, kdrop = _ratio_test(u, r, q, rmax)
                 if kdrop < 0 and t2 == np.inf:
                     # n_c depends on the active normals with no blocking multiplier: the
                     # constraints A + {c} are inconsistent -- unless c's violation is at the
                     # rounding level (a degenerate vertex where c is tight too): then the
                     # point is optimal, with c's accumulated multiplier kept
-                    gx = 0.0
-                    for k in range(nz):
-                        gx += Gb[c, k] * xb[k]
-                    if gx - hb[c] <= ROUNDING_MARGIN * (abs(hb[c]) + g1[c] * xscale):
+                    viol = _row_dot(Gb, c, xb) - hb[c]
+                    if viol <= ROUNDING_MARGIN * (abs(hb[c]) + g1[c] * xscale):
                         c_extra = c
                         uc_extra = uc
                     else:
                         st = INFEASIBLE
                     finished = True
                     break
-                if t2 == np.inf:
-                    # n_c depends on the active normals: pure dual step, then drop the blocker
-                    for i in range(q):
-                        u[i] -= t1 * r[i]
-                    uc += t1
-                else:
-                    t = t2 if t2 <= t1 else t1
+                # full step t2 (add c) unless a multiplier blocks first, then partial step t1
+                # (drop the blocker); when n_c depends on the active normals (t2 = inf) only
+                # the dual step exists
+                t = t2 if t2 <= t1 else t1
+                if t2 != np.inf:
                     for k in range(nz):
                         xb[k] += t * z[k]
                         xscale = max(xscale, abs(xb[k]))
-                    for i in range(q):
-                        u[i] -= t * r[i]
-                    uc += t
-                    if t2 <= t1:
-                        # full step: add c.  Rotate d[q:] onto d[q] (Givens on the columns
-                        # of J2; J1 and R are untouched), then d[:q+1] is R's new column.
-                        for i in range(nz - 1, q, -1):
-                            bi = d[i]
-                            if bi == 0.0:
-                                continue
-                            ai = d[i - 1]
-                            rho = np.hypot(ai, bi)
-                            cs = ai / rho
-                            sn = bi / rho
-                            d[i - 1] = rho
-                            d[i] = 0.0
-                            for row in range(nz):
-                                ja = J[row, i - 1]
-                                jb = J[row, i]
-                                J[row, i - 1] = cs * ja + sn * jb
-                                J[row, i] = -sn * ja + cs * jb
-                        for row in range(q + 1):
-                            R[row, q] = d[row]
-                        u[q] = uc
-                        act[q] = c
-                        active[c] = True
-                        q += 1
-                        break
-                # drop working-set position kdrop: delete its column of R, shift the others
-                # left and restore the triangle with Givens rotations on the rows of R and
-                # the columns of J (J' N = [R; 0] is preserved)
-                active[act[kdrop]] = False
-                for i in range(kdrop, q - 1):
-                    act[i] = act[i + 1]
-                    u[i] = u[i + 1]
-                    for row in range(q):
-                        R[row, i] = R[row, i + 1]
-                for row in range(q):
-                    R[row, q - 1] = 0.0
-                for i in range(kdrop, q - 1):
-                    ai = R[i, i]
-                    bi = R[i + 1, i]
-                    if bi == 0.0:
-                        continue
-                    rho = np.hypot(ai, bi)
-                    cs = ai / rho
-                    sn = bi / rho
-                    for col in range(i, q - 1):
-                        ri = R[i, col]
-                        rj = R[i + 1, col]
-                        R[i, col] = cs * ri + sn * rj
-                        R[i + 1, col] = -sn * ri + cs * rj
-                    R[i + 1, i] = 0.0
-                    for row in range(nz):
-                        ji = J[row, i]
-                        jj = J[row, i + 1]
-                        J[row, i] = cs * ji + sn * jj
-                        J[row, i + 1] = -sn * ji + cs * jj
+                for i in range(q):
+                    u[i] -= t * r[i]
+                uc += t
+                if t2 <= t1:
+                    _add_constraint(J, R, d, q)
+                    u[q] = uc
+                    act[q] = c
+                    active[c] = True
+                    q += 1
+                    break
+                _drop_constraint(J, R, act, u, active, kdrop, q)
                 q -= 1
         for i in range(q):
             lb[act[i]] = u[i] if u[i] > 0.0 else 0.0
@@ -425,29 +560,99 @@ def qp_forward(
             lb[c_extra] += uc_extra
         status[b] = st
         iters[b] = it
-        # ---- residuals -------------------------------------------------------------------
-        pres = 0.0
-        comp = 0.0
-        for j in range(nc):
-            gx = 0.0
+        resid[0, b], resid[1, b], resid[2, b] = _kkt_residuals(Qb, pb, Gb, hb, xb, lb)
+
+
+@njit(**_JIT)
+def _activity_scale(Qb: np.ndarray, pb: np.ndarray, xb: np.ndarray) -> float:
+    """``max(|Q x|_inf, |p|_inf)``, the scale of the backward pass's activity test."""
+    nz = xb.shape[0]
+    scale = 0.0
+    for k in range(nz):
+        s = 0.0
+        for m in range(nz):
+            s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
+        scale = max(scale, abs(s), abs(pb[k]))
+    return scale
+
+
+@njit(**_JIT)
+def _active_rows(
+    lb: np.ndarray, Gb: np.ndarray, active_tol: float, scale: float, acts: np.ndarray
+) -> int:
+    """Rows with ``lam_j |g_j|_inf > active_tol * scale`` (at most ``nz``) into ``acts``;
+    returns their number."""
+    nz = acts.shape[0]
+    m_act = 0
+    for j in range(lb.shape[0]):
+        lj = lb[j]
+        if lj > 0.0 and m_act < nz:
+            gmax = 0.0
             for k in range(nz):
-                gx += Gb[j, k] * xb[k]
-            v = gx - hb[j]
-            if v > pres:
-                pres = v
-            if lb[j] != 0.0:
-                comp = max(comp, abs(lb[j] * v))
-        dres = 0.0
-        for k in range(nz):
-            s = pb[k]
-            for m in range(nz):
-                s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
-            for j in range(nc):
-                s += Gb[j, k] * lb[j]
-            dres = max(dres, abs(s))
-        resid[0, b] = pres
-        resid[1, b] = dres
-        resid[2, b] = comp
+                gmax = max(gmax, abs(Gb[j, k]))
+            if lj * gmax > active_tol * scale:
+                acts[m_act] = j
+                m_act += 1
+    return m_act
+
+
+@njit(**_JIT)
+def _householder_qr(
+    W: np.ndarray, m_act: int, vt: np.ndarray, tau: np.ndarray, rdiag: np.ndarray
+) -> None:
+    """Householder QR of ``W[:, :m_act]`` in place, applied to ``vt`` on the fly: on exit
+    ``vt = Q_W' vt``, the reflectors ``I - tau_c v_c v_c'`` sit on and below the diagonal of
+    ``W``, ``R_W``'s strict upper triangle above it and its diagonal in ``rdiag``."""
+    nz = W.shape[0]
+    for cidx in range(m_act):
+        xn2 = 0.0
+        for k in range(cidx, nz):
+            xn2 += W[k, cidx] * W[k, cidx]
+        xn = np.sqrt(xn2)
+        if xn == 0.0:
+            tau[cidx] = 0.0
+            rdiag[cidx] = 0.0
+            continue
+        a0 = W[cidx, cidx]
+        sgn = -xn if a0 >= 0.0 else xn
+        v0 = a0 - sgn
+        W[cidx, cidx] = v0
+        vn2 = xn2 - a0 * a0 + v0 * v0
+        tk = 2.0 / vn2
+        tau[cidx] = tk
+        rdiag[cidx] = sgn
+        for c2 in range(cidx + 1, m_act):
+            s = 0.0
+            for k in range(cidx, nz):
+                s += W[k, cidx] * W[k, c2]
+            s *= tk
+            for k in range(cidx, nz):
+                W[k, c2] -= s * W[k, cidx]
+        s = 0.0
+        for k in range(cidx, nz):
+            s += W[k, cidx] * vt[k]
+        s *= tk
+        for k in range(cidx, nz):
+            vt[k] -= s * W[k, cidx]
+
+
+@njit(**_JIT)
+def _ls_residual(W: np.ndarray, tau: np.ndarray, m_act: int, vt: np.ndarray) -> None:
+    """``vt <- Q_W [0; vt[m_act:]]``: from ``Q_W' v~`` to the least-squares residual
+    ``v~ - W b``."""
+    nz = W.shape[0]
+    for cidx in range(m_act):
+        vt[cidx] = 0.0
+    for cidx in range(m_act - 1, -1, -1):
+        tk = tau[cidx]
+        if tk == 0.0:
+            continue
+        s = 0.0
+        for k in range(cidx, nz):
+            s += W[k, cidx] * vt[k]
+        s *= tk
+        for k in range(cidx, nz):
+            vt[k] -= s * W[k, cidx]
 
 
 @njit(nogil=True, **_JIT)
@@ -456,19 +661,12 @@ def qp_backward(
     hi: int,
     cid: int,
     Q: np.ndarray,
-    G: np.ndarray,
-    x: np.ndarray,
-    lam: np.ndarray,
     p: np.ndarray,
-    status: np.ndarray,
+    G: np.ndarray,
+    solution: tuple[np.ndarray, np.ndarray, np.ndarray],
     v: np.ndarray,
-    active_tol: float,
-    need_g: bool,
-    need_q: bool,
-    gp: np.ndarray,
-    gh: np.ndarray,
-    gG: np.ndarray,
-    gQ: np.ndarray,
+    options: tuple[float, bool, bool],
+    grads: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> None:
     r"""Vector-Jacobian products of ``w*(Q, p, G, h)`` for upstream gradients ``v (B, nz)``.
 
@@ -496,14 +694,18 @@ def qp_backward(
     normal equations) and ``a = L^{-T}(v~ - W b)``; indeed ``Q a + G_A' b = v`` and
     ``G_A a = W'(v~ - W b) = 0``.  Instances whose status is not OPTIMAL get zero gradients.
 
-    Works on instances ``lo..hi-1``, releasing the GIL (callers run disjoint ranges in
-    parallel threads).  ``gG`` / ``gQ`` have a leading axis of ``B`` (per instance) or, for a
-    shared ``G`` / ``Q``, one row per range: this range's partial sum goes to row ``cid`` (the
-    caller sums the rows).  They must come zero-filled and are not touched unless ``need_g`` /
+    Arguments: ``solution = (x, lam, status)`` as the forward pass wrote them,
+    ``options = (active_tol, need_g, need_q)`` and ``grads = (gp, gh, gG, gQ)``, written for
+    instances ``lo..hi-1``; the GIL is released (callers run disjoint ranges in parallel
+    threads).  ``gG`` / ``gQ`` have a leading axis of ``B`` (per instance) or, for a shared
+    ``G`` / ``Q``, one row per range: this range's partial sum goes to row ``cid`` (the caller
+    sums the rows).  They must come zero-filled and are not touched unless ``need_g`` /
     ``need_q``.
     """
+    x, lam, status = solution
+    active_tol, need_g, need_q = options
+    gp, gh, gG, gQ = grads
     nz = x.shape[1]
-    nc = lam.shape[1]
     shared_q = Q.shape[0] == 1
     shared_g = G.shape[0] == 1
     L = np.empty((nz, nz))
@@ -516,96 +718,31 @@ def qp_backward(
     col = np.empty(nz)
     acts = np.empty(nz, dtype=np.int64)
     for b in range(lo, hi):
-        qb = 0 if shared_q else b
-        gb = 0 if shared_g else b
         ig = cid if shared_g else b
         iq = cid if shared_q else b
-        for j in range(nc):
+        for j in range(gh.shape[1]):
             gh[b, j] = 0.0
         if status[b] != OPTIMAL:
             for k in range(nz):
                 gp[b, k] = 0.0
             continue
-        Qb = Q[qb]
-        Gb = G[gb]
+        Qb = Q[0] if shared_q else Q[b]
+        Gb = G[0] if shared_g else G[b]
         xb = x[b]
         _cholesky(Qb, L)
-        # scale for the activity test
-        scale = 0.0
-        for k in range(nz):
-            s = 0.0
-            for m in range(nz):
-                s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
-            scale = max(scale, abs(s), abs(p[b, k]))
-        m_act = 0
-        for j in range(nc):
-            lj = lam[b, j]
-            if lj > 0.0 and m_act < nz:
-                gmax = 0.0
-                for k in range(nz):
-                    gmax = max(gmax, abs(Gb[j, k]))
-                if lj * gmax > active_tol * scale:
-                    acts[m_act] = j
-                    m_act += 1
+        m_act = _active_rows(lam[b], Gb, active_tol, _activity_scale(Qb, p[b], xb), acts)
         # W = L^{-1} G_A'
         for cidx in range(m_act):
             _lower_solve(L, Gb[acts[cidx]], col)
             for k in range(nz):
                 W[k, cidx] = col[k]
         _lower_solve(L, v[b], vt)
-        # Householder QR of W, applied to vt on the fly
-        for cidx in range(m_act):
-            xn2 = 0.0
-            for k in range(cidx, nz):
-                xn2 += W[k, cidx] * W[k, cidx]
-            xn = np.sqrt(xn2)
-            if xn == 0.0:
-                tau[cidx] = 0.0
-                rdiag[cidx] = 0.0
-                continue
-            a0 = W[cidx, cidx]
-            sgn = -xn if a0 >= 0.0 else xn
-            v0 = a0 - sgn
-            W[cidx, cidx] = v0
-            vn2 = xn2 - a0 * a0 + v0 * v0
-            tk = 2.0 / vn2
-            tau[cidx] = tk
-            rdiag[cidx] = sgn
-            for c2 in range(cidx + 1, m_act):
-                s = 0.0
-                for k in range(cidx, nz):
-                    s += W[k, cidx] * W[k, c2]
-                s *= tk
-                for k in range(cidx, nz):
-                    W[k, c2] -= s * W[k, cidx]
-            s = 0.0
-            for k in range(cidx, nz):
-                s += W[k, cidx] * vt[k]
-            s *= tk
-            for k in range(cidx, nz):
-                vt[k] -= s * W[k, cidx]
+        _householder_qr(W, m_act, vt, tau, rdiag)
         rmax = 0.0
         for cidx in range(m_act):
             rmax = max(rmax, abs(rdiag[cidx]))
-        for cidx in range(m_act - 1, -1, -1):
-            s = vt[cidx]
-            for c2 in range(cidx + 1, m_act):
-                s -= W[cidx, c2] * bb[c2]
-            rd = rdiag[cidx]
-            bb[cidx] = s / rd if abs(rd) > 1e-14 * rmax else 0.0
-        # residual v~ - W b = Q_W [0; (Q_W' v~)[m:]]
-        for cidx in range(m_act):
-            vt[cidx] = 0.0
-        for cidx in range(m_act - 1, -1, -1):
-            tk = tau[cidx]
-            if tk == 0.0:
-                continue
-            s = 0.0
-            for k in range(cidx, nz):
-                s += W[k, cidx] * vt[k]
-            s *= tk
-            for k in range(cidx, nz):
-                vt[k] -= s * W[k, cidx]
+        _upper_solve(W, vt, m_act, bb, rdiag, 1e-14 * rmax)
+        _ls_residual(W, tau, m_act, vt)
         _upper_t_solve(L, vt, a)
         for k in range(nz):
             gp[b, k] = -a[k]

@@ -197,7 +197,7 @@ class _QPFunction(torch.autograd.Function):
 
         def job(_: int, lo: int, hi: int) -> None:
             kernels.qp_forward(
-                lo, hi, Qn, pn, Gn, hn, tol, dep_tol, max_iter, x, lam, status, iters, resid
+                lo, hi, Qn, pn, Gn, hn, (tol, dep_tol, max_iter), (x, lam, status, iters, resid)
             )
 
         if B > 0:
@@ -248,8 +248,8 @@ class _QPFunction(torch.autograd.Function):
         def job(i: int, lo: int, hi: int) -> None:
             # row i of gG / gQ takes this range's partial sum when G / Q is shared
             kernels.qp_backward(
-                lo, hi, i, Qn, Gn, x, lam, pn, status, v, active_tol, bool(need_g),
-                bool(need_q), gp, gh, gG, gQ,
+                lo, hi, i, Qn, pn, Gn, (x, lam, status), v,
+                (active_tol, bool(need_g), bool(need_q)), (gp, gh, gG, gQ),
             )
 
         if B > 0:
