@@ -549,6 +549,51 @@ def test_validation_errors() -> None:
         solve_qp(Q, p, G, h, on_failure="explode")  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"tol": float("nan")}, r"tol must be a finite number > 0, got nan"),
+        ({"tol": float("inf")}, r"tol must be a finite number > 0, got inf"),
+        ({"tol": 0.0}, r"tol must be a finite number > 0, got 0\.0"),
+        ({"tol": -1.0}, r"tol must be a finite number > 0, got -1\.0"),
+        ({"tol": "1e-9"}, r"tol must be a finite number > 0, got '1e-9'"),
+        ({"dep_tol": float("nan")}, r"dep_tol must be a finite number > 0, got nan"),
+        ({"dep_tol": float("inf")}, r"dep_tol must be a finite number > 0, got inf"),
+        ({"dep_tol": 0.0}, r"dep_tol must be a finite number > 0"),
+        ({"active_tol": -1.0}, r"active_tol must be a finite number >= 0, got -1\.0"),
+        ({"active_tol": float("inf")}, r"active_tol must be a finite number >= 0, got inf"),
+        ({"max_iter": -5}, r"max_iter must be None or an integer in \[1, 2\*\*62\], got -5"),
+        ({"max_iter": 0}, r"max_iter must be None or an integer in \[1, 2\*\*62\], got 0"),
+        ({"max_iter": 1.5}, r"max_iter must be None or an integer .*, got 1\.5"),
+        ({"max_iter": True}, r"max_iter must be None or an integer .*, got True"),
+        ({"max_iter": 2**70}, r"max_iter must be None or an integer .*, got 1180591620717411303424"),
+    ],
+)
+def test_bad_settings_refused_before_any_work(
+    kw: dict[str, object], msg: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each bad setting is refused with one line naming it and its range, before the kernel
+    runs (today nan/inf tol returned OPTIMAL with a violated row, nan dep_tol a false
+    'infeasible', max_iter = -5 was accepted)."""
+    batch = ref.random_planted_qps(4, 3, 4, 110, n_active=2)
+
+    def no_kernel(*args: object) -> None:
+        raise AssertionError("the kernel ran")
+
+    monkeypatch.setattr(qp_layer.kernels, "qp_forward", no_kernel)
+    with pytest.raises(ValueError, match=msg) as exc:
+        solve_qp(*batch[:4], **kw)
+    assert "\n" not in str(exc.value)
+
+
+def test_good_settings_accepted() -> None:
+    batch = ref.random_planted_qps(20, 4, 6, 111, n_active=3)
+    good = ({"tol": 1e-9, "dep_tol": 1e-8}, {"max_iter": np.int64(50)}, {"active_tol": 0.0})
+    for kw in good:
+        w, info = _solve(batch, **kw)
+        assert (info.status == STATUS_OPTIMAL).all() and _max_err(w, batch.w_star) < EXACT
+
+
 # ------------------------------------------------------------------------------------------
 # property test
 # ------------------------------------------------------------------------------------------

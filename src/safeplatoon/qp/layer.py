@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import math
 import os
 import threading
 import warnings
@@ -335,6 +336,29 @@ def _raise_bad_values(
     raise ValueError(f"solve_qp: {'; '.join(names)} (instances {shown})")
 
 
+def _check_settings(
+    tol: Any, dep_tol: Any, max_iter: Any, active_tol: Any
+) -> None:
+    """Refuse a bad solver setting before any work, with one line naming it and its range."""
+    for name, value, strict in (
+        ("tol", tol, True), ("dep_tol", dep_tol, True), ("active_tol", active_tol, False),
+    ):
+        real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+            value, (bool, np.bool_)
+        )
+        if not (real and math.isfinite(value) and (value > 0 if strict else value >= 0)):
+            bound = "> 0" if strict else ">= 0"
+            raise ValueError(f"solve_qp: {name} must be a finite number {bound}, got {value!r}")
+    if max_iter is not None and (
+        not isinstance(max_iter, (int, np.integer))
+        or isinstance(max_iter, (bool, np.bool_))
+        or not 1 <= max_iter <= 2**62
+    ):
+        raise ValueError(
+            f"solve_qp: max_iter must be None or an integer in [1, 2**62], got {max_iter!r}"
+        )
+
+
 def solve_qp(
     Q: torch.Tensor,
     p: torch.Tensor,
@@ -369,18 +393,23 @@ def solve_qp(
             ``"warn"`` (a ``RuntimeWarning``) or ``"ignore"`` (report only, through
             ``info.status``).  Default: ``"raise"`` when ``return_info`` is false, ``"ignore"``
             when it is true (the status is then in your hands).
-        tol: relative feasibility tolerance: a constraint counts as violated when
-            ``g_j'w - h_j > tol * (|h_j| + |g_j|_1 * xscale)``, ``xscale`` being the largest
-            ``|w|_inf`` among the iterates (the unconstrained minimum included).
-        dep_tol: a candidate constraint is treated as linearly dependent on the active ones
-            when the part of its normal outside their span is below ``dep_tol`` (relative,
-            Q-metric).
-        max_iter: cap on active-set changes per instance (default ``10 (nz + nc) + 50``).
-        active_tol: a constraint is active for the backward pass when
+        tol: relative feasibility tolerance, finite and ``> 0``: a constraint counts as violated
+            when ``g_j'w - h_j > tol * (|h_j| + |g_j|_1 * xscale)``, ``xscale`` being the
+            largest ``|w|_inf`` among the iterates (the unconstrained minimum included).
+        dep_tol: finite and ``> 0``; a candidate constraint is treated as linearly dependent on
+            the active ones when the part of its normal outside their span is below ``dep_tol``
+            (relative, Q-metric).
+        max_iter: cap on active-set changes per instance, an integer ``>= 1`` (default
+            ``10 (nz + nc) + 50``).
+        active_tol: finite and ``>= 0``; a constraint is active for the backward pass when
             ``lam_j |g_j|_inf > active_tol * max(|Q w|_inf, |p|_inf)``.
 
     Returns:
         ``w`` of shape ``(B, nz)`` in the dtype and on the device of ``p``, or ``(w, info)``.
+
+    Invalid settings (``tol``, ``dep_tol`` not finite and positive, ``active_tol`` negative or
+    not finite, ``max_iter`` not an integer ``>= 1``) are refused with a ``ValueError`` naming
+    the argument and its range, before any work.
 
     What a failed instance returns: ``w`` is always finite.  For INFEASIBLE and MAX_ITER it is
     the last iterate of the dual method, i.e. the minimiser of the objective subject to the
@@ -392,6 +421,7 @@ def solve_qp(
     :func:`safeplatoon.qp.kernels.qp_backward` for the formulas); inactive and weakly active
     constraints (``lam_j = 0``) get zero gradient.  Only first derivatives are supported.
     """
+    _check_settings(tol, dep_tol, max_iter, active_tol)
     B, nz, nc = _validate(Q, p, G, h)
     if max_iter is None:
         max_iter = 10 * (nz + nc) + 50
