@@ -27,6 +27,12 @@ Usage::
     python benchmarks/qp_layer.py --batches 1,100 --variants small --peers ours,moreau
     python benchmarks/qp_layer.py --compare-old --batches 100,1000,10000   # kernels vs frozen
 
+``--scale-sweep`` measures the scale range where the solver is exact: it multiplies one of
+``Q``, ``p``, ``G``, ``h`` of small random instances by ``10^k`` (``k = -12 .. 12``) and compares
+``w`` with an exact rational-arithmetic reference (``reference.solve_exact_rational``): per
+cell the share reported OPTIMAL, their largest relative error, and how many OPTIMAL answers
+are off by more than 1e-8 relative (the residual check should leave none).
+
 ``--compare-old`` times today's kernels (:mod:`safeplatoon.qp.kernels`) against the frozen
 pre-split copy ``tests/qp_frozen_kernels.py``, back to back on the same data and the same thread
 pool (``safeplatoon.qp.layer._run``), forward and backward separately, and prints new/old ratios
@@ -58,7 +64,13 @@ import numpy as np
 import torch
 
 from safeplatoon.qp import QPSolveError, solve_qp
-from safeplatoon.qp.reference import QPBatch, make_infeasible, random_structured_qps, solve_enumerate
+from safeplatoon.qp.reference import (
+    QPBatch,
+    make_infeasible,
+    random_structured_qps,
+    solve_enumerate,
+    solve_exact_rational,
+)
 
 Solve = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 WRONG = 1e-6
@@ -382,6 +394,43 @@ def fmt_table(rows: list[Row]) -> str:
     return "\n".join([line(cols), sep, *(line(b) for b in body)])
 
 
+def scale_sweep(n: int, kkt_tol: float, seed: int = 0) -> str:
+    """Relative error of OPTIMAL answers when one of Q, p, G, h is scaled by 10^k."""
+    from safeplatoon.qp import STATUS_OPTIMAL
+
+    rng = np.random.default_rng(seed)
+    nz, nc = 3, 5
+    Q = np.zeros((n, nz, nz))
+    Q[:, np.arange(nz), np.arange(nz)] = rng.uniform(0.5, 4.0, (n, nz))
+    G = rng.standard_normal((n, nc, nz))
+    w0 = rng.standard_normal((n, nz))
+    h = np.einsum("bij,bj->bi", G, w0) + rng.choice([0.25, 0.5, 1.0], (n, nc))  # w0 strictly feasible
+    p = 3.0 * rng.standard_normal((n, nz))
+    base = {"Q": Q, "p": p, "G": G, "h": h}
+    lines = [
+        "| scaled | factor | OPTIMAL | max rel err (OPTIMAL) | OPTIMAL off > 1e-8 | max rel err (others) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name in base:
+        for k in range(-12, 13, 3):
+            data = dict(base)
+            data[name] = base[name] * 10.0**k
+            args = [torch.from_numpy(data[key]) for key in ("Q", "p", "G", "h")]
+            w, info = solve_qp(*args, return_info=True, kkt_tol=kkt_tol)
+            ok = info.status.numpy() == STATUS_OPTIMAL
+            err = np.empty(n)
+            for b in range(n):
+                w_ex, feas = solve_exact_rational(data["Q"][b], data["p"][b], data["G"][b], data["h"][b])
+                assert feas, "instances are feasible by construction"
+                den = np.abs(w_ex).max()
+                err[b] = np.abs(w[b].numpy() - w_ex).max() / (den if den > 0 else 1.0)
+            e_ok = f"{err[ok].max():.1e}" if ok.any() else "-"
+            e_bad = f"{err[~ok].max():.1e}" if (~ok).any() else "-"
+            n_off = int((err[ok] > 1e-8).sum())
+            lines.append(f"| {name} | 1e{k:+d} | {int(ok.sum())}/{n} | {e_ok} | {n_off} | {e_bad} |")
+    return "\n".join(lines)
+
+
 def _frozen_kernels() -> Any:
     """The pre-split kernels, ``tests/qp_frozen_kernels.py``, as a module."""
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "qp_frozen_kernels.py")
@@ -406,7 +455,7 @@ def _kernel_calls(frozen: Any, batch: QPBatch, old: bool) -> tuple[float, float,
     v = np.random.default_rng(B).standard_normal((B, nz))
     ranges = layer._ranges(B)
     max_iter = 10 * (nz + nc) + 50
-    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3, B))
+    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3 if old else 4, B))
     st, it = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
     gp, gh = np.empty((B, nz)), np.empty((B, nc))
     # gG: one partial sum per range for a shared G, else per instance (as the layer allocates)
@@ -417,7 +466,7 @@ def _kernel_calls(frozen: Any, batch: QPBatch, old: bool) -> tuple[float, float,
         if old:
             frozen.qp_forward(lo, hi, Q, p, G, h, 1e-12, 1e-10, max_iter, x, lam, st, it, resid)
         else:
-            kernels.qp_forward(lo, hi, Q, p, G, h, (1e-12, 1e-10, max_iter), (x, lam, st, it, resid))
+            kernels.qp_forward(lo, hi, Q, p, G, h, (1e-12, 1e-10, max_iter, 1e-10), (x, lam, st, it, resid))
 
     def bwd(i: int, lo: int, hi: int) -> None:
         if old:
@@ -431,7 +480,7 @@ def _kernel_calls(frozen: Any, batch: QPBatch, old: bool) -> tuple[float, float,
     t1 = time.perf_counter()
     layer._run(bwd, ranges)
     t2 = time.perf_counter()
-    return t1 - t0, t2 - t1, [x, lam, st, it, resid, gp, gh, gG]
+    return t1 - t0, t2 - t1, [x, lam, st, it, resid[:3], gp, gh, gG]  # row 3: new scaled residual
 
 
 def compare_old(batches: list[int], variants: list[str], args: argparse.Namespace) -> str:
@@ -498,6 +547,11 @@ def main(argv: list[str] | None = None) -> int:
         "--compare-old", action="store_true",
         help="time the kernels against the frozen pre-split copy (tests/qp_frozen_kernels.py) instead",
     )
+    ap.add_argument(
+        "--scale-sweep", type=int, default=0, metavar="N",
+        help="measure exactness on N instances with one of Q, p, G, h scaled by 1e-12 .. 1e12 instead",
+    )
+    ap.add_argument("--kkt-tol", type=float, default=1e-10, help="solve_qp's kkt_tol for --scale-sweep")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", UserWarning)  # peers' chatter (moreau, cvxpy)
     if args.torch_threads:
@@ -511,6 +565,11 @@ def main(argv: list[str] | None = None) -> int:
         f"torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
         f"load average at start {load0[0]:.2f}"
     )
+    if args.scale_sweep:
+        print(f"# exactness against exact rational arithmetic, {args.scale_sweep} random instances "
+              "(nz = 3, nc = 5, Q diagonal in [0.5, 4]) per cell; relative error |w - w*|_inf / |w*|_inf")
+        print(scale_sweep(args.scale_sweep, args.kkt_tol))
+        return 0
     if args.compare_old:
         print("# new kernels over the frozen pre-split kernels: per-call time ratios of the median and "
               "of the fastest call (< 1: new is faster); outputs checked equal")

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.qp import (
+    STATUS_INACCURATE,
     STATUS_INFEASIBLE,
     STATUS_MAX_ITER,
     STATUS_NOT_CONVEX,
@@ -299,12 +300,12 @@ def _run_kernels(batch: ref.QPBatch, old: bool, max_iter: int = 200, v_seed: int
     p, h = batch.p.numpy(), batch.h.numpy()
     B, nz = p.shape
     nc = h.shape[1]
-    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3, B))
+    x, lam, resid = np.empty((B, nz)), np.empty((B, nc)), np.empty((3 if old else 4, B))
     status, iters = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
     if old:
         frozen.qp_forward(0, B, Q, p, G, h, 1e-12, 1e-10, max_iter, x, lam, status, iters, resid)
     else:
-        kernels.qp_forward(0, B, Q, p, G, h, (1e-12, 1e-10, max_iter), (x, lam, status, iters, resid))
+        kernels.qp_forward(0, B, Q, p, G, h, (1e-12, 1e-10, max_iter, 1e-10), (x, lam, status, iters, resid))
     v = np.random.default_rng(v_seed).standard_normal((B, nz))
     gp, gh = np.empty((B, nz)), np.empty((B, nc))
     gG, gQ = np.zeros((G.shape[0], nc, nz)), np.zeros((Q.shape[0], nz, nz))
@@ -312,7 +313,7 @@ def _run_kernels(batch: ref.QPBatch, old: bool, max_iter: int = 200, v_seed: int
         frozen.qp_backward(0, B, 0, Q, G, x, lam, p, status, v, 1e-10, True, True, gp, gh, gG, gQ)
     else:
         kernels.qp_backward(0, B, 0, Q, p, G, (x, lam, status), v, (1e-10, True, True), (gp, gh, gG, gQ))
-    return [x, lam, status, iters, resid, gp, gh, gG, gQ]
+    return [x, lam, status, iters, resid[:3], gp, gh, gG, gQ]  # row 3 (scaled residual) is new
 
 
 def _bitwise_equal(a: np.ndarray, b: np.ndarray) -> bool:
@@ -560,6 +561,8 @@ def test_validation_errors() -> None:
         ({"dep_tol": float("nan")}, r"dep_tol must be a finite number > 0, got nan"),
         ({"dep_tol": float("inf")}, r"dep_tol must be a finite number > 0, got inf"),
         ({"dep_tol": 0.0}, r"dep_tol must be a finite number > 0"),
+        ({"kkt_tol": float("nan")}, r"kkt_tol must be a finite number > 0, got nan"),
+        ({"kkt_tol": -1e-9}, r"kkt_tol must be a finite number > 0"),
         ({"active_tol": -1.0}, r"active_tol must be a finite number >= 0, got -1\.0"),
         ({"active_tol": float("inf")}, r"active_tol must be a finite number >= 0, got inf"),
         ({"max_iter": -5}, r"max_iter must be None or an integer in \[1, 2\*\*62\], got -5"),
@@ -588,10 +591,113 @@ def test_bad_settings_refused_before_any_work(
 
 def test_good_settings_accepted() -> None:
     batch = ref.random_planted_qps(20, 4, 6, 111, n_active=3)
-    good = ({"tol": 1e-9, "dep_tol": 1e-8}, {"max_iter": np.int64(50)}, {"active_tol": 0.0})
+    good = ({"tol": 1e-9, "dep_tol": 1e-8}, {"max_iter": np.int64(50)}, {"active_tol": 0.0}, {"kkt_tol": 1})
     for kw in good:
         w, info = _solve(batch, **kw)
         assert (info.status == STATUS_OPTIMAL).all() and _max_err(w, batch.w_star) < EXACT
+
+
+def _badly_scaled() -> dict[str, ref.QPBatch]:
+    d = torch.float64
+    eye = torch.eye(2, dtype=d)
+    half = torch.full((1, 2), 0.5, dtype=d)
+    return {
+        "p = -1e16": ref.QPBatch(eye, torch.full((1, 2), -1e16, dtype=d), eye, half),
+        "Q = 1e-20 I": ref.QPBatch(1e-20 * eye, torch.full((1, 2), -1.0, dtype=d), eye, half),
+    }
+
+
+@pytest.mark.parametrize("name", ["p = -1e16", "Q = 1e-20 I"])
+def test_badly_scaled_instances_are_not_optimal(name: str) -> None:
+    """min 1/2 w'Qw + p'w s.t. w <= 0.5 has w* = (0.5, 0.5) (exact rational reference); the
+    method's point is w = 0 with complementarity lam * 0.5 (5e15 for p = -1e16): INACCURATE,
+    and raise mode raises."""
+    batch = _badly_scaled()[name]
+    w_ex, feas = ref.solve_exact_rational(*(t.numpy()[0] if t.dim() == 2 and t.shape[0] == 1 else t.numpy()
+                                           for t in batch[:4]))
+    assert feas and np.array_equal(w_ex, [0.5, 0.5])
+    w, info = _solve(batch)
+    assert info.status.tolist() == [STATUS_INACCURATE]
+    assert _max_err(w[0], w_ex) > 0.1  # the flag is deserved: w is wrong
+    assert float(info.scaled_residual[0]) > 1e-3
+    assert float(info.complementarity[0]) > 0.1
+    with pytest.raises(QPSolveError, match=r"1 of 1 QP instances were not solved \(1 inaccurate") as exc:
+        solve_qp(*batch[:4])
+    assert exc.value.num_inaccurate == 1 and exc.value.indices == [0]
+    assert int(QPStatus.INACCURATE) == STATUS_INACCURATE
+    # no gradient through an untrusted point
+    p = batch.p.clone().requires_grad_()
+    solve_qp(batch.Q, p, batch.G, batch.h, on_failure="ignore").sum().backward()
+    assert float(p.grad.abs().max()) == 0.0
+
+
+def _scaled_residual(batch: ref.QPBatch, w: torch.Tensor, lam: torch.Tensor) -> np.ndarray:
+    """QPInfo.scaled_residual recomputed in numpy (rows with finite h; no all-zero h here)."""
+    B = w.shape[0]
+    Q = batch.Q.expand(B, *batch.Q.shape[-2:]).numpy()
+    G = batch.G.expand(B, *batch.G.shape[-2:]).numpy()
+    p, h, wn, ln = batch.p.numpy(), batch.h.numpy(), w.numpy(), lam.numpy()
+    GW = G * wn[:, None, :]
+    v = GW.sum(2) - h
+    c = np.abs(h).max(1) + np.abs(GW).sum(2).max(1)
+    primal = np.maximum(v.max(1), 0.0) / c
+    comp = np.abs(ln * v).max(1) / np.maximum(ln.max(1) * c, 1e-300)
+    terms = np.concatenate([p[:, :, None], Q * wn[:, None, :], G.transpose(0, 2, 1) * ln[:, None, :]], 2)
+    stat = np.abs(terms.sum(2)).max(1) / np.abs(terms).sum(2).max(1)
+    return np.maximum(np.maximum(primal, comp), stat)
+
+
+@st.composite
+def well_scaled_qps(draw: st.DrawFn) -> ref.QPBatch:
+    """Random continuous instances, entries of order 1: Q diagonal in [0.5, 20], G and p
+    normal-ish, h = G w0 + slack with slack in [0, 2] (feasible, often several rows active)."""
+    nz = draw(st.integers(1, 6))
+    nc = draw(st.integers(1, 8))
+    B = draw(st.integers(1, 6))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    G = rng.standard_normal((B, nc, nz))
+    h = np.einsum("bij,bj->bi", G, rng.standard_normal((B, nz))) + rng.uniform(0, 2, (B, nc))
+    Q = np.zeros((B, nz, nz))
+    Q[:, np.arange(nz), np.arange(nz)] = rng.uniform(0.5, 20.0, (B, nz))
+    p = 5.0 * rng.standard_normal((B, nz))
+    return ref.QPBatch(*(torch.from_numpy(a) for a in (Q, p, G, h)))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(well_scaled_qps())
+def test_property_optimal_means_small_scaled_residuals(batch: ref.QPBatch) -> None:
+    """Well-scaled instances are all OPTIMAL, their scaled residual (the kernel's, and an
+    independent recomputation) is tiny and w matches the enumeration reference."""
+    w, info = _solve(batch)
+    assert (info.status == STATUS_OPTIMAL).all()
+    assert float(info.scaled_residual.max()) <= 1e-10
+    assert float(_scaled_residual(batch, w, info.lam).max()) <= 1e-12
+    assert abs(float(info.scaled_residual.max()) - float(_scaled_residual(batch, w, info.lam).max())) < 1e-14
+    w_ref, _, feas = ref.solve_enumerate(*batch[:4])
+    assert feas.all()
+    assert _max_err(w, w_ref) < EXACT * (1.0 + float(np.abs(w_ref).max()))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    well_scaled_qps(),
+    st.sampled_from(["Q", "p", "G", "h"]),
+    st.integers(-12, 12).map(lambda k: 10.0**k),
+)
+def test_property_optimal_is_exact_at_any_scale(batch: ref.QPBatch, which: str, factor: float) -> None:
+    """One of Q, p, G, h scaled by 1e-12 .. 1e12: whatever is reported OPTIMAL is within 1e-8
+    (relative) of the exact rational-arithmetic solution; the rest is INACCURATE, never a
+    silently wrong OPTIMAL."""
+    data = batch._replace(**{which: getattr(batch, which) * factor})
+    w, info = _solve(data)
+    status = info.status.numpy()
+    assert set(status.tolist()) <= {STATUS_OPTIMAL, STATUS_INACCURATE}
+    for b in np.flatnonzero(status == STATUS_OPTIMAL):
+        w_ex, feas = ref.solve_exact_rational(*(t[b].numpy() for t in data[:4]))
+        assert feas
+        den = max(float(np.abs(w_ex).max()), 1e-300)
+        assert float(np.abs(w[b].numpy() - w_ex).max()) / den <= 1e-8
 
 
 # ------------------------------------------------------------------------------------------

@@ -55,6 +55,7 @@ the benchmark live in :mod:`safeplatoon.qp.reference`.
 """
 
 from .layer import (
+    STATUS_INACCURATE,
     STATUS_INFEASIBLE,
     STATUS_MAX_ITER,
     STATUS_NOT_CONVEX,
@@ -66,6 +67,7 @@ from .layer import (
 )
 
 __all__ = [
+    "STATUS_INACCURATE",
     "STATUS_INFEASIBLE",
     "STATUS_MAX_ITER",
     "STATUS_NOT_CONVEX",

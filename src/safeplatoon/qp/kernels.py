@@ -49,6 +49,11 @@ with an exact (to rounding) solution: the final ``w`` makes its active constrain
 construction.  ``max_iter`` only guards against cycling caused by rounding on pathological
 data.  Cost per iteration: ``O(nc nz + nz^2)``.
 
+Exact to rounding *relative to the iterates*: on badly scaled data (an unconstrained minimum
+``|Q^{-1}p|`` many orders above ``|h|/|G|`` and the solution) that rounding swamps ``h``.  So
+every solution is checked at the end: its KKT residuals relative to the size of their own
+terms (:func:`_kkt_residuals`) must be below ``kkt_tol``, or the status is INACCURATE.
+
 Backward: implicit differentiation of the KKT conditions
 ---------------------------------------------------------
 See :func:`qp_backward`.
@@ -68,6 +73,8 @@ ROUNDING_MARGIN = 1e-9
 would otherwise declare infeasibility (a degenerate vertex, where rounding makes a tight
 dependent row look violated)."""
 BAD_INPUT = 4  # internal: non-finite data, turned into a ValueError by the caller
+INACCURATE = 5
+"""The method ended, but the scaled KKT residual of its point exceeds ``kkt_tol``."""
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -398,29 +405,83 @@ def _drop_constraint(
 @njit(**_JIT)
 def _kkt_residuals(
     Qb: np.ndarray, pb: np.ndarray, Gb: np.ndarray, hb: np.ndarray, xb: np.ndarray,
-    lb: np.ndarray,
-) -> tuple[float, float, float]:
+    lb: np.ndarray, g1: np.ndarray, xscale: float, diag: bool, rows: np.ndarray,
+) -> tuple[float, float, float, float]:
     """Absolute KKT residuals ``(max(0, max_j g_j'x - h_j), |Qx + p + G'lam|_inf,
-    max_j lam_j |h_j - g_j'x|)``."""
+    max_j lam_j |h_j - g_j'x|)`` and the largest of them relative to the data's own scale.
+
+    The relative ("scaled") residual is ``max(primal / c, complementarity / (|lam|_inf c),
+    stationarity / s)`` with
+
+    * ``c = max_j |h_j| + max_j sum_k |g_jk x_k|`` over the rows with finite ``h_j`` -- the
+      size of the terms of ``g_j'x - h_j`` -- or, when every finite ``h_j`` is zero (the
+      feasible set is a cone, ``x`` a projection of the unconstrained minimum),
+      ``max_j |g_j|_1 xscale`` (``xscale``: the largest ``|x|_inf`` of the iterates);
+    * ``s = max_k (|p_k| + sum_m |Q_km x_m| + sum_j |g_jk| lam_j)``, the size of the terms of
+      ``Qx + p + G'lam``.
+
+    A ratio ``0 / 0`` counts as 0; NaN anywhere makes the ratio NaN.
+
+    The stationarity sum skips the terms that are zero by structure -- off-diagonal ``Q`` when
+    ``diag``, rows with ``lam_j = 0`` (collected in the scratch ``rows``) -- which changes at
+    most the sign of a zero partial sum, never ``|Qx + p + G'lam|_inf``.
+    """
     nz = xb.shape[0]
     nc = hb.shape[0]
     pres = 0.0
     comp = 0.0
+    hmax = 0.0
+    gxmax = 0.0
+    g1max = 0.0
+    lmax = 0.0
+    n_rows = 0
     for j in range(nc):
-        v = _row_dot(Gb, j, xb) - hb[j]
+        gx = 0.0
+        gxa = 0.0
+        for k in range(nz):
+            t = Gb[j, k] * xb[k]
+            gx += t
+            gxa += abs(t)
+        v = gx - hb[j]
         if v > pres:
             pres = v
         if lb[j] != 0.0:
             comp = max(comp, abs(lb[j] * v))
+            lmax = max(lmax, lb[j])
+            rows[n_rows] = j
+            n_rows += 1
+        if hb[j] != np.inf:  # a switched-off row sets no scale
+            hmax = max(hmax, abs(hb[j]))
+            gxmax = max(gxmax, gxa)
+            g1max = max(g1max, g1[j])
     dres = 0.0
+    sscale = 0.0
     for k in range(nz):
         s = pb[k]
-        for m in range(nz):
-            s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
-        for j in range(nc):
-            s += Gb[j, k] * lb[j]
+        sa = abs(pb[k])
+        for m in range(k, k + 1) if diag else range(nz):
+            t = 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
+            s += t
+            sa += abs(t)
+        for i in range(n_rows):
+            j = rows[i]
+            t = Gb[j, k] * lb[j]
+            s += t
+            sa += abs(t)
         dres = max(dres, abs(s))
-    return pres, dres, comp
+        sscale = max(sscale, sa)
+    cscale = hmax + gxmax if hmax > 0.0 else g1max * xscale
+    # ratios with 0 / 0 = 0 (a zero residual needs no scale); a / 0 = inf, NaN stays NaN
+    rel = 0.0
+    if pres != 0.0:
+        rel = pres / cscale
+    if comp != 0.0:
+        rel = max(rel, comp / (lmax * cscale))
+    if dres != 0.0:
+        rel = max(rel, dres / sscale)
+    if not (pres == pres and comp == comp and dres == dres):
+        rel = np.nan
+    return pres, dres, comp, rel
 
 
 @njit(nogil=True, **_JIT)
@@ -431,17 +492,20 @@ def qp_forward(
     p: np.ndarray,
     G: np.ndarray,
     h: np.ndarray,
-    settings: tuple[float, float, int],
+    settings: tuple[float, float, int, float],
     out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> None:
     """Solve instances ``lo..hi-1`` of the batch ``B = p.shape[0]``, releasing the GIL.
 
     Inputs ``Q (1 or B, nz, nz)``, ``p (B, nz)``, ``G (1 or B, nc, nz)``, ``h (B, nc)`` and
-    ``settings = (tol, dep_tol, max_iter)``.  Writes, for those instances, into
+    ``settings = (tol, dep_tol, max_iter, kkt_tol)``.  Writes, for those instances, into
     ``out = (x, lam, status, iters, resid)``: ``x (B, nz)``, ``lam (B, nc)``, ``status (B,)``,
-    ``iters (B,)`` (adds plus drops) and ``resid (3, B)``: the absolute KKT residuals
-    ``max(0, max_j g_j'x - h_j)``, ``|Qx + p + G'lam|_inf`` and ``max_j lam_j |h_j - g_j'x|``.
-    Callers run disjoint ranges in parallel threads.
+    ``iters (B,)`` (adds plus drops) and ``resid (4, B)``: the absolute KKT residuals
+    ``max(0, max_j g_j'x - h_j)``, ``|Qx + p + G'lam|_inf`` and ``max_j lam_j |h_j - g_j'x|``,
+    and the largest of them relative to the data's scale (:func:`_kkt_residuals`).  A solution
+    whose relative residual is not below ``kkt_tol`` gets status ``INACCURATE`` instead of
+    ``OPTIMAL`` (badly scaled data, where rounding at the scale of the iterates swamps the
+    scale of ``h`` and of the solution).  Callers run disjoint ranges in parallel threads.
 
     On exit ``x`` is the last iterate: the optimum when the status is OPTIMAL, otherwise the
     minimiser of the objective over the constraints of the final working set (finite); ``lam``
@@ -449,7 +513,7 @@ def qp_forward(
     status ``BAD_INPUT``, non-positive-definite ``Q`` status ``NOT_CONVEX``; both get zeros.
     """
     x, lam, status, iters, resid = out
-    tol, dep_tol, max_iter = settings
+    tol, dep_tol, max_iter, kkt_tol = settings
     nz = p.shape[1]
     nc = h.shape[1]
     shared_q = Q.shape[0] == 1
@@ -465,6 +529,7 @@ def qp_forward(
     g1 = np.empty(max(nc, 1))
     act = np.empty(nz, dtype=np.int64)
     active = np.empty(max(nc, 1), dtype=np.bool_)
+    rows = np.empty(max(nc, 1), dtype=np.int64)
     for b in range(lo, hi):
         Qb = Q[0] if shared_q else Q[b]
         Gb = G[0] if shared_g else G[b]
@@ -479,6 +544,7 @@ def qp_forward(
         resid[0, b] = 0.0
         resid[1, b] = 0.0
         resid[2, b] = 0.0
+        resid[3, b] = 0.0
         iters[b] = 0
         if not _all_finite(Qb, pb, Gb, hb):  # non-finite data is reported, never propagated
             status[b] = BAD_INPUT
@@ -560,29 +626,29 @@ def qp_forward(
             lb[c_extra] += uc_extra
         status[b] = st
         iters[b] = it
-        resid[0, b], resid[1, b], resid[2, b] = _kkt_residuals(Qb, pb, Gb, hb, xb, lb)
+        pres, dres, comp, rel = _kkt_residuals(Qb, pb, Gb, hb, xb, lb, g1, xscale, diag, rows)
+        resid[0, b] = pres
+        resid[1, b] = dres
+        resid[2, b] = comp
+        resid[3, b] = rel
+        if st == OPTIMAL and not rel <= kkt_tol:
+            status[b] = INACCURATE
 
 
 @njit(**_JIT)
-def _activity_scale(Qb: np.ndarray, pb: np.ndarray, xb: np.ndarray) -> float:
-    """``max(|Q x|_inf, |p|_inf)``, the scale of the backward pass's activity test."""
-    nz = xb.shape[0]
+def _active_rows(
+    Qb: np.ndarray, pb: np.ndarray, xb: np.ndarray, lb: np.ndarray, Gb: np.ndarray,
+    active_tol: float, acts: np.ndarray,
+) -> int:
+    """Rows with ``lam_j |g_j|_inf > active_tol * max(|Qx|_inf, |p|_inf)`` (at most ``nz``)
+    into ``acts``; returns their number."""
+    nz = acts.shape[0]
     scale = 0.0
     for k in range(nz):
         s = 0.0
         for m in range(nz):
             s += 0.5 * (Qb[k, m] + Qb[m, k]) * xb[m]
         scale = max(scale, abs(s), abs(pb[k]))
-    return scale
-
-
-@njit(**_JIT)
-def _active_rows(
-    lb: np.ndarray, Gb: np.ndarray, active_tol: float, scale: float, acts: np.ndarray
-) -> int:
-    """Rows with ``lam_j |g_j|_inf > active_tol * scale`` (at most ``nz``) into ``acts``;
-    returns their number."""
-    nz = acts.shape[0]
     m_act = 0
     for j in range(lb.shape[0]):
         lj = lb[j]
@@ -599,10 +665,11 @@ def _active_rows(
 @njit(**_JIT)
 def _householder_qr(
     W: np.ndarray, m_act: int, vt: np.ndarray, tau: np.ndarray, rdiag: np.ndarray
-) -> None:
+) -> float:
     """Householder QR of ``W[:, :m_act]`` in place, applied to ``vt`` on the fly: on exit
     ``vt = Q_W' vt``, the reflectors ``I - tau_c v_c v_c'`` sit on and below the diagonal of
-    ``W``, ``R_W``'s strict upper triangle above it and its diagonal in ``rdiag``."""
+    ``W``, ``R_W``'s strict upper triangle above it and its diagonal in ``rdiag``.  Returns
+    ``max_c |rdiag_c|``."""
     nz = W.shape[0]
     for cidx in range(m_act):
         xn2 = 0.0
@@ -634,6 +701,10 @@ def _householder_qr(
         s *= tk
         for k in range(cidx, nz):
             vt[k] -= s * W[k, cidx]
+    rmax = 0.0
+    for cidx in range(m_act):
+        rmax = max(rmax, abs(rdiag[cidx]))
+    return rmax
 
 
 @njit(**_JIT)
@@ -730,17 +801,14 @@ def qp_backward(
         Gb = G[0] if shared_g else G[b]
         xb = x[b]
         _cholesky(Qb, L)
-        m_act = _active_rows(lam[b], Gb, active_tol, _activity_scale(Qb, p[b], xb), acts)
+        m_act = _active_rows(Qb, p[b], xb, lam[b], Gb, active_tol, acts)
         # W = L^{-1} G_A'
         for cidx in range(m_act):
             _lower_solve(L, Gb[acts[cidx]], col)
             for k in range(nz):
                 W[k, cidx] = col[k]
         _lower_solve(L, v[b], vt)
-        _householder_qr(W, m_act, vt, tau, rdiag)
-        rmax = 0.0
-        for cidx in range(m_act):
-            rmax = max(rmax, abs(rdiag[cidx]))
+        rmax = _householder_qr(W, m_act, vt, tau, rdiag)
         _upper_solve(W, vt, m_act, bb, rdiag, 1e-14 * rmax)
         _ls_residual(W, tau, m_act, vt)
         _upper_t_solve(L, vt, a)

@@ -26,6 +26,7 @@ import torch
 from . import kernels
 
 __all__ = [
+    "STATUS_INACCURATE",
     "STATUS_INFEASIBLE",
     "STATUS_MAX_ITER",
     "STATUS_NOT_CONVEX",
@@ -48,12 +49,18 @@ class QPStatus(enum.IntEnum):
     """The iteration cap was hit (only seen on pathological, near-degenerate data)."""
     NOT_CONVEX = kernels.NOT_CONVEX
     """The symmetric part of ``Q`` is not (numerically) positive definite."""
+    INACCURATE = kernels.INACCURATE
+    """The method ended, but its KKT residuals are not small relative to the data
+    (:attr:`QPInfo.scaled_residual` >= ``kkt_tol``): badly scaled data, where rounding at the
+    size of the iterates (e.g. an unconstrained minimum ``|Q^{-1}p|`` of 1e16) swamps the size
+    of ``h`` and of the solution.  ``w`` is the method's last iterate, not to be trusted."""
 
 
 STATUS_OPTIMAL = int(QPStatus.OPTIMAL)
 STATUS_INFEASIBLE = int(QPStatus.INFEASIBLE)
 STATUS_MAX_ITER = int(QPStatus.MAX_ITER)
 STATUS_NOT_CONVEX = int(QPStatus.NOT_CONVEX)
+STATUS_INACCURATE = int(QPStatus.INACCURATE)
 
 
 class QPInfo(NamedTuple):
@@ -70,6 +77,13 @@ class QPInfo(NamedTuple):
     """``(B,)`` ``|Q w + p + G' lam|_inf``: stationarity of the Lagrangian."""
     complementarity: torch.Tensor
     """``(B,)`` ``max_j lam_j |h_j - g_j'w|``."""
+    scaled_residual: torch.Tensor
+    """``(B,)`` the largest of the three residuals above relative to the data's own scale:
+    ``max(primal / c, complementarity / (|lam|_inf c), dual / s)`` with
+    ``c = max_j |h_j| + max_j sum_k |G_jk w_k|`` (rows with finite ``h_j``; when all those ``h_j``
+    are 0, ``max_j |g_j|_1`` times the largest ``|w|_inf`` of the iterates) and
+    ``s = max_k (|p_k| + sum_m |Q_km w_m| + sum_j |G_jk| lam_j)``.  OPTIMAL requires it below
+    ``kkt_tol``."""
     iterations: torch.Tensor
     """``(B,)`` int64, active-set changes (adds plus drops) performed."""
     lam: torch.Tensor
@@ -79,8 +93,9 @@ class QPInfo(NamedTuple):
 class QPSolveError(RuntimeError):
     """Raised by :func:`solve_qp` when instances are infeasible or could not be solved.
 
-    Attributes ``num_infeasible``, ``num_max_iter``, ``num_not_convex`` count the instances per
-    failure kind, ``indices`` lists the failing ones, and ``info`` is the full :class:`QPInfo`.
+    Attributes ``num_infeasible``, ``num_max_iter``, ``num_not_convex``, ``num_inaccurate`` count
+    the instances per failure kind, ``indices`` lists the failing ones, and ``info`` is the full
+    :class:`QPInfo`.
     """
 
     def __init__(self, message: str, info: QPInfo, counts: dict[str, int], indices: list[int]):
@@ -89,6 +104,7 @@ class QPSolveError(RuntimeError):
         self.num_infeasible = counts.get("infeasible", 0)
         self.num_max_iter = counts.get("max_iter", 0)
         self.num_not_convex = counts.get("not_convex", 0)
+        self.num_inaccurate = counts.get("inaccurate", 0)
         self.indices = indices
 
 
@@ -193,13 +209,11 @@ class _QPFunction(torch.autograd.Function):
         lam = np.empty((B, nc))
         status = np.empty(B, dtype=np.int64)
         iters = np.empty(B, dtype=np.int64)
-        resid = np.empty((3, B))
-        tol, dep_tol, max_iter = opts["tol"], opts["dep_tol"], opts["max_iter"]
+        resid = np.empty((4, B))
+        settings = (opts["tol"], opts["dep_tol"], opts["max_iter"], opts["kkt_tol"])
 
         def job(_: int, lo: int, hi: int) -> None:
-            kernels.qp_forward(
-                lo, hi, Qn, pn, Gn, hn, (tol, dep_tol, max_iter), (x, lam, status, iters, resid)
-            )
+            kernels.qp_forward(lo, hi, Qn, pn, Gn, hn, settings, (x, lam, status, iters, resid))
 
         if B > 0:
             _run(job, _ranges(B))
@@ -337,11 +351,12 @@ def _raise_bad_values(
 
 
 def _check_settings(
-    tol: Any, dep_tol: Any, max_iter: Any, active_tol: Any
+    tol: Any, dep_tol: Any, max_iter: Any, active_tol: Any, kkt_tol: Any
 ) -> None:
     """Refuse a bad solver setting before any work, with one line naming it and its range."""
     for name, value, strict in (
-        ("tol", tol, True), ("dep_tol", dep_tol, True), ("active_tol", active_tol, False),
+        ("tol", tol, True), ("dep_tol", dep_tol, True), ("kkt_tol", kkt_tol, True),
+        ("active_tol", active_tol, False),
     ):
         real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
             value, (bool, np.bool_)
@@ -371,6 +386,7 @@ def solve_qp(
     dep_tol: float = 1e-10,
     max_iter: int | None = None,
     active_tol: float = 1e-10,
+    kkt_tol: float = 1e-10,
 ) -> torch.Tensor | tuple[torch.Tensor, QPInfo]:
     r"""Solve a batch of convex QPs exactly; differentiable in ``p``, ``G``, ``h`` and ``Q``.
 
@@ -389,7 +405,7 @@ def solve_qp(
         return_info: also return a :class:`QPInfo` with per-instance status, residuals,
             iteration counts and multipliers.
         on_failure: what to do when some instance is not OPTIMAL (infeasible, iteration cap,
-            non-convex ``Q``): ``"raise"`` a :class:`QPSolveError` that counts them,
+            non-convex ``Q``, inaccurate): ``"raise"`` a :class:`QPSolveError` that counts them,
             ``"warn"`` (a ``RuntimeWarning``) or ``"ignore"`` (report only, through
             ``info.status``).  Default: ``"raise"`` when ``return_info`` is false, ``"ignore"``
             when it is true (the status is then in your hands).
@@ -403,25 +419,45 @@ def solve_qp(
             ``10 (nz + nc) + 50``).
         active_tol: finite and ``>= 0``; a constraint is active for the backward pass when
             ``lam_j |g_j|_inf > active_tol * max(|Q w|_inf, |p|_inf)``.
+        kkt_tol: finite and ``> 0``; an instance is OPTIMAL only when its
+            :attr:`QPInfo.scaled_residual` (primal feasibility, complementarity and
+            stationarity, each relative to the size of its own terms) is ``<= kkt_tol``,
+            otherwise INACCURATE.  The default ``1e-10`` is 5 orders above what the paper's
+            safety-layer QPs show (at most ``3e-16`` over 1.9 million QPs of ``reproduce`` and a
+            short ``train``) and leaves no OPTIMAL answer off by more than ``1e-8`` in the scale
+            sweep below.
 
     Returns:
         ``w`` of shape ``(B, nz)`` in the dtype and on the device of ``p``, or ``(w, info)``.
 
-    Invalid settings (``tol``, ``dep_tol`` not finite and positive, ``active_tol`` negative or
-    not finite, ``max_iter`` not an integer ``>= 1``) are refused with a ``ValueError`` naming
-    the argument and its range, before any work.
+    Invalid settings (``tol``, ``dep_tol``, ``kkt_tol`` not finite and positive, ``active_tol``
+    negative or not finite, ``max_iter`` not an integer ``>= 1``) are refused with a
+    ``ValueError`` naming the argument and its range, before any work.
+
+    Scale range of exactness (measured by ``python benchmarks/qp_layer.py --scale-sweep 100``:
+    one of ``Q``, ``p``, ``G``, ``h`` of random instances with entries of order 1 multiplied by
+    ``10^k``, ``k = -12 .. 12``, against exact rational arithmetic).  What matters is the
+    imbalance between the unconstrained minimum ``|Q^{-1}p|`` and the constraint scale
+    ``|h| / |G|``, i.e. ``p`` or ``G`` scaled up or ``Q`` or ``h`` scaled down (scaling the
+    others is harmless: errors <= 1e-15).  Up to an imbalance of ``1e3`` every instance is
+    OPTIMAL, exact to ``3e-12`` relative.  At ``1e6`` about 8% of the instances are
+    INACCURATE, at ``1e9`` and beyond every instance with an active constraint (the others
+    are exact); throughout, every OPTIMAL answer is within ``1e-9`` relative of the exact one
+    (none off by more than ``1e-8``).
 
     What a failed instance returns: ``w`` is always finite.  For INFEASIBLE and MAX_ITER it is
     the last iterate of the dual method, i.e. the minimiser of the objective subject to the
     constraints of the final working set alone (it satisfies those with equality and violates
-    at least one other row); for NOT_CONVEX it is zero.  Its ``lam`` are the working-set
-    multipliers at that point (zero for NOT_CONVEX), and its gradients are zero.
+    at least one other row); for INACCURATE it is the method's final point, whose residuals are
+    too large relative to the data to call it the solution; for NOT_CONVEX it is zero.  Its
+    ``lam`` are the working-set multipliers at that point (zero for NOT_CONVEX), and its
+    gradients are zero.
 
     Gradients come from implicit differentiation of the KKT conditions at the solution (see
     :func:`safeplatoon.qp.kernels.qp_backward` for the formulas); inactive and weakly active
     constraints (``lam_j = 0``) get zero gradient.  Only first derivatives are supported.
     """
-    _check_settings(tol, dep_tol, max_iter, active_tol)
+    _check_settings(tol, dep_tol, max_iter, active_tol, kkt_tol)
     B, nz, nc = _validate(Q, p, G, h)
     if max_iter is None:
         max_iter = 10 * (nz + nc) + 50
@@ -434,6 +470,7 @@ def solve_qp(
         "dep_tol": float(dep_tol),
         "max_iter": int(max_iter),
         "active_tol": float(active_tol),
+        "kkt_tol": float(kkt_tol),
         "dtype": p.dtype,
         "device": p.device,
     }
@@ -446,6 +483,7 @@ def solve_qp(
         primal_residual=resid[0],
         dual_residual=resid[1],
         complementarity=resid[2],
+        scaled_residual=resid[3],
         iterations=iters,
         lam=lam,
     )
@@ -456,6 +494,7 @@ def solve_qp(
                 "infeasible": int((st == STATUS_INFEASIBLE).sum()),
                 "max_iter": int((st == STATUS_MAX_ITER).sum()),
                 "not_convex": int((st == STATUS_NOT_CONVEX).sum()),
+                "inaccurate": int((st == STATUS_INACCURATE).sum()),
             }
             idx = np.flatnonzero(bad).tolist()
             shown = ", ".join(str(i) for i in idx[:10]) + (", ..." if len(idx) > 10 else "")

@@ -24,6 +24,10 @@ References
   ``u = argmin_{u >= 0} |A u - e|`` and ``r = A u - e``: ``r = 0`` proves infeasibility,
   otherwise ``y = -r[:nz] / r[nz]``.
 * :func:`solve_quadprog` — the ``quadprog`` package (Goldfarb-Idnani in Fortran), if installed.
+* :func:`solve_exact_rational` — active-set enumeration in exact rational arithmetic
+  (:class:`fractions.Fraction`, every float64 input converted exactly): the reference for badly
+  scaled data, where any float64 method (the enumeration above included) loses the small
+  terms.  For tiny problems only (``nz <= 4``, ``nc <= 6``).
 
 Generators
 ----------
@@ -36,6 +40,7 @@ Generators
 from __future__ import annotations
 
 import itertools
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -47,6 +52,7 @@ __all__ = [
     "random_planted_qps",
     "random_structured_qps",
     "solve_enumerate",
+    "solve_exact_rational",
     "solve_ldp_nnls",
     "solve_quadprog",
 ]
@@ -162,6 +168,51 @@ def solve_enumerate(
     w_best[~feasible] = np.nan
     lam_best[~feasible] = np.nan
     return w_best, lam_best, feasible
+
+
+def _solve_rational(A: list[list[Fraction]], b: list[Fraction]) -> list[Fraction] | None:
+    """``A x = b`` by Gaussian elimination in exact arithmetic; ``None`` when ``A`` is singular."""
+    n = len(b)
+    M = [[*row, b[i]] for i, row in enumerate(A)]
+    for col in range(n):
+        piv = next((r for r in range(col, n) if M[r][col] != 0), None)
+        if piv is None:
+            return None
+        M[col], M[piv] = M[piv], M[col]
+        for r in range(n):
+            if r != col and M[r][col] != 0:
+                f = M[r][col] / M[col][col]
+                M[r] = [a - f * c for a, c in zip(M[r], M[col], strict=True)]
+    return [M[i][n] / M[i][i] for i in range(n)]
+
+
+def solve_exact_rational(
+    Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray
+) -> tuple[np.ndarray, bool]:
+    """Exact solution of ONE instance (``Q (nz, nz)`` SPD, ``p (nz,)``, ``G (nc, nz)``,
+    ``h (nc,)``, finite) in rational arithmetic, rounded to float64 at the end.
+
+    For every subset ``S`` of at most ``nz`` rows, solve ``[Q G_S'; G_S 0] [w; lam_S] =
+    [-p; h_S]`` exactly (``Q`` through its symmetric part) and keep the first ``(w, lam)``
+    with ``G w <= h`` and ``lam >= 0`` exactly: the unique KKT point.  Returns
+    ``(w (nz,), feasible)``; ``w`` is NaN when no subset passes (infeasible).
+    """
+    nz, nc = p.shape[0], h.shape[0]
+    Qf = [[(Fraction(Q[i, j]) + Fraction(Q[j, i])) / 2 for j in range(nz)] for i in range(nz)]
+    pf = [Fraction(v) for v in p]
+    Gf = [[Fraction(v) for v in row] for row in G]
+    hf = [Fraction(v) for v in h]
+    for k in range(min(nz, nc) + 1):
+        for S in itertools.combinations(range(nc), k):
+            A = [Qf[i] + [Gf[j][i] for j in S] for i in range(nz)]
+            A += [Gf[j] + [Fraction(0)] * k for j in S]
+            sol = _solve_rational(A, [-v for v in pf] + [hf[j] for j in S])
+            if sol is None or any(v < 0 for v in sol[nz:]):
+                continue
+            w = sol[:nz]
+            if all(sum(g * x for g, x in zip(Gf[j], w, strict=True)) <= hf[j] for j in range(nc)):
+                return np.array([float(v) for v in w]), True
+    return np.full(nz, np.nan), False
 
 
 def solve_ldp_nnls(
