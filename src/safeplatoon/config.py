@@ -127,6 +127,9 @@ class ScenarioConfig(_Strict):
     vehicle: int | None = Field(None, ge=0)  # disturbed vehicle (brake: 0 = head)
     period: float | None = Field(None, gt=0)  # s (sine)
     trace: str | None = None  # CSV of a recorded head-vehicle velocity (replay)
+    # sine reading [SPEC section 2 note]: "sin" a_0 = A sin(2 pi t / T) (today's, raises the head's
+    # mean speed by A T / (2 pi)); "cos" a_0 = A cos(2 pi t / T), v_0 oscillates around v*
+    sine_phase: Literal["sin", "cos"] = "sin"
     head_noise_std: float = Field(0.2, ge=0)  # [paper Sec. IV-A] training: std of v_0 noise
 
 

@@ -10,7 +10,9 @@ brake       vehicle ``vehicle`` (default 0, the head) brakes at ``-magnitude`` f
             ``v*`` (paper IV-B scenario 1)
 hdv-accel   follower ``vehicle`` (default HDV 5) ignores its model and accelerates at
             ``+magnitude`` from ``start`` for ``duration`` s (paper IV-B scenario 2)
-sine        head acceleration ``a_0(t) = A sin(2 pi (t - start) / T)`` (paper IV-C)
+sine        head acceleration ``a_0(t) = A sin(2 pi (t - start) / T)`` (paper IV-C); with
+            ``sine_phase="cos"`` the zero-mean reading ``A cos(2 pi (t - start) / T)``, under
+            which ``v_0`` oscillates around ``v*`` (SPEC section 2 note)
 replay      head velocity replayed from a recorded trace (CSV), linearly interpolated
 ==========  ================================================================================
 
@@ -97,6 +99,7 @@ class Scenario:
         start: float | Tensor = 0.0,
         vehicle: int = 0,
         period: float = 10.0,
+        sine_phase: str = "sin",
         head_noise_std: float = 0.2,
         trace: tuple[np.ndarray, np.ndarray] | None = None,
         generator: torch.Generator | None = None,
@@ -115,6 +118,9 @@ class Scenario:
         self.start = _as_batch(start, batch_size, dtype)
         self.vehicle = int(vehicle)
         self.period = float(period)
+        if sine_phase not in ("sin", "cos"):
+            raise ConfigError(f"field 'scenario.sine_phase': got {sine_phase!r}; allowed: sin, cos")
+        self.sine_phase = sine_phase
         self.head_noise_std = float(head_noise_std)
         self.generator = generator
         if name == "hdv-accel" and not 1 <= self.vehicle <= platoon.n:
@@ -152,7 +158,8 @@ class Scenario:
             return HeadCommand("velocity", self._trace_v[min(k + 1, len(self._trace_v) - 1)].expand(self.B))
         if self.name == "sine":
             on = t + 1e-9 >= self.start
-            a = self.magnitude * torch.sin(2 * torch.pi * (t - self.start) / self.period)
+            wave = torch.sin if self.sine_phase == "sin" else torch.cos
+            a = self.magnitude * wave(2 * torch.pi * (t - self.start) / self.period)
             return HeadCommand("accel", torch.where(on, a, zero))
         if self.name == "brake" and self.vehicle == 0:
             return HeadCommand("accel", self.brake_profile(t, v0))
@@ -210,6 +217,7 @@ def make_scenario(
         batch_size,
         vehicle=int(val("vehicle", 0)),
         period=val("period", 10.0),
+        sine_phase=cfg.sine_phase,
         head_noise_std=cfg.head_noise_std,
         trace=trace,
         generator=generator,
