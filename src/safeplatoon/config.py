@@ -18,6 +18,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .baselines import LinearConfig
 from .drivers import DriversConfig, V2VConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
@@ -167,6 +168,7 @@ class Config(_Strict):
     seed: int = Field(0, ge=0)
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
     v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
+    linear: LinearConfig = LinearConfig()  # classical CTH-ACC baseline (safeplatoon.baselines)
     # Extension sections (safety, conformal, mappo, ...) are free-form here and validated by
     # the module that owns them, so this file never needs to know their fields.
     safety: dict[str, Any] = {}
