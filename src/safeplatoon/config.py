@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .baselines import LinearConfig
 from .drivers import DriversConfig, V2VConfig
+from .train_mix import TrainMixConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
@@ -169,6 +170,7 @@ class Config(_Strict):
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
     v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
     linear: LinearConfig = LinearConfig()  # classical CTH-ACC baseline (safeplatoon.baselines)
+    train_mix: TrainMixConfig = TrainMixConfig()  # RL training disturbances (safeplatoon.train_mix)
     # Extension sections (safety, conformal, mappo, ...) are free-form here and validated by
     # the module that owns them, so this file never needs to know their fields.
     safety: dict[str, Any] = {}

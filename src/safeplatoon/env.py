@@ -14,6 +14,12 @@ Driver populations (``cfg.drivers``) are redrawn by the simulator at every episo
 :class:`~safeplatoon.observation.ObservationFilter`'s observed state, reset with each episode,
 while the reward, the collision check and the critic's state use the truth.
 
+Training mix (``cfg.train_mix``, :mod:`safeplatoon.train_mix`): ``paper`` (default) builds the
+scenario of ``cfg.scenario`` as before; ``robust`` (when no ``scenario`` is passed) builds a
+:class:`~safeplatoon.mixture.MixtureScenario` and feeds the simulator the mix's driver
+populations; both are redrawn per environment at every episode reset
+(:meth:`Scenario.begin_episodes`, a no-op for the other scenarios).
+
 Episodes last ``platoon.steps`` steps; a collision of a vehicle at or behind the first CAV
 *terminates* the episode, reaching the step limit *truncates* it. Finished environments reset
 automatically; the observation and state they finished in are returned in ``final_obs`` /
@@ -29,9 +35,10 @@ from torch import Tensor
 
 from .config import Config
 from .metrics import reward
+from .mixture import MixtureScenario, build_training_mix
 from .observation import make_observation_filter
 from .scenarios import Scenario, make_scenario
-from .simulator import PlatoonSimulator, PlatoonState
+from .simulator import DTYPES, PlatoonSimulator, PlatoonState
 from .view import CAVView, Layout, make_view
 
 
@@ -73,13 +80,23 @@ class PlatoonVecEnv:
         self.cfg = cfg
         self.pc = cfg.platoon
         self.E = num_envs
-        self.sim = PlatoonSimulator(self.pc, num_envs, seed=seed, drivers=cfg.drivers)
+        mix = None if scenario is not None else build_training_mix(cfg, num_envs, seed, DTYPES[self.pc.dtype])
+        self.sim = PlatoonSimulator(
+            self.pc, num_envs, seed=seed, drivers=cfg.drivers,
+            hdv_source=None if mix is None else mix.population,
+        )
         self.obs_filter = make_observation_filter(
             cfg.v2v, num_envs, self.pc.n, seed=seed, dtype=self.sim.dtype
         )
-        self.scenario = scenario or make_scenario(
-            cfg.scenario, self.pc, num_envs, generator=self.sim.generator, dtype=self.sim.dtype
-        )
+        if scenario is not None:
+            self.scenario = scenario
+        elif mix is not None:
+            self.scenario = mix.scenario(self.sim.generator, self.sim.dtype)
+        else:
+            self.scenario = make_scenario(
+                cfg.scenario, self.pc, num_envs, generator=self.sim.generator, dtype=self.sim.dtype
+            )
+        self._mix = mix
         self.layout = Layout.from_config(self.pc)
         self.m = self.layout.m
         self.obs_dim = 3 * self.layout.W + 1 + self.m
@@ -101,18 +118,24 @@ class PlatoonVecEnv:
     def extra_state(self) -> dict[str, object]:
         """What a resume needs beyond the simulator's state and generator: the drawn drivers and
         the observation filter (both empty / None by default)."""
-        return {
+        out: dict[str, object] = {
             "drivers": self.sim.drivers_state(),
             "v2v": None if self.obs_filter is None else self.obs_filter.state_dict(),
         }
+        if isinstance(self.scenario, MixtureScenario):  # robust training mix only
+            out["train_mix"] = self.scenario.state_dict()
+        return out
 
     def load_extra_state(self, sd: dict[str, object]) -> None:
         self.sim.load_drivers_state(sd.get("drivers") or {})  # type: ignore[arg-type]
         if self.obs_filter is not None and sd.get("v2v") is not None:
             self.obs_filter.load_state_dict(sd["v2v"])  # type: ignore[arg-type]
+        if isinstance(self.scenario, MixtureScenario) and sd.get("train_mix") is not None:
+            self.scenario.load_state_dict(sd["train_mix"])  # type: ignore[arg-type]
 
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
         st = self.sim.reset(v0=self.scenario.initial_head_velocity())
+        self.scenario.begin_episodes(None, st.k)
         if self.obs_filter is not None:
             self.obs_filter.reset(st)
         self.t.zero_()
@@ -131,6 +154,7 @@ class PlatoonVecEnv:
         final_obs, final_state, _ = self._obs(st)
         if bool(done.any()):
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
+            self.scenario.begin_episodes(done, self.sim.state.k)
             if self.obs_filter is not None:
                 self.obs_filter.reset(self.sim.state, mask=done)
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)

@@ -173,6 +173,12 @@ class Scenario:
         room = ((self.p.v_star - v) / self.p.dt).clamp_min(0.0)
         return torch.where(dec, -a, torch.where(acc, torch.minimum(a, room), torch.zeros_like(a)))
 
+    def begin_episodes(self, mask: Tensor | None, k: int) -> None:
+        """New episodes start at simulator step ``k`` where ``mask (B,)`` is True (all if None):
+        called by the RL environment at every reset. A no-op here (these scenarios draw nothing
+        per episode); :class:`~safeplatoon.mixture.MixtureScenario` redraws."""
+        return None
+
     # ------------------------------------------------------------------ followers
     def override(self, k: int, v: Tensor) -> tuple[int, Tensor, Tensor] | None:
         """``(vehicle, active (B,), accel (B,))`` for a follower that ignores its model, or None.

@@ -21,6 +21,7 @@ nothing of RL or of safety layers; the CAV accelerations come from outside.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -57,6 +58,7 @@ class PlatoonSimulator:
         seed: int = 0,
         device: str | torch.device = "cpu",
         drivers: DriversConfig | None = None,
+        hdv_source: Callable[[int], CarFollowingParams] | None = None,
     ) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -70,8 +72,14 @@ class PlatoonSimulator:
         # HDV parameters from the driver population (None / paper: the platoon config as before)
         self.drivers = drivers if drivers is not None and drivers.drawn else None
         self._draws = 0
-        self.params: CarFollowingParams = build_hdv_params(
-            drivers, cfg, batch_size, seed=seed, dtype=self.dtype
+        # hdv_source(j): the (B, n) parameters of draw j, instead of the driver population (the
+        # robust training mix, safeplatoon.mixture.PopulationMix); its `noisy` attribute says
+        # whether any draw may carry noise
+        self._source = hdv_source
+        self.params: CarFollowingParams = (
+            build_hdv_params(drivers, cfg, batch_size, seed=seed, dtype=self.dtype)
+            if hdv_source is None
+            else hdv_source(0)
         )
         self._s_init: Tensor | None = None
         self.cav_idx = torch.tensor(cfg.cavs, dtype=torch.long)  # vehicle indices 1..n
@@ -80,7 +88,9 @@ class PlatoonSimulator:
         self.is_cav = is_cav  # over followers (column i-1)
         self.first_cav = cfg.first_cav
         self._noisy = bool((self.params.noise_std[..., ~is_cav] > 0).any())
-        if self.drivers is not None:
+        if hdv_source is not None:
+            self._noisy = bool(getattr(hdv_source, "noisy", True))
+        if self.drivers is not None or hdv_source is not None:
             self._s_init = self._drawn_equilibrium_spacing(self.params)
         self.state = self.equilibrium()
 
@@ -94,25 +104,29 @@ class PlatoonSimulator:
     def redraw(self, mask: Tensor | None = None) -> None:
         """New drivers for every environment (or those where ``mask (B,)`` is True); a no-op
         unless the driver population draws parameters."""
-        if self.drivers is None:
+        if self.drivers is None and self._source is None:
             return
         self._draws += 1
-        new = build_hdv_params(
-            self.drivers, self.cfg, self.B, seed=self.seed, draw=self._draws, dtype=self.dtype
-        )
+        if self._source is not None:
+            new = self._source(self._draws)
+        else:
+            assert self.drivers is not None
+            new = build_hdv_params(
+                self.drivers, self.cfg, self.B, seed=self.seed, draw=self._draws, dtype=self.dtype
+            )
         self.params = new if mask is None else select_rows(mask, new, self.params)
         self._s_init = self._drawn_equilibrium_spacing(self.params)
 
     def drivers_state(self) -> dict[str, object]:
         """The drawn drivers and the draw counter (to resume a run exactly; empty for paper/noisy)."""
-        if self.drivers is None:
+        if self.drivers is None and self._source is None:
             return {}
         p = self.params
         return {"draws": self._draws, "kind": p.kind.clone(), "noise_std": p.noise_std.clone(),
                 "values": {k: t.clone() for k, t in p.values.items()}}
 
     def load_drivers_state(self, sd: dict[str, object]) -> None:
-        if self.drivers is None or not sd:
+        if (self.drivers is None and self._source is None) or not sd:
             return
         self._draws = int(sd["draws"])  # type: ignore[call-overload]
         self.params = CarFollowingParams(sd["kind"], dict(sd["values"]), sd["noise_std"])  # type: ignore[arg-type, call-overload]
@@ -173,7 +187,11 @@ class PlatoonSimulator:
         ov = scenario.override(st.k, st.v)
         if ov is not None:
             veh, on, acc = ov
-            a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
+            if isinstance(veh, Tensor):  # one vehicle per environment (B,)
+                rows = torch.arange(self.B)
+                a[rows, veh - 1] = torch.where(on, acc, a[rows, veh - 1])
+            else:
+                a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
         return a.clamp(self.cfg.a_min, self.cfg.a_max)
 
     def step(self, u_cav: Tensor, scenario: Scenario) -> PlatoonState:
