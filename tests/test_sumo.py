@@ -11,9 +11,9 @@ import sys
 
 import pytest
 import torch
-from safeplatoon.commands.simulate import metrics_to_json, trajectory_rows
 
 from safeplatoon.backends import sumo as sb
+from safeplatoon.commands.simulate import metrics_to_json, trajectory_rows
 from safeplatoon.config import Config, ConfigError, build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.rollout import RunResult, run

@@ -20,7 +20,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .backends.sumo_config import SumoConfig
+from .baselines import LinearConfig
 from .drivers import DriversConfig, V2VConfig
+from .train_mix import TrainMixConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
@@ -138,6 +140,9 @@ class ScenarioConfig(_Strict):
     vehicle: int | None = Field(None, ge=0)  # disturbed vehicle (brake: 0 = head)
     period: float | None = Field(None, gt=0)  # s (sine)
     trace: str | None = None  # CSV of a recorded head-vehicle velocity (replay)
+    # sine reading [SPEC section 2 note]: "sin" a_0 = A sin(2 pi t / T) (today's, raises the head's
+    # mean speed by A T / (2 pi)); "cos" a_0 = A cos(2 pi t / T), v_0 oscillates around v*
+    sine_phase: Literal["sin", "cos"] = "sin"
     head_noise_std: float = Field(0.2, ge=0)  # [paper Sec. IV-A] training: std of v_0 noise
 
 
@@ -383,6 +388,8 @@ class Config(_Strict):
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
     v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
     sumo: SumoConfig = SumoConfig()  # SUMO backend (safeplatoon.backends.sumo_config)
+    linear: LinearConfig = LinearConfig()  # classical CTH-ACC baseline (safeplatoon.baselines)
+    train_mix: TrainMixConfig = TrainMixConfig()  # RL training disturbances (safeplatoon.train_mix)
     safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
     conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
     mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training
