@@ -1,0 +1,264 @@
+r"""CAV barrier functions for the safety layer: the paper's ``h = s - tau v`` and a braking-aware
+barrier that keeps the CAV constraint feasible for the discrete-time dynamics as simulated.
+
+Both return one CAV constraint row in the layer's form (paper Eq. cbf_CAV, SPEC.md section 6)
+
+.. math::  L_f + L_g u + \gamma h \ge 0 , \qquad u \in [a_{min}, a_{max}] ,
+
+as ``(h, Lf, Lg)``: :func:`paper_cav_row` and :func:`braking_cav_row` share one signature,
+:data:`CAV_ROWS` maps the name (``"paper"``, ``"braking"``) to the function.
+
+Dynamics (:mod:`safeplatoon.simulator`, forward Euler with clip and velocity floor), for the ego
+CAV (spacing ``s``, velocity ``v``, command ``u``) behind the vehicle ahead (velocity ``v_l``,
+acceleration ``a_l``)::
+
+    s'   = s + dt (v_l - v)                       # the OLD velocities: s' does not depend on u
+    v'   = max(0, v + dt clip(u, a_min, a_max))
+    v_l' = max(0, v_l + dt a_l)
+
+1. The paper's barrier
+----------------------
+``h = s - tau v``, ``L_f h = v_l - v``, ``L_g h = -tau``. Under Euler without the floor,
+``h(x') = h + dt (L_f + L_g u)`` exactly, so its row is the discrete-time condition
+``h(x') >= (1 - gamma dt) h(x)``. It ignores the actuator limit: at ``u = a_min`` the row reads
+``(v_l - v) + tau b_e + gamma h >= 0`` (``b_e = |a_min|``), which fails at every state with
+``h < ((v - v_l) - tau b_e) / gamma``: e.g. ``h = 0`` and a closing speed above
+``tau b_e = 1.5 m/s``. Then no admissible ``u`` satisfies it and the layer relaxes it.
+
+2. The braking barrier
+----------------------
+*Worst-case continuation.* From ``x = (s, v, v_l)`` let the vehicle ahead brake at
+``b_l = lead_brake`` and the ego at ``b_e = |a_min|`` from this step on, under the simulator's
+update::
+
+    w_m = max(0, v_l - m b_l dt),   e_m = max(0, v - m b_e dt),
+    s_m = s + dt sum_{i<m} (w_i - e_i),                        m = 0, 1, 2, ...
+
+(``max(0, max(0, a) - c) = max(0, a - c)`` for ``c >= 0``, so the floored Euler recursion is this
+closed form). Define
+
+.. math::  h_B(x) = \min_{m \ge 0} \big(s_m - \tau e_m\big) = s - S_B(v, v_l) .
+
+The minimum is over a finite set: once both velocities are 0 (``m >= K = max(ceil(v / (b_e dt)),
+ceil(v_l / (b_l dt)))``) every term equals the last, so ``m = 0..K`` suffice; the code takes a
+horizon of ``K + 1`` steps from the data (no velocity cap is assumed) and one ``cumsum``. ``s``
+enters every term with coefficient 1, so ``S_B(v, v_l) = -min_m (s_m - s - tau e_m)`` is the
+spacing the barrier needs (:func:`braking_spacing`), and ``L_f``, ``L_g`` below do not depend on
+``s``, like the paper's.
+
+Properties (each proven here, each tested in ``tests/test_barriers.py``):
+
+(P1) ``h_B <= h``: the ``m = 0`` term is ``s - tau v = h``. So ``h_B >= 0`` implies the paper's
+     ``h >= 0``, hence ``s >= tau v >= 0``.
+(P2) *Monotonicity.* ``w_m`` is non-decreasing in ``v_l`` and ``e_m`` non-decreasing in ``v``, so
+     every term is non-decreasing in ``v_l`` and non-increasing in ``v``; so is ``h_B``.
+(P3) *Suffix.* Along the worst-case trajectory, the state one step on is
+     ``x_1 = (s_1, e_1, w_1)`` (``e_1 = max(0, v + dt a_min)``: the ego applies ``u = a_min``,
+     an admissible input because ``b_e = |a_min|``), and its own continuation is the suffix
+     ``m >= 1`` of ``x``'s. Hence ``h_B(x_1) = min_{m >= 1} (...) >= h_B(x)``.
+(P4) *Concavity in u.* Fix ``x`` and the worst-case ``v_l' = w_1``; let
+     ``phi(u) = h_B(s', max(0, v + dt u), w_1)``. Each term of ``phi`` is
+     ``const - dt sum_{i<m} max(0, v + dt u - i b_e dt) - tau max(0, v + dt u - m b_e dt)``:
+     a constant minus non-negative combinations of convex functions of ``u``, so concave; the
+     minimum of concave functions is concave. By (P2) ``phi`` is non-increasing, and strictly
+     decreasing between ``a_min`` and ``a_max`` (``tau > 0``, ``v' (a_max) > v'(a_min) >= 0``:
+     the minimising term at ``a_min`` strictly decreases), so the slope below is ``< 0``.
+
+*One-step (discrete-time) CBF condition*, the role the Lie derivatives play in continuous time:
+
+.. math::  h_B(x_{k+1}) \ge (1 - \gamma\,dt)\, h_B(x_k), \qquad 0 \le \gamma\,dt \le 1 .
+
+By (P2) the worst case over ``a_l >= -b_l`` is ``v_l' = w_1``, i.e. ``h_B(x_{k+1}) >= phi(u)``. By
+(P4) the chord of ``phi`` through ``u = a_min`` and ``u = a_max``,
+``c(u) = phi(a_min) + slope (u - a_min)``, ``slope = (phi(a_max) - phi(a_min)) / (a_max - a_min)``,
+is below ``phi`` on ``[a_min, a_max]`` and exact at ``a_min`` (the tightest line through
+``(a_min, phi(a_min))`` that stays below ``phi``). The linear row ``c(u) >= (1 - gamma dt) h_B(x)``
+is, divided by ``dt``, the layer's form with
+
+.. math::  h = h_B(x), \quad L_g = \mathrm{slope} / dt < 0, \quad
+           L_f = (c(0) - h_B(x)) / dt = (\phi(a_{min}) - a_{min}\,\mathrm{slope} - h_B(x)) / dt .
+
+*Feasibility with ``u >= a_min`` at every state inside the set.* ``phi(a_min) = h_B(x_1) >= h_B(x)``
+by (P3), so at ``u = a_min`` the row's value is ``(phi(a_min) - h_B(x)) / dt + gamma h_B(x) >= 0``
+whenever ``h_B(x) >= 0`` and ``gamma >= 0`` (no ``gamma dt <= 1`` needed for this). Since
+``L_g < 0`` the row only bounds ``u`` from above, so the layer's exact relaxation
+``delta = max(0, -(L_f + L_g a_min + gamma h))`` is 0 at every state of the set.
+
+*Forward invariance.* For any ``u`` in ``[a_min, a_max]`` satisfying the row (a command above
+``a_max`` is clipped to ``a_max``, where the row, non-increasing in ``u``, also holds) and any
+``a_l >= -b_l``: ``h_B(x_{k+1}) >= phi(u) >= c(u) >= (1 - gamma dt) h_B(x_k) >= 0``, and so
+``h(x_{k+1}) >= h_B(x_{k+1}) >= 0`` by (P1). Needs ``gamma dt <= 1``: for ``gamma dt > 1`` the row
+admits ``h_B(x_{k+1}) < 0``; the layer must use ``min(gamma, 1 / dt)`` (:func:`cap_gamma`).
+
+Assumptions of the proof (nothing else): ``v, v_l >= 0`` (the simulator's floor); the vehicle
+ahead brakes no harder than ``lead_brake``: ``v_l(k+1) >= max(0, v_l(k) - lead_brake dt)``
+(automatic for an acceleration-driven vehicle when ``lead_brake >= |a_min|``; a velocity-driven
+head, e.g. the training disturbance ``v* + w_t``, may violate it); the ego applies the row's
+``u`` with the state measured exactly; exact arithmetic (floating point leaves residuals of a few
+ulps, below the layer's ``relax_tol``).
+
+*Cases.* ``v_l >= v`` with ``b_l = b_e``: the increments ``s_{m+1} - tau e_{m+1} - (s_m - tau e_m)
+= dt (w_m - e_m) - tau (e_{m+1} - e_m)`` are ``>= 0``, so ``h_B = h`` (no extra gap, in particular
+at the equilibrium ``v = v_l``). ``b_l > b_e`` (``lead_brake > |a_min|``): ``h_B < h`` even at
+``v = v_l`` (roughly ``v^2 / 2 (1/b_e - 1/b_l)`` more spacing). ``b_l < b_e``: ``h_B = h`` for mild
+closing speeds as well. Vehicle ahead standing (``v_l = 0``, ``tau >= dt``): with
+``m* = max(0, ceil((v - tau b_e) / (b_e dt)))``, ``h_B = s - dt (m* v - b_e dt m* (m* - 1) / 2)
+- tau (v - m* b_e dt)`` (the discrete analogue of ``s - v^2 / (2 b_e) - tau^2 b_e / 2``).
+
+3. How the HDV constraints combine
+----------------------------------
+The HDV candidates keep the paper's form ``h_suf,i = h_i - k sum_{j in S_i} h_j`` with the PAPER
+``h_j`` of the CAVs ahead: (a) it keeps ``h_suf`` a linear form of the state, which the conformal
+margin ``E_con = C |c_1|' 1 + C |c_1|' |g| 1`` and the tested Lie derivatives
+(``L_g h_suf u = + tau k sum u_j``) rely on; (b) the reduced-order argument only needs ``h_j >= 0``
+for the CAVs ahead (``h_suf,i >= 0`` and ``h_j >= 0`` give ``h_i >= k sum h_j >= 0``), and
+``h_j >= h_B,j >= 0`` now holds at every step without relaxation; (c) at equilibrium with
+``b_l = b_e`` the two barriers coincide, so nothing changes there. The HDV rows keep their slack;
+only the CAV rows are hard, and the braking row is the one that is never infeasible inside the set.
+
+References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
+Programs for Safety Critical Systems", IEEE TAC 62(8), 2017 (the adaptive-cruise-control barrier
+with the braking distance, compatible with the input bound); A. Alan, T. G. Molnar, A. D. Ames,
+G. Orosz, "On the Safety of Connected Cruise Control: Analysis and Synthesis with Control Barrier
+Functions", 2023 (safety charts of car-following safety measures). Neither treats forward Euler
+with the velocity floor or the cooperative mixed-platoon layer; the construction above does.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Protocol
+
+import torch
+from torch import Tensor
+
+BARRIERS = ("paper", "braking")
+MAX_HORIZON = 100_000  # steps of the worst-case continuation; more means absurd velocities
+
+
+class CAVRow(NamedTuple):
+    """One CAV constraint row ``Lf + Lg u + gamma h >= 0`` (tensors of the inputs' shape)."""
+
+    h: Tensor
+    Lf: Tensor
+    Lg: Tensor
+
+
+class CAVRowFn(Protocol):
+    def __call__(
+        self, s: Tensor, v: Tensor, v_l: Tensor, *, tau: float, a_min: float, a_max: float,
+        lead_brake: float, dt: float,
+    ) -> CAVRow: ...
+
+
+def _check(tau: float, a_min: float, a_max: float | None, lead_brake: float, dt: float) -> None:
+    for name, val, ok, allowed in (
+        ("tau", tau, tau > 0, "> 0"),
+        ("a_min", a_min, a_min < 0, "< 0"),
+        ("lead_brake", lead_brake, lead_brake > 0, "> 0"),
+        ("dt", dt, dt > 0, "> 0"),
+    ):
+        if not (math.isfinite(val) and ok):
+            raise ValueError(f"field '{name}': got {val!r}; allowed: finite {allowed}")
+    if a_max is not None and not (math.isfinite(a_max) and a_max > 0):
+        raise ValueError(f"field 'a_max': got {a_max!r}; allowed: finite > 0")
+
+
+def _horizon(v_e: Tensor, v_l: Tensor, b_e: float, b_l: float, dt: float) -> int:
+    """``K + 1`` with ``K`` the step by which both continuations have stopped (every term of the
+    minimum is constant from ``K`` on); refuses negative or non-finite velocities."""
+    if v_e.numel() == 0:
+        return 1
+    hi_e, hi_l, lo = torch.stack(
+        [v_e.amax(), v_l.amax(), torch.minimum(v_e.amin(), v_l.amin())]
+    ).tolist()
+    if not (math.isfinite(hi_e) and math.isfinite(hi_l) and lo >= 0):
+        raise ValueError("field 'v': velocities must be finite and >= 0 (the simulator's floor)")
+    K = max(math.ceil(hi_e / (b_e * dt)), math.ceil(hi_l / (b_l * dt)), 0)
+    if K + 1 > MAX_HORIZON:
+        raise ValueError(f"field 'v': braking horizon {K + 1} steps exceeds {MAX_HORIZON}")
+    return K + 1
+
+
+def _offsets(v: Tensor, v_l: Tensor, *, tau: float, b_e: float, b_l: float, dt: float, M: int) -> Tensor:
+    """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` along the worst-case continuation, ``(..., M+1)``."""
+    m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
+    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
+    w = (v_l[..., None] - m * (b_l * dt)).clamp_min(0.0)
+    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
+    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
+    return D - tau * e
+
+
+def braking_spacing(
+    v: Tensor, v_l: Tensor, *, tau: float, a_min: float, lead_brake: float, dt: float
+) -> Tensor:
+    """``S_B(v, v_l)``: the spacing the braking barrier needs, ``h_B = s - S_B`` (``S_B >= tau v``)."""
+    _check(tau, a_min, None, lead_brake, dt)
+    v, v_l = torch.broadcast_tensors(v, v_l)
+    b_e = -a_min
+    M = _horizon(v, v_l, b_e, lead_brake, dt)
+    return -_offsets(v, v_l, tau=tau, b_e=b_e, b_l=lead_brake, dt=dt, M=M).amin(-1)
+
+
+def braking_h(
+    s: Tensor, v: Tensor, v_l: Tensor, *, tau: float, a_min: float, lead_brake: float, dt: float
+) -> Tensor:
+    """Braking barrier ``h_B = min_m (s_m - tau e_m)`` of the module docstring (section 2), for
+    spacing ``s``, ego velocity ``v`` and velocity ``v_l`` of the vehicle ahead (any common
+    leading shape; float64 or float32)."""
+    s, v, v_l = torch.broadcast_tensors(s, v, v_l)
+    return s - braking_spacing(v, v_l, tau=tau, a_min=a_min, lead_brake=lead_brake, dt=dt)
+
+
+def braking_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, *, tau: float, a_min: float, a_max: float,
+    lead_brake: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_B, Lf, Lg)`` of the braking barrier (module docstring, section 2): the chord of
+    ``phi(u) = h_B(x_{k+1})`` with the vehicle ahead braking at ``lead_brake``, so that
+    ``Lf + Lg u + gamma h >= 0`` implies ``h_B(x_{k+1}) >= (1 - gamma dt) h_B(x_k)``. ``Lg < 0``;
+    ``Lf`` and ``Lg`` do not depend on ``s``."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    s, v, v_l = torch.broadcast_tensors(s, v, v_l)
+    b_e, b_l = -a_min, lead_brake
+    v_hi = (v + dt * a_max).clamp_min(0.0)  # ego at a_max (s' uses the old velocities)
+    w_1 = (v_l - b_l * dt).clamp_min(0.0)  # vehicle ahead at -lead_brake
+    M = _horizon(v_hi, v_l, b_e, b_l, dt)  # v_hi >= v: covers x_k's continuation too
+    f0 = _offsets(v, v_l, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M)
+    min_all = f0.amin(-1)
+    h = s + min_all  # = braking_h(s, v, v_l), bit for bit
+    # phi(a_min) - s = min over the suffix m >= 1 (P3); phi(a_max) - s from x' = (s', v_hi, w_1)
+    phi_lo = f0[..., 1:].amin(-1)
+    phi_hi = dt * (v_l - v) + _offsets(v_hi, w_1, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M).amin(-1)
+    slope = (phi_hi - phi_lo) / (a_max - a_min)
+    Lf = (phi_lo - a_min * slope - min_all) / dt
+    return CAVRow(h, Lf, slope / dt)
+
+
+def paper_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, *, tau: float, a_min: float, a_max: float,
+    lead_brake: float, dt: float,
+) -> CAVRow:
+    """Row of the paper's barrier (Eq. cbf_CAV with the SPEC correction): ``h = s - tau v``,
+    ``Lf = v_l - v``, ``Lg = -tau``. ``a_min``, ``a_max``, ``lead_brake`` and ``dt`` are accepted
+    for the common interface and do not enter."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    s, v, v_l = torch.broadcast_tensors(s, v, v_l)
+    return CAVRow(s - tau * v, v_l - v, torch.full_like(s, -tau))
+
+
+CAV_ROWS: dict[str, CAVRowFn] = {"paper": paper_cav_row, "braking": braking_cav_row}
+
+
+def cav_row_fn(barrier: str) -> CAVRowFn:
+    """The row function of ``safety.cav_barrier`` (``"paper"`` or ``"braking"``)."""
+    if barrier not in CAV_ROWS:
+        raise ValueError(f"field 'safety.cav_barrier': got {barrier!r}; allowed: {', '.join(BARRIERS)}")
+    return CAV_ROWS[barrier]
+
+
+def cap_gamma(gamma: Tensor, dt: float) -> Tensor:
+    """``min(gamma, 1 / dt)``: the one-step condition ``h(x') >= (1 - gamma dt) h(x)`` keeps the set
+    invariant only for ``gamma dt <= 1`` (module docstring, section 2)."""
+    return gamma.clamp_max(1.0 / dt)
