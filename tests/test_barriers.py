@@ -155,20 +155,33 @@ def test_invariance_batched_random(dtype, tol):
 @settings(max_examples=200, deadline=None)
 @given(vel, vel, margin, brake)
 def test_chord_below_phi_and_exact_at_bounds(v, v_l, mar, lb):
-    """The row is the chord of phi(u) = h_B(next state, vehicle ahead at -lead_brake): below phi on
-    [a_min, a_max] (concavity), equal to it at a_min and a_max; phi is concave on a fine grid."""
+    """The row is the chord of phi(u) = h_B(next state, vehicle ahead at -lead_brake) through
+    u_0 = max(a_min, -v/dt) and a_max: below phi on [u_0, a_max] (concavity), equal to it at both
+    ends; on [a_min, u_0] phi is constant (the floor) and >= h_B; phi is concave, non-increasing."""
     s = float(braking_spacing(t(v), t(v_l), **hkw(lb))) + mar
     row = braking_cav_row(t(s), t(v), t(v_l), **kw(lb))
-    u = torch.linspace(A_MIN, A_MAX, 201, dtype=D)
+    u_0 = max(A_MIN, -v / DT)
+    u = torch.cat([torch.linspace(A_MIN, u_0, 41, dtype=D), torch.linspace(u_0, A_MAX, 201, dtype=D)])
     B = u.numel()
     s1, v1, vl1 = sim_step(t([s] * B), t([v] * B), t([v_l] * B), u, torch.full((B,), -lb, dtype=D))
     phi = braking_h(s1, v1, vl1, **hkw(lb))
     chord = row.h + DT * (row.Lf + row.Lg * u)
-    assert (chord <= phi + TOL).all()
-    assert abs(float(chord[0] - phi[0])) <= TOL and abs(float(chord[-1] - phi[-1])) <= TOL
-    second = phi[2:] - 2 * phi[1:-1] + phi[:-2]
-    assert (second <= TOL).all()  # concave
+    lo, hi = phi[:41], phi[41:]
+    assert (lo == lo[0]).all() and float(lo[0]) >= float(row.h) - TOL
+    assert (chord[41:] <= hi + TOL).all()
+    assert abs(float(chord[41] - hi[0])) <= TOL and abs(float(chord[-1] - hi[-1])) <= TOL
+    assert (hi[2:] - 2 * hi[1:-1] + hi[:-2] <= TOL).all()  # concave (uniform grid)
     assert (phi[1:] <= phi[:-1] + TOL).all()  # non-increasing in u
+
+
+@settings(max_examples=100, deadline=None)
+@given(vel, margin, brake, st.floats(0.0, 1.0 / DT))
+def test_standing_ego_may_stay_standing(v_l, mar, lb, gamma):
+    """At v = 0 inside the set, u = 0 satisfies the row (the pivot u_0 = 0; a chord through a_min
+    would demand braking at standstill when h_B is small)."""
+    s = float(braking_spacing(t(0.0), t(v_l), **hkw(lb))) + mar
+    row = braking_cav_row(t(s), t(0.0), t(v_l), **kw(lb))
+    assert float(row.Lf + gamma * row.h) >= -TOL
 
 
 def _simulated_braking_min(s, v, v_l, lb, steps):

@@ -68,26 +68,35 @@ Properties (each proven here, each tested in ``tests/test_barriers.py``):
 
 .. math::  h_B(x_{k+1}) \ge (1 - \gamma\,dt)\, h_B(x_k), \qquad 0 \le \gamma\,dt \le 1 .
 
-By (P2) the worst case over ``a_l >= -b_l`` is ``v_l' = w_1``, i.e. ``h_B(x_{k+1}) >= phi(u)``. By
-(P4) the chord of ``phi`` through ``u = a_min`` and ``u = a_max``,
-``c(u) = phi(a_min) + slope (u - a_min)``, ``slope = (phi(a_max) - phi(a_min)) / (a_max - a_min)``,
-is below ``phi`` on ``[a_min, a_max]`` and exact at ``a_min`` (the tightest line through
-``(a_min, phi(a_min))`` that stays below ``phi``). The linear row ``c(u) >= (1 - gamma dt) h_B(x)``
-is, divided by ``dt``, the layer's form with
+By (P2) the worst case over ``a_l >= -b_l`` is ``v_l' = w_1``, i.e. ``h_B(x_{k+1}) >= phi(u)``.
+Let ``u_0 = max(a_min, -v / dt)``: on ``[a_min, u_0]`` the floor stops the ego within the step
+(``v' = 0``), so ``phi(u) = phi(a_min)`` there (``u_0 = a_min`` when ``v >= |a_min| dt``). By (P4)
+the chord of ``phi`` through ``u_0`` and ``a_max``,
+``c(u) = phi(u_0) + slope (u - u_0)``, ``slope = (phi(a_max) - phi(u_0)) / (a_max - u_0) < 0``,
+is below ``phi`` on ``[u_0, a_max]`` and exact at both ends (the tightest line through
+``(u_0, phi(u_0))`` that stays below ``phi`` there). (The chord through ``a_min`` instead is also
+valid but needlessly conservative at low speed: at ``v = 0`` it forbids ``u = 0`` when ``h_B`` is
+small, though standing still is safe; measured on random states of the set, its admissible
+``u`` falls short of the exact one by up to 6 m/s^2, 95th percentile 1.1.) The linear row
+``c(u) >= (1 - gamma dt) h_B(x)`` is, divided by ``dt``, the layer's form with
 
 .. math::  h = h_B(x), \quad L_g = \mathrm{slope} / dt < 0, \quad
-           L_f = (c(0) - h_B(x)) / dt = (\phi(a_{min}) - a_{min}\,\mathrm{slope} - h_B(x)) / dt .
+           L_f = (c(0) - h_B(x)) / dt = (\phi(u_0) - u_0\,\mathrm{slope} - h_B(x)) / dt .
 
-*Feasibility with ``u >= a_min`` at every state inside the set.* ``phi(a_min) = h_B(x_1) >= h_B(x)``
-by (P3), so at ``u = a_min`` the row's value is ``(phi(a_min) - h_B(x)) / dt + gamma h_B(x) >= 0``
-whenever ``h_B(x) >= 0`` and ``gamma >= 0`` (no ``gamma dt <= 1`` needed for this). Since
-``L_g < 0`` the row only bounds ``u`` from above, so the layer's exact relaxation
-``delta = max(0, -(L_f + L_g a_min + gamma h))`` is 0 at every state of the set.
+*Feasibility with ``u >= a_min`` at every state inside the set.* ``phi(u_0) = phi(a_min) = h_B(x_1)
+>= h_B(x)`` by (P3), and ``c`` decreases, so at ``u = a_min`` the row's value is
+``(c(a_min) - h_B(x)) / dt + gamma h_B(x) >= gamma h_B(x) >= 0`` whenever ``h_B(x) >= 0`` and
+``gamma >= 0`` (no ``gamma dt <= 1`` needed for this). Since ``L_g < 0`` the row only bounds ``u``
+from above, so the layer's exact relaxation ``delta = max(0, -(L_f + L_g a_min + gamma h))`` is 0
+at every state of the set.
 
-*Forward invariance.* For any ``u`` in ``[a_min, a_max]`` satisfying the row (a command above
-``a_max`` is clipped to ``a_max``, where the row, non-increasing in ``u``, also holds) and any
-``a_l >= -b_l``: ``h_B(x_{k+1}) >= phi(u) >= c(u) >= (1 - gamma dt) h_B(x_k) >= 0``, and so
-``h(x_{k+1}) >= h_B(x_{k+1}) >= 0`` by (P1). Needs ``gamma dt <= 1``: for ``gamma dt > 1`` the row
+*Forward invariance.* Let ``h_B(x_k) >= 0``, ``a_l >= -b_l``, and ``u`` in ``[a_min, a_max]``
+satisfy the row (a command above ``a_max`` is clipped to ``a_max``, where the row, non-increasing
+in ``u``, also holds). If ``u >= u_0``: ``h_B(x_{k+1}) >= phi(u) >= c(u) >= (1 - gamma dt)
+h_B(x_k)``. If ``u < u_0``: ``h_B(x_{k+1}) >= phi(u) = phi(a_min) >= h_B(x_k) >= (1 - gamma dt)
+h_B(x_k)``. Either way ``h_B(x_{k+1}) >= 0`` and ``h(x_{k+1}) >= h_B(x_{k+1}) >= 0`` by (P1).
+(Outside the set the row certifies nothing on ``[a_min, u_0)``, where ``c`` lies above ``phi``;
+there the layer relaxes anyway.) Needs ``gamma dt <= 1``: for ``gamma dt > 1`` the row
 admits ``h_B(x_{k+1}) < 0``; the layer must use ``min(gamma, 1 / dt)`` (:func:`cap_gamma`).
 
 Assumptions of the proof (nothing else): ``v, v_l >= 0`` (the simulator's floor); the vehicle
@@ -216,7 +225,8 @@ def braking_cav_row(
     lead_brake: float, dt: float,
 ) -> CAVRow:
     """Row ``(h_B, Lf, Lg)`` of the braking barrier (module docstring, section 2): the chord of
-    ``phi(u) = h_B(x_{k+1})`` with the vehicle ahead braking at ``lead_brake``, so that
+    ``phi(u) = h_B(x_{k+1})`` (the vehicle ahead braking at ``lead_brake``) through ``u_0 =
+    max(a_min, -v / dt)`` and ``a_max``, so that inside the set
     ``Lf + Lg u + gamma h >= 0`` implies ``h_B(x_{k+1}) >= (1 - gamma dt) h_B(x_k)``. ``Lg < 0``;
     ``Lf`` and ``Lg`` do not depend on ``s``."""
     _check(tau, a_min, a_max, lead_brake, dt)
@@ -228,11 +238,13 @@ def braking_cav_row(
     f0 = _offsets(v, v_l, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M)
     min_all = f0.amin(-1)
     h = s + min_all  # = braking_h(s, v, v_l), bit for bit
-    # phi(a_min) - s = min over the suffix m >= 1 (P3); phi(a_max) - s from x' = (s', v_hi, w_1)
+    # phi(a_min) - s = min over the suffix m >= 1 (P3) = phi(u_0) - s: on [a_min, u_0] the floor
+    # stops the ego within the step; phi(a_max) - s from x' = (s', v_hi, w_1)
+    u_0 = (-v / dt).clamp_min(a_min)
     phi_lo = f0[..., 1:].amin(-1)
     phi_hi = dt * (v_l - v) + _offsets(v_hi, w_1, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M).amin(-1)
-    slope = (phi_hi - phi_lo) / (a_max - a_min)
-    Lf = (phi_lo - a_min * slope - min_all) / dt
+    slope = (phi_hi - phi_lo) / (a_max - u_0)
+    Lf = (phi_lo - u_0 * slope - min_all) / dt
     return CAVRow(h, Lf, slope / dt)
 
 
