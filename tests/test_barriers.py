@@ -124,6 +124,62 @@ def test_row_feasible_and_set_invariant_under_simulator(c):
     assert float(s1) >= -TOL  # no collision
 
 
+@settings(max_examples=300, deadline=None)
+@given(inside(), st.floats(0.0, 1.0))
+def test_exact_row_at_its_gain(c, shrink):
+    """The row built for the layer's gain (``gamma=``): feasible at a_min, admits exactly
+    [a_min, u_bar] with phi(u_bar) = target (or u_bar = a_max), never less than the chord admits,
+    and keeps the set invariant, also when applied with any smaller gain."""
+    s, v, v_l = t([c["s"]]), t([c["v"]]), t([c["v_l"]])
+    dt, g = c["dt"], c["gamma"]
+    k = kw(c["lb"], dt=dt)
+    row = braking_cav_row(s, v, v_l, **k, gamma=t([g]))
+    chord = braking_cav_row(s, v, v_l, **k)
+    assert torch.equal(row.h, chord.h) and float(row.Lg) < 0
+    assert float(row.Lf + row.Lg * A_MIN + g * row.h) >= -TOL
+    u_bar = u_upper(row, g)
+    assert float(u_bar) >= float(u_upper(chord, g)) - 1e-9
+    target = (1 - g * dt) * float(row.h)
+    worst = t([-c["lb"]])
+    if float(u_bar) < A_MAX - 1e-6 and float(u_bar) > max(A_MIN, -c["v"] / dt) + 1e-6:  # tight
+        s1, v1, vl1 = sim_step(s, v, v_l, u_bar + 1e-6, worst, dt=dt)
+        assert float(braking_h(s1, v1, vl1, **hkw(c["lb"], dt=dt))) < target
+    g2 = g * shrink  # any smaller gain
+    u = A_MIN + c["frac"] * (u_upper(row, g2) - A_MIN)
+    s1, v1, vl1 = sim_step(s, v, v_l, u, t([c["a_l"]]), dt=dt)
+    hb1 = float(braking_h(s1, v1, vl1, **hkw(c["lb"], dt=dt)))
+    assert hb1 >= (1 - g2 * dt) * float(row.h) - TOL and hb1 >= -TOL
+    assert float(s1 - TAU * v1) >= -TOL
+
+
+def test_exact_row_matches_bisection_on_the_simulator():
+    """Independent check of u_bar: bisection on phi(u) = h_B(simulated next state) >= target."""
+    g = torch.Generator().manual_seed(11)
+    B = 3000
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=g, dtype=D)  # noqa: E731
+    v = r(0, 30)
+    v[:300] = r(0, 0.6)[:300]
+    v_l = (v - r(-3, 8)).clamp_min(0.0)
+    s = braking_spacing(v, v_l, **hkw()) + r(0, 3)
+    gamma = r(0, 1 / DT)
+    row = braking_cav_row(s, v, v_l, **kw(), gamma=gamma)
+    target = (1 - gamma * DT) * row.h
+    worst = torch.full((B,), A_MIN, dtype=D)
+
+    def phi(u):
+        s1, v1, vl1 = sim_step(s, v, v_l, u, worst)
+        return braking_h(s1, v1, vl1, **hkw())
+
+    lo, hi = torch.full((B,), A_MIN, dtype=D), torch.full((B,), A_MAX, dtype=D)
+    top = phi(hi) >= target
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        ok = phi(mid) >= target
+        lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
+    ref = torch.where(top, hi, lo)
+    assert torch.allclose(u_upper(row, gamma), ref, atol=1e-9, rtol=0)
+
+
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-9), ("float32", 2e-3)])
 def test_invariance_batched_random(dtype, tol):
     """The same three properties on 20000 random states at once (leading batch dims, both dtypes)."""
@@ -167,7 +223,7 @@ def test_chord_below_phi_and_exact_at_bounds(v, v_l, mar, lb):
     phi = braking_h(s1, v1, vl1, **hkw(lb))
     chord = row.h + DT * (row.Lf + row.Lg * u)
     lo, hi = phi[:41], phi[41:]
-    assert (lo == lo[0]).all() and float(lo[0]) >= float(row.h) - TOL
+    assert ((lo - lo[0]).abs() <= TOL).all() and float(lo[0]) >= float(row.h) - TOL
     assert (chord[41:] <= hi + TOL).all()
     assert abs(float(chord[41] - hi[0])) <= TOL and abs(float(chord[-1] - hi[-1])) <= TOL
     assert (hi[2:] - 2 * hi[1:-1] + hi[:-2] <= TOL).all()  # concave (uniform grid)

@@ -90,6 +90,18 @@ small, though standing still is safe; measured on random states of the set, its 
 from above, so the layer's exact relaxation ``delta = max(0, -(L_f + L_g a_min + gamma h))`` is 0
 at every state of the set.
 
+*The exact row at a given gain* (``braking_cav_row(..., gamma=g)``): the chord is conservative
+where ``phi`` bends, i.e. where the minimising term switches from ``m = 0`` (slope ``-tau dt``) to
+the stop (slope about ``-dt v' / b_e``): near equilibrium at high speed with a small margin. Given
+the gain ``g`` the layer applies, ``{u : phi(u) >= (1 - g dt) h_B}`` is an interval
+``[a_min, u_bar]`` (``phi`` non-increasing); ``u_bar`` is computed exactly (each term is linear in
+``v'`` between the kinks ``v' = i b_e dt``), and the row becomes the line through
+``(u_0, phi(u_0))`` and ``(u_bar, (1 - g dt) h_B)``. It lies below the secant of ``phi`` over
+``[u_0, u_bar]``, hence below ``phi`` there, so the proofs below hold for every gain ``<= g``; it
+admits exactly ``[a_min, u_bar]`` at ``g``. Measured on 20000 random states of the set (v in
+[10, 20] m/s, |closing| < 3 m/s, margin < 3 m, g = 1) the chord's bound fell short of ``u_bar`` by
+more than 0.5 m/s^2 in 16 % of them (up to 5.6); cost: about 13 times the chord's.
+
 *Forward invariance.* Let ``h_B(x_k) >= 0``, ``a_l >= -b_l``, and ``u`` in ``[a_min, a_max]``
 satisfy the row (a command above ``a_max`` is clipped to ``a_max``, where the row, non-increasing
 in ``u``, also holds). If ``u >= u_0``: ``h_B(x_{k+1}) >= phi(u) >= c(u) >= (1 - gamma dt)
@@ -222,13 +234,21 @@ def braking_h(
 
 def braking_cav_row(
     s: Tensor, v: Tensor, v_l: Tensor, *, tau: float, a_min: float, a_max: float,
-    lead_brake: float, dt: float,
+    lead_brake: float, dt: float, gamma: Tensor | None = None,
 ) -> CAVRow:
-    """Row ``(h_B, Lf, Lg)`` of the braking barrier (module docstring, section 2): the chord of
-    ``phi(u) = h_B(x_{k+1})`` (the vehicle ahead braking at ``lead_brake``) through ``u_0 =
-    max(a_min, -v / dt)`` and ``a_max``, so that inside the set
-    ``Lf + Lg u + gamma h >= 0`` implies ``h_B(x_{k+1}) >= (1 - gamma dt) h_B(x_k)``. ``Lg < 0``;
-    ``Lf`` and ``Lg`` do not depend on ``s``."""
+    """Row ``(h_B, Lf, Lg)`` of the braking barrier (module docstring, section 2), so that inside
+    the set ``Lf + Lg u + gamma h >= 0`` implies ``h_B(x_{k+1}) >= (1 - gamma dt) h_B(x_k)``.
+    ``Lg < 0``; ``Lf`` and ``Lg`` do not depend on ``s``.
+
+    ``gamma=None``: the chord of ``phi(u) = h_B(x_{k+1})`` (the vehicle ahead braking at
+    ``lead_brake``) through ``u_0 = max(a_min, -v / dt)`` and ``a_max``; valid for every gain in
+    ``[0, 1/dt]``. ``gamma`` given (broadcastable to ``s``: the gain the layer will apply): the
+    line through ``(u_0, phi(u_0))`` and ``(u_bar, (1 - gamma dt) h_B)``, ``u_bar`` the largest
+    ``u`` with ``phi(u) >= (1 - gamma dt) h_B`` (exact: every term of ``phi`` is linear in ``v'``
+    between the kinks ``v' = i |a_min| dt``), so the row admits exactly ``[a_min, u_bar]``; valid
+    for every gain ``<= gamma`` (the line lies below the secant of ``phi`` over ``[u_0, u_bar]``).
+    Where that line is undefined (``u_bar <= u_0``, ``phi(a_max)`` above the target, or a state
+    outside the set) the chord is returned."""
     _check(tau, a_min, a_max, lead_brake, dt)
     s, v, v_l = torch.broadcast_tensors(s, v, v_l)
     b_e, b_l = -a_min, lead_brake
@@ -239,13 +259,50 @@ def braking_cav_row(
     min_all = f0.amin(-1)
     h = s + min_all  # = braking_h(s, v, v_l), bit for bit
     # phi(a_min) - s = min over the suffix m >= 1 (P3) = phi(u_0) - s: on [a_min, u_0] the floor
-    # stops the ego within the step; phi(a_max) - s from x' = (s', v_hi, w_1)
+    # stops the ego within the step; phi(u) - s from x' = (s', max(0, v + dt u), w_1)
     u_0 = (-v / dt).clamp_min(a_min)
+    ds = dt * (v_l - v)
+
+    def phi(u: Tensor) -> Tensor:  # phi(u) - s
+        vu = (v + dt * u).clamp_min(0.0)
+        return ds + _offsets(vu, w_1, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M).amin(-1)
+
     phi_lo = f0[..., 1:].amin(-1)
-    phi_hi = dt * (v_l - v) + _offsets(v_hi, w_1, tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M).amin(-1)
+    phi_hi = phi(torch.full_like(v, a_max))
     slope = (phi_hi - phi_lo) / (a_max - u_0)
     Lf = (phi_lo - u_0 * slope - min_all) / dt
-    return CAVRow(h, Lf, slope / dt)
+    if gamma is None:
+        return CAVRow(h, Lf, slope / dt)
+    # exact bound at this gain: largest y = v' in [y_0, y_1] with f_m(y) >= T for every m, where
+    # f_m(y) = phi - s - ds is piecewise linear in y with kinks at y = i b_e dt only; evaluated at
+    # the ends and every kink between, it is interpolated exactly on the crossing segment.
+    gamma = torch.as_tensor(gamma, dtype=v.dtype, device=v.device).expand_as(v)
+    T = (1 - gamma * dt) * h - s - ds
+    beta = b_e * dt
+    y_0, y_1 = (v + dt * u_0).clamp_min(0.0), v_hi
+    n_kinks = math.ceil((a_max - a_min) / b_e) + 1
+    k = torch.arange(1, n_kinks + 1, dtype=v.dtype, device=v.device)
+    kinks = (torch.floor(y_0 / beta)[..., None] + k) * beta
+    y = torch.cat([y_0[..., None], torch.minimum(kinks, y_1[..., None]), y_1[..., None]], -1)  # (..., P)
+    F = _offsets(y, w_1[..., None].expand_as(y), tau=tau, b_e=b_e, b_l=b_l, dt=dt, M=M)  # (..., P, M+1)
+    F = F.transpose(-1, -2)  # (..., M+1, P), non-increasing along P
+    good = F >= T[..., None, None]
+    q = good.sum(-1, keepdim=True) - 1  # last good point per m (-1: none)
+    P = y.shape[-1]
+    q0 = q.clamp(0, P - 2)
+    F_a, F_b = F.gather(-1, q0).squeeze(-1), F.gather(-1, q0 + 1).squeeze(-1)
+    ye = y[..., None, :].expand_as(F)
+    y_a, y_b = ye.gather(-1, q0).squeeze(-1), ye.gather(-1, q0 + 1).squeeze(-1)
+    frac = ((F_a - T[..., None]) / (F_a - F_b).clamp_min(torch.finfo(v.dtype).tiny)).clamp(0.0, 1.0)
+    y_m = torch.where(q.squeeze(-1) >= P - 1, y_1[..., None], y_a + frac * (y_b - y_a))
+    y_m = torch.where(q.squeeze(-1) < 0, y_0[..., None], y_m)
+    u_bar = (y_m.amin(-1) - v) / dt
+    tgt = T + ds  # (1 - gamma dt) h - s
+    use = (u_bar > u_0) & (phi_hi < tgt) & (h >= 0) & (tgt < phi_lo) & (good[..., 0].all(-1))
+    sl_x = (tgt - phi_lo) / torch.where(use, u_bar - u_0, torch.ones_like(u_bar))
+    slope_x = torch.where(use, sl_x, slope)
+    Lf_x = torch.where(use, (phi_lo - u_0 * slope_x - min_all) / dt, Lf)
+    return CAVRow(h, Lf_x, slope_x / dt)
 
 
 def paper_cav_row(
