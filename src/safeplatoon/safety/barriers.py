@@ -60,9 +60,9 @@ Properties (each proven here, each tested in ``tests/test_barriers.py``):
      ``phi(u) = h_B(s', max(0, v + dt u), w_1)``. Each term of ``phi`` is
      ``const - dt sum_{i<m} max(0, v + dt u - i b_e dt) - tau max(0, v + dt u - m b_e dt)``:
      a constant minus non-negative combinations of convex functions of ``u``, so concave; the
-     minimum of concave functions is concave. By (P2) ``phi`` is non-increasing, and strictly
-     decreasing between ``a_min`` and ``a_max`` (``tau > 0``, ``v' (a_max) > v'(a_min) >= 0``:
-     the minimising term at ``a_min`` strictly decreases), so the slope below is ``< 0``.
+     minimum of concave functions is concave. By (P2) ``phi`` is non-increasing, and
+     ``phi(a_max) < phi(u_0)`` (``u_0`` below; ``tau > 0`` and ``v'(a_max) > v'(u_0) >= 0``, so the
+     minimising term at ``u_0`` strictly decreases), so the slopes below are ``< 0``.
 
 *One-step (discrete-time) CBF condition*, the role the Lie derivatives play in continuous time:
 
@@ -76,8 +76,7 @@ the chord of ``phi`` through ``u_0`` and ``a_max``,
 is below ``phi`` on ``[u_0, a_max]`` and exact at both ends (the tightest line through
 ``(u_0, phi(u_0))`` that stays below ``phi`` there). (The chord through ``a_min`` instead is also
 valid but needlessly conservative at low speed: at ``v = 0`` it forbids ``u = 0`` when ``h_B`` is
-small, though standing still is safe; measured on random states of the set, its admissible
-``u`` falls short of the exact one by up to 6 m/s^2, 95th percentile 1.1.) The linear row
+small, though standing still is safe.) The linear row
 ``c(u) >= (1 - gamma dt) h_B(x)`` is, divided by ``dt``, the layer's form with
 
 .. math::  h = h_B(x), \quad L_g = \mathrm{slope} / dt < 0, \quad
@@ -111,17 +110,19 @@ h_B(x_k)``. Either way ``h_B(x_{k+1}) >= 0`` and ``h(x_{k+1}) >= h_B(x_{k+1}) >=
 there the layer relaxes anyway.) Needs ``gamma dt <= 1``: for ``gamma dt > 1`` the row
 admits ``h_B(x_{k+1}) < 0``; the layer must use ``min(gamma, 1 / dt)`` (:func:`cap_gamma`).
 
-Assumptions of the proof (nothing else): ``v, v_l >= 0`` (the simulator's floor); the vehicle
-ahead brakes no harder than ``lead_brake``: ``v_l(k+1) >= max(0, v_l(k) - lead_brake dt)``
-(automatic for an acceleration-driven vehicle when ``lead_brake >= |a_min|``; a velocity-driven
-head, e.g. the training disturbance ``v* + w_t``, may violate it); the ego applies the row's
-``u`` with the state measured exactly; exact arithmetic (floating point leaves residuals of a few
-ulps, below the layer's ``relax_tol``).
+Assumptions of the proof (nothing else): ``0 <= gamma dt <= 1``; ``v, v_l >= 0`` (the
+simulator's floor); the vehicle ahead brakes no harder than ``lead_brake``, i.e.
+``v_l(k+1) >= max(0, v_l(k) - lead_brake dt)`` (automatic for an acceleration-driven vehicle
+when ``lead_brake >= |a_min|``; a velocity-driven head, e.g. the training disturbance
+``v* + w_t``, may violate it); the ego applies the row's ``u`` with the state measured exactly;
+exact arithmetic (floating point leaves residuals of a few ulps, below the layer's
+``relax_tol``).
 
 *Cases.* ``v_l >= v`` with ``b_l = b_e``: the increments ``s_{m+1} - tau e_{m+1} - (s_m - tau e_m)
 = dt (w_m - e_m) - tau (e_{m+1} - e_m)`` are ``>= 0``, so ``h_B = h`` (no extra gap, in particular
 at the equilibrium ``v = v_l``). ``b_l > b_e`` (``lead_brake > |a_min|``): ``h_B < h`` even at
-``v = v_l`` (roughly ``v^2 / 2 (1/b_e - 1/b_l)`` more spacing). ``b_l < b_e``: ``h_B = h`` for mild
+``v = v_l``: ``S_B`` is about ``max(tau v, v^2 / 2 (1/b_e - 1/b_l))`` (8.58 m at 15 m/s with
+``b_l = 8``, ``b_e = 5``, against ``tau v = 4.5``). ``b_l < b_e``: ``h_B = h`` for mild
 closing speeds as well. Vehicle ahead standing (``v_l = 0``, ``tau >= dt``): with
 ``m* = max(0, ceil((v - tau b_e) / (b_e dt)))``, ``h_B = s - dt (m* v - b_e dt m* (m* - 1) / 2)
 - tau (v - m* b_e dt)`` (the discrete analogue of ``s - v^2 / (2 b_e) - tau^2 b_e / 2``).
