@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
@@ -42,11 +42,16 @@ def head_trace(phase: str, A: list[float], T: float, steps: int) -> np.ndarray:
 
 @settings(max_examples=15, deadline=None)
 @given(phase=st.sampled_from(["sin", "cos"]), A=st.floats(0.1, 4.0), T=st.floats(2.0, 30.0))
+@example(phase="cos", A=4.0, T=30.0)  # v_0 would go below 0: the simulator floors it
 def test_head_velocity_matches_the_euler_closed_form(phase: str, A: float, T: float) -> None:
     steps = 400
     v = head_trace(phase, [A, A / 2], T, steps)
     k = np.arange(steps + 1)
     for b, amp in enumerate([A, A / 2]):
+        free = euler_head_velocity(15.0, amp, T, 0.1, k, phase)
+        if free.min() < 0.0:  # the closed form ignores the velocity floor: check the floor instead
+            assert v[:, b].min() == 0.0 and (v[:, b] >= 0.0).all()
+            continue
         np.testing.assert_allclose(v[:, b], euler_head_velocity(15.0, amp, T, 0.1, k, phase), atol=1e-9)
 
 
