@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from . import threads
+from .backends import BACKENDS
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
 from .methods import METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
@@ -31,6 +32,8 @@ def cli() -> None:
 
 
 @cli.command()
+@click.option("--backend", type=click.Choice(BACKENDS), default=None,
+              help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
 @click.option("--scenario", type=click.Choice(SCENARIOS), default=None,
               help="Disturbance scenario (default: from --config, else training).")
 @click.option("--magnitude", type=float, default=None, help="Disturbance magnitude (m/s^2).")
@@ -89,6 +92,8 @@ def train(**kw: Any) -> None:
 
 
 @cli.command()
+@click.option("--backend", type=click.Choice(BACKENDS), default=None,
+              help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
 @click.option("--scenario", type=click.Choice(("brake", "hdv-accel")), required=True)
 @click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m1,m2,m5.")
 @click.option("--grid", type=click.IntRange(min=2, max=400), default=25, show_default=True,
@@ -106,6 +111,8 @@ def regions(**kw: Any) -> None:
 
 
 @cli.command()
+@click.option("--backend", type=click.Choice(BACKENDS), default=None,
+              help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
 @click.option("--out", type=str, required=True, help="Output folder.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--seed", type=click.IntRange(min=0), default=None)

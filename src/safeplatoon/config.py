@@ -385,6 +385,9 @@ class Config(_Strict):
     scenario: ScenarioConfig = ScenarioConfig()
     reward: RewardConfig = RewardConfig()
     seed: Seed = 0  # [ours] 0..2**32 - 1, a strict int
+    # [ours, issue 14] what moves the platoon: the native batched simulator or SUMO (HDVs driven by
+    # SUMO's own models, section sumo; optional extra); safeplatoon.backends.dispatch.run_backend
+    backend: Literal["native", "sumo"] = "native"
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
     v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
     sumo: SumoConfig = SumoConfig()  # SUMO backend (safeplatoon.backends.sumo_config)

@@ -80,6 +80,7 @@ from ..metrics import MetricsAccumulator, reward
 from ..models import CarFollowingParams
 from ..observation import make_observation_filter
 from ..population import derive_seed
+from ..progress import progress_bar
 from ..rollout import RunResult, Trajectory
 from ..scenarios import Scenario, make_scenario
 from ..simulator import PlatoonSimulator, PlatoonState
@@ -381,9 +382,17 @@ def run(
     record: bool = False,
     seed: int | None = None,
     envs: Iterable[int] | None = None,
+    progress: str | None = None,
 ) -> RunResult:
     """:func:`safeplatoon.rollout.run` with SUMO moving the platoon: episodes ``envs`` (default
-    all ``0..batch_size-1``) of the batch, one after the other; rows in the order of ``envs``."""
+    all ``0..batch_size-1``) of the batch, one after the other; rows in the order of ``envs``.
+
+    A controller that drives blocks of environments with different controllers
+    (:class:`~safeplatoon.evaluation.stacked.StackedController`) says which one drives
+    environment ``b`` through ``block(b)``; episode ``b`` then runs that controller alone
+    (``reset(1)``), and the statistics are joined as the stacked controller joins them (float64,
+    zeros for a counter a controller does not keep). ``progress``: label of a bar over the
+    episodes (shown on a terminal only)."""
     pc = cfg.platoon
     T = pc.steps if steps is None else steps
     seed = cfg.seed if seed is None else seed
@@ -399,12 +408,19 @@ def run(
                                      dtype=native.dtype)
     native.reset(v0=scen.initial_head_velocity())
     start = native.state
+    block = getattr(controller, "block", None)
     parts: list[_Episode] = []
+    bar = progress_bar(len(envs), progress, unit="episode", leave=False) if progress is not None else None
     with SumoPlatoon(cfg) as sim:
         for b in envs:
-            parts.append(_episode(cfg, sim, controller, scenario_row(scen, b, seed), native.params, b,
+            ctrl = block(b) if callable(block) else controller
+            parts.append(_episode(cfg, sim, ctrl, scenario_row(scen, b, seed), native.params, b,
                                   start.s[b], start.v[b], T, record, seed))
-    return _join(parts, pc.dt)
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return _join(parts, pc.dt, stacked=callable(block))
 
 
 def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenario,
@@ -465,9 +481,15 @@ def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenar
     return _Episode(metrics, controller.stats(), traj)
 
 
-def _join(parts: Sequence[_Episode], dt: float) -> RunResult:
+def _join(parts: Sequence[_Episode], dt: float, *, stacked: bool = False) -> RunResult:
     metrics = {k: torch.cat([p.metrics[k] for p in parts]) for k in parts[0].metrics}
-    stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
+    if stacked:  # as StackedController.stats: every counter of any block, float64, zeros elsewhere
+        keys = sorted({k for p in parts for k in p.stats})
+        zero = torch.zeros(1, dtype=torch.float64)
+        stats = {k: torch.cat([p.stats[k].to(torch.float64) if k in p.stats else zero for p in parts])
+                 for k in keys}
+    else:
+        stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
     traj = None
     if parts[0].traj is not None:
         traj = _cat_traj([p.traj for p in parts if p.traj is not None], dt)
@@ -492,7 +514,14 @@ def merge_results(parts: Sequence[RunResult]) -> RunResult:
     if not parts:
         raise ValueError("merge_results needs at least one part")
     metrics = {k: torch.cat([p.metrics[k] for p in parts]) for k in parts[0].metrics}
-    stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
+    keys = sorted({k for p in parts for k in p.stats})
+    rows = [len(next(iter(p.metrics.values()))) for p in parts]
+    if all(set(p.stats) == set(keys) for p in parts):
+        stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
+    else:  # parts of a stacked run holding different blocks: joined as the stacked controller does
+        f64 = torch.float64
+        stats = {k: torch.cat([p.stats[k].to(f64) if k in p.stats else torch.zeros(n, dtype=f64)
+                               for p, n in zip(parts, rows, strict=True)]) for k in keys}
     traj = None
     if parts[0].trajectory is not None:
         trs = [p.trajectory for p in parts]

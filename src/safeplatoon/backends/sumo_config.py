@@ -63,6 +63,10 @@ class SumoConfig(BaseModel):
     # [ours] extra vType attributes of every HDV, written as given (e.g. EIDM's "sigmaleader");
     # the mapped attributes of the module docstring cannot be overridden here
     hdv_type_params: dict[str, float] = {}
+    # [ours] Ray tasks a batch of SUMO episodes is split into (libsumo: one simulation per process);
+    # 1 = every episode in this process. Results do not depend on it (episode b depends only on
+    # (cfg, seed, b)); safeplatoon.backends.dispatch
+    workers: int = Field(1, ge=1, le=256)
 
     @field_validator("hdv_type_params")
     @classmethod

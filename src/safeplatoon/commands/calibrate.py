@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from ..backends.dispatch import with_backend
 from ..config import ConfigError, resolve_config
 from ..conformal.calibrate import fit_predictor, plot_conformal
 from ..conformal.config import QUICK
@@ -23,11 +24,12 @@ def calibrate_command(
     controller: str,
     checkpoint: str | None,
     quick: bool,
+    backend: str | None = None,
 ) -> None:
     """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
     ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
     quick_flags = {f"conformal.{k}": v for k, v in QUICK.items()} if quick else {}
-    cfg = resolve_config(config_file, seed=seed, **quick_flags)
+    cfg = with_backend(resolve_config(config_file, seed=seed, **quick_flags), backend, predictor=False)
     ccfg = cfg.conformal
     ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
     vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from ..backends.dispatch import with_backend
 from ..config import Config, ConfigError, resolve_config
 from ..controllers import Controller
 from ..evaluation.controllers import make_controller
@@ -40,8 +41,9 @@ def regions_command(
     steps: int | None,
     config_file: str | None,
     out: str,
+    backend: str | None = None,
 ) -> None:
-    cfg = resolve_config(config_file, **{"platoon.steps": steps})
+    cfg = with_backend(resolve_config(config_file, **{"platoon.steps": steps}), backend)
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)

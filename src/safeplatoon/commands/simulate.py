@@ -8,12 +8,13 @@ from typing import Any
 
 import torch
 
+from ..backends.dispatch import run_backend, with_backend
 from ..config import Config, ConfigError, parse_cavs, resolve_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
 from ..methods import METHOD_IDS, get_method
 from ..metrics import cbf_h
-from ..rollout import RunResult, run
+from ..rollout import RunResult
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -63,7 +64,7 @@ def simulate_command(
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
-    animate: bool = False,
+    animate: bool = False, backend: str | None = None,
 ) -> None:
     cfg = resolve_config(
         config_file,
@@ -76,6 +77,7 @@ def simulate_command(
             "safety.mode": safety,
         },
     )
+    cfg = with_backend(cfg, backend)  # refuses a missing SUMO extra / bad sumo section now
     sc = cfg.safety
     own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):
@@ -95,11 +97,13 @@ def simulate_command(
     check_output_folder(out_dir)
     # ---- the config is validated; run() refuses a bad scenario (e.g. a replay trace) before its
     # first step, and nothing is written before it returns
-    res = run(cfg, ctrl, batch_size=1, record=True)
+    res = run_backend(cfg, ctrl, batch_size=1, record=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))
     metrics = metrics_to_json(res)
     metrics.update({"controller": controller, "scenario": cfg.scenario.name, "steps": cfg.platoon.steps})
+    if cfg.backend != "native":
+        metrics["backend"] = f"{cfg.backend} ({cfg.sumo.hdv_model} HDVs)"
     metrics["safety"] = safety_mode
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from ..backends.dispatch import require_native
 from ..config import ConfigError, build_config, resolve_config
 from ..io import check_output_folder
 from ..marl.checkpoint import load_checkpoint
@@ -57,6 +58,7 @@ def train_command(
         cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
         mcfg = cfg.mappo
         run_seed = cfg.seed
+    require_native(cfg, "train")
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),
     # which refuses a bad layout or predictor file, before it creates or writes anything in out
     path = train(cfg, mcfg, method, run_seed, out_dir, resume=resume, progress=progress)

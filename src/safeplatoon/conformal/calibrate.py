@@ -20,10 +20,10 @@ import torch
 from torch import Tensor
 
 from .. import __version__
+from ..backends.dispatch import run_backend
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..plotting import draw_conformal
-from ..rollout import run
 from ..seeding import torch_generator
 from ..threads import limited
 from ..view import CAVView, Layout
@@ -291,7 +291,7 @@ def bound_trace(
     """Closed-loop run of one platoon under ``scenario``: ``C`` per step and CAV, the scores ``R``
     and whether they were covered, with the predictor as configured (static or adaptive)."""
     probe = _Probe(controller, pred)
-    res = run(
+    res = run_backend(
         cfg.model_copy(update={"scenario": scenario}),
         probe,
         batch_size=1,

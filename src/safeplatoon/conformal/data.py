@@ -27,9 +27,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..backends.dispatch import run_backend
 from ..config import Config
 from ..controllers import Controller
-from ..rollout import run
 from ..simulator import PlatoonState
 from ..view import KIND_CAV, CAVView, Layout, make_view
 from .config import ConformalConfig
@@ -156,7 +156,8 @@ def collect_rollouts(
     T = (ccfg.steps or cfg.platoon.steps) if steps is None else steps
     seed = (ccfg.seed if ccfg.seed is not None else cfg.seed) if seed is None else seed
     run_cfg = cfg.model_copy(update={"scenario": ccfg.scenario})
-    res = run(run_cfg, controller, batch_size=E, steps=T, record=True, seed=seed, progress="collect rollouts")
+    res = run_backend(run_cfg, controller, batch_size=E, steps=T, record=True, seed=seed,
+                      progress="collect rollouts")
     tr = res.trajectory
     assert tr is not None
     a_last = torch.cat([torch.zeros_like(tr.a[:1]), tr.a[:-1]], dim=0)

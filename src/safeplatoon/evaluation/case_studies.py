@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..backends.dispatch import run_backend
 from ..config import Config
 from ..controllers import Controller
 from ..metrics import cbf_h
 from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
-from ..rollout import RunResult, run
+from ..rollout import RunResult
 from ..scenarios import make_scenario
 from .stacked import StackedController
 
@@ -80,7 +81,7 @@ def run_case(cfg: Config, scenario: str, controllers: dict[str, Controller], foc
     C = len(controllers)
     scen = make_scenario(scfg, cfg.platoon, C)
     stacked = StackedController(list(controllers.values()), [1] * C)
-    res = run(cfg, stacked, batch_size=C, scenario=scen, record=True)
+    res = run_backend(cfg, stacked, batch_size=C, scenario=scen, record=True)
     return CaseStudy(scenario, list(controllers), res, focus, cfg.platoon.tau)
 
 

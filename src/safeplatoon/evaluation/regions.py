@@ -20,10 +20,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..backends.dispatch import run_backend
 from ..config import Config, ConfigError
 from ..controllers import Controller
 from ..plotting import SafeSet, draw_regions
-from ..rollout import run
 from ..scenarios import make_scenario
 from .stacked import StackedController
 
@@ -102,7 +102,7 @@ def safety_regions(
     B = C * cells
     scen = make_scenario(scfg, cfg.platoon, B, magnitude=mag, duration=dur)
     stacked = StackedController(list(controllers.values()), [cells] * C)
-    res = run(cfg, stacked, batch_size=B, scenario=scen, progress=f"regions {scenario} ({B} runs)")
+    res = run_backend(cfg, stacked, batch_size=B, scenario=scen, progress=f"regions {scenario} ({B} runs)")
     safe = ~res.metrics["collision"]
     relaxed = res.stats.get("relaxed_steps", torch.zeros(B))
     out: dict[str, Region] = {}

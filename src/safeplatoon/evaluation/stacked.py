@@ -26,6 +26,13 @@ class StackedController:
         for s in sizes:
             self.bounds.append(self.bounds[-1] + s)
 
+    def block(self, env: int) -> Controller:
+        """The controller that drives environment ``env`` (a backend that runs episodes one at a
+        time, :func:`safeplatoon.backends.sumo.run`, runs it alone)."""
+        if not 0 <= env < self.bounds[-1]:
+            raise ValueError(f"environment {env} outside 0..{self.bounds[-1] - 1}")
+        return next(c for c, hi in zip(self.controllers, self.bounds[1:], strict=True) if env < hi)
+
     def reset(self, batch_size: int) -> None:
         if batch_size != self.bounds[-1]:
             raise ValueError(f"batch size {batch_size} != sum of block sizes {self.bounds[-1]}")

@@ -1,0 +1,95 @@
+"""The one switch between the simulators (config field ``backend``: ``native`` | ``sumo``).
+
+- :func:`with_backend`: the ``--backend`` flag of ``simulate``, ``regions``, ``calibrate`` (and
+  ``stress``): sets ``backend``, refuses what the backend cannot run before any work
+  (:func:`check_backend`) and, for SUMO drivers, points M3-M5 at the predictor calibrated on
+  them (:func:`sumo_predictor_path`) unless the config names one (``mappo.predictor_file``).
+- :func:`run_backend`: :func:`safeplatoon.rollout.run` for ``native``,
+  :func:`safeplatoon.backends.sumo.run` for ``sumo`` (split into ``sumo.workers`` Ray tasks
+  when above 1). Every library function that simulates for a command (regions, case studies,
+  predictor data, coverage) goes through it, so no command has per-backend code beyond the flag.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ..config import Config, ConfigError
+from ..controllers import Controller
+from ..rollout import RunResult, run
+from ..scenarios import Scenario
+from . import BACKENDS
+from . import sumo as sumo_backend
+
+# Shipped predictors calibrated on SUMO drivers (data/predictors/README.md says how each was made),
+# per sumo.hdv_model; the Krauss one is for its calibrated sigma only [ours].
+SUMO_PREDICTORS: dict[str, str] = {"idm": "sumo-idm.pt", "krauss": "sumo-krauss.pt"}
+KRAUSS_PREDICTOR_SIGMA = 0.5  # [SUMO default] the sigma sumo-krauss.pt was calibrated at
+
+
+def sumo_predictor_path(cfg: Config) -> Path | None:
+    """The shipped predictor calibrated on the SUMO drivers of ``cfg`` (``sumo.hdv_model``; for
+    Krauss only at ``sigma = 0.5``), or ``None`` when there is none (the file may also be absent
+    in a source tree that has not shipped it: the caller checks)."""
+    sc = cfg.sumo
+    name = SUMO_PREDICTORS.get(sc.hdv_model)
+    if name is None or (sc.hdv_model == "krauss" and sc.sigma != KRAUSS_PREDICTOR_SIGMA):
+        return None
+    return Path(str(resources.files("safeplatoon") / "data" / "predictors" / name))
+
+
+def check_backend(cfg: Config) -> None:
+    """Refuse, before any work, what ``cfg.backend`` cannot run (one :class:`ConfigError` line):
+    for ``sumo`` the missing extra (how to install it) and the SUMO-specific config checks."""
+    if cfg.backend == "sumo":
+        sumo_backend.import_libsumo()
+        sumo_backend.check_sumo_config(cfg)
+
+
+def with_backend(cfg: Config, backend: str | None, *, predictor: bool = True) -> Config:
+    """``cfg`` with ``backend`` (``None``: the config's own), checked by :func:`check_backend`.
+
+    ``predictor``: under ``sumo``, also point ``mappo.predictor_file`` at the shipped predictor
+    calibrated on the SUMO drivers when the config names none and that file exists."""
+    if backend is not None:
+        if backend not in BACKENDS:
+            raise ConfigError(f"field 'backend': got {backend!r}; allowed values: {', '.join(BACKENDS)}")
+        cfg = cfg.model_copy(update={"backend": backend})
+    check_backend(cfg)
+    if predictor and cfg.backend == "sumo" and cfg.mappo.predictor_file is None:
+        path = sumo_predictor_path(cfg)
+        if path is not None and path.is_file():
+            cfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(path)})})
+    return cfg
+
+
+def require_native(cfg: Config, what: str) -> None:
+    """Refuse ``backend: sumo`` for a command that only runs the native simulator (one line)."""
+    if cfg.backend != "native":
+        raise ConfigError(f"field 'backend': {what} runs the native simulator only; allowed: native")
+
+
+def run_backend(
+    cfg: Config,
+    controller: Controller,
+    *,
+    batch_size: int = 1,
+    steps: int | None = None,
+    scenario: Scenario | None = None,
+    record: bool = False,
+    seed: int | None = None,
+    progress: str | None = None,
+    **native_only: Any,
+) -> RunResult:
+    """:func:`safeplatoon.rollout.run` on the simulator ``cfg.backend`` names (same arguments,
+    same :class:`~safeplatoon.rollout.RunResult`). Options only the native loop has
+    (``native_only``) are refused under ``sumo``."""
+    kw: dict[str, Any] = {"batch_size": batch_size, "steps": steps, "scenario": scenario, "record": record,
+                          "seed": seed, "progress": progress}
+    if cfg.backend == "native":
+        return run(cfg, controller, **kw, **native_only)
+    if native_only:
+        raise ConfigError(f"field 'backend': {', '.join(sorted(native_only))} need the native backend")
+    return sumo_backend.run(cfg, controller, **kw)
