@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 
+from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.backends import dispatch
 from safeplatoon.backends import sumo as sb
 from safeplatoon.commands.simulate import metrics_to_json
@@ -68,7 +68,8 @@ def test_backend_flag_choices_and_train_native_only(tmp_path: Path) -> None:
     assert_refused(res, "--backend")
     conf = tmp_path / "c.yaml"
     conf.write_text("backend: sumo\n")
-    res = safeplatoon_inprocess("train", "--method", "m2", "--config", str(conf), "--out", str(tmp_path / "t"))
+    res = safeplatoon_inprocess("train", "--method", "m2", "--config", str(conf),
+                                "--out", str(tmp_path / "t"))
     assert_refused(res, "field 'backend'", "native")
     assert not (tmp_path / "t" / "checkpoint.pt").exists()
     with pytest.raises(ConfigError, match=r"^field 'backend': got 'x'"):
@@ -123,6 +124,7 @@ def test_shipped_sumo_predictors_load_and_are_found() -> None:
 
 
 # ----------------------------------------------------------------------------- with libsumo
+@pytest.mark.slow
 def test_simulate_cli_sumo_as_a_user(tmp_path: Path) -> None:
     """The console script with --backend sumo writes the native files, and its metrics are the
     library's SUMO run of the same config (and differ from the native run's)."""
@@ -141,7 +143,8 @@ def test_simulate_cli_sumo_as_a_user(tmp_path: Path) -> None:
     assert metrics["episode_steps"] == 120
     lines = (out / "trajectory.csv").read_text().splitlines()
     assert lines[0] == "t,vehicle,kind,s,v,a,h" and len(lines) == 1 + 120 * 8
-    native = safeplatoon_inprocess("simulate", "--scenario", "brake", "--steps", "120", "--out", str(tmp_path / "n"))
+    native = safeplatoon_inprocess("simulate", "--scenario", "brake", "--steps", "120",
+                                   "--out", str(tmp_path / "n"))
     assert native.returncode == 0, native.stderr
     nm = json.loads((tmp_path / "n" / "metrics.json").read_text())
     assert nm["min_h"] != metrics["min_h"]  # FVD natively vs IDM in SUMO: really another simulator
@@ -174,6 +177,7 @@ def test_stacked_controllers_run_alone_per_episode() -> None:
         st.block(3)
 
 
+@pytest.mark.slow
 def test_calibrate_cli_sumo_quick(tmp_path: Path) -> None:
     """calibrate --backend sumo collects its data through SUMO (recorded in the predictor)."""
     pytest.importorskip("libsumo")
@@ -186,3 +190,40 @@ def test_calibrate_cli_sumo_quick(tmp_path: Path) -> None:
     assert pred.provenance["config"]["backend"] == "sumo"
     cov = json.loads((out / "coverage.json").read_text())
     assert cov["test"]["n"] > 0 and 0 <= cov["test"]["coverage"] <= 1
+
+
+def test_episode_chunks_cover_the_batch_in_order() -> None:
+    for B in (1, 2, 5, 7, 16):
+        for w in (1, 2, 3, 8, 40):
+            ch = dispatch.episode_chunks(B, w)
+            assert [b for c in ch for b in c] == list(range(B))
+            assert len(ch) == min(w, B) and max(map(len, ch)) - min(map(len, ch)) <= 1
+
+
+@pytest.mark.slow
+def test_ray_parallel_equals_sequential() -> None:
+    """sumo.workers = 2: the batch split over two Ray tasks (separate processes, each its own
+    SUMO) gives exactly the sequential run: metrics, statistics and trajectories, for a stacked
+    run of two controllers (one with a CBF layer) under Krauss drivers (random, seeded per episode)."""
+    pytest.importorskip("libsumo")
+    from safeplatoon.distributed import ray_session
+    from safeplatoon.scenarios import make_scenario
+
+    cfg = build_config({"backend": "sumo", "sumo": {"hdv_model": "krauss"}, "platoon": {"steps": 80},
+                        "scenario": {"name": "hdv-accel"}})
+    ctrl = StackedController([make_controller("m1", cfg), make_controller("m3", cfg)], [2, 3])
+    mags = torch.linspace(1.0, 4.0, 5, dtype=torch.float64)
+    scen = make_scenario(cfg.scenario, cfg.platoon, 5, magnitude=mags)
+    seq = dispatch.run_backend(cfg, ctrl, batch_size=5, scenario=scen, record=True)
+    par_cfg = cfg.model_copy(update={"sumo": cfg.sumo.model_copy(update={"workers": 2})})
+    with ray_session(num_cpus=2):
+        par = dispatch.run_backend(par_cfg, ctrl, batch_size=5, scenario=scen, record=True)
+    assert seq.metrics.keys() == par.metrics.keys() and seq.stats.keys() == par.stats.keys()
+    for k in seq.metrics:
+        assert torch.equal(seq.metrics[k], par.metrics[k]), k
+    for k in seq.stats:
+        assert torch.equal(seq.stats[k], par.stats[k]), k
+    assert seq.trajectory is not None and par.trajectory is not None
+    for f in ("s", "v", "a", "final_s", "final_v"):
+        assert torch.equal(getattr(seq.trajectory, f), getattr(par.trajectory, f)), f
+    assert len(set(seq.metrics["min_h"].tolist())) == 5  # the episodes really differ

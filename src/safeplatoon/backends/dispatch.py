@@ -12,12 +12,15 @@
 
 from __future__ import annotations
 
+import copy
+import itertools
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from ..config import Config, ConfigError
 from ..controllers import Controller
+from ..distributed import map_tasks  # imports Ray only when tasks run
 from ..rollout import RunResult, run
 from ..scenarios import Scenario
 from . import BACKENDS
@@ -92,4 +95,40 @@ def run_backend(
         return run(cfg, controller, **kw, **native_only)
     if native_only:
         raise ConfigError(f"field 'backend': {', '.join(sorted(native_only))} need the native backend")
-    return sumo_backend.run(cfg, controller, **kw)
+    chunks = episode_chunks(batch_size, cfg.sumo.workers)
+    if len(chunks) == 1:
+        return sumo_backend.run(cfg, controller, **kw)
+    return run_sumo_parallel(cfg, controller, chunks, **kw)
+
+
+def episode_chunks(batch_size: int, workers: int) -> list[range]:
+    """Episodes ``0..batch_size-1`` in ``min(workers, batch_size)`` contiguous parts, sizes
+    differing by at most one (the first ones larger)."""
+    k = max(1, min(workers, batch_size))
+    q, r = divmod(batch_size, k)
+    bounds = [0]
+    for i in range(k):
+        bounds.append(bounds[-1] + q + (i < r))
+    return [range(lo, hi) for lo, hi in itertools.pairwise(bounds)]
+
+
+def _sumo_part(cfg: Config, controller: Controller, envs: range, kw: dict[str, Any]) -> RunResult:
+    """One Ray task: episodes ``envs`` of the batch in this worker's SUMO simulation."""
+    return sumo_backend.run(cfg, controller, envs=envs, **kw)
+
+
+def run_sumo_parallel(cfg: Config, controller: Controller, chunks: list[range], *,
+                      progress: str | None = None, scenario: Scenario | None = None, **kw: Any) -> RunResult:
+    """:func:`safeplatoon.backends.sumo.run` with the batch split into ``chunks``, one Ray task
+    each (:func:`safeplatoon.distributed.map_tasks`; libsumo holds one simulation per process),
+    joined by :func:`~safeplatoon.backends.sumo.merge_results`. Episode ``b`` depends only on
+    ``(cfg, seed, b)``, so the result equals the sequential run's (``tests/test_sumo_cli.py``).
+    The scenario travels without its generator: every episode draws from its own, seeded by
+    ``(seed, b)`` (:func:`~safeplatoon.backends.sumo.scenario_row`)."""
+    if scenario is not None:
+        scenario = copy.copy(scenario)
+        scenario.generator = None
+    kw = {**kw, "scenario": scenario}
+    parts = map_tasks(_sumo_part, [(cfg, controller, c, kw) for c in chunks],
+                      desc=progress or "sumo episodes", progress=None if progress else False)
+    return sumo_backend.merge_results(parts)  # type: ignore[arg-type]
