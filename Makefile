@@ -12,7 +12,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	# CPU PyTorch first, pinned, so nothing else can pull a CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[test]'
+	# The sumo extra (libsumo, ~314 MB) runs the SUMO tests and reproduce's "Under SUMO drivers".
+	$(PY) -m pip install --quiet -e '.[test,sumo]'
 	touch $(STAMP)
 
 venv: $(STAMP)

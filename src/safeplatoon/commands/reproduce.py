@@ -32,6 +32,7 @@ from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
+from ..evaluation.sumo_drivers import QUICK_EVAL, SumoEvalConfig, sumo_markdown, sumo_section_or_none
 from ..io import atomic_open, check_output_folder, write_json
 from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
@@ -147,7 +148,13 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     lap("figures_2_7", t0)
     stages.close()
 
-    claims = check_claims(c1, c2, areas, table, training)
+    # ---- under SUMO drivers (issue 14; skipped with a note without libsumo)
+    t0 = time.perf_counter()
+    sumo = sumo_section_or_none(build_config(), QUICK_EVAL if quick else SumoEvalConfig())
+    timings["under_sumo"] = round(time.perf_counter() - t0, 2)
+    if sumo is not None:
+        write_json(out_dir / "sumo.json", sumo.to_json())
+    claims = check_claims(c1, c2, areas, table, training, sumo.evidence if sumo is not None else None)
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
     with atomic_open(out_dir / "table.csv") as fh:
@@ -176,6 +183,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         grid=grid,
         log=log,
     )
+    report += "\n".join(sumo_markdown(sumo, c1, c2, steps)) + "\n"
     with atomic_open(out_dir / "report.md") as fh:
         fh.write(report)
     n_ok = sum(c["reproduced"] for c in claims)

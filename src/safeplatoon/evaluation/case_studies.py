@@ -65,12 +65,14 @@ class CaseStudy:
         s = torch.cat([tr.s[:, b], tr.final_s[b : b + 1]])
         v = torch.cat([tr.v[:, b], tr.final_v[b : b + 1]])
         f = self.focus
+        known = {x.name for x in fields(CaseMetrics)}
+        extra = {k: float(out.pop(k)) for k in list(out) if k not in known}  # e.g. SUMO's episode_steps
         return CaseMetrics(
             **out,
             focus_vehicle=f,
             focus_min_h=cbf_h(s[:, f - 1], v[:, f], self.tau).min().item(),
             focus_min_spacing=s[:, f - 1].min().item(),
-            stats={k: float(val[b].item()) for k, val in self.result.stats.items()},
+            stats={**extra, **{k: float(val[b].item()) for k, val in self.result.stats.items()}},
         )
 
 

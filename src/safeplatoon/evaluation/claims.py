@@ -43,6 +43,17 @@ class Evidence:
     areas: Mapping[str, Mapping[str, float]]
     table: Mapping[str, Mapping[str, float]]
     training: Mapping[str, Mapping[str, Any]] | None = None
+    sumo: Mapping[str, DriverEvidence] | None = None  # per driver setting (evaluation.sumo_drivers)
+
+
+@dataclass(frozen=True)
+class DriverEvidence:
+    """One driver setting of the evaluation under SUMO drivers (:mod:`.sumo_drivers`): the case
+    studies of scenarios 1 and 2 and the randomized rates per controller."""
+
+    case1: Mapping[str, CaseMetrics]
+    case2: Mapping[str, CaseMetrics]
+    randomized: Mapping[str, Mapping[str, Any]]
 
 
 Expr = Callable[[Evidence], Any]
@@ -246,9 +257,57 @@ CLAIMS: tuple[Claim, ...] = (
 )
 
 
+# ---- claims re-checked under SUMO drivers (issue 14): the case-study claims above, evaluated on the
+# SUMO case studies of each driver setting, and the safety layer's effect on the randomized episodes.
+SUMO_RECHECKED = ("sc1_m2_collides", "sc1_m5_safe", "sc2_m1_m2_collide", "sc2_m3_h_negative",
+                  "sc2_m4_m5_h_nonnegative")
+SUMO_SETTINGS = {"sumo-idm": "SUMO IDM drivers", "sumo-krauss": "SUMO Krauss drivers (sigma 0.5)"}
+
+
+def _driver(ev: Evidence, setting: str) -> Evidence:
+    d = ev.sumo[setting]  # type: ignore[index]
+    return Evidence(d.case1, d.case2, {}, {})
+
+
+def _sumo_case_claim(base: Claim, setting: str, label: str) -> Claim:
+    return Claim(
+        f"sumo_{setting.removeprefix('sumo-')}_{base.id}", f"Under {label}: {base.text}", base.paper,
+        lambda ev: base.measured(_driver(ev, setting)), lambda ev: base.holds(_driver(ev, setting)),
+        base.test, applies=lambda ev: ev.sumo is not None and setting in ev.sumo,
+    )
+
+
+def _rate(ev: Evidence, setting: str, m: str) -> float:
+    return ev.sumo[setting].randomized[m]["collision_rate"]  # type: ignore[index]
+
+
+def _sumo_layer_claim(setting: str, label: str) -> Claim:
+    return Claim(
+        f"sumo_{setting.removeprefix('sumo-')}_randomized_m5_fewer_collisions",
+        f"Under {label}, randomized scenario 1/2 episodes: the cooperative safety layer (M5) collides "
+        "less often than MARL without it (M2).",
+        "M5 safer than M2 (Sec. IV-B regions)",
+        lambda ev: {m: {k: ev.sumo[setting].randomized[m][k]  # type: ignore[index]
+                        for k in ("collision_rate", "collision_ci", "episodes")} for m in ("m2", "m5")},
+        lambda ev: _rate(ev, setting, "m5") < _rate(ev, setting, "m2"),
+        "collision rate M5 < M2 (Wilson 95 % intervals reported)",
+        applies=lambda ev: ev.sumo is not None and setting in ev.sumo,
+    )
+
+
+_BY_ID = {c.id: c for c in CLAIMS}
+SUMO_CLAIMS: tuple[Claim, ...] = tuple(
+    claim
+    for setting, label in SUMO_SETTINGS.items()
+    for claim in (*(_sumo_case_claim(_BY_ID[i], setting, label) for i in SUMO_RECHECKED),
+                  _sumo_layer_claim(setting, label))
+)
+
+
 def evaluate_claims(ev: Evidence) -> list[ClaimResult]:
-    """Every claim of :data:`CLAIMS` that applies to ``ev``, checked, in table order."""
-    return [c.check(ev) for c in CLAIMS if c.applies(ev)]
+    """Every claim of :data:`CLAIMS` and :data:`SUMO_CLAIMS` that applies to ``ev``, checked, in
+    table order."""
+    return [c.check(ev) for c in (*CLAIMS, *SUMO_CLAIMS) if c.applies(ev)]
 
 
 def check_claims(
@@ -257,6 +316,7 @@ def check_claims(
     areas: Mapping[str, Mapping[str, float]],
     table: Mapping[str, Mapping[str, float]],
     training: Mapping[str, Mapping[str, Any]] | None = None,
+    sumo: Mapping[str, DriverEvidence] | None = None,
 ) -> list[dict[str, Any]]:
     """The ``claims.json`` records of :func:`evaluate_claims` on this evidence."""
-    return [r.to_json() for r in evaluate_claims(Evidence(case1, case2, areas, table, training))]
+    return [r.to_json() for r in evaluate_claims(Evidence(case1, case2, areas, table, training, sumo))]

@@ -1,0 +1,251 @@
+"""Evaluation under SUMO drivers (issue 14 item 4): the case studies and a randomized evaluation
+of the benchmark methods with the HDVs driven by Eclipse SUMO, beside the native simulator.
+
+Driver settings (:data:`SETTINGS`), every one with the same controllers, disturbances and steps:
+
+- ``sumo-idm``: SUMO's IDM (``sumo.hdv_model: idm``; the IDM fields of each HDV, mapping in
+  :mod:`safeplatoon.backends.sumo_config`);
+- ``sumo-krauss``: SUMO's Krauss at its default driver imperfection ``sigma = 0.5`` (random,
+  seeded per episode: :func:`safeplatoon.backends.sumo.sumo_seed`);
+- ``native-idm``: the native simulator with the same IDM drivers, semi-implicit (SUMO's update):
+  the like-for-like comparison of ``sumo-idm`` (they agree to ~1e-13 m/s, ``tests/test_sumo.py``);
+- ``native-fvd``: the native simulator with the paper's FVD drivers (randomized evaluation only;
+  its case studies are ``reproduce``'s own).
+
+M3-M5 use the predictor calibrated on the drivers they meet (:func:`~safeplatoon.backends.dispatch.
+with_backend`: ``sumo-idm.pt`` for both IDM settings, ``sumo-krauss.pt`` for Krauss,
+``default.pt`` for FVD). The trained policies are the shipped ones (trained on FVD drivers).
+
+Randomized evaluation (:func:`randomized`): ``episodes`` scenario-1 episodes (head brakes at
+``-a`` for ``d`` s, then back) and as many scenario-2 episodes (HDV 5 accelerates at ``+a`` for
+``d`` s), ``a`` and ``d`` drawn uniformly from the region ranges
+(:data:`~safeplatoon.evaluation.regions.DEFAULT_RANGES`) by a generator seeded with ``seed``:
+the same draws for every controller and setting (paired). Per controller: collision rate (any
+vehicle at or behind the first CAV) and violation rate (``h < 0`` at some step there), each with
+a Wilson score interval (:func:`wilson`, 95 %).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from ..backends.dispatch import run_backend, with_backend
+from ..backends.sumo import SumoUnavailable, import_libsumo
+from ..config import Config
+from ..controllers import Controller
+from ..distributed import ray_session
+from ..methods import BENCHMARK, REGISTRY
+from ..scenarios import make_scenario
+from .case_studies import CaseMetrics, run_case
+from .claims import DriverEvidence
+from .controllers import make_controller
+from .regions import DEFAULT_RANGES
+from .stacked import StackedController
+
+SETTINGS: tuple[str, ...] = ("sumo-idm", "sumo-krauss", "native-idm", "native-fvd")
+# M1-M5 and the classical baseline where the registry has it
+METHODS: tuple[str, ...] = BENCHMARK + tuple(m for m in ("linear",) if m in REGISTRY)
+Z95 = 1.959963984540054  # standard normal 97.5 % quantile (two-sided 95 %)
+
+
+@dataclass(frozen=True)
+class SumoEvalConfig:
+    """How much of it to run (``reproduce`` budgets it to about a minute on 2 cores)."""
+
+    steps: int = 300  # [ours] 30 s: every disturbance of the ranges is over by 17 s (brake 2 x 8 s)
+    episodes: int = 8  # [ours] randomized episodes per scenario, controller and setting
+    workers: int = 2  # [ours] Ray tasks per SUMO batch (sumo.workers)
+    seed: int = 2024  # [ours] the randomized disturbances' draws
+    case_studies: bool = True
+
+
+QUICK_EVAL = SumoEvalConfig(steps=60, episodes=2, workers=1, case_studies=True)
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k / n`` (Wilson 1927); ``(0, 1)`` for ``n = 0``."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    # exact ends at k = 0 and k = n (the closed form leaves rounding there)
+    return (0.0 if k == 0 else max(0.0, mid - half)), (1.0 if k == n else min(1.0, mid + half))
+
+
+def setting_config(cfg: Config, setting: str, ev: SumoEvalConfig) -> Config:
+    """``cfg`` for one driver setting (module docstring), ``platoon.steps = ev.steps``; the
+    predictor lookup of :func:`~safeplatoon.backends.dispatch.with_backend`."""
+    pc = cfg.platoon.model_copy(update={"steps": ev.steps})
+    cfg = cfg.model_copy(update={"platoon": pc, "sumo": cfg.sumo.model_copy(update={"workers": ev.workers})})
+    if setting == "native-fvd":
+        return with_backend(cfg, "native")
+    model = "krauss" if setting == "sumo-krauss" else "idm"
+    cfg = cfg.model_copy(update={"sumo": cfg.sumo.model_copy(update={"hdv_model": model})})
+    if setting.startswith("sumo-"):
+        return with_backend(cfg, "sumo")
+    # native-idm: the SUMO IDM drivers natively (same predictor as sumo-idm)
+    pred = with_backend(cfg.model_copy(update={"backend": "sumo"}), None).mappo.predictor_file
+    pc = pc.model_copy(update={"hdv_model": "idm", "integrator": "semi-implicit"})
+    return cfg.model_copy(update={"platoon": pc, "backend": "native",
+                                  "mappo": cfg.mappo.model_copy(update={"predictor_file": pred})})
+
+
+def draws(ev: SumoEvalConfig, scenario: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Magnitudes and durations of the randomized episodes of ``scenario`` (seeded, paired)."""
+    g = torch.Generator().manual_seed(ev.seed + (0 if scenario == "brake" else 1))
+    (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scenario]
+    u = torch.rand(2, ev.episodes, generator=g, dtype=torch.float64)
+    return mlo + (mhi - mlo) * u[0], dlo + (dhi - dlo) * u[1]
+
+
+def randomized(cfg: Config, ctrls: dict[str, Controller], ev: SumoEvalConfig) -> dict[str, dict[str, Any]]:
+    """Collision and violation rates per controller (module docstring), one stacked run per scenario."""
+    hits: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
+    viol: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
+    C, N = len(ctrls), ev.episodes
+    for scen_name in ("brake", "hdv-accel"):
+        mag, dur = draws(ev, scen_name)
+        scfg = cfg.scenario.model_copy(update={"name": scen_name})
+        run_cfg = cfg.model_copy(update={"scenario": scfg})
+        scen = make_scenario(scfg, cfg.platoon, C * N, magnitude=mag.repeat(C), duration=dur.repeat(C))
+        res = run_backend(run_cfg, StackedController(list(ctrls.values()), [N] * C), batch_size=C * N,
+                          scenario=scen)
+        for c, name in enumerate(ctrls):
+            sl = slice(c * N, (c + 1) * N)
+            hits[name].append(res.metrics["collision"][sl])
+            viol[name].append(~res.metrics["h_nonnegative"][sl])
+    out: dict[str, dict[str, Any]] = {}
+    for name in ctrls:
+        k_c, k_v = int(torch.cat(hits[name]).sum()), int(torch.cat(viol[name]).sum())
+        n = 2 * N
+        out[name] = {"episodes": n, "collisions": k_c, "collision_rate": k_c / n,
+                     "collision_ci": wilson(k_c, n),
+                     "violations": k_v, "violation_rate": k_v / n, "violation_ci": wilson(k_v, n)}
+    return out
+
+
+def _case(cfg: Config, ctrls: dict[str, Controller]) -> tuple[dict[str, CaseMetrics], dict[str, CaseMetrics]]:
+    c1 = run_case(cfg, "brake", ctrls, focus=min(cfg.platoon.cavs))
+    c2 = run_case(cfg, "hdv-accel", ctrls, focus=int(cfg.scenario.vehicle or 5))
+    return {m: c1.metrics(m) for m in c1.names}, {m: c2.metrics(m) for m in c2.names}
+
+
+@dataclass
+class SumoSection:
+    """Everything of the report section: per setting its predictor, case metrics and rates."""
+
+    settings: dict[str, dict[str, Any]]
+    evidence: dict[str, DriverEvidence]
+    config: SumoEvalConfig
+    seconds: float
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"config": asdict(self.config), "seconds": round(self.seconds, 2)}
+        for s, d in self.settings.items():
+            out[s] = {
+                "predictor": d["predictor"],
+                **{k: {m: v.to_json() for m, v in d[k].items()} for k in ("case1", "case2") if k in d},
+                "randomized": d["randomized"],
+            }
+        return out
+
+
+def under_sumo_drivers(cfg: Config, ev: SumoEvalConfig = SumoEvalConfig(),
+                       methods: tuple[str, ...] = METHODS) -> SumoSection:
+    """Run every setting of :data:`SETTINGS` (SUMO ones in one Ray session of ``ev.workers``
+    CPUs when above 1). Needs libsumo (:func:`~safeplatoon.backends.dispatch.check_backend`)."""
+    t0 = time.perf_counter()
+    settings: dict[str, dict[str, Any]] = {}
+    evidence: dict[str, DriverEvidence] = {}
+
+    def one(setting: str) -> None:
+        scfg = setting_config(cfg, setting, ev)
+        ctrls = {m: make_controller(m, scfg, None) for m in methods}
+        d: dict[str, Any] = {"predictor": scfg.mappo.predictor_file or "default.pt (shipped)"}
+        if ev.case_studies and setting != "native-fvd":
+            d["case1"], d["case2"] = _case(scfg, ctrls)
+        d["randomized"] = randomized(scfg, ctrls, ev)
+        settings[setting] = d
+        if "case1" in d:
+            evidence[setting] = DriverEvidence(d["case1"], d["case2"], d["randomized"])
+
+    if ev.workers > 1:
+        with ray_session(num_cpus=ev.workers):
+            for s in SETTINGS[:2]:
+                one(s)
+    else:
+        for s in SETTINGS[:2]:
+            one(s)
+    for s in SETTINGS[2:]:
+        one(s)
+    return SumoSection(settings, evidence, ev, time.perf_counter() - t0)
+
+
+NO_SUMO_NOTE = ("*Skipped: libsumo is not installed (`pip install 'safeplatoon[sumo]'`); the SUMO claims are "
+                "not in claims.json.*")
+
+
+def _cell(m: CaseMetrics | None) -> str:
+    if m is None:
+        return "-"
+    return f"{'collides' if m.collision else 'safe'}, min h {m.min_h:.2f}"
+
+
+def _rate_cell(r: dict[str, Any], key: str) -> str:
+    lo, hi = r[f"{key}_ci"]
+    return f"{r[f'{key}_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def sumo_markdown(section: SumoSection | None, native1: dict[str, CaseMetrics],
+                  native2: dict[str, CaseMetrics], native_steps: int) -> list[str]:
+    """The report section "Under SUMO drivers" (``None``: the skip note)."""
+    L = ["## Under SUMO drivers\n"]
+    if section is None:
+        return [*L, NO_SUMO_NOTE, ""]
+    ev, st = section.config, section.settings
+    case_sets = [s for s in ("sumo-idm", "sumo-krauss", "native-idm") if "case1" in st.get(s, {})]
+    L += [
+        "HDVs driven by Eclipse SUMO (libsumo) with its IDM, and with Krauss at its default driver "
+        "imperfection sigma = 0.5 (seeded per episode); CAVs and the head commanded by safeplatoon each "
+        f"step. {ev.steps} steps of 0.1 s; M3-M5 predict with the predictor calibrated on the drivers "
+        "they meet (sumo-idm.pt, sumo-krauss.pt; FVD: default.pt); the policies are the shipped ones "
+        "(trained on FVD drivers). native-idm: the same IDM drivers in the native simulator "
+        f"(semi-implicit, as SUMO). native-fvd case studies: the ones above ({native_steps} steps). "
+        f"Wall time {section.seconds:.0f} s.\n",
+        "| scenario | method | native FVD | " + " | ".join(case_sets) + " |",
+        "| --- " * (3 + len(case_sets)) + "|",
+    ]
+    for label, key, nat in (("1", "case1", native1), ("2", "case2", native2)):
+        for m in st[case_sets[0]][key] if case_sets else []:
+            L.append(f"| {label} | {m.upper()} | {_cell(nat.get(m))} | "
+                     + " | ".join(_cell(st[s][key].get(m)) for s in case_sets) + " |")
+    rand = [s for s in SETTINGS if s in st]
+    L += [
+        "",
+        f"Randomized episodes: {ev.episodes} of scenario 1 and {ev.episodes} of scenario 2 per method and "
+        f"setting (magnitude and duration uniform over the region ranges, seed {ev.seed}, the same draws "
+        "everywhere); rate [Wilson 95 % interval] of collisions / of h < 0 at or behind the first CAV.\n",
+        "| method | " + " | ".join(f"{s} collisions | {s} h < 0" for s in rand) + " |",
+        "| --- " * (1 + 2 * len(rand)) + "|",
+    ]
+    for m in st[rand[0]]["randomized"]:
+        L.append(f"| {m.upper()} | " + " | ".join(
+            f"{_rate_cell(r, 'collision')} | {_rate_cell(r, 'violation')}"
+            for r in (st[s]["randomized"][m] for s in rand)) + " |")
+    return [*L, ""]
+
+
+def sumo_section_or_none(cfg: Config, ev: SumoEvalConfig) -> SumoSection | None:
+    """:func:`under_sumo_drivers`, or ``None`` when libsumo is not installed (the report's note)."""
+    try:
+        import_libsumo()
+    except SumoUnavailable:
+        return None
+    return under_sumo_drivers(cfg, ev)
