@@ -12,7 +12,10 @@ scenario 1 (head brakes at -3 m/s^2 for 4 s), float64, ``--steps`` steps:
   our reads/commands, no controller or metrics), for where the time goes;
 - ``native B=1``: :func:`safeplatoon.rollout.run` with ``batch_size=1``, the same episodes one
   after the other (``platoon.integrator: semi-implicit``, as SUMO);
-- ``native B=<batch>``: one batched native run of ``--batch`` episodes.
+- ``native B=<batch>``: one batched native run of ``--batch`` episodes;
+- ``sumo Ray x<workers>``: the same ``--episodes`` SUMO episodes split over ``--workers`` Ray tasks
+  (``sumo.workers``, :func:`safeplatoon.backends.dispatch.run_backend`), in a Ray session started
+  once before the timing (its start-up is printed apart); checked equal to the sequential run.
 
 Ratios are native / sumo. It also prints the largest velocity difference between the SUMO and
 the native B=1 episodes (the agreement tests demand < 1e-9). Torch threads as set by
@@ -34,6 +37,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3, help="best of N for every measurement")
+    ap.add_argument("--workers", type=int, default=2, help="Ray tasks of the parallel SUMO run (0: skip)")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("SAFEPLATOON_TORCH_THREADS", "1")))
 
@@ -84,6 +88,23 @@ def main() -> None:
                     sim.step(u, scen)
 
     t_sumo = best(sumo_run)
+    t_ray = t_start = None
+    if args.workers > 0:
+        from safeplatoon.backends.dispatch import run_backend
+        from safeplatoon.distributed import ray_session
+
+        pcfg = cfg.model_copy(update={"backend": "sumo",
+                                      "sumo": cfg.sumo.model_copy(update={"workers": args.workers})})
+        t0 = time.perf_counter()
+        with ray_session(num_cpus=args.workers):
+            t_start = time.perf_counter() - t0
+
+            def ray_run() -> None:
+                out["ray"] = run_backend(pcfg, ctrl, batch_size=E, record=True)
+
+            ray_run()  # warm the workers (imports), not timed
+            t_ray = best(ray_run)
+        same = torch.equal(out["ray"].trajectory.v, out["sumo"].trajectory.v)  # type: ignore[attr-defined]
     t_step = best(sumo_steps)
     t_n1 = best(native_b1)
     t_nb = best(native_bb)
@@ -102,6 +123,11 @@ def main() -> None:
           f"best of {args.repeats}")
     for k, v in eps.items():
         print(f"  {k:<16} {v:9.2f} episodes/s   {v * args.steps:11.0f} steps/s")
+    if t_ray is not None:
+        r_ray = E / t_ray
+        print(f"  {'sumo Ray x' + str(args.workers):<16} {r_ray:9.2f} episodes/s   "
+              f"(Ray session start {t_start:.1f} s, not timed; equal to sequential: {same})")
+        print(f"ratio sumo Ray x{args.workers} / sumo:    {r_ray / eps['sumo']:.2f}")
     print(f"ratio native B=1 / sumo:     {eps['native B=1'] / eps['sumo']:.2f}")
     print(f"ratio native B={B} / sumo:    {eps[f'native B={B}'] / eps['sumo']:.2f}")
     print(f"ratio sumo step only / sumo: {eps['sumo step only'] / eps['sumo']:.2f}")
