@@ -64,7 +64,7 @@ class SumoEvalConfig:
     case_studies: bool = True
 
 
-QUICK_EVAL = SumoEvalConfig(steps=60, episodes=2, workers=1, case_studies=True)
+QUICK_EVAL = SumoEvalConfig(steps=40, episodes=1, workers=1)  # reproduce --quick (tests)
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
