@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..backends.dispatch import run_backend
 from ..config import Config
 from ..controllers import Controller
 from ..metrics import cbf_h
 from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
-from ..rollout import RunResult, run
+from ..rollout import RunResult
 from ..scenarios import make_scenario
 from .stacked import StackedController
 
@@ -64,12 +65,14 @@ class CaseStudy:
         s = torch.cat([tr.s[:, b], tr.final_s[b : b + 1]])
         v = torch.cat([tr.v[:, b], tr.final_v[b : b + 1]])
         f = self.focus
+        known = {x.name for x in fields(CaseMetrics)}
+        extra = {k: float(out.pop(k)) for k in list(out) if k not in known}  # e.g. SUMO's episode_steps
         return CaseMetrics(
             **out,
             focus_vehicle=f,
             focus_min_h=cbf_h(s[:, f - 1], v[:, f], self.tau).min().item(),
             focus_min_spacing=s[:, f - 1].min().item(),
-            stats={k: float(val[b].item()) for k, val in self.result.stats.items()},
+            stats={**extra, **{k: float(val[b].item()) for k, val in self.result.stats.items()}},
         )
 
 
@@ -80,7 +83,7 @@ def run_case(cfg: Config, scenario: str, controllers: dict[str, Controller], foc
     C = len(controllers)
     scen = make_scenario(scfg, cfg.platoon, C)
     stacked = StackedController(list(controllers.values()), [1] * C)
-    res = run(cfg, stacked, batch_size=C, scenario=scen, record=True)
+    res = run_backend(cfg, stacked, batch_size=C, scenario=scen, record=True)
     return CaseStudy(scenario, list(controllers), res, focus, cfg.platoon.tau)
 
 
