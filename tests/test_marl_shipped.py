@@ -12,7 +12,7 @@ import torch
 from safeplatoon.config import build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.marl import PolicyController, load_policy, shipped_policy_path
-from safeplatoon.methods import LEARNED as METHODS
+from safeplatoon.methods import TRAINABLE as METHODS
 from safeplatoon.metrics import cbf_h
 from safeplatoon.rollout import run
 from safeplatoon.scenarios import make_scenario

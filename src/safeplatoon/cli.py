@@ -14,7 +14,8 @@ from typing import Any
 import click
 
 from . import threads
-from .config import SAFETY_MODES, SCENARIOS, ConfigError
+from .config import SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, ConfigError
+from .drivers import POPULATIONS
 from .methods import METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
 
@@ -51,6 +52,8 @@ def cli() -> None:
 @click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
 @click.option("--animate", is_flag=True,
               help="Also write animation.gif: the platoon on the road (at most 100 frames, 10 s).")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""
@@ -80,6 +83,8 @@ def reproduce(out: str, quick: bool, retrain: bool) -> None:
               help="Parallel environments, a divisor of the batch (default 16).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def train(**kw: Any) -> None:
     """Train a MAPPO policy (M2-M5) and write checkpoint.pt, policy.pt and log.csv."""
@@ -97,6 +102,8 @@ def train(**kw: Any) -> None:
 @click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps per run (default 1000).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:
     """Safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""
@@ -113,12 +120,34 @@ def regions(**kw: Any) -> None:
               help="CAV behaviour the data is collected with.")
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
 @click.option("--quick", is_flag=True, help="Tiny data and training (seconds; smoke tests).")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
 def calibrate(**kw: Any) -> None:
     """Train the acceleration predictors and calibrate the conformal bound (paper Sec. III-C):
     writes predictor.pt, coverage.json and conformal.png."""
     from .commands.calibrate import calibrate_command  # deferred (module docstring)
 
     calibrate_command(**kw)
+
+
+@cli.command()
+@click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m3,m4,m5,m5-no-econ.")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
+@click.option("--scenario", type=click.Choice(STRESS_SCENARIOS), default=None,
+              help="Disturbance (default: from --config, else mixed).")
+@click.option("--episodes", type=int, default=None,
+              help="Episodes per controller, 1..100000 (default: from --config, else 1000).")
+@click.option("--seed", type=click.IntRange(min=0), default=None)
+@click.option("--predictor", type=str, default=None,
+              help="Conformal predictor file (default: the one shipped for --drivers).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--out", type=str, required=True, help="Output folder.")
+def stress(**kw: Any) -> None:
+    """Randomized safety-critical episodes: rates with intervals per controller (issue 11)."""
+    from .commands.stress import stress_command  # deferred (module docstring)
+
+    stress_command(**kw)
 
 
 def main(argv: list[str] | None = None) -> None:

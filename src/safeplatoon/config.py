@@ -369,6 +369,57 @@ class MAPPOConfig(_Strict):
         return cls.model_validate({k: v for k, v in data.items() if k != "intervention_tol"})
 
 
+# ---------------------------------------------------------------------------- stress (issue 11)
+STRESS_MAX_EPISODES = 100_000  # [ours] episodes per controller of one stress run (memory: ~1 kB each)
+StressScenario = Literal["brake", "hdv-accel", "mixed"]
+STRESS_SCENARIOS: tuple[str, ...] = ("brake", "hdv-accel", "mixed")
+Interval = tuple[float, float]
+
+
+class StressConfig(_Strict):
+    """Randomized safety-critical episodes of ``safeplatoon stress`` (issue 11;
+    :mod:`safeplatoon.evaluation.stress`). Every episode draws its disturbance uniformly from the
+    ranges below (``lo == hi`` fixes a value); the same draws serve every controller."""
+
+    # "brake": the braking of paper scenario 1; "hdv-accel": the irrational HDV of scenario 2;
+    # "mixed": each episode picks one of the two with probability 1/2 [ours].
+    scenario: StressScenario = "mixed"
+    episodes: int = Field(1000, ge=1, le=STRESS_MAX_EPISODES)  # [ours] episodes per controller
+    # [ours] 20 s: the latest onset (5 s) plus the longest brake (2 x 6 s) leaves 3 s of recovery;
+    # collisions happen while the disturbance acts (the paper's case studies: within 10 s).
+    steps: int = Field(200, ge=10, le=10_000)
+    onset: Interval = (1.0, 5.0)  # [ours] s; the paper's case studies start at 1 s
+    # [ours] brake magnitude (m/s^2): the paper's case 3 inside; 5 = |a_min|, every vehicle's limit
+    brake_magnitude: Interval = (1.0, 5.0)
+    brake_duration: Interval = (1.0, 6.0)  # [ours] s (then as long again back to v*, scenario 1)
+    # [SPEC 2] who brakes: 0 = the head vehicle (SPEC default) or 1 (the other reading of "HDV 0,
+    # the preceding vehicle of CAV 1"); one drawn uniformly per episode
+    brake_vehicles: list[int] = [0, 1]
+    accel_magnitude: Interval = (1.0, 4.0)  # [issue 11 experiment] m/s^2 of the irrational HDV
+    accel_duration: Interval = (1.0, 6.0)  # [issue 11 experiment] s
+    # [ours] the irrational HDV, drawn uniformly per episode; None = every HDV behind the first CAV
+    # (the vehicles the cooperative layer protects; the paper's scenario 2 uses HDV 5)
+    accel_vehicles: list[int] | None = None
+    confidence: float = Field(0.95, gt=0, lt=1)  # [issue 11] level of every interval
+    bootstrap: int = Field(1000, ge=100, le=100_000)  # [ours] bootstrap resamples of the mean CIs
+    seed: Seed | None = None  # [ours] None = the top-level ``seed``
+
+    @model_validator(mode="after")
+    def _check(self) -> StressConfig:
+        for name in ("onset", "brake_magnitude", "brake_duration", "accel_magnitude", "accel_duration"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: lower bound {lo} exceeds upper bound {hi}")
+            if lo < 0 or (name != "onset" and lo <= 0):
+                op = ">= 0" if name == "onset" else "> 0"
+                raise ValueError(f"{name}: bounds must be {op}, got [{lo}, {hi}]")
+        for name in ("brake_vehicles", "accel_vehicles"):
+            vals = getattr(self, name)
+            if vals is not None and (not vals or len(set(vals)) != len(vals)):
+                raise ValueError(f"{name}: a non-empty list of distinct vehicle indices, got {vals}")
+        return self
+
+
 class Config(_Strict):
     """Top-level configuration: every section is a typed model, validated once by
     :func:`build_config` (there are no free-form sections to check later)."""
@@ -382,6 +433,7 @@ class Config(_Strict):
     safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
     conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
     mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training
+    stress: StressConfig = StressConfig()  # [issue 11] randomized safety-critical episodes
 
 
 def format_validation_error(err: ValidationError, prefix: str = "") -> str:

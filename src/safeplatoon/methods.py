@@ -95,6 +95,9 @@ M2 = Method("m2", "MARL w/o safety", "none", "mappo", policy="m2", benchmark=Tru
 M3 = Method("m3", "safe-MARL non-cooperative", "noncoop", "mappo", policy="m3", benchmark=True)
 M4 = Method("m4", "safe-MARL w/o CP", "coop", "mappo", policy="m4", benchmark=True)
 M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmark=True)
+# The E_con ablation (issue 11): M5's trained policy (m5.pt) behind the cooperative layer without
+# the conformal margin, so that M5 vs this isolates the margin's own effect from the policy's.
+M5_NO_ECON = M5.variant("m5-no-econ", name="M5 policy, layer w/o E_con", safety="coop")
 
 
 def _index(*methods: Method) -> dict[str, Method]:
@@ -110,7 +113,7 @@ def _index(*methods: Method) -> dict[str, Method]:
 
 
 # Every method, in the order the CLI and the report list them. One entry per method or variant.
-REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5)
+REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5, M5_NO_ECON)
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)
 BENCHMARK: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.benchmark)

@@ -32,6 +32,8 @@ Counters (per environment, over every observation the filter produced since it w
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -44,10 +46,16 @@ class ObservationFilter:
     """Delay ring buffer, sensor noise and packet loss for ``B`` platoons (module docstring)."""
 
     def __init__(
-        self, cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64
+        self, cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64,
+        replicas: int = 1,
     ) -> None:
+        if replicas < 1 or batch % replicas:
+            raise ValueError(f"replicas {replicas} must be >= 1 and divide the batch {batch}")
         self.cfg = cfg
         self.B, self.n, self.dtype = batch, n, dtype
+        # ``replicas`` copies of ``B / replicas`` episodes: noise and losses are drawn for one copy
+        # and repeated (as the simulator's drivers and HDV noise, PlatoonSimulator ``replicas``)
+        self.replicas = replicas
         self.d = int(cfg.delay_steps)
         self.generator = torch.Generator().manual_seed(derive_seed(seed, "v2v"))
         L = self.d + 1
@@ -97,12 +105,12 @@ class ObservationFilter:
             self.delayed_steps += 1
         noised = cfg.noise_std_s > 0 or cfg.noise_std_v > 0
         if cfg.noise_std_s > 0:
-            s = s + cfg.noise_std_s * torch.randn(s.shape, generator=self.generator, dtype=self.dtype)
+            s = s + cfg.noise_std_s * self._draw(torch.randn, s.shape[1])
         if cfg.noise_std_v > 0:
-            v = v + cfg.noise_std_v * torch.randn(v.shape, generator=self.generator, dtype=self.dtype)
+            v = v + cfg.noise_std_v * self._draw(torch.randn, v.shape[1])
         ob = self.observed
         if cfg.loss_prob > 0:
-            u = torch.rand((self.B, self.n + 1), generator=self.generator, dtype=self.dtype)
+            u = self._draw(torch.rand, self.n + 1)
             got = u >= cfg.loss_prob
             self.dropped += (~got).sum(dim=1)
             s = torch.where(got[:, 1:], s, ob.s)
@@ -114,6 +122,11 @@ class ObservationFilter:
             self.noisy += self.n + 1
         self.observed = PlatoonState(s, v, a, state.k)
         return self.observed
+
+    def _draw(self, fn: Callable[..., Tensor], cols: int) -> Tensor:
+        """``(B, cols)`` draws of ``fn`` (``torch.randn`` / ``torch.rand``), one copy repeated."""
+        x = fn((self.B // self.replicas, cols), generator=self.generator, dtype=self.dtype)
+        return x if self.replicas == 1 else x.repeat(self.replicas, 1)
 
     def counts(self) -> dict[str, Tensor]:
         """Per-environment counters (module docstring)."""
@@ -146,9 +159,10 @@ class ObservationFilter:
 
 
 def make_observation_filter(
-    cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64
+    cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64,
+    replicas: int = 1,
 ) -> ObservationFilter | None:
     """The filter for ``cfg`` (``cfg = Config.v2v``), or ``None`` when every imperfection is off."""
     if not cfg.active:
         return None
-    return ObservationFilter(cfg, batch, n, seed=seed, dtype=dtype)
+    return ObservationFilter(cfg, batch, n, seed=seed, dtype=dtype, replicas=replicas)

@@ -11,6 +11,7 @@ results into arrays and call in here.
 - :func:`draw_regions`: overlaid safety-guaranteed regions (Fig. 3);
 - :func:`draw_conformal`: prediction, ``a_hat +- C`` and truth (Fig. 2);
 - :func:`draw_training_curves`: episode return over training (Fig. 7);
+- :func:`draw_rates`: event rates with their confidence intervals per controller (``stress``);
 - :func:`animate_platoon` / :func:`animate_trajectory`: animated GIF of the platoon on the road
   (``simulate --animate``, the case studies of ``reproduce``).
 """
@@ -166,6 +167,40 @@ def draw_regions(regions: Mapping[str, SafeSet], scenario: str, path: str | Path
     ax.set_title(f"safety-guaranteed regions, {scenario}")
     ax.legend(handles=handles, fontsize=8, loc="upper right", framealpha=0.9)
     ax.grid(alpha=0.3)
+    return save(fig, path)
+
+
+class Rate(NamedTuple):
+    """An event rate with its confidence interval, as :func:`draw_rates` draws it."""
+
+    rate: float
+    lo: float
+    hi: float
+
+
+def draw_rates(
+    rates: Mapping[str, Mapping[str, Rate]], title: str, path: str | Path, *, level: float = 0.95
+) -> Path:
+    """Grouped bars: one group per event (``rates[event][controller]``), one bar per controller,
+    each with its interval ``[lo, hi]`` as an error bar (``safeplatoon stress``)."""
+    events = list(rates)
+    names = list(next(iter(rates.values()))) if rates else []
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(events) * max(len(names), 1) * 0.5 + 2), 4.0))
+    width = 0.8 / max(len(names), 1)
+    palette = ["#08306b", "#6baed6", "#fd8d3c", "#74c476", "#9e9ac8", "#969696", "#e377c2", "#bcbd22"]
+    x = np.arange(len(events))
+    for j, name in enumerate(names):
+        r = np.array([rates[e][name].rate for e in events])
+        lo = np.array([rates[e][name].lo for e in events])
+        hi = np.array([rates[e][name].hi for e in events])
+        ax.bar(x + (j - (len(names) - 1) / 2) * width, r, width, yerr=np.vstack([r - lo, hi - r]),
+               capsize=3, color=palette[j % len(palette)], label=name.upper())
+    ax.set_xticks(x, [e.replace("_", " ") for e in events])
+    ax.set_ylabel(f"fraction of episodes ({100 * level:g} % intervals)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.legend(fontsize=8, framealpha=0.9)
+    ax.grid(alpha=0.3, axis="y")
     return save(fig, path)
 
 

@@ -12,6 +12,7 @@ present when the filter is, so that default runs report exactly the same keys as
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -23,7 +24,7 @@ from .metrics import MetricsAccumulator, reward
 from .observation import make_observation_filter
 from .progress import progress_bar
 from .scenarios import Scenario, make_scenario
-from .simulator import PlatoonSimulator
+from .simulator import PlatoonSimulator, PlatoonState
 from .view import Layout, make_view
 
 
@@ -62,19 +63,25 @@ def run(
     record: bool = False,
     seed: int | None = None,
     progress: str | None = None,
+    replicas: int = 1,
+    observer: Callable[[PlatoonState], None] | None = None,
 ) -> RunResult:
     """Simulate ``batch_size`` platoons for ``steps`` steps (default ``platoon.steps``).
 
     ``progress``: label of a bar over the steps (:func:`~safeplatoon.progress.progress_bar`: shown
-    on a terminal only, removed when done); ``None`` (default): no bar, no per-step cost."""
+    on a terminal only, removed when done); ``None`` (default): no bar, no per-step cost.
+    ``replicas``: the batch is that many copies of ``batch_size / replicas`` episodes with the same
+    drawn drivers, HDV noise and V2V draws (:class:`~safeplatoon.simulator.PlatoonSimulator`);
+    the scenario's own draws are not repeated. ``observer``: called with the true state after
+    every step (e.g. to score predictions against the accelerations applied)."""
     pc = cfg.platoon
     T = pc.steps if steps is None else steps
     seed = cfg.seed if seed is None else seed
-    sim = PlatoonSimulator(pc, batch_size, seed=seed, drivers=cfg.drivers)
+    sim = PlatoonSimulator(pc, batch_size, seed=seed, drivers=cfg.drivers, replicas=replicas)
     scen = scenario or make_scenario(cfg.scenario, pc, batch_size, generator=sim.generator, dtype=sim.dtype)
     layout = Layout.from_config(pc)
     sim.reset(v0=scen.initial_head_velocity())
-    filt = make_observation_filter(cfg.v2v, batch_size, pc.n, seed=seed, dtype=sim.dtype)
+    filt = make_observation_filter(cfg.v2v, batch_size, pc.n, seed=seed, dtype=sim.dtype, replicas=replicas)
     seen = None if filt is None else filt.reset(sim.state)
     controller.reset(batch_size)
     acc = MetricsAccumulator(pc, cfg.reward, batch_size, sim.dtype)
@@ -97,6 +104,8 @@ def run(
                 rec_s.append(st.s)
                 rec_v.append(st.v)
             new = sim.step(u, scen)
+            if observer is not None:
+                observer(new)
             if record:
                 rec_a.append(new.a)
             acc.observe_reward(reward(new, pc, cfg.reward)[0])

@@ -58,11 +58,19 @@ class PlatoonSimulator:
         seed: int = 0,
         device: str | torch.device = "cpu",
         drivers: DriversConfig | None = None,
+        replicas: int = 1,
     ) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
+        if replicas < 1 or batch_size % replicas:
+            raise ValueError(f"replicas {replicas} must be >= 1 and divide batch_size {batch_size}")
         self.cfg = cfg
         self.B = batch_size
+        # ``replicas`` copies of ``B / replicas`` episodes (environment ``b`` is episode
+        # ``b % (B / replicas)``): the drawn drivers and the HDV noise are drawn for one copy and
+        # repeated, so that every copy (e.g. one per controller, safeplatoon.evaluation.stress)
+        # meets exactly the same drivers and noise. replicas = 1: every draw as before.
+        self.replicas = replicas
         self.n = cfg.n
         self.dtype = DTYPES[cfg.dtype]
         self.device = torch.device(device)
@@ -71,8 +79,8 @@ class PlatoonSimulator:
         # HDV parameters from the driver population (None / paper: the platoon config as before)
         self.drivers = drivers if drivers is not None and drivers.drawn else None
         self._draws = 0
-        self.params: CarFollowingParams = build_hdv_params(
-            drivers, cfg, batch_size, seed=seed, dtype=self.dtype
+        self.params: CarFollowingParams = self._tile(
+            build_hdv_params(drivers, cfg, batch_size // replicas, seed=seed, dtype=self.dtype)
         )
         self._s_init: Tensor | None = None
         self.cav_idx = torch.tensor(cfg.cavs, dtype=torch.long)  # vehicle indices 1..n
@@ -86,6 +94,17 @@ class PlatoonSimulator:
         self.state = self.equilibrium()
 
     # ----------------------------------------------------------------- states
+    def _tile(self, p: CarFollowingParams) -> CarFollowingParams:
+        """Repeat per-environment ``(B / replicas, n)`` parameters ``replicas`` times."""
+        if self.replicas == 1 or p.kind.ndim < 2:
+            return p
+        r = self.replicas
+        return CarFollowingParams(
+            kind=p.kind.repeat(r, 1),
+            values={k: t.repeat(r, 1) for k, t in p.values.items()},
+            noise_std=p.noise_std.repeat(r, 1),
+        )
+
     def _drawn_equilibrium_spacing(self, p: CarFollowingParams) -> Tensor:
         """``(B, n)``: each HDV at the equilibrium spacing of its drawn parameters at ``v*``,
         CAVs at ``s*`` (see :mod:`safeplatoon.population`)."""
@@ -98,8 +117,9 @@ class PlatoonSimulator:
         if self.drivers is None:
             return
         self._draws += 1
-        new = build_hdv_params(
-            self.drivers, self.cfg, self.B, seed=self.seed, draw=self._draws, dtype=self.dtype
+        B1 = self.B // self.replicas
+        new = self._tile(
+            build_hdv_params(self.drivers, self.cfg, B1, seed=self.seed, draw=self._draws, dtype=self.dtype)
         )
         self.params = new if mask is None else select_rows(mask, new, self.params)
         self._s_init = self._drawn_equilibrium_spacing(self.params)
@@ -169,12 +189,18 @@ class PlatoonSimulator:
         st = self.state
         a = self.model_acceleration(st)
         if noise and self._noisy:
-            a = a + self.params.noise_std * torch.randn(a.shape, generator=self.generator, dtype=self.dtype)
+            shape = (a.shape[0] // self.replicas, a.shape[1])
+            w = torch.randn(shape, generator=self.generator, dtype=self.dtype)
+            a = a + self.params.noise_std * (w if self.replicas == 1 else w.repeat(self.replicas, 1))
         a[:, self.cav_idx - 1] = 0.0 if u_cav is None else u_cav.to(self.dtype)
         ov = scenario.override(st.k, st.v)
         if ov is not None:
             veh, on, acc = ov
-            a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
+            if isinstance(veh, Tensor):  # one disturbed vehicle per environment, (B,) in 1..n
+                hit = (torch.arange(1, self.n + 1) == veh[:, None]) & on[:, None]
+                a = torch.where(hit, acc[:, None].to(a.dtype), a)
+            else:
+                a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
         return a.clamp(self.cfg.a_min, self.cfg.a_max)
 
     def step(self, u_cav: Tensor, scenario: Scenario) -> PlatoonState:

@@ -12,6 +12,7 @@ from ..conformal.config import QUICK
 from ..conformal.data import VehicleSet
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import check_output_folder, write_json
+from ..presets import with_drivers
 from ..view import Layout
 
 
@@ -23,11 +24,12 @@ def calibrate_command(
     controller: str,
     checkpoint: str | None,
     quick: bool,
+    drivers: str | None = None,
 ) -> None:
     """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
     ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
     quick_flags = {f"conformal.{k}": v for k, v in QUICK.items()} if quick else {}
-    cfg = resolve_config(config_file, seed=seed, **quick_flags)
+    cfg = with_drivers(resolve_config(config_file, seed=seed, **quick_flags), drivers)
     ccfg = cfg.conformal
     ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
     vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))

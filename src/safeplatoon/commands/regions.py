@@ -13,6 +13,7 @@ from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_output_folder, write_json
 from ..methods import METHOD_IDS
+from ..presets import with_drivers
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -40,8 +41,9 @@ def regions_command(
     steps: int | None,
     config_file: str | None,
     out: str,
+    drivers: str | None = None,
 ) -> None:
-    cfg = resolve_config(config_file, **{"platoon.steps": steps})
+    cfg = with_drivers(resolve_config(config_file, **{"platoon.steps": steps}), drivers)
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)

@@ -12,6 +12,7 @@ from ..config import Config, ConfigError, parse_cavs, resolve_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
 from ..methods import METHOD_IDS, get_method
+from ..presets import with_drivers
 from ..rollout import RunResult, run
 
 
@@ -62,7 +63,7 @@ def simulate_command(
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
-    animate: bool = False,
+    animate: bool = False, drivers: str | None = None,
 ) -> None:
     cfg = resolve_config(
         config_file,
@@ -75,6 +76,7 @@ def simulate_command(
             "safety.mode": safety,
         },
     )
+    cfg = with_drivers(cfg, drivers)
     sc = cfg.safety
     own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):

@@ -14,6 +14,7 @@ from ..config import ConfigError, build_config, resolve_config
 from ..io import check_output_folder
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import train
+from ..presets import with_drivers
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -26,7 +27,7 @@ def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
 
 def train_command(
     *, method: str, episodes: int | None, seed: int | None, envs: int | None, config_file: str | None,
-    resume: bool, out: str, progress: bool = True,
+    resume: bool, out: str, progress: bool = True, drivers: str | None = None,
 ) -> None:
     out_dir = Path(out)
     check_output_folder(out_dir)
@@ -48,6 +49,7 @@ def train_command(
         _check_same("seed", seed, ck["seed"], out_dir)
         _check_same("episodes", episodes, mcfg.episodes, out_dir)
         _check_same("envs", envs, mcfg.envs, out_dir)
+        _check_same("drivers", drivers, cfg.drivers.population, out_dir)
         run_seed = int(ck["seed"])
     else:
         if (out_dir / "checkpoint.pt").exists() or (out_dir / "log.csv").exists():
@@ -55,6 +57,7 @@ def train_command(
                 f"field 'out': {str(out_dir)!r} already holds a training run; use --resume or another --out"
             )
         cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
+        cfg = with_drivers(cfg, drivers)
         mcfg = cfg.mappo
         run_seed = cfg.seed
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),

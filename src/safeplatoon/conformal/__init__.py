@@ -21,10 +21,12 @@ from .calibrate import (
 from .config import ConformalConfig
 from .data import RolloutData, VehicleSet, collect_rollouts, split_envs
 from .predictor import (
+    POPULATION_PREDICTORS,
     ConformalPredictor,
     default_predictor_path,
     load_default_predictor,
     load_predictor,
+    population_predictor_path,
 )
 from .threshold import (
     conformal_index,
@@ -36,6 +38,7 @@ from .threshold import (
 )
 
 __all__ = [
+    "POPULATION_PREDICTORS",
     "CalibrationResult",
     "ConformalConfig",
     "ConformalPredictor",
@@ -52,6 +55,7 @@ __all__ = [
     "load_default_predictor",
     "load_predictor",
     "nonconformity_scores",
+    "population_predictor_path",
     "recalibrate_for_controller",
     "split_envs",
     "threshold_at_levels",

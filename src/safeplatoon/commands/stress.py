@@ -1,0 +1,77 @@
+"""``safeplatoon stress``: randomized safety-critical episodes for several controllers in one
+batched run (:func:`safeplatoon.evaluation.stress.stress_test`), written as ``stress.json``
+(keyed by controller), ``stress.csv`` (one row per episode and controller), ``run.json`` (the
+settings) and ``stress.png`` (the rates with their intervals)."""
+
+from __future__ import annotations
+
+import csv
+
+from ..config import ConfigError, resolve_config
+from ..evaluation.controllers import make_controller
+from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_test
+from ..io import atomic_open, check_staged_output, staged_output, write_json
+from ..presets import with_drivers
+from .regions import parse_controllers
+
+
+def stress_command(
+    *,
+    controllers: str,
+    drivers: str | None,
+    scenario: str | None,
+    episodes: int | None,
+    seed: int | None,
+    predictor: str | None,
+    config_file: str | None,
+    out: str,
+    progress: bool = True,
+) -> None:
+    """Validate everything (controllers, population, ranges, episode count, predictor file, output
+    folder), then run and write the files of the module docstring into ``out``."""
+    cfg = resolve_config(
+        config_file,
+        seed=seed,
+        **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor},
+    )
+    cfg = with_drivers(cfg, drivers)
+    check_stress(cfg)
+    names = parse_controllers(controllers)
+    if predictor is not None:
+        from ..conformal import load_predictor  # deferred: torch nets
+
+        load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
+    ctrls = {n: make_controller(n, cfg, None) for n in names}  # refuses unavailable controllers
+    check_staged_output(out)
+    if not any(True for _ in ctrls):
+        raise ConfigError("field 'controllers': at least one controller")
+    # ---- all input validated: work starts here
+    sc = cfg.stress
+    seed_used = sc.seed if sc.seed is not None else cfg.seed
+    res = stress_test(cfg, ctrls, seed=seed_used, progress=progress)
+    summary = res.to_json(sc, seed_used)
+    with staged_output(out) as st:
+        write_json(st / "stress.json", summary)
+        with atomic_open(st / "stress.csv") as fh:
+            w = csv.writer(fh)
+            w.writerow(CSV_COLUMNS)
+            w.writerows(res.rows())
+        write_json(st / "run.json", {
+            "population": cfg.drivers.population,
+            "predictor_file": cfg.mappo.predictor_file or "default.pt (shipped)",
+            "seed": seed_used,
+            "stress": sc.model_dump(mode="json"),
+            "v2v": cfg.v2v.model_dump(mode="json"),
+            "controllers": names,
+            "wall_s": round(res.seconds, 3),
+            "episodes_per_s": round(sc.episodes * len(names) / max(res.seconds, 1e-9), 1),
+        })
+        plot_stress(res, f"stress: {sc.scenario}, drivers {cfg.drivers.population}, N = {sc.episodes}",
+                    st / "stress.png", sc.confidence)
+    line = ", ".join(
+        f"{n}: collisions {s['collision_rate']:.3f} [{s['collision_ci'][0]:.3f}, {s['collision_ci'][1]:.3f}]"
+        f" violations {s['violation_rate']:.3f}"
+        for n, s in summary.items()
+    )
+    print(f"stress {sc.scenario} ({cfg.drivers.population}, {sc.episodes} episodes, {res.seconds:.1f} s): "
+          f"{line} -> {out}")

@@ -1,0 +1,41 @@
+"""The ``--drivers NAME`` preset of every command that simulates, calibrates, trains or evaluates.
+
+:func:`with_drivers` sets ``drivers.population`` and, unless the config names a predictor file
+(``mappo.predictor_file``), the shipped predictor calibrated for that population
+(:data:`safeplatoon.conformal.predictor.POPULATION_PREDICTORS`), so that M3-M5 predict the
+drivers they meet. ``paper`` (the default) changes nothing: the shipped ``default.pt`` and every
+number of the reproduction stay as they are. Checks across sections
+(:func:`safeplatoon.population.check_config`) run here too, before any work.
+"""
+
+from __future__ import annotations
+
+from pydantic import ValidationError
+
+from .config import Config, ConfigError, format_validation_error
+from .drivers import DriversConfig
+from .population import check_config
+
+
+def with_drivers(cfg: Config, name: str | None, *, predictor: bool = True) -> Config:
+    """``cfg`` with driver population ``name`` (``None``: the config's own), validated.
+
+    ``predictor``: also point ``mappo.predictor_file`` at the population's shipped predictor
+    when the config names none and the population is not ``paper``."""
+    if name is not None:
+        try:
+            drivers = DriversConfig.model_validate({**cfg.drivers.model_dump(), "population": name})
+        except ValidationError as exc:
+            raise ConfigError(format_validation_error(exc, "drivers")) from None
+        cfg = cfg.model_copy(update={"drivers": drivers})
+    pop = cfg.drivers.population
+    if predictor and pop != "paper" and cfg.mappo.predictor_file is None:
+        from .conformal.predictor import population_predictor_path  # deferred: loads torch nets
+
+        path = population_predictor_path(pop)
+        if path.is_file():
+            cfg = cfg.model_copy(
+                update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(path)})}
+            )
+    check_config(cfg)
+    return cfg
