@@ -67,7 +67,9 @@ def wilson_interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     den = 1.0 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
+    lo = 0.0 if k == 0 else max(0.0, mid - half)  # exact ends (no rounding past p = 0 or 1)
+    hi = 1.0 if k == n else min(1.0, mid + half)
+    return lo, hi
 
 
 def bootstrap_ci(
@@ -219,41 +221,86 @@ def conformal_predictor_of(ctrl: Controller) -> ConformalPredictor | None:
 
 
 class CoverageProbe:
-    """A controller that also scores ``predictor``'s static bound: at every step the predictor's
-    ``a_hat`` of the accelerations applied from this step to the next, then (:meth:`observe`, with
-    the true next state) whether ``R <= C`` for every CAV. Steps from an episode's first collision
-    on are not scored (vehicles overlap; the calibration data drops them too)."""
+    """A controller that also scores ``predictor``'s bound: at every step the predictor's ``a_hat``
+    of the accelerations applied from this step to the next and its bound ``C``, then
+    (:meth:`observe`, with the true next state) whether ``R <= C`` for every CAV. Steps from an
+    episode's first collision on are not scored (vehicles overlap; the calibration data drops them
+    too).
 
-    def __init__(self, inner: Controller, predictor: ConformalPredictor, layout: Layout) -> None:
-        self.inner, self.pred, self.layout = inner, predictor, layout
+    ``predictor`` is asked through ``predict_static`` (the calibrated ``C``; stateless, so it may
+    be the controller's own predictor) unless ``adaptive``: then through ``predict``, whose ACI
+    state advances once per step, so it must be a predictor object of its own."""
+
+    def __init__(
+        self, inner: Controller, predictor: ConformalPredictor, layout: Layout, *, adaptive: bool = False
+    ) -> None:
+        self.inner, self.pred, self.layout, self.adaptive = inner, predictor, layout, adaptive
         self.name = inner.name
         self.reset(1)
 
     def reset(self, batch_size: int) -> None:
         self.inner.reset(batch_size)
+        if self.adaptive:
+            self.pred.reset(batch_size)
         self.covered = torch.zeros(batch_size, dtype=torch.long)
         self.scored = torch.zeros(batch_size, dtype=torch.long)
+        self.bound_sum = torch.zeros(batch_size, dtype=torch.float64)
         self._alive = torch.ones(batch_size, dtype=torch.bool)
         self._a_hat: Tensor | None = None
+        self._C: Tensor | None = None
 
     def act(self, view: CAVView) -> Tensor:
-        self._a_hat = self.pred.predict_static(view).a_hat
+        p = self.pred.predict(view) if self.adaptive else self.pred.predict_static(view)
+        self._a_hat, self._C = p.a_hat, p.bound
         return self.inner.act(view)
 
     def observe(self, new: PlatoonState) -> None:
-        if self._a_hat is None:
+        if self._a_hat is None or self._C is None:
             return
         truth = window_gather(self.layout, new.a)
         R = nonconformity_scores(truth, self._a_hat, self.layout)  # (B, m)
-        ok = (R <= self.pred.threshold).sum(dim=1)
+        ok = (R <= self._C).sum(dim=1)
         m = R.shape[1]
-        self.covered += torch.where(self._alive, ok, torch.zeros_like(ok))
-        self.scored += torch.where(self._alive, torch.full_like(ok, m), torch.zeros_like(ok))
+        zero = torch.zeros_like(ok)
+        self.covered += torch.where(self._alive, ok, zero)
+        self.scored += torch.where(self._alive, torch.full_like(ok, m), zero)
+        self.bound_sum += torch.where(self._alive, self._C.sum(dim=1).to(torch.float64), 0.0)
         self._alive &= (new.s > 0).all(dim=1)
-        self._a_hat = None
+        self._a_hat = self._C = None
 
     def stats(self) -> dict[str, Tensor]:
         return self.inner.stats()
+
+
+def deployed_coverage(
+    cfg: Config,
+    controller: Controller,
+    predictor: ConformalPredictor,
+    *,
+    envs: int,
+    steps: int,
+    seed: int,
+    adaptive: bool = False,
+) -> dict[str, Any]:
+    """Coverage of ``predictor``'s bound on fresh rollouts of ``controller`` (e.g. the shipped M5
+    behind its layer: the behaviour the bound is deployed with) under ``cfg``'s scenario and
+    drivers: ``envs`` rollouts of ``steps`` steps from seed ``seed``. Returns the coverage
+    ``P(R <= C)`` over (step, CAV) pairs, ``n``, the mean bound and the rollouts that collided."""
+    probe = CoverageProbe(controller, predictor, Layout.from_config(cfg.platoon), adaptive=adaptive)
+    res = run(cfg, probe, batch_size=envs, steps=steps, seed=seed, observer=probe.observe)
+    n = int(probe.scored.sum())
+    return {
+        "coverage": int(probe.covered.sum()) / n if n else None,
+        "n": n,
+        "rollouts": envs,
+        "steps": steps,
+        "seed": seed,
+        "mean_bound": float(probe.bound_sum.sum()) / n if n else None,
+        "threshold_C": float(predictor.threshold),
+        "eps": float(predictor.eps),
+        "adaptive": adaptive,
+        "collided_rollouts": int(res.metrics["collision_any_vehicle"].sum()),
+    }
 
 
 # ----------------------------------------------------------------------------- results
