@@ -8,6 +8,10 @@ With the shipped checkpoints (default), or retraining the predictor and M2-M5 fr
 - the safety-guaranteed regions of both scenarios for M1-M5 with the M5/M2 area ratio (Fig. 3);
 - the sine-disturbance table (Table I);
 - the conformal figure (Fig. 2) and the training curves (Fig. 7);
+- "Under uncertainty" (issue 11): stress runs of M3, M4, M5 and the E_con ablation for the
+  driver populations paper, noisy, heterogeneous and holdout, each population's coverage and a
+  computed verdict on "conformal prediction improves safety"
+  (:mod:`safeplatoon.evaluation.uncertainty`; shipped policies and predictors);
 
 and writes ``report.md`` (figures embedded, every table beside the paper's values),
 ``table.csv``, ``regions.json`` and ``claims.json`` (each claim with the measured numbers and
@@ -32,6 +36,8 @@ from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
+from ..evaluation.stress import plot_stress_summary
+from ..evaluation.uncertainty import ABLATION, CONTROLLERS, REPRODUCE_EPISODES, under_uncertainty
 from ..io import atomic_open, check_output_folder, write_json
 from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
@@ -93,7 +99,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
-    stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
+    # case studies, regions, sine table, Figs. 2/7, under uncertainty
+    stages = progress_bar(5, "reproduce", unit="stage")
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
@@ -145,11 +152,20 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
+
+    # ---- under uncertainty (issue 11): after every number above, which it does not touch
+    t0 = time.perf_counter()
+    unc = under_uncertainty(build_config({}), quick=quick)
+    for pop, u in unc.items():
+        figs.append(plot_stress_summary(u["stress"], f"stress ({pop} drivers, N = {u['episodes']})",
+                                        fig_dir / f"stress_{pop}.png"))
+    lap("under_uncertainty", t0)
     stages.close()
 
-    claims = check_claims(c1, c2, areas, table, training)
+    claims = check_claims(c1, c2, areas, table, training, unc)
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
+    write_json(out_dir / "uncertainty.json", unc)
     with atomic_open(out_dir / "table.csv") as fh:
         w = csv.writer(fh)
         w.writerow(["method", "avg_time_headway", "aave"])
@@ -171,6 +187,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         fig7,
         coverage,
         timings,
+        unc,
         retrain=retrain,
         quick=quick,
         grid=grid,
@@ -182,6 +199,67 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     print(
         f"{n_ok}/{len(claims)} claims reproduced; report: {out_dir / 'report.md'} ({timings['total']:.0f} s)"
     )
+
+
+def _ci(s: dict, key: str, nd: int = 3) -> str:
+    lo, hi = s[f"{key}_ci"]
+    return f"{s[f'{key}_rate' if f'{key}_rate' in s else key]:.{nd}f} [{lo:.{nd}f}, {hi:.{nd}f}]"
+
+
+def _uncertainty_section(unc: dict, out_dir: Path, fig_dir: Path, img: Any) -> list[str]:
+    """Report section "Under uncertainty" (issue 11), from :func:`under_uncertainty`'s records."""
+    first = next(iter(unc.values()))
+    L = [
+        "## Under uncertainty: driver populations and the measured value of conformal prediction\n",
+        f"Stress episodes (`safeplatoon stress`, scenario `mixed`, {first['episodes']} per controller and "
+        f"population, the same episodes for every controller; {REPRODUCE_EPISODES} in a full run). "
+        "Shipped policies, and for each population the predictor shipped for it. "
+        f"`{ABLATION}` is M5's policy behind the cooperative layer without `E_con`: M5 against it "
+        "isolates the margin. Rates are fractions of episodes with 95 % Wilson intervals; headway "
+        "and AAVE are episode means with 95 % bootstrap intervals. A violation is `h < -1e-9 m` of a "
+        "vehicle at or behind the first CAV at some step.\n",
+    ]
+    for pop, u in unc.items():
+        cov = u["coverage"]
+        L += [
+            f"### Drivers: {pop} (predictor `{u['predictor']}`, C = {cov['threshold_C']:.4g} m/s^2)\n",
+            "| controller | collisions | violations | relaxed | avg time headway (s) | AAVE (m/s) | "
+            "coverage under stress |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for n in CONTROLLERS:
+            s = u["stress"][n]
+            c = s.get("coverage")
+            L.append(
+                f"| {n.upper()} | {_ci(s, 'collision')} | {_ci(s, 'violation')} | {_ci(s, 'relaxed')} | "
+                f"{_ci(s, 'avg_time_headway', 2)} | {_ci(s, 'aave', 2)} | "
+                f"{'n/a' if c is None else f'{c:.4f}'} |"
+            )
+        v = u["verdict"]
+        p = u["paired"]
+        L += [
+            "",
+            f"Coverage of C on fresh rollouts of M5 under the training disturbance ({cov['rollouts']} x "
+            f"{cov['steps']} steps, seed {cov['seed']}): **{cov['coverage']:.4f}** (N = {cov['n']}, target "
+            f"{1 - cov['eps']:.2f}, tolerance {cov['tolerance']:.4f}: "
+            f"{'within' if cov['within_tolerance'] else 'short'}).",
+        ]
+        aci = u.get("coverage_aci")
+        if aci is not None:
+            L.append(
+                f"With online adaptive conformal inference (ACI) on the same rollouts: coverage "
+                f"**{aci['coverage']:.4f}**, mean bound {aci['mean_bound']:.3f} m/s^2."
+            )
+        L += [
+            "",
+            f"Verdict, conformal prediction improves safety: **{v['verdict']}** (violations M5 - ablation "
+            f"{v['violation_diff']:+.3f}, collisions {v['collision_diff']:+.3f}; discordant episodes: "
+            f"violated only by M5 {p['violation_m5_only']}, only by the ablation "
+            f"{p[f'violation_{ABLATION}_only']}). Cost of the margin: headway {v['headway_cost_s']:+.3f} s, "
+            f"AAVE {v['aave_cost']:+.3f} m/s.\n",
+            img(fig_dir / f"stress_{pop}.png", f"stress rates, {pop}"),
+        ]
+    return L
 
 
 def _fmt(x: Any, nd: int = 3) -> str:
@@ -209,6 +287,7 @@ def _report(
     fig7: Path | None,
     coverage: dict | None,
     timings: dict,
+    unc: dict,
     *,
     retrain: bool,
     quick: bool,
@@ -296,6 +375,7 @@ def _report(
     if coverage:
         L.append("Empirical coverage: " + ", ".join(f"{k}={_fmt(v)}" for k, v in coverage.items()) + "\n")
     L += ["## Fig. 7: training curves\n", img(fig7, "fig7")]
+    L += _uncertainty_section(unc, out_dir, fig_dir, img)
     if log:
         L += ["## Retraining log\n", *[f"- {x}" for x in log], ""]
     L += ["## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]

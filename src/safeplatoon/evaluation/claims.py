@@ -36,13 +36,16 @@ PAPER_REGION_RATIO = {"brake": 2.0, "hdv-accel": 1.7}
 class Evidence:
     """What the claims are checked on: metrics per controller of scenarios 1 and 2,
     ``areas[scenario][name]`` of the regions, ``table[name]`` of the sine scenario and
-    ``training[name]`` summaries of the training logs (``None``: not evaluated)."""
+    ``training[name]`` summaries of the training logs (``None``: not evaluated) and
+    ``uncertainty[population]`` the records of
+    :func:`safeplatoon.evaluation.uncertainty.under_uncertainty` (``None``: not run)."""
 
     case1: Mapping[str, CaseMetrics]
     case2: Mapping[str, CaseMetrics]
     areas: Mapping[str, Mapping[str, float]]
     table: Mapping[str, Mapping[str, float]]
     training: Mapping[str, Mapping[str, Any]] | None = None
+    uncertainty: Mapping[str, Mapping[str, Any]] | None = None
 
 
 Expr = Callable[[Evidence], Any]
@@ -119,6 +122,66 @@ def _th(ev: Evidence, k: str) -> float:
 
 
 ALL = ("m1", "m2", "m3", "m4", "m5")
+
+
+def _unc(ev: Evidence, pop: str) -> Mapping[str, Any]:
+    assert ev.uncertainty is not None
+    return ev.uncertainty[pop]
+
+
+def _has(pop: str) -> Expr:
+    return lambda ev: ev.uncertainty is not None and pop in ev.uncertainty
+
+
+def _rates(ev: Evidence, pop: str) -> dict[str, Any]:
+    u = _unc(ev, pop)
+    st = u["stress"]
+    out: dict[str, Any] = {"episodes": u["episodes"]}
+    for name in ("m5", "m5-no-econ"):
+        for key in ("violation", "collision"):
+            out[f"{name}_{key}_rate"] = st[name][f"{key}_rate"]
+            out[f"{name}_{key}_ci"] = st[name][f"{key}_ci"]
+    out["verdict"] = u["verdict"]["verdict"]
+    out["headway_cost_s"] = u["verdict"]["headway_cost_s"]
+    out["aave_cost"] = u["verdict"]["aave_cost"]
+    return out
+
+
+def _cp_claim(pop: str) -> Claim:
+    return Claim(
+        f"uncertainty_{pop}_cp_improves_safety",
+        f"Drivers {pop}: conformal prediction improves safety (M5 against its own policy without "
+        "E_con, same stress episodes).",
+        "safety is improved by CP (Sec. IV-B)",
+        lambda ev: _rates(ev, pop),
+        lambda ev: _unc(ev, pop)["verdict"]["verdict"] == "improves",
+        "a violation or collision rate of M5 has its 95 % Wilson interval entirely below the "
+        "ablation's, and neither lies above",
+        applies=_has(pop),
+    )
+
+
+def _coverage_claim(pop: str) -> Claim:
+    def measured(ev: Evidence) -> dict[str, Any]:
+        c = _unc(ev, pop)["coverage"]
+        out = {k: c[k] for k in ("coverage", "n", "threshold_C", "eps", "tolerance")}
+        out["predictor"] = _unc(ev, pop)["predictor"]
+        aci = _unc(ev, pop).get("coverage_aci")
+        if aci is not None:
+            out["aci_coverage"] = aci["coverage"]
+            out["aci_mean_bound"] = aci["mean_bound"]
+        return out
+
+    return Claim(
+        f"uncertainty_{pop}_coverage",
+        f"Drivers {pop}: the bound M5 applies covers 1 - eps of its own steps (fresh rollouts of M5 "
+        "under the training disturbance).",
+        "P(R <= C) >= 1 - eps (Sec. III-C)",
+        measured,
+        lambda ev: bool(_unc(ev, pop)["coverage"]["within_tolerance"]),
+        "coverage >= 1 - eps - 3 binomial std (test and calibration rows)",
+        applies=_has(pop),
+    )
 
 # The claims of Sec. IV in the order of claims.json: (id, text, paper value, measured expression,
 # test, the test's wording).
@@ -243,6 +306,9 @@ CLAIMS: tuple[Claim, ...] = (
         "last 10% of updates: mean return within 5% of the total gain of the preceding 10%",
         applies=lambda ev: ev.training is not None,
     ),
+    # ---- "Under uncertainty" (issue 11): appended, so the paper's claims above keep their order
+    *(c for pop in ("paper", "noisy", "heterogeneous", "holdout")
+      for c in (_coverage_claim(pop), _cp_claim(pop))),
 )
 
 
@@ -257,6 +323,8 @@ def check_claims(
     areas: Mapping[str, Mapping[str, float]],
     table: Mapping[str, Mapping[str, float]],
     training: Mapping[str, Mapping[str, Any]] | None = None,
+    uncertainty: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[dict[str, Any]]:
     """The ``claims.json`` records of :func:`evaluate_claims` on this evidence."""
-    return [r.to_json() for r in evaluate_claims(Evidence(case1, case2, areas, table, training))]
+    ev = Evidence(case1, case2, areas, table, training, uncertainty)
+    return [r.to_json() for r in evaluate_claims(ev)]

@@ -462,3 +462,13 @@ def plot_stress(run_: StressRun, title: str, path: str | Path, level: float = 0.
             lo, hi = wilson_interval(k, N, level)
             rates[key][n] = Rate(k / N, lo, hi)
     return draw_rates(rates, title, path, level=level)
+
+
+def plot_stress_summary(summary: Mapping[str, Mapping[str, Any]], title: str, path: str | Path,
+                        level: float = 0.95) -> Path:
+    """:func:`plot_stress` from ``stress.json`` records (rates and their intervals)."""
+    rates = {
+        key: {n: Rate(s[f"{key}_rate"], *s[f"{key}_ci"]) for n, s in summary.items()}
+        for key in ("collision", "violation", "relaxed")
+    }
+    return draw_rates(rates, title, path, level=level)

@@ -1,0 +1,138 @@
+"""``reproduce``'s section "Under uncertainty" (issue 11): does conformal prediction improve safety?
+
+For each driver population of :data:`POPULATIONS` (``paper``, ``noisy``, ``heterogeneous``,
+``holdout``), with the shipped predictor of that population
+(:func:`safeplatoon.presets.with_drivers`):
+
+- a stress run (:func:`~safeplatoon.evaluation.stress.stress_test`) of M3, M4, M5 and the
+  ablation ``m5-no-econ`` (M5's policy behind the layer without ``E_con``) on the same episodes;
+- the coverage of the bound M5 applies, on fresh rollouts of M5 itself under the training
+  disturbance (:func:`~safeplatoon.evaluation.stress.deployed_coverage`); for ``holdout`` also
+  that of online adaptive conformal inference (ACI) on the same rollouts;
+- a verdict on "conformal prediction improves safety", computed by :func:`cp_verdict` from M5
+  against the ablation (same policy, same episodes: only the margin differs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from ..config import Config, StressConfig
+from ..conformal import load_predictor
+from ..presets import with_drivers
+from .controllers import make_controller
+from .stress import StressRun, conformal_predictor_of, deployed_coverage, stress_test
+
+POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
+CONTROLLERS = ("m3", "m4", "m5", "m5-no-econ")
+ABLATION = "m5-no-econ"
+# [ours] stress episodes per controller and population of a full reproduce (4 populations x 4
+# controllers x 1000 episodes x 200 steps: about 1-2 minutes on 2 cores); Wilson half-width at a
+# rate of 0.2: about 0.025. --quick: 8 episodes.
+REPRODUCE_EPISODES, QUICK_EPISODES = 1000, 8
+# [ours] coverage rollouts of M5 under the training disturbance (fresh seed, not a calibration one)
+COVERAGE_ENVS, COVERAGE_STEPS, COVERAGE_SEED = 16, 1000, 777
+QUICK_COVERAGE = (2, 100)
+
+
+def _separated(a: list[float], b: list[float]) -> int:
+    """-1 when interval ``a`` lies entirely below ``b``, +1 entirely above, 0 when they overlap."""
+    return -1 if a[1] < b[0] else (1 if a[0] > b[1] else 0)
+
+
+def cp_verdict(m5: Mapping[str, Any], ablation: Mapping[str, Any]) -> dict[str, Any]:
+    """Compare M5 with the ablation on violation and collision rates by their Wilson intervals.
+
+    ``improves``: some rate's interval lies entirely below the ablation's and none lies above;
+    ``worsens``: some lies above and none below; else ``no difference`` (intervals overlap) or
+    ``mixed``. The margin's cost: M5 minus ablation in mean time headway and AAVE."""
+    sides = {k: _separated(m5[f"{k}_ci"], ablation[f"{k}_ci"]) for k in ("violation", "collision")}
+    lower = [k for k, v in sides.items() if v < 0]
+    higher = [k for k, v in sides.items() if v > 0]
+    if lower and not higher:
+        verdict = "improves"
+    elif higher and not lower:
+        verdict = "worsens"
+    elif not lower and not higher:
+        verdict = "no difference"
+    else:
+        verdict = "mixed"
+    return {
+        "verdict": verdict,
+        "lower_for_m5": lower,
+        "higher_for_m5": higher,
+        "violation_diff": m5["violation_rate"] - ablation["violation_rate"],
+        "collision_diff": m5["collision_rate"] - ablation["collision_rate"],
+        "headway_cost_s": m5["avg_time_headway"] - ablation["avg_time_headway"],
+        "aave_cost": m5["aave"] - ablation["aave"],
+    }
+
+
+def paired_counts(run: StressRun, a: str, b: str) -> dict[str, int]:
+    """Episodes where exactly one of ``a`` and ``b`` violated (or collided): the discordant pairs
+    of the same episodes."""
+    ra, rb = run.results[a], run.results[b]
+    return {
+        f"violation_{a}_only": int((ra.violation & ~rb.violation).sum()),
+        f"violation_{b}_only": int((rb.violation & ~ra.violation).sum()),
+        f"collision_{a}_only": int((ra.collision & ~rb.collision).sum()),
+        f"collision_{b}_only": int((rb.collision & ~ra.collision).sum()),
+    }
+
+
+def coverage_tolerance(eps: float, n_test: int, n_cal: int, m: int) -> float:
+    """3 standard deviations of a coverage estimate, counting the binomial spread of the test
+    estimate and of the calibration quantile, each at the number of (rollout, step) rows (the
+    ``m`` scores of one step share most vehicles, so they count once): the tolerance of
+    ``tests/test_conformal.py``."""
+    rows_t, rows_c = max(n_test / m, 1.0), max(n_cal / m, 1.0)
+    return 3 * math.sqrt(eps * (1 - eps) * (1 / rows_t + 1 / rows_c))
+
+
+def under_uncertainty(
+    base: Config, *, quick: bool = False, seed: int = 0, progress: bool = False
+) -> dict[str, Any]:
+    """Stress results, deployed coverage and the verdict for every population (module docstring).
+
+    ``base``: the configuration the populations are applied to (its ``stress`` section sets the
+    ranges; the episode count is :data:`REPRODUCE_EPISODES`, or :data:`QUICK_EPISODES`)."""
+    N = QUICK_EPISODES if quick else REPRODUCE_EPISODES
+    envs, steps = QUICK_COVERAGE if quick else (COVERAGE_ENVS, COVERAGE_STEPS)
+    sc: StressConfig = base.stress.model_copy(update={"episodes": N})
+    out: dict[str, Any] = {}
+    for pop in POPULATIONS:
+        cfg = with_drivers(base.model_copy(update={"stress": sc}), pop)
+        ctrls = {n: make_controller(n, cfg, None) for n in CONTROLLERS}
+        res = stress_test(cfg, ctrls, seed=seed, progress=progress)
+        summ = res.to_json(sc, seed)
+        pred = conformal_predictor_of(ctrls["m5"])
+        assert pred is not None
+        pfile = cfg.mappo.predictor_file
+        cov_cfg = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"name": "training"})})
+        cov = deployed_coverage(cov_cfg, make_controller("m5", cfg, None), pred, envs=envs, steps=steps,
+                                seed=COVERAGE_SEED)
+        m = len(cfg.platoon.cavs)
+        tol = coverage_tolerance(pred.eps, cov["n"], int(pred.cal_scores.numel()), m)
+        cov["tolerance"] = tol
+        cov["within_tolerance"] = cov["coverage"] is not None and cov["coverage"] >= 1 - pred.eps - tol
+        entry: dict[str, Any] = {
+            "predictor": "default.pt" if pfile is None else pfile.rsplit("/", 1)[-1],
+            "episodes": N,
+            "stress": summ,
+            "coverage": cov,
+            "paired": paired_counts(res, "m5", ABLATION),
+            "verdict": cp_verdict(summ["m5"], summ[ABLATION]),
+            "seconds": round(res.seconds, 2),
+        }
+        if pop == "holdout":
+            path = pfile if pfile is not None else None
+            aci = load_predictor(path, cfg.platoon, adaptive=True) if path else None
+            if aci is not None:
+                entry["coverage_aci"] = deployed_coverage(
+                    cov_cfg, make_controller("m5", cfg, None), aci, envs=envs, steps=steps,
+                    seed=COVERAGE_SEED, adaptive=True,
+                )
+        out[pop] = entry
+    return out
