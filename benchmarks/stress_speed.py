@@ -33,7 +33,7 @@ def main() -> None:
     names = args.controllers.split(",")
     print(f"threads: {threads.describe()}")
 
-    def cfg_for(n: int):  # noqa: ANN202
+    def cfg_for(n: int):
         return with_drivers(build_config({"stress": {"episodes": n}}), args.drivers)
 
     warm = cfg_for(8)
@@ -48,8 +48,10 @@ def main() -> None:
     t0 = time.perf_counter()
     batched = stress_test(cfg, {n: make_controller(n, cfg) for n in names}, progress=False).results
     t_bat = time.perf_counter() - t0
-    same = all(torch.equal(seq[n].min_h, batched[n].min_h) and torch.equal(seq[n].collision, batched[n].collision)
-               for n in names)
+    same = all(
+        torch.equal(seq[n].min_h, batched[n].min_h) and torch.equal(seq[n].collision, batched[n].collision)
+        for n in names
+    )
     total = args.episodes * len(names)
     print(f"{args.episodes} episodes x {len(names)} controllers ({','.join(names)}), drivers {args.drivers}, "
           f"{cfg.stress.steps} steps each")

@@ -298,3 +298,28 @@ def test_simulate_with_drivers_flag(tmp_path: Path) -> None:
     res = safeplatoon_inprocess("simulate", "--drivers", "robots", "--out", str(tmp_path / "x"))
     assert_refused(res, "--drivers")
     assert not (tmp_path / "x").exists()
+
+
+# --------------------------------------------------------------------------- shipped predictors
+@pytest.mark.parametrize("population", ["noisy", "heterogeneous"])
+def test_shipped_population_predictor_covers_fresh_m5_rollouts(population: str) -> None:
+    """The predictor shipped for a population, on fresh rollouts of the shipped M5 behind its
+    layer (the behaviour it is deployed with; seed 2024, never a calibration seed): coverage within
+    the binomial tolerance around 1 - eps, on both sides: at the step level (tests/test_conformal.py)
+    or, the larger, at the rollout level (steps of one rollout share its drawn drivers)."""
+    from safeplatoon.conformal import load_predictor
+    from safeplatoon.evaluation.stress import deployed_coverage
+    from safeplatoon.evaluation.uncertainty import coverage_tolerance
+
+    cfg = with_drivers(build_config({}), population)
+    pred = load_predictor(cfg.mappo.predictor_file, cfg.platoon)
+    assert pred.provenance["controller"] == "m5"  # fitted on M5's own rollouts (README)
+    assert pred.provenance["config"]["drivers"]["population"] == population
+    E, T = 24, 300
+    rep = deployed_coverage(cfg, make_controller("m5", cfg), pred, envs=E, steps=T, seed=2024)
+    n_cal = pred.cal_scores.numel()
+    tol = coverage_tolerance(pred.eps, rep["n"], n_cal, len(cfg.platoon.cavs), rollout_sd=rep["rollout_sd"],
+                             rollouts=E, cal_rollouts=pred.provenance["rollouts"]["cal"])
+    assert tol < 0.02  # a test that can fail
+    assert rep["n"] == E * T * 2 and rep["collided_rollouts"] == 0
+    assert 1 - pred.eps - tol <= rep["coverage"] <= 1 - pred.eps + 1 / (n_cal + 1) + tol, (rep, tol)

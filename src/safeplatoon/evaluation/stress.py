@@ -289,9 +289,11 @@ def deployed_coverage(
     probe = CoverageProbe(controller, predictor, Layout.from_config(cfg.platoon), adaptive=adaptive)
     res = run(cfg, probe, batch_size=envs, steps=steps, seed=seed, observer=probe.observe)
     n = int(probe.scored.sum())
+    per = probe.covered.to(torch.float64) / probe.scored.clamp_min(1).to(torch.float64)
     return {
         "coverage": int(probe.covered.sum()) / n if n else None,
         "n": n,
+        "rollout_sd": float(per.std()) if envs > 1 else 0.0,
         "rollouts": envs,
         "steps": steps,
         "seed": seed,

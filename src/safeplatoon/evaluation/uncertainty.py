@@ -82,13 +82,21 @@ def paired_counts(run: StressRun, a: str, b: str) -> dict[str, int]:
     }
 
 
-def coverage_tolerance(eps: float, n_test: int, n_cal: int, m: int) -> float:
-    """3 standard deviations of a coverage estimate, counting the binomial spread of the test
-    estimate and of the calibration quantile, each at the number of (rollout, step) rows (the
-    ``m`` scores of one step share most vehicles, so they count once): the tolerance of
-    ``tests/test_conformal.py``."""
+def coverage_tolerance(
+    eps: float, n_test: int, n_cal: int, m: int, *, rollout_sd: float = 0.0, rollouts: int = 1,
+    cal_rollouts: int = 1,
+) -> float:
+    """3 standard deviations of a coverage estimate, the larger of two units:
+
+    - steps: the binomial spread of the test estimate and of the calibration quantile, each at
+      the number of (rollout, step) rows (the ``m`` scores of one step share most vehicles, so
+      they count once): the tolerance of ``tests/test_conformal.py``;
+    - rollouts: the measured spread ``rollout_sd`` of the per-rollout coverage over ``rollouts``
+      test and ``cal_rollouts`` calibration rollouts. Steps of one rollout share its drivers, so
+      where drivers are drawn per episode the rollout, not the step, is the independent unit."""
     rows_t, rows_c = max(n_test / m, 1.0), max(n_cal / m, 1.0)
-    return 3 * math.sqrt(eps * (1 - eps) * (1 / rows_t + 1 / rows_c))
+    steps = 3 * math.sqrt(eps * (1 - eps) * (1 / rows_t + 1 / rows_c))
+    return max(steps, 3 * rollout_sd * math.sqrt(1 / max(rollouts, 1) + 1 / max(cal_rollouts, 1)))
 
 
 def under_uncertainty(
@@ -114,7 +122,9 @@ def under_uncertainty(
         cov = deployed_coverage(cov_cfg, make_controller("m5", cfg, None), pred, envs=envs, steps=steps,
                                 seed=COVERAGE_SEED)
         m = len(cfg.platoon.cavs)
-        tol = coverage_tolerance(pred.eps, cov["n"], int(pred.cal_scores.numel()), m)
+        cal_rollouts = int(pred.provenance.get("rollouts", {}).get("cal", 1))
+        tol = coverage_tolerance(pred.eps, cov["n"], int(pred.cal_scores.numel()), m,
+                                 rollout_sd=cov["rollout_sd"], rollouts=envs, cal_rollouts=cal_rollouts)
         cov["tolerance"] = tol
         cov["within_tolerance"] = cov["coverage"] is not None and cov["coverage"] >= 1 - pred.eps - tol
         entry: dict[str, Any] = {
