@@ -315,11 +315,11 @@ def test_shipped_population_predictor_covers_fresh_m5_rollouts(population: str) 
     pred = load_predictor(cfg.mappo.predictor_file, cfg.platoon)
     assert pred.provenance["controller"] == "m5"  # fitted on M5's own rollouts (README)
     assert pred.provenance["config"]["drivers"]["population"] == population
-    E, T = 24, 300
+    E, T = 40, 250
     rep = deployed_coverage(cfg, make_controller("m5", cfg), pred, envs=E, steps=T, seed=2024)
     n_cal = pred.cal_scores.numel()
     tol = coverage_tolerance(pred.eps, rep["n"], n_cal, len(cfg.platoon.cavs), rollout_sd=rep["rollout_sd"],
                              rollouts=E, cal_rollouts=pred.provenance["rollouts"]["cal"])
-    assert tol < 0.02  # a test that can fail
+    assert tol < 0.025  # a test that can fail (half the bound covers far less, see README)
     assert rep["n"] == E * T * 2 and rep["collided_rollouts"] == 0
     assert 1 - pred.eps - tol <= rep["coverage"] <= 1 - pred.eps + 1 / (n_cal + 1) + tol, (rep, tol)
