@@ -252,10 +252,14 @@ def _uncertainty_section(unc: dict, out_dir: Path, fig_dir: Path, img: Any) -> l
             )
         L += [
             "",
-            f"Verdict, conformal prediction improves safety: **{v['verdict']}** (violations M5 - ablation "
-            f"{v['violation_diff']:+.3f}, collisions {v['collision_diff']:+.3f}; discordant episodes: "
-            f"violated only by M5 {p['violation_m5_only']}, only by the ablation "
-            f"{p[f'violation_{ABLATION}_only']}). Cost of the margin: headway {v['headway_cost_s']:+.3f} s, "
+            f"Verdict, conformal prediction improves safety: **{v['verdict']}** ({v['test']}; "
+            f"violations M5 - ablation {v['violation_diff']:+.3f}, violated only by M5 / only by the "
+            f"ablation {p['violation_m5_only']} / {p[f'violation_{ABLATION}_only']}, "
+            f"p = {v['p_values'].get('violation', float('nan')):.2g}; collisions "
+            f"{v['collision_diff']:+.3f}, {p['collision_m5_only']} / {p[f'collision_{ABLATION}_only']}, "
+            f"p = {v['p_values'].get('collision', float('nan')):.2g}; the 95 % intervals "
+            f"{'are' if any(v['intervals_separated'].values()) else 'are not'} separated). "
+            f"Cost of the margin (M5 - ablation): headway {v['headway_cost_s']:+.3f} s, "
             f"AAVE {v['aave_cost']:+.3f} m/s.\n",
             img(fig_dir / f"stress_{pop}.png", f"stress rates, {pop}"),
         ]

@@ -142,6 +142,8 @@ def _rates(ev: Evidence, pop: str) -> dict[str, Any]:
             out[f"{name}_{key}_rate"] = st[name][f"{key}_rate"]
             out[f"{name}_{key}_ci"] = st[name][f"{key}_ci"]
     out["verdict"] = u["verdict"]["verdict"]
+    out["p_values"] = u["verdict"].get("p_values")
+    out["discordant"] = u.get("paired")
     out["headway_cost_s"] = u["verdict"]["headway_cost_s"]
     out["aave_cost"] = u["verdict"]["aave_cost"]
     return out
@@ -155,8 +157,8 @@ def _cp_claim(pop: str) -> Claim:
         "safety is improved by CP (Sec. IV-B)",
         lambda ev: _rates(ev, pop),
         lambda ev: _unc(ev, pop)["verdict"]["verdict"] == "improves",
-        "a violation or collision rate of M5 has its 95 % Wilson interval entirely below the "
-        "ablation's, and neither lies above",
+        "paired exact McNemar test (same episodes) at p < 0.05: M5's violation or collision rate "
+        "is significantly lower than the ablation's and neither is significantly higher",
         applies=_has(pop),
     )
 

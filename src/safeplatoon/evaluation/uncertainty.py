@@ -10,7 +10,8 @@ For each driver population of :data:`POPULATIONS` (``paper``, ``noisy``, ``heter
   disturbance (:func:`~safeplatoon.evaluation.stress.deployed_coverage`); for ``holdout`` also
   that of online adaptive conformal inference (ACI) on the same rollouts;
 - a verdict on "conformal prediction improves safety", computed by :func:`cp_verdict` from M5
-  against the ablation (same policy, same episodes: only the margin differs).
+  against the ablation (same policy, same episodes: only the margin differs), with the paired
+  exact McNemar test on the episodes where only one of the two violated (or collided).
 """
 
 from __future__ import annotations
@@ -42,13 +43,43 @@ def _separated(a: list[float], b: list[float]) -> int:
     return -1 if a[1] < b[0] else (1 if a[0] > b[1] else 0)
 
 
-def cp_verdict(m5: Mapping[str, Any], ablation: Mapping[str, Any]) -> dict[str, Any]:
-    """Compare M5 with the ablation on violation and collision rates by their Wilson intervals.
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar test on the discordant pairs of paired binary outcomes: ``b``
+    episodes with the event under one controller only, ``c`` under the other only; under the null
+    ``b ~ Binomial(b + c, 1/2)``, ``p = min(1, 2 P(X <= min(b, c)))``."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n)
 
-    ``improves``: some rate's interval lies entirely below the ablation's and none lies above;
-    ``worsens``: some lies above and none below; else ``no difference`` (intervals overlap) or
-    ``mixed``. The margin's cost: M5 minus ablation in mean time headway and AAVE."""
-    sides = {k: _separated(m5[f"{k}_ci"], ablation[f"{k}_ci"]) for k in ("violation", "collision")}
+
+SIGNIFICANCE = 0.05  # [ours] level of the paired test, matching the 95 % intervals
+
+
+def cp_verdict(
+    m5: Mapping[str, Any], ablation: Mapping[str, Any], paired: Mapping[str, int] | None = None
+) -> dict[str, Any]:
+    """Compare M5 with the ablation on violation and collision rates.
+
+    Both run the same episodes, so the test is paired: the exact McNemar test on the episodes
+    where only one of them had the event (``paired``, :func:`paired_counts`), at level
+    :data:`SIGNIFICANCE`. ``improves``: some rate is significantly lower for M5 and none
+    significantly higher; ``worsens`` the reverse; ``no difference`` when neither is
+    significant; else ``mixed``. Without ``paired`` the unpaired test is used: the 95 % Wilson
+    intervals do not overlap (more conservative). Also reported either way: whether the
+    intervals are separated, and the margin's cost (M5 minus ablation in mean time headway and
+    AAVE)."""
+    sides: dict[str, int] = {}
+    p_values: dict[str, float] = {}
+    for k in ("violation", "collision"):
+        unpaired = _separated(m5[f"{k}_ci"], ablation[f"{k}_ci"])
+        if paired is None:
+            sides[k] = unpaired
+            continue
+        only_m5, only_abl = paired[f"{k}_m5_only"], paired[f"{k}_{ABLATION}_only"]
+        p_values[k] = mcnemar_p(only_m5, only_abl)
+        sides[k] = 0 if p_values[k] >= SIGNIFICANCE else (-1 if only_m5 < only_abl else 1)
     lower = [k for k, v in sides.items() if v < 0]
     higher = [k for k, v in sides.items() if v > 0]
     if lower and not higher:
@@ -61,6 +92,11 @@ def cp_verdict(m5: Mapping[str, Any], ablation: Mapping[str, Any]) -> dict[str, 
         verdict = "mixed"
     return {
         "verdict": verdict,
+        "test": "paired exact McNemar, p < 0.05" if paired is not None else "Wilson intervals separated",
+        "p_values": p_values,
+        "intervals_separated": {
+            k: _separated(m5[f"{k}_ci"], ablation[f"{k}_ci"]) != 0 for k in ("violation", "collision")
+        },
         "lower_for_m5": lower,
         "higher_for_m5": higher,
         "violation_diff": m5["violation_rate"] - ablation["violation_rate"],
@@ -127,13 +163,14 @@ def under_uncertainty(
                                  rollout_sd=cov["rollout_sd"], rollouts=envs, cal_rollouts=cal_rollouts)
         cov["tolerance"] = tol
         cov["within_tolerance"] = cov["coverage"] is not None and cov["coverage"] >= 1 - pred.eps - tol
+        paired = paired_counts(res, "m5", ABLATION)
         entry: dict[str, Any] = {
             "predictor": "default.pt" if pfile is None else pfile.rsplit("/", 1)[-1],
             "episodes": N,
             "stress": summ,
             "coverage": cov,
-            "paired": paired_counts(res, "m5", ABLATION),
-            "verdict": cp_verdict(summ["m5"], summ[ABLATION]),
+            "paired": paired,
+            "verdict": cp_verdict(summ["m5"], summ[ABLATION], paired),
             "seconds": round(res.seconds, 2),
         }
         if pop == "holdout":
