@@ -6,7 +6,9 @@ Usage: ``python benchmarks/stress_speed.py [--episodes 2000] [--controllers m1,m
 
 Both ways simulate the same episodes (same seed, so the same draws); the script checks that the
 per-episode outcomes agree exactly, then prints the wall time, episodes/s (episodes x
-controllers / s) and the ratio. A warm-up run of 8 episodes first compiles the numba QP kernels.
+controllers / s) and the ratio. A warm-up run of 8 episodes first compiles the numba QP kernels;
+then ``--rounds`` rounds run sequential-batched-batched-sequential (so a drifting machine load
+hits both alike) and the best time of each is reported.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=2000)
     ap.add_argument("--controllers", default="m1,m3,m4,m5,m5-no-econ")
     ap.add_argument("--drivers", default="noisy")
+    ap.add_argument("--rounds", type=int, default=1)
     args = ap.parse_args()
 
     from safeplatoon import threads
@@ -40,21 +43,33 @@ def main() -> None:
     stress_test(warm, {n: make_controller(n, warm) for n in names}, progress=False)
 
     cfg = cfg_for(args.episodes)
-    t0 = time.perf_counter()
-    seq = {}
-    for n in names:
-        seq[n] = stress_test(cfg, {n: make_controller(n, cfg)}, progress=False).results[n]
-    t_seq = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    batched = stress_test(cfg, {n: make_controller(n, cfg) for n in names}, progress=False).results
-    t_bat = time.perf_counter() - t0
+
+    def sequential() -> tuple[float, dict]:
+        t0 = time.perf_counter()
+        out = {n: stress_test(cfg, {n: make_controller(n, cfg)}, progress=False).results[n] for n in names}
+        return time.perf_counter() - t0, out
+
+    def batched() -> tuple[float, dict]:
+        t0 = time.perf_counter()
+        out = stress_test(cfg, {n: make_controller(n, cfg) for n in names}, progress=False).results
+        return time.perf_counter() - t0, out
+
+    t_seq, t_bat = float("inf"), float("inf")
+    for _ in range(args.rounds):
+        for fn in (sequential, batched, batched, sequential):
+            t, res = fn()
+            if fn is sequential:
+                t_seq, seq = min(t_seq, t), res
+            else:
+                t_bat, bat = min(t_bat, t), res
     same = all(
-        torch.equal(seq[n].min_h, batched[n].min_h) and torch.equal(seq[n].collision, batched[n].collision)
+        torch.equal(seq[n].min_h, bat[n].min_h) and torch.equal(seq[n].collision, bat[n].collision)
         for n in names
     )
     total = args.episodes * len(names)
     print(f"{args.episodes} episodes x {len(names)} controllers ({','.join(names)}), drivers {args.drivers}, "
           f"{cfg.stress.steps} steps each")
+    print(f"  best of {2 * args.rounds} each")
     print(f"  sequential (one run per controller): {t_seq:8.1f} s  {total / t_seq:8.1f} episodes/s")
     print(f"  batched (one run, all controllers):  {t_bat:8.1f} s  {total / t_bat:8.1f} episodes/s")
     print(f"  speed-up batched / sequential: {t_seq / t_bat:.2f}x; identical outcomes: {same}")
