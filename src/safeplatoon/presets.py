@@ -2,7 +2,7 @@
 
 :func:`with_drivers` sets ``drivers.population`` and, unless the config names a predictor file
 (``mappo.predictor_file``), the shipped predictor calibrated for that population
-(:data:`safeplatoon.conformal.predictor.POPULATION_PREDICTORS`), so that M3-M5 predict the
+(:data:`POPULATION_PREDICTORS`), so that M3-M5 predict the
 drivers they meet. ``paper`` (the default) changes nothing: the shipped ``default.pt`` and every
 number of the reproduction stay as they are. Checks across sections
 (:func:`safeplatoon.population.check_config`) run here too, before any work.
@@ -10,11 +10,36 @@ number of the reproduction stay as they are. Checks across sections
 
 from __future__ import annotations
 
+from importlib import resources
+from pathlib import Path
+
 from pydantic import ValidationError
 
 from .config import Config, ConfigError, format_validation_error
 from .drivers import DriversConfig
 from .population import check_config
+
+# The shipped predictor calibrated for each driver population (under safeplatoon/data/predictors;
+# how each was made: the README there). ``paper`` is the paper's default.pt, unchanged. ``mixed``
+# and ``holdout`` have none of their own: they are the distribution-shift populations, evaluated
+# with the heterogeneous predictor (fitted on FVD drivers only) [ours].
+POPULATION_PREDICTORS: dict[str, str] = {
+    "paper": "default.pt",
+    "noisy": "noisy.pt",
+    "heterogeneous": "heterogeneous.pt",
+    "mixed": "heterogeneous.pt",
+    "holdout": "heterogeneous.pt",
+}
+
+
+def population_predictor_path(population: str) -> Path:
+    """The shipped predictor for driver population ``population`` (:data:`POPULATION_PREDICTORS`)."""
+    try:
+        name = POPULATION_PREDICTORS[population]
+    except KeyError:
+        allowed = ", ".join(POPULATION_PREDICTORS)
+        raise ConfigError(f"field 'drivers.population': got {population!r}; allowed: {allowed}") from None
+    return Path(str(resources.files("safeplatoon").joinpath("data", "predictors", name)))
 
 
 def with_drivers(cfg: Config, name: str | None, *, predictor: bool = True) -> Config:
@@ -30,8 +55,6 @@ def with_drivers(cfg: Config, name: str | None, *, predictor: bool = True) -> Co
         cfg = cfg.model_copy(update={"drivers": drivers})
     pop = cfg.drivers.population
     if predictor and pop != "paper" and cfg.mappo.predictor_file is None:
-        from .conformal.predictor import population_predictor_path  # deferred: loads torch nets
-
         path = population_predictor_path(pop)
         if path.is_file():
             cfg = cfg.model_copy(

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 
 from ..config import ConfigError, resolve_config
+from ..conformal import load_predictor
 from ..evaluation.controllers import make_controller
 from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_test
 from ..io import atomic_open, check_staged_output, staged_output, write_json
@@ -38,8 +39,6 @@ def stress_command(
     check_stress(cfg)
     names = parse_controllers(controllers)
     if predictor is not None:
-        from ..conformal import load_predictor  # deferred: torch nets
-
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
     ctrls = {n: make_controller(n, cfg, None) for n in names}  # refuses unavailable controllers
     check_staged_output(out)

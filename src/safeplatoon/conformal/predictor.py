@@ -43,17 +43,6 @@ from .threshold import conformal_threshold, nonconformity_scores, threshold_at_l
 FORMAT = "safeplatoon.conformal_predictor"
 VERSION = 1
 DEFAULT_PREDICTOR = "data/predictors/default.pt"  # inside the safeplatoon package
-# The shipped predictor calibrated for each driver population (drivers.population; how each was
-# made: data/predictors/README.md). ``paper`` is the paper's default.pt, unchanged. ``mixed`` and
-# ``holdout`` have none of their own: they are the distribution-shift populations, evaluated with
-# the heterogeneous predictor (fitted on FVD drivers only) [ours].
-POPULATION_PREDICTORS: dict[str, str] = {
-    "paper": "default.pt",
-    "noisy": "noisy.pt",
-    "heterogeneous": "heterogeneous.pt",
-    "mixed": "heterogeneous.pt",
-    "holdout": "heterogeneous.pt",
-}
 
 
 def layout_signature(cfg: PlatoonConfig) -> dict[str, Any]:
@@ -335,17 +324,6 @@ def load_predictor(
 
 def default_predictor_path() -> Path:
     return Path(str(resources.files("safeplatoon").joinpath(DEFAULT_PREDICTOR)))
-
-
-def population_predictor_path(population: str) -> Path:
-    """The shipped predictor for driver population ``population`` (:data:`POPULATION_PREDICTORS`;
-    the file may be absent in a source tree that has not shipped it)."""
-    try:
-        name = POPULATION_PREDICTORS[population]
-    except KeyError:
-        allowed = ", ".join(POPULATION_PREDICTORS)
-        raise ConfigError(f"field 'drivers.population': got {population!r}; allowed: {allowed}") from None
-    return default_predictor_path().with_name(name)
 
 
 def load_default_predictor(
