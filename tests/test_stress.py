@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import STRESS_MAX_EPISODES, ConfigError, build_config
-from safeplatoon.conformal.predictor import default_predictor_path, population_predictor_path
+from safeplatoon.conformal.predictor import default_predictor_path
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.stress import (
@@ -31,7 +31,7 @@ from safeplatoon.evaluation.stress import (
     wilson_interval,
 )
 from safeplatoon.methods import M5, REGISTRY
-from safeplatoon.presets import with_drivers
+from safeplatoon.presets import population_predictor_path, with_drivers
 from safeplatoon.rollout import run
 from safeplatoon.scenarios import make_scenario
 from safeplatoon.simulator import PlatoonSimulator

@@ -11,6 +11,7 @@ training), :mod:`.predictor` (the predictor, checkpoints, the shipped default),
 :mod:`safeplatoon.commands.calibrate`).
 """
 
+from ..presets import POPULATION_PREDICTORS, population_predictor_path
 from .calibrate import (
     CalibrationResult,
     bound_trace,
@@ -21,12 +22,10 @@ from .calibrate import (
 from .config import ConformalConfig
 from .data import RolloutData, VehicleSet, collect_rollouts, split_envs
 from .predictor import (
-    POPULATION_PREDICTORS,
     ConformalPredictor,
     default_predictor_path,
     load_default_predictor,
     load_predictor,
-    population_predictor_path,
 )
 from .threshold import (
     conformal_index,
