@@ -27,7 +27,14 @@ def _evidence() -> Evidence:
     table = {k: {"avg_time_headway": th, "aave": aave}
              for k, th, aave in zip(M, (2.3, 2.0, 2.3, 2.2, 2.05), (3.3, 3.2, 3.4, 3.6, 3.8), strict=True)}
     training = {"m2": {"converged": True}, "m5": {"converged": True}}
-    return Evidence(c1, c2, areas, table, training)
+    rate = {"violation_rate": 0.1, "violation_ci": [0.08, 0.12],
+            "collision_rate": 0.1, "collision_ci": [0.08, 0.12]}
+    unc = {p: {"episodes": 100, "predictor": "x.pt", "stress": {"m5": rate, "m5-no-econ": rate},
+               "verdict": {"verdict": "improves", "headway_cost_s": 0.0, "aave_cost": 0.0},
+               "coverage": {"coverage": 0.99, "n": 10, "threshold_C": 1.0, "eps": 0.01, "tolerance": 0.01,
+                            "within_tolerance": True}}
+           for p in ("paper", "noisy", "heterogeneous", "holdout")}
+    return Evidence(c1, c2, areas, table, training, unc)
 
 
 def _verdicts(ev: Evidence) -> dict[str, tuple[bool, bool]]:
