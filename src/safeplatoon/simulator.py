@@ -65,11 +65,19 @@ class PlatoonSimulator:
         device: str | torch.device = "cpu",
         drivers: DriversConfig | None = None,
         hdv_source: Callable[[int], CarFollowingParams] | None = None,
+        replicas: int = 1,
     ) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
+        if replicas < 1 or batch_size % replicas:
+            raise ValueError(f"replicas {replicas} must be >= 1 and divide batch_size {batch_size}")
         self.cfg = cfg
         self.B = batch_size
+        # ``replicas`` copies of ``B / replicas`` episodes (environment ``b`` is episode
+        # ``b % (B / replicas)``): the drawn drivers and the HDV noise are drawn for one copy and
+        # repeated, so that every copy (e.g. one per controller, safeplatoon.evaluation.stress)
+        # meets exactly the same drivers and noise. replicas = 1: every draw as before.
+        self.replicas = replicas
         self.n = cfg.n
         self.dtype = DTYPES[cfg.dtype]
         self.device = torch.device(device)
@@ -82,8 +90,10 @@ class PlatoonSimulator:
         # robust training mix, safeplatoon.mixture.PopulationMix); its `noisy` attribute says
         # whether any draw may carry noise
         self._source = hdv_source
+        if hdv_source is not None and replicas != 1:
+            raise ValueError("hdv_source and replicas > 1 cannot be combined")
         self.params: CarFollowingParams = (
-            build_hdv_params(drivers, cfg, batch_size, seed=seed, dtype=self.dtype)
+            self._tile(build_hdv_params(drivers, cfg, batch_size // replicas, seed=seed, dtype=self.dtype))
             if hdv_source is None
             else hdv_source(0)
         )
@@ -101,6 +111,17 @@ class PlatoonSimulator:
         self.state = self.equilibrium()
 
     # ----------------------------------------------------------------- states
+    def _tile(self, p: CarFollowingParams) -> CarFollowingParams:
+        """Repeat per-environment ``(B / replicas, n)`` parameters ``replicas`` times."""
+        if self.replicas == 1 or p.kind.ndim < 2:
+            return p
+        r = self.replicas
+        return CarFollowingParams(
+            kind=p.kind.repeat(r, 1),
+            values={k: t.repeat(r, 1) for k, t in p.values.items()},
+            noise_std=p.noise_std.repeat(r, 1),
+        )
+
     def _drawn_equilibrium_spacing(self, p: CarFollowingParams) -> Tensor:
         """``(B, n)``: each HDV at the equilibrium spacing of its drawn parameters at ``v*``,
         CAVs at ``s*`` (see :mod:`safeplatoon.population`)."""
@@ -117,9 +138,10 @@ class PlatoonSimulator:
             new = self._source(self._draws)
         else:
             assert self.drivers is not None
-            new = build_hdv_params(
-                self.drivers, self.cfg, self.B, seed=self.seed, draw=self._draws, dtype=self.dtype
-            )
+            new = self._tile(build_hdv_params(
+                self.drivers, self.cfg, self.B // self.replicas, seed=self.seed, draw=self._draws,
+                dtype=self.dtype,
+            ))
         self.params = new if mask is None else select_rows(mask, new, self.params)
         self._s_init = self._drawn_equilibrium_spacing(self.params)
 
@@ -188,14 +210,16 @@ class PlatoonSimulator:
         st = self.state
         a = self.model_acceleration(st)
         if noise and self._noisy:
-            a = a + self.params.noise_std * torch.randn(a.shape, generator=self.generator, dtype=self.dtype)
+            shape = (a.shape[0] // self.replicas, a.shape[1])
+            w = torch.randn(shape, generator=self.generator, dtype=self.dtype)
+            a = a + self.params.noise_std * (w if self.replicas == 1 else w.repeat(self.replicas, 1))
         a[:, self.cav_idx - 1] = 0.0 if u_cav is None else u_cav.to(self.dtype)
         ov = scenario.override(st.k, st.v)
         if ov is not None:
             veh, on, acc = ov
-            if isinstance(veh, Tensor):  # one vehicle per environment (B,)
-                rows = torch.arange(self.B)
-                a[rows, veh - 1] = torch.where(on, acc, a[rows, veh - 1])
+            if isinstance(veh, Tensor):  # one disturbed vehicle per environment, (B,) in 1..n
+                hit = (torch.arange(1, self.n + 1) == veh[:, None]) & on[:, None]
+                a = torch.where(hit, acc[:, None].to(a.dtype), a)
             else:
                 a[:, veh - 1] = torch.where(on, acc, a[:, veh - 1])
         return a.clamp(self.cfg.a_min, self.cfg.a_max)

@@ -14,6 +14,7 @@ from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_output_folder, write_json
 from ..methods import METHOD_IDS
+from ..presets import with_drivers
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -42,8 +43,9 @@ def regions_command(
     config_file: str | None,
     out: str,
     backend: str | None = None,
+    drivers: str | None = None,
 ) -> None:
-    cfg = with_backend(resolve_config(config_file, **{"platoon.steps": steps}), backend)
+    cfg = with_backend(with_drivers(resolve_config(config_file, **{"platoon.steps": steps}), drivers), backend)
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)

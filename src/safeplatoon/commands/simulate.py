@@ -14,6 +14,7 @@ from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
 from ..methods import METHOD_IDS, get_method
 from ..metrics import cbf_h
+from ..presets import with_drivers
 from ..rollout import RunResult
 
 
@@ -64,7 +65,7 @@ def simulate_command(
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
-    animate: bool = False, backend: str | None = None,
+    animate: bool = False, backend: str | None = None, drivers: str | None = None,
 ) -> None:
     cfg = resolve_config(
         config_file,
@@ -77,7 +78,7 @@ def simulate_command(
             "safety.mode": safety,
         },
     )
-    cfg = with_backend(cfg, backend)  # refuses a missing SUMO extra / bad sumo section now
+    cfg = with_backend(with_drivers(cfg, drivers), backend)  # refuses a missing SUMO extra / bad sumo section now
     sc = cfg.safety
     own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):

@@ -11,6 +11,7 @@ training), :mod:`.predictor` (the predictor, checkpoints, the shipped default),
 :mod:`safeplatoon.commands.calibrate`).
 """
 
+from ..presets import POPULATION_PREDICTORS, population_predictor_path
 from .calibrate import (
     CalibrationResult,
     bound_trace,
@@ -36,6 +37,7 @@ from .threshold import (
 )
 
 __all__ = [
+    "POPULATION_PREDICTORS",
     "CalibrationResult",
     "ConformalConfig",
     "ConformalPredictor",
@@ -52,6 +54,7 @@ __all__ = [
     "load_default_predictor",
     "load_predictor",
     "nonconformity_scores",
+    "population_predictor_path",
     "recalibrate_for_controller",
     "split_envs",
     "threshold_at_levels",
