@@ -45,7 +45,8 @@ def regions_command(
     backend: str | None = None,
     drivers: str | None = None,
 ) -> None:
-    cfg = with_backend(with_drivers(resolve_config(config_file, **{"platoon.steps": steps}), drivers), backend)
+    cfg = resolve_config(config_file, **{"platoon.steps": steps})
+    cfg = with_backend(with_drivers(cfg, drivers), backend)
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)

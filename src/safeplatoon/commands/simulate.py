@@ -78,7 +78,8 @@ def simulate_command(
             "safety.mode": safety,
         },
     )
-    cfg = with_backend(with_drivers(cfg, drivers), backend)  # refuses a missing SUMO extra / bad sumo section now
+    # refuses an unknown population, a missing SUMO extra or a bad sumo section now
+    cfg = with_backend(with_drivers(cfg, drivers), backend)
     sc = cfg.safety
     own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):
