@@ -34,7 +34,7 @@ def _evidence() -> Evidence:
                "coverage": {"coverage": 0.99, "n": 10, "threshold_C": 1.0, "eps": 0.01, "tolerance": 0.01,
                             "within_tolerance": True}}
            for p in ("paper", "noisy", "heterogeneous", "holdout")}
-    return Evidence(c1, c2, areas, table, training, unc)
+    return Evidence(c1, c2, areas, table, training, uncertainty=unc)
 
 
 def _verdicts(ev: Evidence) -> dict[str, tuple[bool, bool]]:

@@ -357,7 +357,7 @@ def test_uncertainty_claims_are_appended_and_computed() -> None:
            "verdict": cp_verdict(m5, abl),
            "coverage": {"coverage": 0.95, "n": 1000, "threshold_C": 1.0, "eps": 0.01, "tolerance": 0.01,
                         "within_tolerance": False}}
-    ev = Evidence({}, {}, {}, {}, None, {"noisy": rec})
+    ev = Evidence({}, {}, {}, {}, None, uncertainty={"noisy": rec})
     results = [c.check(ev) for c in CLAIMS if c.id.startswith("uncertainty_") and c.applies(ev)]
     assert [r.id for r in results] == ["uncertainty_noisy_coverage", "uncertainty_noisy_cp_improves_safety"]
     assert [r.reproduced for r in results] == [False, True]  # coverage short, verdict "improves"

@@ -13,7 +13,7 @@ leaves ``h`` at 0 up to floating-point rounding (measured: -2.7e-15 m).
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from .case_studies import CaseMetrics
@@ -45,8 +45,9 @@ class Evidence:
     areas: Mapping[str, Mapping[str, float]]
     table: Mapping[str, Mapping[str, float]]
     training: Mapping[str, Mapping[str, Any]] | None = None
-    sumo: Mapping[str, DriverEvidence] | None = None  # per driver setting (evaluation.sumo_drivers)
-    uncertainty: Mapping[str, Mapping[str, Any]] | None = None
+    # the optional sections by keyword only, so adding one never shifts another
+    sumo: Mapping[str, DriverEvidence] | None = field(default=None, kw_only=True)  # evaluation.sumo_drivers
+    uncertainty: Mapping[str, Mapping[str, Any]] | None = field(default=None, kw_only=True)
 
 
 @dataclass(frozen=True)
