@@ -109,7 +109,7 @@ def _corrupt_ckpt(tmp_path: Path) -> str:
         (["--cavs", "2,9"], ["cavs", "1..7"]),
         (["--cavs", "0"], ["cavs"]),
         (["--cavs", "a,b"], ["cavs"]),
-        (["--scenario", "brake", "--duration", "-1"], ["scenario.duration", "greater than or equal to 0"]),
+        (["--scenario", "brake", "--duration", "-1"], ["--duration", "scenario.duration", ">= 0"]),
         (["--config", "/nonexistent/c.yaml"], ["config", "cannot read"]),
         (["--config", "BAD"], ["config", "malformed"]),
         (["--config", "UNKNOWN"], ["platoon.nn", "unknown field"]),

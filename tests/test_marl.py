@@ -300,7 +300,6 @@ def test_cli_train_refuses_bad_inputs_before_work(tmp_path: Path, capsys: pytest
     _refused(_run_cli(capsys, "train", "--method", "m2", "--envs", "3", "--out", str(out)),
              "mappo.envs", "divide")
     _refused(_run_cli(capsys, "train", "--method", "m2", "--episodes", "0", "--out", str(out)), "episodes")
-    _refused(_run_cli(capsys, "train", "--method", "m2", "--resume", "--out", str(out)), "resume")
     yml = tmp_path / "c.yaml"
     yml.write_text("mappo:\n  lr: 0.1\n")
     _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
@@ -310,8 +309,10 @@ def test_cli_train_refuses_bad_inputs_before_work(tmp_path: Path, capsys: pytest
              "mappo.clip")
     assert not out.exists()
     out.mkdir()
-    (out / "log.csv").write_text("update\n")
+    (out / "checkpoint.pt").write_bytes(b"")  # a run that wrote a checkpoint: resume, never replace
     _refused(_run_cli(capsys, "train", "--method", "m2", "--out", str(out)), "already holds", "--resume")
+    # (--resume without a checkpoint and leftovers of a run killed before its first checkpoint
+    # start from scratch: tests/test_cli_hardening.py)
 
 
 @pytest.mark.slow

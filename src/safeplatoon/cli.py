@@ -4,24 +4,132 @@ Bad input is refused before any work with one line naming the field and what is 
 code 2, no traceback, and no output folder left behind. Each command's module is imported when
 that command runs (a deferred import, not a cycle: ``--help`` and argument errors then answer
 without loading torch, numba and matplotlib).
+
+Numeric flags take their type from the config field they set (:func:`config_number`): NaN, inf,
+non-numbers and values outside the field's range are refused by the flag itself, with the range
+in the message and in ``--help``.
+
+Exit codes (:mod:`safeplatoon.commands.common`): 0 done, 2 bad input, 3 training diverged, 130
+interrupted. Ctrl-C (SIGINT) and SIGTERM raise :class:`KeyboardInterrupt` in the main thread, so
+a staging folder is removed on the way out (:func:`safeplatoon.io.staged_output`), and end the
+command with the one line ``safeplatoon: interrupted``. Once the command is done, a real process
+(``main()`` with no ``argv``) answers a late signal, e.g. one during the interpreter's exit
+callbacks (the QP thread pool's join), with that line and exit code 130 at once, with no traceback.
+The signal handling starts when :func:`main` runs: before that (interpreter start and imports)
+Python's own handling applies.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import signal
 import sys
+import threading
 from typing import Any
 
 import click
+from pydantic import BaseModel
 
 from . import threads
-from .config import SAFETY_MODES, SCENARIOS, ConfigError
+from .commands.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, CommandError
+from .config import SAFETY_MODES, SCENARIOS, Config, ConfigError
 from .methods import METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
+
+INTERRUPTED = "safeplatoon: interrupted"
 
 
 def _fail(msg: str) -> None:
     click.echo(f"safeplatoon: error: {msg}", err=True)
-    sys.exit(2)
+    sys.exit(EXIT_BAD_INPUT)
+
+
+class Number(click.ParamType):
+    """An int or a finite float within ``[lo, hi]`` (``lo_open`` / ``hi_open``: strict bound);
+    ``field``: the config field the flag sets, named in the refusal."""
+
+    def __init__(self, kind: type, lo: float | None = None, hi: float | None = None, *,
+                 lo_open: bool = False, hi_open: bool = False, field: str | None = None) -> None:
+        self.kind, self.lo, self.hi, self.field = kind, lo, hi, field
+        self.lo_open, self.hi_open = lo_open, hi_open
+        self.name = "integer" if kind is int else "number"
+
+    def describe(self) -> str:
+        """The allowed values in words, e.g. ``a finite number >= 0``, ``an integer in 1..200``."""
+        head = "an integer" if self.kind is int else "a finite number"
+
+        def f(x: float) -> str:
+            return str(int(x)) if self.kind is int else f"{x:g}"
+
+        if self.kind is int and self.lo is not None and self.hi is not None:
+            return f"{head} in {f(self.lo)}..{f(self.hi)}"
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {f(self.lo)}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {f(self.hi)}")
+        return head + (" " + " and ".join(parts) if parts else "")
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:
+        return "INTEGER" if self.kind is int else "FLOAT"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, self.kind) and not isinstance(value, bool):
+            x = value
+        else:
+            try:
+                x = self.kind(str(value).strip())
+            except ValueError:
+                x = None
+        where = f" (field '{self.field}')" if self.field else ""
+        if x is None or (self.kind is float and not math.isfinite(x)):
+            self.fail(f"got {value!r}; allowed: {self.describe()}{where}", param, ctx)
+        if (self.lo is not None and (x < self.lo or (self.lo_open and x == self.lo))) or (
+            self.hi is not None and (x > self.hi or (self.hi_open and x == self.hi))
+        ):
+            self.fail(f"got {value!r}; allowed: {self.describe()}{where}", param, ctx)
+        return x
+
+
+def _field_info(path: str) -> Any:
+    model: type[BaseModel] = Config
+    *sections, name = path.split(".")
+    for sec in sections:
+        ann = model.model_fields[sec].annotation
+        assert isinstance(ann, type) and issubclass(ann, BaseModel), path
+        model = ann
+    return model.model_fields[name]
+
+
+def _bounds(path: str) -> tuple[Any, bool, Any, bool]:
+    """``(lo, lo_open, hi, hi_open)`` of config field ``path`` (pydantic ``ge``/``gt``/``le``/``lt``)."""
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in _field_info(path).metadata:
+        for attr, is_lo, is_open in (("ge", True, False), ("gt", True, True), ("le", False, False),
+                                     ("lt", False, True)):
+            if hasattr(m, attr):
+                if is_lo:
+                    lo, lo_open = getattr(m, attr), is_open
+                else:
+                    hi, hi_open = getattr(m, attr), is_open
+    return lo, lo_open, hi, hi_open
+
+
+def config_number(path: str, kind: type, hi_from: str | None = None) -> Number:
+    """The flag type of config field ``path`` (e.g. ``"scenario.magnitude"``): its bounds and, for
+    floats, finite values only (the config's ``allow_inf_nan=False``). ``hi_from``: take the upper
+    bound from that field's upper bound (``scenario.vehicle`` is at most ``platoon.n``, itself at
+    most 200); the config then checks the value against the actual ``n``."""
+    lo, lo_open, hi, hi_open = _bounds(path)
+    if hi_from is not None:
+        _, _, hi, hi_open = _bounds(hi_from)
+    return Number(kind, lo, hi, lo_open=lo_open, hi_open=hi_open, field=path)
+
+
+def _num(help_text: str, t: Number) -> str:
+    return f"{help_text} Allowed: {t.describe()}.".strip()
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -33,19 +141,27 @@ def cli() -> None:
 @cli.command()
 @click.option("--scenario", type=click.Choice(SCENARIOS), default=None,
               help="Disturbance scenario (default: from --config, else training).")
-@click.option("--magnitude", type=float, default=None, help="Disturbance magnitude (m/s^2).")
-@click.option("--duration", type=float, default=None, help="Disturbance duration (s).")
-@click.option("--start", type=float, default=None, help="Disturbance start time (s).")
-@click.option("--vehicle", type=int, default=None, help="Disturbed vehicle index.")
-@click.option("--period", type=float, default=None, help="Sine period (s).")
+@click.option("--magnitude", type=(_t := config_number("scenario.magnitude", float)), default=None,
+              help=_num("Disturbance magnitude (m/s^2).", _t))
+@click.option("--duration", type=(_t := config_number("scenario.duration", float)), default=None,
+              help=_num("Disturbance duration (s).", _t))
+@click.option("--start", type=(_t := config_number("scenario.start", float)), default=None,
+              help=_num("Disturbance start time (s).", _t))
+@click.option("--vehicle", default=None,
+              type=(_t := config_number("scenario.vehicle", int, hi_from="platoon.n")),
+              help=_num("Disturbed vehicle index (brake: 0..n, hdv-accel: 1..n).", _t))
+@click.option("--period", type=(_t := config_number("scenario.period", float)), default=None,
+              help=_num("Sine period (s).", _t))
 @click.option("--trace", type=str, default=None, help="CSV head-velocity trace (replay).")
 @click.option("--controller", type=click.Choice(METHOD_IDS), default="m1", show_default=True)
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
 @click.option("--safety", type=click.Choice(SAFETY_MODES), default=None,
               help="CBF safety layer behind the controller (default: from --config, else none).")
-@click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps (default 1000).")
-@click.option("--seed", type=click.IntRange(min=0), default=None)
-@click.option("--n", "n_vehicles", type=int, default=None, help="Vehicles behind the head.")
+@click.option("--steps", type=(_t := config_number("platoon.steps", int)), default=None,
+              help=_num("Steps (default 1000; at most steps x (n + 1) x 600 B = 4 GiB recorded).", _t))
+@click.option("--seed", type=(_t := config_number("seed", int)), default=None, help=_num("Seed.", _t))
+@click.option("--n", "n_vehicles", type=(_t := config_number("platoon.n", int)), default=None,
+              help=_num("Vehicles behind the head.", _t))
 @click.option("--cavs", type=str, default=None, help="CAV positions, e.g. 2,4.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
@@ -73,11 +189,12 @@ def reproduce(out: str, quick: bool, retrain: bool) -> None:
 @cli.command()
 @click.option("--method", type=click.Choice(TRAINABLE), required=True,
               help="m2: no safety layer; m3/m4/m5: non-cooperative / cooperative / cooperative + CP.")
-@click.option("--episodes", type=click.IntRange(min=1), default=None,
-              help="Episodes over all envs (default 450, paper IV-A).")
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed (default 0).")
-@click.option("--envs", type=click.IntRange(min=1), default=None,
-              help="Parallel environments, a divisor of the batch (default 16).")
+@click.option("--episodes", type=(_t := config_number("mappo.episodes", int)), default=None,
+              help=_num("Episodes over all envs (default 450, paper IV-A; at most 10,000 PPO updates).", _t))
+@click.option("--seed", type=(_t := config_number("seed", int)), default=None,
+              help=_num("Seed (default 0).", _t))
+@click.option("--envs", type=(_t := config_number("mappo.envs", int)), default=None,
+              help=_num("Parallel environments, a divisor of the batch (default 16).", _t))
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
 @click.option("--out", type=str, required=True, help="Output folder.")
@@ -91,11 +208,12 @@ def train(**kw: Any) -> None:
 @cli.command()
 @click.option("--scenario", type=click.Choice(("brake", "hdv-accel")), required=True)
 @click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m1,m2,m5.")
-@click.option("--grid", type=click.IntRange(min=2, max=400), default=25, show_default=True,
-              help="Points per axis.")
+@click.option("--grid", type=(_t := Number(int, 2, 400, field="grid")), default=25, show_default=True,
+              help=_num("Points per axis (memory: grid^2 x controllers x (n + 1) x 400 B <= 4 GiB).", _t))
 @click.option("--magnitudes", type=str, default=None, help="LO:HI in m/s^2 (default per scenario).")
 @click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
-@click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps per run (default 1000).")
+@click.option("--steps", type=(_t := config_number("platoon.steps", int)), default=None,
+              help=_num("Steps per run (default 1000).", _t))
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:
@@ -108,7 +226,7 @@ def regions(**kw: Any) -> None:
 @cli.command()
 @click.option("--out", type=str, required=True, help="Output folder.")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
-@click.option("--seed", type=click.IntRange(min=0), default=None)
+@click.option("--seed", type=(_t := config_number("seed", int)), default=None, help=_num("Seed.", _t))
 @click.option("--controller", type=click.Choice(METHOD_IDS), default="m1", show_default=True,
               help="CAV behaviour the data is collected with.")
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")
@@ -121,22 +239,73 @@ def calibrate(**kw: Any) -> None:
     calibrate_command(**kw)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def _exit_interrupted(signum: int, frame: Any) -> None:
+    os.write(2, (INTERRUPTED + "\n").encode())
+    os._exit(EXIT_INTERRUPTED)
+
+
+def _run(argv: list[str] | None) -> int:
+    """The command's exit code (refusals print their one line)."""
     try:
         threads.check()  # the package applied the thread settings on import (safeplatoon.threads)
     except ValueError as e:
-        _fail(str(e))
+        click.echo(f"safeplatoon: error: {e}", err=True)
+        return EXIT_BAD_INPUT
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
         progress_enabled()  # refuses a bad SAFEPLATOON_PROGRESS before any work
-        cli.main(args=argv, prog_name="safeplatoon", standalone_mode=False)
+        # make_context + invoke rather than cli.main: main turns KeyboardInterrupt into Abort
+        with cli.make_context("safeplatoon", args) as ctx:
+            cli.invoke(ctx)
     except click.exceptions.Exit as e:
-        sys.exit(e.exit_code)
+        return int(e.exit_code)
     except click.exceptions.Abort:
-        _fail("aborted")
+        click.echo("safeplatoon: error: aborted", err=True)
+        return EXIT_BAD_INPUT
     except click.ClickException as e:
-        _fail(e.format_message().replace("\n", " "))
+        click.echo(f"safeplatoon: error: {e.format_message().replace(chr(10), ' ')}", err=True)
+        return EXIT_BAD_INPUT
+    except CommandError as e:
+        click.echo(f"safeplatoon: error: {e}", err=True)
+        return e.code
     except ConfigError as e:
-        _fail(str(e))
+        click.echo(f"safeplatoon: error: {e}", err=True)
+        return EXIT_BAD_INPUT
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run one command and exit with its code (module docstring). ``argv``: the arguments, else
+    ``sys.argv[1:]`` of a real process; given (tests run the CLI in their own process), the
+    signal handlers are put back as they were instead of the late handlers."""
+    in_main_thread = threading.current_thread() is threading.main_thread()  # signal.signal's rule
+    previous: dict[int, Any] = {}
+    if in_main_thread:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, _raise_interrupt)
+    try:
+        code = _run(argv)
+    except KeyboardInterrupt:
+        click.echo(INTERRUPTED, err=True)
+        code = EXIT_INTERRUPTED
+    finally:
+        if in_main_thread:
+            if argv is None:  # a real process on its way out: a late signal ends it at once
+                for stream in (sys.stdout, sys.stderr):
+                    try:
+                        stream.flush()
+                    except (OSError, ValueError):
+                        pass
+                for sig in previous:
+                    signal.signal(sig, _exit_interrupted)
+            else:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,16 +3,16 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
-from ..config import ConfigError, resolve_config
+from ..config import ConfigError
 from ..conformal.calibrate import fit_predictor, plot_conformal
 from ..conformal.config import QUICK
 from ..conformal.data import VehicleSet
 from ..evaluation.controllers import check_checkpoint, make_controller
-from ..io import check_output_folder, write_json
+from ..io import check_staged_output, staged_output, write_json
 from ..view import Layout
+from .common import check_calibrate_size, resolve
 
 
 def calibrate_command(
@@ -27,7 +27,7 @@ def calibrate_command(
     """``safeplatoon calibrate``: validate everything, then collect, train, calibrate, write
     ``predictor.pt``, ``coverage.json`` and ``conformal.png`` into ``out``."""
     quick_flags = {f"conformal.{k}": v for k, v in QUICK.items()} if quick else {}
-    cfg = resolve_config(config_file, seed=seed, **quick_flags)
+    cfg = resolve(config_file, seed=seed, **quick_flags)
     ccfg = cfg.conformal
     ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
     vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
@@ -36,14 +36,12 @@ def calibrate_command(
             f"field 'conformal.plot_vehicle': got {ccfg.plot_vehicle}; allowed: vehicles in range "
             f"{vs.vehicles.tolist()}"
         )
-    out_dir = Path(out)
-    check_output_folder(out_dir)
+    check_calibrate_size(cfg)
+    check_staged_output(out)  # the raw string: "" is refused, not read as "."
     # ---- all input validated (fit_predictor builds the data scenario before its first step and
     # refuses a bad one before any work): work starts here
     res = fit_predictor(cfg, ctrl, ccfg)
-    created = not out_dir.exists()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
         res.predictor.save(out_dir / "predictor.pt")
         cov = dict(res.coverage)
         cov["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
@@ -53,14 +51,10 @@ def calibrate_command(
         plot_conformal(
             res.predictor, res.data, test_env, ccfg.plot_vehicle, ccfg.plot_seconds, out_dir / "conformal.png"
         )
-    except BaseException:
-        if created:
-            shutil.rmtree(out_dir, ignore_errors=True)
-        raise
     t = res.coverage["test"]
     print(
         f"calibrated ({controller}, seed {res.predictor.provenance['seed']}): "
         f"C = {res.predictor.threshold:.4g} "
         f"at eps = {ccfg.eps:g} from N = {res.coverage['n_cal']}; test coverage {t['coverage']:.4f} "
-        f"(N = {t['n']}) -> {out_dir}"
+        f"(N = {t['n']}) -> {Path(out)}"
     )

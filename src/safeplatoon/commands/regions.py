@@ -7,12 +7,13 @@ from pathlib import Path
 
 import torch
 
-from ..config import Config, ConfigError, resolve_config
+from ..config import Config, ConfigError
 from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
-from ..io import check_output_folder, write_json
+from ..io import check_staged_output, staged_output, write_json
 from ..methods import METHOD_IDS
+from .common import check_regions_size, resolve
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -41,23 +42,23 @@ def regions_command(
     config_file: str | None,
     out: str,
 ) -> None:
-    cfg = resolve_config(config_file, **{"platoon.steps": steps})
+    cfg = resolve(config_file, **{"platoon.steps": steps})
     names = parse_controllers(controllers)
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)
+    check_regions_size(cfg, grid, len(names))
     ctrls = build_controllers(names, cfg)  # refuses unavailable controllers before work
-    out_dir = Path(out)
-    check_output_folder(out_dir)
+    check_staged_output(out)  # the raw string: "" is refused, not read as "."
     mags = torch.linspace(m_lo, m_hi, grid, dtype=torch.float64)
     durs = torch.linspace(d_lo, d_hi, grid, dtype=torch.float64)
     t0 = time.perf_counter()
     regs = safety_regions(cfg, ctrls, scenario, mags, durs)
     wall = time.perf_counter() - t0
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "regions.json", {n: r.to_json() for n, r in regs.items()})
-    plot_regions(regs, scenario, out_dir / "regions.png")
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
+        write_json(out_dir / "regions.json", {n: r.to_json() for n, r in regs.items()})
+        plot_regions(regs, scenario, out_dir / "regions.png")
     summary = ", ".join(
         f"{n}: {r.safe.sum().item()}/{r.safe.numel()} safe, area {r.area:.2f}" for n, r in regs.items()
     )
-    print(f"{scenario} {grid}x{grid} in {wall:.1f} s -> {summary} -> {out_dir}")
+    print(f"{scenario} {grid}x{grid} in {wall:.1f} s -> {summary} -> {Path(out)}")

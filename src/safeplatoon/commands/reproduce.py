@@ -11,7 +11,9 @@ With the shipped checkpoints (default), or retraining the predictor and M2-M5 fr
 
 and writes ``report.md`` (figures embedded, every table beside the paper's values),
 ``table.csv``, ``regions.json`` and ``claims.json`` (each claim with the measured numbers and
-``reproduced: true/false``). Every file is written atomically.
+``reproduced: true/false``). Everything is written into a staging folder beside ``--out`` and
+published as a whole at the end (:func:`safeplatoon.io.staged_output`): an interrupted run leaves
+the earlier result or nothing.
 """
 
 from __future__ import annotations
@@ -32,11 +34,12 @@ from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
-from ..io import atomic_open, check_output_folder, write_json
-from ..marl.mappo import train
+from ..io import atomic_open, check_staged_output, staged_output, write_json
+from ..marl.mappo import TrainingDivergedError, train
 from ..marl.policy import shipped_log_path
 from ..methods import BENCHMARK, REGISTRY
 from ..progress import progress_bar
+from .exits import EXIT_DIVERGED, CommandError
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
 LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
@@ -53,7 +56,7 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     res.predictor.save(pfile)
     log.append(
         f"predictor: C = {res.predictor.threshold:.4g} (eps {res.predictor.eps}) in "
-        f"{time.perf_counter() - t0:.0f} s -> {pfile}"
+        f"{time.perf_counter() - t0:.0f} s -> {pfile.relative_to(work.parent)}"
     )
     tcfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(pfile)})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
@@ -61,7 +64,8 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     for m in LEARNED:
         t0 = time.perf_counter()
         paths[m] = train(tcfg, mcfg, m, 0, work / m, progress=False)
-        log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {paths[m]}")
+        rel = paths[m].relative_to(work.parent)
+        log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {rel}")
     return paths
 
 
@@ -81,8 +85,19 @@ def _shipped_logs() -> dict[str, Path]:
 
 
 def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
-    out_dir = Path(out)
-    check_output_folder(out_dir)
+    """Validate ``out`` (the raw string: ``""`` is refused), then run everything into a staging
+    folder that is published as ``out`` at the end."""
+    check_staged_output(out)
+    try:
+        with staged_output(out) as stage:
+            n_ok, n_claims, total = _reproduce(stage, quick=quick, retrain=retrain)
+    except TrainingDivergedError as exc:
+        raise CommandError(str(exc), EXIT_DIVERGED) from None
+    print(f"{n_ok}/{n_claims} claims reproduced; report: {Path(out) / 'report.md'} ({total:.0f} s)")
+
+
+def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, float]:
+    """Every experiment, written into ``out_dir``; returns (claims reproduced, claims, seconds)."""
     t_start = time.perf_counter()
     steps = 300 if quick else 1000
     grid = 4 if quick else 25
@@ -90,7 +105,6 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     log: list[str] = []
     work = out_dir / "retrain"
     ctrls = _controllers(cfg, retrain, quick, work, log)
-    out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
     stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
@@ -178,10 +192,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     )
     with atomic_open(out_dir / "report.md") as fh:
         fh.write(report)
-    n_ok = sum(c["reproduced"] for c in claims)
-    print(
-        f"{n_ok}/{len(claims)} claims reproduced; report: {out_dir / 'report.md'} ({timings['total']:.0f} s)"
-    )
+    return sum(c["reproduced"] for c in claims), len(claims), timings["total"]
 
 
 def _fmt(x: Any, nd: int = 3) -> str:

@@ -8,11 +8,12 @@ from typing import Any
 
 import torch
 
-from ..config import Config, ConfigError, parse_cavs, resolve_config
+from ..config import Config, ConfigError, parse_cavs
 from ..evaluation.controllers import check_checkpoint, make_controller
-from ..io import atomic_open, check_output_folder, write_json
+from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..methods import METHOD_IDS, get_method
 from ..rollout import RunResult, run
+from .common import check_simulate_size, resolve
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -64,7 +65,7 @@ def simulate_command(
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
     animate: bool = False,
 ) -> None:
-    cfg = resolve_config(
+    cfg = resolve(
         config_file,
         **{
             "scenario.name": scenario, "scenario.magnitude": magnitude,
@@ -90,12 +91,28 @@ def simulate_command(
         from ..safety import with_safety  # deferred: the numba QP solver loads only with a layer
 
         ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
-    out_dir = Path(out)
-    check_output_folder(out_dir)
+    check_simulate_size(cfg)
+    check_staged_output(out)  # the raw string: "" is refused, not read as "."
     # ---- the config is validated; run() refuses a bad scenario (e.g. a replay trace) before its
     # first step, and nothing is written before it returns
     res = run(cfg, ctrl, batch_size=1, record=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
+        _write(res, cfg, controller, safety_mode, out_dir, plot=plot, animate=animate)
+    if own is None and sc.mode == "coop-cp":
+        print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
+              "predictor gives bound C = 0, so E_con = 0 (same as coop)")
+    m = metrics_to_json(res)
+    print(
+        f"{controller} on {cfg.scenario.name}: collision={m['collision']} "
+        f"min_h={m['min_h']:.3f} aave={m['aave']:.3f} -> {Path(out)}"
+    )
+
+
+def _write(
+    res: RunResult, cfg: Config, controller: str, safety_mode: str, out_dir: Path, *,
+    plot: bool, animate: bool,
+) -> None:
+    """Every file of ``simulate`` into ``out_dir`` (the staging folder)."""
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))
     metrics = metrics_to_json(res)
     metrics.update({"controller": controller, "scenario": cfg.scenario.name, "steps": cfg.platoon.steps})
@@ -113,10 +130,3 @@ def simulate_command(
         assert res.trajectory is not None
         animate_trajectory(res.trajectory, cfg.platoon, out_dir / "animation.gif", lanes=[controller],
                            title=f"{controller.upper()}, {cfg.scenario.name}")
-    if own is None and sc.mode == "coop-cp":
-        print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
-              "predictor gives bound C = 0, so E_con = 0 (same as coop)")
-    print(
-        f"{controller} on {cfg.scenario.name}: collision={metrics['collision']} "
-        f"min_h={metrics['min_h']:.3f} aave={metrics['aave']:.3f} -> {out_dir}"
-    )

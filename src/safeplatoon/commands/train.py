@@ -1,8 +1,13 @@
 """``safeplatoon train``: validate everything, then train one method (see :func:`train_command`).
 
-Bad input (unknown method, bad numbers, bad config, an output folder that already holds a run
-without ``--resume``, a resume whose settings differ from the run's) is refused before any work
-with one line; no folder is created.
+Bad input (unknown method, bad numbers, bad config, a size above the stated limits, an output
+folder that already holds a run without ``--resume``, a resume whose settings differ from the
+run's) is refused before any work with one line; no folder is created. The run folder follows
+:func:`safeplatoon.marl.mappo.prepare_run_dir`: it is live while training runs (each file atomic,
+``complete.json`` written last), a folder whose run stopped before its first checkpoint is started
+again from scratch (with a note), and a non-finite loss, gradient or parameter stops training with
+one line and exit code 3 (:data:`~safeplatoon.commands.common.EXIT_DIVERGED`), the last good
+checkpoint kept.
 """
 
 from __future__ import annotations
@@ -10,10 +15,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, build_config, resolve_config
-from ..io import check_output_folder
+from ..config import ConfigError, build_config
 from ..marl.checkpoint import load_checkpoint
-from ..marl.mappo import train
+from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
+from .common import check_train_size, resolve
+from .exits import EXIT_DIVERGED, CommandError
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -28,16 +34,13 @@ def train_command(
     *, method: str, episodes: int | None, seed: int | None, envs: int | None, config_file: str | None,
     resume: bool, out: str, progress: bool = True,
 ) -> None:
-    out_dir = Path(out)
-    check_output_folder(out_dir)
-    ck_path = out_dir / "checkpoint.pt"
-    if resume:
-        if not ck_path.is_file():
-            raise ConfigError(f"field 'resume': no checkpoint.pt in {str(out_dir)!r} to resume from")
-        ck = load_checkpoint(ck_path, kind="train")
+    plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
+    out_dir = plan.out
+    if plan.resume:
+        ck = load_checkpoint(out_dir / "checkpoint.pt", kind="train")
         cfg = build_config(ck["config"])
         if config_file is not None:
-            given = resolve_config(config_file, seed=cfg.seed)
+            given = resolve(config_file, seed=cfg.seed)
             if given.model_dump(mode="json") != cfg.model_dump(mode="json"):
                 raise ConfigError(
                     f"field 'config': differs from the configuration of the run in {str(out_dir)!r} "
@@ -50,14 +53,16 @@ def train_command(
         _check_same("envs", envs, mcfg.envs, out_dir)
         run_seed = int(ck["seed"])
     else:
-        if (out_dir / "checkpoint.pt").exists() or (out_dir / "log.csv").exists():
-            raise ConfigError(
-                f"field 'out': {str(out_dir)!r} already holds a training run; use --resume or another --out"
-            )
-        cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
+        cfg = resolve(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
         mcfg = cfg.mappo
         run_seed = cfg.seed
+    check_train_size(cfg)
+    if plan.note:
+        print(f"note: {plan.note}")
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),
     # which refuses a bad layout or predictor file, before it creates or writes anything in out
-    path = train(cfg, mcfg, method, run_seed, out_dir, resume=resume, progress=progress)
+    try:
+        path = train(cfg, mcfg, method, run_seed, out_dir, resume=plan.resume, progress=progress)
+    except TrainingDivergedError as exc:
+        raise CommandError(str(exc), EXIT_DIVERGED) from None
     print(f"{method}: trained {mcfg.episodes} episodes (seed {run_seed}, {mcfg.envs} envs) -> {path}")
