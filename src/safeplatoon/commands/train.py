@@ -39,8 +39,10 @@ def train_command(
     if plan.resume:
         ck = load_checkpoint(out_dir / "checkpoint.pt", kind="train")
         cfg = build_config(ck["config"])
-        if config_file is not None:
-            given = resolve(config_file, seed=cfg.seed)
+        if config_file is not None:  # the file with the run's flags must give the run's config
+            given = resolve(config_file, seed=cfg.seed, **{
+                "mappo.episodes": cfg.mappo.episodes if episodes is None else episodes,
+                "mappo.envs": cfg.mappo.envs if envs is None else envs})
             if given.model_dump(mode="json") != cfg.model_dump(mode="json"):
                 raise ConfigError(
                     f"field 'config': differs from the configuration of the run in {str(out_dir)!r} "

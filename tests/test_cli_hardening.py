@@ -1,0 +1,343 @@
+"""Every command hardened at the CLI (issue 10): output folders checked before any work and
+published whole, finite and ranged flags, stated size limits, training faults and restarts,
+deterministic bytes, the umask, exit codes and interrupts.
+
+Classes of the issue covered elsewhere (not repeated here): non-finite config values and the YAML
+cases of the issue (``tests/test_config_typed.py``), a replay row without its value
+(``tests/test_traces.py::test_cli_replay_refuses_a_trace_row_without_value``), the staging and
+publish rules themselves and SIGKILL mid-publish (``tests/test_io_hardening.py``), divergence and
+byte-identical files in the library (``tests/test_train_faults.py``). Random bad flags:
+``tests/test_cli_fuzz.py``; signals sent to real runs: ``tests/test_cli_faults.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import stat
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from cli_helpers import assert_refused
+from conftest import Runner
+from safeplatoon.commands import common
+from safeplatoon.config import ConfigError
+from safeplatoon.io import OUTPUT_MARKER
+from safeplatoon.marl.mappo import RUN_COMPLETE
+
+# A training of 2 updates of 16 transitions (steps 8, episodes 4, envs 2), a few seconds.
+TINY_TRAIN = (
+    "platoon:\n  steps: 8\nmappo:\n  batch_size: 16\n  minibatches: 1\n  epochs: 1\n  hidden: [8]\n"
+    "  tensorboard: false\n"
+)
+
+
+def _tiny(tmp_path: Path) -> str:
+    p = tmp_path / "tiny.yaml"
+    p.write_text(TINY_TRAIN)
+    return str(p)
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _command_args(cmd: str, tmp_path: Path) -> list[str]:
+    """A valid, quick command line of each command, without --out."""
+    return {
+        "simulate": ["simulate", "--steps", "5"],
+        "regions": ["regions", "--scenario", "brake", "--controllers", "m1", "--grid", "2", "--steps", "5"],
+        "calibrate": ["calibrate", "--quick"],
+        "train": ["train", "--method", "m2", "--episodes", "4", "--envs", "2", "--config", _tiny(tmp_path)],
+        "reproduce": ["reproduce", "--quick"],
+    }[cmd]
+
+
+COMMANDS = ("simulate", "regions", "calibrate", "train", "reproduce")
+
+
+# ------------------------------------------------------------------ output folders before any work
+@pytest.mark.parametrize("cmd", COMMANDS)
+@pytest.mark.parametrize("kind", ["proc", "parent-file", "empty", "is-file", "foreign"])
+def test_bad_out_is_refused_before_any_work(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, cmd: str, kind: str
+) -> None:
+    (tmp_path / "file").write_text("x")
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    out, needle = {
+        "proc": ("/proc/x", "cannot write"),
+        "parent-file": (str(tmp_path / "file" / "sub"), "not a folder"),
+        "empty": ("", "empty path"),
+        "is-file": (str(tmp_path / "file"), "not a folder"),
+        "foreign": (str(foreign), "did not write"),
+    }[kind]
+    if cmd == "train" and kind == "foreign":
+        pytest.skip("train's run folder is live and shared (prepare_run_dir): other files are left alone")
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # --out "" must not mean the current folder
+    args = _command_args(cmd, tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    # the work is never reached: any call would fail the test
+    for target in ("simulate.run", "regions.safety_regions", "calibrate.fit_predictor", "train.train",
+                   "reproduce._reproduce"):
+        monkeypatch.setattr(f"safeplatoon.commands.{target}", _no_work)
+    assert_refused(cli(*args, "--out", out), "field 'out'", needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert list(cwd.iterdir()) == []
+    assert (foreign / "notes.txt").read_text() == "keep me" and len(list(foreign.iterdir())) == 1
+
+
+def _no_work(*a: Any, **k: Any) -> None:
+    raise AssertionError("work started before the output folder was checked")
+
+
+def test_simulate_replaces_an_earlier_result_as_a_whole(tmp_path: Path, cli: Runner) -> None:
+    out = tmp_path / "o"
+    res = cli("simulate", "--steps", "20", "--plot", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert {"h.png", "trajectory.csv", "metrics.json", "config.json", OUTPUT_MARKER} <= {
+        p.name for p in out.iterdir()}
+    res = cli("simulate", "--steps", "10", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [OUTPUT_MARKER, "config.json", "metrics.json", "trajectory.csv"])  # no old figure beside
+    assert len((out / "trajectory.csv").read_text().splitlines()) == 1 + 10 * 8  # 10 steps x 8 vehicles
+    assert [p.name for p in tmp_path.iterdir()] == ["o"]  # no staging folder left
+
+
+@pytest.mark.parametrize("error", [KeyboardInterrupt, RuntimeError])
+def test_a_failure_while_writing_keeps_the_earlier_result(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, error: type[BaseException]
+) -> None:
+    out = tmp_path / "o"
+    args = ["regions", "--scenario", "brake", "--controllers", "m1", "--grid", "3", "--steps", "20"]
+    assert cli(*args, "--out", str(out)).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def broken(*a: Any, **k: Any) -> None:  # regions.json is already in the staging folder here
+        raise error("boom")
+
+    monkeypatch.setattr("safeplatoon.commands.regions.plot_regions", broken)
+    if error is KeyboardInterrupt:
+        res = cli(*args, "--grid", "4", "--out", str(out))
+        assert res.returncode == 130 and res.stderr.strip() == "safeplatoon: interrupted", res
+    else:
+        with pytest.raises(RuntimeError):
+            cli(*args, "--grid", "4", "--out", str(out))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["o"]
+
+
+# ------------------------------------------------------------------ seeds and sizes
+@pytest.mark.parametrize("cmd", ["simulate", "train", "calibrate"])
+@pytest.mark.parametrize("seed", ["18446744073709551616", "4294967296", "-1", "1.5", "nan", "true"])
+def test_seeds_outside_the_stated_range_are_refused(tmp_path: Path, cli: Runner, cmd: str, seed: str) -> None:
+    out = tmp_path / "o"
+    assert_refused(cli(*_command_args(cmd, tmp_path), f"--seed={seed}", "--out", str(out)),
+                   "--seed", "0..4294967295")
+    assert not out.exists()
+
+
+def test_the_largest_seed_runs(tmp_path: Path, cli: Runner) -> None:
+    res = cli("simulate", "--steps", "3", "--seed", str(2**32 - 1), "--out", str(tmp_path / "o"))
+    assert res.returncode == 0, res.stderr
+
+
+def test_simulate_steps_above_the_memory_estimate_are_refused(tmp_path: Path, cli: Runner) -> None:
+    most = math.floor(4 * 2**30 / (8 * 600))  # steps x (n + 1) x 600 B within 4 GiB, n = 7
+    for steps in (100_000_000, most + 1):
+        res = cli("simulate", "--steps", str(steps), "--out", str(tmp_path / "o"))
+        assert_refused(res, "platoon.steps", f"at most {most}", "GiB")
+    yml = tmp_path / "n20.yaml"
+    yml.write_text("platoon: {n: 20, cavs: [2, 4]}\n")
+    most20 = math.floor(4 * 2**30 / (21 * 600))
+    assert_refused(cli("simulate", "--config", str(yml), "--steps", str(most20 + 1), "--out",
+                       str(tmp_path / "o")), f"at most {most20}")
+    assert not (tmp_path / "o").exists()
+
+
+def test_regions_and_train_sizes_are_refused_with_their_maximum(tmp_path: Path, cli: Runner) -> None:
+    yml = tmp_path / "n200.yaml"
+    yml.write_text("platoon: {n: 200, cavs: [2, 4]}\n")
+    # 400^2 cells x 5 controllers x 201 vehicles x 400 B = 60 GiB
+    assert_refused(cli("regions", "--scenario", "brake", "--controllers", "m1,m2,m3,m4,m5", "--grid", "400",
+                       "--config", str(yml), "--out", str(tmp_path / "o")), "field 'grid'", "4.00 GiB")
+    assert_refused(cli("regions", "--scenario", "brake", "--controllers", "m1", "--grid", "401",
+                       "--out", str(tmp_path / "o")), "--grid", "2..400")
+    # 2048-transition updates of 1000 steps: at most 10,000 updates = 20,480 episodes
+    assert_refused(cli("train", "--method", "m2", "--episodes", "20481", "--out", str(tmp_path / "o")),
+                   "mappo.episodes", "episodes <= 20480")
+    assert_refused(cli("train", "--method", "m2", "--envs", "4097", "--out", str(tmp_path / "o")),
+                   "--envs", "1..4096")
+    big = tmp_path / "big.yaml"
+    big.write_text("mappo: {batch_size: 1048576, envs: 16}\n")
+    assert_refused(cli("train", "--method", "m2", "--config", str(big), "--out", str(tmp_path / "o")),
+                   "mappo.batch_size", "GiB")
+    assert not (tmp_path / "o").exists()
+    assert common.MAX_UPDATES == 10_000 and common.MEMORY_BUDGET == 4 * 2**30  # the README's numbers
+
+
+def test_driver_population_is_checked_when_the_config_is_resolved(tmp_path: Path, cli: Runner) -> None:
+    # a cross-section check of population.check_config (noisy drivers own the HDV noise)
+    yml = tmp_path / "d.yaml"
+    yml.write_text("drivers: {population: noisy}\nplatoon: {hdv_noise_std: 0.1}\n")
+    with pytest.raises(ConfigError, match=r"^field 'platoon.hdv_noise_std': population 'noisy'"):
+        common.resolve(str(yml))  # the one place the commands resolve their config
+    for cmd in ("simulate", "regions", "calibrate", "train"):
+        out = tmp_path / "o"
+        args = ["train", "--method", "m2"] if cmd == "train" else _command_args(cmd, tmp_path)
+        assert_refused(cli(*args, "--config", str(yml), "--out", str(out)), "field 'platoon.hdv_noise_std'")
+        assert not out.exists()
+
+
+# ------------------------------------------------------------------ training at the CLI
+def _train(cli: Runner, tmp_path: Path, out: Path, *extra: str) -> Any:
+    return cli("train", "--method", "m2", "--episodes", "4", "--envs", "2", "--config", _tiny(tmp_path),
+               "--out", str(out), *extra)
+
+
+def test_training_killed_before_its_first_checkpoint_starts_again(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ref = tmp_path / "ref"
+    assert _train(cli, tmp_path, ref).returncode == 0
+    import safeplatoon.marl.mappo as mappo
+
+    real = mappo.save_checkpoint
+
+    def killed(*a: Any, **k: Any) -> None:
+        raise KeyboardInterrupt  # Ctrl-C just before the first checkpoint: log.csv only
+
+    for extra in ((), ("--resume",)):
+        out = tmp_path / f"run{len(extra)}"
+        monkeypatch.setattr(mappo, "save_checkpoint", killed)
+        res = _train(cli, tmp_path, out)
+        assert res.returncode == 130 and res.stderr.strip() == "safeplatoon: interrupted", res
+        assert (out / "log.csv").is_file() and not (out / "checkpoint.pt").exists()
+        monkeypatch.setattr(mappo, "save_checkpoint", real)
+        res = _train(cli, tmp_path, out, *extra)  # a fresh start or --resume: both start again
+        assert res.returncode == 0, res.stderr
+        assert res.stdout.startswith("note: ") and "starting from scratch" in res.stdout
+        assert (out / RUN_COMPLETE).is_file()
+        for f in ("policy.pt", "checkpoint.pt"):
+            assert _sha(out / f) == _sha(ref / f)
+
+
+def test_divergence_exits_3_with_one_line_and_keeps_the_checkpoint(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeplatoon.marl.mappo as mappo
+
+    real = mappo.MAPPOTrainer.minibatch_loss
+
+    def faulty(self: Any, *args: Any) -> Any:
+        L = real(self, *args)
+        return L._replace(pg=L.pg * math.nan) if self.update + 1 == 2 else L  # update 2 diverges
+
+    monkeypatch.setattr(mappo.MAPPOTrainer, "minibatch_loss", faulty)
+    out = tmp_path / "run"
+    res = _train(cli, tmp_path, out)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 3 and len(lines) == 1 and "Traceback" not in res.stderr, res
+    assert "training diverged" in lines[0] and "kept the last good checkpoint" in lines[0]
+    assert (out / "checkpoint.pt").is_file() and not (out / RUN_COMPLETE).exists()
+    monkeypatch.setattr(mappo.MAPPOTrainer, "minibatch_loss", real)
+    res = _train(cli, tmp_path, out, "--resume")  # the kept checkpoint resumes
+    assert res.returncode == 0, res.stderr
+    assert (out / RUN_COMPLETE).is_file()
+
+
+@pytest.mark.slow
+def test_same_seed_gives_identical_bytes_through_the_console_script(
+    tmp_path: Path, cli_subprocess: Runner
+) -> None:
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for out in runs:
+        res = cli_subprocess("train", "--method", "m4", "--episodes", "4", "--envs", "2", "--seed", "7",
+                             "--config", _tiny(tmp_path), "--out", str(out))
+        assert res.returncode == 0, res.stderr
+    for f in ("policy.pt", "checkpoint.pt"):
+        assert _sha(runs[0] / f) == _sha(runs[1] / f), f
+    other = tmp_path / "c"
+    assert cli_subprocess("train", "--method", "m4", "--episodes", "4", "--envs", "2", "--seed", "8",
+                          "--config", _tiny(tmp_path), "--out", str(other)).returncode == 0
+    assert _sha(other / "policy.pt") != _sha(runs[0] / "policy.pt")  # the check can fail
+
+
+def _console(*args: str, umask: int | None = None, **kw: Any) -> subprocess.CompletedProcess[str]:
+    exe = Path(sys.executable).with_name("safeplatoon")
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, env=env, timeout=300,
+                          preexec_fn=(lambda: os.umask(umask)) if umask is not None else None, **kw)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("umask", [0o027])  # not the usual 022: group write and all other bits off
+def test_files_written_by_the_cli_follow_the_umask(tmp_path: Path, umask: int) -> None:
+    out = tmp_path / "sim"
+    assert _console("simulate", "--steps", "5", "--out", str(out), umask=umask).returncode == 0
+    run = tmp_path / "run"
+    assert _console("train", "--method", "m2", "--episodes", "4", "--envs", "2", "--config",
+                    _tiny(tmp_path), "--out", str(run), umask=umask).returncode == 0
+    for folder in (out, run):
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o777 & ~umask
+        files = [p for p in folder.iterdir() if p.is_file()]
+        assert len(files) >= 3
+        for p in files:
+            assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask, p
+
+
+# ------------------------------------------------------------------ exit codes and interrupts
+def test_sigterm_ends_a_command_like_ctrl_c_and_the_handlers_are_restored(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeplatoon.commands.simulate as sim
+
+    real = sim.run
+
+    def terminated(*a: Any, **k: Any) -> Any:
+        res = real(*a, **k)
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered to the main thread: raises at once
+        return res
+
+    monkeypatch.setattr(sim, "run", terminated)
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    res = cli("simulate", "--steps", "5", "--out", str(tmp_path / "o"))
+    assert res.returncode == 130 and res.stderr == "safeplatoon: interrupted\n" and res.stdout == "", res
+    assert not (tmp_path / "o").exists()
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+LATE = """
+import atexit, os, signal, sys, time
+from safeplatoon.cli import main
+
+def late():  # runs during the interpreter's exit, after main() is done (like the QP pool's join)
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(5)
+    print("not reached", flush=True)
+
+atexit.register(late)
+sys.argv = ["safeplatoon", "simulate", "--steps", "3", "--out", sys.argv[1]]
+main()
+"""
+
+
+@pytest.mark.slow
+def test_a_late_ctrl_c_during_exit_gives_one_line_and_130(tmp_path: Path) -> None:
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    res = subprocess.run([sys.executable, "-c", LATE, str(tmp_path / "o")], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert res.returncode == 130, res
+    assert res.stderr == "safeplatoon: interrupted\n", res.stderr
+    assert "not reached" not in res.stdout and "-> " in res.stdout  # the command had finished
+    assert (tmp_path / "o" / OUTPUT_MARKER).is_file()
