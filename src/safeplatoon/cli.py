@@ -213,7 +213,7 @@ def train(**kw: Any) -> None:
 @click.option("--magnitudes", type=str, default=None, help="LO:HI in m/s^2 (default per scenario).")
 @click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
 @click.option("--steps", type=(_t := config_number("platoon.steps", int)), default=None,
-              help=_num("Steps per run (default 1000).", _t))
+              help=_num("Steps per run (default 1000, at most 100,000).", _t))
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:

@@ -23,7 +23,8 @@ Size limits [ours]
     ===========  ======================================================  ==================
 
     ``train`` also refuses more than :data:`MAX_UPDATES` PPO updates (``log.csv`` is rewritten
-    after every update).
+    after every update), and ``regions`` more than :data:`MAX_REGION_STEPS` steps per run (its
+    memory does not grow with the steps, its time does: every cell runs every step).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ REGIONS_BYTES = 400  # [ours, measured 300] per vehicle of one cell of ``regions
 TRAIN_BYTES = 1300  # [ours, measured 1030] per vehicle of one stored transition of ``train``
 CALIBRATE_BYTES = 512  # [ours] per recorded vehicle-step of ``calibrate``'s rollouts
 MAX_UPDATES = 10_000  # [ours] PPO updates of one run (the paper's budget is 220)
+MAX_REGION_STEPS = 100_000  # [ours] steps per run of ``regions`` (100 x the paper's 1000)
 
 
 def resolve(config_file: str | None, **flags: Any) -> Config:
@@ -75,8 +77,14 @@ def check_simulate_size(cfg: Config) -> None:
 
 
 def check_regions_size(cfg: Config, grid: int, controllers: int) -> None:
-    """``regions`` runs ``grid^2 x controllers`` platoons in one batch."""
+    """``regions`` runs ``grid^2 x controllers`` platoons in one batch, for at most
+    :data:`MAX_REGION_STEPS` steps."""
     n = cfg.platoon.n
+    if cfg.platoon.steps > MAX_REGION_STEPS:
+        raise ConfigError(
+            f"field 'platoon.steps': got {cfg.platoon.steps}; allowed: at most {MAX_REGION_STEPS} steps per "
+            "run of regions"
+        )
     check_memory("grid", grid * grid * controllers, (n + 1) * REGIONS_BYTES,
                  f"grid^2 x {controllers} controllers platoons, {REGIONS_BYTES} B per vehicle, n = {n}")
 

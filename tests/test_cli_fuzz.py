@@ -1,0 +1,200 @@
+"""Random bad values for every option of every command (issue 10): each is refused with one line on
+stderr, exit code 2, no traceback, and nothing is created.
+
+The options are read from the click command objects, so a new command or flag is covered without
+editing this file; its bad values follow from its type: a numeric flag (:class:`safeplatoon.cli.Number`)
+gets NaN / inf spelt in several ways, values just outside its stated range, huge integers and
+non-numbers; a choice gets names outside its choices; a text option gets an empty string or a
+name of nothing that exists; ``--out`` gets the unwritable, empty, file and foreign targets.
+The CLI runs in this process (``cli`` fixture) to stay fast.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import string
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import click
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cli_helpers import assert_refused
+from conftest import Runner
+from safeplatoon.cli import Number
+from safeplatoon.cli import cli as group
+
+TINY_TRAIN = (
+    "platoon:\n  steps: 8\nmappo:\n  batch_size: 16\n  minibatches: 1\n  epochs: 1\n  hidden: [8]\n"
+    "  tensorboard: false\n"
+)
+TINY_CAL = "platoon:\n  steps: 20\n"
+
+
+def options() -> list[tuple[str, click.Option]]:
+    """(command, option) for every value-taking option of every command."""
+    out = []
+    for name, cmd in sorted(group.commands.items()):
+        for p in cmd.params:
+            if isinstance(p, click.Option) and not p.is_flag and not p.hidden:
+                out.append((name, p))
+    return out
+
+
+OPTIONS = options()
+
+
+def test_the_walk_found_every_command_and_the_numeric_flags() -> None:
+    names = {(c, o.opts[0]) for c, o in OPTIONS}
+    assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce"}
+    numeric = {(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, Number)}
+    assert {("simulate", "--magnitude"), ("simulate", "--steps"), ("simulate", "--seed"), ("simulate", "--n"),
+            ("simulate", "--vehicle"), ("regions", "--grid"), ("regions", "--steps"), ("train", "--episodes"),
+            ("train", "--envs"), ("train", "--seed"), ("calibrate", "--seed")} <= numeric
+    # no numeric option is left with a plain click int/float type (they accept nan, inf, any size)
+    plain_types = click.types.FloatParamType | click.types.IntParamType
+    plain = [(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, plain_types)]
+    assert plain == []
+
+
+def base_args(cmd: str, opt: str, root: Path) -> list[str]:
+    """A valid quick command line of ``cmd`` in which ``opt`` matters, without ``opt`` itself."""
+    args = {
+        "simulate": ["--steps", "3"],
+        "regions": ["--scenario", "brake", "--controllers", "m1", "--grid", "2", "--steps", "3"],
+        "train": ["--method", "m2", "--episodes", "4", "--envs", "2", "--config", str(root / "tiny.yaml")],
+        "calibrate": ["--quick", "--config", str(root / "cal.yaml")],
+        "reproduce": ["--quick"],
+    }[cmd]
+    if cmd == "simulate":
+        args += {"--magnitude": ["--scenario", "brake"], "--duration": ["--scenario", "brake"],
+                 "--start": ["--scenario", "brake"], "--vehicle": ["--scenario", "brake"],
+                 "--period": ["--scenario", "sine"], "--trace": ["--scenario", "replay"],
+                 "--checkpoint": ["--controller", "m2"]}.get(opt, [])
+    if cmd == "calibrate" and opt == "--checkpoint":
+        args += ["--controller", "m2"]
+    out = []
+    skip = False
+    for a in args:  # drop the option under test (and its value) from the base
+        if skip:
+            skip = False
+            continue
+        if a == opt:
+            skip = True
+            continue
+        out.append(a)
+    return [cmd, *out, "--out", str(root / "out")] if opt != "--out" else [cmd, *out]
+
+
+NON_FINITE = st.sampled_from(["nan", "NaN", "-nan", "inf", "+inf", "-inf", "Infinity", "1e400", "-1e999"])
+LETTERS = st.text(alphabet=string.ascii_letters, min_size=1, max_size=12)  # never a finite number
+
+
+def bad_numbers(t: Number) -> st.SearchStrategy[str]:
+    parts = [NON_FINITE, LETTERS, st.just("")]
+    if t.kind is int:
+        parts.append(st.floats(allow_nan=False, allow_infinity=False).filter(lambda x: x != int(x)).map(repr))
+        parts.append(st.integers(min_value=2**64, max_value=2**200).map(str))  # huge
+        if t.lo is not None:
+            lo = int(t.lo) + (1 if t.lo_open else 0)
+            parts.append(st.integers(max_value=lo - 1, min_value=lo - 2**40).map(str))
+        if t.hi is not None:
+            hi = int(t.hi) - (1 if t.hi_open else 0)
+            parts.append(st.integers(min_value=hi + 1, max_value=hi + 2**40).map(str))
+    else:
+        if t.lo is not None:
+            parts.append(st.floats(max_value=t.lo, exclude_max=not t.lo_open, allow_nan=False,
+                                   allow_infinity=False).map(repr))
+        if t.hi is not None:
+            parts.append(st.floats(min_value=t.hi, exclude_min=not t.hi_open, allow_nan=False,
+                                   allow_infinity=False).map(repr))
+    return st.one_of(parts)
+
+
+def bad_values(cmd: str, opt: click.Option, root: Path) -> st.SearchStrategy[str]:
+    t = opt.type
+    if opt.name == "out":
+        # (train's run folder may hold other files: prepare_run_dir leaves them alone)
+        foreign = [] if cmd == "train" else [str(root / "foreign")]
+        return st.sampled_from(["", "/proc/x", "/proc/self/nope/x", str(root / "file"),
+                                str(root / "file" / "sub"), *foreign])
+    if isinstance(t, Number):
+        return bad_numbers(t)
+    if isinstance(t, click.Choice):
+        return st.one_of(st.just(""), st.text(max_size=8)).filter(lambda s: s not in t.choices)
+    # a text option (paths, lists, ranges): empty, or letters that name nothing here and parse as nothing
+    return st.one_of(st.just(""), LETTERS.map(lambda s: "zz" + s))
+
+
+class Accepted(Exception):
+    """A bad value was not refused and the command went to work."""
+
+
+def _too_long(signum: int, frame: object) -> None:
+    raise Accepted("still running after 20 s: the value was accepted")
+
+
+@contextmanager
+def inside(folder: Path) -> Iterator[None]:
+    """In ``folder``, with a 20 s alarm: an accepted value fails the example instead of running."""
+    old, handler = os.getcwd(), signal.signal(signal.SIGALRM, _too_long)
+    os.chdir(folder)
+    signal.alarm(20)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, handler)
+        os.chdir(old)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    r = tmp_path_factory.mktemp("fuzz")
+    (r / "tiny.yaml").write_text(TINY_TRAIN)
+    (r / "cal.yaml").write_text(TINY_CAL)
+    (r / "file").write_text("x")
+    (r / "foreign").mkdir()
+    (r / "foreign" / "notes.txt").write_text("keep")
+    (r / "cwd").mkdir()
+    return r
+
+
+def _listing(r: Path) -> list[str]:
+    return sorted(str(p.relative_to(r)) for p in r.rglob("*"))
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_every_bad_value_of_every_flag_is_refused_with_one_line_and_nothing_created(
+    data: st.DataObject, cli: Runner, root: Path
+) -> None:
+    cmd, opt = data.draw(st.sampled_from(OPTIONS), label="option")
+    flag = opt.opts[0]
+    value = data.draw(bad_values(cmd, opt, root), label="value")
+    before = _listing(root)
+    with inside(root / "cwd"):  # an --out "" must not mean the current folder
+        res = cli(*base_args(cmd, flag, root), f"{flag}={value}")
+    assert_refused(res, "safeplatoon: error:")
+    assert _listing(root) == before, (cmd, flag, value)
+
+
+@pytest.mark.parametrize(("cmd", "opt"), OPTIONS, ids=[f"{c}{o.opts[0]}" for c, o in OPTIONS])
+def test_each_base_command_line_is_valid(cmd: str, opt: click.Option, root: Path) -> None:
+    """The fuzz test's base lines parse (so a refusal there is caused by the bad value): click
+    accepts each one with a good value of the option in place."""
+    good = {"out": str(root / "new"), "config": str(root / "tiny.yaml"), "checkpoint": "x.pt",
+            "trace": "t.csv", "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2"}
+    args = base_args(cmd, opt.opts[0], root)
+    if isinstance(opt.type, Number):
+        value = str(int(opt.type.lo or 0) + (1 if opt.type.lo_open else 0)) if opt.type.kind is int else "1.0"
+    elif isinstance(opt.type, click.Choice):
+        value = str(opt.type.choices[-1])
+    else:
+        value = good.get(opt.name or "", "x")
+    ctx = group.commands[cmd].make_context(cmd, [*args[1:], f"{opt.opts[0]}={value}"])
+    assert ctx.params[opt.name] is not None
