@@ -318,26 +318,38 @@ def test_sigterm_ends_a_command_like_ctrl_c_and_the_handlers_are_restored(
 
 
 LATE = """
-import atexit, os, signal, sys, time
+import atexit, os, signal, sys
+import safeplatoon.commands.simulate as sim
 from safeplatoon.cli import main
 
-def late():  # runs during the interpreter's exit, after main() is done (like the QP pool's join)
-    os.kill(os.getpid(), signal.SIGINT)
-    time.sleep(5)
-    print("not reached", flush=True)
+real = sim.simulate_command
 
+def then_ctrl_c(**kw):  # Ctrl-C right after the result was published and its line printed
+    real(**kw)
+    if MOMENT == "at-end":
+        os.kill(os.getpid(), signal.SIGINT)
+
+def late():  # the interpreter's exit callbacks, where the QP pool joins its threads
+    os.kill(os.getpid(), signal.SIGINT)
+    print("exit callback ran", flush=True)
+
+sim.simulate_command = then_ctrl_c
 atexit.register(late)
-sys.argv = ["safeplatoon", "simulate", "--steps", "3", "--out", sys.argv[1]]
+MOMENT, out = sys.argv[1:]
+sys.argv = ["safeplatoon", "simulate", "--steps", "3", "--out", out]
 main()
 """
 
 
 @pytest.mark.slow
-def test_a_late_ctrl_c_during_exit_gives_one_line_and_130(tmp_path: Path) -> None:
+@pytest.mark.parametrize("moment", ["at-end", "at-exit"])
+def test_a_late_ctrl_c_gives_no_traceback(tmp_path: Path, moment: str) -> None:
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    res = subprocess.run([sys.executable, "-c", LATE, str(tmp_path / "o")], capture_output=True, text=True,
-                         env=env, timeout=120)
-    assert res.returncode == 130, res
-    assert res.stderr == "safeplatoon: interrupted\n", res.stderr
-    assert "not reached" not in res.stdout and "-> " in res.stdout  # the command had finished
-    assert (tmp_path / "o" / OUTPUT_MARKER).is_file()
+    res = subprocess.run([sys.executable, "-c", LATE, moment, str(tmp_path / "o")], capture_output=True,
+                         text=True, env=env, timeout=120)
+    assert "-> " in res.stdout and (tmp_path / "o" / OUTPUT_MARKER).is_file()  # the command had finished
+    if moment == "at-end":  # inside main: the one line and 130
+        assert (res.returncode, res.stderr) == (130, "safeplatoon: interrupted\n"), res
+    else:  # main leaves with os._exit: the exit callbacks never run, so nothing can interrupt them
+        assert (res.returncode, res.stderr) == (0, ""), res
+        assert "exit callback ran" not in res.stdout

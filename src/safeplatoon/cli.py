@@ -13,10 +13,12 @@ Exit codes (:mod:`safeplatoon.commands.common`): 0 done, 2 bad input, 3 training
 interrupted. Ctrl-C (SIGINT) and SIGTERM raise :class:`KeyboardInterrupt` in the main thread, so
 a staging folder is removed on the way out (:func:`safeplatoon.io.staged_output`), and end the
 command with the one line ``safeplatoon: interrupted``. Once the command is done, a real process
-(``main()`` with no ``argv``) answers a late signal, e.g. one during the interpreter's exit
-callbacks (the QP thread pool's join), with that line and exit code 130 at once, with no traceback.
-The signal handling starts when :func:`main` runs: before that (interpreter start and imports)
-Python's own handling applies.
+(``main()`` with no ``argv``) flushes stdout/stderr and leaves with ``os._exit``: the interpreter's
+exit callbacks (the QP thread pool's join, where a Ctrl-C used to print a ``KeyboardInterrupt``
+traceback and exit 0) and its finalisation (which resets the signal handlers) are skipped; a signal
+that arrives while it flushes gives the same one line and 130. The signal handling starts when
+:func:`main` runs: before that (interpreter start and imports, about a second) Python's own
+handling applies.
 """
 
 from __future__ import annotations
@@ -295,16 +297,22 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         if in_main_thread:
             if argv is None:  # a real process on its way out: a late signal ends it at once
-                for stream in (sys.stdout, sys.stderr):
-                    try:
-                        stream.flush()
-                    except (OSError, ValueError):
-                        pass
                 for sig in previous:
                     signal.signal(sig, _exit_interrupted)
             else:
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
+    if argv is None and in_main_thread:
+        # Done: every file is closed and published. Leave now, without the interpreter's exit
+        # callbacks (the QP pool's thread join) and its finalisation, which resets the signal
+        # handlers to the defaults: a Ctrl-C there would end the process by SIGINT (or print a
+        # KeyboardInterrupt traceback from an atexit callback and exit 0).
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
     sys.exit(code)
 
 
