@@ -11,4 +11,10 @@ Nothing below this package imports it (see the layer test in ``tests/test_archit
 - :mod:`.calibrate`: ``safeplatoon calibrate``
 - :mod:`.regions`: ``safeplatoon regions``
 - :mod:`.reproduce`: ``safeplatoon reproduce``
+- :mod:`.common`: the one config resolution of the commands (with the cross-section driver checks)
+  and the size limits; :mod:`.exits`: the exit codes and :class:`~.exits.CommandError`
+
+Output folders: every command but ``train`` checks ``--out`` (the raw string) with
+:func:`safeplatoon.io.check_staged_output` before any work and writes through
+:func:`safeplatoon.io.staged_output`; ``train`` uses :func:`safeplatoon.marl.mappo.prepare_run_dir`.
 """
