@@ -19,7 +19,8 @@ def test_calibrate_quick_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     out = tmp_path / "cal"
     main(["calibrate", "--quick", "--out", str(out), "--seed", "4"])
     assert "C = " in capsys.readouterr().out
-    assert sorted(p.name for p in out.iterdir()) == ["conformal.png", "coverage.json", "predictor.pt"]
+    assert sorted(p.name for p in out.iterdir()) == [".safeplatoon-output", "conformal.png", "coverage.json",
+                                                     "predictor.pt"]
     assert (out / "conformal.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cov = json.loads((out / "coverage.json").read_text())
     assert cov["eps"] == 0.01 and cov["n_cal"] > 0 and cov["rank_p"] >= 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 from pathlib import Path
 
@@ -73,9 +74,15 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     work = out / "retrain"
     assert (work / "predictor.pt").is_file()
+    own = hashlib.sha256((work / "predictor.pt").read_bytes()).hexdigest()
     for m in METHODS[1:]:
         pol = torch.load(work / m / "policy.pt", map_location="cpu", weights_only=True)
         assert pol["method"] == m
-        assert pol["config"]["mappo"]["predictor_file"] == str(work / "predictor.pt")
+        # trained in the staging folder that was then published as out (safeplatoon.io.staged_output)
+        pfile = Path(pol["config"]["mappo"]["predictor_file"])
+        assert pfile.parts[-2:] == ("retrain", "predictor.pt") and pfile.parent.parent.name.startswith(
+            f".{out.name}.staging-")
+        if m != "m2":  # the layer's predictor is the one published beside the policies
+            assert pol["predictor"]["sha256"] == own, pol["predictor"]
     assert "Retraining log" in (out / "report.md").read_text()
     assert len(json.loads((out / "claims.json").read_text())) >= 12

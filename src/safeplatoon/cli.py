@@ -283,7 +283,8 @@ def _run(argv: list[str] | None) -> int:
 def main(argv: list[str] | None = None) -> None:
     """Run one command and exit with its code (module docstring). ``argv``: the arguments, else
     ``sys.argv[1:]`` of a real process; given (tests run the CLI in their own process), the
-    signal handlers are put back as they were instead of the late handlers."""
+    signal handlers are put back as they were and a command that succeeds returns (any other
+    code raises ``SystemExit``)."""
     in_main_thread = threading.current_thread() is threading.main_thread()  # signal.signal's rule
     previous: dict[int, Any] = {}
     if in_main_thread:
@@ -313,7 +314,8 @@ def main(argv: list[str] | None = None) -> None:
             except (OSError, ValueError):
                 pass
         os._exit(code)
-    sys.exit(code)
+    if code:
+        sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover
