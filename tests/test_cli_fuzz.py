@@ -50,11 +50,12 @@ OPTIONS = options()
 
 def test_the_walk_found_every_command_and_the_numeric_flags() -> None:
     names = {(c, o.opts[0]) for c, o in OPTIONS}
-    assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce"}
+    assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce", "stress"}
     numeric = {(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, Number)}
     assert {("simulate", "--magnitude"), ("simulate", "--steps"), ("simulate", "--seed"), ("simulate", "--n"),
             ("simulate", "--vehicle"), ("regions", "--grid"), ("regions", "--steps"), ("train", "--episodes"),
-            ("train", "--envs"), ("train", "--seed"), ("calibrate", "--seed")} <= numeric
+            ("train", "--envs"), ("train", "--seed"), ("calibrate", "--seed"), ("stress", "--episodes"),
+            ("stress", "--seed")} <= numeric
     # no numeric option is left with a plain click int/float type (they accept nan, inf, any size)
     plain_types = click.types.FloatParamType | click.types.IntParamType
     plain = [(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, plain_types)]
@@ -69,6 +70,7 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
         "train": ["--method", "m2", "--episodes", "4", "--envs", "2", "--config", str(root / "tiny.yaml")],
         "calibrate": ["--quick", "--config", str(root / "cal.yaml")],
         "reproduce": ["--quick"],
+        "stress": ["--controllers", "m1", "--episodes", "2", "--config", str(root / "tiny.yaml")],
     }[cmd]
     if cmd == "simulate":
         args += {"--magnitude": ["--scenario", "brake"], "--duration": ["--scenario", "brake"],

@@ -87,7 +87,7 @@ def test_bad_out_is_refused_before_any_work(
     args = _command_args(cmd, tmp_path)
     before = sorted(p.name for p in tmp_path.iterdir())
     # the work is never reached: any call would fail the test
-    for target in ("simulate.run", "regions.safety_regions", "calibrate.fit_predictor", "train.train",
+    for target in ("simulate.run_backend", "regions.safety_regions", "calibrate.fit_predictor", "train.train",
                    "reproduce._reproduce"):
         monkeypatch.setattr(f"safeplatoon.commands.{target}", _no_work)
     assert_refused(cli(*args, "--out", out), "field 'out'", needle)
@@ -302,14 +302,14 @@ def test_sigterm_ends_a_command_like_ctrl_c_and_the_handlers_are_restored(
 ) -> None:
     import safeplatoon.commands.simulate as sim
 
-    real = sim.run
+    real = sim.run_backend
 
     def terminated(*a: Any, **k: Any) -> Any:
         res = real(*a, **k)
         os.kill(os.getpid(), signal.SIGTERM)  # delivered to the main thread: raises at once
         return res
 
-    monkeypatch.setattr(sim, "run", terminated)
+    monkeypatch.setattr(sim, "run_backend", terminated)
     before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     res = cli("simulate", "--steps", "5", "--out", str(tmp_path / "o"))
     assert res.returncode == 130 and res.stderr == "safeplatoon: interrupted\n" and res.stdout == "", res

@@ -133,7 +133,8 @@ def test_simulate_cli_sumo_as_a_user(tmp_path: Path) -> None:
     res = safeplatoon("simulate", "--backend", "sumo", "--scenario", "brake", "--controller", "m1",
                       "--steps", "120", "--out", str(out))
     assert res.returncode == 0, res.stderr
-    assert {p.name for p in out.iterdir()} == {"trajectory.csv", "metrics.json", "config.json"}
+    files = {p.name for p in out.iterdir()}
+    assert files == {"trajectory.csv", "metrics.json", "config.json", ".safeplatoon-output"}
     metrics = json.loads((out / "metrics.json").read_text())
     conf = json.loads((out / "config.json").read_text())
     assert conf["backend"] == "sumo" and metrics["backend"] == "sumo (idm HDVs)"

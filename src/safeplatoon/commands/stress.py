@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import csv
 
-from ..config import ConfigError, resolve_config
+from ..config import ConfigError
 from ..conformal import load_predictor
 from ..evaluation.controllers import make_controller
 from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_test
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..presets import with_drivers
+from .common import resolve
 from .regions import parse_controllers
 
 
@@ -30,7 +31,7 @@ def stress_command(
 ) -> None:
     """Validate everything (controllers, population, ranges, episode count, predictor file, output
     folder), then run and write the files of the module docstring into ``out``."""
-    cfg = resolve_config(
+    cfg = resolve(
         config_file,
         seed=seed,
         **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor},
