@@ -15,8 +15,18 @@ import click
 
 from . import threads
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
-from .methods import METHOD_IDS, TRAINABLE
+from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
+
+
+def _cav_barrier_option(f: Any) -> Any:
+    """``--cav-barrier`` (``safety.cav_barrier``): a learned method runs / trains its registered
+    variant with that barrier (``m5`` -> ``m5-braking``, :func:`safeplatoon.methods.with_barrier`)."""
+    return click.option(
+        "--cav-barrier", "cav_barrier", type=click.Choice(CAV_BARRIER_NAMES), default=None,
+        help="CAV barrier of the safety layer: paper (h = s - tau v, default) or braking "
+             "(braking-aware); m4/m5 then use their variant trained with it (m5-braking.pt).",
+    )(f)
 
 
 def _fail(msg: str) -> None:
@@ -51,6 +61,7 @@ def cli() -> None:
 @click.option("--plot", is_flag=True, help="Also write spacing/velocity/h figures.")
 @click.option("--animate", is_flag=True,
               help="Also write animation.gif: the platoon on the road (at most 100 frames, 10 s).")
+@_cav_barrier_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""
@@ -63,11 +74,12 @@ def simulate(**kw: Any) -> None:
 @click.option("--out", type=str, default="results", show_default=True, help="Output folder.")
 @click.option("--quick", is_flag=True, help="Tiny budget: small grids, short runs (tests).")
 @click.option("--retrain", is_flag=True, help="Retrain the predictor and M2-M5 from scratch first.")
-def reproduce(out: str, quick: bool, retrain: bool) -> None:
+@_cav_barrier_option
+def reproduce(out: str, quick: bool, retrain: bool, cav_barrier: str | None) -> None:
     """Reproduce the paper's Section IV (Figs. 2-7, Table I, claims) into --out."""
     from .commands.reproduce import reproduce_command  # deferred (module docstring)
 
-    reproduce_command(out=out, quick=quick, retrain=retrain)
+    reproduce_command(out=out, quick=quick, retrain=retrain, cav_barrier=cav_barrier)
 
 
 @cli.command()
@@ -80,6 +92,7 @@ def reproduce(out: str, quick: bool, retrain: bool) -> None:
               help="Parallel environments, a divisor of the batch (default 16).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
+@_cav_barrier_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def train(**kw: Any) -> None:
     """Train a MAPPO policy (M2-M5) and write checkpoint.pt, policy.pt and log.csv."""
@@ -97,6 +110,7 @@ def train(**kw: Any) -> None:
 @click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Steps per run (default 1000).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@_cav_barrier_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:
     """Safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""

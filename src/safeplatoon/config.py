@@ -226,10 +226,26 @@ class SafetyConfig(_Strict):
     # [ours] CAV slots of the prediction are replaced by the other CAVs' current nominal actions
     # (V2V intention sharing). Off by default: the paper predicts other CAVs (Sec. III-C).
     share_nominal: bool = False
+    # [ours] CAV barrier of the layer's CAV rows (safety/barriers.py, layer.CAV_BARRIERS): "paper" =
+    # h_j = s_j - tau v_j (paper Eq. cbf_CAV, SPEC 6; the default, every paper number); "braking" =
+    # the braking-aware discrete-time barrier h_B = min over the worst-case braking continuation of
+    # (s - tau v) (the braking-distance barrier of Ames et al., IEEE TAC 2017, ACC example, built for
+    # forward Euler with clip and velocity floor): its row is feasible with u >= a_min at every
+    # state of its set, so the layer never relaxes it while the vehicle ahead brakes no harder than
+    # lead_brake, and h_B >= 0 implies the paper's h >= 0. The HDV rows keep the paper's h_suf.
+    cav_barrier: Literal["paper", "braking"] = "paper"
+    # [ours] worst-case deceleration (m/s^2, > 0) of the vehicle ahead assumed by the braking
+    # barrier (Ames et al. 2017 assume the lead car's braking bound likewise); None = |platoon.a_min|,
+    # the simulator's own bound on every vehicle. Unused by the paper barrier.
+    lead_brake: float | None = Field(None, gt=0)
 
     @property
     def enabled(self) -> bool:
         return self.mode != "none"
+
+    def lead_brake_for(self, a_min: float) -> float:
+        """``lead_brake`` with its default ``|a_min|`` (``a_min`` = ``platoon.a_min``) resolved."""
+        return float(self.lead_brake) if self.lead_brake is not None else abs(float(a_min))
 
 
 # ---------------------------------------------------------------------------- conformal (SPEC 8)

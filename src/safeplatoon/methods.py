@@ -22,10 +22,13 @@ Variants are not part of the paper's benchmark set (:data:`BENCHMARK`, the M1-M5
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass
 from typing import Literal
 
-from .config import SAFETY_MODES, ConfigError
+from .config import SAFETY_MODES, ConfigError, SafetyConfig
+
+CAV_BARRIER_NAMES: tuple[str, ...] = typing.get_args(SafetyConfig.model_fields["cav_barrier"].annotation)
 
 ControllerKind = Literal["car-following", "mappo"]
 
@@ -49,12 +52,17 @@ class Method:
     policy: str | None = None
     benchmark: bool = False  # one of the paper's M1-M5 (the rows of reproduce's tables)
     base: str | None = None  # the method this one is a variant of
+    # the CAV barrier of its layer (SafetyConfig.cav_barrier; irrelevant without a layer): a
+    # learned method is trained and run with it (its policy's layer)
+    cav_barrier: str = "paper"
 
     def __post_init__(self) -> None:
         if self.safety not in SAFETY_MODES:
             raise ValueError(f"method {self.id}: safety {self.safety!r} not in {SAFETY_MODES}")
         if (self.controller == "mappo") != (self.policy is not None):
             raise ValueError(f"method {self.id}: a policy is given exactly for a learned method")
+        if self.cav_barrier not in CAV_BARRIER_NAMES:
+            raise ValueError(f"method {self.id}: cav_barrier {self.cav_barrier!r} not in {CAV_BARRIER_NAMES}")
 
     @property
     def label(self) -> str:
@@ -109,13 +117,60 @@ def _index(*methods: Method) -> dict[str, Method]:
     return out
 
 
+# [ours] M4 / M5 trained and run with the braking-aware CAV barrier (safety/barriers.py; issue 12).
+M4_BRAKING = M4.variant("m4-braking", name="safe-MARL w/o CP + braking barrier", policy="m4-braking",
+                        cav_barrier="braking")
+M5_BRAKING = M5.variant("m5-braking", name="safe-MARL with CP + braking barrier", policy="m5-braking",
+                        cav_barrier="braking")
+
 # Every method, in the order the CLI and the report list them. One entry per method or variant.
-REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5)
+REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5, M4_BRAKING, M5_BRAKING)
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)
 BENCHMARK: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.benchmark)
 LEARNED: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.learned)
 TRAINABLE: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.trainable)
+
+
+def _barrier_variants() -> dict[tuple[str, str], str]:
+    """``(paper method id, barrier) -> id`` of the registered method that is that method with that
+    CAV barrier (the paper's barrier: the method itself)."""
+    out: dict[tuple[str, str], str] = {}
+    for m in REGISTRY.values():
+        if m.cav_barrier == "paper":
+            out.setdefault((m.id, "paper"), m.id)
+        elif m.base is not None:
+            if (m.base, m.cav_barrier) in out:
+                raise ValueError(f"method {m.id}: a second {m.cav_barrier} variant of {m.base}")
+            out[(m.base, m.cav_barrier)] = m.id
+    return out
+
+
+BARRIER_VARIANTS: dict[tuple[str, str], str] = _barrier_variants()
+
+
+def with_barrier(method_id: str, cav_barrier: str | None, field: str = "method") -> str:
+    """The registered method that runs ``method_id`` with the CAV barrier ``cav_barrier``: the one
+    lookup behind every ``--cav-barrier`` flag (``--controller m5 --cav-barrier braking`` ->
+    ``m5-braking``, whose shipped policy is ``m5-braking.pt``; ``m5-braking`` with ``paper`` ->
+    ``m5``). ``None``, or a method without a layer (its barrier is irrelevant): ``method_id``
+    unchanged. A layered method with no variant for that barrier is one :class:`ConfigError` line."""
+    m = get_method(method_id, field)
+    if cav_barrier is None or m.layer is None:
+        return m.id
+    if cav_barrier not in CAV_BARRIER_NAMES:
+        raise ConfigError(
+            f"field 'safety.cav_barrier': got {cav_barrier!r}; allowed: {', '.join(CAV_BARRIER_NAMES)}"
+        )
+    paper = m.base if m.cav_barrier != "paper" and m.base is not None else m.id
+    found = BARRIER_VARIANTS.get((paper, cav_barrier))
+    if found is None:
+        have = sorted({k for (k, b) in BARRIER_VARIANTS if b == cav_barrier})
+        raise ConfigError(
+            f"field 'safety.cav_barrier': no {method_id} with the {cav_barrier} barrier is registered; "
+            f"{cav_barrier} is available for: {', '.join(have) or 'none'}"
+        )
+    return found
 
 
 def get_method(method_id: str, field: str = "method") -> Method:

@@ -10,10 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, build_config, resolve_config
+from ..config import Config, ConfigError, build_config, resolve_config
 from ..io import check_output_folder
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import train
+from ..methods import get_method, with_barrier
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -24,10 +25,21 @@ def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
         )
 
 
+def _with_method_barrier(cfg: Config, method: str) -> Config:
+    """``cfg`` with ``safety.cav_barrier`` = the barrier of ``method``'s layer (so the recorded
+    configuration says which barrier it was trained with); unchanged for a method without a layer."""
+    m = get_method(method)
+    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
+        return cfg
+    return cfg.model_copy(update={"safety": cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})})
+
+
 def train_command(
     *, method: str, episodes: int | None, seed: int | None, envs: int | None, config_file: str | None,
-    resume: bool, out: str, progress: bool = True,
+    resume: bool, out: str, progress: bool = True, cav_barrier: str | None = None,
 ) -> None:
+    # --cav-barrier picks the registered variant (m5 + braking -> m5-braking, methods.with_barrier)
+    method = with_barrier(method, cav_barrier)
     out_dir = Path(out)
     check_output_folder(out_dir)
     ck_path = out_dir / "checkpoint.pt"
@@ -55,6 +67,7 @@ def train_command(
                 f"field 'out': {str(out_dir)!r} already holds a training run; use --resume or another --out"
             )
         cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
+        cfg = _with_method_barrier(cfg, method)
         mcfg = cfg.mappo
         run_seed = cfg.seed
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),

@@ -8,7 +8,7 @@ from typing import Any
 from ..config import Config, ConfigError
 from ..controllers import CarFollowingController, Controller
 from ..io import load_torch_file
-from ..methods import get_method
+from ..methods import get_method, with_barrier
 
 
 def check_checkpoint(path: str | None) -> dict[str, Any] | None:
@@ -24,8 +24,13 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
 def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
     """The controller of method ``name`` for this config: the car-following CAVs (behind the
     method's layer, if it has one), or the method's MAPPO policy from ``checkpoint``, else the
-    shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer."""
-    method = get_method(name, "controller")
+    shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer. A config with
+    ``safety.cav_barrier`` other than ``"paper"`` runs the method's variant with that barrier
+    (:func:`~safeplatoon.methods.with_barrier`: ``m5`` -> ``m5-braking``)."""
+    # a non-default safety.cav_barrier selects the method's variant with that barrier (registry)
+    barrier = cfg.safety.cav_barrier if cfg.safety.cav_barrier != "paper" else None
+    method = get_method(with_barrier(name, barrier, "controller"), "controller")
+    name = method.id
     if not method.learned:
         if checkpoint is not None:
             raise ConfigError(f"field 'checkpoint': controller {name} takes no checkpoint")

@@ -10,6 +10,10 @@ M4    ``mode="coop"``        point predictions, ``E_con = 0``
 M5    ``mode="coop-cp"``     point predictions and the conformal bound ``C`` (Eq. E_con)
 ====  =====================  ==================================================================
 
+The layer's CAV barrier is the method's (registry ``cav_barrier``: ``m4-braking`` / ``m5-braking``
+use the braking-aware barrier, the others the paper's), whatever ``cfg.safety.cav_barrier`` says;
+the commands pick the method from the ``--cav-barrier`` flag (:func:`safeplatoon.methods.with_barrier`).
+
 Predictions come from the shipped conformal predictor (:func:`safeplatoon.conformal.
 load_default_predictor`) when it exists; M3/M4 use its point predictions with the bound zeroed,
 M5 its bound as well. Without the shipped predictor M2-M4 fall back to
@@ -63,12 +67,14 @@ class SafetyHead(nn.Module):
         super().__init__()
         self.method = method
         self.mode = get_method(method).layer  # None: no layer
+        self.cav_barrier = get_method(method).cav_barrier  # the method's CAV barrier (registry)
         self.layer: nn.Module | None = None
         predictor, info = self._predictor(cfg)
         self.predictor: AccelerationPredictor = predictor
         self.predictor_info: dict[str, Any] = info
         if self.mode is not None:
-            self.layer = CBFLayer(cfg.platoon, cfg.safety.model_copy(update={"mode": self.mode}))
+            self.layer = CBFLayer(cfg.platoon, cfg.safety.model_copy(
+                update={"mode": self.mode, "cav_barrier": self.cav_barrier}))
 
     # ------------------------------------------------------------------ predictor
     def _predictor(self, cfg: Config) -> tuple[AccelerationPredictor, dict[str, Any]]:

@@ -149,10 +149,13 @@ with the velocity floor or the cooperative mixed-platoon layer; the construction
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
+
+from .cbf import CAVRows as _CAVRows
 
 BARRIERS = ("paper", "braking")
 MAX_HORIZON = 100_000  # steps of the worst-case continuation; more means absurd velocities
@@ -316,6 +319,35 @@ def paper_cav_row(
     _check(tau, a_min, a_max, lead_brake, dt)
     s, v, v_l = torch.broadcast_tensors(s, v, v_l)
     return CAVRow(s - tau * v, v_l - v, torch.full_like(s, -tau))
+
+
+@dataclass(frozen=True)
+class BrakingBarrier:
+    """The braking barrier as the layer's CAV barrier (:class:`~safeplatoon.safety.cbf.CAVBarrier`):
+    ``(s_j, v_j, v_{j-1}) -> CAVRows(h_B, L_f, L_g)`` of :func:`braking_cav_row`'s chord row
+    (``gamma=None``), valid for every gain in ``[0, 1 / dt]``. The row does not depend on the gain,
+    so the layer's gradient with respect to ``gamma_cav`` is that of ``gamma_cav h_B``, as for the
+    paper's barrier. ``gamma_max = 1 / dt``: the layer applies ``min(gamma_cav, gamma_max)``
+    (:func:`cap_gamma`; the proof's assumption ``gamma dt <= 1``)."""
+
+    tau: float
+    a_min: float
+    a_max: float
+    lead_brake: float
+    dt: float
+    name: str = "braking"
+
+    def __post_init__(self) -> None:
+        _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
+
+    @property
+    def gamma_max(self) -> float:
+        return 1.0 / self.dt
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor) -> _CAVRows:
+        r = braking_cav_row(s, v, v_prev, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                            lead_brake=self.lead_brake, dt=self.dt)
+        return _CAVRows(r.h, r.Lf, r.Lg)
 
 
 CAV_ROWS: dict[str, CAVRowFn] = {"paper": paper_cav_row, "braking": braking_cav_row}

@@ -54,6 +54,7 @@ from ..prediction import Prediction
 from ..qp import STATUS_OPTIMAL, solve_qp
 from ..view import CAVView, Layout
 from . import cbf, fused
+from .barriers import BrakingBarrier
 from .cbf import CAVBarrier, CAVRows, PaperBarrier, e_con
 from .config import SafetyConfig
 from .structure import QPStructure, build_structure, linear_form
@@ -64,11 +65,27 @@ BarrierFactory = Callable[[PlatoonConfig, SafetyConfig], CAVBarrier]
 
 CAV_BARRIERS: dict[str, BarrierFactory] = {
     "paper": lambda platoon, safety: PaperBarrier(float(platoon.tau)),
+    "braking": lambda platoon, safety: BrakingBarrier(
+        float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
+        safety.lead_brake_for(platoon.a_min), float(platoon.dt),
+    ),
 }
 """CAV barriers by ``safety.cav_barrier`` name: ``factory(platoon, safety) -> CAVBarrier``. A new
 barrier is one entry: a callable ``(s_j, v_j, v_{j-1}) -> CAVRows(h_j, L_f h_j, L_g h_j)`` with
 ``L_g h_j < 0`` (a float or a tensor); the QP assembly, the exact relaxation and both paths take
-its rows whatever they are (tests/test_safety_barrier.py)."""
+its rows whatever they are (tests/test_safety_barrier.py). A barrier with a ``gamma_max``
+attribute gets its CAV rows' gains capped there (:meth:`CBFLayer._gamma_cav_rows`).
+
+``"braking"``: :class:`~.barriers.BrakingBarrier` with ``lead_brake`` = ``safety.lead_brake``
+(default ``|platoon.a_min|``), its chord row (valid for every gain in ``[0, 1 / dt]``, the gains
+capped at ``1 / dt``); the fused path takes its rows as given rows (:func:`.fused.cav_terms_given`).
+Chord rather than the exact row at the applied gain: the exact row depends on the gain (a second
+gradient path through ``u_bar(gamma)``, and it is only valid for gains up to the one it was built
+for, while PPO moves them), and on rollouts the difference is small (``benchmarks/braking_row.py``,
+shipped M5 behind the braking layer: scenario 1 time headway 0.559 s chord vs 0.528 s exact, AAVE
+0.496 vs 0.491 m/s; sine and the training disturbance within 0.011 m/s AAVE; no relaxed step with
+either). With the chord the gains enter the rows as ``gamma_j h_B,j`` only, exactly as for the
+paper's barrier (tests/test_safety_braking.py: gradient vs finite differences)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
@@ -219,6 +236,15 @@ class CBFLayer(nn.Module):
     def gamma_hdv(self) -> Tensor:
         """``(n - m,)`` positive HDV gains ``gamma_{i,HDV}`` (order of :attr:`hdv_vehicles`)."""
         return nn.functional.softplus(self.gamma_hdv_raw)
+
+    def _gamma_cav_rows(self) -> Tensor:
+        """``(m, NC)`` gain of each QP's CAV rows: ``gamma_cav`` of the CAV, capped at the barrier's
+        ``gamma_max`` where it has one (the braking barrier: ``1 / dt``, :func:`.barriers.cap_gamma`;
+        its invariance proof needs ``gamma dt <= 1``). The paper's barrier has none: its rows take
+        ``gamma_cav`` unchanged (no operation added, so its numbers are bit for bit the same)."""
+        g = self.gamma_cav[self._cav_id]
+        g_max = getattr(self.barrier, "gamma_max", None)
+        return g if g_max is None else g.clamp_max(float(g_max))
 
     def linear_form(self) -> tuple[Tensor, Tensor]:
         """``(c1 (m, NH, 2n), g (2n, m))`` of every HDV constraint, for the conformal margin."""
@@ -388,7 +414,7 @@ class CBFLayer(nn.Module):
         dt = self.dtype
         B, m, _ = T.h.shape
         NH = st.NH
-        g_cav = self.gamma_cav[self._cav_id]  # (m, NC)
+        g_cav = self._gamma_cav_rows()  # (m, NC)
         g_hdv = self.gamma_hdv[self._hdv_id] if NH else torch.zeros(m, 0, dtype=dt)
         # actuator bounds
         up = self.a_max - T.u_hat
@@ -542,7 +568,7 @@ class CBFLayer(nn.Module):
         use_e = E_t is not None
         E = _np64(E_t) if use_e else np.zeros((B, m, NH))
         with torch.no_grad():
-            g_cav = _np64(self.gamma_cav[self._cav_id])  # (m, NC)
+            g_cav = _np64(self._gamma_cav_rows())  # (m, NC)
             g_hdv = _np64(self.gamma_hdv[self._hdv_id]) if NH else np.zeros((m, 0))
         rows_t = None if self._paper_rows else self._barrier_rows(u_nom, view, pred, e_con)
         if rows_t is None:

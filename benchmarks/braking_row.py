@@ -1,0 +1,71 @@
+"""Chord row vs exact row of the braking barrier on rollouts (safety/barriers.py, section 2).
+
+The layer uses the chord row (``braking_cav_row(..., gamma=None)``); the exact row for a given
+gain admits more but depends on the gain. This runs the shipped M5 policy (``--controller``) behind
+the braking layer with each row, in the same run, on scenario 1, the sine and the training
+disturbance, and prints the headway, AAVE, return, min h, relaxed steps, interventions and wall
+times (with the exact/chord ratio). Usage::
+
+    PYTHONPATH=src python benchmarks/braking_row.py [--controller m5] [--envs 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import torch
+from torch import Tensor
+
+from safeplatoon.config import build_config
+from safeplatoon.evaluation.controllers import make_controller
+from safeplatoon.rollout import run
+from safeplatoon.safety.barriers import BrakingBarrier, braking_cav_row
+from safeplatoon.safety.cbf import CAVRows
+
+
+@dataclasses.dataclass(frozen=True)
+class ExactBrakingBarrier(BrakingBarrier):
+    """The exact row at gain ``g`` (valid for gains <= g)."""
+
+    g: float = 1.0
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor) -> CAVRows:
+        r = braking_cav_row(s, v, v_prev, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                            lead_brake=self.lead_brake, dt=self.dt, gamma=torch.tensor(self.g, dtype=s.dtype))
+        return CAVRows(r.h, r.Lf, r.Lg)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--controller", default="m5")
+    ap.add_argument("--envs", type=int, default=10, help="environments of the training disturbance")
+    args = ap.parse_args()
+    for scen in ("brake", "sine", "training"):
+        cfg = build_config({"platoon": {"steps": 1000}, "scenario": {"name": scen},
+                            "safety": {"cav_barrier": "braking"}})
+        pc = cfg.platoon
+        walls = {}
+        for kind in ("chord", "exact"):
+            ctrl = make_controller(args.controller, cfg, None)
+            layer = ctrl.head.layer  # type: ignore[attr-defined]
+            base = BrakingBarrier(pc.tau, pc.a_min, pc.a_max, cfg.safety.lead_brake_for(pc.a_min), pc.dt)
+            g = float(layer.gamma_cav.detach().max())
+            layer.barrier = base if kind == "chord" else ExactBrakingBarrier(**dataclasses.asdict(base), g=g)
+            layer._paper_rows = False
+            B = args.envs if scen == "training" else 1
+            run(cfg, ctrl, batch_size=B, seed=1001, steps=5)  # compile / warm up
+            t0 = time.perf_counter()
+            res = run(cfg, ctrl, batch_size=B, seed=1001)
+            walls[kind] = time.perf_counter() - t0
+            m, st = res.metrics, res.stats
+            print(f"{scen:8s} {kind:5s} gamma={g:.4f} TH={m['avg_time_headway'].mean():.4f} "
+                  f"AAVE={m['aave'].mean():.4f} return={m['episode_return'].mean():.4f} "
+                  f"min_h={m['min_h'].min():.4f} relaxed={int(st['relaxed_steps'].sum())} "
+                  f"interventions={int(st['interventions'].sum())} wall={walls[kind]:.2f}s", flush=True)
+        print(f"{scen:8s} wall exact/chord = {walls['exact'] / walls['chord']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
