@@ -12,7 +12,7 @@ from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_output_folder, write_json
-from ..methods import METHOD_IDS
+from ..methods import METHOD_IDS, with_barrier
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -40,9 +40,13 @@ def regions_command(
     steps: int | None,
     config_file: str | None,
     out: str,
+    cav_barrier: str | None = None,
 ) -> None:
-    cfg = resolve_config(config_file, **{"platoon.steps": steps})
-    names = parse_controllers(controllers)
+    cfg = resolve_config(config_file, **{"platoon.steps": steps, "safety.cav_barrier": cav_barrier})
+    # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the regions' keys)
+    names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)

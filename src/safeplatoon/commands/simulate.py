@@ -11,7 +11,7 @@ import torch
 from ..config import Config, ConfigError, parse_cavs, resolve_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_output_folder, write_json
-from ..methods import METHOD_IDS, get_method
+from ..methods import METHOD_IDS, get_method, with_barrier
 from ..metrics import cbf_h
 from ..rollout import RunResult, run
 
@@ -63,8 +63,10 @@ def simulate_command(
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
-    animate: bool = False,
+    animate: bool = False, cav_barrier: str | None = None,
 ) -> None:
+    # --cav-barrier: the layer's CAV barrier, and for m4/m5 their variant trained with it (registry)
+    controller = with_barrier(controller, cav_barrier, "controller")
     cfg = resolve_config(
         config_file,
         **{
@@ -73,7 +75,7 @@ def simulate_command(
             "scenario.period": period, "scenario.trace": trace, "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
             "platoon.cavs": parse_cavs(cavs) if cavs is not None else None,
-            "safety.mode": safety,
+            "safety.mode": safety, "safety.cav_barrier": cav_barrier,
         },
     )
     sc = cfg.safety
@@ -101,6 +103,8 @@ def simulate_command(
     metrics = metrics_to_json(res)
     metrics.update({"controller": controller, "scenario": cfg.scenario.name, "steps": cfg.platoon.steps})
     metrics["safety"] = safety_mode
+    if cav_barrier is not None or cfg.safety.cav_barrier != "paper":  # (default runs: the same keys)
+        metrics["cav_barrier"] = get_method(controller).cav_barrier if own else cfg.safety.cav_barrier
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
     if plot:

@@ -84,8 +84,9 @@ gradient path through ``u_bar(gamma)``, and it is only valid for gains up to the
 for, while PPO moves them), and on rollouts the difference is small (``benchmarks/braking_row.py``,
 shipped M5 behind the braking layer: scenario 1 time headway 0.559 s chord vs 0.528 s exact, AAVE
 0.496 vs 0.491 m/s; sine and the training disturbance within 0.011 m/s AAVE; no relaxed step with
-either). With the chord the gains enter the rows as ``gamma_j h_B,j`` only, exactly as for the
-paper's barrier (tests/test_safety_braking.py: gradient vs finite differences)."""
+either; the exact row's rollouts took 0.85-1.47x the chord's wall time). With the chord the gains
+enter the rows as ``gamma_j h_B,j`` only, exactly as for the paper's barrier
+(tests/test_safety_braking.py: gradient vs finite differences)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
