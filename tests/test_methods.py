@@ -18,7 +18,8 @@ def test_registry_is_the_spec_table() -> None:
             "m4": ("coop", True), "m5": ("coop-cp", True)}
     assert BENCHMARK == tuple(spec) and METHOD_IDS[:5] == tuple(spec)
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
-    assert LEARNED == TRAINABLE == ("m2", "m3", "m4", "m5")
+    # the paper's learned methods, then the variants trained with the braking barrier (issue 12)
+    assert LEARNED == TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking")
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
     for m in LEARNED:
         assert shipped_policy_path(m).name == f"{m}.pt" and shipped_log_path(m).name == f"{m}.log.csv"

@@ -11,6 +11,7 @@ import pytest
 from cli_helpers import assert_refused, safeplatoon
 
 METHODS = ["m1", "m2", "m3", "m4", "m5"]
+BRAKING = ["m4-braking", "m5-braking"]  # section "A braking-aware barrier" (issue 12)
 
 
 @pytest.mark.slow
@@ -28,7 +29,9 @@ def test_reproduce_quick_outputs(tmp_path: Path) -> None:
     reg = json.loads((out / "regions.json").read_text())
     assert set(reg) == {"brake", "hdv-accel"}
     for scen in reg.values():
-        assert set(scen) == set(METHODS)
+        assert set(scen) == set(METHODS) | set(BRAKING)
+        for v in BRAKING:  # the variants' grids also hold the CAVs' own minima per cell
+            assert len(scen[v]["cav_min_h"]) == len(scen[v]["magnitudes"])
         for r in scen.values():
             M, D = len(r["magnitudes"]), len(r["durations"])
             assert len(r["safe"]) == M and all(len(row) == D for row in r["safe"])
@@ -48,13 +51,21 @@ def test_reproduce_quick_outputs(tmp_path: Path) -> None:
     for c in claims:
         assert set(c) >= {"id", "claim", "paper", "measured", "reproduced", "test"}
         assert isinstance(c["reproduced"], bool)
+    braking = [c["id"] for c in claims if c["id"].startswith("braking_")]
+    assert braking == [c["id"] for c in claims[-len(braking):]]  # after the paper's claims
+    assert {"braking_sc1_no_relaxation", "braking_brake_grid_no_relaxation", "braking_sc2_no_cells_lost",
+            "braking_equilibrium_gap_price"} <= set(braking)
+    rows = list(csv.DictReader((out / "table_braking.csv").open()))
+    assert [(r["method"], r["cav_barrier"]) for r in rows] == [
+        ("m4", "paper"), ("m4-braking", "braking"), ("m5", "paper"), ("m5-braking", "braking")]
+    assert set(json.loads((out / "cases.json").read_text())["braking"]) >= {"scenario1", "held_out"}
     # report.md embeds the figures, which exist
     report = (out / "report.md").read_text()
     figs = [ln.split("](")[1].rstrip(")\n") for ln in report.splitlines() if ln.startswith("![")]
     assert len(figs) >= 10
     for f in figs:
         assert (out / f).stat().st_size > 1000, f
-    for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83"):
+    for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83", "A braking-aware barrier"):
         assert needle in report
 
 
@@ -73,9 +84,10 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     work = out / "retrain"
     assert (work / "predictor.pt").is_file()
-    for m in METHODS[1:]:
+    for m in METHODS[1:] + BRAKING:
         pol = torch.load(work / m / "policy.pt", map_location="cpu", weights_only=True)
         assert pol["method"] == m
+        assert pol["config"]["safety"]["cav_barrier"] == ("braking" if m in BRAKING else "paper")
         assert pol["config"]["mappo"]["predictor_file"] == str(work / "predictor.pt")
     assert "Retraining log" in (out / "report.md").read_text()
     assert len(json.loads((out / "claims.json").read_text())) >= 12

@@ -12,6 +12,13 @@ With the shipped checkpoints (default), or retraining the predictor and M2-M5 fr
 and writes ``report.md`` (figures embedded, every table beside the paper's values),
 ``table.csv``, ``regions.json`` and ``claims.json`` (each claim with the measured numbers and
 ``reproduced: true/false``). Every file is written atomically.
+
+Beyond the paper (issue 12), section "A braking-aware barrier" evaluates M4/M5 trained with the
+braking-aware CAV barrier beside the paper-barrier M4/M5 (:mod:`safeplatoon.evaluation.braking`):
+its claims follow the paper's in ``claims.json``, its regions join ``regions.json`` (keys
+``m4-braking``, ``m5-braking``), its sine rows go to ``table_braking.csv`` and its case numbers to
+``cases.json`` (key ``braking``); the paper's entries stay as they are. ``--cav-barrier braking``
+makes the M4/M5 rows of the paper's tables those variants.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from ..config import Config, build_config
 from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
+from ..evaluation.braking import braking_section
 from ..evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
 from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
@@ -35,17 +43,21 @@ from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
 from ..io import atomic_open, check_output_folder, write_json
 from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
-from ..methods import BENCHMARK, REGISTRY
+from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY, TRAINABLE
 from ..progress import progress_bar
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
-LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
+LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: the paper's learned methods
+RETRAINED = TRAINABLE  # retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking)
+# the variants of section "A braking-aware barrier" (m4-braking, m5-braking)
+BRAKING = tuple(v for (_, b), v in BARRIER_VARIANTS.items() if b == "braking")
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
 
 
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict[str, Path]:
     """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
-    M2-M5 with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``)."""
+    every trainable method of the registry (:data:`RETRAINED`: M2-M5, M4/M5-braking) with it (seed 0;
+    the paper's 450 episodes, or a tiny budget with ``quick``)."""
     t0 = time.perf_counter()
     ccfg = cfg.conformal.model_validate({**cfg.conformal.model_dump(), **QUICK}) if quick else cfg.conformal
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
@@ -58,29 +70,49 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     tcfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(pfile)})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
     paths = {}
-    for m in LEARNED:
+    for m in RETRAINED:
         t0 = time.perf_counter()
-        paths[m] = train(tcfg, mcfg, m, 0, work / m, progress=False)
+        paths[m] = train(_trained_config(tcfg, m), mcfg, m, 0, work / m, progress=False)
         log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {paths[m]}")
     return paths
+
+
+def _trained_config(cfg: Config, method: str) -> Config:
+    """``cfg`` with the method's CAV barrier recorded (as ``safeplatoon train`` does)."""
+    m = REGISTRY[method]
+    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
+        return cfg
+    safety = cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})
+    return cfg.model_copy(update={"safety": safety})
 
 
 def _controllers(
     cfg: Config, retrain: bool, quick: bool, work: Path, log: list[str]
 ) -> dict[str, Controller]:
+    """Controllers of M1-M5 and of the braking variants, by registry id."""
+    names = (*METHODS, *BRAKING)
     if not retrain:
-        return {m: make_controller(m, cfg, None) for m in METHODS}
+        return {m: make_controller(m, cfg, None) for m in names}
     paths = retrain_all(cfg, work, quick=quick, log=log)
     return {
-        m: make_controller(m, cfg, check_checkpoint(str(paths[m])) if m in paths else None) for m in METHODS
+        m: make_controller(m, cfg, check_checkpoint(str(paths[m])) if m in paths else None) for m in names
     }
+
+
+def _benchmark_rows(every: dict[str, Controller], cav_barrier: str | None) -> dict[str, Controller]:
+    """The M1-M5 rows: with ``--cav-barrier`` a method's registered variant with that barrier
+    (m4 -> m4-braking) where one exists."""
+    pick = {m: BARRIER_VARIANTS.get((m, cav_barrier), m) if cav_barrier else m for m in METHODS}
+    return {m: every[pick[m]] for m in METHODS}
 
 
 def _shipped_logs() -> dict[str, Path]:
     return {m: shipped_log_path(m) for m in LEARNED}
 
 
-def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
+def reproduce_command(
+    *, out: str, quick: bool, retrain: bool = False, cav_barrier: str | None = None
+) -> None:
     out_dir = Path(out)
     check_output_folder(out_dir)
     t_start = time.perf_counter()
@@ -89,11 +121,12 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     cfg = build_config({"platoon": {"steps": steps}})
     log: list[str] = []
     work = out_dir / "retrain"
-    ctrls = _controllers(cfg, retrain, quick, work, log)
+    every = _controllers(cfg, retrain, quick, work, log)
+    ctrls = _benchmark_rows(every, cav_barrier)
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
-    stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
+    stages = progress_bar(5, "reproduce", unit="stage")  # cases, regions, sine, Figs. 2/7, braking
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
@@ -145,9 +178,17 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
+
+    # ---- the braking-aware barrier beside the paper's (not in the paper; issue 12)
+    t0 = time.perf_counter()
+    blogs = {m: (work / m / "log.csv") if retrain else shipped_log_path(m) for m in BRAKING}
+    brk = braking_section(cfg, every, regions_json, grid, fig_dir, blogs)
+    for scen, regs in brk.regions.items():
+        regions_json[scen].update(regs)
+    lap("braking", t0)
     stages.close()
 
-    claims = check_claims(c1, c2, areas, table, training)
+    claims = check_claims(c1, c2, areas, table, training) + brk.claims
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
     with atomic_open(out_dir / "table.csv") as fh:
@@ -155,9 +196,14 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         w.writerow(["method", "avg_time_headway", "aave"])
         for m in METHODS:
             w.writerow([m, f"{table[m]['avg_time_headway']:.6f}", f"{table[m]['aave']:.6f}"])
+    with atomic_open(out_dir / "table_braking.csv") as fh:  # Table I, the paper barrier's M4/M5 beside
+        w = csv.writer(fh)
+        w.writerow(["method", "cav_barrier", "avg_time_headway", "aave"])
+        for m, row in brk.table.items():
+            w.writerow([m, REGISTRY[m].cav_barrier, f"{row['avg_time_headway']:.6f}", f"{row['aave']:.6f}"])
     timings["total"] = round(time.perf_counter() - t_start, 2)
     cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in ((1, c1), (2, c2))}
-    write_json(out_dir / "cases.json", {**cases, "timings_s": timings})
+    write_json(out_dir / "cases.json", {**cases, "braking": brk.cases, "timings_s": timings})
     report = _report(
         cfg,
         c1,
@@ -175,6 +221,8 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         quick=quick,
         grid=grid,
         log=log,
+        extra=brk.lines,
+        cav_barrier=cav_barrier,
     )
     with atomic_open(out_dir / "report.md") as fh:
         fh.write(report)
@@ -214,6 +262,8 @@ def _report(
     quick: bool,
     grid: int,
     log: list[str],
+    extra: list[str] | None = None,
+    cav_barrier: str | None = None,
 ) -> str:
     def img(p: Path | None, alt: str) -> str:
         return (
@@ -227,7 +277,9 @@ def _report(
         "# Reproduction of Zhou et al., Section IV\n",
         f"Controllers: {src}{QUICK_NOTE if quick else ''}. Platoon n = {cfg.platoon.n}, "
         f"CAVs {cfg.platoon.cavs}, {cfg.platoon.steps} steps of {cfg.platoon.dt} s. "
-        f"Wall time {timings['total']:.0f} s.\n",
+        f"Wall time {timings['total']:.0f} s."
+        + (f" M4/M5 rows: their variants with the {cav_barrier} barrier (--cav-barrier)." if cav_barrier
+           and cav_barrier != "paper" else "") + "\n",
         "## Claims\n",
         "| claim | paper | measured | reproduced |",
         "| --- | --- | --- | --- |",
@@ -298,5 +350,5 @@ def _report(
     L += ["## Fig. 7: training curves\n", img(fig7, "fig7")]
     if log:
         L += ["## Retraining log\n", *[f"- {x}" for x in log], ""]
-    L += ["## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]
+    L += [*(extra or []), "## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]
     return "\n".join(L) + "\n"
