@@ -4,9 +4,10 @@ The layer uses the chord row (``braking_cav_row(..., gamma=None)``); the exact r
 gain admits more but depends on the gain. This runs the shipped M5 policy (``--controller``) behind
 the braking layer with each row, in the same run, on scenario 1, the sine and the training
 disturbance, and prints the headway, AAVE, return, min h, relaxed steps, interventions and wall
-times (with the exact/chord ratio). Usage::
+times (with the exact/chord ratio). ``--sc2-grid``: also the scenario-2 region grid (25 x 25) with
+each row (safe cells, relaxed steps). Usage::
 
-    PYTHONPATH=src python benchmarks/braking_row.py [--controller m5] [--envs 10]
+    PYTHONPATH=src python benchmarks/braking_row.py [--controller m5] [--envs 10] [--sc2-grid]
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ import time
 import torch
 from torch import Tensor
 
-from safeplatoon.config import build_config
+from safeplatoon.config import Config, build_config
+from safeplatoon.controllers import Controller
 from safeplatoon.evaluation.controllers import make_controller
+from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
 from safeplatoon.rollout import run
 from safeplatoon.safety.barriers import BrakingBarrier, braking_cav_row
 from safeplatoon.safety.cbf import CAVRows
@@ -37,23 +40,30 @@ class ExactBrakingBarrier(BrakingBarrier):
         return CAVRows(r.h, r.Lf, r.Lg)
 
 
+def _with_row(ctrl: Controller, cfg: Config, kind: str) -> Controller:
+    """``ctrl`` (a learned method with a layer) with the braking barrier's chord or exact row."""
+    pc = cfg.platoon
+    layer = ctrl.head.layer  # type: ignore[attr-defined]
+    base = BrakingBarrier(pc.tau, pc.a_min, pc.a_max, cfg.safety.lead_brake_for(pc.a_min), pc.dt)
+    g = float(layer.gamma_cav.detach().max())
+    layer.barrier = base if kind == "chord" else ExactBrakingBarrier(**dataclasses.asdict(base), g=g)
+    layer._paper_rows = False
+    return ctrl
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--controller", default="m5")
     ap.add_argument("--envs", type=int, default=10, help="environments of the training disturbance")
+    ap.add_argument("--sc2-grid", action="store_true", help="also the hdv-accel 25 x 25 region grid")
     args = ap.parse_args()
     for scen in ("brake", "sine", "training"):
         cfg = build_config({"platoon": {"steps": 1000}, "scenario": {"name": scen},
                             "safety": {"cav_barrier": "braking"}})
-        pc = cfg.platoon
         walls = {}
         for kind in ("chord", "exact"):
-            ctrl = make_controller(args.controller, cfg, None)
-            layer = ctrl.head.layer  # type: ignore[attr-defined]
-            base = BrakingBarrier(pc.tau, pc.a_min, pc.a_max, cfg.safety.lead_brake_for(pc.a_min), pc.dt)
-            g = float(layer.gamma_cav.detach().max())
-            layer.barrier = base if kind == "chord" else ExactBrakingBarrier(**dataclasses.asdict(base), g=g)
-            layer._paper_rows = False
+            ctrl = _with_row(make_controller(args.controller, cfg, None), cfg, kind)
+            g = float(ctrl.head.layer.gamma_cav.detach().max())  # type: ignore[attr-defined]
             B = args.envs if scen == "training" else 1
             run(cfg, ctrl, batch_size=B, seed=1001, steps=5)  # compile / warm up
             t0 = time.perf_counter()
@@ -65,6 +75,17 @@ def main() -> None:
                   f"min_h={m['min_h'].min():.4f} relaxed={int(st['relaxed_steps'].sum())} "
                   f"interventions={int(st['interventions'].sum())} wall={walls[kind]:.2f}s", flush=True)
         print(f"{scen:8s} wall exact/chord = {walls['exact'] / walls['chord']:.2f}")
+    if args.sc2_grid:
+        cfg = build_config({"platoon": {"steps": 1000}, "safety": {"cav_barrier": "braking"}})
+        (a, b), (c, d) = DEFAULT_RANGES["hdv-accel"]
+        mags = torch.linspace(a, b, 25, dtype=torch.float64)
+        durs = torch.linspace(c, d, 25, dtype=torch.float64)
+        ctrls = {k: _with_row(make_controller(args.controller, cfg, None), cfg, k)
+                 for k in ("chord", "exact")}
+        regs = safety_regions(cfg, ctrls, "hdv-accel", mags, durs)
+        for k, r in regs.items():
+            print(f"hdv-accel grid {k:5s} safe cells {int(r.safe.sum())}/{r.safe.numel()} "
+                  f"relaxed steps {int(r.relaxed_steps.sum())}")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ Every number is measured here, with the registered pairs ``(m4, m4-braking)`` an
 - the region grids of both scenarios for the braking variants (the paper ones are reproduce's own),
   with per-cell relaxed steps and CAV minimum ``h``;
 - the equilibrium-gap price: mean CAV spacing, time headway and return on the training
-  disturbance (:data:`GAP_SEEDS` x 10 environments, every controller on the same seeds);
+  disturbance (:data:`GAP_ENVS` environments per controller in one run of seed :data:`GAP_SEEDS`);
 - the size of the safe set: the spacing each barrier needs at 15 m/s for several closing speeds
   (:func:`safe_set_sizes`, from :func:`safeplatoon.safety.barriers.braking_spacing`).
 
@@ -21,6 +21,7 @@ are checked, not assumed (``paper``: not in the paper).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,8 +49,8 @@ PAIRS: tuple[tuple[str, str], ...] = tuple(
 """``(paper method, its braking variant)`` from the registry: ``(m4, m4-braking), (m5, m5-braking)``."""
 VARIANTS: tuple[str, ...] = tuple(v for _, v in PAIRS)
 CLOSING_SPEEDS: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 5.0)  # m/s, v - v_l at v = 15 m/s [ours]
-GAP_SEEDS: tuple[int, ...] = (1001, 1002, 1003, 1004, 1005)  # unseen training episodes (README's first 5)
-GAP_ENVS = 10
+GAP_SEEDS: tuple[int, ...] = (1001,)  # an unseen seed (the policies README's first test seed) [ours]
+GAP_ENVS = 50  # episodes per controller and seed (one batched run: reproduce's time budget) [ours]
 NOT_IN_PAPER = "not in the paper (issue 12 expectation)"
 
 
@@ -158,8 +159,8 @@ def held_out(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, dict[str
 
 def equilibrium_gap(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, dict[str, float]]:
     """Mean CAV spacing (m), CAV time headway (s), AAVE and return on the training disturbance
-    (:data:`GAP_SEEDS` x :data:`GAP_ENVS`; all controllers in one run per seed, same head noise
-    law)."""
+    (:data:`GAP_SEEDS` x :data:`GAP_ENVS` episodes each; all controllers in one run per seed: the
+    same head-noise law, not the same realisations)."""
     tcfg = cfg.model_copy(
         update={"scenario": ScenarioConfig(name="training", head_noise_std=cfg.scenario.head_noise_std)}
     )
@@ -395,13 +396,24 @@ def braking_section(
     four = [m for pair in PAIRS for m in pair]
     first = min(cfg.platoon.cavs)
     figs: list[Path] = []
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        times[name] = round(time.perf_counter() - t0, 2)
+        t0 = time.perf_counter()
+
     cases = {}
     for k, scen, focus in ((1, "brake", first), (2, "hdv-accel", int(cfg.scenario.vehicle or 5))):
         case = run_case(cfg, scen, {m: CAVWatch(ctrls[m], cfg) for m in four}, focus=focus)  # type: ignore[misc]
         cases[k] = {m: case.metrics(m) for m in four}
         figs += plot_case(case, cfg, fig_dir, f"braking_scenario{k}")
+    lap("case_studies")
     sine = sine_table(cfg, {m: ctrls[m] for m in four})  # Table I of the four (own run)
+    lap("sine_table")
     held = held_out(cfg, {m: ctrls[m] for m in four})
+    lap("held_out")
     regions: dict[str, dict[str, dict[str, Any]]] = {}
     for scen in ("brake", "hdv-accel"):
         (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scen]
@@ -416,15 +428,22 @@ def braking_section(
             if m in regs or m in paper_regions[scen]
         }
         figs.append(plot_regions(shown, scen, fig_dir / f"braking_regions_{scen}.png"))
+    lap("regions")
     merged = {s: {**paper_regions.get(s, {}), **regions[s]} for s in regions}
     gap = equilibrium_gap(cfg, {m: ctrls[m] for m in four})
+    lap("equilibrium_gap")
     training = training_summary(logs) if logs is not None else None
     ev = BrakingEvidence(cases[1], cases[2], held, merged, gap, training)
     claims = braking_claims(ev)
     sizes = safe_set_sizes(cfg)
     lines = _report_lines(cfg, ev, sine, sizes, claims, grid)
     out_cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in cases.items()}
-    out_cases |= {"held_out": held, "equilibrium_gap": gap, "safe_set_spacing_at_15": sizes}
+    out_cases |= {
+        "held_out": held,
+        "equilibrium_gap": gap,
+        "safe_set_spacing_at_15": sizes,
+        "timings_s": times,
+    }
     return BrakingSection(claims, sine, regions, out_cases, lines, figs)
 
 
