@@ -97,3 +97,17 @@ def test_regions_and_train_flags(cli: Runner, tmp_path: Path) -> None:
     assert_refused(cli("train", "--method", "m3", "--cav-barrier", "braking", "--out", str(tmp_path / "t")),
                    "field 'safety.cav_barrier'")
     assert not (tmp_path / "t").exists()
+
+
+def test_reproduce_rows_with_the_flag() -> None:
+    """``reproduce --cav-barrier braking``: the M4/M5 rows are their braking variants, the others
+    (no variant) stay; without the flag every row is the paper method; --retrain trains the variants."""
+    from safeplatoon.commands.reproduce import BRAKING, RETRAINED, _benchmark_rows
+
+    every = {m: object() for m in ("m1", "m2", "m3", "m4", "m5", *BRAKING)}
+    rows = _benchmark_rows(every, "braking")  # type: ignore[arg-type]
+    assert {k: next(n for n, c in every.items() if c is v) for k, v in rows.items()} == {
+        "m1": "m1", "m2": "m2", "m3": "m3", "m4": "m4-braking", "m5": "m5-braking"}
+    for flag in (None, "paper"):
+        assert all(rows_m is every[m] for m, rows_m in _benchmark_rows(every, flag).items())  # type: ignore[arg-type]
+    assert BRAKING == ("m4-braking", "m5-braking") and set(BRAKING) <= set(RETRAINED)
