@@ -13,7 +13,7 @@ from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_staged_output, staged_output, write_json
-from ..methods import METHOD_IDS
+from ..methods import METHOD_IDS, with_barrier
 from ..presets import with_drivers
 from .common import check_regions_size, resolve
 
@@ -45,10 +45,14 @@ def regions_command(
     out: str,
     backend: str | None = None,
     drivers: str | None = None,
+    cav_barrier: str | None = None,
 ) -> None:
-    cfg = resolve(config_file, **{"platoon.steps": steps})
+    cfg = resolve(config_file, **{"platoon.steps": steps, "safety.cav_barrier": cav_barrier})
     cfg = with_backend(with_drivers(cfg, drivers), backend)
-    names = parse_controllers(controllers)
+    # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the regions' keys)
+    names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)

@@ -18,6 +18,13 @@ and writes ``report.md`` (figures embedded, every table beside the paper's value
 ``reproduced: true/false``). Everything is written into a staging folder beside ``--out`` and
 published as a whole at the end (:func:`safeplatoon.io.staged_output`): an interrupted run leaves
 the earlier result or nothing.
+
+Beyond the paper (issue 12), section "A braking-aware barrier" evaluates M4/M5 trained with the
+braking-aware CAV barrier beside the paper-barrier M4/M5 (:mod:`safeplatoon.evaluation.braking`):
+its claims are appended to ``claims.json``, its regions join ``regions.json`` (keys
+``m4-braking``, ``m5-braking``), its sine rows go to ``table_braking.csv`` and its case numbers to
+``cases.json`` (key ``braking``); the paper's entries stay as they are. ``--cav-barrier braking``
+makes the M4/M5 rows of the paper's tables those variants.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from ..config import Config, build_config
 from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
+from ..evaluation.braking import braking_section
 from ..evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
 from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
@@ -44,18 +52,22 @@ from ..evaluation.uncertainty import ABLATION, CONTROLLERS, REPRODUCE_EPISODES, 
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..marl.mappo import TrainingDivergedError, train
 from ..marl.policy import shipped_log_path
-from ..methods import BENCHMARK, REGISTRY
+from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY, TRAINABLE
 from ..progress import progress_bar
 from .exits import EXIT_DIVERGED, CommandError
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
-LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
+LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: the paper's learned methods
+RETRAINED = TRAINABLE  # retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking)
+# the variants of section "A braking-aware barrier" (m4-braking, m5-braking)
+BRAKING = tuple(v for (_, b), v in BARRIER_VARIANTS.items() if b == "braking")
 QUICK_NOTE = " (quick budget: tiny grids and short runs, not the paper setting)"
 
 
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict[str, Path]:
     """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
-    M2-M5 with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``)."""
+    every trainable method of the registry (:data:`RETRAINED`: M2-M5, M4/M5-braking) with it (seed 0;
+    the paper's 450 episodes, or a tiny budget with ``quick``)."""
     t0 = time.perf_counter()
     ccfg = cfg.conformal.model_validate({**cfg.conformal.model_dump(), **QUICK}) if quick else cfg.conformal
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
@@ -68,42 +80,64 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str]) -> dict
     tcfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(pfile)})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
     paths = {}
-    for m in LEARNED:
+    for m in RETRAINED:
         t0 = time.perf_counter()
-        paths[m] = train(tcfg, mcfg, m, 0, work / m, progress=False)
+        paths[m] = train(_trained_config(tcfg, m), mcfg, m, 0, work / m, progress=False)
         rel = paths[m].relative_to(work.parent)
         log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {time.perf_counter() - t0:.0f} s -> {rel}")
     return paths
 
 
+def _trained_config(cfg: Config, method: str) -> Config:
+    """``cfg`` with the method's CAV barrier recorded (as ``safeplatoon train`` does)."""
+    m = REGISTRY[method]
+    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
+        return cfg
+    safety = cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})
+    return cfg.model_copy(update={"safety": safety})
+
+
 def _controllers(
     cfg: Config, retrain: bool, quick: bool, work: Path, log: list[str]
 ) -> dict[str, Controller]:
+    """Controllers of M1-M5 and of the braking variants, by registry id."""
+    names = (*METHODS, *BRAKING)
     if not retrain:
-        return {m: make_controller(m, cfg, None) for m in METHODS}
+        return {m: make_controller(m, cfg, None) for m in names}
     paths = retrain_all(cfg, work, quick=quick, log=log)
     return {
-        m: make_controller(m, cfg, check_checkpoint(str(paths[m])) if m in paths else None) for m in METHODS
+        m: make_controller(m, cfg, check_checkpoint(str(paths[m])) if m in paths else None) for m in names
     }
+
+
+def _benchmark_rows(every: dict[str, Controller], cav_barrier: str | None) -> dict[str, Controller]:
+    """The M1-M5 rows: with ``--cav-barrier`` a method's registered variant with that barrier
+    (m4 -> m4-braking) where one exists."""
+    pick = {m: BARRIER_VARIANTS.get((m, cav_barrier), m) if cav_barrier else m for m in METHODS}
+    return {m: every[pick[m]] for m in METHODS}
 
 
 def _shipped_logs() -> dict[str, Path]:
     return {m: shipped_log_path(m) for m in LEARNED}
 
 
-def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
+def reproduce_command(
+    *, out: str, quick: bool, retrain: bool = False, cav_barrier: str | None = None
+) -> None:
     """Validate ``out`` (the raw string: ``""`` is refused), then run everything into a staging
     folder that is published as ``out`` at the end."""
     check_staged_output(out)
     try:
         with staged_output(out) as stage:
-            n_ok, n_claims, total = _reproduce(stage, quick=quick, retrain=retrain)
+            n_ok, n_claims, total = _reproduce(stage, quick=quick, retrain=retrain, cav_barrier=cav_barrier)
     except TrainingDivergedError as exc:
         raise CommandError(str(exc), EXIT_DIVERGED) from None
     print(f"{n_ok}/{n_claims} claims reproduced; report: {Path(out) / 'report.md'} ({total:.0f} s)")
 
 
-def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, float]:
+def _reproduce(
+    out_dir: Path, *, quick: bool, retrain: bool, cav_barrier: str | None
+) -> tuple[int, int, float]:
     """Every experiment, written into ``out_dir``; returns (claims reproduced, claims, seconds)."""
     t_start = time.perf_counter()
     steps = 300 if quick else 1000
@@ -111,11 +145,12 @@ def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, 
     cfg = build_config({"platoon": {"steps": steps}})
     log: list[str] = []
     work = out_dir / "retrain"
-    ctrls = _controllers(cfg, retrain, quick, work, log)
+    every = _controllers(cfg, retrain, quick, work, log)
+    ctrls = _benchmark_rows(every, cav_barrier)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
-    # case studies, regions, sine table, Figs. 2/7, under uncertainty
-    stages = progress_bar(5, "reproduce", unit="stage")
+    # case studies, regions, sine table, Figs. 2/7, braking, under uncertainty
+    stages = progress_bar(6, "reproduce", unit="stage")
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
@@ -168,6 +203,14 @@ def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, 
     training = training_summary(logs)
     lap("figures_2_7", t0)
 
+    # ---- the braking-aware barrier beside the paper's (not in the paper; issue 12)
+    t0 = time.perf_counter()
+    blogs = {m: (work / m / "log.csv") if retrain else shipped_log_path(m) for m in BRAKING}
+    brk = braking_section(cfg, every, regions_json, grid, fig_dir, blogs)
+    for scen, regs in brk.regions.items():
+        regions_json[scen].update(regs)
+    lap("braking", t0)
+
     # ---- under uncertainty (issue 11): after every number above, which it does not touch
     t0 = time.perf_counter()
     unc = under_uncertainty(build_config({}), quick=quick)
@@ -184,7 +227,7 @@ def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, 
     if sumo is not None:
         write_json(out_dir / "sumo.json", sumo.to_json())
     claims = check_claims(c1, c2, areas, table, training, sumo=sumo.evidence if sumo is not None else None,
-                          uncertainty=unc)
+                          uncertainty=unc) + brk.claims
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
     write_json(out_dir / "uncertainty.json", unc)
@@ -193,9 +236,14 @@ def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, 
         w.writerow(["method", "avg_time_headway", "aave"])
         for m in METHODS:
             w.writerow([m, f"{table[m]['avg_time_headway']:.6f}", f"{table[m]['aave']:.6f}"])
+    with atomic_open(out_dir / "table_braking.csv") as fh:  # Table I, the paper barrier's M4/M5 beside
+        w = csv.writer(fh)
+        w.writerow(["method", "cav_barrier", "avg_time_headway", "aave"])
+        for m, row in brk.table.items():
+            w.writerow([m, REGISTRY[m].cav_barrier, f"{row['avg_time_headway']:.6f}", f"{row['aave']:.6f}"])
     timings["total"] = round(time.perf_counter() - t_start, 2)
     cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in ((1, c1), (2, c2))}
-    write_json(out_dir / "cases.json", {**cases, "timings_s": timings})
+    write_json(out_dir / "cases.json", {**cases, "braking": brk.cases, "timings_s": timings})
     report = _report(
         cfg,
         c1,
@@ -214,6 +262,8 @@ def _reproduce(out_dir: Path, *, quick: bool, retrain: bool) -> tuple[int, int, 
         quick=quick,
         grid=grid,
         log=log,
+        extra=brk.lines,
+        cav_barrier=cav_barrier,
     )
     report += "\n".join(sumo_markdown(sumo, c1, c2, steps)) + "\n"
     with atomic_open(out_dir / "report.md") as fh:
@@ -317,6 +367,8 @@ def _report(
     quick: bool,
     grid: int,
     log: list[str],
+    extra: list[str] | None = None,
+    cav_barrier: str | None = None,
 ) -> str:
     def img(p: Path | None, alt: str) -> str:
         return (
@@ -330,7 +382,9 @@ def _report(
         "# Reproduction of Zhou et al., Section IV\n",
         f"Controllers: {src}{QUICK_NOTE if quick else ''}. Platoon n = {cfg.platoon.n}, "
         f"CAVs {cfg.platoon.cavs}, {cfg.platoon.steps} steps of {cfg.platoon.dt} s. "
-        f"Wall time {timings['total']:.0f} s.\n",
+        f"Wall time {timings['total']:.0f} s."
+        + (f" M4/M5 rows: their variants with the {cav_barrier} barrier (--cav-barrier)." if cav_barrier
+           and cav_barrier != "paper" else "") + "\n",
         "## Claims\n",
         "| claim | paper | measured | reproduced |",
         "| --- | --- | --- | --- |",
@@ -402,5 +456,5 @@ def _report(
     L += _uncertainty_section(unc, out_dir, fig_dir, img)
     if log:
         L += ["## Retraining log\n", *[f"- {x}" for x in log], ""]
-    L += ["## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]
+    L += [*(extra or []), "## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]
     return "\n".join(L) + "\n"

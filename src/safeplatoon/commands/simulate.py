@@ -12,7 +12,7 @@ from ..backends.dispatch import run_backend, with_backend
 from ..config import Config, ConfigError, parse_cavs
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..io import atomic_open, check_staged_output, staged_output, write_json
-from ..methods import METHOD_IDS, get_method
+from ..methods import METHOD_IDS, get_method, with_barrier
 from ..metrics import cbf_h
 from ..presets import with_drivers
 from ..rollout import RunResult
@@ -67,7 +67,10 @@ def simulate_command(
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
     animate: bool = False, backend: str | None = None, drivers: str | None = None,
+    cav_barrier: str | None = None,
 ) -> None:
+    # --cav-barrier: the layer's CAV barrier, and for m4/m5 their variant trained with it (registry)
+    controller = with_barrier(controller, cav_barrier, "controller")
     cfg = resolve(
         config_file,
         **{
@@ -76,7 +79,7 @@ def simulate_command(
             "scenario.period": period, "scenario.trace": trace, "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
             "platoon.cavs": parse_cavs(cavs) if cavs is not None else None,
-            "safety.mode": safety,
+            "safety.mode": safety, "safety.cav_barrier": cav_barrier,
         },
     )
     # refuses an unknown population, a missing SUMO extra or a bad sumo section now
@@ -102,7 +105,8 @@ def simulate_command(
     # first step, and nothing is written before it returns
     res = run_backend(cfg, ctrl, batch_size=1, record=True)
     with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
-        _write(res, cfg, controller, safety_mode, out_dir, plot=plot, animate=animate)
+        _write(res, cfg, controller, safety_mode, out_dir, plot=plot, animate=animate,
+               cav_barrier=cav_barrier)
     if own is None and sc.mode == "coop-cp":
         print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
               "predictor gives bound C = 0, so E_con = 0 (same as coop)")
@@ -115,7 +119,7 @@ def simulate_command(
 
 def _write(
     res: RunResult, cfg: Config, controller: str, safety_mode: str, out_dir: Path, *,
-    plot: bool, animate: bool,
+    plot: bool, animate: bool, cav_barrier: str | None = None,
 ) -> None:
     """Every file of ``simulate`` into ``out_dir`` (the staging folder)."""
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))
@@ -124,6 +128,9 @@ def _write(
     if cfg.backend != "native":
         metrics["backend"] = f"{cfg.backend} ({cfg.sumo.hdv_model} HDVs)"
     metrics["safety"] = safety_mode
+    if cav_barrier is not None or cfg.safety.cav_barrier != "paper":  # (default runs: the same keys)
+        own = get_method(controller).layer
+        metrics["cav_barrier"] = get_method(controller).cav_barrier if own else cfg.safety.cav_barrier
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
     if plot:

@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from ..backends.dispatch import require_native
-from ..config import ConfigError, build_config
+from ..config import Config, ConfigError, build_config
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
+from ..methods import get_method, with_barrier
 from ..presets import with_drivers
 from .common import check_train_size, resolve
 from .exits import EXIT_DIVERGED, CommandError
@@ -32,10 +33,22 @@ def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
         )
 
 
+def _with_method_barrier(cfg: Config, method: str) -> Config:
+    """``cfg`` with ``safety.cav_barrier`` = the barrier of ``method``'s layer (so the recorded
+    configuration says which barrier it was trained with); unchanged for a method without a layer."""
+    m = get_method(method)
+    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
+        return cfg
+    return cfg.model_copy(update={"safety": cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})})
+
+
 def train_command(
     *, method: str, episodes: int | None, seed: int | None, envs: int | None, config_file: str | None,
     resume: bool, out: str, progress: bool = True, drivers: str | None = None,
+    cav_barrier: str | None = None,
 ) -> None:
+    # --cav-barrier picks the registered variant (m5 + braking -> m5-braking, methods.with_barrier)
+    method = with_barrier(method, cav_barrier)
     plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
     out_dir = plan.out
     if plan.resume:
@@ -60,6 +73,7 @@ def train_command(
     else:
         cfg = resolve(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
         cfg = with_drivers(cfg, drivers)
+        cfg = _with_method_barrier(cfg, method)
         mcfg = cfg.mappo
         run_seed = cfg.seed
     require_native(cfg, "train")
