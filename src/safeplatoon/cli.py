@@ -258,6 +258,8 @@ def calibrate(**kw: Any) -> None:
 
 
 @cli.command()
+@click.option("--backend", type=click.Choice(BACKENDS), default=None,
+              help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
 @click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m3,m4,m5,m5-no-econ.")
 @click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
               help="HDV driver population (default: from --config, else paper).")

@@ -330,7 +330,8 @@ class SumoPlatoon:
             self._command(i, u)
         ov = scenario.override(st.k, st.v)
         if ov is not None:
-            veh, on, acc = ov
+            veh_, on, acc = ov
+            veh = int(veh_)  # an int, or the (1,) per-environment vehicle of a batched scenario's row
             if bool(on[0]):
                 if veh not in self._overridden and veh not in pc.cavs:
                     self.ls.vehicle.setSpeedMode(self.ids[veh], 0)
@@ -350,12 +351,13 @@ class SumoPlatoon:
 # ----------------------------------------------------------------------------- batched runs
 def scenario_row(scen: Scenario, b: int, seed: int) -> Scenario:
     """Environment ``b`` of a batched scenario as a ``B = 1`` scenario; its own random stream
-    (training head noise) is seeded by ``(seed, b)``."""
+    (training head noise) is seeded by ``(seed, b)``. Besides magnitude, duration and start, the
+    ``(B,)`` tensors a scenario subclass names in ``per_env_fields`` are sliced too (e.g. the
+    kind and disturbed vehicle of :class:`~safeplatoon.evaluation.stress.StressScenario`)."""
     one = copy.copy(scen)
     one.B = 1
-    one.magnitude = scen.magnitude[b : b + 1].clone()
-    one.duration = scen.duration[b : b + 1].clone()
-    one.start = scen.start[b : b + 1].clone()
+    for name in ("magnitude", "duration", "start", *getattr(scen, "per_env_fields", ())):
+        setattr(one, name, getattr(scen, name)[b : b + 1].clone())
     one.generator = torch.Generator().manual_seed(derive_seed(seed, "sumo-scenario", b))
     return one
 

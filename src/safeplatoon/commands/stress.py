@@ -1,20 +1,35 @@
 """``safeplatoon stress``: randomized safety-critical episodes for several controllers in one
 batched run (:func:`safeplatoon.evaluation.stress.stress_test`), written as ``stress.json``
 (keyed by controller), ``stress.csv`` (one row per episode and controller), ``run.json`` (the
-settings) and ``stress.png`` (the rates with their intervals)."""
+settings) and ``stress.png`` (the rates with their intervals). ``--backend sumo``: the HDVs driven
+by SUMO (:mod:`safeplatoon.backends.sumo`), the same files."""
 
 from __future__ import annotations
 
 import csv
 
-from ..config import ConfigError
+from ..backends.dispatch import check_backend, with_backend
+from ..config import Config, ConfigError
 from ..conformal import load_predictor
 from ..evaluation.controllers import make_controller
-from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_test
+from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_run_config, stress_test
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..presets import with_drivers
 from .common import resolve
 from .regions import parse_controllers
+
+
+def check_stress_backend(cfg: Config) -> None:
+    """:func:`~safeplatoon.backends.dispatch.check_backend` at the episodes' length
+    (``stress.steps``, which replaces ``platoon.steps`` in a stress run): a lane too short for
+    them is refused naming ``stress.steps``."""
+    try:
+        check_backend(stress_run_config(cfg))
+    except ConfigError as err:
+        msg = str(err)
+        if msg.startswith("field 'platoon.steps'"):
+            raise ConfigError("field 'stress.steps'" + msg[len("field 'platoon.steps'"):]) from None
+        raise
 
 
 def stress_command(
@@ -27,17 +42,19 @@ def stress_command(
     predictor: str | None,
     config_file: str | None,
     out: str,
+    backend: str | None = None,
     progress: bool = True,
 ) -> None:
-    """Validate everything (controllers, population, ranges, episode count, predictor file, output
-    folder), then run and write the files of the module docstring into ``out``."""
+    """Validate everything (controllers, population, backend, ranges, episode count, predictor
+    file, output folder), then run and write the files of the module docstring into ``out``."""
     cfg = resolve(
         config_file,
         seed=seed,
         **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor},
     )
-    cfg = with_drivers(cfg, drivers)
+    cfg = with_backend(with_drivers(cfg, drivers), backend)
     check_stress(cfg)
+    check_stress_backend(cfg)
     names = parse_controllers(controllers)
     if predictor is not None:
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
@@ -58,6 +75,8 @@ def stress_command(
             w.writerows(res.rows())
         write_json(st / "run.json", {
             "population": cfg.drivers.population,
+            "backend": cfg.backend,
+            **({"sumo": cfg.sumo.model_dump(mode="json")} if cfg.backend == "sumo" else {}),
             "predictor_file": cfg.mappo.predictor_file or "default.pt (shipped)",
             "seed": seed_used,
             "stress": sc.model_dump(mode="json"),
@@ -73,5 +92,6 @@ def stress_command(
         f" violations {s['violation_rate']:.3f}"
         for n, s in summary.items()
     )
-    print(f"stress {sc.scenario} ({cfg.drivers.population}, {sc.episodes} episodes, {res.seconds:.1f} s): "
-          f"{line} -> {out}")
+    on = "" if cfg.backend == "native" else f", {cfg.backend}"
+    print(f"stress {sc.scenario} ({cfg.drivers.population}{on}, {sc.episodes} episodes, "
+          f"{res.seconds:.1f} s): {line} -> {out}")

@@ -9,6 +9,15 @@ the drivers, HDV noise and V2V imperfections for one block and repeats them
 (``replicas = C``), so episode ``i`` meets exactly the same drivers, noise and disturbance under
 every controller; a controller compared with itself gives identical rows.
 
+Under ``backend: sumo`` (``--backend sumo``, issue 14) each controller runs the same ``N``
+episodes in a run of its own (:func:`~safeplatoon.backends.dispatch.run_backend`, split across
+``sumo.workers`` Ray tasks when above 1): SUMO episode ``i`` depends only on ``(cfg, seed, i)``
+(drivers, SUMO ``--seed``, V2V draws: :mod:`safeplatoon.backends.sumo`), so episode ``i`` again
+meets the same drivers, driver imperfection and disturbance under every controller. The coverage
+of a conformal bound is then scored after the run from the recorded trajectory
+(:func:`trajectory_coverage`: the same scores as the native per-step probe, over the steps SUMO
+simulated).
+
 Per controller (:class:`StressResult`, :meth:`StressResult.summary`):
 
 - ``collision``: some vehicle at or behind the first CAV has ``s <= 0`` (paper Definition 2);
@@ -35,16 +44,17 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..backends.dispatch import run_backend
 from ..config import Config, ConfigError, StressConfig
 from ..conformal.predictor import ConformalPredictor
 from ..conformal.threshold import nonconformity_scores, window_gather
 from ..controllers import Controller
 from ..plotting import Rate, draw_rates
 from ..population import derive_seed
-from ..rollout import run
+from ..rollout import RunResult, Trajectory, run
 from ..scenarios import HeadCommand, Scenario
 from ..simulator import PlatoonState
-from ..view import CAVView, Layout
+from ..view import CAVView, Layout, make_view
 from .claims import H_TOL
 from .stacked import StackedController
 
@@ -179,7 +189,12 @@ class StressScenario(Scenario):
     ``kind == brake``: vehicle 0 brakes through :meth:`head`, a follower through
     :meth:`override`, both with :meth:`Scenario.brake_profile` (``-a`` for ``d`` s, then ``+a``
     for ``d`` s back to at most ``v*``). ``kind == hdv-accel``: the follower accelerates at
-    ``+a`` for ``d`` s from the onset, ignoring its model (paper scenario 2)."""
+    ``+a`` for ``d`` s from the onset, ignoring its model (paper scenario 2).
+
+    ``per_env_fields``: the ``(B,)`` attributes beyond magnitude, duration and start that one
+    environment's row of the scenario keeps (:func:`safeplatoon.backends.sumo.scenario_row`)."""
+
+    per_env_fields = ("kind", "veh", "_head_brakes", "_follower", "_is_brake")
 
     def __init__(self, cfg: Config, episodes: Episodes, dtype: torch.dtype = torch.float64) -> None:
         super().__init__(
@@ -257,19 +272,71 @@ class CoverageProbe:
     def observe(self, new: PlatoonState) -> None:
         if self._a_hat is None or self._C is None:
             return
-        truth = window_gather(self.layout, new.a)
-        R = nonconformity_scores(truth, self._a_hat, self.layout)  # (B, m)
-        ok = (R <= self._C).sum(dim=1)
-        m = R.shape[1]
-        zero = torch.zeros_like(ok)
-        self.covered += torch.where(self._alive, ok, zero)
-        self.scored += torch.where(self._alive, torch.full_like(ok, m), zero)
-        self.bound_sum += torch.where(self._alive, self._C.sum(dim=1).to(torch.float64), 0.0)
+        self.score(self._a_hat, self._C, new, self._alive)
         self._alive &= (new.s > 0).all(dim=1)
         self._a_hat = self._C = None
 
+    def score(self, a_hat: Tensor, C: Tensor, new: PlatoonState, live: Tensor) -> None:
+        """Add one step: ``R <= C`` per CAV (``R`` of the true ``new.a`` against ``a_hat``),
+        counted where ``live (B,)``."""
+        truth = window_gather(self.layout, new.a)
+        R = nonconformity_scores(truth, a_hat, self.layout)  # (B, m)
+        ok = (R <= C).sum(dim=1)
+        m = R.shape[1]
+        zero = torch.zeros_like(ok)
+        self.covered += torch.where(live, ok, zero)
+        self.scored += torch.where(live, torch.full_like(ok, m), zero)
+        self.bound_sum += torch.where(live, C.sum(dim=1).to(torch.float64), 0.0)
+
     def stats(self) -> dict[str, Tensor]:
         return self.inner.stats()
+
+
+class _Idle:
+    """The inner controller of a probe that only scores a recorded run (never asked to act)."""
+
+    name = "recorded"
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def act(self, view: CAVView) -> Tensor:  # pragma: no cover - never called
+        raise RuntimeError("a recorded run is scored, not driven")
+
+    def stats(self) -> dict[str, Tensor]:
+        return {}
+
+
+def trajectory_coverage(
+    traj: Trajectory, predictor: ConformalPredictor, layout: Layout, *, steps_run: Tensor | None = None
+) -> CoverageProbe:
+    """The scores of :class:`CoverageProbe` computed after the run, from a recorded trajectory
+    (for a backend without the per-step observer, e.g. SUMO). Step ``k``: the predictor's
+    ``predict_static`` on the view the CAVs had (the observed state ``obs_*`` where the V2V filter
+    acted, else the true state ``(s[k], v[k], a[k-1])``, ``a = 0`` at ``k = 0`` as at a reset)
+    against the true accelerations ``a[k]`` applied from ``k`` to ``k + 1``; the same scoring and
+    stop at the first collision (``s <= 0`` in the state after a step) as the probe.
+    ``steps_run (B,)``: the steps each environment simulated (the SUMO metric ``episode_steps``;
+    later steps of a recording are padding and not scored). Returns the probe with its counts."""
+    probe = CoverageProbe(_Idle(), predictor, layout)  # type: ignore[arg-type]
+    T, B = traj.s.shape[0], traj.s.shape[1]
+    probe.reset(B)
+    s_next = torch.cat([traj.s[1:], traj.final_s[None]])
+    v_next = torch.cat([traj.v[1:], traj.final_v[None]])
+    alive = torch.ones(B, dtype=torch.bool)
+    with torch.no_grad():
+        for k in range(T):
+            if traj.obs_s is not None and traj.obs_v is not None and traj.obs_a is not None:
+                seen = PlatoonState(traj.obs_s[k], traj.obs_v[k], traj.obs_a[k], k)
+            else:
+                a_k = traj.a[k - 1] if k > 0 else torch.zeros_like(traj.v[0])
+                seen = PlatoonState(traj.s[k], traj.v[k], a_k, k)
+            p = predictor.predict_static(make_view(layout, seen, traj.dt))
+            live = alive if steps_run is None else alive & (k < steps_run)
+            new = PlatoonState(s_next[k], v_next[k], traj.a[k], k + 1)
+            probe.score(p.a_hat, p.bound, new, live)
+            alive &= (new.s > 0).all(dim=1)
+    return probe
 
 
 def deployed_coverage(
@@ -388,12 +455,37 @@ CSV_COLUMNS = (
 )
 
 
+def stress_run_config(cfg: Config) -> Config:
+    """``cfg`` as the stress episodes run it: ``platoon.steps = stress.steps``."""
+    return cfg.model_copy(update={"platoon": cfg.platoon.model_copy(update={"steps": cfg.stress.steps})})
+
+
+def _result(
+    name: str, met: Mapping[str, Tensor], relaxed: Tensor, probe: CoverageProbe | None
+) -> StressResult:
+    """One controller's :class:`StressResult` from its ``(N,)`` metrics and relaxation counts."""
+    return StressResult(
+        name,
+        met["collision"].clone(),
+        (met["min_h"] < -H_TOL).clone(),
+        relaxed.to(torch.long).clone(),
+        met["min_h"].clone(),
+        met["min_spacing"].clone(),
+        met["avg_time_headway"].clone(),
+        met["aave"].clone(),
+        threshold_C=None if probe is None else float(probe.pred.threshold),
+        covered=None if probe is None else probe.covered.clone(),
+        scored=None if probe is None else probe.scored.clone(),
+    )
+
+
 def stress_test(
     cfg: Config, controllers: Mapping[str, Controller], *, seed: int | None = None, progress: bool = True
 ) -> StressRun:
-    """Run ``cfg.stress.episodes`` episodes of every controller in one batched simulation
-    (module docstring). ``seed``: of the episodes and the simulator (default
-    ``stress.seed``, else the top-level ``seed``)."""
+    """Run ``cfg.stress.episodes`` episodes of every controller in one batched simulation, or
+    under ``backend: sumo`` in one run per controller of the same episodes (module docstring).
+    ``seed``: of the episodes and the simulator (default ``stress.seed``, else the top-level
+    ``seed``)."""
     import time
 
     check_stress(cfg)
@@ -403,6 +495,8 @@ def stress_test(
     if C == 0:
         raise ConfigError("field 'controllers': at least one controller")
     eps = draw_episodes(cfg, N, seed)
+    if cfg.backend != "native":
+        return _stress_per_controller(stress_run_config(cfg), controllers, eps, seed, progress)
     layout = Layout.from_config(cfg.platoon)
     blocks: list[Controller] = []
     probes: dict[str, CoverageProbe] = {}
@@ -414,7 +508,7 @@ def stress_test(
             probes[name] = CoverageProbe(ctrl, pred, layout)
             blocks.append(probes[name])  # type: ignore[arg-type]
     stacked = StackedController(blocks, [N] * C)
-    cfg = cfg.model_copy(update={"platoon": cfg.platoon.model_copy(update={"steps": sc.steps})})
+    cfg = stress_run_config(cfg)
     scen = StressScenario(cfg, eps.repeat(C))
     names = list(controllers)
     offsets = {n: c * N for c, n in enumerate(names)}
@@ -425,7 +519,7 @@ def stress_test(
             p.observe(PlatoonState(new.s[o:o + N], new.v[o:o + N], new.a[o:o + N], new.k))
 
     t0 = time.perf_counter()
-    res = run(
+    res = run_backend(
         cfg, stacked, batch_size=N * C, scenario=scen, seed=seed, replicas=C,
         observer=observer if probes else None,
         progress=f"stress {sc.scenario} ({N} episodes x {C} controllers)" if progress else None,
@@ -436,21 +530,48 @@ def stress_test(
     out: dict[str, StressResult] = {}
     for c, name in enumerate(names):
         sl = slice(c * N, (c + 1) * N)
-        p = probes.get(name)
-        out[name] = StressResult(
-            name,
-            met["collision"][sl].clone(),
-            (met["min_h"][sl] < -H_TOL).clone(),
-            relaxed[sl].to(torch.long).clone(),
-            met["min_h"][sl].clone(),
-            met["min_spacing"][sl].clone(),
-            met["avg_time_headway"][sl].clone(),
-            met["aave"][sl].clone(),
-            threshold_C=None if p is None else float(p.pred.threshold),
-            covered=None if p is None else p.covered.clone(),
-            scored=None if p is None else p.scored.clone(),
-        )
+        out[name] = _result(name, {k: v[sl] for k, v in met.items()}, relaxed[sl], probes.get(name))
     return StressRun(eps, out, sc.steps, wall)
+
+
+def _stress_per_controller(
+    cfg: Config, controllers: Mapping[str, Controller], eps: Episodes, seed: int, progress: bool
+) -> StressRun:
+    """:func:`stress_test` on a backend without replicas or a per-step observer (SUMO): one run of
+    the ``N`` episodes per controller, from the same seed and scenario rows; a controller with a
+    conformal bound is recorded and scored by :func:`trajectory_coverage`. ``cfg`` has
+    ``platoon.steps = stress.steps``."""
+    import time
+
+    from ..distributed import ray_session
+
+    sc, N = cfg.stress, eps.N
+    layout = Layout.from_config(cfg.platoon)
+    out: dict[str, StressResult] = {}
+
+    def one(name: str, ctrl: Controller) -> None:
+        pred = conformal_predictor_of(ctrl)
+        res: RunResult = run_backend(
+            cfg, ctrl, batch_size=N, scenario=StressScenario(cfg, eps), seed=seed, record=pred is not None,
+            progress=f"stress {sc.scenario} ({N} episodes, {name}, {cfg.backend})" if progress else None,
+        )
+        probe = None
+        if pred is not None:
+            assert res.trajectory is not None
+            steps_run = res.metrics.get("episode_steps")  # SUMO: the steps before its first collision
+            probe = trajectory_coverage(res.trajectory, pred, layout, steps_run=steps_run)
+        relaxed = res.stats.get("relaxed_steps", torch.zeros(N, dtype=torch.float64))
+        out[name] = _result(name, res.metrics, relaxed, probe)
+
+    t0 = time.perf_counter()
+    if cfg.sumo.workers > 1:  # one Ray session for every controller's run
+        with ray_session(num_cpus=cfg.sumo.workers):
+            for name, ctrl in controllers.items():
+                one(name, ctrl)
+    else:
+        for name, ctrl in controllers.items():
+            one(name, ctrl)
+    return StressRun(eps, out, sc.steps, time.perf_counter() - t0)
 
 
 def plot_stress(run_: StressRun, title: str, path: str | Path, level: float = 0.95) -> Path:
