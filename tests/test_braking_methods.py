@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from cli_helpers import assert_refused
+from cli_helpers import assert_refused, safeplatoon
 from conftest import Runner
 from safeplatoon.config import ConfigError, build_config
 from safeplatoon.marl.policy import load_policy, shipped_log_path, shipped_policy_path
@@ -111,3 +111,16 @@ def test_reproduce_rows_with_the_flag() -> None:
     for flag in (None, "paper"):
         assert all(rows_m is every[m] for m, rows_m in _benchmark_rows(every, flag).items())  # type: ignore[arg-type]
     assert BRAKING == ("m4-braking", "m5-braking") and set(BRAKING) <= set(RETRAINED)
+
+
+def test_stress_cav_barrier_runs_the_braking_variants(tmp_path: Path) -> None:
+    """``stress --cav-barrier braking``: m5 runs as its registered variant (the result's key)."""
+    out = tmp_path / "s"
+    res = safeplatoon("stress", "--controllers", "m1,m5", "--episodes", "2", "--cav-barrier", "braking",
+                      "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "stress.json").read_text())
+    assert set(summary) == {"m1", "m5-braking"}
+    bad = safeplatoon("stress", "--controllers", "m5,m5-braking", "--episodes", "2", "--cav-barrier",
+                      "braking", "--out", str(tmp_path / "t"))
+    assert bad.returncode == 2 and "field 'controllers'" in bad.stderr and not (tmp_path / "t").exists()

@@ -285,6 +285,7 @@ def calibrate(**kw: Any) -> None:
 @click.option("--predictor", type=str, default=None,
               help="Conformal predictor file (default: the one shipped for --drivers).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@_cav_barrier_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def stress(**kw: Any) -> None:
     """Randomized safety-critical episodes: rates with intervals per controller (issue 11)."""

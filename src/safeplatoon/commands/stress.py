@@ -14,6 +14,7 @@ from ..conformal import load_predictor
 from ..evaluation.controllers import make_controller
 from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_run_config, stress_test
 from ..io import atomic_open, check_staged_output, staged_output, write_json
+from ..methods import with_barrier
 from ..presets import with_drivers
 from .common import resolve
 from .regions import parse_controllers
@@ -43,6 +44,7 @@ def stress_command(
     config_file: str | None,
     out: str,
     backend: str | None = None,
+    cav_barrier: str | None = None,
     progress: bool = True,
 ) -> None:
     """Validate everything (controllers, population, backend, ranges, episode count, predictor
@@ -50,12 +52,16 @@ def stress_command(
     cfg = resolve(
         config_file,
         seed=seed,
-        **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor},
+        **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor,
+           "safety.cav_barrier": cav_barrier},
     )
     cfg = with_backend(with_drivers(cfg, drivers), backend)
     check_stress(cfg)
     check_stress_backend(cfg)
-    names = parse_controllers(controllers)
+    # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the result keys)
+    names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
     if predictor is not None:
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
     ctrls = {n: make_controller(n, cfg, None) for n in names}  # refuses unavailable controllers
