@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,7 @@ from ..config import Config, ConfigError, StressConfig
 from ..conformal.predictor import ConformalPredictor
 from ..conformal.threshold import nonconformity_scores, window_gather
 from ..controllers import Controller
+from ..distributed import ray_session  # imports Ray only when a session starts
 from ..plotting import Rate, draw_rates
 from ..population import derive_seed
 from ..rollout import RunResult, Trajectory, run
@@ -541,10 +543,6 @@ def _stress_per_controller(
     the ``N`` episodes per controller, from the same seed and scenario rows; a controller with a
     conformal bound is recorded and scored by :func:`trajectory_coverage`. ``cfg`` has
     ``platoon.steps = stress.steps``."""
-    import time
-
-    from ..distributed import ray_session
-
     sc, N = cfg.stress, eps.N
     layout = Layout.from_config(cfg.platoon)
     out: dict[str, StressResult] = {}
