@@ -1,0 +1,89 @@
+"""safeplatoon.distributed: the Ray session and the task map (one local session for the module)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from safeplatoon.config import ConfigError
+from safeplatoon.distributed import TaskError, check_address, map_tasks, ray_session
+
+
+def _square_and_threads(x: int) -> tuple[int, int, str | None, int]:
+    import torch
+
+    return x * x, torch.get_num_threads(), os.environ.get("NUMBA_THREADING_LAYER"), os.getpid()
+
+
+def _fail_on(x: int, bad: int) -> int:
+    if x == bad:
+        raise ValueError(f"bad value {x}")
+    return x
+
+
+@pytest.fixture(scope="module")
+def session():
+    # the workers import this test module to unpickle its functions: put tests/ on their path
+    old = os.environ.get("PYTHONPATH")
+    here = os.path.dirname(os.path.abspath(__file__))
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (here, old) if p)
+    try:
+        with ray_session(num_cpus=2) as s:
+            yield s
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old
+
+
+def test_map_tasks_order_threads_and_callback(session) -> None:
+    assert session.address is None and session.num_cpus == 2
+    seen: list[tuple[int, int]] = []
+    res = map_tasks(_square_and_threads, [(i,) for i in range(6)], desc="t", progress=False,
+                    on_result=lambda i, r: seen.append((i, r[0])))
+    assert [r[0] for r in res] == [i * i for i in range(6)]  # results in argument order
+    assert sorted(seen) == [(i, i * i) for i in range(6)]  # one callback per task
+    assert {r[1] for r in res} == {1}  # every worker runs 1 torch thread (safeplatoon.threads)
+    assert {r[2] for r in res} == {"workqueue"}
+    assert all(r[3] != os.getpid() for r in res)  # really in other processes
+
+
+def test_map_tasks_failure(session) -> None:
+    out = map_tasks(_fail_on, [(i, 2) for i in range(4)], desc="t", progress=False, return_exceptions=True)
+    assert out[:2] == [0, 1] and out[3] == 3
+    assert isinstance(out[2], ValueError) and "bad value 2" in str(out[2])
+    with pytest.raises(TaskError, match="task 1 failed: ValueError: bad value 1") as ei:
+        map_tasks(_fail_on, [(i, 1) for i in range(3)], desc="t", progress=False)
+    assert ei.value.index == 1 and isinstance(ei.value.cause, ValueError)
+
+
+def test_map_tasks_empty_and_kwargs(session) -> None:
+    assert map_tasks(_fail_on, [], desc="t") == []
+    assert map_tasks(_fail_on, [(5,)], kwargs_list=[{"bad": 0}], desc="t", progress=False) == [5]
+    with pytest.raises(ConfigError, match="kwargs_list"):
+        map_tasks(_fail_on, [(5,)], kwargs_list=[], desc="t")
+    with pytest.raises(ConfigError, match="num_cpus_per_task"):
+        map_tasks(_fail_on, [(5,)], desc="t", num_cpus_per_task=0)
+
+
+@pytest.mark.parametrize("bad", ["", "localhost", "host:", ":6379", "host:0", "host:70000", "host:abc"])
+def test_bad_address_refused_before_ray(bad: str) -> None:
+    with pytest.raises(ConfigError, match="field 'address'") as ei:
+        check_address(bad)
+    assert "\n" not in str(ei.value)
+
+
+def test_good_addresses() -> None:
+    assert check_address(None) is None
+    assert check_address("auto") == "auto"
+    assert check_address("10.0.0.1:6379") == "10.0.0.1:6379"
+    assert check_address("ray://head:10001") == "ray://head:10001"
+
+
+def test_num_cpus_refused() -> None:
+    with pytest.raises(ConfigError, match="num_cpus"), ray_session(address="h:1", num_cpus=2):
+        pass
+    with pytest.raises(ConfigError, match="num_cpus"), ray_session(num_cpus=0):
+        pass
