@@ -16,6 +16,8 @@ import click
 from . import threads
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
 from .methods import METHOD_IDS, TRAINABLE
+from .drivers import POPULATIONS
+from .train_mix import TRAIN_MIXES
 from .progress import progress_enabled
 
 
@@ -86,6 +88,27 @@ def train(**kw: Any) -> None:
     from .commands.train import train_command  # deferred (module docstring)
 
     train_command(**kw)
+
+
+@cli.command()
+@click.option("--methods", type=str, required=True, help="Comma-separated trainable methods, e.g. m2,m5.")
+@click.option("--seeds", type=str, required=True, help="A-B (inclusive), k or a,b,c.")
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Episodes over all envs per run (default 450, paper IV-A).")
+@click.option("--envs", type=click.IntRange(min=1), default=None, help="Parallel environments per run.")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None, help="HDV driver population.")
+@click.option("--train-mix", type=click.Choice(TRAIN_MIXES), default=None, help="Training mix (default paper).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--address", type=str, default=None,
+              help="Join a running Ray cluster (HOST:PORT); default: a local Ray on this machine.")
+@click.option("--num-cpus", type=click.IntRange(min=1), default=None,
+              help="CPUs of the local Ray (default: this machine's cores).")
+@click.option("--out", type=str, required=True, help="Sweep folder (DIR/<method>/seed<k>/).")
+def sweep(**kw: Any) -> None:
+    """Train every (method, seed) as a Ray task into --out (resumable) and write summary.json/.csv."""
+    from .commands.sweep import sweep_command  # deferred (module docstring)
+
+    sweep_command(**kw)
 
 
 @cli.command()

@@ -25,9 +25,9 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-from .config import SAFETY_MODES, ConfigError
+from .config import SAFETY_MODES, Config, ConfigError, build_config
 
-ControllerKind = Literal["car-following", "mappo"]
+ControllerKind = Literal["car-following", "linear", "mappo"]
 
 
 @dataclass(frozen=True)
@@ -37,9 +37,12 @@ class Method:
     ``safety``: the CBF layer behind the nominal controller (``none`` / ``noncoop`` / ``coop`` /
     ``coop-cp``, :class:`~safeplatoon.config.SafetyConfig` ``mode``); for a learned method it is
     also the layer it is trained with (SPEC 4: M2-M5 are each trained with their own layer).
-    ``controller``: ``car-following`` (CAVs drive the HDV model, M1) or ``mappo`` (a trained
+    ``controller``: ``car-following`` (CAVs drive the HDV model, M1), ``linear`` (the classical
+    CTH-ACC feedback, :class:`~safeplatoon.controllers.LinearController`) or ``mappo`` (a trained
     policy). ``policy``: id of the trained policy it runs (its checkpoint's ``method`` and the
-    shipped ``data/policies/<policy>.pt``); ``None`` for an unlearned method.
+    shipped ``data/policies/<policy>.pt``); ``None`` for an unlearned method. ``train_mix``: the
+    training mix (config ``train_mix.name``) a trainable method is trained with, ``None``: the
+    config's (:meth:`training_config`). ``display``: the label, when it is not ``"ID name"``.
     """
 
     id: str
@@ -49,6 +52,8 @@ class Method:
     policy: str | None = None
     benchmark: bool = False  # one of the paper's M1-M5 (the rows of reproduce's tables)
     base: str | None = None  # the method this one is a variant of
+    train_mix: str | None = None  # training mix of its policy (None: the config's)
+    display: str | None = None  # label, when not "ID name"
 
     def __post_init__(self) -> None:
         if self.safety not in SAFETY_MODES:
@@ -58,8 +63,9 @@ class Method:
 
     @property
     def label(self) -> str:
-        """``"M1 pure car-following"``: id and name, as the report and the figures print them."""
-        return f"{self.id.upper()} {self.name}"
+        """``"M1 pure car-following"``: id and name (or ``display``), as the report and the figures
+        print them."""
+        return self.display if self.display is not None else f"{self.id.upper()} {self.name}"
 
     @property
     def learned(self) -> bool:
@@ -85,6 +91,18 @@ class Method:
         """File name of the shipped training log of the policy (paper Fig. 7)."""
         return None if self.policy is None else f"{self.policy}.log.csv"
 
+    def training_config(self, cfg: Config, explicit_mix: str | None = None) -> Config:
+        """``cfg`` with this method's training mix (``train_mix.name``); unchanged when the method
+        has none. ``explicit_mix``: a mix the user asked for (``--train-mix``); a different one
+        than the method's is one :class:`ConfigError` line."""
+        if self.train_mix is None:
+            return cfg
+        if explicit_mix is not None and explicit_mix != self.train_mix:
+            raise ConfigError(
+                f"field 'train_mix': method {self.id} is trained with the {self.train_mix} mix, got "
+                f"{explicit_mix!r}; allowed: {self.train_mix} (or leave it out)")
+        return build_config(cfg.model_dump(mode="json"), {"train_mix": {"name": self.train_mix}})
+
     def variant(self, id: str, **changes: object) -> Method:
         """This method with ``changes`` (not a benchmark method unless ``benchmark=True``)."""
         return dataclasses.replace(self, id=id, base=self.id, **{"benchmark": False, **changes})
@@ -95,6 +113,19 @@ M2 = Method("m2", "MARL w/o safety", "none", "mappo", policy="m2", benchmark=Tru
 M3 = Method("m3", "safe-MARL non-cooperative", "noncoop", "mappo", policy="m3", benchmark=True)
 M4 = Method("m4", "safe-MARL w/o CP", "coop", "mappo", policy="m4", benchmark=True)
 M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmark=True)
+# M2 and M5 trained on the robust training mix (safeplatoon.train_mix, issue 13)
+M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix", policy="m2-robust",
+                       train_mix="robust")
+M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
+                       train_mix="robust")
+# The classical CAV baseline (safeplatoon.baselines): alone and behind each safety layer.
+LINEAR_LABEL = "CTH-ACC (Milanés & Shladover 2014)"
+LINEAR = Method("linear", "CTH-ACC", "none", "linear", display=LINEAR_LABEL)
+LINEAR_VARIANTS = (
+    LINEAR.variant("linear-noncoop", safety="noncoop", display=f"{LINEAR_LABEL} + non-cooperative CBF"),
+    LINEAR.variant("linear-coop", safety="coop", display=f"{LINEAR_LABEL} + cooperative CBF"),
+    LINEAR.variant("linear-cp", safety="coop-cp", display=f"{LINEAR_LABEL} + cooperative CBF + CP"),
+)
 
 
 def _index(*methods: Method) -> dict[str, Method]:
@@ -110,7 +141,7 @@ def _index(*methods: Method) -> dict[str, Method]:
 
 
 # Every method, in the order the CLI and the report list them. One entry per method or variant.
-REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5)
+REGISTRY: dict[str, Method] = _index(M1, M2, M3, M4, M5, M2_ROBUST, M5_ROBUST, LINEAR, *LINEAR_VARIANTS)
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)
 BENCHMARK: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.benchmark)

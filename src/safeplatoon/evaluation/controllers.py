@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..config import Config, ConfigError
-from ..controllers import CarFollowingController, Controller
+from ..controllers import CarFollowingController, Controller, LinearController
 from ..io import load_torch_file
 from ..methods import get_method
 
@@ -22,14 +22,15 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
 
 
 def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
-    """The controller of method ``name`` for this config: the car-following CAVs (behind the
-    method's layer, if it has one), or the method's MAPPO policy from ``checkpoint``, else the
+    """The controller of method ``name`` for this config: the car-following CAVs or the classical
+    CTH-ACC feedback (config ``linear``), behind the method's layer if it has one, or the method's MAPPO policy from ``checkpoint``, else the
     shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer."""
     method = get_method(name, "controller")
     if not method.learned:
         if checkpoint is not None:
             raise ConfigError(f"field 'checkpoint': controller {name} takes no checkpoint")
-        ctrl: Controller = CarFollowingController(cfg.platoon)
+        ctrl: Controller = (LinearController(cfg.platoon, cfg.linear) if method.controller == "linear"
+                            else CarFollowingController(cfg.platoon))
         if method.layer is None:
             return ctrl
         # deferred: the numba QP solver loads only for a method with a layer

@@ -1,0 +1,47 @@
+"""``safeplatoon sweep``: train (method, seed) runs as Ray tasks into one folder and summarise them
+(library: :mod:`safeplatoon.evaluation.sweep`).
+
+Everything is checked before Ray starts: the method and seed lists, the numbers, the config
+file, the Ray address, every run folder (a run with other settings is refused); one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+
+from ..config import ConfigError
+from ..distributed import check_address
+from ..evaluation.sweep import cell_config, parse_methods, parse_seeds, plan_cells, sweep
+from ..io import check_output_folder
+
+
+def sweep_command(
+    *, methods: str, seeds: str, episodes: int | None, envs: int | None, drivers: str | None,
+    train_mix: str | None, config_file: str | None, address: str | None, num_cpus: int | None, out: str,
+    progress: bool | None = None,
+) -> None:
+    mlist, slist = parse_methods(methods), parse_seeds(seeds)
+    address = check_address(address)
+    if address is not None and num_cpus is not None:
+        raise ConfigError("field 'num_cpus': only for a local Ray; a cluster's machines declare their CPUs "
+                          "at `ray start` (leave --num-cpus out with --address)")
+    root = check_output_folder(out)
+    configs = {(m, k): cell_config(config_file, m, k, episodes=episodes, envs=envs, drivers=drivers,
+                                   train_mix=train_mix) for m in mlist for k in slist}
+    cells = plan_cells(root, mlist, slist, configs)
+    # ---- everything is validated; from here on Ray runs the trainings
+    root.mkdir(parents=True, exist_ok=True)
+    first = next(iter(configs.values()))
+    meta = {"methods": mlist, "seeds": slist, "episodes": first.mappo.episodes, "envs": first.mappo.envs,
+            "drivers": first.drivers.population, "train_mix": {m: configs[(m, slist[0])].train_mix.name
+                                                               for m in mlist},
+            "config_file": config_file, "address": address, "host": platform.node(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    states = [c.state for c in cells]
+    res = sweep(cells, root, meta, address=address, num_cpus=num_cpus, progress=progress)
+    msg = (f"sweep: {len(cells)} runs ({states.count('done')} already finished, {states.count('resume')} resumed, "
+           f"{states.count('fresh')} new) in {res['wall_s']:.0f} s -> {root / 'summary.json'}")
+    print(msg)
+    if res["failures"]:
+        raise ConfigError(f"sweep: {len(res['failures'])} run(s) failed: {'; '.join(res['failures'])}")
