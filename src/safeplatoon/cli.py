@@ -15,10 +15,10 @@ import click
 
 from . import threads
 from .config import SAFETY_MODES, SCENARIOS, ConfigError
-from .methods import METHOD_IDS, TRAINABLE
 from .drivers import POPULATIONS
-from .train_mix import TRAIN_MIXES
+from .methods import METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
+from .train_mix import TRAIN_MIXES
 
 
 def _fail(msg: str) -> None:
@@ -97,7 +97,8 @@ def train(**kw: Any) -> None:
               help="Episodes over all envs per run (default 450, paper IV-A).")
 @click.option("--envs", type=click.IntRange(min=1), default=None, help="Parallel environments per run.")
 @click.option("--drivers", type=click.Choice(POPULATIONS), default=None, help="HDV driver population.")
-@click.option("--train-mix", type=click.Choice(TRAIN_MIXES), default=None, help="Training mix (default paper).")
+@click.option("--train-mix", type=click.Choice(TRAIN_MIXES), default=None,
+              help="Training mix (default paper).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @click.option("--address", type=str, default=None,
               help="Join a running Ray cluster (HOST:PORT); default: a local Ray on this machine.")

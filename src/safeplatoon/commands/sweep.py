@@ -40,8 +40,9 @@ def sweep_command(
             "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     states = [c.state for c in cells]
     res = sweep(cells, root, meta, address=address, num_cpus=num_cpus, progress=progress)
-    msg = (f"sweep: {len(cells)} runs ({states.count('done')} already finished, {states.count('resume')} resumed, "
-           f"{states.count('fresh')} new) in {res['wall_s']:.0f} s -> {root / 'summary.json'}")
+    msg = (f"sweep: {len(cells)} runs ({states.count('done')} already finished, "
+           f"{states.count('resume')} resumed, {states.count('fresh')} new) in {res['wall_s']:.0f} s "
+           f"-> {root / 'summary.json'}")
     print(msg)
     if res["failures"]:
         raise ConfigError(f"sweep: {len(res['failures'])} run(s) failed: {'; '.join(res['failures'])}")

@@ -23,8 +23,9 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
 
 def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
     """The controller of method ``name`` for this config: the car-following CAVs or the classical
-    CTH-ACC feedback (config ``linear``), behind the method's layer if it has one, or the method's MAPPO policy from ``checkpoint``, else the
-    shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer."""
+    CTH-ACC feedback (config ``linear``), behind the method's layer if it has one, or the
+    method's MAPPO policy from ``checkpoint``, else the shipped one
+    (``safeplatoon/data/policies/<policy>.pt``), behind its own layer."""
     method = get_method(name, "controller")
     if not method.learned:
         if checkpoint is not None:

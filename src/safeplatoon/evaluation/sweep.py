@@ -133,8 +133,9 @@ def _same_settings(ck: dict[str, Any], method: str, seed: int, cfg: Config) -> b
             and build_config(ck["config"]).model_dump(mode="json") == cfg.model_dump(mode="json"))
 
 
-def plan_cells(root: str | Path, methods: Sequence[str], seeds: Sequence[int], configs: dict[tuple[str, int], Config]
-               ) -> list[Cell]:
+def plan_cells(
+    root: str | Path, methods: Sequence[str], seeds: Sequence[int], configs: dict[tuple[str, int], Config]
+) -> list[Cell]:
     """Inspect every run folder (creates nothing); refuses a folder whose run has other settings."""
     from ..marl.checkpoint import load_checkpoint
     from ..marl.mappo import RUN_COMPLETE
@@ -151,8 +152,8 @@ def plan_cells(root: str | Path, methods: Sequence[str], seeds: Sequence[int], c
                 ck = load_checkpoint(ck_path, kind="train")
                 if not _same_settings(ck, m, k, cfg):
                     raise ConfigError(
-                        f"field 'out': {str(d)!r} holds a {ck.get('method')} run (seed {ck.get('seed')}) with "
-                        "other settings than this sweep's; use another --out")
+                        f"field 'out': {str(d)!r} holds a {ck.get('method')} run (seed {ck.get('seed')}) "
+                        "with other settings than this sweep's; use another --out")
                 state = "done" if done.is_file() else "resume"
             elif done.is_file():
                 raise ConfigError(f"field 'out': {str(d)!r} holds {RUN_COMPLETE} without checkpoint.pt; "
