@@ -1,0 +1,133 @@
+"""safeplatoon sweep: run folders byte-identical to `safeplatoon train`, resume and skip, the
+summary, and refusals before Ray starts."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
+from safeplatoon.config import ConfigError
+from safeplatoon.evaluation.sweep import METRICS, aggregate, parse_methods, parse_seeds, t_interval
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@pytest.mark.slow
+def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
+    sw, tr = tmp_path / "sw", tmp_path / "tr"
+    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
+                    "--out", str(sw))
+    assert r.returncode == 0, r.stderr
+    assert "2 runs (0 already finished, 0 resumed, 2 new)" in r.stdout
+    r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--out", str(tr))
+    assert r.returncode == 0, r.stderr
+    cell = sw / "m2" / "seed2"
+    for f in ("policy.pt", "checkpoint.pt"):
+        assert _sha(cell / f) == _sha(tr / f)
+    assert {p.name for p in cell.iterdir()} == {p.name for p in tr.iterdir()}  # what train writes
+    assert _sha(cell / "policy.pt") != _sha(sw / "m2" / "seed1" / "policy.pt")
+    # interrupted after its checkpoint (no policy.pt, no marker): resumed, same bytes
+    ref = _sha(cell / "policy.pt")
+    (cell / "policy.pt").unlink()
+    (cell / "complete.json").unlink()
+    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
+                    "--out", str(sw))
+    assert r.returncode == 0, r.stderr
+    assert "(1 already finished, 1 resumed, 0 new)" in r.stdout
+    assert _sha(cell / "policy.pt") == ref
+    # everything finished and evaluated: nothing runs (no Ray), same summary
+    before = (sw / "summary.csv").read_text()
+    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--out", str(sw))
+    assert r.returncode == 0 and "(2 already finished, 0 resumed, 0 new)" in r.stdout
+    assert (sw / "summary.csv").read_text() == before
+    summary = json.loads((sw / "summary.json").read_text())
+    assert summary["complete"] and summary["skipped"] == 2 and summary["trained"] == 0
+    runs = {r["seed"]: r for r in summary["runs"]}
+    assert set(runs) == {1, 2} and runs[2]["policy_sha256"] == ref
+    assert runs[1]["unseen_return"] < 0 and 0 < runs[1]["sine_cos_time_headway"] < 20
+    mean, lo, hi = t_interval([runs[1]["unseen_return"], runs[2]["unseen_return"]])
+    agg = summary["aggregate"]["m2"]
+    assert agg["n"] == 2 and agg["unseen_return"]["mean"] == pytest.approx(mean)
+    assert agg["unseen_return"]["ci95"] == pytest.approx([lo, hi])
+    with (sw / "summary.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["seed"] for r in rows] == ["1", "2", "mean", "ci95_lo", "ci95_hi"]
+    assert float(rows[2]["unseen_return"]) == pytest.approx(mean)
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (("--methods", "m9", "--seeds", "0"), "field 'methods'"),
+    (("--methods", "m1", "--seeds", "0"), "field 'methods'"),  # not trainable
+    (("--methods", "m2,m2", "--seeds", "0"), "field 'methods'"),
+    (("--methods", "m2", "--seeds", "3-1"), "field 'seeds'"),
+    (("--methods", "m2", "--seeds", "a-b"), "field 'seeds'"),
+    (("--methods", "m2", "--seeds", "1,1"), "field 'seeds'"),
+    (("--methods", "m2", "--seeds", "0", "--address", "nohost"), "field 'address'"),
+    (("--methods", "m2", "--seeds", "0", "--address", "h:1", "--num-cpus", "2"), "field 'num_cpus'"),
+    (("--methods", "m2", "--seeds", "0", "--envs", "3"), "envs"),
+    (("--methods", "m2-robust", "--seeds", "0", "--train-mix", "paper"), "field 'train_mix'"),
+    (("--methods", "m2", "--seeds", "0", "--train-mix", "wild"), "train-mix"),
+    (("--methods", "m2", "--seeds", "0", "--config", "/nonexistent.yaml"), "field 'config'"),
+])
+def test_bad_input_refused_before_ray(tmp_path: Path, args: tuple[str, ...], needle: str) -> None:
+    import ray
+
+    out = tmp_path / "out"
+    res = safeplatoon_inprocess("sweep", *args, "--out", str(out))
+    assert_refused(res, needle)
+    assert not out.exists()
+    assert not ray.is_initialized()
+
+
+def test_folder_of_other_settings_refused(tmp_path: Path) -> None:
+    """A run folder trained with other settings (here: 2 episodes, the sweep asks 3) is refused
+    before Ray starts, and left as it was."""
+    cell = tmp_path / "sw" / "m2" / "seed0"
+    res = safeplatoon_inprocess("train", "--method", "m2", "--episodes", "2", "--out", str(cell))
+    assert res.returncode == 0, res.stderr
+    before = _sha(cell / "checkpoint.pt")
+    res = safeplatoon_inprocess("sweep", "--methods", "m2", "--seeds", "0", "--episodes", "3",
+                                "--out", str(tmp_path / "sw"))
+    assert_refused(res, "field 'out'", "other settings")
+    assert _sha(cell / "checkpoint.pt") == before and not (tmp_path / "sw" / "summary.json").exists()
+
+
+def test_t_interval_known_values() -> None:
+    # t_{0.975, 2} = 4.302652729749464 (Student-t table); s = 1 for [1, 2, 3]
+    mean, lo, hi = t_interval([1.0, 2.0, 3.0])
+    assert mean == 2.0
+    assert hi - mean == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
+    assert mean - lo == pytest.approx(hi - mean)
+    m1, lo1, hi1 = t_interval([5.0])
+    assert m1 == 5.0 and math.isnan(lo1) and math.isnan(hi1)
+    assert all(math.isnan(x) for x in t_interval([]))
+
+
+def test_aggregate_per_method() -> None:
+    rows = [{"method": m, "seed": k, **{x: float(k + (10 if m == "m5" else 0)) for x in METRICS}}
+            for m in ("m2", "m5") for k in range(3)]
+    agg = aggregate(rows)
+    assert agg["m2"]["n"] == 3 and agg["m2"]["unseen_return"]["mean"] == 1.0
+    assert agg["m5"]["train_return"]["mean"] == 11.0
+
+
+@given(st.integers(0, 1000), st.integers(0, 50))
+def test_parse_seeds_range(a: int, n: int) -> None:
+    assert parse_seeds(f"{a}-{a + n}") == list(range(a, a + n + 1))
+    assert parse_seeds(str(a)) == [a]
+
+
+def test_parse_methods() -> None:
+    assert parse_methods("m2, m5,m5-robust") == ["m2", "m5", "m5-robust"]
+    with pytest.raises(ConfigError, match="field 'methods'"):
+        parse_methods("")
