@@ -131,3 +131,25 @@ def test_parse_methods() -> None:
     assert parse_methods("m2, m5,m5-robust") == ["m2", "m5", "m5-robust"]
     with pytest.raises(ConfigError, match="field 'methods'"):
         parse_methods("")
+
+
+def test_robust_mix_resume_is_bitwise(tmp_path: Path) -> None:
+    """A robust-mix run resumed from its checkpoint ends byte-identical to an uninterrupted one:
+    the mix's per-episode draws (PlatoonVecEnv.extra_state) are part of the checkpoint. Episodes of
+    100 steps end inside the first update (128 steps per env), so the draws have changed by then."""
+    from safeplatoon.config import build_config
+    from safeplatoon.marl.checkpoint import save_checkpoint
+    from safeplatoon.marl.mappo import MAPPOTrainer, reproducible, train
+
+    cfg = build_config({"train_mix": {"name": "robust", "onset": [0.0, 5.0]}, "platoon": {"steps": 100},
+                        "mappo": {"episodes": 41, "tensorboard": False}})  # 2 updates
+    mc = cfg.mappo
+    train(cfg, mc, "m2", 0, tmp_path / "a", progress=False)
+    with reproducible(mc.threads):
+        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr.iterate()
+        (tmp_path / "b").mkdir()
+        save_checkpoint(tmp_path / "b" / "checkpoint.pt", tr.state_dict(), kind="train")
+    train(cfg, mc, "m2", 0, tmp_path / "b", resume=True, progress=False)
+    for f in ("policy.pt", "checkpoint.pt"):
+        assert _sha(tmp_path / "a" / f) == _sha(tmp_path / "b" / f)

@@ -28,7 +28,7 @@ from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
 from ..evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
-from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
+from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, Evidence, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
@@ -37,6 +37,7 @@ from ..marl.mappo import train
 from ..marl.policy import shipped_log_path
 from ..methods import BENCHMARK, REGISTRY
 from ..progress import progress_bar
+from .reproduce_extra import extra_stage
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
 LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: retrained by --retrain
@@ -93,7 +94,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
-    stages = progress_bar(4, "reproduce", unit="stage")  # case studies, regions, sine table, Figs. 2/7
+    stages = progress_bar(5, "reproduce", unit="stage")  # cases, regions, sine table, Figs. 2/7, extras
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
@@ -119,10 +120,12 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     t0 = time.perf_counter()
     regions_json: dict[str, Any] = {}
     areas: dict[str, dict[str, float]] = {}
+    grids: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for scen in ("brake", "hdv-accel"):
         (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scen]
         mags = torch.linspace(mlo, mhi, grid, dtype=torch.float64)
         durs = torch.linspace(dlo, dhi, grid, dtype=torch.float64)
+        grids[scen] = (mags, durs)
         regs = safety_regions(cfg, dict(ctrls), scen, mags, durs)
         regions_json[scen] = {m: r.to_json() for m, r in regs.items()}
         areas[scen] = {m: r.area for m, r in regs.items()}
@@ -145,9 +148,14 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
     fig7 = training_figure(logs, fig_dir / "fig7_training.png")
     training = training_summary(logs)
     lap("figures_2_7", t0)
-    stages.close()
 
     claims = check_claims(c1, c2, areas, table, training)
+    # ---- every shipped seed, the extra controllers, the robust-mix table (issue 13)
+    t0 = time.perf_counter()
+    claims, extra_lines, _ = extra_stage(cfg, ctrls, Evidence(c1, c2, areas, table, training), claims, grids,
+                                         (first, sc2_vehicle), fig_dir, out_dir, quick=quick, retrain=retrain)
+    lap("extras", t0)
+    stages.close()
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
     with atomic_open(out_dir / "table.csv") as fh:
@@ -175,6 +183,7 @@ def reproduce_command(*, out: str, quick: bool, retrain: bool = False) -> None:
         quick=quick,
         grid=grid,
         log=log,
+        extra=extra_lines,
     )
     with atomic_open(out_dir / "report.md") as fh:
         fh.write(report)
@@ -214,6 +223,7 @@ def _report(
     quick: bool,
     grid: int,
     log: list[str],
+    extra: list[str] | None = None,
 ) -> str:
     def img(p: Path | None, alt: str) -> str:
         return (
@@ -298,5 +308,6 @@ def _report(
     L += ["## Fig. 7: training curves\n", img(fig7, "fig7")]
     if log:
         L += ["## Retraining log\n", *[f"- {x}" for x in log], ""]
+    L += extra or []
     L += ["## Timings (s)\n", ", ".join(f"{k}: {v}" for k, v in timings.items()), ""]
     return "\n".join(L) + "\n"

@@ -154,6 +154,31 @@ def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
     return None
 
 
+_INF_KEY = "__inf_packed__"
+
+
+def _pack_inf(obj: Any) -> Any:
+    """``obj`` with every float tensor holding +-inf replaced by ``{_INF_KEY: sign (int8), "finite":
+    values with the infinities at 0}``: the drivers' neutral bounds (``a_lo = -inf``) are
+    legitimate infinities, and a checkpoint holds only finite numbers (io.find_nonfinite)."""
+    if isinstance(obj, dict):
+        return {k: _pack_inf(v) for k, v in obj.items()}
+    if isinstance(obj, Tensor) and obj.is_floating_point() and bool(torch.isinf(obj).any()):
+        inf = torch.isinf(obj)
+        return {_INF_KEY: (torch.sign(obj) * inf).to(torch.int8), "finite": torch.where(inf, 0.0, obj)}
+    return obj
+
+
+def _unpack_inf(obj: Any) -> Any:
+    """Inverse of :func:`_pack_inf` (bit for bit)."""
+    if isinstance(obj, dict):
+        if _INF_KEY in obj:
+            sign = obj[_INF_KEY]
+            return torch.where(sign != 0, sign.to(obj["finite"].dtype) * math.inf, obj["finite"])
+        return {k: _unpack_inf(v) for k, v in obj.items()}
+    return obj
+
+
 class MAPPOTrainer:
     """State of one training run; :meth:`iterate` = one rollout + one PPO update."""
 
@@ -410,7 +435,7 @@ class MAPPOTrainer:
     def state_dict(self) -> dict[str, Any]:
         """Everything a resume needs (plain tensors / containers: ``weights_only`` loadable)."""
         st = self.env.sim.state
-        return {
+        sd: dict[str, Any] = {
             "method": self.method,
             "seed": self.seed,
             "config": self.cfg.model_dump(mode="json"),
@@ -435,6 +460,12 @@ class MAPPOTrainer:
             "log": [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in self.log],
             "torch_version": str(torch.__version__),
         }
+        # the drawn drivers, V2V filter and training-mix state (PlatoonVecEnv.extra_state); only when
+        # there is any, so that a default run's checkpoint keeps its bytes
+        extra = self.env.extra_state()
+        if extra.get("drivers") or extra.get("v2v") is not None or "train_mix" in extra:
+            sd["env"]["extra"] = _pack_inf(extra)
+        return sd
 
     def load_state_dict(self, ck: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict` (the trainer must be built with the same settings)."""
@@ -452,6 +483,8 @@ class MAPPOTrainer:
         self.env.sim.state = PlatoonState(e["s"].clone(), e["v"].clone(), e["a"].clone(), int(e["k"]))
         self.env.t = e["t"].clone()
         self.env.sim.generator.set_state(e["generator"])
+        if "extra" in e:
+            self.env.load_extra_state(_unpack_inf(e["extra"]))
         self.ep_ret, self.ep_ret_g = e["ep_ret"].clone(), e["ep_ret_g"].clone()
         self.ep_ret_l = e["ep_ret_l"].clone()
         self.sample_gen.set_state(ck["sample_generator"])

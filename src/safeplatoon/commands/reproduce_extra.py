@@ -1,0 +1,164 @@
+"""The parts of ``safeplatoon reproduce`` beyond the paper's single seed (issue 13), in one stage
+(:func:`extra_stage`), so that the paper's files keep their bytes:
+
+- every shipped seed of M2-M5 (:mod:`safeplatoon.evaluation.seeds`): each claim in
+  ``claims.json`` gains ``per_seed``, ``holds_in`` and ``verdict`` (its seed-0 fields unchanged);
+  ``seeds.json`` and ``table_seeds.csv`` hold Table I and the region ratios as mean and 95 % CI
+  over the seeds beside the paper's values;
+- the extra controllers, as extra rows of every table (``extras.json``, the report) and their own
+  figures: the classical CTH-ACC baseline alone and behind each layer, and the robust-mix
+  policies ``m2-robust`` / ``m5-robust`` when they are shipped;
+- the robust-mix table: M1, the CTH-ACC baseline, M2, M5 and their robust-mix versions on the
+  100 unseen training-disturbance episodes and on sine disturbances inside and outside the mix's
+  ranges (:data:`OUTSIDE_SINES`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..config import Config
+from ..controllers import Controller
+from ..evaluation.case_studies import plot_case, run_case, sine_table
+from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, Evidence
+from ..evaluation.controllers import make_controller
+from ..evaluation.regions import plot_regions, safety_regions
+from ..evaluation.robustness import sine_grid, summarise, unseen_training
+from ..evaluation.seeds import SEED_METHODS, across_seeds, seed_evidence, seed_statistics, shipped_seeds
+from ..io import atomic_open, write_json
+from ..marl.policy import shipped_policy_path
+from ..methods import LINEAR, LINEAR_VARIANTS, REGISTRY
+
+ROBUST = ("m2-robust", "m5-robust")
+# Sines of the robust table: A in {2, 3.5} m/s^2 x T in {10, 20} s, both readings. The mix draws
+# A in [0.5, 3], T in [5, 15] (train_mix defaults) and holds out (2, 10): every cell is unseen,
+# three of the four lie outside the mix's ranges.
+OUTSIDE_SINES: tuple[tuple[float, ...], tuple[float, ...]] = ((2.0, 3.5), (10.0, 20.0))
+
+
+def extra_controllers(cfg: Config) -> dict[str, Controller]:
+    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies when shipped."""
+    ids = [LINEAR.id, *(v.id for v in LINEAR_VARIANTS)]
+    ids += [m for m in ROBUST if shipped_policy_path(m).is_file()]
+    return {m: make_controller(m, cfg, None) for m in ids}
+
+
+def _robust_table(cfg: Config, ctrls: dict[str, Controller], quick: bool) -> dict[str, Any]:
+    seeds = range(1001, 1003) if quick else range(1001, 1011)
+    out: dict[str, Any] = {}
+    for name, c in ctrls.items():
+        u = summarise(unseen_training(cfg, c, seeds=seeds))
+        rows = sine_grid(cfg, c, *OUTSIDE_SINES)
+        out[name] = {"unseen": u, "sine": rows}
+    return out
+
+
+def extra_stage(
+    cfg: Config, ctrls: dict[str, Controller], base: Evidence, claims: list[dict[str, Any]],
+    grids: dict[str, tuple[torch.Tensor, torch.Tensor]], focus: tuple[int, int], fig_dir: Path,
+    out_dir: Path, *, quick: bool, retrain: bool,
+) -> tuple[list[dict[str, Any]], list[str], list[Path]]:
+    """Run the extra experiments; write ``extras.json``, ``seeds.json``, ``table_seeds.csv``.
+    Returns the claims with their per-seed fields, the report's lines and the figures."""
+    extra = extra_controllers(cfg)
+    e1 = run_case(cfg, "brake", extra, focus=focus[0])
+    e2 = run_case(cfg, "hdv-accel", extra, focus=focus[1])
+    figs = plot_case(e1, cfg, fig_dir, "extra_scenario1") + plot_case(e2, cfg, fig_dir, "extra_scenario2")
+    e_areas = {}
+    for scen, (mg, du) in grids.items():
+        regs = safety_regions(cfg, extra, scen, mg, du)
+        e_areas[scen] = {n: r.area for n, r in regs.items()}
+        figs.append(plot_regions(regs, scen, fig_dir / f"regions_extra_{scen}.png"))
+    e_table = sine_table(cfg, extra)
+    seeds = {} if retrain else shipped_seeds()
+    seed_ev, _ = seed_evidence(cfg, seeds, base, grids, focus)
+    claims = across_seeds(claims, seed_ev)
+    stats = seed_statistics({0: base, **seed_ev}, SEED_METHODS)
+    names = ["m1", LINEAR.id, "m2", "m5", *[m for m in ROBUST if m in extra]]
+    robust = _robust_table(cfg, {n: ctrls[n] if n in ctrls else extra[n] for n in names}, quick)
+    write_json(out_dir / "extras.json", {
+        "scenario1": {n: e1.metrics(n).to_json() for n in e1.names},
+        "scenario2": {n: e2.metrics(n).to_json() for n in e2.names},
+        "areas": e_areas, "table": e_table, "robust": robust})
+    write_json(out_dir / "seeds.json", stats)
+    with atomic_open(out_dir / "table_seeds.csv") as fh:
+        w = csv.writer(fh)
+        w.writerow(["method", "n_seeds", "avg_time_headway_mean", "avg_time_headway_ci95_lo",
+                    "avg_time_headway_ci95_hi", "avg_time_headway_paper", "aave_mean", "aave_ci95_lo",
+                    "aave_ci95_hi", "aave_paper"])
+        for m in SEED_METHODS:
+            t, a = stats["table"][m]["avg_time_headway"], stats["table"][m]["aave"]
+            w.writerow([m, t["n"], *(f"{x:.6f}" for x in (t["mean"], *t["ci95"])),
+                        f"{PAPER_TABLE[m]['avg_time_headway']:.2f}",
+                        *(f"{x:.6f}" for x in (a["mean"], *a["ci95"])), f"{PAPER_TABLE[m]['aave']:.2f}"])
+    lines = _report_lines(claims, stats, e1, e2, e_areas, e_table, robust, out_dir, figs)
+    return claims, lines, figs
+
+
+def _f(x: float, nd: int = 2) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _ci_text(d: dict[str, Any], nd: int = 2) -> str:
+    lo, hi = d["ci95"]
+    return f"{_f(d['mean'], nd)} [{_f(lo, nd)}, {_f(hi, nd)}]"
+
+
+def _report_lines(claims: list[dict[str, Any]], stats: dict[str, Any], e1: Any, e2: Any, areas: dict,
+                  table: dict, robust: dict, out_dir: Path, figs: list[Path]) -> list[str]:
+    n = len(stats["seeds"])
+    L = ["## Across seeds\n",
+         f"Seeds {stats['seeds']} of M2-M5 (seed 0: the shipped `mX.pt` every number above uses; the "
+         "others: `data/policies/seeds/`). M1 is not learned and is the same in every seed. Intervals: "
+         "mean and two-sided 95 % Student-t interval over the seeds, `mean +- t(0.975, n-1) s / sqrt(n)`.\n",
+         "| claim | verdict | per seed (0, 1, ...) |", "| --- | --- | --- |"]
+    for c in claims:
+        marks = " ".join("yes" if r["reproduced"] else "no" for r in c["per_seed"])
+        L.append(f"| {c['id']} | {c['verdict']} | {marks} |")
+    L += ["", f"Table I over {n} seeds (sine `A sin(2 pi t / T)`, A = 2, T = 10):\n",
+          "| method | avg time headway (s): paper | mean [95 % CI] | AAVE (m/s): paper | mean [95 % CI] |",
+          "| --- | --- | --- | --- | --- |"]
+    for m in SEED_METHODS:
+        t, a = stats["table"][m]["avg_time_headway"], stats["table"][m]["aave"]
+        L.append(f"| {stats['labels'][m]} | {PAPER_TABLE[m]['avg_time_headway']:.2f} | {_ci_text(t)} | "
+                 f"{PAPER_TABLE[m]['aave']:.2f} | {_ci_text(a)} |")
+    L += ["", "| region ratio M5/M2 | paper | mean [95 % CI] | per seed |", "| --- | --- | --- | --- |"]
+    for scen, r in stats["region_ratio"].items():
+        L.append(f"| {scen} | {PAPER_REGION_RATIO[scen]:.1f} | {_ci_text(r)} | "
+                 + ", ".join(_f(v) for v in r["values"]) + " |")
+    L += ["", "## Extra controllers: the CTH-ACC baseline and the robust-mix policies\n",
+          "Not in the paper. CTH-ACC: `u = k_s (s - s_0 - T_h v) + k_v (v_prev - v)`, Milanés & Shladover "
+          "(2014) gains; robust mix: `--train-mix robust` (policies README).\n",
+          "| method | Table I TH (s) | AAVE (m/s) | sine collision | sc. 1 collision | sc. 1 min h (m) | "
+          "sc. 2 collision | sc. 2 min h (m) | region sc. 1 | region sc. 2 |",
+          "| --- " * 10 + "|"]
+    for name in e1.names:
+        m1, m2 = e1.metrics(name), e2.metrics(name)
+        t = table[name]
+        L.append(f"| {REGISTRY[name].label} | {_f(t['avg_time_headway'])} | {_f(t['aave'])} "
+                 f"| {'yes' if t['collision'] else 'no'} | {'yes' if m1.collision else 'no'} | "
+                 f"{_f(m1.min_h)} | {'yes' if m2.collision else 'no'} | {_f(m2.min_h)} | "
+                 f"{_f(areas['brake'][name], 1)} | {_f(areas['hdv-accel'][name], 1)} |")
+    L.append("")
+    L += [f"![{p.stem}]({p.relative_to(out_dir).as_posix()})\n" for p in figs]
+    L += ["## Robust-mix policies\n",
+          "100 unseen training-disturbance episodes (seeds 1001-1010 x 10 envs, paired) and sines "
+          "`A sin|cos(2 pi t / T)` (the mix draws A in [0.5, 3], T in [5, 15] and holds out A = 2, T = 10). "
+          "TH: average CAV time headway (s); max s: largest CAV spacing (m); coll: collision.\n"]
+    cells = [(r["phase"], r["period"], r["amplitude"]) for r in next(iter(robust.values()))["sine"]]
+    L.append("| method | unseen return | unseen TH | " + " | ".join(
+        f"{p} A={a:g} T={t:g}: TH / max s / coll" for p, t, a in cells) + " |")
+    L.append("| --- " * (3 + len(cells)) + "|")
+    for name, r in robust.items():
+        u = r["unseen"]
+        head = f"| {REGISTRY[name].label} | {u['mean_return']:.3f} | {u['avg_time_headway']:.2f} | "
+        L.append(head + " | ".join(
+            f"{s['avg_time_headway']:.2f} / {s['max_spacing']:.0f} / {'yes' if s['collision'] else 'no'}"
+            for s in r["sine"]) + " |")
+    L.append("")
+    return L
