@@ -18,7 +18,7 @@ def test_registry_is_the_spec_table() -> None:
             "m4": ("coop", True), "m5": ("coop-cp", True)}
     assert BENCHMARK == tuple(spec) and METHOD_IDS[:5] == tuple(spec)
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
-    assert LEARNED == TRAINABLE == ("m2", "m3", "m4", "m5")
+    assert LEARNED == TRAINABLE == ("m2", "m3", "m4", "m5", "m2-robust", "m5-robust")
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
     for m in LEARNED:
         assert shipped_policy_path(m).name == f"{m}.pt" and shipped_log_path(m).name == f"{m}.log.csv"
@@ -54,3 +54,21 @@ def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     c = M1.variant("m1-coop", name="car-following + cooperative layer", safety="coop")
     monkeypatch.setitem(REGISTRY, c.id, c)
     assert make_controller(c.id, cfg).layer.mode == "coop"
+
+
+def test_issue13_entries() -> None:
+    """The robust-mix policies and the CTH-ACC baseline (alone and behind each layer)."""
+    from safeplatoon.config import Config, ConfigError
+
+    for m, base in (("m2-robust", "m2"), ("m5-robust", "m5")):
+        r = REGISTRY[m]
+        assert r.trainable and r.safety == REGISTRY[base].safety and not r.benchmark
+        assert r.training_config(Config()).train_mix.name == "robust"
+        with pytest.raises(ConfigError, match="field 'train_mix'"):
+            r.training_config(Config(), explicit_mix="paper")
+    assert REGISTRY["m2"].training_config(Config()) == Config()  # no mix of its own: unchanged
+    lin = {k: REGISTRY[k].safety for k in ("linear", "linear-noncoop", "linear-coop", "linear-cp")}
+    assert lin == {"linear": "none", "linear-noncoop": "noncoop", "linear-coop": "coop",
+                   "linear-cp": "coop-cp"}
+    assert all(REGISTRY[k].controller == "linear" and not REGISTRY[k].learned for k in lin)
+    assert REGISTRY["linear"].label == "CTH-ACC (Milanés & Shladover 2014)"

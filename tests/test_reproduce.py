@@ -48,6 +48,22 @@ def test_reproduce_quick_outputs(tmp_path: Path) -> None:
     for c in claims:
         assert set(c) >= {"id", "claim", "paper", "measured", "reproduced", "test"}
         assert isinstance(c["reproduced"], bool)
+        # across seeds (issue 13): seed 0 is the record itself; holds_in counts the per-seed verdicts
+        assert c["per_seed"][0] == {"seed": 0, "measured": c["measured"], "reproduced": c["reproduced"]}
+        k = sum(r["reproduced"] for r in c["per_seed"])
+        n = len(c["per_seed"])
+        assert c["holds_in"] == [k, n] and c["verdict"] == f"holds in {k} of {n} seeds"
+        assert [r["seed"] for r in c["per_seed"]] == sorted({r["seed"] for r in c["per_seed"]})
+    seeds = json.loads((out / "seeds.json").read_text())
+    assert seeds["seeds"] == [r["seed"] for r in claims[0]["per_seed"]]
+    t = seeds["table"]["m2"]["avg_time_headway"]
+    assert t["n"] == len(seeds["seeds"]) and t["mean"] == pytest.approx(sum(t["values"]) / t["n"])
+    assert t["values"][0] == pytest.approx(float(rows[1]["avg_time_headway"]), abs=1e-6)  # seed 0 = table.csv
+    srows = list(csv.DictReader((out / "table_seeds.csv").open()))
+    assert [r["method"] for r in srows] == ["m2", "m3", "m4", "m5"]
+    extras = json.loads((out / "extras.json").read_text())
+    assert {"linear", "linear-noncoop", "linear-coop", "linear-cp"} <= set(extras["table"])
+    assert set(extras["areas"]["brake"]) == set(extras["table"])
     # report.md embeds the figures, which exist
     report = (out / "report.md").read_text()
     figs = [ln.split("](")[1].rstrip(")\n") for ln in report.splitlines() if ln.startswith("![")]

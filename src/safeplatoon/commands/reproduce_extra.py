@@ -147,7 +147,8 @@ def _report_lines(claims: list[dict[str, Any]], stats: dict[str, Any], e1: Any, 
     L.append("")
     L += [f"![{p.stem}]({p.relative_to(out_dir).as_posix()})\n" for p in figs]
     L += ["## Robust-mix policies\n",
-          "100 unseen training-disturbance episodes (seeds 1001-1010 x 10 envs, paired) and sines "
+          f"{next(iter(robust.values()))['unseen']['episodes']} unseen training-disturbance episodes "
+          "(seeds 1001-1010 x 10 envs, quick: 1001-1002; paired) and sines "
           "`A sin|cos(2 pi t / T)` (the mix draws A in [0.5, 3], T in [5, 15] and holds out A = 2, T = 10). "
           "TH: average CAV time headway (s); max s: largest CAV spacing (m); coll: collision.\n"]
     cells = [(r["phase"], r["period"], r["amplitude"]) for r in next(iter(robust.values()))["sine"]]

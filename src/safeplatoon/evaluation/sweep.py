@@ -49,8 +49,12 @@ from typing import Any
 from ..config import Config, ConfigError, build_config, resolve_config
 from ..distributed import map_tasks, ray_session
 from ..io import check_output_folder, write_json, write_with
+from ..marl.checkpoint import load_checkpoint
+from ..marl.mappo import RUN_COMPLETE, train
+from ..marl.policy import PolicyController, load_policy
 from ..methods import TRAINABLE, get_method
 from ..train_mix import TRAIN_MIXES
+from .robustness import sine_grid, summarise, unseen_training
 
 SUMMARY_FORMAT = "safeplatoon.sweep/1"
 TRAIN_TAIL = 10  # [ours] updates at the end of a run whose training return is reported
@@ -137,9 +141,6 @@ def plan_cells(
     root: str | Path, methods: Sequence[str], seeds: Sequence[int], configs: dict[tuple[str, int], Config]
 ) -> list[Cell]:
     """Inspect every run folder (creates nothing); refuses a folder whose run has other settings."""
-    from ..marl.checkpoint import load_checkpoint
-    from ..marl.mappo import RUN_COMPLETE
-
     cells = []
     for m in methods:
         for k in seeds:
@@ -169,9 +170,6 @@ def _sha256(path: Path) -> str:
 
 def evaluate_policy(cfg: Config, method: str, policy_path: str | Path) -> dict[str, float]:
     """The evaluation metrics of one trained policy (module docstring), deterministic."""
-    from ..marl.policy import PolicyController, load_policy
-    from .robustness import sine_grid, summarise, unseen_training
-
     ck = load_policy(method, policy_path)
     ctrl = PolicyController(ck, cfg, method)
     u = summarise(unseen_training(cfg, ctrl))
@@ -186,8 +184,6 @@ def evaluate_policy(cfg: Config, method: str, policy_path: str | Path) -> dict[s
 
 
 def _train_metrics(run: Path) -> dict[str, float]:
-    from ..marl.checkpoint import load_checkpoint
-
     log = load_checkpoint(run / "checkpoint.pt", kind="train")["log"]
     tail = [r["ep_return"] for r in log[-TRAIN_TAIL:] if math.isfinite(r["ep_return"])]
     wall = math.nan
@@ -201,8 +197,6 @@ def _train_metrics(run: Path) -> dict[str, float]:
 
 def run_cell(cell: Cell) -> dict[str, Any]:
     """Train the cell (unless done; resumed when interrupted), then evaluate it. One Ray task."""
-    from ..marl.mappo import train
-
     cfg = build_config(cell.config)
     out = Path(cell.out)
     t0 = time.perf_counter()
