@@ -13,8 +13,15 @@ to skip) the same trainer of the package at that git revision (:mod:`baseline`) 
 working tree's, update by update alternately (same seed, same work), and ``today / new`` is the
 ratio of their seconds per update (>= 1: no slowdown).
 
+With ``--envs-list 16,32,64`` M2 and M5 are also timed at each of those environment counts,
+alternating method by method in the same run, with the ratio of env-steps/s to the default's
+(16). More environments per batched step amortise the per-step overheads, but they change the
+trajectories and so the trained weights: it is not the default (the shipped policies must stay
+what the code produces); this reports what it would give. ``--sweep DIR`` prints the wall time
+of a finished ``safeplatoon sweep`` (``DIR/summary.json``) and the sum of its runs' training times.
+
     .venv/bin/python benchmarks/train_speed.py [--updates 4] [--envs 8] [--threads 1] [--json F]
-        [--baseline REV]
+        [--baseline REV] [--envs-list 16,32,64] [--sweep DIR]
 """
 
 from __future__ import annotations
@@ -110,7 +117,11 @@ def main() -> None:
     ap.add_argument("--json", type=str, default=None, help="also write the results here")
     ap.add_argument("--baseline", default=DEFAULT_REF,
                     help="git revision to time beside the working tree ('none': skip)")
+    ap.add_argument("--envs-list", default=None, help="also time M2/M5 at these env counts, e.g. 16,32,64")
+    ap.add_argument("--sweep", default=None, help="a finished sweep folder: print its wall time")
     args = ap.parse_args()
+    if args.sweep:
+        sweep_wall(Path(args.sweep))
     print(f"{describe()}; training runs with --threads {args.threads} (mappo.threads)")
     res = [measure(m, args.updates, args.envs, args.threads) for m in ("m2", "m5")]
     for r in res:
@@ -132,9 +143,49 @@ def main() -> None:
             print(f"{m}: today (git {args.baseline}) {c['today_s']:.2f} s / update, new {c['new_s']:.2f} s"
                   f" / update, today / new {c['today_s'] / c['new_s']:.2f}x (median of {args.updates}, "
                   f"alternating); same actor weights after training: {c['same_weights']}")
+    scaling = envs_scaling([int(x) for x in args.envs_list.split(",")], args.updates, args.threads) \
+        if args.envs_list else []
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump({"results": res, "m5_over_m2": ratio, "baseline": cmp}, fh, indent=2)
+            json.dump({"results": res, "m5_over_m2": ratio, "baseline": cmp, "envs_scaling": scaling}, fh,
+                      indent=2)
+
+
+def envs_scaling(envs: list[int], updates: int, threads: int) -> list[dict[str, Any]]:
+    """env-steps/s of M2 and M5 at each env count (rounds alternate over the settings), and the
+    ratios to the first count and M5 / M2 per step."""
+    keys = [(m, e) for e in envs for m in ("m2", "m5")]
+    secs: dict[tuple[str, int], list[float]] = {k: [] for k in keys}
+    with reproducible(threads):
+        trs = {k: _trainer(None, k[0], k[1], threads) for k in keys}
+        for _ in range(updates):
+            for k in keys:
+                secs[k].append(_one_update(trs[k]))
+    rows = []
+    for e in envs:
+        sps = {m: 2048 / statistics.median(secs[(m, e)]) for m in ("m2", "m5")}
+        rows.append({"envs": e, "m2_env_steps_per_s": sps["m2"], "m5_env_steps_per_s": sps["m5"],
+                     "m5_over_m2": sps["m2"] / sps["m5"]})
+    base = rows[0]
+    print("\nenvironments per batched step (changes the trained weights: not the default; "
+          f"median of {updates})")
+    for r in rows:
+        m2, m5 = r["m2_env_steps_per_s"], r["m5_env_steps_per_s"]
+        print(f"envs={r['envs']:4d}: M2 {m2:7.0f} env-steps/s ({m2 / base['m2_env_steps_per_s']:.2f}x), "
+              f"M5 {m5:7.0f} ({m5 / base['m5_env_steps_per_s']:.2f}x), "
+              f"M5 / M2 per step {r['m5_over_m2']:.2f}x")
+    return rows
+
+
+def sweep_wall(root: Path) -> None:
+    """Wall time of a sweep (summary.json) and the sum of its runs' training wall times."""
+    s = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    runs = s["runs"]
+    total = sum(r.get("train_wall_s", 0.0) for r in runs)
+    print(f"sweep {root}: {len(runs)} runs ({', '.join(s['methods'])} x seeds {s['seeds']}), wall "
+          f"{s.get('wall_s', float('nan')) / 60:.1f} min (this invocation; {s.get('skipped', 0)} skipped), "
+          f"sum of training times {total / 60:.1f} min -> "
+          f"{total / max(s.get('wall_s', 1), 1):.2f} runs at once")
 
 
 if __name__ == "__main__":
