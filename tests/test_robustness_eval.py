@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from safeplatoon.config import ScenarioConfig, build_config
@@ -36,3 +37,35 @@ def test_sine_grid_rows_are_single_runs() -> None:
     one = run(cfg.model_copy(update={"scenario": sc}), c, scenario=make_scenario(sc, cfg.platoon, 1))
     assert rows[1]["episode_return"] == float(one.metrics["episode_return"][0])
     assert rows[1]["avg_time_headway"] == float(one.metrics["avg_time_headway"][0])
+
+
+def test_unseen_training_many_equals_one_by_one() -> None:
+    """All controllers in one batched run per seed (blocks with the same head draws) give each
+    controller the episodes unseen_training gives it alone."""
+    from safeplatoon.config import Config
+    from safeplatoon.controllers import CarFollowingController, LinearController
+    from safeplatoon.evaluation.controllers import make_controller
+    from safeplatoon.evaluation.robustness import (
+        sine_grid,
+        sine_grid_many,
+        unseen_training,
+        unseen_training_many,
+    )
+
+    cfg = Config(platoon={"steps": 200})
+    ctrls = {"m1": CarFollowingController(cfg.platoon), "linear": LinearController(cfg.platoon, cfg.linear),
+             "m2": make_controller("m2", cfg), "m5": make_controller("m5", cfg)}
+    grid = sine_grid_many(cfg, ctrls, (1.0, 3.5), (10.0, 20.0))
+    for name, c in ctrls.items():
+        for a, b in zip(grid[name], sine_grid(cfg, c, (1.0, 3.5), (10.0, 20.0)), strict=True):
+            assert a.keys() == b.keys() and a["phase"] == b["phase"], name
+            assert all(a[k] == pytest.approx(b[k], rel=1e-9) for k in a if k != "phase"), name
+    many = unseen_training_many(cfg, ctrls, seeds=(1001, 1002), envs=3)
+    for name, c in ctrls.items():
+        one = unseen_training(cfg, c, seeds=(1001, 1002), envs=3)
+        for k, v in one.items():
+            assert v.shape == (6,)
+            if v.dtype == torch.bool:
+                assert torch.equal(many[name][k], v), (name, k)
+            else:
+                assert torch.allclose(many[name][k], v, rtol=1e-9, atol=1e-9), (name, k)

@@ -28,7 +28,7 @@ from ..evaluation.case_studies import plot_case, run_case, sine_table
 from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, Evidence
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import plot_regions, safety_regions
-from ..evaluation.robustness import sine_grid, summarise, unseen_training
+from ..evaluation.robustness import sine_grid_many, summarise, unseen_training_many
 from ..evaluation.seeds import SEED_METHODS, across_seeds, seed_evidence, seed_statistics, shipped_seeds
 from ..io import atomic_open, write_json
 from ..marl.policy import shipped_policy_path
@@ -50,12 +50,9 @@ def extra_controllers(cfg: Config) -> dict[str, Controller]:
 
 def _robust_table(cfg: Config, ctrls: dict[str, Controller], quick: bool) -> dict[str, Any]:
     seeds = range(1001, 1003) if quick else range(1001, 1011)
-    out: dict[str, Any] = {}
-    for name, c in ctrls.items():
-        u = summarise(unseen_training(cfg, c, seeds=seeds))
-        rows = sine_grid(cfg, c, *OUTSIDE_SINES)
-        out[name] = {"unseen": u, "sine": rows}
-    return out
+    unseen = unseen_training_many(cfg, ctrls, seeds=seeds)
+    sines = sine_grid_many(cfg, ctrls, *OUTSIDE_SINES)
+    return {n: {"unseen": summarise(unseen[n]), "sine": sines[n]} for n in ctrls}
 
 
 def extra_stage(

@@ -24,7 +24,10 @@ from torch import Tensor
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..rollout import run
-from ..scenarios import make_scenario
+from ..scenarios import HeadCommand, Scenario, make_scenario
+from ..seeding import torch_generator
+from ..simulator import DTYPES
+from .stacked import StackedController
 
 UNSEEN_SEEDS: tuple[int, ...] = tuple(range(1001, 1011))  # [policies README] test seeds
 UNSEEN_ENVS = 10  # [policies README] environments per seed
@@ -59,6 +62,43 @@ def unseen_training(
     return _cat([_episode_metrics(tcfg, ctrl, envs, int(s)) for s in seeds])
 
 
+class _TiledTraining(Scenario):
+    """The training disturbance of ``envs`` environments, the same draws repeated for ``copies``
+    blocks (one per controller): block ``c``'s environment ``i`` sees what environment ``i`` of a
+    run of ``envs`` environments with the same generator sees."""
+
+    def __init__(self, cfg: Config, envs: int, copies: int, generator: torch.Generator) -> None:
+        super().__init__("training", cfg.platoon, envs * copies, head_noise_std=cfg.scenario.head_noise_std,
+                         generator=generator, dtype=DTYPES[cfg.platoon.dtype])
+        self.envs, self.copies = envs, copies
+
+    def head(self, k: int, v0: Tensor) -> HeadCommand:
+        w = torch.randn(self.envs, generator=self.generator, dtype=self.dtype).repeat(self.copies)
+        return HeadCommand("velocity", self.p.v_star + self.head_noise_std * w)
+
+
+def unseen_training_many(
+    cfg: Config, ctrls: dict[str, Controller], seeds: Iterable[int] = UNSEEN_SEEDS, envs: int = UNSEEN_ENVS
+) -> dict[str, dict[str, Tensor]]:
+    """:func:`unseen_training` of every controller, all of them in one batched run per seed (the
+    controllers in blocks, each block with the same head disturbance). Deterministic drivers only
+    (the ``paper`` population: the simulator then draws nothing, so the scenario's own generator
+    seeded like the simulator's gives the same draws); otherwise one :func:`unseen_training` each."""
+    if cfg.drivers.population != "paper" or cfg.v2v != type(cfg.v2v)():
+        return {n: unseen_training(cfg, c, seeds, envs) for n, c in ctrls.items()}
+    tcfg = cfg.model_copy(update={"scenario": ScenarioConfig(name="training",
+                                                             head_noise_std=cfg.scenario.head_noise_std)})
+    C = len(ctrls)
+    parts: dict[str, list[dict[str, Tensor]]] = {n: [] for n in ctrls}
+    for s in seeds:
+        scen = _TiledTraining(tcfg, envs, C, torch_generator(int(s)))
+        stacked = StackedController(list(ctrls.values()), [envs] * C)
+        m = _episode_metrics(tcfg, stacked, envs * C, int(s), scen)
+        for c, n in enumerate(ctrls):
+            parts[n].append({k: v[c * envs:(c + 1) * envs] for k, v in m.items()})
+    return {n: _cat(p) for n, p in parts.items()}
+
+
 def sine_grid(
     cfg: Config, ctrl: Controller, amplitudes: Sequence[float], periods: Sequence[float],
     phases: Sequence[str] = ("sin", "cos"),
@@ -74,6 +114,28 @@ def sine_grid(
             for i, a in enumerate(A.tolist()):
                 vals = {k: (bool(v[i]) if v.dtype == torch.bool else float(v[i])) for k, v in m.items()}
                 rows.append({"phase": phase, "period": float(T), "amplitude": a, **vals})
+    return rows
+
+
+def sine_grid_many(
+    cfg: Config, ctrls: dict[str, Controller], amplitudes: Sequence[float], periods: Sequence[float],
+    phases: Sequence[str] = ("sin", "cos"),
+) -> dict[str, list[dict[str, Any]]]:
+    """:func:`sine_grid` of every controller, all of them in one batched run per ``(T, phase)``."""
+    rows: dict[str, list[dict[str, Any]]] = {n: [] for n in ctrls}
+    A = torch.tensor(list(amplitudes), dtype=torch.float64)
+    C, nA = len(ctrls), len(A)
+    for phase in phases:
+        for T in periods:
+            sc = ScenarioConfig(name="sine", period=float(T), sine_phase=phase)  # type: ignore[arg-type]
+            scen = make_scenario(sc, cfg.platoon, C * nA, magnitude=A.repeat(C))
+            stacked = StackedController(list(ctrls.values()), [nA] * C)
+            m = _episode_metrics(cfg.model_copy(update={"scenario": sc}), stacked, C * nA, cfg.seed, scen)
+            for c, n in enumerate(ctrls):
+                for i, a in enumerate(A.tolist()):
+                    j = c * nA + i
+                    vals = {k: (bool(v[j]) if v.dtype == torch.bool else float(v[j])) for k, v in m.items()}
+                    rows[n].append({"phase": phase, "period": float(T), "amplitude": a, **vals})
     return rows
 
 
