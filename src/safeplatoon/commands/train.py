@@ -14,6 +14,7 @@ from ..config import ConfigError, build_config, resolve_config
 from ..io import check_output_folder
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import train
+from ..methods import get_method
 
 
 def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
@@ -55,6 +56,7 @@ def train_command(
                 f"field 'out': {str(out_dir)!r} already holds a training run; use --resume or another --out"
             )
         cfg = resolve_config(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
+        cfg = get_method(method).training_config(cfg)  # m2-robust / m5-robust: their training mix
         mcfg = cfg.mappo
         run_seed = cfg.seed
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),
