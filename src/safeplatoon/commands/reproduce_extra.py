@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -94,7 +95,31 @@ def extra_stage(
                         f"{PAPER_TABLE[m]['avg_time_headway']:.2f}",
                         *(f"{x:.6f}" for x in (a["mean"], *a["ci95"])), f"{PAPER_TABLE[m]['aave']:.2f}"])
     lines = _report_lines(claims, stats, e1, e2, e_areas, e_table, robust, out_dir, figs)
+    lines += ppo_gap_lines(ablation_path())
     return claims, lines, figs
+
+
+def ablation_path() -> Path:
+    """The shipped PPO-gap ablation (measured by ``safeplatoon sweep``, not rerun by reproduce)."""
+    return shipped_policy_path("m2").with_name("ablation.json")
+
+
+def ppo_gap_lines(path: Path) -> list[str]:
+    """The report's "Why M2 trails a standard PPO" paragraph from the shipped ablation file."""
+    if not path.is_file():
+        return []
+    ab = json.loads(path.read_text(encoding="utf-8"))
+    L = ["## Why M2 trails a standard PPO\n", ab["setup"] + "\n",
+         "| M2 variant | seeds | unseen return, mean [95 % CI] | per seed | unseen TH (s) "
+         "| Table I sine TH (s) |",
+         "| --- | --- | --- | --- | --- | --- |"]
+    for name, v in ab["variants"].items():
+        r = v["unseen_return"]
+        per = ", ".join(f"{x:.3f}" for x in r["values"])
+        th, sine = v["unseen_time_headway"]["mean"], v["sine_sin_time_headway"]["mean"]
+        L.append(f"| {name} | {len(r['values'])} | {_ci_text(r, 3)} | {per} | {_f(th)} | {_f(sine)} |")
+    L += ["", ab["finding"], ""]
+    return L
 
 
 def _f(x: float, nd: int = 2) -> str:
