@@ -5,7 +5,8 @@ every single-seed number uses), seeds ``k >= 1`` are ``seeds/mX/seed<k>.pt`` wit
 ``seeds/mX/seed<k>.log.csv`` (:func:`shipped_seeds`; how they were trained: the policies README).
 
 :func:`seed_evidence` runs the extra seeds through the same case studies, regions and sine test
-as ``reproduce`` (one batched run per experiment for all of them) and builds one
+as ``reproduce`` (one batched run per experiment for all of them; regions of M2 and M5 only,
+:data:`REGION_METHODS`) and builds one
 :class:`~safeplatoon.evaluation.claims.Evidence` per seed, M1 shared (it is not learned).
 :func:`across_seeds` adds ``per_seed`` and ``holds_in`` to each claim record;
 :func:`seed_statistics` gives Table I and the region ratios as mean and 95 % CI over the seeds
@@ -32,6 +33,9 @@ from .regions import safety_regions
 from .sweep import t_interval
 
 SEED_METHODS: tuple[str, ...] = ("m2", "m3", "m4", "m5")  # the learned benchmark methods
+# methods whose safety-guaranteed regions are measured per seed: the region claims and the ratio
+# read only M5 and M2 (M1 is the same in every seed); M3/M4's areas are seed 0's only
+REGION_METHODS: tuple[str, ...] = ("m2", "m5")
 
 
 def seeds_dir() -> Path:
@@ -74,20 +78,23 @@ def seed_evidence(
     ctrls = seed_controllers(cfg, seeds)
     c1 = run_case(cfg, "brake", ctrls, focus=focus[0])
     c2 = run_case(cfg, "hdv-accel", ctrls, focus=focus[1])
-    areas = {scen: {n: r.area for n, r in safety_regions(cfg, ctrls, scen, mg, du).items()}
+    # regions only of the methods a claim or the ratio reads (M2, M5): they dominate the cost
+    rctrls = {n: c for n, c in ctrls.items() if n.split("/")[0] in REGION_METHODS}
+    areas = {scen: {n: r.area for n, r in safety_regions(cfg, rctrls, scen, mg, du).items()}
              for scen, (mg, du) in magnitudes.items()}
     table = sine_table(cfg, ctrls)
     out: dict[int, Evidence] = {}
     for k, files in seeds.items():
-        def pick(src: Mapping[str, Any], dflt: Mapping[str, Any], k: int = k) -> dict[str, Any]:
+        def pick(src: Mapping[str, Any], dflt: Mapping[str, Any], methods: Sequence[str] = SEED_METHODS,
+                 k: int = k) -> dict[str, Any]:
             return {**{n: v for n, v in dflt.items() if n not in SEED_METHODS},
-                    **{m: src[seed_name(m, k)] for m in SEED_METHODS}}
+                    **{m: src[seed_name(m, k)] for m in methods}}
 
         case1: dict[str, CaseMetrics] = pick({n: c1.metrics(n) for n in c1.names}, base.case1)
         case2: dict[str, CaseMetrics] = pick({n: c2.metrics(n) for n in c2.names}, base.case2)
         logs = {m: files[m][1] for m in SEED_METHODS}
         training = training_summary(logs) if base.training is not None else None
-        out[k] = Evidence(case1, case2, {s: pick(a, base.areas[s]) for s, a in areas.items()},
+        out[k] = Evidence(case1, case2, {s: pick(a, base.areas[s], REGION_METHODS) for s, a in areas.items()},
                           pick(table, base.table), training)
     return out, {"areas": areas, "table": table}
 
