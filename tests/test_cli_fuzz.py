@@ -50,7 +50,8 @@ OPTIONS = options()
 
 def test_the_walk_found_every_command_and_the_numeric_flags() -> None:
     names = {(c, o.opts[0]) for c, o in OPTIONS}
-    assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce", "stress"}
+    assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce", "stress",
+                                         "sweep"}
     numeric = {(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, Number)}
     assert {("simulate", "--magnitude"), ("simulate", "--steps"), ("simulate", "--seed"), ("simulate", "--n"),
             ("simulate", "--vehicle"), ("regions", "--grid"), ("regions", "--steps"), ("train", "--episodes"),
@@ -71,6 +72,8 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
         "calibrate": ["--quick", "--config", str(root / "cal.yaml")],
         "reproduce": ["--quick"],
         "stress": ["--controllers", "m1", "--episodes", "2", "--config", str(root / "tiny.yaml")],
+        "sweep": ["--methods", "m2", "--seeds", "0", "--episodes", "4", "--envs", "2",
+                  "--config", str(root / "tiny.yaml")],
     }[cmd]
     if cmd == "simulate":
         args += {"--magnitude": ["--scenario", "brake"], "--duration": ["--scenario", "brake"],
@@ -120,8 +123,8 @@ def bad_numbers(t: Number) -> st.SearchStrategy[str]:
 def bad_values(cmd: str, opt: click.Option, root: Path) -> st.SearchStrategy[str]:
     t = opt.type
     if opt.name == "out":
-        # (train's run folder may hold other files: prepare_run_dir leaves them alone)
-        foreign = [] if cmd == "train" else [str(root / "foreign")]
+        # (train's and sweep's run folders may hold other files: prepare_run_dir leaves them alone)
+        foreign = [] if cmd in ("train", "sweep") else [str(root / "foreign")]
         return st.sampled_from(["", "/proc/x", "/proc/self/nope/x", str(root / "file"),
                                 str(root / "file" / "sub"), *foreign])
     if isinstance(t, Number):

@@ -40,6 +40,7 @@ from .config import SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, Config, ConfigErr
 from .drivers import POPULATIONS
 from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE
 from .progress import progress_enabled
+from .train_mix import TRAIN_MIXES
 
 INTERRUPTED = "safeplatoon: interrupted"
 
@@ -226,6 +227,29 @@ def train(**kw: Any) -> None:
     from .commands.train import train_command  # deferred (module docstring)
 
     train_command(**kw)
+
+
+@cli.command()
+@click.option("--methods", type=str, required=True, help="Comma-separated trainable methods, e.g. m2,m5.")
+@click.option("--seeds", type=str, required=True, help="A-B (inclusive), k or a,b,c.")
+@click.option("--episodes", type=(_t := config_number("mappo.episodes", int)), default=None,
+              help=_num("Episodes over all envs per run (default 450, paper IV-A).", _t))
+@click.option("--envs", type=(_t := config_number("mappo.envs", int)), default=None,
+              help=_num("Parallel environments per run.", _t))
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None, help="HDV driver population.")
+@click.option("--train-mix", type=click.Choice(TRAIN_MIXES), default=None,
+              help="Training mix (default paper).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--address", type=str, default=None,
+              help="Join a running Ray cluster (HOST:PORT); default: a local Ray on this machine.")
+@click.option("--num-cpus", type=(_t := Number(int, 1, 1024, field="num_cpus")), default=None,
+              help=_num("CPUs of the local Ray (default: this machine's cores).", _t))
+@click.option("--out", type=str, required=True, help="Sweep folder (DIR/<method>/seed<k>/).")
+def sweep(**kw: Any) -> None:
+    """Train every (method, seed) as a Ray task into --out (resumable) and write summary.json/.csv."""
+    from .commands.sweep import sweep_command  # deferred (module docstring)
+
+    sweep_command(**kw)
 
 
 @cli.command()

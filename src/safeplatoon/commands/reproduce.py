@@ -42,7 +42,7 @@ from ..conformal.config import QUICK
 from ..controllers import CarFollowingController, Controller
 from ..evaluation.braking import braking_section
 from ..evaluation.case_studies import animate_case, plot_case, plot_positions, run_case, sine_table
-from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, check_claims
+from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, Evidence, check_claims
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.figures import conformal_figure, training_figure, training_summary
 from ..evaluation.regions import DEFAULT_RANGES, plot_regions, safety_regions
@@ -55,6 +55,7 @@ from ..marl.policy import shipped_log_path
 from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY, TRAINABLE
 from ..progress import progress_bar
 from .exits import EXIT_DIVERGED, CommandError
+from .reproduce_extra import extra_stage
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
 LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5: the paper's learned methods
@@ -149,8 +150,8 @@ def _reproduce(
     ctrls = _benchmark_rows(every, cav_barrier)
     fig_dir = out_dir / "figures"
     timings: dict[str, float] = {}
-    # case studies, regions, sine table, Figs. 2/7, braking, under uncertainty
-    stages = progress_bar(6, "reproduce", unit="stage")
+    # case studies, regions, sine table, Figs. 2/7, braking, under uncertainty, seeds and extras
+    stages = progress_bar(7, "reproduce", unit="stage")
 
     def lap(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 2)
@@ -176,10 +177,12 @@ def _reproduce(
     t0 = time.perf_counter()
     regions_json: dict[str, Any] = {}
     areas: dict[str, dict[str, float]] = {}
+    grids: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for scen in ("brake", "hdv-accel"):
         (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scen]
         mags = torch.linspace(mlo, mhi, grid, dtype=torch.float64)
         durs = torch.linspace(dlo, dhi, grid, dtype=torch.float64)
+        grids[scen] = (mags, durs)
         regs = safety_regions(cfg, dict(ctrls), scen, mags, durs)
         regions_json[scen] = {m: r.to_json() for m, r in regs.items()}
         areas[scen] = {m: r.area for m, r in regs.items()}
@@ -218,7 +221,6 @@ def _reproduce(
         figs.append(plot_stress_summary(u["stress"], f"stress ({pop} drivers, N = {u['episodes']})",
                                         fig_dir / f"stress_{pop}.png"))
     lap("under_uncertainty", t0)
-    stages.close()
 
     # ---- under SUMO drivers (issue 14; skipped with a note without libsumo)
     t0 = time.perf_counter()
@@ -228,6 +230,12 @@ def _reproduce(
         write_json(out_dir / "sumo.json", sumo.to_json())
     claims = check_claims(c1, c2, areas, table, training, sumo=sumo.evidence if sumo is not None else None,
                           uncertainty=unc) + brk.claims
+    # ---- every shipped seed, the extra controllers, the robust-mix table (issue 13)
+    t0 = time.perf_counter()
+    claims, extra_lines, _ = extra_stage(cfg, ctrls, Evidence(c1, c2, areas, table, training), claims, grids,
+                                         (first, sc2_vehicle), fig_dir, out_dir, quick=quick, retrain=retrain)
+    lap("extras", t0)
+    stages.close()
     write_json(out_dir / "claims.json", claims)
     write_json(out_dir / "regions.json", regions_json)
     write_json(out_dir / "uncertainty.json", unc)
@@ -262,7 +270,7 @@ def _reproduce(
         quick=quick,
         grid=grid,
         log=log,
-        extra=brk.lines,
+        extra=[*brk.lines, *extra_lines],
         cav_barrier=cav_barrier,
     )
     report += "\n".join(sumo_markdown(sumo, c1, c2, steps)) + "\n"

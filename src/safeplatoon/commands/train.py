@@ -74,6 +74,7 @@ def train_command(
         cfg = resolve(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
         cfg = with_drivers(cfg, drivers)
         cfg = _with_method_barrier(cfg, method)
+        cfg = get_method(method).training_config(cfg)  # m2-robust / m5-robust: their training mix
         mcfg = cfg.mappo
         run_seed = cfg.seed
     require_native(cfg, "train")
