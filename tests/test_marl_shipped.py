@@ -12,16 +12,21 @@ import torch
 from safeplatoon.config import build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.marl import PolicyController, load_policy, shipped_policy_path
-from safeplatoon.methods import TRAINABLE as METHODS
+from safeplatoon.methods import REGISTRY, TRAINABLE
 from safeplatoon.metrics import cbf_h
 from safeplatoon.rollout import run
 from safeplatoon.scenarios import make_scenario
 from safeplatoon.simulator import PlatoonSimulator
 from safeplatoon.view import Layout, make_view
 
-pytestmark = pytest.mark.skipif(
-    not all(shipped_policy_path(m).is_file() for m in METHODS), reason="policies not shipped"
-)
+# Every trainable method ships its policy, except the robust-mix ones, which ship once trained
+# (issue 13): the test below fails if any other one is missing, so nothing is skipped silently.
+METHODS = tuple(m for m in TRAINABLE if shipped_policy_path(m).is_file())
+
+
+def test_every_non_robust_trainable_method_is_shipped() -> None:
+    missing = [m for m in TRAINABLE if m not in METHODS and REGISTRY[m].train_mix is None]
+    assert missing == []
 
 
 @pytest.mark.parametrize("method", METHODS)
