@@ -115,8 +115,10 @@ M4 = Method("m4", "safe-MARL w/o CP", "coop", "mappo", policy="m4", benchmark=Tr
 M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmark=True)
 # M2 and M5 trained on the robust training mix (safeplatoon.train_mix, issue 13)
 M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix", policy="m2-robust",
+                       display="M2-robust MARL w/o safety, robust training mix",
                        train_mix="robust")
 M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
+                       display="M5-robust safe-MARL with CP, robust training mix",
                        train_mix="robust")
 # The classical CAV baseline (safeplatoon.baselines): alone and behind each safety layer.
 LINEAR_LABEL = "CTH-ACC (Milanés & Shladover 2014)"
