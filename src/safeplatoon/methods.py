@@ -126,8 +126,10 @@ M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmar
 M5_NO_ECON = M5.variant("m5-no-econ", name="M5 policy, layer w/o E_con", safety="coop")
 # M2 and M5 trained on the robust training mix (safeplatoon.train_mix, issue 13)
 M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix", policy="m2-robust",
+                       display="M2-robust MARL w/o safety, robust training mix",
                        train_mix="robust")
 M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
+                       display="M5-robust safe-MARL with CP, robust training mix",
                        train_mix="robust")
 # The classical CAV baseline (safeplatoon.baselines): alone and behind each safety layer.
 LINEAR_LABEL = "CTH-ACC (Milanés & Shladover 2014)"
