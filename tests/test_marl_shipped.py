@@ -37,7 +37,7 @@ def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
     assert ck["kind"] == "policy" and ck["method"] == method and ck["seed"] == 0
     assert ck["mappo"]["episodes"] == 450 and ck["config"]["platoon"]["steps"] == 1000
     assert ck["progress"]["update"] == ck["progress"]["num_updates"] == 220
-    assert ck["predictor"]["kind"] == ("none" if method == "m2" else "conformal")
+    assert ck["predictor"]["kind"] == ("none" if REGISTRY[method].layer is None else "conformal")
     rows = list(csv.DictReader(path.with_suffix(".log.csv").open()))
     assert len(rows) == 220 and float(rows[-1]["episode"]) >= 450
     ctrl = PolicyController(ck, build_config({}), method)
