@@ -13,6 +13,7 @@ from safeplatoon.config import build_config
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.marl import PolicyController, load_policy, shipped_policy_path
 from safeplatoon.methods import LEARNED as METHODS
+from safeplatoon.methods import get_method
 from safeplatoon.metrics import cbf_h
 from safeplatoon.rollout import run
 from safeplatoon.scenarios import make_scenario
@@ -32,7 +33,8 @@ def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
     assert ck["kind"] == "policy" and ck["method"] == method and ck["seed"] == 0
     assert ck["mappo"]["episodes"] == 450 and ck["config"]["platoon"]["steps"] == 1000
     assert ck["progress"]["update"] == ck["progress"]["num_updates"] == 220
-    assert ck["predictor"]["kind"] == ("none" if method == "m2" else "conformal")
+    assert ck["predictor"]["kind"] == ("none" if get_method(method).layer is None else "conformal")
+    assert ck["config"].get("train_mix", {}).get("name", "paper") == (get_method(method).train_mix or "paper")
     rows = list(csv.DictReader(path.with_suffix(".log.csv").open()))
     assert len(rows) == 220 and float(rows[-1]["episode"]) >= 450
     ctrl = PolicyController(ck, build_config({}), method)
@@ -77,3 +79,20 @@ def test_shipped_m5_keeps_cav_h_nonnegative_whenever_unrelaxed(scenario: str) ->
             checked += int(unrelaxed.sum())
             h = h_next
     assert checked > 0.9 * pc.steps * len(pc.cavs)
+
+
+def test_shipped_seeds_are_the_paper_runs_of_their_seed() -> None:
+    """Seeds 1-4 of M2-M5 (data/policies/seeds): each file is its method's 220-update paper-budget
+    run of that seed, paper mix, with its log; seed 0 is the main file."""
+    from safeplatoon.evaluation.seeds import SEED_METHODS, shipped_seeds
+
+    seeds = shipped_seeds()
+    assert sorted(seeds) == [1, 2, 3, 4]
+    for k, files in seeds.items():
+        for m in SEED_METHODS:
+            pol, log = files[m]
+            ck = load_policy(m, pol)
+            assert ck["method"] == m and ck["seed"] == k and ck["config"]["seed"] == k
+            assert ck["progress"]["update"] == 220 and ck["config"]["train_mix"]["name"] == "paper"
+            assert len(list(csv.DictReader(log.open()))) == 220
+            assert pol.read_bytes() != shipped_policy_path(m).read_bytes()
