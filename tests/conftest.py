@@ -45,3 +45,19 @@ def cli() -> Runner:
 def cli_subprocess() -> Runner:
     """``cli_subprocess("simulate", ...)``: the installed console script, as a user runs it."""
     return run_subprocess
+
+
+@pytest.fixture(params=["fused", "torch"])
+def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a safety-layer test on the fused numba path (and check that it is taken) or on the
+    tensor path (tests/test_safety_fastpath.py, tests/test_safety_barrier.py)."""
+    from safeplatoon.safety import CBFLayer  # the numba solver loads only for the tests using it
+
+    if request.param == "torch":
+        monkeypatch.setattr(CBFLayer, "_fusable", lambda *a: False)
+    else:
+        def refuse(*a: object) -> None:
+            raise AssertionError("the tensor path ran where the fused one applies")
+
+        monkeypatch.setattr(CBFLayer, "_forward_torch", refuse)
+    return request.param

@@ -66,17 +66,6 @@ class RandomLg:
         return CAVRows(h(s, v, self.tau), lf_h(v_prev, v), -0.05 - 1.95 * frac)
 
 
-@pytest.fixture(params=["fused", "torch"])
-def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
-    if request.param == "torch":
-        monkeypatch.setattr(CBFLayer, "_fusable", lambda *a: False)
-    else:
-        def refuse(*a: object) -> None:
-            raise AssertionError("the tensor path ran where the fused one applies")
-
-        monkeypatch.setattr(CBFLayer, "_forward_torch", refuse)
-    return request.param
-
 
 def _layers(pckw: dict, barrier_cls: type, **sc: object) -> tuple[CBFLayer, CBFLayer]:
     pc = PlatoonConfig(**pckw)

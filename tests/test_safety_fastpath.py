@@ -35,18 +35,6 @@ LAYOUTS = [
 TOL = 0.0  # |new - old| <= TOL (1 + max |old|); the brief allowed 1e-12
 
 
-@pytest.fixture(params=["fused", "torch"])
-def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
-    """Run a test on the fused path (and check that it is taken) or on the tensor path."""
-    if request.param == "torch":
-        monkeypatch.setattr(CBFLayer, "_fusable", lambda *a: False)
-    else:
-        def refuse(*a: object) -> None:
-            raise AssertionError("the tensor path ran where the fused one applies")
-
-        monkeypatch.setattr(CBFLayer, "_forward_torch", refuse)
-    return request.param
-
 
 def _run(path: str, layer: CBFLayer, *args: object, **kw: object) -> object:
     """``layer(*args)``, without gradients for the fused path's kernel-only branch."""
