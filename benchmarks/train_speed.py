@@ -81,7 +81,8 @@ def _trainer(pkg: ModuleType | None, method: str, envs: int | None, threads: int
         tr = MAPPOTrainer(cfg, cfg.mappo, method, 0)
     else:
         cfg = baseline_module(pkg, "config").build_config({"mappo": over})
-        mc = baseline_module(pkg, "marl").mappo_config(cfg)
+        marl = baseline_module(pkg, "marl")  # revisions before the typed config had mappo_config()
+        mc = marl.mappo_config(cfg) if hasattr(marl, "mappo_config") else cfg.mappo
         tr = baseline_module(pkg, "marl.mappo").MAPPOTrainer(cfg, mc, method, 0)
     tr.iterate()  # warm-up: JIT compilation and caches, not timed
     return tr

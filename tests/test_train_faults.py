@@ -207,3 +207,22 @@ def test_fresh_start_replaces_only_the_earlier_attempts_files(tmp_path: Path) ->
     assert (out / "notes.txt").read_text() == "mine" and not (out / "tb").exists()
     rows = list(csv.DictReader((out / "log.csv").open()))
     assert [r["update"] for r in rows] == ["1", "2"]
+
+
+def test_nonfinite_scan_names_the_tensor_and_ignores_an_overflowing_norm() -> None:
+    """The fused norm only decides "all finite"; the per-tensor scan names the culprit, and finite
+    values whose squares overflow the norm (1e20 in float32) are not reported."""
+    from safeplatoon.marl.mappo import _nonfinite
+
+    a, b = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2, dtype=torch.float64))
+    named = [("a", a), ("b", b)]
+    assert _nonfinite(named, grad=False) is None
+    assert _nonfinite(named, grad=True) is None  # no gradients yet
+    with torch.no_grad():
+        a[0] = 1e20
+    assert not math.isfinite(float(torch.nn.utils.get_total_norm([a]))) and _nonfinite(named, False) is None
+    with torch.no_grad():
+        b[1] = math.nan
+    assert _nonfinite(named, grad=False) == "b"
+    a.grad, b.grad = torch.tensor([0.0, -math.inf, 1.0]), torch.zeros(2, dtype=torch.float64)
+    assert _nonfinite(named, grad=True) == "a"

@@ -151,14 +151,15 @@ class PlatoonVecEnv:
         done = collision | truncated
         if self.obs_filter is not None:
             self.obs_filter.observe(st)
-        final_obs, final_state, _ = self._obs(st)
+        final_obs, final_state, view = self._obs(st)
+        obs, state = final_obs, final_state  # no environment reset: the next observation is this one
         if bool(done.any()):
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
             self.scenario.begin_episodes(done, self.sim.state.k)
             if self.obs_filter is not None:
                 self.obs_filter.reset(self.sim.state, mask=done)
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)
-        obs, state, view = self._obs(self.sim.state)
+            obs, state, view = self._obs(self.sim.state)
         return EnvStep(
             obs,
             state,

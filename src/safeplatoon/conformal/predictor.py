@@ -92,12 +92,10 @@ class ConformalPredictor:
         self.provenance = dict(provenance or {})
         self.reset()
 
-    def _net_of(self, cols: Tensor) -> Tensor:
-        return (
-            torch.arange(cols.numel())
-            if self.share == "vehicle"
-            else torch.zeros(cols.numel(), dtype=torch.long)
-        )
+    def _net_of(self, cols: Tensor) -> Tensor | None:
+        """The net of each vehicle column: ``None`` (column ``k`` uses net ``k``, no gather of the
+        weights per call) for ``share="vehicle"``, net 0 for all with ``share="type"``."""
+        return None if self.share == "vehicle" else torch.zeros(cols.numel(), dtype=torch.long)
 
     # ------------------------------------------------------------------ prediction
     @torch.no_grad()

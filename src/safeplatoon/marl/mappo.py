@@ -146,7 +146,14 @@ def reproducible(threads: int) -> Iterator[None]:
 
 
 def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
-    """Name of the first parameter (``grad``: gradient) that holds a NaN or an infinity."""
+    """Name of the first parameter (``grad``: gradient) that holds a NaN or an infinity.
+
+    One fused reduction first (:func:`torch.nn.utils.get_total_norm`: finite whenever every value
+    is, bar an overflow of the squares past ~1e19 in float32); only when it is not finite are the
+    tensors scanned one by one, which decides (an overflow alone gives ``None``)."""
+    ts = [t for t in ((p.grad if grad else p) for _, p in named) if t is not None]
+    if not ts or math.isfinite(float(torch.nn.utils.get_total_norm(ts))):
+        return None
     for name, p in named:
         t = p.grad if grad else p
         if t is not None and not bool(torch.isfinite(t).all()):
