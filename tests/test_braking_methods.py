@@ -99,17 +99,17 @@ def test_regions_and_train_flags(cli: Runner, tmp_path: Path) -> None:
     assert not (tmp_path / "t").exists()
 
 
-def test_reproduce_rows_with_the_flag() -> None:
+def test_reproduce_rows_with_the_flag(tmp_path: Path) -> None:
     """``reproduce --cav-barrier braking``: the M4/M5 rows are their braking variants, the others
     (no variant) stay; without the flag every row is the paper method; --retrain trains the variants."""
-    from safeplatoon.commands.reproduce import BRAKING, RETRAINED, _benchmark_rows
+    from safeplatoon.commands.reproduce import BRAKING, RETRAINED
+    from safeplatoon.commands.reproduce_jobs import Plan
 
-    every = {m: object() for m in ("m1", "m2", "m3", "m4", "m5", *BRAKING)}
-    rows = _benchmark_rows(every, "braking")  # type: ignore[arg-type]
-    assert {k: next(n for n, c in every.items() if c is v) for k, v in rows.items()} == {
+    assert Plan(False, tmp_path, cav_barrier="braking").row_ids() == {
         "m1": "m1", "m2": "m2", "m3": "m3", "m4": "m4-braking", "m5": "m5-braking"}
     for flag in (None, "paper"):
-        assert all(rows_m is every[m] for m, rows_m in _benchmark_rows(every, flag).items())  # type: ignore[arg-type]
+        ids = Plan(False, tmp_path, cav_barrier=flag).row_ids()
+        assert ids == {m: m for m in ("m1", "m2", "m3", "m4", "m5")}
     assert BRAKING == ("m4-braking", "m5-braking") and set(BRAKING) <= set(RETRAINED)
 
 

@@ -15,11 +15,18 @@ METHODS = ["m1", "m2", "m3", "m4", "m5"]
 BRAKING = ["m4-braking", "m5-braking"]  # section "A braking-aware barrier" (issue 12)
 
 
-@pytest.mark.slow
-def test_reproduce_quick_outputs(tmp_path: Path) -> None:
-    out = tmp_path / "results"
+@pytest.fixture(scope="module")
+def quick_results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``reproduce --quick`` with the default workers (this machine's cores: Ray tasks on 2+)."""
+    out = tmp_path_factory.mktemp("quick") / "results"
     res = safeplatoon("reproduce", "--quick", "--out", str(out))
     assert res.returncode == 0, res.stderr
+    return out
+
+
+@pytest.mark.slow
+def test_reproduce_quick_outputs(quick_results: Path) -> None:
+    out = quick_results
     # table.csv: method, avg_time_headway, aave for M1..M5
     rows = list(csv.DictReader((out / "table.csv").open()))
     assert [r["method"] for r in rows] == METHODS
@@ -84,6 +91,42 @@ def test_reproduce_quick_outputs(tmp_path: Path) -> None:
         assert (out / f).stat().st_size > 1000, f
     for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83", "A braking-aware barrier"):
         assert needle in report
+
+
+VOLATILE = {"timings_s", "seconds", "workers"}  # seconds and worker counts differ by construction
+
+
+def _strip(x: object) -> object:
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in VOLATILE}
+    return [_strip(v) for v in x] if isinstance(x, list) else x
+
+
+@pytest.mark.slow
+def test_reproduce_quick_same_numbers_on_one_worker(quick_results: Path, tmp_path: Path) -> None:
+    """``--workers 1`` (every job in the command's own process, no Ray) writes the numbers of the
+    default run (jobs as Ray tasks side by side): every result file equal but for seconds and
+    worker counts, the report equal but for its timing lines."""
+    one = tmp_path / "one"
+    res = safeplatoon("reproduce", "--quick", "--workers", "1", "--out", str(one))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((one / "cases.json").read_text())["timings_s"]["workers"] == 1
+    files = sorted(p.name for p in quick_results.iterdir() if p.suffix in (".json", ".csv"))
+    assert files == sorted(p.name for p in one.iterdir() if p.suffix in (".json", ".csv"))
+    assert {"claims.json", "regions.json", "seeds.json", "extras.json", "uncertainty.json"} <= set(files)
+    for name in files:
+        a, b = quick_results / name, one / name
+        if name.endswith(".json"):
+            assert _strip(json.loads(a.read_text())) == _strip(json.loads(b.read_text())), name
+        else:
+            assert a.read_bytes() == b.read_bytes(), name
+
+    def text(p: Path) -> list[str]:
+        lines = p.read_text().splitlines()
+        cut = lines.index("## Timings (s)")
+        return [ln for ln in lines[:cut] + lines[cut + 5:] if "Wall time" not in ln]
+
+    assert text(quick_results / "report.md") == text(one / "report.md")
 
 
 def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:

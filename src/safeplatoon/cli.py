@@ -200,11 +200,16 @@ def simulate(**kw: Any) -> None:
 @click.option("--quick", is_flag=True, help="Tiny budget: small grids, short runs (tests).")
 @click.option("--retrain", is_flag=True, help="Retrain the predictor and M2-M5 from scratch first.")
 @_cav_barrier_option
-def reproduce(out: str, quick: bool, retrain: bool, cav_barrier: str | None) -> None:
+@click.option("--workers", type=(_t := Number(int, 1, 1024, field="workers")), default=None,
+              help=_num("Processes the experiments run on, as local Ray tasks (default: this machine's "
+                        "cores; 1: one after the other in this process, without Ray). Same numbers "
+                        "either way.",
+                        _t))
+def reproduce(out: str, quick: bool, retrain: bool, cav_barrier: str | None, workers: int | None) -> None:
     """Reproduce the paper's Section IV (Figs. 2-7, Table I, claims) into --out."""
     from .commands.reproduce import reproduce_command  # deferred (module docstring)
 
-    reproduce_command(out=out, quick=quick, retrain=retrain, cav_barrier=cav_barrier)
+    reproduce_command(out=out, quick=quick, retrain=retrain, cav_barrier=cav_barrier, workers=workers)
 
 
 @cli.command()

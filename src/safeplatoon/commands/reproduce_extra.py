@@ -1,5 +1,6 @@
-"""The parts of ``safeplatoon reproduce`` beyond the paper's single seed (issue 13), in one stage
-(:func:`extra_stage`), so that the paper's files keep their bytes:
+"""The parts of ``safeplatoon reproduce`` beyond the paper's single seed (issue 13), assembled by
+:func:`extra_finish` from their jobs (:mod:`.reproduce_jobs`), so that the paper's files keep
+their bytes:
 
 - every shipped seed of M2-M5 (:mod:`safeplatoon.evaluation.seeds`): each claim in
   ``claims.json`` gains ``per_seed``, ``holds_in`` and ``verdict`` (its seed-0 fields unchanged);
@@ -10,7 +11,7 @@
   policies ``m2-robust`` / ``m5-robust`` when they are shipped;
 - the robust-mix table: M1, the CTH-ACC baseline, M2, M5 and their robust-mix versions on the
   100 unseen training-disturbance episodes and on sine disturbances inside and outside the mix's
-  ranges (:data:`OUTSIDE_SINES`).
+  ranges (:data:`~.reproduce_jobs.OUTSIDE_SINES`).
 """
 
 from __future__ import annotations
@@ -21,68 +22,29 @@ import math
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from ..config import Config
-from ..controllers import Controller
-from ..evaluation.case_studies import plot_case, run_case, sine_table
 from ..evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE, Evidence
-from ..evaluation.controllers import make_controller
-from ..evaluation.regions import plot_regions, safety_regions
-from ..evaluation.robustness import sine_grid_many, summarise, unseen_training_many
-from ..evaluation.seeds import SEED_METHODS, across_seeds, seed_evidence, seed_statistics, shipped_seeds
+from ..evaluation.seeds import SEED_METHODS, across_seeds, seed_evidence_from, seed_statistics, shipped_seeds
 from ..io import atomic_open, write_json
 from ..marl.policy import shipped_policy_path
-from ..methods import LINEAR, LINEAR_VARIANTS, REGISTRY
-
-ROBUST = ("m2-robust", "m5-robust")
-# Sines of the robust table: A in {2, 3.5} m/s^2 x T in {10, 20} s, both readings. The mix draws
-# A in [0.5, 3], T in [5, 15] (train_mix defaults) and holds out (2, 10): every cell is unseen,
-# three of the four lie outside the mix's ranges.
-OUTSIDE_SINES: tuple[tuple[float, ...], tuple[float, ...]] = ((2.0, 3.5), (10.0, 20.0))
+from ..methods import REGISTRY
 
 
-def extra_controllers(cfg: Config) -> dict[str, Controller]:
-    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies when shipped."""
-    ids = [LINEAR.id, *(v.id for v in LINEAR_VARIANTS)]
-    ids += [m for m in ROBUST if shipped_policy_path(m).is_file()]
-    return {m: make_controller(m, cfg, None) for m in ids}
-
-
-def _robust_table(cfg: Config, ctrls: dict[str, Controller], quick: bool) -> dict[str, Any]:
-    seeds = range(1001, 1003) if quick else range(1001, 1011)
-    unseen = unseen_training_many(cfg, ctrls, seeds=seeds)
-    sines = sine_grid_many(cfg, ctrls, *OUTSIDE_SINES)
-    return {n: {"unseen": summarise(unseen[n]), "sine": sines[n]} for n in ctrls}
-
-
-def extra_stage(
-    cfg: Config, ctrls: dict[str, Controller], base: Evidence, claims: list[dict[str, Any]],
-    grids: dict[str, tuple[torch.Tensor, torch.Tensor]], focus: tuple[int, int], fig_dir: Path,
-    out_dir: Path, *, quick: bool, retrain: bool,
-) -> tuple[list[dict[str, Any]], list[str], list[Path]]:
-    """Run the extra experiments; write ``extras.json``, ``seeds.json``, ``table_seeds.csv``.
-    Returns the claims with their per-seed fields, the report's lines and the figures."""
-    extra = extra_controllers(cfg)
-    e1 = run_case(cfg, "brake", extra, focus=focus[0])
-    e2 = run_case(cfg, "hdv-accel", extra, focus=focus[1])
-    figs = plot_case(e1, cfg, fig_dir, "extra_scenario1") + plot_case(e2, cfg, fig_dir, "extra_scenario2")
-    e_areas = {}
-    for scen, (mg, du) in grids.items():
-        regs = safety_regions(cfg, extra, scen, mg, du)
-        e_areas[scen] = {n: r.area for n, r in regs.items()}
-        figs.append(plot_regions(regs, scen, fig_dir / f"regions_extra_{scen}.png"))
-    e_table = sine_table(cfg, extra)
-    seeds = {} if retrain else shipped_seeds()
-    seed_ev, _ = seed_evidence(cfg, seeds, base, grids, focus)
+def extra_finish(
+    base: Evidence, claims: list[dict[str, Any]], extra: dict[str, Any], robust: dict[str, Any],
+    seed_runs: dict[str, Any] | None, seed_areas: dict[str, dict[str, float]] | None, out_dir: Path,
+) -> tuple[list[dict[str, Any]], list[str]]:
+    """The extra experiments' files from their jobs' results (:mod:`.reproduce_jobs`: ``extra``
+    controllers, the ``robust`` table, the extra seeds' case runs and region areas, ``None``
+    without extra seeds): write ``extras.json``, ``seeds.json``, ``table_seeds.csv``. Returns the
+    claims with their per-seed fields and the report's lines."""
+    seeds = shipped_seeds() if seed_runs is not None and seed_areas is not None else {}
+    seed_ev = seed_evidence_from(seeds, base, seed_runs or {}, seed_areas or {}) if seeds else {}
     claims = across_seeds(claims, seed_ev)
     stats = seed_statistics({0: base, **seed_ev}, SEED_METHODS)
-    names = ["m1", LINEAR.id, "m2", "m5", *[m for m in ROBUST if m in extra]]
-    robust = _robust_table(cfg, {n: ctrls[n] if n in ctrls else extra[n] for n in names}, quick)
     write_json(out_dir / "extras.json", {
-        "scenario1": {n: e1.metrics(n).to_json() for n in e1.names},
-        "scenario2": {n: e2.metrics(n).to_json() for n in e2.names},
-        "areas": e_areas, "table": e_table, "robust": robust})
+        "scenario1": {n: m.to_json() for n, m in extra["case1"].items()},
+        "scenario2": {n: m.to_json() for n, m in extra["case2"].items()},
+        "areas": extra["areas"], "table": extra["table"], "robust": robust})
     write_json(out_dir / "seeds.json", stats)
     with atomic_open(out_dir / "table_seeds.csv") as fh:
         w = csv.writer(fh)
@@ -94,9 +56,9 @@ def extra_stage(
             w.writerow([m, t["n"], *(f"{x:.6f}" for x in (t["mean"], *t["ci95"])),
                         f"{PAPER_TABLE[m]['avg_time_headway']:.2f}",
                         *(f"{x:.6f}" for x in (a["mean"], *a["ci95"])), f"{PAPER_TABLE[m]['aave']:.2f}"])
-    lines = _report_lines(claims, stats, e1, e2, e_areas, e_table, robust, out_dir, figs)
+    lines = _report_lines(claims, stats, extra, robust, out_dir)
     lines += ppo_gap_lines(ablation_path())
-    return claims, lines, figs
+    return claims, lines
 
 
 def ablation_path() -> Path:
@@ -131,8 +93,9 @@ def _ci_text(d: dict[str, Any], nd: int = 2) -> str:
     return f"{_f(d['mean'], nd)} [{_f(lo, nd)}, {_f(hi, nd)}]"
 
 
-def _report_lines(claims: list[dict[str, Any]], stats: dict[str, Any], e1: Any, e2: Any, areas: dict,
-                  table: dict, robust: dict, out_dir: Path, figs: list[Path]) -> list[str]:
+def _report_lines(claims: list[dict[str, Any]], stats: dict[str, Any], extra: dict[str, Any], robust: dict,
+                  out_dir: Path) -> list[str]:
+    areas, table, figs = extra["areas"], extra["table"], extra["figures"]
     n = len(stats["seeds"])
     L = ["## Across seeds\n",
          f"Seeds {stats['seeds']} of M2-M5 (seed 0: the shipped `mX.pt` every number above uses; the "
@@ -159,8 +122,8 @@ def _report_lines(claims: list[dict[str, Any]], stats: dict[str, Any], e1: Any, 
           "| method | Table I TH (s) | AAVE (m/s) | sine collision | sc. 1 collision | sc. 1 min h (m) | "
           "sc. 2 collision | sc. 2 min h (m) | region sc. 1 | region sc. 2 |",
           "| --- " * 10 + "|"]
-    for name in e1.names:
-        m1, m2 = e1.metrics(name), e2.metrics(name)
+    for name in extra["names"]:
+        m1, m2 = extra["case1"][name], extra["case2"][name]
         t = table[name]
         L.append(f"| {REGISTRY[name].label} | {_f(t['avg_time_headway'])} | {_f(t['aave'])} "
                  f"| {'yes' if t['collision'] else 'no'} | {'yes' if m1.collision else 'no'} | "

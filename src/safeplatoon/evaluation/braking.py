@@ -381,18 +381,25 @@ class BrakingSection:
     figures: list[Path]
 
 
-def braking_section(
-    cfg: Config,
-    ctrls: Mapping[str, Controller],
-    paper_regions: Mapping[str, Mapping[str, Mapping[str, Any]]],
-    grid: int,
-    fig_dir: Path,
-    logs: Mapping[str, Path] | None,
-) -> BrakingSection:
-    """Run everything of the module doc for ``ctrls`` (registry ids: M1, the paper M4/M5 and their
-    braking variants), beside reproduce's own ``paper_regions`` (regions.json: the M1 and paper-barrier
-    grids are not rerun)."""
+@dataclass
+class BrakingRuns:
+    """The simulations of the section (:func:`braking_runs`), before anything reads the paper's own
+    regions: per scenario ``cases[k][method]``, the sine table, the held-out braking cases, the
+    variants' ``regions[scenario][variant]`` records (with the CAVs' own minima per cell), the
+    equilibrium gap, the case-study figures and the seconds of each part."""
 
+    cases: dict[int, dict[str, CaseMetrics]]
+    sine: dict[str, dict[str, float]]
+    held: dict[str, dict[str, dict[str, Any]]]
+    regions: dict[str, dict[str, dict[str, Any]]]
+    gap: dict[str, dict[str, float]]
+    figures: list[Path]
+    times: dict[str, float]
+
+
+def braking_runs(cfg: Config, ctrls: Mapping[str, Controller], grid: int, fig_dir: Path) -> BrakingRuns:
+    """Every simulation of the module doc for ``ctrls`` (registry ids: the paper M4/M5 and their
+    braking variants); independent of the rest of ``reproduce`` (a job of its own there)."""
     four = [m for pair in PAIRS for m in pair]
     first = min(cfg.platoon.cavs)
     figs: list[Path] = []
@@ -422,29 +429,59 @@ def braking_section(
         watches = grid_watch(cfg, {v: ctrls[v] for v in VARIANTS})
         regs = safety_regions(cfg, dict(watches), scen, mags, durs)  # type: ignore[arg-type]
         regions[scen] = {v: {**r.to_json(), **watch_cells(watches[v], (grid, grid))} for v, r in regs.items()}
-        shown = {
-            m: regs[m] if m in regs else _region(paper_regions[scen][m])
-            for m in ("m1", "m5", "m5-braking")
-            if m in regs or m in paper_regions[scen]
-        }
-        figs.append(plot_regions(shown, scen, fig_dir / f"braking_regions_{scen}.png"))
     lap("regions")
-    merged = {s: {**paper_regions.get(s, {}), **regions[s]} for s in regions}
     gap = equilibrium_gap(cfg, {m: ctrls[m] for m in four})
     lap("equilibrium_gap")
+    return BrakingRuns(cases, sine, held, regions, gap, figs, times)
+
+
+def braking_finish(
+    cfg: Config,
+    runs: BrakingRuns,
+    paper_regions: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    grid: int,
+    fig_dir: Path,
+    logs: Mapping[str, Path] | None,
+) -> BrakingSection:
+    """The section from its :func:`braking_runs`, beside reproduce's own ``paper_regions``
+    (regions.json: the M1 and paper-barrier grids are not rerun): the region figures, the claims,
+    the report lines."""
+    figs = list(runs.figures)
+    for scen, recs in runs.regions.items():
+        shown = {
+            m: _region(recs[m] if m in recs else paper_regions[scen][m])
+            for m in ("m1", "m5", "m5-braking")
+            if m in recs or m in paper_regions[scen]
+        }
+        figs.append(plot_regions(shown, scen, fig_dir / f"braking_regions_{scen}.png"))
+    merged = {s: {**paper_regions.get(s, {}), **runs.regions[s]} for s in runs.regions}
     training = training_summary(logs) if logs is not None else None
-    ev = BrakingEvidence(cases[1], cases[2], held, merged, gap, training)
+    ev = BrakingEvidence(runs.cases[1], runs.cases[2], runs.held, merged, runs.gap, training)
     claims = braking_claims(ev)
     sizes = safe_set_sizes(cfg)
-    lines = _report_lines(cfg, ev, sine, sizes, claims, grid)
-    out_cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in cases.items()}
+    lines = _report_lines(cfg, ev, runs.sine, sizes, claims, grid)
+    out_cases = {f"scenario{k}": {m: v.to_json() for m, v in c.items()} for k, c in runs.cases.items()}
     out_cases |= {
-        "held_out": held,
-        "equilibrium_gap": gap,
+        "held_out": runs.held,
+        "equilibrium_gap": runs.gap,
         "safe_set_spacing_at_15": sizes,
-        "timings_s": times,
+        "timings_s": runs.times,
     }
-    return BrakingSection(claims, sine, regions, out_cases, lines, figs)
+    return BrakingSection(claims, runs.sine, runs.regions, out_cases, lines, figs)
+
+
+def braking_section(
+    cfg: Config,
+    ctrls: Mapping[str, Controller],
+    paper_regions: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    grid: int,
+    fig_dir: Path,
+    logs: Mapping[str, Path] | None,
+) -> BrakingSection:
+    """Run everything of the module doc for ``ctrls`` (registry ids: M1, the paper M4/M5 and their
+    braking variants), beside reproduce's own ``paper_regions``: :func:`braking_runs`, then
+    :func:`braking_finish`."""
+    return braking_finish(cfg, braking_runs(cfg, ctrls, grid, fig_dir), paper_regions, grid, fig_dir, logs)
 
 
 def _region(d: Mapping[str, Any]) -> Region:

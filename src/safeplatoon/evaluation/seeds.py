@@ -66,23 +66,30 @@ def seed_controllers(cfg: Config, seeds: SeedFiles) -> dict[str, Controller]:
             for k, files in seeds.items() for m in SEED_METHODS}
 
 
-def seed_evidence(
-    cfg: Config, seeds: SeedFiles, base: Evidence,
-    magnitudes: Mapping[str, tuple[torch.Tensor, torch.Tensor]], focus: tuple[int, int],
-) -> tuple[dict[int, Evidence], dict[str, Any]]:
-    """One :class:`Evidence` per extra seed (M1 from ``base``, the seed-0 evidence) and the raw
-    per-seed measurements (case metrics, areas, table rows). ``magnitudes[scen] = (mags, durs)``
-    of the region grids; ``focus``: the focus vehicles of scenarios 1 and 2."""
-    if not seeds:
-        return {}, {}
+def seed_case_runs(cfg: Config, seeds: SeedFiles, focus: tuple[int, int]) -> dict[str, Any]:
+    """The case studies (``focus``: the focus vehicles of scenarios 1 and 2) and the sine table of
+    every extra seed, one batched run per experiment: ``{"case1": {name: CaseMetrics}, "case2":
+    ..., "table": {name: row}}`` keyed by :func:`seed_name`."""
     ctrls = seed_controllers(cfg, seeds)
     c1 = run_case(cfg, "brake", ctrls, focus=focus[0])
     c2 = run_case(cfg, "hdv-accel", ctrls, focus=focus[1])
-    # regions only of the methods a claim or the ratio reads (M2, M5): they dominate the cost
-    rctrls = {n: c for n, c in ctrls.items() if n.split("/")[0] in REGION_METHODS}
-    areas = {scen: {n: r.area for n, r in safety_regions(cfg, rctrls, scen, mg, du).items()}
-             for scen, (mg, du) in magnitudes.items()}
-    table = sine_table(cfg, ctrls)
+    return {"case1": {n: c1.metrics(n) for n in c1.names}, "case2": {n: c2.metrics(n) for n in c2.names},
+            "table": sine_table(cfg, ctrls)}
+
+
+def seed_region_areas(cfg: Config, seeds: SeedFiles, scenario: str, magnitudes: torch.Tensor,
+                      durations: torch.Tensor) -> dict[str, float]:
+    """Region areas of one scenario for the methods a claim or the ratio reads (M2, M5:
+    :data:`REGION_METHODS`; they dominate the cost) of every extra seed, by :func:`seed_name`."""
+    ctrls = {n: c for n, c in seed_controllers(cfg, seeds).items() if n.split("/")[0] in REGION_METHODS}
+    return {n: r.area for n, r in safety_regions(cfg, ctrls, scenario, magnitudes, durations).items()}
+
+
+def seed_evidence_from(
+    seeds: SeedFiles, base: Evidence, runs: Mapping[str, Any], areas: Mapping[str, Mapping[str, float]],
+) -> dict[int, Evidence]:
+    """One :class:`Evidence` per extra seed from :func:`seed_case_runs` and, per scenario,
+    :func:`seed_region_areas`; M1 (and M3/M4's areas) from ``base``, the seed-0 evidence."""
     out: dict[int, Evidence] = {}
     for k, files in seeds.items():
         def pick(src: Mapping[str, Any], dflt: Mapping[str, Any], methods: Sequence[str] = SEED_METHODS,
@@ -90,13 +97,28 @@ def seed_evidence(
             return {**{n: v for n, v in dflt.items() if n not in SEED_METHODS},
                     **{m: src[seed_name(m, k)] for m in methods}}
 
-        case1: dict[str, CaseMetrics] = pick({n: c1.metrics(n) for n in c1.names}, base.case1)
-        case2: dict[str, CaseMetrics] = pick({n: c2.metrics(n) for n in c2.names}, base.case2)
+        case1: dict[str, CaseMetrics] = pick(runs["case1"], base.case1)
+        case2: dict[str, CaseMetrics] = pick(runs["case2"], base.case2)
         logs = {m: files[m][1] for m in SEED_METHODS}
         training = training_summary(logs) if base.training is not None else None
         out[k] = Evidence(case1, case2, {s: pick(a, base.areas[s], REGION_METHODS) for s, a in areas.items()},
-                          pick(table, base.table), training)
-    return out, {"areas": areas, "table": table}
+                          pick(runs["table"], base.table), training)
+    return out
+
+
+def seed_evidence(
+    cfg: Config, seeds: SeedFiles, base: Evidence,
+    magnitudes: Mapping[str, tuple[torch.Tensor, torch.Tensor]], focus: tuple[int, int],
+) -> tuple[dict[int, Evidence], dict[str, Any]]:
+    """One :class:`Evidence` per extra seed (M1 from ``base``, the seed-0 evidence) and the raw
+    per-seed measurements (case metrics, areas, table rows). ``magnitudes[scen] = (mags, durs)``
+    of the region grids; ``focus``: the focus vehicles of scenarios 1 and 2. The three parts
+    (:func:`seed_case_runs`, :func:`seed_region_areas`, :func:`seed_evidence_from`) in one call."""
+    if not seeds:
+        return {}, {}
+    runs = seed_case_runs(cfg, seeds, focus)
+    areas = {scen: seed_region_areas(cfg, seeds, scen, mg, du) for scen, (mg, du) in magnitudes.items()}
+    return seed_evidence_from(seeds, base, runs, areas), {"areas": areas, "table": runs["table"]}
 
 
 def across_seeds(claims: list[dict[str, Any]], evidence: Mapping[int, Evidence]) -> list[dict[str, Any]]:

@@ -157,35 +157,44 @@ class SumoSection:
         return out
 
 
+def sumo_setting(cfg: Config, ev: SumoEvalConfig, setting: str,
+                 methods: tuple[str, ...] = METHODS) -> dict[str, Any]:
+    """One driver setting of :data:`SETTINGS`: its predictor, case metrics (``case1``, ``case2``;
+    not for ``native-fvd``) and randomized rates. A SUMO setting's batches run as ``ev.workers``
+    Ray tasks in the caller's Ray session (one process without one)."""
+    scfg = setting_config(cfg, setting, ev)
+    ctrls = {m: make_controller(m, scfg, None) for m in methods}
+    d: dict[str, Any] = {"predictor": scfg.mappo.predictor_file or "default.pt (shipped)"}
+    if ev.case_studies and setting != "native-fvd":
+        d["case1"], d["case2"] = _case(scfg, ctrls)
+    d["randomized"] = randomized(scfg, ctrls, ev)
+    return d
+
+
+def sumo_section(settings: dict[str, dict[str, Any]], ev: SumoEvalConfig, seconds: float) -> SumoSection:
+    """The section from its settings' :func:`sumo_setting` records (in :data:`SETTINGS` order)."""
+    settings = {s: settings[s] for s in SETTINGS if s in settings}
+    evidence = {s: DriverEvidence(d["case1"], d["case2"], d["randomized"])
+                for s, d in settings.items() if "case1" in d}
+    return SumoSection(settings, evidence, ev, seconds)
+
+
 def under_sumo_drivers(cfg: Config, ev: SumoEvalConfig = SumoEvalConfig(),
                        methods: tuple[str, ...] = METHODS) -> SumoSection:
     """Run every setting of :data:`SETTINGS` (SUMO ones in one Ray session of ``ev.workers``
     CPUs when above 1). Needs libsumo (:func:`~safeplatoon.backends.dispatch.check_backend`)."""
     t0 = time.perf_counter()
     settings: dict[str, dict[str, Any]] = {}
-    evidence: dict[str, DriverEvidence] = {}
-
-    def one(setting: str) -> None:
-        scfg = setting_config(cfg, setting, ev)
-        ctrls = {m: make_controller(m, scfg, None) for m in methods}
-        d: dict[str, Any] = {"predictor": scfg.mappo.predictor_file or "default.pt (shipped)"}
-        if ev.case_studies and setting != "native-fvd":
-            d["case1"], d["case2"] = _case(scfg, ctrls)
-        d["randomized"] = randomized(scfg, ctrls, ev)
-        settings[setting] = d
-        if "case1" in d:
-            evidence[setting] = DriverEvidence(d["case1"], d["case2"], d["randomized"])
-
     if ev.workers > 1:
         with ray_session(num_cpus=ev.workers):
             for s in SETTINGS[:2]:
-                one(s)
+                settings[s] = sumo_setting(cfg, ev, s, methods)
     else:
         for s in SETTINGS[:2]:
-            one(s)
+            settings[s] = sumo_setting(cfg, ev, s, methods)
     for s in SETTINGS[2:]:
-        one(s)
-    return SumoSection(settings, evidence, ev, time.perf_counter() - t0)
+        settings[s] = sumo_setting(cfg, ev, s, methods)
+    return sumo_section(settings, ev, time.perf_counter() - t0)
 
 
 NO_SUMO_NOTE = ("*Skipped: libsumo is not installed (`pip install 'safeplatoon[sumo]'`); the SUMO claims are "
@@ -249,3 +258,12 @@ def sumo_section_or_none(cfg: Config, ev: SumoEvalConfig) -> SumoSection | None:
     except SumoUnavailable:
         return None
     return under_sumo_drivers(cfg, ev)
+
+
+def sumo_setting_or_none(cfg: Config, ev: SumoEvalConfig, setting: str) -> dict[str, Any] | None:
+    """:func:`sumo_setting`, or ``None`` when libsumo is not installed."""
+    try:
+        import_libsumo()
+    except SumoUnavailable:
+        return None
+    return sumo_setting(cfg, ev, setting)

@@ -1,0 +1,69 @@
+"""The jobs of ``reproduce`` (:mod:`safeplatoon.commands.reproduce_jobs`): every experiment is in
+exactly one job, a plan survives pickling (it crosses to Ray workers), and :func:`run_jobs` gives
+the same results in this process and on Ray workers, errors included."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+
+from safeplatoon.commands.reproduce_jobs import (
+    JOB_SECONDS,
+    SCENARIOS,
+    Job,
+    Plan,
+    jobs,
+    run_jobs,
+)
+from safeplatoon.config import ConfigError
+from safeplatoon.evaluation.sumo_drivers import SETTINGS
+
+
+def test_every_experiment_is_one_job_started_longest_first() -> None:
+    names = [j.name for j in jobs()]
+    assert len(names) == len(set(names))
+    assert set(names) == {"paper", "braking", "uncertainty", "extra_controllers", "robust", "seeds_cases",
+                          *(f"sumo:{s}" for s in SETTINGS), *(f"seeds_regions:{s}" for s in SCENARIOS)}
+    secs = [JOB_SECONDS.get(n, 0.0) for n in names]
+    assert secs == sorted(secs, reverse=True)
+    assert set(JOB_SECONDS) == set(names)  # measured for each job: the start order is not a guess
+
+
+def test_plan_pickles_and_builds_the_region_grids(tmp_path: Path) -> None:
+    plan = Plan(True, tmp_path, {"m2": str(tmp_path / "m2.pt")}, tmp_path / "p.pt",
+                {"m2": tmp_path / "l.csv"})
+    back = pickle.loads(pickle.dumps(plan))
+    assert back == plan and back.retrain and back.fig_dir == tmp_path / "figures"
+    full = Plan(False, tmp_path)
+    assert (back.steps, back.grid, full.steps, full.grid) == (300, 4, 1000, 25)
+    mags, durs = back.grids()["brake"]
+    assert mags.shape == durs.shape == (4,) and mags.dtype == torch.float64
+
+
+def _square(plan: Plan, x: int) -> tuple[int, bool]:
+    return x * x, plan.quick
+
+
+def _refuse(plan: Plan) -> None:
+    raise ConfigError("field 'demo': refused in a job")
+
+
+def test_run_jobs_same_results_in_process_and_on_ray(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the Ray workers import this test module to unpickle its functions: put tests/ on their path
+    here = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p))
+    plan = Plan(True, tmp_path)
+    todo = [Job(f"sq{k}", _square, (k,)) for k in range(3)]
+    serial = run_jobs(plan, 1, todo)
+    parallel = run_jobs(plan, 2, todo)
+    assert list(serial) == list(parallel) == ["sq0", "sq1", "sq2"]
+    expected = [(0, True), (1, True), (4, True)]
+    assert [r for r, _ in serial.values()] == [r for r, _ in parallel.values()] == expected
+    assert all(s >= 0 for _, s in parallel.values())
+    for workers in (1, 2):  # a job's own error comes back as itself (one line), not wrapped by Ray
+        with pytest.raises(ConfigError, match="field 'demo'"):
+            run_jobs(plan, workers, [Job("ok", _square, (1,)), Job("bad", _refuse)])
