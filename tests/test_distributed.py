@@ -10,10 +10,10 @@ from safeplatoon.config import ConfigError
 from safeplatoon.distributed import TaskError, check_address, map_tasks, ray_session
 
 
-def _square_and_threads(x: int) -> tuple[int, int, str | None, int]:
+def _square_and_threads(x: int) -> tuple[int, int, str | None, int, int]:
     import torch
 
-    return x * x, torch.get_num_threads(), os.environ.get("NUMBA_THREADING_LAYER"), os.getpid()
+    return x * x, torch.get_num_threads(), os.environ.get("NUMBA_THREADING_LAYER"), os.getpid(), os.nice(0)
 
 
 def _fail_on(x: int, bad: int) -> int:
@@ -48,6 +48,7 @@ def test_map_tasks_order_threads_and_callback(session) -> None:
     assert {r[1] for r in res} == {1}  # every worker runs 1 torch thread (safeplatoon.threads)
     assert {r[2] for r in res} == {"workqueue"}
     assert all(r[3] != os.getpid() for r in res)  # really in other processes
+    assert {r[4] for r in res} == {os.nice(0)}  # at the driver's priority, not Ray's niced 15
 
 
 def test_map_tasks_failure(session) -> None:

@@ -9,7 +9,8 @@ starts, so importing this module costs nothing.
   ``ray start --head`` on one machine, ``ray start --address HOST:6379`` on the others). Quiet:
   no dashboard, warnings-only logging, worker output not forwarded to the driver (a training
   task's progress bar would interleave with the map's), no usage-stats prompt, a small object
-  store (the tasks here exchange file paths and small dicts, not arrays).
+  store (the tasks here exchange file paths and small dicts, not arrays), and workers at the
+  driver's own priority (:data:`WORKER_NICENESS`; Ray's default nices them to 15).
 - :func:`map_tasks` runs ``fn(*args)`` for every ``args`` in a list, each as one Ray task, and
   shows done / running / queued with an ETA (:func:`safeplatoon.progress.progress_bar`).
 
@@ -42,6 +43,11 @@ OBJECT_STORE_BYTES = 128 * 1024**2
 # Environment every worker of a local session gets (the package's thread policy, no prompts).
 _WORKER_ENV_KEYS = ("SAFEPLATOON_TORCH_THREADS", "NUMBA_THREADING_LAYER", "OMP_WAIT_POLICY")
 POLL_S = 0.5  # [ours] seconds between progress refreshes while tasks run
+# [ours] niceness of a local session's workers. Ray's default, 15, lets any other process on the
+# machine take the cores first: measured on 2 cores beside one busy process, `reproduce` took 349 s
+# on 2 niced workers against 295 s in one plain process. The workers do the user's own work, so
+# they run at the driver's priority (0: Ray adds nothing).
+WORKER_NICENESS = 0
 
 
 @dataclass(frozen=True)
@@ -107,7 +113,7 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     if address is None:
         env = _worker_env()
         kw.update(num_cpus=num_cpus or os.cpu_count() or 1, object_store_memory=OBJECT_STORE_BYTES,
-                  runtime_env={"env_vars": env})
+                  runtime_env={"env_vars": env}, _system_config={"worker_niceness": WORKER_NICENESS})
     else:
         kw["address"] = address
     try:
