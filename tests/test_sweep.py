@@ -78,6 +78,9 @@ def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     (("--methods", "m2-robust", "--seeds", "0", "--train-mix", "paper"), "field 'train_mix'"),
     (("--methods", "m2", "--seeds", "0", "--train-mix", "wild"), "train-mix"),
     (("--methods", "m2", "--seeds", "0", "--config", "/nonexistent.yaml"), "field 'config'"),
+    # what `train` refuses for one run, the sweep refuses for its runs before Ray starts
+    (("--methods", "m2", "--seeds", "0", "--episodes", "20481"), "field 'mappo.episodes'"),
+    (("--methods", "m2", "--seeds", "0", "--episodes", str(2**170)), "field 'mappo.episodes'"),
 ])
 def test_bad_input_refused_before_ray(tmp_path: Path, args: tuple[str, ...], needle: str) -> None:
     import ray
@@ -153,3 +156,20 @@ def test_robust_mix_resume_is_bitwise(tmp_path: Path) -> None:
     train(cfg, mc, "m2", 0, tmp_path / "b", resume=True, progress=False)
     for f in ("policy.pt", "checkpoint.pt"):
         assert _sha(tmp_path / "a" / f) == _sha(tmp_path / "b" / f)
+
+
+def test_a_sweep_run_is_configured_as_train_configures_it() -> None:
+    """A sweep run's config is ``train``'s (one function, ``run_config``): with ``--drivers`` M3-M5
+    get the population's shipped predictor, and a braking variant records its barrier. (Before,
+    the sweep set only ``drivers.population`` and left ``safety.cav_barrier`` at ``paper``.)"""
+    from safeplatoon.evaluation.sweep import cell_config, run_config
+
+    noisy = cell_config(None, "m5", 3, drivers="noisy")
+    assert noisy.drivers.population == "noisy" and noisy.seed == 3
+    assert noisy.mappo.predictor_file is not None and noisy.mappo.predictor_file.endswith("noisy.pt")
+    assert cell_config(None, "m5-braking", 0).safety.cav_barrier == "braking"
+    assert cell_config(None, "m2-robust", 0).train_mix.name == "robust"
+    for method, kw in (("m5", {"drivers": "noisy"}), ("m4-braking", {}), ("m2", {"episodes": 9})):
+        assert cell_config(None, method, 1, **kw) == run_config(None, method, 1, **kw)
+    with pytest.raises(ConfigError, match="field 'train_mix'"):
+        cell_config(None, "m2-robust", 0, train_mix="paper")

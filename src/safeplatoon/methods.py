@@ -100,9 +100,15 @@ class Method:
         return None if self.policy is None else f"{self.policy}.log.csv"
 
     def training_config(self, cfg: Config, explicit_mix: str | None = None) -> Config:
-        """``cfg`` with this method's training mix (``train_mix.name``); unchanged when the method
-        has none. ``explicit_mix``: a mix the user asked for (``--train-mix``); a different one
-        than the method's is one :class:`ConfigError` line."""
+        """``cfg`` as this method is trained with it (``train``, every ``sweep`` run, ``reproduce
+        --retrain``): its layer's CAV barrier recorded in ``safety.cav_barrier`` (the layer runs the
+        method's own barrier whatever the config says; the recorded config then says which one)
+        and its training mix (``train_mix.name``); unchanged for a method with neither.
+        ``explicit_mix``: a mix the user asked for (``--train-mix``); a different one than the
+        method's is one :class:`ConfigError` line."""
+        if self.layer is not None and cfg.safety.cav_barrier != self.cav_barrier:
+            safety = cfg.safety.model_copy(update={"cav_barrier": self.cav_barrier})
+            cfg = cfg.model_copy(update={"safety": safety})
         if self.train_mix is None:
             return cfg
         if explicit_mix is not None and explicit_mix != self.train_mix:

@@ -51,7 +51,7 @@ from ..evaluation.claims import Evidence, check_claims
 from ..evaluation.sumo_drivers import QUICK_EVAL, SETTINGS, SumoEvalConfig, sumo_markdown, sumo_section
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..marl.mappo import TrainingDivergedError, train
-from ..methods import REGISTRY, TRAINABLE
+from ..methods import REGISTRY, TRAINABLE, get_method
 from .exits import EXIT_DIVERGED, CommandError
 from .reproduce_extra import extra_finish
 from .reproduce_jobs import BRAKING, LEARNED, METHODS, SCENARIOS, Plan, default_workers, run_jobs
@@ -65,7 +65,7 @@ RETRAINED = TRAINABLE  # retrained by --retrain: M2-M5 and the registry's traina
 def _train_one(cfg: Config, mcfg: Any, method: str, out: Path) -> tuple[Path, float]:
     """One retraining (seed 0) into ``out``: the policy file and the seconds it took."""
     t0 = time.perf_counter()
-    path = train(_trained_config(cfg, method), mcfg, method, 0, out, progress=False)
+    path = train(get_method(method).training_config(cfg), mcfg, method, 0, out, progress=False)
     return path, time.perf_counter() - t0
 
 
@@ -100,15 +100,6 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers
         rel = path.relative_to(work.parent)
         log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {seconds:.0f} s -> {rel}")
     return paths
-
-
-def _trained_config(cfg: Config, method: str) -> Config:
-    """``cfg`` with the method's CAV barrier recorded (as ``safeplatoon train`` does)."""
-    m = REGISTRY[method]
-    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
-        return cfg
-    safety = cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})
-    return cfg.model_copy(update={"safety": safety})
 
 
 def reproduce_command(

@@ -10,10 +10,13 @@ from __future__ import annotations
 import platform
 import time
 
+from ..backends.dispatch import require_native
 from ..config import ConfigError
 from ..distributed import check_address
 from ..evaluation.sweep import cell_config, parse_methods, parse_seeds, plan_cells, sweep
 from ..io import check_output_folder
+from ..population import check_config
+from .common import check_train_size
 
 
 def sweep_command(
@@ -29,6 +32,10 @@ def sweep_command(
     root = check_output_folder(out)
     configs = {(m, k): cell_config(config_file, m, k, episodes=episodes, envs=envs, drivers=drivers,
                                    train_mix=train_mix) for m in mlist for k in slist}
+    for cfg in configs.values():  # what `train` checks of one run, for every run
+        check_config(cfg)
+        require_native(cfg, "sweep")
+        check_train_size(cfg)
     cells = plan_cells(root, mlist, slist, configs)
     # ---- everything is validated; from here on Ray runs the trainings
     root.mkdir(parents=True, exist_ok=True)

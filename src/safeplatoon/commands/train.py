@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from ..backends.dispatch import require_native
-from ..config import Config, ConfigError, build_config
+from ..config import ConfigError, build_config
+from ..evaluation.sweep import run_config
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
-from ..methods import get_method, with_barrier
-from ..presets import with_drivers
+from ..methods import with_barrier
 from .common import check_train_size, resolve
 from .exits import EXIT_DIVERGED, CommandError
 
@@ -31,15 +31,6 @@ def _check_same(name: str, given: Any, saved: Any, out: Path) -> None:
             f"field '{name}': the run in {str(out)!r} was started with {name}={saved!r}, got {given!r} "
             "(a resumed run keeps its settings)"
         )
-
-
-def _with_method_barrier(cfg: Config, method: str) -> Config:
-    """``cfg`` with ``safety.cav_barrier`` = the barrier of ``method``'s layer (so the recorded
-    configuration says which barrier it was trained with); unchanged for a method without a layer."""
-    m = get_method(method)
-    if m.layer is None or cfg.safety.cav_barrier == m.cav_barrier:
-        return cfg
-    return cfg.model_copy(update={"safety": cfg.safety.model_copy(update={"cav_barrier": m.cav_barrier})})
 
 
 def train_command(
@@ -71,10 +62,9 @@ def train_command(
         _check_same("drivers", drivers, cfg.drivers.population, out_dir)
         run_seed = int(ck["seed"])
     else:
-        cfg = resolve(config_file, seed=seed, **{"mappo.episodes": episodes, "mappo.envs": envs})
-        cfg = with_drivers(cfg, drivers)
-        cfg = _with_method_barrier(cfg, method)
-        cfg = get_method(method).training_config(cfg)  # m2-robust / m5-robust: their training mix
+        # the run's config as every training builds it (each sweep run too): the method's barrier
+        # recorded, the population's predictor, m2-robust / m5-robust their training mix
+        cfg = run_config(config_file, method, seed, episodes=episodes, envs=envs, drivers=drivers)
         mcfg = cfg.mappo
         run_seed = cfg.seed
     require_native(cfg, "train")

@@ -53,6 +53,8 @@ from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import RUN_COMPLETE, train
 from ..marl.policy import PolicyController, load_policy
 from ..methods import TRAINABLE, get_method
+from ..population import check_config
+from ..presets import with_drivers
 from ..train_mix import TRAIN_MIXES
 from .robustness import sine_grid, summarise, unseen_training
 
@@ -97,19 +99,33 @@ def parse_methods(text: str) -> list[str]:
     return items
 
 
+def run_config(
+    config_file: str | None, method: str, seed: int | None, *, episodes: int | None = None,
+    envs: int | None = None, drivers: str | None = None, train_mix: str | None = None,
+) -> Config:
+    """The config of one training run, the one place ``safeplatoon train --method method --seed
+    seed --episodes --envs --drivers --config`` and every run of ``safeplatoon sweep`` (which adds
+    ``--train-mix``) build it: the file and flags (checked across sections,
+    :func:`~safeplatoon.population.check_config`), the driver population (with its shipped
+    predictor for M3-M5, :func:`~safeplatoon.presets.with_drivers`), then the method's barrier and
+    training mix (:meth:`~safeplatoon.methods.Method.training_config`)."""
+    if train_mix is not None and train_mix not in TRAIN_MIXES:
+        raise ConfigError(f"field 'train_mix': got {train_mix!r}; allowed: {', '.join(TRAIN_MIXES)}")
+    cfg = resolve_config(config_file, seed=seed, **{
+        "mappo.episodes": episodes, "mappo.envs": envs, "train_mix.name": train_mix})
+    check_config(cfg)
+    cfg = with_drivers(cfg, drivers)
+    return get_method(method).training_config(cfg, explicit_mix=train_mix)
+
+
 def cell_config(
     config_file: str | None, method: str, seed: int, *, episodes: int | None = None,
     envs: int | None = None, drivers: str | None = None, train_mix: str | None = None,
 ) -> Config:
-    """The config of one (method, seed) run: what ``safeplatoon train --method method --seed seed
-    --episodes --envs --config`` builds (plus ``drivers.population`` and ``train_mix.name`` when
-    given), then the method's own training mix (:meth:`~safeplatoon.methods.Method.training_config`)."""
-    if train_mix is not None and train_mix not in TRAIN_MIXES:
-        raise ConfigError(f"field 'train_mix': got {train_mix!r}; allowed: {', '.join(TRAIN_MIXES)}")
-    cfg = resolve_config(config_file, seed=seed, **{
-        "mappo.episodes": episodes, "mappo.envs": envs, "drivers.population": drivers,
-        "train_mix.name": train_mix})
-    return get_method(method).training_config(cfg, explicit_mix=train_mix)
+    """The config of one (method, seed) run of a sweep: :func:`run_config`, what ``safeplatoon
+    train`` builds with the same flags."""
+    return run_config(config_file, method, seed, episodes=episodes, envs=envs, drivers=drivers,
+                      train_mix=train_mix)
 
 
 @dataclass(frozen=True)
