@@ -6,11 +6,13 @@ Thread settings are not made here: importing ``safeplatoon`` applies them
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from subprocess import CompletedProcess
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 import safeplatoon  # noqa: F401  (applies the package's thread settings before any test runs)
 from cli_helpers import safeplatoon as run_subprocess
@@ -27,6 +29,14 @@ LAYOUTS: dict[str, dict[str, Any]] = {
 }
 
 Runner = Callable[..., CompletedProcess[str]]
+
+# Hypothesis: in CI (``CI`` set, as `.ci/run` runs) every property test draws the same examples
+# each run (``derandomize``), so a submission passes or fails on its code, not on the draw; on a
+# developer's machine the draws stay random, which is how new failing inputs are found (the CLI
+# fuzz found `sweep --episodes <huge>` starting Ray that way). A failing draw prints its blob.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 @pytest.fixture(params=list(LAYOUTS), ids=list(LAYOUTS))
