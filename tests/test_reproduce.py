@@ -13,6 +13,7 @@ from cli_helpers import assert_refused, safeplatoon
 
 METHODS = ["m1", "m2", "m3", "m4", "m5"]
 BRAKING = ["m4-braking", "m5-braking"]  # section "A braking-aware barrier" (issue 12)
+ROBUST = ["m2-robust", "m5-robust"]  # the robust-mix policies (issue 13)
 
 
 @pytest.fixture(scope="module")
@@ -145,15 +146,17 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
     work = out / "retrain"
     assert (work / "predictor.pt").is_file()
     own = hashlib.sha256((work / "predictor.pt").read_bytes()).hexdigest()
-    for m in METHODS[1:] + BRAKING:
+    for m in METHODS[1:] + BRAKING + ROBUST:
         pol = torch.load(work / m / "policy.pt", map_location="cpu", weights_only=True)
         assert pol["method"] == m
         assert pol["config"]["safety"]["cav_barrier"] == ("braking" if m in BRAKING else "paper")
+        # each trained on its own mix (the robust ones' events inside the quick episodes)
+        assert pol["config"]["train_mix"]["name"] == ("robust" if m in ROBUST else "paper")
         # trained in the staging folder that was then published as out (safeplatoon.io.staged_output)
         pfile = Path(pol["config"]["mappo"]["predictor_file"])
         assert pfile.parts[-2:] == ("retrain", "predictor.pt") and pfile.parent.parent.name.startswith(
             f".{out.name}.staging-")
-        if m != "m2":  # the layer's predictor is the one published beside the policies
+        if m not in ("m2", "m2-robust"):  # a layer's predictor is the one published beside the policies
             assert pol["predictor"]["sha256"] == own, pol["predictor"]
     assert "Retraining log" in (out / "report.md").read_text()
     assert len(json.loads((out / "claims.json").read_text())) >= 12

@@ -59,7 +59,12 @@ from .reproduce_report import report
 
 __all__ = ["BRAKING", "LEARNED", "METHODS", "RETRAINED", "reproduce_command", "retrain_all"]
 
-RETRAINED = TRAINABLE  # retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking)
+# retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking; m2/m5-robust,
+# each with its own training mix, Method.training_config)
+RETRAINED = TRAINABLE
+# [ours] --retrain --quick: the robust mix's event onsets span the first half of the quick budget's
+# 30 s episodes (the mix's default onset range, 0-30 s, is for 100 s episodes)
+QUICK_MIX_ONSET_FRACTION = 0.5
 
 
 def _train_one(cfg: Config, mcfg: Any, method: str, out: Path) -> tuple[Path, float]:
@@ -84,6 +89,9 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers
         f"{time.perf_counter() - t0:.0f} s -> {pfile.relative_to(work.parent)}"
     )
     tcfg = cfg.model_copy(update={"mappo": cfg.mappo.model_copy(update={"predictor_file": str(pfile)})})
+    if quick:  # the robust mix's events must start within the quick budget's shorter episodes
+        onset = (0.0, QUICK_MIX_ONSET_FRACTION * cfg.platoon.steps * cfg.platoon.dt)
+        tcfg = tcfg.model_copy(update={"train_mix": tcfg.train_mix.model_copy(update={"onset": onset})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
     args = [(tcfg, mcfg, m, work / m) for m in RETRAINED]
     if workers > 1:

@@ -205,10 +205,11 @@ def job_sumo(plan: Plan, setting: str) -> Any:
 
 
 def extra_controllers(plan: Plan, cfg: Config) -> dict[str, Controller]:
-    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies when shipped."""
+    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies when retrained
+    (``--retrain``) or shipped."""
     ids = [LINEAR.id, *(v.id for v in LINEAR_VARIANTS)]
-    ids += [m for m in ROBUST if shipped_policy_path(m).is_file()]
-    return {m: make_controller(m, cfg, None) for m in ids}
+    ids += [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(m).is_file()]
+    return {m: plan.controller(m, cfg) for m in ids}
 
 
 def job_extra_controllers(plan: Plan) -> dict[str, Any]:
