@@ -10,10 +10,12 @@ from safeplatoon.config import ConfigError
 from safeplatoon.distributed import TaskError, check_address, map_tasks, ray_session
 
 
-def _square_and_threads(x: int) -> tuple[int, int, str | None, int, int]:
+def _square_and_threads(x: int) -> tuple[int, int, str | None, int, int, int]:
+    import numba
     import torch
 
-    return x * x, torch.get_num_threads(), os.environ.get("NUMBA_THREADING_LAYER"), os.getpid(), os.nice(0)
+    return (x * x, torch.get_num_threads(), os.environ.get("NUMBA_THREADING_LAYER"), os.getpid(), os.nice(0),
+            numba.get_num_threads())
 
 
 def _fail_on(x: int, bad: int) -> int:
@@ -49,6 +51,7 @@ def test_map_tasks_order_threads_and_callback(session) -> None:
     assert {r[2] for r in res} == {"workqueue"}
     assert all(r[3] != os.getpid() for r in res)  # really in other processes
     assert {r[4] for r in res} == {os.nice(0)}  # at the driver's priority, not Ray's niced 15
+    assert {r[5] for r in res} == {1}  # a 1-CPU task's QP pool has 1 thread, not the machine's cores
 
 
 def test_map_tasks_failure(session) -> None:

@@ -16,7 +16,10 @@ starts, so importing this module costs nothing.
 
 Every task first applies the package's thread settings in its worker (:mod:`safeplatoon.threads`:
 one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS`` says otherwise, numba's workqueue
-layer, passive OpenMP waiting). PyTorch with two intra-op threads collapses ~10x when another
+layer, passive OpenMP waiting) and sizes the QP solver's pool to the task's CPUs
+(``num_cpus_per_task``, rounded down, at least 1) instead of the machine's cores, so that tasks
+side by side do not each start a pool as large as the machine (training sets its own count inside,
+``mappo.threads``). PyTorch with two intra-op threads collapses ~10x when another
 process shares the cores, and a Ray worker is exactly such a process. The driver's
 ``SAFEPLATOON_TORCH_THREADS`` (when set) is passed on to the workers of a local session.
 """
@@ -126,10 +129,12 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
         ray.shutdown()
 
 
-def _run_task(fn: Callable[..., R], args: tuple[Any, ...], kwargs: dict[str, Any]) -> R:
-    """Body of every task: the package's thread settings in this worker, then ``fn``."""
+def _run_task(fn: Callable[..., R], args: tuple[Any, ...], kwargs: dict[str, Any], solver_threads: int) -> R:
+    """Body of every task: the package's thread settings in this worker, the QP solver's pool sized
+    to the task's CPUs (``solver_threads``), then ``fn``."""
     threads.set_environment_defaults()
     threads.apply()
+    threads.set_solver_threads(solver_threads)
     return fn(*args, **kwargs)
 
 
@@ -186,7 +191,8 @@ def map_tasks(
                              kwargs_list=kws, on_result=on_result, return_exceptions=return_exceptions,
                              progress=progress)
     remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=0)(_run_task)
-    refs = [remote.remote(fn, tuple(a), dict(k)) for a, k in zip(args_list, kws, strict=True)]
+    solver = max(1, int(num_cpus_per_task))  # a 1-CPU task's QP pool: 1 thread, not the machine's cores
+    refs = [remote.remote(fn, tuple(a), dict(k), solver) for a, k in zip(args_list, kws, strict=True)]
     index = {r.hex(): i for i, r in enumerate(refs)}
     results: list[Any] = [None] * len(refs)
     pending = list(refs)

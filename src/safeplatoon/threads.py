@@ -17,7 +17,8 @@ torch thread, 2.3M with torch's default of two. So, on ``import safeplatoon``:
 
 Computations whose results must not depend on the machine (training, calibration) run under
 :func:`limited` with the thread count their config section records (``mappo.threads``,
-``conformal.threads``). Nothing else in the package sets thread counts.
+``conformal.threads``); a Ray task's solver pool gets the task's CPUs (:func:`set_solver_threads`).
+Nothing else in the package sets thread counts.
 """
 
 from __future__ import annotations
@@ -80,6 +81,15 @@ def limited(threads: int) -> Iterator[None]:
     finally:
         torch.set_num_threads(old_torch)
         numba.set_num_threads(old_numba)
+
+
+def set_solver_threads(n: int) -> None:
+    """Threads of the QP solver's pool (numba's thread count) from now on: ``n``, within 1 and
+    numba's maximum (a Ray task's CPUs, :mod:`safeplatoon.distributed`). Results do not depend on it
+    (each QP is solved on its own); only the time does."""
+    import numba
+
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
 
 
 def describe() -> str:
