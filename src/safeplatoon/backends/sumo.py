@@ -65,7 +65,6 @@ import copy
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from types import ModuleType
@@ -367,13 +366,6 @@ def sumo_seed(seed: int, b: int) -> int:
     return derive_seed(seed, "sumo", b) % (2**31 - 1)
 
 
-@dataclass
-class _Episode:
-    metrics: dict[str, Tensor]
-    stats: dict[str, Tensor]
-    traj: Trajectory | None
-
-
 def run(
     cfg: Config,
     controller: Controller,
@@ -411,7 +403,7 @@ def run(
     native.reset(v0=scen.initial_head_velocity())
     start = native.state
     block = getattr(controller, "block", None)
-    parts: list[_Episode] = []
+    parts: list[RunResult] = []  # one row each
     bar = progress_bar(len(envs), progress, unit="episode", leave=False) if progress is not None else None
     with SumoPlatoon(cfg) as sim:
         for b in envs:
@@ -422,12 +414,12 @@ def run(
                 bar.update()
     if bar is not None:
         bar.close()
-    return _join(parts, pc.dt, stacked=callable(block))
+    return merge_results(parts, stacked=callable(block))
 
 
 def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenario,
              params: CarFollowingParams, b: int, s0: Tensor, v0: Tensor, T: int, record: bool,
-             seed: int) -> _Episode:
+             seed: int) -> RunResult:
     """Episode ``b``: the loop of :func:`safeplatoon.rollout.run` for ``B = 1`` until ``T``
     steps or the first collision."""
     pc = cfg.platoon
@@ -480,22 +472,7 @@ def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenar
             last = rec_o[-1]
             rec_o += [last] * (T - len(rec_o))
             traj.obs_s, traj.obs_v, traj.obs_a = (torch.stack(x) for x in zip(*rec_o, strict=True))
-    return _Episode(metrics, controller.stats(), traj)
-
-
-def _join(parts: Sequence[_Episode], dt: float, *, stacked: bool = False) -> RunResult:
-    metrics = {k: torch.cat([p.metrics[k] for p in parts]) for k in parts[0].metrics}
-    if stacked:  # as StackedController.stats: every counter of any block, float64, zeros elsewhere
-        keys = sorted({k for p in parts for k in p.stats})
-        zero = torch.zeros(1, dtype=torch.float64)
-        stats = {k: torch.cat([p.stats[k].to(torch.float64) if k in p.stats else zero for p in parts])
-                 for k in keys}
-    else:
-        stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
-    traj = None
-    if parts[0].traj is not None:
-        traj = _cat_traj([p.traj for p in parts if p.traj is not None], dt)
-    return RunResult(metrics, stats, traj)
+    return RunResult(metrics, controller.stats(), traj)
 
 
 def _cat_traj(trs: Sequence[Trajectory], dt: float) -> Trajectory:
@@ -510,17 +487,22 @@ def _cat_traj(trs: Sequence[Trajectory], dt: float) -> Trajectory:
     return out
 
 
-def merge_results(parts: Sequence[RunResult]) -> RunResult:
-    """Join the results of batch parts run separately (e.g. in other processes) along the batch,
-    in the given order: ``merge_results([run(envs=[0, 1]), run(envs=[2])])`` equals ``run()``."""
+def merge_results(parts: Sequence[RunResult], *, stacked: bool | None = None) -> RunResult:
+    """Join the results of batch parts run separately (e.g. in other processes, or the episodes of
+    :func:`run`) along the batch, in the given order: ``merge_results([run(envs=[0, 1]),
+    run(envs=[2])])`` equals ``run()``. ``stacked``: join the controller counters as
+    :class:`~safeplatoon.evaluation.stacked.StackedController` does (every counter of any part,
+    float64, zeros where a part has none); ``None``: so when the parts' counters differ."""
     if not parts:
         raise ValueError("merge_results needs at least one part")
     metrics = {k: torch.cat([p.metrics[k] for p in parts]) for k in parts[0].metrics}
     keys = sorted({k for p in parts for k in p.stats})
     rows = [len(next(iter(p.metrics.values()))) for p in parts]
-    if all(set(p.stats) == set(keys) for p in parts):
+    if stacked is None:
+        stacked = not all(set(p.stats) == set(keys) for p in parts)
+    if not stacked:
         stats = {k: torch.cat([p.stats[k] for p in parts]) for k in parts[0].stats}
-    else:  # parts of a stacked run holding different blocks: joined as the stacked controller does
+    else:  # parts of a stacked run (holding different blocks): joined as the stacked controller does
         f64 = torch.float64
         stats = {k: torch.cat([p.stats[k].to(f64) if k in p.stats else torch.zeros(n, dtype=f64)
                                for p, n in zip(parts, rows, strict=True)]) for k in keys}
