@@ -75,7 +75,7 @@ def limited(threads: int) -> Iterator[None]:
     check()
     old_torch, old_numba = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(threads)
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    set_solver_threads(threads)
     try:
         yield
     finally:

@@ -41,11 +41,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..config import Config
+from ..config import Config, MAPPOConfig
 from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..controllers import CarFollowingController
-from ..distributed import TaskError, map_tasks, ray_session
 from ..evaluation.braking import braking_finish
 from ..evaluation.claims import Evidence, check_claims
 from ..evaluation.sumo_drivers import QUICK_EVAL, SETTINGS, SumoEvalConfig, sumo_markdown, sumo_section
@@ -54,7 +53,7 @@ from ..marl.mappo import TrainingDivergedError, train
 from ..methods import REGISTRY, TRAINABLE, get_method
 from .exits import EXIT_DIVERGED, CommandError
 from .reproduce_extra import extra_finish
-from .reproduce_jobs import BRAKING, LEARNED, METHODS, SCENARIOS, Plan, default_workers, run_jobs
+from .reproduce_jobs import BRAKING, LEARNED, METHODS, SCENARIOS, Plan, default_workers, run_jobs, run_local
 from .reproduce_report import report
 
 __all__ = ["BRAKING", "LEARNED", "METHODS", "RETRAINED", "reproduce_command", "retrain_all"]
@@ -67,18 +66,16 @@ RETRAINED = TRAINABLE
 QUICK_MIX_ONSET_FRACTION = 0.5
 
 
-def _train_one(cfg: Config, mcfg: Any, method: str, out: Path) -> tuple[Path, float]:
-    """One retraining (seed 0) into ``out``: the policy file and the seconds it took."""
-    t0 = time.perf_counter()
-    path = train(get_method(method).training_config(cfg), mcfg, method, 0, out, progress=False)
-    return path, time.perf_counter() - t0
+def _train_one(cfg: Config, mcfg: MAPPOConfig, method: str, out: Path) -> Path:
+    """One retraining (seed 0) into ``out``, with the method's barrier and mix: its policy file."""
+    return train(get_method(method).training_config(cfg), mcfg, method, 0, out, progress=False)
 
 
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers: int = 1) -> dict[str, Path]:
     """Retrain from scratch: the conformal predictor (CAVs driven by M1, the shipped recipe), then
-    every trainable method of the registry (:data:`RETRAINED`: M2-M5, M4/M5-braking) with it (seed 0;
-    the paper's 450 episodes, or a tiny budget with ``quick``), ``workers`` trainings at a time (Ray
-    tasks when above 1)."""
+    every trainable method of the registry (:data:`RETRAINED`: M2-M5, M4/M5-braking, M2/M5-robust)
+    with it (seed 0; the paper's 450 episodes, or a tiny budget with ``quick``), ``workers``
+    trainings at a time (:func:`~.reproduce_jobs.run_local`)."""
     t0 = time.perf_counter()
     ccfg = cfg.conformal.model_validate({**cfg.conformal.model_dump(), **QUICK}) if quick else cfg.conformal
     res = fit_predictor(cfg, CarFollowingController(cfg.platoon), ccfg)
@@ -93,17 +90,9 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers
         onset = (0.0, QUICK_MIX_ONSET_FRACTION * cfg.platoon.steps * cfg.platoon.dt)
         tcfg = tcfg.model_copy(update={"train_mix": tcfg.train_mix.model_copy(update={"onset": onset})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
-    args = [(tcfg, mcfg, m, work / m) for m in RETRAINED]
-    if workers > 1:
-        try:
-            with ray_session(num_cpus=min(workers, len(args))):
-                done = map_tasks(_train_one, args, desc="retrain")
-        except TaskError as exc:
-            raise exc.cause from None
-    else:
-        done = [_train_one(*a) for a in args]
+    done = run_local([(_train_one, (tcfg, mcfg, m, work / m)) for m in RETRAINED], workers, "retrain")
     paths = {}
-    for m, (path, seconds) in zip(RETRAINED, done, strict=True):  # type: ignore[misc]
+    for m, (path, seconds) in zip(RETRAINED, done, strict=True):
         paths[m] = path
         rel = path.relative_to(work.parent)
         log.append(f"{m}: {mcfg.episodes} episodes, seed 0, {seconds:.0f} s -> {rel}")

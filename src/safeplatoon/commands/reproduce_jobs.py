@@ -204,11 +204,14 @@ def job_sumo(plan: Plan, setting: str) -> Any:
     return sumo_setting_or_none(build_config(), ev, setting)
 
 
+def _robust_ids(plan: Plan) -> list[str]:
+    """The robust-mix policies there are: retrained (``--retrain``) or shipped."""
+    return [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(m).is_file()]
+
+
 def extra_controllers(plan: Plan, cfg: Config) -> dict[str, Controller]:
-    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies when retrained
-    (``--retrain``) or shipped."""
-    ids = [LINEAR.id, *(v.id for v in LINEAR_VARIANTS)]
-    ids += [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(m).is_file()]
+    """The CTH-ACC baseline alone and behind each layer; the robust-mix policies there are."""
+    ids = [LINEAR.id, *(v.id for v in LINEAR_VARIANTS), *_robust_ids(plan)]
     return {m: plan.controller(m, cfg) for m in ids}
 
 
@@ -233,9 +236,9 @@ def job_robust(plan: Plan) -> dict[str, Any]:
     """The robust-mix table: M1, the CTH-ACC baseline, M2, M5 and their robust-mix versions on the
     unseen training-disturbance episodes and on the sines of :data:`OUTSIDE_SINES`."""
     cfg = plan.config()
-    rows, extra = plan.benchmark_rows(cfg), extra_controllers(plan, cfg)
-    names = ["m1", LINEAR.id, "m2", "m5", *[m for m in ROBUST if m in extra]]
-    ctrls = {n: rows[n] if n in rows else extra[n] for n in names}
+    rows = plan.row_ids()  # M1, M2, M5 as their rows (--cav-barrier); only the controllers used
+    names = ["m1", LINEAR.id, "m2", "m5", *_robust_ids(plan)]
+    ctrls = {n: plan.controller(rows.get(n, n), cfg) for n in names}
     seeds = range(1001, 1003) if plan.quick else range(1001, 1011)
     unseen = unseen_training_many(cfg, ctrls, seeds=seeds)
     sines = sine_grid_many(cfg, ctrls, *OUTSIDE_SINES)
@@ -294,10 +297,10 @@ JOB_SECONDS: dict[str, float] = {
 }
 
 
-def _run_one(fn: Callable[..., Any], plan: Plan, args: tuple[Any, ...]) -> tuple[Any, float]:
-    """Body of a job wherever it runs: its result and its seconds."""
+def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+    """``fn(*args)`` and its seconds, wherever it runs."""
     t0 = time.perf_counter()
-    res = fn(plan, *args)
+    res = fn(*args)
     return res, round(time.perf_counter() - t0, 2)
 
 
@@ -306,24 +309,34 @@ def default_workers() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-def run_jobs(plan: Plan, workers: int, todo: list[Job] | None = None) -> dict[str, tuple[Any, float]]:
-    """``{job name: (result, seconds)}`` of every job: with ``workers > 1`` each one a Ray task on a
-    local Ray of ``min(workers, jobs)`` CPUs, otherwise in this process, in order."""
-    todo = jobs() if todo is None else todo
-    if workers <= 1 or len(todo) <= 1:
-        out = {}
-        bar = progress_bar(len(todo), "reproduce", unit="job")
+def run_local(calls: list[tuple[Callable[..., Any], tuple[Any, ...]]], workers: int,
+              desc: str) -> list[tuple[Any, float]]:
+    """``[(fn(*args), seconds) for fn, args in calls]``: with ``workers > 1`` each call a Ray task
+    on a local Ray of ``min(workers, calls)`` CPUs, otherwise in this process, in order (a bar
+    ``desc`` over the calls). A call's own error is raised as itself (one line for a
+    :class:`~safeplatoon.config.ConfigError`), not in Ray's wrapper. Serves :func:`run_jobs` and
+    the trainings of ``reproduce --retrain``."""
+    if workers <= 1 or len(calls) <= 1:
+        out = []
+        bar = progress_bar(len(calls), desc, unit="task")
         try:
-            for j in todo:
-                out[j.name] = _run_one(j.fn, plan, j.args)
-                bar.set_postfix_str(f"{j.name} done", refresh=False)
+            for fn, args in calls:
+                out.append(_timed(fn, *args))
                 bar.update()
         finally:
             bar.close()
         return out
     try:
-        with ray_session(num_cpus=min(workers, len(todo))):
-            res = map_tasks(_run_one, [(j.fn, plan, j.args) for j in todo], desc="reproduce")
-    except TaskError as exc:  # the job's own error (one line for a ConfigError), not Ray's wrapper
+        with ray_session(num_cpus=min(workers, len(calls))):
+            res = map_tasks(_timed, [(fn, *args) for fn, args in calls], desc=desc)
+    except TaskError as exc:
         raise exc.cause from None
-    return {j.name: r for j, r in zip(todo, res, strict=True)}  # type: ignore[misc]
+    return res  # type: ignore[return-value]
+
+
+def run_jobs(plan: Plan, workers: int, todo: list[Job] | None = None) -> dict[str, tuple[Any, float]]:
+    """``{job name: (result, seconds)}`` of every job (:func:`run_local`: Ray tasks with
+    ``workers > 1``, otherwise in this process, in order)."""
+    todo = jobs() if todo is None else todo
+    res = run_local([(j.fn, (plan, *j.args)) for j in todo], workers, "reproduce")
+    return {j.name: r for j, r in zip(todo, res, strict=True)}

@@ -251,19 +251,19 @@ def sumo_markdown(section: SumoSection | None, native1: dict[str, CaseMetrics],
     return [*L, ""]
 
 
-def sumo_section_or_none(cfg: Config, ev: SumoEvalConfig) -> SumoSection | None:
-    """:func:`under_sumo_drivers`, or ``None`` when libsumo is not installed (the report's note)."""
+def _libsumo_installed() -> bool:
     try:
         import_libsumo()
     except SumoUnavailable:
-        return None
-    return under_sumo_drivers(cfg, ev)
+        return False
+    return True
+
+
+def sumo_section_or_none(cfg: Config, ev: SumoEvalConfig) -> SumoSection | None:
+    """:func:`under_sumo_drivers`, or ``None`` when libsumo is not installed (the report's note)."""
+    return under_sumo_drivers(cfg, ev) if _libsumo_installed() else None
 
 
 def sumo_setting_or_none(cfg: Config, ev: SumoEvalConfig, setting: str) -> dict[str, Any] | None:
     """:func:`sumo_setting`, or ``None`` when libsumo is not installed."""
-    try:
-        import_libsumo()
-    except SumoUnavailable:
-        return None
-    return sumo_setting(cfg, ev, setting)
+    return sumo_setting(cfg, ev, setting) if _libsumo_installed() else None
