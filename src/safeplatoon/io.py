@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import hashlib
 import io
 import json
 import math
@@ -41,6 +42,7 @@ import shutil
 import sys
 import tempfile
 import threading
+import zipfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -194,17 +196,88 @@ def save_torch_file(path: str | Path, obj: Any) -> None:
     write_bytes(path, torch_bytes(obj))
 
 
+# Written last into a run folder by ``train`` (:func:`safeplatoon.marl.mappo.train`): the run
+# finished; it records ``<stem>_sha256`` of the run's torch files (``policy_sha256``, ``checkpoint_sha256``).
+RUN_COMPLETE = "complete.json"
+
+
+def _recorded_sha256(p: Path) -> str | None:
+    """The sha256 that a completion record :data:`RUN_COMPLETE` beside ``p`` records for it
+    (key ``<stem>_sha256``), or ``None``: no record, none for this file, or a record that is not
+    a JSON object (then the per-record CRC-32 check of :func:`load_torch_file` still applies)."""
+    rec = p.parent / RUN_COMPLETE
+    if not rec.is_file():
+        return None
+    try:
+        data = json.loads(rec.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    want = data.get(f"{p.stem}_sha256") if isinstance(data, dict) else None
+    return want if isinstance(want, str) else None
+
+
+def _damaged_record(data: bytes) -> str | None:
+    """Name of the first record of the zip archive ``data`` (the container of every file
+    ``torch.save`` writes) whose stored bytes fail the CRC-32 the archive records for them (or
+    whose local header contradicts the central directory); ``None`` if every record is intact.
+    Raises :class:`zipfile.BadZipFile` (or another error) for data that is not a zip archive."""
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        for info in zf.infolist():
+            try:
+                with zf.open(info) as fh:  # reading to the end checks the record's CRC-32
+                    while fh.read(1 << 20):
+                        pass
+            except zipfile.BadZipFile:
+                return info.filename
+    return None
+
+
 def load_torch_file(path: str | Path, field: str = "checkpoint") -> Any:
-    """``torch.load(..., weights_only=True)`` of a safeplatoon file, refusing a missing, unreadable
-    or non-finite one (NaN / inf in any tensor) with one :class:`~safeplatoon.config.ConfigError`
-    line naming ``field``, the file and, for a non-finite tensor, its key."""
+    """``torch.load(..., weights_only=True)`` of a safeplatoon file, refusing a missing, unreadable,
+    damaged or non-finite one (NaN / inf in any tensor) with one :class:`~safeplatoon.config.ConfigError`
+    line naming ``field``, the file and, for a damaged record or a non-finite tensor, its name.
+
+    Damage is checked before anything is unpickled, on the very bytes that are then loaded (read
+    once): ``torch.load`` itself ignores the checksums its zip container stores, so a flipped byte
+    inside a weight tensor would load silently. Two checks:
+
+    - every file: the CRC-32 the zip container records for each of its records (weights, pickle,
+      headers' names), verified with :mod:`zipfile`. It needs nothing beside the file, so it covers
+      the shipped policies and predictors (their bytes unchanged), the files ``calibrate`` writes
+      and any copied file; CRC-32 detects every error burst up to 32 bits, so every flipped byte.
+    - a file of a finished ``train`` run (a :data:`RUN_COMPLETE` beside it recording its sha256):
+      also that sha256, over the whole file (zip headers included). A digest recorded elsewhere
+      (a manifest of the shipped files) was not chosen: it would have to be kept in step with
+      every change of those files, and CRC-32 already catches accidental damage; neither check
+      is meant to stop a deliberate forgery.
+    """
     import torch
 
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"field '{field}': file {str(p)!r} does not exist")
     try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"field '{field}': {str(p)!r} cannot be read ({_reason(exc)})") from None
+    want = _recorded_sha256(p)
+    if want is not None and hashlib.sha256(raw).hexdigest() != want:
+        raise ConfigError(
+            f"field '{field}': {str(p)!r} is damaged: its sha256 differs from the one "
+            f"{str(p.parent / RUN_COMPLETE)!r} records"
+        )
+    try:
+        bad_record = _damaged_record(raw)
+    except Exception as exc:  # not a zip archive at all (truncated, junk, another format)
+        raise ConfigError(
+            f"field '{field}': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"
+        ) from None
+    if bad_record is not None:
+        raise ConfigError(
+            f"field '{field}': {str(p)!r} is damaged: record {bad_record!r} fails its CRC-32 check"
+        )
+    try:
+        data = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt files
         raise ConfigError(
             f"field '{field}': {str(p)!r} is not a readable checkpoint ({type(exc).__name__})"

@@ -68,7 +68,7 @@ from torch import Tensor
 
 from ..config import Config, ConfigError
 from ..env import PlatoonVecEnv
-from ..io import check_output_folder, find_nonfinite, write_json
+from ..io import RUN_COMPLETE, check_output_folder, find_nonfinite, write_json
 from ..prediction import Prediction
 from ..progress import progress_bar
 from ..seeding import torch_generator
@@ -93,8 +93,7 @@ LOG_COLUMNS: tuple[str, ...] = (
 )
 # Wall-clock columns: in log.csv, never in a checkpoint (the checkpoint bytes stay deterministic).
 TIMING_COLUMNS: tuple[str, ...] = ("env_steps_per_s", "wall_s")
-# Written last into a run folder by :func:`train`: the run finished.
-RUN_COMPLETE = "complete.json"
+# RUN_COMPLETE (safeplatoon.io): written last into a run folder by :func:`train`: the run finished.
 RUN_FORMAT = "safeplatoon.run/1"
 # What a run writes into its folder besides checkpoint.pt and the marker.
 _RUN_LEFTOVERS = ("log.csv", "tb", "policy.pt")
