@@ -15,7 +15,7 @@ from scipy import stats
 from cli_helpers import assert_refused, safeplatoon
 from safeplatoon.config import ConfigError, build_config
 from safeplatoon.controllers import CarFollowingController
-from safeplatoon.drivers import V2VConfig
+from safeplatoon.drivers import NOISE_STD_S_MAX, NOISE_STD_V_MAX, V2VConfig
 from safeplatoon.env import PlatoonVecEnv, global_state
 from safeplatoon.observation import ObservationFilter, make_observation_filter
 from safeplatoon.rollout import run
@@ -23,7 +23,7 @@ from safeplatoon.simulator import PlatoonState
 from safeplatoon.view import CAVView, Layout, make_view
 
 D = torch.float64
-V2V_KEYS = {"v2v_delayed_steps", "v2v_dropped", "v2v_noisy"}
+V2V_KEYS = {"v2v_delayed_steps", "v2v_dropped", "v2v_noisy", "v2v_clamped"}
 
 
 def _random_states(T: int, B: int, n: int, seed: int = 0) -> list[PlatoonState]:
@@ -223,6 +223,9 @@ def test_env_policy_input_and_view_are_observed_critic_is_truth() -> None:
         ({"loss_prob": float("nan")}, "v2v.loss_prob"),
         ({"noise_std_s": -1.0}, "v2v.noise_std_s"),
         ({"noise_std_v": float("inf")}, "v2v.noise_std_v"),
+        ({"noise_std_s": 20.5}, "v2v.noise_std_s"),
+        ({"noise_std_v": 15.5}, "v2v.noise_std_v"),
+        ({"noise_std_v": 1e308}, "v2v.noise_std_v"),
         ({"jitter": 1}, "v2v.jitter"),
     ],
 )
@@ -260,3 +263,125 @@ def test_env_extra_state_resumes_drivers_and_filter_exactly() -> None:
         ea, eb = a.step(u), b.step(u)
         assert torch.equal(ea.obs, eb.obs) and torch.equal(ea.state, eb.state)
     assert torch.equal(a.sim.params["alpha"], b.sim.params["alpha"])
+
+
+# ------------------------------------------------------------- impossible observations
+@settings(max_examples=40, deadline=None)
+@given(
+    delay=st.integers(0, 50), loss=st.floats(0.0, 0.99), std_s=st.floats(0.0, NOISE_STD_S_MAX),
+    std_v=st.floats(0.0, NOISE_STD_V_MAX), seed=st.integers(0, 2**32 - 1),
+)
+def test_observed_velocities_are_never_negative(
+    delay: int, loss: float, std_s: float, std_v: float, seed: int
+) -> None:
+    """Whatever the valid settings, a velocity reading is finite and >= 0 (a noisy reading below 0
+    is read as 0 and counted); without velocity noise every reading is a true (past) value."""
+    B, n, T = 6, 4, 12
+    states = _random_states(T, B, n, seed=seed % 1000)
+    for st_ in states[::3]:
+        st_.v[:, ::2] = 0.0  # stopped vehicles: noise takes their readings below 0 half the time
+    f = ObservationFilter(V2VConfig(delay_steps=delay, loss_prob=loss, noise_std_s=std_s, noise_std_v=std_v),
+                          B, n, seed=seed)
+    f.reset(states[0])
+    for k in range(1, T):
+        ob = f.observe(states[k])
+        assert bool(torch.isfinite(ob.s).all() and torch.isfinite(ob.v).all())
+        assert bool((ob.v >= 0).all())
+        if std_v == 0:
+            true_v = torch.stack([s.v for s in states[: k + 1]])
+            assert bool((ob.v[None] == true_v).any(0).all())
+    clamped = f.counts()["v2v_clamped"]
+    assert bool((clamped >= 0).all())
+    if std_v == 0:
+        assert int(clamped.sum()) == 0
+
+
+def test_negative_velocity_readings_are_read_as_zero_and_counted() -> None:
+    """One received, noised packet per vehicle: the reading is ``max(0, v + noise)`` with the
+    filter's own draws, and the counter holds exactly the readings that were below 0."""
+    B, n, std = 50, 5, 2.0
+    truth = _random_states(1, B, n, seed=9)[0]
+    truth.v[:, 1::2] = 0.0
+    f = ObservationFilter(V2VConfig(noise_std_v=std), B, n, seed=4)
+    f.reset(truth)
+    g = torch.Generator().manual_seed(f.generator.initial_seed())
+    ob = f.observe(PlatoonState(truth.s, truth.v, truth.a, 1))
+    noisy = truth.v + std * torch.randn((B, n + 1), generator=g, dtype=D)
+    assert torch.equal(ob.v, noisy.clamp_min(0.0))
+    assert torch.equal(f.counts()["v2v_clamped"], (noisy < 0).sum(dim=1))
+    assert int((noisy < 0).sum()) > B  # the stopped vehicles' readings did go below 0
+    assert torch.equal(ob.s, truth.s)  # no spacing noise configured
+
+
+# every v2v setting alone and all together, at their documented maxima and at realistic values
+_V2V_SETTINGS = [
+    {"delay_steps": 50}, {"loss_prob": 0.99}, {"noise_std_s": NOISE_STD_S_MAX}, {"noise_std_v": 0.5},
+    {"noise_std_v": NOISE_STD_V_MAX},
+    {"delay_steps": 5, "loss_prob": 0.3, "noise_std_s": 1.0, "noise_std_v": 0.5},
+    {"delay_steps": 50, "loss_prob": 0.99, "noise_std_s": NOISE_STD_S_MAX, "noise_std_v": NOISE_STD_V_MAX},
+]
+
+
+class _Recording:
+    """A controller that records what the wrapped one outputs."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner, self.outputs = inner, []
+        self.name = getattr(inner, "name", "recording")
+
+    def reset(self, batch_size: int) -> None:
+        self.inner.reset(batch_size)  # type: ignore[attr-defined]
+
+    def act(self, view: CAVView) -> torch.Tensor:
+        u = self.inner.act(view)  # type: ignore[attr-defined]
+        self.outputs.append(u.detach().clone())
+        return u
+
+    def stats(self) -> dict[str, torch.Tensor]:
+        return self.inner.stats()  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("barrier", ["paper", "braking"])
+@pytest.mark.parametrize("v2v", _V2V_SETTINGS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()))
+def test_layered_controllers_cope_with_every_v2v_setting(v2v: dict[str, float], barrier: str) -> None:
+    """M5 behind its layer (``m5-braking`` with the braking barrier) on episodes where the head
+    brakes to a standstill: nothing raises and every action the layer outputs is finite and
+    within the actuator bounds."""
+    from safeplatoon.evaluation.controllers import make_controller
+
+    cfg = build_config({"v2v": v2v, "safety": {"cav_barrier": barrier}, "platoon": {"steps": 60},
+                        "scenario": {"name": "brake", "magnitude": 5.0, "duration": 6.0, "start": 1.0}})
+    ctrl = _Recording(make_controller("m5", cfg))
+    res = run(cfg, ctrl, batch_size=4, steps=60, seed=2, record=True)
+    u = torch.stack(ctrl.outputs)
+    assert u.shape == (60, 4, len(cfg.platoon.cavs)) and bool(torch.isfinite(u).all())
+    assert bool((u >= cfg.platoon.a_min - 1e-9).all() and (u <= cfg.platoon.a_max + 1e-9).all())
+    assert V2V_KEYS <= set(res.metrics)
+    tr = res.trajectory
+    assert tr is not None and tr.obs_v is not None and bool((tr.obs_v >= 0).all())
+    if v2v.get("noise_std_v", 0) > 0 and v2v.get("delay_steps", 0) < 50:
+        assert bool((res.metrics["v2v_clamped"] > 0).all())  # negative readings did occur
+    for k in ("collision", "min_h", "aave", "avg_time_headway"):
+        assert bool(torch.isfinite(res.metrics[k].double()).all()), k
+
+
+def test_cli_stress_braking_barrier_with_velocity_noise_completes(tmp_path: Path) -> None:
+    """``stress --controllers m5-braking`` with ``v2v.noise_std_v: 0.5`` on episodes where the
+    platoon comes to a standstill (so noisy velocity readings go below 0): exit 0, results."""
+    cfgf = tmp_path / "c.yaml"
+    cfgf.write_text(
+        "stress:\n  scenario: brake\n  steps: 60\n  bootstrap: 100\n  onset: [1.0, 1.0]\n"
+        "  brake_magnitude: [5.0, 5.0]\n  brake_duration: [6.0, 6.0]\n  brake_vehicles: [0]\n"
+        "v2v:\n  noise_std_v: 0.5\n"
+    )
+    out = tmp_path / "out"
+    res = safeplatoon("stress", "--controllers", "m5-braking", "--episodes", "3", "--config", str(cfgf),
+                      "--out", str(out))
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr
+    import json
+
+    got = json.loads((out / "stress.json").read_text())["m5-braking"]
+    assert got["episodes"] == 3
+    rows = (out / "stress.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3, rows

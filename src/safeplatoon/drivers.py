@@ -172,17 +172,26 @@ class DriversConfig(_Section):
         return self.population in ("heterogeneous", "mixed", "holdout")
 
 
+NOISE_STD_S_MAX = 20.0  # m: v2v.noise_std_s at most the paper's s* (V2VConfig)
+NOISE_STD_V_MAX = 15.0  # m/s: v2v.noise_std_v at most the paper's v* (V2VConfig)
+
+
 class V2VConfig(_Section):
     """Section ``v2v``: imperfections of what the CAVs observe (policy input and the safety
     layer's state), never of the simulator's truth. All off by default [ours]: then no filter is
     built and every run is bit-for-bit as before. Applied per observed vehicle ``0..n`` (the
     packet of vehicle ``i``: ``s_i``, ``v_i`` and its last acceleration ``a_i``), in the order
-    delay -> sensor noise -> packet loss (see :class:`safeplatoon.observation.ObservationFilter`)."""
+    delay -> sensor noise (a velocity reading below 0 is read as 0) -> packet loss (see
+    :class:`safeplatoon.observation.ObservationFilter`)."""
 
     delay_steps: int = Field(0, ge=0, le=50)  # [ours] observation delay k (steps of platoon.dt)
     loss_prob: float = Field(0.0, ge=0.0, lt=1.0)  # [ours] packet loss p per (env, vehicle, step)
-    noise_std_s: float = Field(0.0, ge=0.0)  # [ours] Gaussian sensor noise on s (m)
-    noise_std_v: float = Field(0.0, ge=0.0)  # [ours] Gaussian sensor noise on v (m/s)
+    # [ours] Gaussian sensor noise on s (m) and v (m/s), at most the paper's equilibrium spacing
+    # s* = 20 m and velocity v* = 15 m/s (Sec. IV-A): a larger error std leaves a reading no
+    # information, the braking barrier's worst-case continuation grows with the readings (past
+    # its horizon near 1e4 m/s) and near 1e308 they overflow to inf. A noisy v below 0 reads as 0.
+    noise_std_s: float = Field(0.0, ge=0.0, le=NOISE_STD_S_MAX)
+    noise_std_v: float = Field(0.0, ge=0.0, le=NOISE_STD_V_MAX)
 
     @property
     def active(self) -> bool:

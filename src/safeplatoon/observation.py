@@ -20,6 +20,14 @@ Model (decisions)
   episode's initial state (the ring buffer starts full of it). Sensor noise ``N(0, std^2)`` is
   added to ``s`` and ``v`` of every packet (``a`` is not noised). A lost packet (probability
   ``p``) leaves the receiver with the last received values, noise included, exactly.
+- Physically impossible readings: no vehicle moves backwards (the simulator floors every velocity
+  at 0), so a noisy velocity reading below 0 is read as 0, the nearest possible value, before
+  the loss step; every consumer of the view (policy input, predictors, safety layer) gets
+  velocities ``>= 0``, which the braking barrier's worst-case continuation needs. This is the
+  one place observations are made plausible: the barriers keep refusing a negative velocity (the
+  simulator's truth never has one). A noisy spacing below 0 is left as it is: a spacing at or
+  below 0 is a collision, which does happen. Delay and loss only repeat true values, so without
+  velocity noise nothing is clamped and the readings are exactly the truth's.
 - At a reset (episode start) the observed state is the true initial state, noise-free and
   received: the picture is correct when an episode starts.
 - Random numbers come from the filter's own generator (seed ``derive_seed(seed, "v2v")``); the
@@ -27,7 +35,8 @@ Model (decisions)
 
 Counters (per environment, over every observation the filter produced since it was built):
 ``v2v_delayed_steps`` observations delayed (``d > 0``), ``v2v_dropped`` lost packets,
-``v2v_noisy`` received packets carrying sensor noise.
+``v2v_noisy`` received packets carrying sensor noise, ``v2v_clamped`` received velocity readings
+that the noise took below 0 (read as 0).
 """
 
 from __future__ import annotations
@@ -67,6 +76,7 @@ class ObservationFilter:
         self.delayed_steps = torch.zeros(batch, dtype=torch.long)
         self.dropped = torch.zeros(batch, dtype=torch.long)
         self.noisy = torch.zeros(batch, dtype=torch.long)
+        self.clamped = torch.zeros(batch, dtype=torch.long)
 
     def reset(self, state: PlatoonState, mask: Tensor | None = None) -> PlatoonState:
         """Start new episodes (all, or where ``mask (B,)`` is True) from ``state``: the buffer is
@@ -106,8 +116,11 @@ class ObservationFilter:
         noised = cfg.noise_std_s > 0 or cfg.noise_std_v > 0
         if cfg.noise_std_s > 0:
             s = s + cfg.noise_std_s * self._draw(torch.randn, s.shape[1])
+        below = None
         if cfg.noise_std_v > 0:
             v = v + cfg.noise_std_v * self._draw(torch.randn, v.shape[1])
+            below = v < 0  # impossible: no vehicle moves backwards (module docstring)
+            v = torch.where(below, torch.zeros_like(v), v)
         ob = self.observed
         if cfg.loss_prob > 0:
             u = self._draw(torch.rand, self.n + 1)
@@ -118,8 +131,12 @@ class ObservationFilter:
             a = torch.where(got, a, ob.a)
             if noised:
                 self.noisy += got.sum(dim=1)
+            if below is not None:
+                below = below & got
         elif noised:
             self.noisy += self.n + 1
+        if below is not None:
+            self.clamped += below.sum(dim=1)
         self.observed = PlatoonState(s, v, a, state.k)
         return self.observed
 
@@ -134,6 +151,7 @@ class ObservationFilter:
             "v2v_delayed_steps": self.delayed_steps.clone(),
             "v2v_dropped": self.dropped.clone(),
             "v2v_noisy": self.noisy.clone(),
+            "v2v_clamped": self.clamped.clone(),
         }
 
     def state_dict(self) -> dict[str, object]:
@@ -156,6 +174,8 @@ class ObservationFilter:
         self.delayed_steps = c["v2v_delayed_steps"]  # type: ignore[index]
         self.dropped = c["v2v_dropped"]  # type: ignore[index]
         self.noisy = c["v2v_noisy"]  # type: ignore[index]
+        # (a state saved before the counter existed: none counted yet)
+        self.clamped = c.get("v2v_clamped", torch.zeros_like(self.noisy))  # type: ignore[attr-defined]
 
 
 def make_observation_filter(

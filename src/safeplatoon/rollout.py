@@ -6,8 +6,9 @@ evaluation; everything inside a step is batched over environments and vehicles.
 It builds the simulator with ``cfg.drivers`` (driver population, drawn afresh for the run by
 the simulator's reset; :mod:`safeplatoon.population`) and, when ``cfg.v2v`` is on, puts an
 :class:`~safeplatoon.observation.ObservationFilter` between the true state and the CAVs' view;
-its counters then join the metrics (``v2v_delayed_steps``, ``v2v_dropped``, ``v2v_noisy``: only
-present when the filter is, so that default runs report exactly the same keys as before).
+its counters then join the metrics (``v2v_delayed_steps``, ``v2v_dropped``, ``v2v_noisy``,
+``v2v_clamped``: only present when the filter is, so that default runs report exactly the same
+keys as before).
 """
 
 from __future__ import annotations
