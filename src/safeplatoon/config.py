@@ -485,6 +485,37 @@ def format_validation_error(err: ValidationError, prefix: str = "") -> str:
     return f"field '{loc}': {msg}" if loc else msg
 
 
+def _duplicate_key(node: yaml.Node | None, where: str = "", seen: set[int] | None = None) -> str | None:
+    """The dotted place (and line) of the first key that a YAML mapping of the composed document
+    ``node`` holds twice, at any depth; ``None`` if there is none. Plain PyYAML keeps the last
+    one silently (TOML parsers refuse it already). A merge key (``<<:``) is no duplicate: the keys
+    it brings in are overridden by the mapping's own, as YAML says."""
+    seen = set() if seen is None else seen
+    if node is None or id(node) in seen:  # an alias: its node was checked where it was defined
+        return None
+    seen.add(id(node))
+    if isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            found = _duplicate_key(item, f"{where}[{i}]", seen)
+            if found:
+                return found
+    elif isinstance(node, yaml.MappingNode):
+        keys: set[tuple[str, str]] = set()  # (tag, text): 1 and "1" are two keys
+        for key, value in node.value:
+            if key.tag == "tag:yaml.org,2002:merge":
+                continue
+            name = str(key.value) if isinstance(key, yaml.ScalarNode) else None
+            here = f"{where}.{name}" if where else str(name)
+            if name is not None:
+                if (key.tag, name) in keys:
+                    return f"{here!r} (line {key.start_mark.line + 1})"
+                keys.add((key.tag, name))
+            found = _duplicate_key(value, here, seen)
+            if found:
+                return found
+    return None
+
+
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) config file into a dict."""
     p = Path(path)
@@ -495,6 +526,11 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         if p.suffix.lower() == ".toml":
             data = tomllib.loads(text)
         elif p.suffix.lower() in (".yaml", ".yml"):
+            dup = _duplicate_key(yaml.compose(text, Loader=yaml.SafeLoader))
+            if dup is not None:
+                raise ConfigError(
+                    f"field 'config': {str(p)!r} gives the key {dup} twice; allowed: each key once"
+                )
             data = yaml.safe_load(text)
         else:
             raise ConfigError(
@@ -553,17 +589,30 @@ def resolve_config(config_file: str | Path | None, **flags: Any) -> Config:
     return load_config(config_file, over)
 
 
+def split_list(text: str, field: str, allowed: str) -> list[str]:
+    """The items of a comma-separated flag value (``--cavs``, ``--controllers``, ``--methods``),
+    each without the spaces around it: the one parser of such lists. An empty list (``""``,
+    ``","``) or an empty item (``m5,``, ``2,,4``) is one :class:`ConfigError` line naming ``field``
+    and ``allowed``."""
+    items = [x.strip() for x in text.split(",")]
+    if not any(items):
+        raise ConfigError(f"field '{field}': got {text!r}, an empty list; allowed: {allowed}")
+    if "" in items:
+        k = items.index("") + 1
+        raise ConfigError(
+            f"field '{field}': got {text!r}, item {k} of {len(items)} is empty; allowed: {allowed}"
+        )
+    return items
+
+
 def parse_cavs(text: str) -> list[int]:
     """``"2,4"`` -> ``[2, 4]`` (the ``--cavs`` flag); the positions are checked by :class:`PlatoonConfig`."""
+    allowed = "comma-separated vehicle indices in 1..n, e.g. 2,4"
+    items = split_list(text, "cavs", allowed)
     try:
-        vals = [int(x) for x in text.replace(" ", "").split(",") if x != ""]
+        return [int(x) for x in items]
     except ValueError:
-        raise ConfigError(
-            f"field 'cavs': got {text!r}; allowed: comma-separated vehicle indices, e.g. 2,4"
-        ) from None
-    if not vals:
-        raise ConfigError("field 'cavs': empty list; allowed: comma-separated indices in 1..n")
-    return vals
+        raise ConfigError(f"field 'cavs': got {text!r}; allowed: {allowed}") from None
 
 
 def scenario_value(cfg: ScenarioConfig, field: str) -> float | None:

@@ -23,6 +23,20 @@ Output folders of a command (:func:`staged_output`)
     :func:`staged_output` on that target renames it back. An exception or ``KeyboardInterrupt``
     removes the staging folder and leaves the target untouched; the staging folder of a run
     killed outright (SIGKILL) is removed by the next :func:`staged_output` on the same target.
+    A target name longer than :data:`STAGING_STEM_MAX` bytes is shortened in these sibling names
+    (its head and a hash of the whole name, :func:`_stem`), so every target name the file system
+    allows has room for them.
+
+File-system limits (:func:`check_path_limits`, part of every folder check below)
+    Before any work, and before a single ``stat`` of the path (which fails on an over-long one):
+    every folder name still to be created fits the file system's ``NAME_MAX``, and the absolute
+    path plus :data:`OUTPUT_PATH_RESERVE` bytes for the files a command writes beneath it (and, for
+    a staged output, the staging name) fits its ``PATH_MAX`` (``os.pathconf`` of the nearest
+    existing folder). A refusal names ``--out`` and the limit; no folder is created.
+
+Inside the package (:func:`check_output_folder`)
+    An output folder at or under the installed package's own folder (``safeplatoon/``, its shipped
+    ``data/`` with the policies and predictors included) is refused for every command.
 
 Run folders of ``train`` (:func:`safeplatoon.marl.mappo.prepare_run_dir`) follow another rule: the
 folder is live (a checkpoint every few updates, ``--resume``), each file in it is atomic, and a
@@ -33,10 +47,12 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import hashlib
 import io
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -52,6 +68,19 @@ from .config import ConfigError
 OUTPUT_MARKER = ".safeplatoon-output"  # written last into every published output folder
 _STAGING = "staging"
 _ASIDE = "old"
+# [ours] bytes of a target's name kept as is in its staging / aside names: with ".", ".staging-",
+# a pid (at most 7 digits: Linux's pid_max is at most 2^22), "-" and 8 hex digits a sibling name
+# is then at most 226 bytes, within the usual NAME_MAX of 255
+STAGING_STEM_MAX = 200
+_STEM_HASH = 16  # hex digits of sha256(name) that stand for a shortened name's tail
+_SIBLING_TAIL = 1 + 7 + 1 + 8  # "-" pid (<= 7 digits) "-" token (8 hex digits)
+# [ours] bytes a command may add beneath its folder: the longest path written inside one is
+# sweep's "<method>/seed<k>/tb/events.out.tfevents.<time>.<host>.<pid>.<n>" (about 170 bytes with
+# a 64-byte host name, the longest Linux allows; tempfile names are shorter), rounded up to 256
+OUTPUT_PATH_RESERVE = 256
+_NAME_MAX_DEFAULT = 255  # where os.pathconf cannot tell (POSIX systems: ext4, xfs, tmpfs, ...)
+_PATH_MAX_DEFAULT = 4096  # Linux's PATH_MAX, with the terminating NUL
+_PACKAGE = Path(__file__).resolve().parent  # the installed package (its data/ holds shipped files)
 _umask_lock = threading.Lock()
 _active: set[str] = set()  # staging folders of this process that are in use
 
@@ -227,11 +256,93 @@ def _probe(folder: Path) -> None:
     os.unlink(name)
 
 
+def _pathconf(folder: str, name: str, default: int) -> int:
+    try:
+        value = os.pathconf(folder, name)
+    except (OSError, ValueError):
+        return default
+    return value if value > 0 else default
+
+
+def _stem(name: str) -> str:
+    """``name`` as it appears in its staging / aside sibling names: unchanged up to
+    :data:`STAGING_STEM_MAX` bytes, else its head and ``~`` and the first :data:`_STEM_HASH` hex
+    digits of its sha256 (the same name always gives the same stem, so a later run finds the
+    leftovers of a killed one; two long names with the same head differ by their hash)."""
+    raw = os.fsencode(name)
+    if len(raw) <= STAGING_STEM_MAX:
+        return name
+    head = name
+    while len(os.fsencode(head)) > STAGING_STEM_MAX - 1 - _STEM_HASH:
+        head = head[:-1]
+    return f"{head}~{hashlib.sha256(raw).hexdigest()[:_STEM_HASH]}"
+
+
+def _sibling_len(name: str, kind: str) -> int:
+    """The longest length in bytes of a ``kind`` sibling name of target ``name``."""
+    return len(os.fsencode(f".{_stem(name)}.{kind}")) + _SIBLING_TAIL
+
+
+def _short(text: str, keep: int = 48) -> str:
+    return repr(text) if len(text) <= keep else repr(text[:keep]) + "..."
+
+
+def check_path_limits(path: str | Path, field: str = "out", *, staged: bool = False) -> None:
+    """Refuse, with one :class:`~safeplatoon.config.ConfigError` line, an output folder ``path``
+    that the file system cannot hold with what a command writes in it (module docstring): a folder
+    name still to be created above ``NAME_MAX``, or the absolute path plus
+    :data:`OUTPUT_PATH_RESERVE` (and, ``staged``, the staging folder's name beside it) above
+    ``PATH_MAX``. The limits are those of the nearest existing folder on the way. Reads only the
+    folders on the way (no ``stat`` of an over-long path); creates nothing."""
+    text = os.fspath(path)
+    if text == "":
+        return  # refused by check_output_folder
+    parts = Path(os.path.abspath(text)).parts
+    base = parts[0]
+    root_max = _pathconf(base, "PC_PATH_MAX", _PATH_MAX_DEFAULT)
+    i = 1
+    while i < len(parts):  # the nearest existing folder: walk down while the next one exists
+        nxt = os.path.join(base, parts[i])
+        if len(os.fsencode(nxt)) >= root_max or not os.path.isdir(nxt):
+            break
+        base, i = nxt, i + 1
+    name_max = _pathconf(base, "PC_NAME_MAX", _NAME_MAX_DEFAULT)
+    path_max = _pathconf(base, "PC_PATH_MAX", _PATH_MAX_DEFAULT)
+    for comp in parts[i:]:
+        n = len(os.fsencode(comp))
+        if n > name_max:
+            raise ConfigError(
+                f"field '{field}': folder name {_short(comp)} is {n} bytes; allowed: at most {name_max} "
+                f"bytes per name on this file system (NAME_MAX)"
+            )
+    if staged and len(parts) > 1:
+        need = _sibling_len(parts[-1], _STAGING)
+        if need > name_max:  # only where NAME_MAX is below the usual 255
+            most = name_max - (need - len(os.fsencode(parts[-1])))
+            raise ConfigError(
+                f"field '{field}': folder name {_short(parts[-1])} leaves no room for its staging folder's "
+                f"name ({need} bytes); allowed: at most {max(most, 1)} bytes on this file system "
+                f"(NAME_MAX {name_max})"
+            )
+    full = len(os.fsencode(os.path.abspath(text)))
+    extra = 0
+    if staged and len(parts) > 1:
+        extra = max(0, _sibling_len(parts[-1], _STAGING) - len(os.fsencode(parts[-1])))
+    if full + extra + 1 + OUTPUT_PATH_RESERVE >= path_max:
+        most = path_max - 1 - OUTPUT_PATH_RESERVE - 1 - extra
+        raise ConfigError(
+            f"field '{field}': the path is {full} bytes (made absolute); allowed: at most {most} bytes "
+            f"here (PATH_MAX {path_max}, less {OUTPUT_PATH_RESERVE} for the files written inside it)"
+        )
+
+
 def check_output_folder(path: str | Path, field: str = "out") -> Path:
     """Check, before any work, that ``path`` can be written as a folder; returns it as a Path.
 
-    Refused with one :class:`~safeplatoon.config.ConfigError` line: an empty path; a path that
-    exists and is not a folder; a parent that is a file; a place where no file can be created
+    Refused with one :class:`~safeplatoon.config.ConfigError` line: an empty path; a path beyond
+    the file system's limits (:func:`check_path_limits`); a folder at or under the installed
+    package's own folder (its shipped ``data/`` included); a path that exists and is not a folder;
+    a parent that is a file; a place where no file can be created
     (read-only folder, ``/proc``). Writability is tested by creating and removing a probe file in
     the nearest existing folder on the way to ``path`` (the folder itself if it exists, else its
     parent or the nearest existing ancestor); nothing else is created, so a later refusal leaves
@@ -240,7 +351,14 @@ def check_output_folder(path: str | Path, field: str = "out") -> Path:
 
     if str(path) == "":
         raise ConfigError(f"field '{field}': empty path; allowed: a folder path")
+    check_path_limits(path, field)
     p = Path(path)
+    real = Path(os.path.realpath(os.path.abspath(p)))
+    if real == _PACKAGE or _PACKAGE in real.parents:
+        raise ConfigError(
+            f"field '{field}': {str(p)!r} is inside the installed package ({str(_PACKAGE)!r}, its shipped "
+            "data included); allowed: a folder outside it"
+        )
     if p.exists() and not p.is_dir():
         raise ConfigError(f"field '{field}': {str(p)!r} exists and is not a folder")
     probe = p if p.is_dir() else Path(os.path.abspath(p)).parent
@@ -264,8 +382,10 @@ def _target(path: str | Path) -> Path:
 def check_staged_output(path: str | Path, field: str = "out") -> Path:
     """:func:`check_output_folder` plus the overwrite rule of :func:`staged_output` (an existing
     non-empty folder must hold :data:`OUTPUT_MARKER`; the current folder and its ancestors and
-    mount points are refused). Returns the absolute target path. Creates nothing."""
+    mount points are refused; the staging folder's name must fit beside it,
+    :func:`check_path_limits`). Returns the absolute target path. Creates nothing."""
 
+    check_path_limits(path, field, staged=True)
     check_output_folder(path, field)
     t = _target(path)
     if t.parent.is_dir():  # the staging folder and the rename live in the parent
@@ -291,7 +411,10 @@ def check_staged_output(path: str | Path, field: str = "out") -> Path:
 
 
 def _sibling(target: Path, kind: str) -> Path:
-    return target.with_name(f".{target.name}.{kind}-{os.getpid()}-{os.urandom(4).hex()}")
+    return target.with_name(f".{_stem(target.name)}.{kind}-{os.getpid()}-{os.urandom(4).hex()}")
+
+
+_SIBLING_RE = re.compile(r"[0-9]+-[0-9a-f]{8}")  # the "<pid>-<token>" tail of a sibling name
 
 
 def _owner_alive(name: str) -> bool:
@@ -319,9 +442,14 @@ def clean_stale(target: str | Path) -> list[Path]:
     if not parent.is_dir():
         return []
     done: list[Path] = []
+    names = sorted(os.listdir(parent))
     for kind in (_ASIDE, _STAGING):  # restore an aside result before anything else
-        for p in sorted(parent.glob(f".{t.name}.{kind}-*-*")):
-            if str(p) in _active or _owner_alive(p.name):
+        head = f".{_stem(t.name)}.{kind}-"  # matched literally: a name may hold glob characters
+        for name in names:
+            if not (name.startswith(head) and _SIBLING_RE.fullmatch(name[len(head):])):
+                continue
+            p = parent / name
+            if not p.exists() or str(p) in _active or _owner_alive(p.name):
                 continue
             if kind == _ASIDE and not t.exists() and (p / OUTPUT_MARKER).is_file():
                 os.rename(p, t)

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from ..backends.dispatch import with_backend
-from ..config import Config, ConfigError
+from ..config import Config, ConfigError, split_list
 from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
@@ -19,11 +19,11 @@ from .common import check_regions_size, resolve
 
 
 def parse_controllers(text: str) -> list[str]:
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in names if x not in METHOD_IDS]
-    if not names or bad:
-        allowed = ", ".join(METHOD_IDS)
-        raise ConfigError(f"field 'controllers': got {text!r}; allowed: comma-separated names from {allowed}")
+    """``--controllers`` of ``regions`` and ``stress``: distinct registered method ids, no empty item."""
+    allowed = f"comma-separated names from {', '.join(METHOD_IDS)}"
+    names = split_list(text, "controllers", allowed)
+    if any(x not in METHOD_IDS for x in names):
+        raise ConfigError(f"field 'controllers': got {text!r}; allowed: {allowed}")
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {text!r}; names must be distinct")
     return names

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, ConfigError, build_config, resolve_config
+from ..config import Config, ConfigError, build_config, resolve_config, split_list
 from ..distributed import map_tasks, ray_session
 from ..io import check_output_folder, write_json, write_with
 from ..marl.checkpoint import load_checkpoint
@@ -89,8 +89,8 @@ def parse_seeds(text: str) -> list[int]:
 
 def parse_methods(text: str) -> list[str]:
     """Comma-separated trainable method ids (registry :data:`~safeplatoon.methods.TRAINABLE`)."""
-    items = [x for x in text.replace(" ", "").split(",") if x]
     allowed = ", ".join(TRAINABLE)
+    items = split_list(text, "methods", f"distinct ids of {allowed}")
     if not items or len(set(items)) != len(items):
         raise ConfigError(f"field 'methods': got {text!r}; allowed: distinct ids of {allowed}")
     for m in items:
