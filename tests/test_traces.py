@@ -75,7 +75,7 @@ def test_good_traces_load_exactly_at_the_limits(tmp_path: Path) -> None:
     t, v = read_velocity_trace(p)
     np.testing.assert_array_equal(t, [0.0, 0.1])
     np.testing.assert_array_equal(v, [15.0, 14.5])
-    pc = PlatoonConfig(steps=3)
+    pc = PlatoonConfig(steps=1)  # 0.1 s: the span of this trace (a run must stay within it)
     scen = make_scenario(ScenarioConfig(name="replay", trace=str(p)), pc, 2)
     assert scen.initial_head_velocity().tolist() == [15.0, 15.0]
 

@@ -145,6 +145,15 @@ class ScenarioConfig(_Strict):
     sine_phase: Literal["sin", "cos"] = "sin"
     head_noise_std: float = Field(0.2, ge=0)  # [paper Sec. IV-A] training: std of v_0 noise
 
+    @model_validator(mode="after")
+    def _trace_only_for_replay(self) -> ScenarioConfig:
+        if self.trace is not None and self.name != "replay":
+            raise ValueError(
+                f"trace: only the replay scenario reads a trace, got scenario {self.name!r}; allowed: "
+                "--scenario replay with --trace, or no --trace"
+            )
+        return self
+
 
 # Scenario defaults: [paper Sec. IV-B case studies] and [SPEC default] where noted.
 SCENARIO_DEFAULTS: dict[str, dict[str, float]] = {

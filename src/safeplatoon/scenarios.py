@@ -127,6 +127,30 @@ def read_velocity_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(ts), np.asarray(vs)
 
 
+# Slack [ours] when comparing the run's time grid with a trace's first and last time: k * dt in
+# floating point (e.g. 3 * 0.1 = 0.30000000000000004) must not refuse a trace that ends at 0.3 s.
+TRACE_SPAN_TOL = 1e-9
+
+
+def check_trace_span(
+    t_tr: np.ndarray, grid: np.ndarray, platoon: PlatoonConfig, trace_file: str | None
+) -> None:
+    """Refuse (one :class:`~safeplatoon.config.ConfigError` line) a replay trace whose times
+    ``t_tr`` do not cover the run's time grid ``grid`` (``start + k dt``, ``k = 0..steps``): outside
+    its span the replayed velocity would be held at the trace's first or last value, so the
+    recorded disturbance would silently be missing."""
+    lo, hi = float(grid[0]), float(grid[-1])
+    t0, t1 = float(t_tr[0]), float(t_tr[-1])
+    if lo >= t0 - TRACE_SPAN_TOL * max(1.0, abs(t0)) and hi <= t1 + TRACE_SPAN_TOL * max(1.0, abs(t1)):
+        return
+    name = f"{trace_file!r} " if trace_file else "the trace "
+    raise ConfigError(
+        f"field 'scenario.trace': {name}spans t = {t0:g}..{t1:g} s; the run needs t = {lo:g}..{hi:g} s "
+        f"(start {lo:g} s + {platoon.steps} steps x {platoon.dt:g} s); allowed: a trace that covers the "
+        "run's time span (or fewer --steps, another --start)"
+    )
+
+
 class Scenario:
     """A batched disturbance. Parameters are scalars or ``(B,)`` tensors (one per environment)."""
 
@@ -146,6 +170,7 @@ class Scenario:
         trace: tuple[np.ndarray, np.ndarray] | None = None,
         generator: torch.Generator | None = None,
         dtype: torch.dtype = torch.float64,
+        trace_file: str | None = None,
     ) -> None:
         if name not in ("training", "brake", "hdv-accel", "sine", "replay"):
             raise ConfigError(
@@ -175,6 +200,7 @@ class Scenario:
                 raise ConfigError("field 'scenario.trace': the replay scenario needs --trace CSV")
             t_tr, v_tr = trace
             grid = np.arange(platoon.steps + 1) * platoon.dt + float(self.start[0])
+            check_trace_span(t_tr, grid, platoon, trace_file)
             self._trace_v = torch.as_tensor(np.interp(grid, t_tr, v_tr), dtype=dtype)
 
     # ------------------------------------------------------------------ head vehicle
@@ -270,5 +296,6 @@ def make_scenario(
         trace=trace,
         generator=generator,
         dtype=dtype,
+        trace_file=cfg.trace,
         **kwargs,  # type: ignore[arg-type]
     )

@@ -15,7 +15,7 @@ from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safe
 from ..io import check_staged_output, staged_output, write_json
 from ..methods import METHOD_IDS, with_barrier
 from ..presets import with_drivers
-from .common import check_regions_size, resolve
+from .common import check_barrier_applies, check_regions_size, resolve
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -53,6 +53,7 @@ def regions_command(
     names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
+    check_barrier_applies(cav_barrier, names)  # none of them has a layer: the flag would do nothing
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)

@@ -16,7 +16,8 @@ from ..methods import METHOD_IDS, get_method, with_barrier
 from ..metrics import cbf_h
 from ..presets import with_drivers
 from ..rollout import RunResult
-from .common import check_simulate_size, resolve
+from ..scenarios import make_scenario
+from .common import check_barrier_applies, check_simulate_size, resolve
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -92,6 +93,7 @@ def simulate_command(
             f"field 'safety': controller {controller} carries its own {own} layer; "
             f"--safety applies to {bare}"
         )
+    check_barrier_applies(cav_barrier, [controller], sc.mode)  # m1/m2 without a layer: refused
     safety_mode = own or sc.mode
     ck = check_checkpoint(checkpoint)
     ctrl = make_controller(controller, cfg, ck)
@@ -100,6 +102,7 @@ def simulate_command(
 
         ctrl = with_safety(ctrl, cfg, sc)  # builds the layer: refuses a bad layout / k now
     check_simulate_size(cfg)
+    make_scenario(cfg.scenario, cfg.platoon, 1)  # refuses a bad scenario (a replay trace too short) now
     check_staged_output(out)  # the raw string: "" is refused, not read as "."
     # ---- the config is validated; run() refuses a bad scenario (e.g. a replay trace) before its
     # first step, and nothing is written before it returns

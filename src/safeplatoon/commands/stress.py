@@ -16,7 +16,7 @@ from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_r
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..methods import with_barrier
 from ..presets import with_drivers
-from .common import resolve
+from .common import check_barrier_applies, resolve
 from .regions import parse_controllers
 
 
@@ -62,6 +62,7 @@ def stress_command(
     names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
+    check_barrier_applies(cav_barrier, names)  # none of them has a layer: the flag would do nothing
     if predictor is not None:
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
     ctrls = {n: make_controller(n, cfg, None) for n in names}  # refuses unavailable controllers

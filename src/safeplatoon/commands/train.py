@@ -21,7 +21,7 @@ from ..evaluation.sweep import run_config
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
 from ..methods import with_barrier
-from .common import check_train_size, resolve
+from .common import check_barrier_applies, check_train_size, resolve
 from .exits import EXIT_DIVERGED, CommandError
 
 
@@ -40,6 +40,7 @@ def train_command(
 ) -> None:
     # --cav-barrier picks the registered variant (m5 + braking -> m5-braking, methods.with_barrier)
     method = with_barrier(method, cav_barrier)
+    check_barrier_applies(cav_barrier, [method])  # m2 has no layer: the flag would do nothing
     plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
     out_dir = plan.out
     if plan.resume:
