@@ -12,7 +12,9 @@ byte-identical files in the library (``tests/test_train_faults.py``). Random bad
 
 from __future__ import annotations
 
+import csv
 import hashlib
+import json
 import math
 import os
 import signal
@@ -24,7 +26,7 @@ from typing import Any
 
 import pytest
 
-from cli_helpers import assert_refused
+from cli_helpers import assert_refused, safeplatoon
 from conftest import Runner
 from safeplatoon.commands import common
 from safeplatoon.config import ConfigError
@@ -98,6 +100,224 @@ def test_bad_out_is_refused_before_any_work(
 
 def _no_work(*a: Any, **k: Any) -> None:
     raise AssertionError("work started before the output folder was checked")
+
+
+# ------------------------------------------------------------------ second pass: limits and nonsense
+# (the file system's name and path limits, the package's own folder, empty list items, --trace
+# outside replay or too short, --cav-barrier without a layer; YAML keys given twice:
+# tests/test_config_typed.py)
+WORK = {  # the work of each command: never reached by a refusal
+    "simulate": "simulate.run_backend", "regions": "regions.safety_regions",
+    "calibrate": "calibrate.fit_predictor", "train": "train.train", "reproduce": "reproduce._reproduce",
+    "stress": "stress.stress_test", "sweep": "sweep.sweep",
+}
+ALL_COMMANDS = (*COMMANDS, "stress", "sweep")
+
+
+def _all_args(cmd: str, tmp_path: Path) -> list[str]:
+    tiny = _tiny(tmp_path)
+    return {
+        "stress": ["stress", "--controllers", "m1", "--episodes", "2", "--config", tiny],
+        "sweep": ["sweep", "--methods", "m2", "--seeds", "0", "--episodes", "4", "--envs", "2",
+                  "--config", tiny],
+    }.get(cmd) or _command_args(cmd, tmp_path)
+
+
+def _forbid_work(monkeypatch: pytest.MonkeyPatch) -> None:
+    for target in WORK.values():
+        monkeypatch.setattr(f"safeplatoon.commands.{target}", _no_work)
+
+
+def _listing(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+@pytest.mark.parametrize("cmd", ALL_COMMANDS)
+@pytest.mark.parametrize("kind", ["name", "path", "name-above"])
+def test_out_beyond_the_file_system_limits_is_refused_before_any_work(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, cmd: str, kind: str
+) -> None:
+    """A folder name above NAME_MAX (last or inner component) or a path above PATH_MAX (less the
+    room the files inside need): one line naming --out and the limit, no parent folder created."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    path_max = os.pathconf(tmp_path, "PC_PATH_MAX")
+    deep = "/".join(["d" * 200] * (path_max // 201 + 1))  # every name legal, the path too long
+    out, needles = {
+        "name": (str(tmp_path / ("n" * (name_max + 1))), (f"is {name_max + 1} bytes", f"at most {name_max}",
+                                                          "NAME_MAX")),
+        "name-above": (str(tmp_path / "a" / ("n" * (name_max + 1)) / "b"), ("NAME_MAX",)),
+        "path": (str(tmp_path / deep), ("(made absolute)", f"PATH_MAX {path_max}")),
+    }[kind]
+    _forbid_work(monkeypatch)
+    args = _all_args(cmd, tmp_path)
+    before = _listing(tmp_path)
+    assert_refused(cli(*args, "--out", out), "field 'out'", *needles)
+    assert _listing(tmp_path) == before  # no parent folder, no staging folder
+
+
+def test_out_names_up_to_the_limit_work_through_the_console_script(tmp_path: Path) -> None:
+    """A last name of exactly NAME_MAX bytes (its staging folder's name is shortened) and a path
+    just within the stated path limit both publish their result; a rerun replaces it."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    out = tmp_path / ("o" * name_max)
+    for steps in ("3", "4"):
+        res = safeplatoon("simulate", "--steps", steps, "--out", str(out))
+        assert res.returncode == 0, res.stderr
+        assert (out / OUTPUT_MARKER).is_file() and (out / "trajectory.csv").is_file()
+        assert [p.name for p in tmp_path.iterdir()] == [out.name]  # no staging folder left
+    assert len((out / "trajectory.csv").read_text().splitlines()) == 1 + 4 * 8
+
+
+def test_train_run_folder_near_the_limits(tmp_path: Path, cli: Runner) -> None:
+    """train's run folder (no staging): a name of exactly NAME_MAX bytes trains (a path over the
+    limit: test_out_beyond_the_file_system_limits_is_refused_before_any_work)."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    out = tmp_path / ("r" * name_max)
+    res = cli(*_command_args("train", tmp_path), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert {"policy.pt", "checkpoint.pt", RUN_COMPLETE} <= {p.name for p in out.iterdir()}
+
+
+@pytest.mark.parametrize("cmd", ALL_COMMANDS)
+@pytest.mark.parametrize("where", ["data/policies", "data/new/run", "", "new"])
+def test_out_inside_the_installed_package_is_refused(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, cmd: str, where: str
+) -> None:
+    import safeplatoon
+
+    pkg = Path(safeplatoon.__file__).resolve().parent
+    before = _listing(pkg / "data")
+    _forbid_work(monkeypatch)
+    out = pkg / where if where else pkg
+    assert_refused(cli(*_all_args(cmd, tmp_path), "--out", str(out)), "field 'out'",
+                   "inside the installed package")
+    link = tmp_path / "link"  # also through a symbolic link
+    link.symlink_to(pkg / "data")
+    assert_refused(cli(*_all_args(cmd, tmp_path), "--out", str(link / "x")), "inside the installed package")
+    assert _listing(pkg / "data") == before and not (pkg / "new").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "field", "needle"),
+    [
+        (["simulate", "--steps", "3", "--cavs", "2,,4"], "field 'cavs'", "item 2 of 3 is empty"),
+        (["simulate", "--steps", "3", "--cavs", "2,4,"], "field 'cavs'", "item 3 of 3 is empty"),
+        (["simulate", "--steps", "3", "--cavs", ","], "field 'cavs'", "empty list"),
+        (["regions", "--scenario", "brake", "--controllers", "m5,"], "field 'controllers'",
+         "item 2 of 2 is empty"),
+        (["regions", "--scenario", "brake", "--controllers", "m5,,m4"], "field 'controllers'",
+         "item 2 of 3 is empty"),
+        (["regions", "--scenario", "brake", "--controllers", " , "], "field 'controllers'", "empty list"),
+        (["stress", "--controllers", "m5,", "--episodes", "2"], "field 'controllers'",
+         "item 2 of 2 is empty"),
+        (["stress", "--controllers", ",m5"], "field 'controllers'", "item 1 of 2 is empty"),
+        (["sweep", "--methods", "m2,", "--seeds", "0"], "field 'methods'", "item 2 of 2 is empty"),
+        (["sweep", "--methods", "m2,,m5", "--seeds", "0"], "field 'methods'", "item 2 of 3 is empty"),
+    ],
+)
+def test_empty_list_items_are_refused(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, args: list[str], field: str, needle: str
+) -> None:
+    _forbid_work(monkeypatch)
+    out = tmp_path / "o"
+    assert_refused(cli(*args, "--out", str(out)), field, needle, "allowed:")
+    assert not out.exists()
+
+
+def test_list_flags_still_take_spaces_around_items(tmp_path: Path, cli: Runner) -> None:
+    res = cli("regions", "--scenario", "brake", "--controllers", " m1 , m3", "--grid", "2", "--steps", "5",
+              "--out", str(tmp_path / "r"))
+    assert res.returncode == 0, res.stderr
+    assert set(json.loads((tmp_path / "r" / "regions.json").read_text())) == {"m1", "m3"}
+    res = cli("simulate", "--steps", "3", "--cavs", " 2, 4 ", "--out", str(tmp_path / "s"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "s" / "config.json").read_text())["platoon"]["cavs"] == [2, 4]
+
+
+def test_trace_outside_replay_and_too_short_traces_are_refused(tmp_path: Path) -> None:
+    trace = tmp_path / "lead.csv"
+    trace.write_text("t,v\n0,15\n2.5,10\n5,15\n")
+    out = tmp_path / "o"
+    res = safeplatoon("simulate", "--scenario", "brake", "--trace", str(trace), "--out", str(out))
+    assert_refused(res, "field 'scenario.trace'", "only the replay scenario", "'brake'")
+    replay = ["simulate", "--scenario", "replay", "--trace", str(trace)]
+    res = safeplatoon(*replay, "--steps", "100", "--out", str(out))
+    assert_refused(res, "field 'scenario.trace'", "spans t = 0..5 s", "the run needs t = 0..10 s",
+                   "100 steps x 0.1 s")
+    assert not out.exists()
+    res = safeplatoon(*replay, "--steps", "50", "--out", str(out))
+    assert res.returncode == 0, res.stderr  # exactly covered
+    rows = [r for r in csv.DictReader((out / "trajectory.csv").open()) if r["vehicle"] == "0"]
+    assert len(rows) == 50 and float(rows[25]["v"]) == pytest.approx(10.0)
+    assert float(rows[-1]["v"]) == pytest.approx(14.8)  # t = 4.9 s; its last step heads for 5 s
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["simulate", "--scenario", "sine", "--trace", "TRACE"],
+        ["simulate", "--trace", "TRACE"],  # the default scenario (training)
+        ["simulate", "--scenario", "replay", "--trace", "TRACE", "--start", "3", "--steps", "30"],
+        ["simulate", "--config", "CONFIG"],  # a config file's trace with its default scenario
+        ["regions", "--scenario", "brake", "--controllers", "m1", "--config", "CONFIG"],
+        ["train", "--method", "m2", "--config", "CONFIG"],
+    ],
+)
+def test_trace_refusals_in_every_command(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, args: list[str]
+) -> None:
+    trace = tmp_path / "lead.csv"
+    trace.write_text("t,v\n0,15\n5,15\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"scenario:\n  trace: {trace}\n")
+    _forbid_work(monkeypatch)
+    out = tmp_path / "o"
+    args = [{"TRACE": str(trace), "CONFIG": str(cfg)}.get(a, a) for a in args]
+    needle = "the run needs t = 3..6 s" if "--start" in args else "only the replay scenario"
+    assert_refused(cli(*args, "--out", str(out)), "field 'scenario.trace'", needle)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["simulate", "--controller", "m2"], "m2 runs"),
+        (["simulate", "--controller", "m1"], "m1 runs"),
+        (["simulate", "--controller", "linear"], "linear runs"),
+        (["simulate", "--controller", "m2-robust"], "m2-robust runs"),
+        (["train", "--method", "m2"], "m2 runs"),
+        (["train", "--method", "m2-robust"], "m2-robust runs"),
+        (["regions", "--scenario", "brake", "--controllers", "m1,m2"], "m1, m2 run"),
+        (["stress", "--controllers", "m2,linear", "--episodes", "2"], "m2, linear run"),
+    ],
+)
+@pytest.mark.parametrize("barrier", ["braking", "paper"])
+def test_cav_barrier_without_a_layer_is_refused(
+    tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch, args: list[str], names: str, barrier: str
+) -> None:
+    _forbid_work(monkeypatch)
+    out = tmp_path / "o"
+    res = cli(*args, "--cav-barrier", barrier, "--out", str(out))
+    assert_refused(res, "field 'safety.cav_barrier'", f"{names} without a safety layer",
+                   f"{barrier} is available for: ")
+    if barrier == "braking":
+        assert f"{barrier} is available for: m4, m5" in res.stderr  # the words of m3's refusal
+    assert ("with --safety" in res.stderr) == (args[0] == "simulate")
+    assert not out.exists()
+
+
+def test_cav_barrier_with_a_layer_somewhere_still_runs(tmp_path: Path, cli: Runner) -> None:
+    """m2 behind --safety takes the barrier (its layer runs it), and so does m1 behind a layer of
+    the config file. (A list with one layered controller: tests/test_braking_methods.py.)"""
+    res = cli("simulate", "--controller", "m2", "--safety", "coop", "--cav-barrier", "braking",
+              "--steps", "5", "--out", str(tmp_path / "a"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["cav_barrier"] == "braking"
+    yml = tmp_path / "coop.yaml"
+    yml.write_text("safety: {mode: coop}\n")  # a layer from the config file counts too
+    res = cli("simulate", "--controller", "m1", "--config", str(yml), "--cav-barrier", "braking",
+              "--steps", "5", "--out", str(tmp_path / "b"))
+    assert res.returncode == 0, res.stderr
 
 
 def test_simulate_replaces_an_earlier_result_as_a_whole(tmp_path: Path, cli: Runner) -> None:

@@ -21,6 +21,7 @@ from safeplatoon.config import (
     PlatoonConfig,
     SafetyConfig,
     build_config,
+    read_config_file,
 )
 
 
@@ -107,6 +108,46 @@ def test_yaml_config_refused_through_the_cli(tmp_path: Path, cli: Runner, yaml_l
     out = tmp_path / "never"
     assert_refused(cli("simulate", "--config", str(f), "--out", str(out)), f"field '{field}'")
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "line"),
+    [
+        ("seed: 1\nseed: 2\n", "'seed'", 2),
+        ("platoon:\n  steps: 5\n  n: 7\n  steps: 6\n", "'platoon.steps'", 4),
+        ("platoon: {cavs: [2, 4], tau: 1.0, tau: 1.5}\n", "'platoon.tau'", 1),
+        ("platoon:\n  hdv_params:\n    1: {alpha: 0.6, alpha: 0.7}\n", "'platoon.hdv_params.1.alpha'", 3),
+        ("scenario: {name: brake}\nplatoon: {steps: 5}\nscenario: {name: sine}\n", "'scenario'", 3),
+    ],
+)
+def test_yaml_key_given_twice_is_refused(tmp_path: Path, cli: Runner, text: str, key: str, line: int) -> None:
+    """PyYAML keeps the last of two equal keys silently; the config refuses them at any depth,
+    naming the key's place and line (TOML parsers refuse them already)."""
+    f = tmp_path / "c.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        read_config_file(f)
+    assert str(exc.value) == (f"field 'config': {str(f)!r} gives the key {key} (line {line}) twice; "
+                              "allowed: each key once")
+    out = tmp_path / "never"
+    assert_refused(cli("simulate", "--config", str(f), "--out", str(out)), "field 'config'", key, "twice")
+    assert not out.exists()
+
+
+def test_toml_key_given_twice_and_yaml_merge_keys(tmp_path: Path, cli_subprocess: Runner) -> None:
+    t = tmp_path / "c.toml"
+    t.write_text("[platoon]\nsteps = 5\nsteps = 6\n")
+    out = tmp_path / "never"
+    assert_refused(cli_subprocess("simulate", "--config", str(t), "--out", str(out)), "field 'config'",
+                   "malformed file")
+    assert not out.exists()
+    y = tmp_path / "m.yaml"  # a merge key is no duplicate: the mapping's own key overrides it
+    y.write_text("platoon:\n  <<: {steps: 5, tau: 1.5}\n  steps: 7\n")
+    assert read_config_file(y) == {"platoon": {"steps": 7, "tau": 1.5}}
+    y.write_text("a: &x {steps: 5}\nb: *x\n")  # an alias is no duplicate either
+    assert read_config_file(y) == {"a": {"steps": 5}, "b": {"steps": 5}}
+    y.write_text("platoon: {1: 2, '1': 3}\n")  # the int 1 and the string '1' are two keys
+    assert read_config_file(y) == {"platoon": {1: 2, "1": 3}}
 
 
 def test_seed_true_refused_by_the_console_script(tmp_path: Path, cli_subprocess: Runner) -> None:

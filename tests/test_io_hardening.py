@@ -210,6 +210,100 @@ def test_live_runs_staging_folders_are_left_alone(tmp_path: Path) -> None:
     assert alive.is_dir() and (target / "a").is_file()
 
 
+# ------------------------------------------------------------------------ file-system limits
+def test_long_target_names_get_bounded_unique_staging_names(tmp_path: Path) -> None:
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    long_a, long_b = "a" * name_max, "a" * (name_max - 1) + "b"  # the same head, different names
+    stems = {sio._stem(n) for n in (long_a, long_b)}
+    assert len(stems) == 2 and all(len(s) == sio.STAGING_STEM_MAX for s in stems)
+    assert sio._stem(long_a) == sio._stem(long_a) and sio._stem("out") == "out"
+    for name in (long_a, long_b, "é" * (name_max // 2)):  # two bytes a character: cut between them
+        st = sio._sibling(tmp_path / name, "staging")
+        assert len(os.fsencode(st.name)) <= name_max - 29, st.name
+    target = tmp_path / long_a
+    with staged_output(target) as st:
+        assert st.parent == tmp_path and st.name.startswith(f".{sio._stem(long_a)}.staging-")
+        (st / "a.json").write_text("1")
+    assert (target / "a.json").read_text() == "1" and (target / OUTPUT_MARKER).is_file()
+    assert sorted(os.listdir(tmp_path)) == [long_a]
+
+
+def _dead_pid() -> int:
+    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                       text=True, check=True)
+    return int(p.stdout)
+
+
+def test_stale_siblings_of_long_or_glob_names_are_found_and_only_theirs(tmp_path: Path) -> None:
+    """A killed run's staging folder is removed by the next run on its target, whatever its name
+    (a shortened long name, glob characters), and never another target's."""
+    pid = _dead_pid()
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    targets = [tmp_path / ("x" * name_max), tmp_path / "res[1]", tmp_path / "*", tmp_path / "other"]
+    stale = {t.name: tmp_path / f".{sio._stem(t.name)}.staging-{pid}-0123abcd" for t in targets}
+    for p in stale.values():
+        p.mkdir()
+    assert clean_stale(targets[0]) == [stale[targets[0].name]]
+    assert clean_stale(targets[1]) == [stale["res[1]"]]
+    assert clean_stale(targets[2]) == [stale["*"]]  # "*" is a name, not a pattern
+    assert stale["other"].is_dir()
+    with staged_output(targets[3]) as st:
+        (st / "a").write_text("1")
+    assert sorted(os.listdir(tmp_path)) == ["other"]
+
+
+@pytest.mark.parametrize("check", [check_output_folder, check_staged_output])
+def test_paths_beyond_the_limits_are_refused_before_a_stat(tmp_path: Path, check) -> None:
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    path_max = os.pathconf(tmp_path, "PC_PATH_MAX")
+    for path, needle in [
+        (tmp_path / ("n" * (name_max + 1)), f"at most {name_max} bytes per name"),
+        (tmp_path / ("n" * (name_max + 1)) / "x", "NAME_MAX"),
+        (tmp_path / "/".join(["d" * 100] * (path_max // 101 + 1)), f"PATH_MAX {path_max}"),
+    ]:
+        with pytest.raises(ConfigError) as exc:
+            check(path)
+        _one_line(exc, needle)
+    # the largest path the message allows is accepted (and creates nothing)
+    with pytest.raises(ConfigError) as exc:
+        check(tmp_path / "/".join(["d" * 100] * (path_max // 101 + 1)))
+    most = int(str(exc.value).split("at most ")[1].split(" ")[0])
+    text = str(tmp_path)
+    while len(text) < most:
+        room = most - len(text) - 1  # bytes after a "/"
+        text += "/" + "e" * min(100, room) if room >= 1 else "e"  # (else: lengthen the last name)
+    ok = Path(text)
+    assert len(os.fsencode(str(ok))) == most
+    check(ok)
+    with pytest.raises(ConfigError):
+        check(str(ok) + "e")
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_small_name_max_leaves_room_for_the_staging_name(tmp_path: Path, monkeypatch) -> None:
+    """On a file system with a smaller NAME_MAX (eCryptfs: 143), a name that fits but leaves no
+    room for its staging folder's name is refused for staged outputs only."""
+    real = os.pathconf
+    monkeypatch.setattr(sio.os, "pathconf", lambda p, n: 143 if n == "PC_NAME_MAX" else real(p, n))
+    name = tmp_path / ("m" * 130)
+    assert check_output_folder(name) == name  # a train run folder needs no sibling
+    with pytest.raises(ConfigError) as exc:
+        check_staged_output(name)
+    _one_line(exc, "no room for its staging folder", "at most 117 bytes", "NAME_MAX 143")
+    check_staged_output(tmp_path / ("m" * 117))
+    assert os.listdir(tmp_path) == []
+
+
+def test_the_package_folder_is_refused(tmp_path: Path) -> None:
+    pkg = Path(sio.__file__).resolve().parent
+    for path in (pkg, pkg / "data", pkg / "data" / "policies", pkg / "data" / "new" / "x"):
+        for check in (check_output_folder, check_staged_output):
+            with pytest.raises(ConfigError) as exc:
+                check(path)
+            _one_line(exc, "inside the installed package")
+    assert not (pkg / "data" / "new").exists()
+
+
 def test_files_and_folders_follow_the_umask(tmp_path: Path) -> None:
     old = os.umask(0o027)
     try:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cli_helpers import assert_refused, safeplatoon
-from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig
+from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
 from safeplatoon.scenarios import TRACE_T_MAX, TRACE_V_MAX, make_scenario, read_velocity_trace
 
 
@@ -88,3 +88,32 @@ def test_cli_replay_refuses_a_trace_row_without_value(tmp_path: Path) -> None:
                       "--out", str(out))
     assert_refused(res, "scenario.trace", "row 2 (line 3), column 'v'", "missing value")
     assert not out.exists()
+
+
+def test_a_trace_must_cover_the_runs_time_span(tmp_path: Path) -> None:
+    """Outside its span a trace would be held at its first or last value (np.interp), so the
+    recorded disturbance would silently be missing: the run's grid start + k dt, k = 0..steps,
+    must lie within it. A grid that ends at the trace's last time in floating point (3 x 0.1 =
+    0.30000000000000004 against 0.3) is covered."""
+    p = tmp_path / "lead.csv"
+    p.write_text("t,v\n0,15\n0.3,14\n")
+    make_scenario(ScenarioConfig(name="replay", trace=str(p)), PlatoonConfig(steps=3), 1)  # exactly
+    for steps, start, needs in ((4, None, "0..0.4"), (3, 0.1, "0.1..0.4")):
+        with pytest.raises(ConfigError) as exc:
+            sc = ScenarioConfig(name="replay", trace=str(p), start=start)
+            make_scenario(sc, PlatoonConfig(steps=steps), 1)
+        assert str(exc.value) == (
+            f"field 'scenario.trace': {str(p)!r} spans t = 0..0.3 s; the run needs t = {needs} s (start "
+            f"{needs.split('..')[0]} s + {steps} steps x 0.1 s); allowed: a trace that covers the run's time "
+            "span (or fewer --steps, another --start)")
+    p.write_text("t,v\n1,15\n5,14\n")  # starts after the run
+    with pytest.raises(ConfigError, match=r"spans t = 1\.\.5 s; the run needs t = 0\.\.0\.3 s"):
+        make_scenario(ScenarioConfig(name="replay", trace=str(p)), PlatoonConfig(steps=3), 1)
+
+
+def test_a_trace_is_only_for_replay() -> None:
+    for name in ("training", "brake", "hdv-accel", "sine"):
+        with pytest.raises(ConfigError, match=rf"^field 'scenario.trace': only the replay scenario reads a "
+                                              rf"trace, got scenario '{name}'"):
+            build_config({"scenario": {"name": name, "trace": "lead.csv"}})
+    assert build_config({"scenario": {"name": "replay", "trace": "lead.csv"}}).scenario.trace == "lead.csv"
