@@ -169,9 +169,11 @@ def test_out_names_up_to_the_limit_work_through_the_console_script(tmp_path: Pat
 
 
 def test_train_run_folder_near_the_limits(tmp_path: Path, cli: Runner) -> None:
-    """train's run folder (no staging): a name of exactly NAME_MAX bytes trains (a path over the
-    limit: test_out_beyond_the_file_system_limits_is_refused_before_any_work)."""
+    """train's run folder (no staging): one byte over NAME_MAX is refused, a name of exactly
+    NAME_MAX bytes trains."""
     name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    assert_refused(cli(*_command_args("train", tmp_path), "--out", str(tmp_path / ("r" * (name_max + 1)))),
+                   "field 'out'", "NAME_MAX")
     out = tmp_path / ("r" * name_max)
     res = cli(*_command_args("train", tmp_path), "--out", str(out))
     assert res.returncode == 0, res.stderr
@@ -202,7 +204,6 @@ def test_out_inside_the_installed_package_is_refused(
     [
         (["simulate", "--steps", "3", "--cavs", "2,,4"], "field 'cavs'", "item 2 of 3 is empty"),
         (["simulate", "--steps", "3", "--cavs", "2,4,"], "field 'cavs'", "item 3 of 3 is empty"),
-        (["simulate", "--steps", "3", "--cavs", ","], "field 'cavs'", "empty list"),
         (["regions", "--scenario", "brake", "--controllers", "m5,"], "field 'controllers'",
          "item 2 of 2 is empty"),
         (["regions", "--scenario", "brake", "--controllers", "m5,,m4"], "field 'controllers'",
@@ -224,7 +225,10 @@ def test_empty_list_items_are_refused(
     assert not out.exists()
 
 
-def test_list_flags_still_take_spaces_around_items(tmp_path: Path, cli: Runner) -> None:
+def test_list_flags_refuse_empty_items_and_take_spaces_around_items(tmp_path: Path, cli: Runner) -> None:
+    assert_refused(cli("simulate", "--steps", "3", "--cavs", "2, ,4", "--out", str(tmp_path / "x")),
+                   "field 'cavs'", "item 2 of 3 is empty")
+    assert not (tmp_path / "x").exists()
     res = cli("regions", "--scenario", "brake", "--controllers", " m1 , m3", "--grid", "2", "--steps", "5",
               "--out", str(tmp_path / "r"))
     assert res.returncode == 0, res.stderr
@@ -308,7 +312,10 @@ def test_cav_barrier_without_a_layer_is_refused(
 
 def test_cav_barrier_with_a_layer_somewhere_still_runs(tmp_path: Path, cli: Runner) -> None:
     """m2 behind --safety takes the barrier (its layer runs it), and so does m1 behind a layer of
-    the config file. (A list with one layered controller: tests/test_braking_methods.py.)"""
+    the config file, while m2 alone is refused. (A list with one layered controller:
+    tests/test_braking_methods.py.)"""
+    assert_refused(cli("simulate", "--controller", "m2", "--cav-barrier", "braking", "--steps", "5",
+                       "--out", str(tmp_path / "x")), "field 'safety.cav_barrier'", "m2 runs without")
     res = cli("simulate", "--controller", "m2", "--safety", "coop", "--cav-barrier", "braking",
               "--steps", "5", "--out", str(tmp_path / "a"))
     assert res.returncode == 0, res.stderr

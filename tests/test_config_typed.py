@@ -135,6 +135,13 @@ def test_yaml_key_given_twice_is_refused(tmp_path: Path, cli: Runner, text: str,
 
 
 def test_toml_key_given_twice_and_yaml_merge_keys(tmp_path: Path, cli_subprocess: Runner) -> None:
+    """The console script refuses a key given twice in YAML as in TOML; merge keys, aliases and
+    keys of different types are no duplicates."""
+    y = tmp_path / "d.yaml"
+    y.write_text("platoon: {steps: 5}\nplatoon: {steps: 6}\n")
+    out = tmp_path / "never"
+    assert_refused(cli_subprocess("simulate", "--config", str(y), "--out", str(out)), "field 'config'",
+                   "'platoon' (line 2) twice")
     t = tmp_path / "c.toml"
     t.write_text("[platoon]\nsteps = 5\nsteps = 6\n")
     out = tmp_path / "never"
