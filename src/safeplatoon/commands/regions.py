@@ -8,22 +8,22 @@ from pathlib import Path
 import torch
 
 from ..backends.dispatch import with_backend
-from ..config import Config, ConfigError
+from ..config import Config, ConfigError, split_list
 from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..io import check_staged_output, staged_output, write_json
 from ..methods import METHOD_IDS, with_barrier
 from ..presets import with_drivers
-from .common import check_regions_size, resolve
+from .common import check_barrier_applies, check_regions_size, resolve
 
 
 def parse_controllers(text: str) -> list[str]:
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in names if x not in METHOD_IDS]
-    if not names or bad:
-        allowed = ", ".join(METHOD_IDS)
-        raise ConfigError(f"field 'controllers': got {text!r}; allowed: comma-separated names from {allowed}")
+    """``--controllers`` of ``regions`` and ``stress``: distinct registered method ids, no empty item."""
+    allowed = f"comma-separated names from {', '.join(METHOD_IDS)}"
+    names = split_list(text, "controllers", allowed)
+    if any(x not in METHOD_IDS for x in names):
+        raise ConfigError(f"field 'controllers': got {text!r}; allowed: {allowed}")
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {text!r}; names must be distinct")
     return names
@@ -53,6 +53,7 @@ def regions_command(
     names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
+    check_barrier_applies(cav_barrier, names)  # none of them has a layer: the flag would do nothing
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)
