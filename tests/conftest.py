@@ -15,6 +15,7 @@ import pytest
 from hypothesis import settings
 
 import safeplatoon  # noqa: F401  (applies the package's thread settings before any test runs)
+from ci_required import pytest_runtest_makereport  # noqa: F401  (CI: a skip for a missing dependency fails)
 from cli_helpers import safeplatoon as run_subprocess
 from cli_helpers import safeplatoon_inprocess
 from safeplatoon.config import PlatoonConfig

@@ -179,7 +179,7 @@ def test_inf_rhs_switches_a_row_off() -> None:
     assert _max_err(w, w2) < 1e-12
 
 
-@pytest.mark.skipif(not HAS_QUADPROG, reason="quadprog not installed (optional bench extra)")
+@pytest.mark.skipif(not HAS_QUADPROG, reason="quadprog not installed (test extra)")
 def test_matches_quadprog() -> None:
     for batch in (
         ref.random_structured_qps(200, 40),
