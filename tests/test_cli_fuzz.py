@@ -11,7 +11,9 @@ The CLI runs in this process (``cli`` fixture) to stay fast.
 
 from __future__ import annotations
 
+import importlib
 import os
+import re
 import signal
 import string
 from collections.abc import Iterator
@@ -185,21 +187,104 @@ def test_every_bad_value_of_every_flag_is_refused_with_one_line_and_nothing_crea
     with inside(root / "cwd"):  # an --out "" must not mean the current folder
         res = cli(*base_args(cmd, flag, root), f"{flag}={value}")
     assert_refused(res, "safeplatoon: error:")
+    assert names_the_option(res.stderr.strip(), opt), (cmd, flag, value, res.stderr)
     assert _listing(root) == before, (cmd, flag, value)
 
 
+def names_the_option(line: str, opt: click.Option) -> bool:
+    """The refusal names the option under test: its flag (click's ``Invalid value for '--x'``) or
+    the config field it sets (``field 'x'``, ``field 'section.x'``, or the field of its
+    :class:`Number`), not some other flag or field of the base command line."""
+    flag = opt.opts[0]
+    if f"'{flag}'" in line:
+        return True
+    key = flag.lstrip("-").replace("-", "_")
+    fields = {key, getattr(opt.type, "field", None)}
+    named = re.findall(r"field '([\w.]+)'", line)
+    return len(named) > 0 and all(f in fields or f.endswith("." + key) for f in named)
+
+
+class ReachedWork(BaseException):  # (not an Exception: nothing in the command may catch it)
+    """Raised where a command's work starts (its staging folder, or the training / sweep itself)."""
+
+
+# where each command's work starts, after every check of its flags and config (commands/<cmd>.py)
+WORK_STARTS = {"simulate": "staged_output", "regions": "staged_output", "calibrate": "staged_output",
+               "stress": "staged_output", "reproduce": "staged_output", "train": "train", "sweep": "sweep"}
+
+
+def good_value(cmd: str, opt: click.Option, root: Path) -> str:
+    """A value of ``opt`` that ``cmd``'s checks accept on its base command line."""
+    from safeplatoon.cli import _field_info
+    from safeplatoon.conformal.predictor import default_predictor_path
+    from safeplatoon.marl import shipped_policy_path
+
+    trace = root / "trace.csv"
+    trace.write_text("t,v\n0,15\n100,15\n")
+    config = root / ("cal.yaml" if cmd == "calibrate" else "tiny.yaml")
+    good = {"out": str(root / "new"), "config_file": str(config),
+            "checkpoint": str(shipped_policy_path("m2")), "predictor": str(default_predictor_path()),
+            "trace": str(trace), "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2",
+            "methods": "m2", "seeds": "0", "address": "127.0.0.1:6379", "n": "7"}
+    t = opt.type
+    given = opt.default if isinstance(opt.default, str | int | float) else None  # (click's UNSET: none)
+    if opt.name in good:
+        return good[opt.name]
+    if isinstance(t, Number):
+        default = None
+        if t.field is not None and "." in t.field:
+            default = _field_info(t.field).default
+        if default is None:
+            default = given if given is not None else (t.lo or 0) + (1 if t.lo_open else 0)
+        return str(t.kind(default))
+    if isinstance(t, click.Choice):
+        return str(given if given is not None else t.choices[0])
+    raise AssertionError(f"no good value of {cmd} {opt.opts[0]}: add one")
+
+
+# per command, the option whose test also runs the base line without it (one the base does not need)
+BARE_CHECKED = {c: next(o for k, o in OPTIONS
+                        if k == c and not o.required and o.opts[0] not in ("--out", "--trace"))
+                for c in WORK_STARTS}
+
+
 @pytest.mark.parametrize(("cmd", "opt"), OPTIONS, ids=[f"{c}{o.opts[0]}" for c, o in OPTIONS])
-def test_each_base_command_line_is_valid(cmd: str, opt: click.Option, root: Path) -> None:
-    """The fuzz test's base lines parse (so a refusal there is caused by the bad value): click
-    accepts each one with a good value of the option in place."""
-    good = {"out": str(root / "new"), "config": str(root / "tiny.yaml"), "checkpoint": "x.pt",
-            "trace": "t.csv", "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2"}
-    args = base_args(cmd, opt.opts[0], root)
-    if isinstance(opt.type, Number):
-        value = str(int(opt.type.lo or 0) + (1 if opt.type.lo_open else 0)) if opt.type.kind is int else "1.0"
-    elif isinstance(opt.type, click.Choice):
-        value = str(opt.type.choices[-1])
-    else:
-        value = good.get(opt.name or "", "x")
-    ctx = group.commands[cmd].make_context(cmd, [*args[1:], f"{opt.opts[0]}={value}"])
-    assert ctx.params[opt.name] is not None
+def test_each_base_command_line_passes_every_check(
+    cmd: str, opt: click.Option, root: Path, tmp_path: Path, cli: Runner, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fuzz test's premise: its base command line, with a good value of the option in place
+    (and, once per command, without it), passes click *and* every check of the command and its
+    config, and reaches the command's work (stopped there), so a refusal in the fuzz is caused
+    by the bad value."""
+
+    def stop(*a: object, **k: object) -> None:
+        raise ReachedWork
+
+    monkeypatch.setattr(importlib.import_module(f"safeplatoon.commands.{cmd}"), WORK_STARTS[cmd], stop)
+    flag = opt.opts[0]
+    args = base_args(cmd, flag, root)
+    if flag == "--out":
+        args += ["--out", str(tmp_path / "out")]
+    lines = [[*args, f"{flag}={good_value(cmd, opt, tmp_path)}"]]
+    if opt is BARE_CHECKED.get(cmd):  # the base line without any option under test: once per command
+        lines.append(args)
+    (tmp_path / "tiny.yaml").write_text(TINY_TRAIN)
+    (tmp_path / "cal.yaml").write_text(TINY_CAL)
+    for line in lines:
+        with pytest.raises(ReachedWork):
+            res = cli(*line)
+            pytest.fail(f"{line} did not reach the work: exit {res.returncode}, {res.stderr.strip()}")
+
+
+def test_a_refusal_of_the_base_line_does_not_count_as_naming_the_flag(cli: Runner, root: Path) -> None:
+    """What the fuzz's flag check catches: a base command line refused by its own config (here a
+    missing config file) answers every bad value with a line naming ``config``, not the flag."""
+    opt = next(o for c, o in OPTIONS if c == "sweep" and o.opts[0] == "--episodes")
+    tiny = str(root / "tiny.yaml")
+    args = [str(root / "missing.yaml") if a == tiny else a for a in base_args("sweep", "--episodes", root)]
+    res = cli(*args, f"--episodes={10**30}")
+    assert_refused(res, "field 'config'")
+    assert not names_the_option(res.stderr.strip(), opt)
+    res = cli(*base_args("sweep", "--episodes", root), f"--episodes={10**30}")
+    assert_refused(res, "field 'mappo.episodes'")
+    assert names_the_option(res.stderr.strip(), opt)
