@@ -1,0 +1,239 @@
+"""``evaluation/braking.py`` (reproduce's section "A braking-aware barrier"): its helpers against
+independent derivations, and its claims on real evidence from the shipped ``m4``/``m5`` and
+``m4-braking``/``m5-braking`` policies, whose verdicts and numbers must be those of the full
+``reproduce`` run (``claims.json``; README: zero relaxed steps and CAV ``h >= 0`` for the
+variants in scenario 1, every held-out case and every brake-grid cell, the brake region 625/625 vs
+M5's 280, 342 vs 430 safe cells in scenario 2 and no larger gap, 20.29 vs 20.53 m).
+
+The case studies of the four are simulated here; the region grids (``tests/data/shipped/regions.json``,
+of which ``test_shipped_results`` re-simulates cells), the held-out braking runs and the equilibrium
+gap (``braking_cases.json``: the full run's ``cases.json`` records; six 1000-step runs of four
+layered controllers, minutes of CPU, too slow to repeat here) are the full run's measurements.
+Tolerance 1e-6 on every float (deterministic runs), exact on counts and verdicts.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from safeplatoon.config import Config, PlatoonConfig, build_config
+from safeplatoon.controllers import CarFollowingController
+from safeplatoon.evaluation import braking as bk
+from safeplatoon.evaluation.case_studies import run_case
+from safeplatoon.evaluation.controllers import make_controller
+from safeplatoon.evaluation.figures import training_summary
+from safeplatoon.marl.policy import shipped_log_path
+from safeplatoon.rollout import run
+from safeplatoon.scenarios import make_scenario
+
+DATA = Path(__file__).parent / "data" / "shipped"
+FOUR = ("m4", "m4-braking", "m5", "m5-braking")
+
+# claims.json of the full run: verdict of every braking claim
+VERDICTS = {
+    "braking_sc1_no_relaxation": True,
+    "braking_held_out_no_relaxation": True,
+    "braking_brake_grid_no_relaxation": True,
+    "braking_brake_region_near_full": True,
+    "braking_sc2_no_cells_lost": False,
+    "braking_equilibrium_gap_price": False,
+    "braking_training_converges": True,
+}
+# claims.json "measured" of the claims whose evidence is simulated here
+MEASURED: dict[str, dict[str, Any]] = {
+    "braking_sc1_no_relaxation": {
+        "m4-braking_relaxed_steps": 0.0, "m4-braking_cav_min_h": 1.4665522130030695e-09,
+        "m5-braking_relaxed_steps": 0.0, "m5-braking_cav_min_h": 8.440173004942153e-10,
+        "m4_relaxed_steps": 28.0, "m4_cav_min_h": -0.5967694410255244,
+        "m5_relaxed_steps": 28.0, "m5_cav_min_h": -0.5946636671071723},
+    "braking_brake_grid_no_relaxation": {
+        "cells": 625, "relaxed_steps_total": {"m4-braking": 0.0, "m5-braking": 0.0},
+        "cav_min_h": {"m4-braking": -4.440892098500626e-15, "m5-braking": -4.440892098500626e-15},
+        "cells_failing": {"m4-braking": 0, "m5-braking": 0},
+        "paper_relaxed_steps_total": {"m4": 23186.0, "m5": 23164.0}},
+    "braking_brake_region_near_full": {
+        "m1_safe_fraction": 1.0, "m5_safe_fraction": 0.448, "m5-braking_safe_fraction": 1.0,
+        "m1_safe_cells": 625, "m5_safe_cells": 280, "m5-braking_safe_cells": 625},
+    "braking_sc2_no_cells_lost": {"m5_safe_cells": 430, "m5_braking_safe_cells": 342, "lost": 88,
+                                  "gained": 0},
+    "braking_equilibrium_gap_price": {
+        "m5_mean_spacing": 20.525643336333875, "m5_braking_mean_spacing": 20.288723846840256,
+        "m5_avg_time_headway": 1.3684757740155653, "m5_braking_avg_time_headway": 1.3526630381633882,
+        "m5_return": -1.0562658711239594, "m5_braking_return": -0.948763901289185},
+}
+# held-out braking (claims.json): relaxed steps of the paper-barrier M4/M5, and the variants' CAV min h
+HELD_PAPER_RELAXED = {"head brakes 5 m/s^2 for 8 s": 88.0, "vehicle 1 brakes 4 m/s^2 for 3 s": 16.0,
+                      "vehicle 1 brakes 5 m/s^2 for 3 s": 40.0, "vehicle 3 brakes 4 m/s^2 for 3 s": 16.0}
+HELD_CAV_MIN_H = {("head brakes 5 m/s^2 for 8 s", "m5-braking"): 0.015839858689909836,
+                  ("vehicle 1 brakes 5 m/s^2 for 3 s", "m4-braking"): 0.7173007135126417,
+                  ("vehicle 3 brakes 5 m/s^2 for 3 s", "m5-braking"): 1.7779675874781005}
+
+
+def close(got: Any, want: Any, tol: float = 1e-6) -> bool:
+    """Nested dicts / lists / numbers equal up to ``tol`` (bools and strings exactly)."""
+    if isinstance(want, dict):
+        return isinstance(got, dict) and set(got) == set(want) and all(
+            close(got[k], want[k], tol) for k in want)
+    if isinstance(want, list | tuple):
+        return len(got) == len(want) and all(close(a, b, tol) for a, b in zip(got, want, strict=True))
+    if isinstance(want, bool) or want is None or isinstance(want, str):
+        return bool(got == want and type(got) is type(want))
+    return abs(float(got) - float(want)) <= tol
+
+
+# ----------------------------------------------------------------------------- helpers, unit
+def test_held_out_cases_are_the_hdvs_directly_ahead_of_a_cav_and_the_head() -> None:
+    cfg = build_config({})  # CAVs {2, 4}: HDVs 1 and 3 are directly ahead
+    assert bk.held_out_cases(cfg) == [(1, 4.0, 3.0), (1, 5.0, 3.0), (3, 4.0, 3.0), (3, 5.0, 3.0),
+                                      (0, 5.0, 8.0)]
+    # a CAV behind a CAV has no HDV case; a CAV behind the head only the head's
+    cfg = build_config({"platoon": {"n": 8, "cavs": [1, 4, 5]}})
+    assert bk.held_out_cases(cfg) == [(3, 4.0, 3.0), (3, 5.0, 3.0), (0, 5.0, 8.0)]
+
+
+def _spacing_loop(v: float, v_l: float, tau: float, b_e: float, b_l: float, dt: float) -> float:
+    """``S_B`` by stepping the worst-case continuation (barriers docstring, section 2) in plain Python:
+    the ego brakes at ``b_e``, the vehicle ahead at ``b_l``, both floored at 0, until both stop."""
+    need, gap, e, w = tau * v, 0.0, v, v_l  # gap = s_m - s
+    while e > 0 or w > 0:
+        gap += dt * (w - e)
+        e, w = max(0.0, e - b_e * dt), max(0.0, w - b_l * dt)
+        need = max(need, tau * e - gap)
+    return need
+
+
+def test_safe_set_sizes_match_a_stepped_worst_case() -> None:
+    cfg = build_config({})
+    pc = cfg.platoon
+    rows = bk.safe_set_sizes(cfg)
+    assert [r["closing_speed"] for r in rows] == list(bk.CLOSING_SPEEDS)
+    for r in rows:
+        vl = 15.0 - r["closing_speed"]
+        assert r["paper"] == pytest.approx(pc.tau * 15.0, abs=1e-12)
+        b_e = -pc.a_min
+        assert r["braking"] == pytest.approx(_spacing_loop(15.0, vl, pc.tau, b_e, b_e, pc.dt), abs=1e-9)
+        assert r["braking_lead8"] == pytest.approx(_spacing_loop(15.0, vl, pc.tau, b_e, 8.0, pc.dt), abs=1e-9)
+        assert r["braking"] >= r["paper"] - 1e-12 and r["braking_lead8"] >= r["braking"] - 1e-12
+    assert rows[0]["braking"] == pytest.approx(pc.tau * 15.0, abs=1e-12)  # equal braking: the paper's
+    assert rows[-1]["braking"] > rows[-1]["paper"] + 1.0  # closing at 5 m/s needs more than tau v
+
+
+def test_cav_watch_tracks_each_cavs_own_minima_without_changing_the_run() -> None:
+    """CAVWatch around M1 in scenario 1: the same trajectory as M1 alone, and its minima are those
+    of the recorded CAV states (``h = s - tau v``, ``h_B`` of barriers.braking_h, mean spacing)."""
+    from safeplatoon.safety.barriers import braking_h
+
+    cfg = build_config({"scenario": {"name": "brake"}, "platoon": {"steps": 120}})
+    pc = cfg.platoon
+    scen = make_scenario(cfg.scenario, pc, 1)
+    plain = run(cfg, CarFollowingController(pc), batch_size=1, scenario=scen, record=True)
+    watch = bk.CAVWatch(CarFollowingController(pc), cfg)
+    scen = make_scenario(cfg.scenario, pc, 1)
+    res = run(cfg, watch, batch_size=1, scenario=scen, record=True)
+    tp, tw = plain.trajectory, res.trajectory
+    assert tp is not None and tw is not None
+    assert torch.equal(tp.s, tw.s) and torch.equal(tp.v, tw.v)
+    cav = torch.tensor(pc.cavs)
+    s, v, vl = tw.s[:, 0, cav - 1], tw.v[:, 0, cav], tw.v[:, 0, cav - 1]  # states 0..T-1, the acting ones
+    st = watch.stats()
+    assert watch.steps == pc.steps
+    assert float(st["cav_min_h"][0]) == pytest.approx(float((s - pc.tau * v).min()), abs=1e-12)
+    hb = braking_h(s, v, vl, tau=pc.tau, a_min=pc.a_min, lead_brake=-pc.a_min, dt=pc.dt)
+    assert float(st["cav_min_h_braking"][0]) == pytest.approx(float(hb.min()), abs=1e-12)
+    assert float(st["cav_min_h_braking"][0]) <= float(st["cav_min_h"][0])  # h_B <= h (barriers P1)
+    assert float(st["cav_mean_spacing"][0]) == pytest.approx(float(s.mean()), abs=1e-12)
+    cells = bk.watch_cells(watch, (1, 1))
+    assert cells == {"cav_min_h": [[float(st["cav_min_h"][0])]],
+                     "cav_min_h_braking": [[float(st["cav_min_h_braking"][0])]]}
+
+
+def test_pairs_are_the_registered_braking_variants() -> None:
+    assert bk.PAIRS == (("m4", "m4-braking"), ("m5", "m5-braking"))
+    assert bk.VARIANTS == ("m4-braking", "m5-braking")
+    assert bk.label("m5-braking") != bk.label("m5")
+
+
+# ----------------------------------------------------------------------------- claims on real evidence
+def _stored_grids() -> dict[str, dict[str, dict[str, Any]]]:
+    """regions.json records of the full run (the safe strings back to 0/1 rows)."""
+    raw = json.loads((DATA / "regions.json").read_text())
+    return {s: {m: {**r, "safe": [[int(c) for c in row] for row in r["safe"]]} for m, r in recs.items()}
+            for s, recs in raw.items()}
+
+
+@pytest.fixture(scope="module")
+def evidence() -> bk.BrakingEvidence:
+    cfg: Config = build_config({"platoon": {"steps": 1000}})
+    ctrls = {m: make_controller(m, cfg) for m in FOUR}
+    first = min(cfg.platoon.cavs)
+    cases = {}
+    for k, scen, focus in ((1, "brake", first), (2, "hdv-accel", 5)):  # as braking_runs
+        case = run_case(cfg, scen, {m: bk.CAVWatch(ctrls[m], cfg) for m in FOUR}, focus=focus)  # type: ignore[misc]
+        cases[k] = {m: case.metrics(m) for m in FOUR}
+    recorded = json.loads((DATA / "braking_cases.json").read_text())
+    held, gap = recorded["held_out"], recorded["equilibrium_gap"]
+    training = training_summary({v: shipped_log_path(v) for v in bk.VARIANTS})
+    return bk.BrakingEvidence(cases[1], cases[2], held, _stored_grids(), gap, training)
+
+
+@pytest.mark.slow
+def test_braking_claims_on_the_shipped_policies(evidence: bk.BrakingEvidence) -> None:
+    claims = {c["id"]: c for c in bk.braking_claims(evidence)}
+    assert list(claims) == list(VERDICTS)
+    assert {k: (c["reproduced"], c["evaluated"]) for k, c in claims.items()} == {
+        k: (v, True) for k, v in VERDICTS.items()}
+    for cid, want in MEASURED.items():
+        assert close(claims[cid]["measured"], want), (cid, claims[cid]["measured"])
+    assert all(c["paper"] == bk.NOT_IN_PAPER for c in claims.values())
+
+
+@pytest.mark.slow
+def test_held_out_braking_numbers(evidence: bk.BrakingEvidence) -> None:
+    """Every held-out case: the braking variants never relax and keep the CAV's h >= 0, the paper
+    barrier relaxes in every one (README: zero relaxed steps in every held-out braking case)."""
+    held = evidence.held_out
+    assert sorted(held) == sorted(
+        f"{'head' if i == 0 else f'vehicle {i}'} brakes {a:g} m/s^2 for {d:g} s"
+        for i, a, d in bk.held_out_cases(build_config({})))
+    for lab, r in held.items():
+        assert set(r) == set(FOUR)
+        for v in bk.VARIANTS:
+            assert r[v]["relaxed_steps"] == 0 and r[v]["cav_min_h"] >= -1e-9, (lab, v)
+            assert not r[v]["collision"], (lab, v)
+        assert r["m4"]["relaxed_steps"] > 0 and r["m5"]["relaxed_steps"] > 0, lab
+    for lab, n in HELD_PAPER_RELAXED.items():
+        assert held[lab]["m4"]["relaxed_steps"] == held[lab]["m5"]["relaxed_steps"] == n
+    for (lab, v), h in HELD_CAV_MIN_H.items():
+        assert held[lab][v]["cav_min_h"] == pytest.approx(h, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_braking_claim_verdicts_follow_the_evidence(evidence: bk.BrakingEvidence) -> None:
+    """The same real evidence with one number moved past its test flips that verdict only."""
+    from dataclasses import replace
+
+    base = {c["id"]: c["reproduced"] for c in bk.braking_claims(evidence)}
+    m5b = evidence.case1["m5-braking"]
+    c1 = dict(evidence.case1, **{"m5-braking": replace(m5b, stats={**m5b.stats, "relaxed_steps": 1.0})})
+    gap = dict(evidence.gap, **{"m5-braking": {**evidence.gap["m5-braking"], "mean_spacing": 21.0}})
+    flipped = {c["id"]: c["reproduced"] for c in bk.braking_claims(replace(evidence, case1=c1, gap=gap))}
+    assert {k for k in base if base[k] != flipped[k]} == {"braking_sc1_no_relaxation",
+                                                          "braking_equilibrium_gap_price"}
+    none = bk.braking_claims(replace(evidence, regions={}, gap={}, training=None))
+    assert [c["id"] for c in none if not c["evaluated"]] == [
+        "braking_brake_grid_no_relaxation", "braking_brake_region_near_full", "braking_sc2_no_cells_lost",
+        "braking_equilibrium_gap_price"]
+    assert "braking_training_converges" not in {c["id"] for c in none}
+
+
+def test_layouts_of_the_watch_config() -> None:
+    """CAVWatch reads ``lead_brake`` from the safety section (default ``|a_min|``)."""
+    cfg = build_config({"safety": {"lead_brake": 8.0}})
+    w = bk.CAVWatch(CarFollowingController(PlatoonConfig()), cfg)
+    assert w._kw["lead_brake"] == 8.0
+    assert bk.CAVWatch(CarFollowingController(PlatoonConfig()), build_config({}))._kw["lead_brake"] == 5.0
