@@ -24,7 +24,9 @@ def test_calibrate_quick_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert (out / "conformal.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cov = json.loads((out / "coverage.json").read_text())
     assert cov["eps"] == 0.01 and cov["n_cal"] > 0 and cov["rank_p"] >= 1
-    assert 0.0 <= cov["test"]["coverage"] <= 1.0 and cov["test"]["n"] > 0
+    n_test = cov["test"]["n"]
+    k_test = cov["test"]["coverage"] * n_test  # a count of covered rows out of n
+    assert n_test > 0 and k_test == pytest.approx(round(k_test), abs=1e-6) and 0 <= round(k_test) <= n_test
     assert set(cov["per_type"]) == {"hdv", "cav"} and cov["per_type"]["hdv"]["n"] > 0
     assert {"1", "2", "3", "4", "5", "6", "7"} == set(cov["per_vehicle"])
     assert set(cov["by_eps"]) >= {"0.01", "0.1"}

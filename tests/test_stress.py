@@ -189,14 +189,17 @@ def test_stress_cli_as_a_user_runs_it(tmp_path: Path) -> None:
     assert list(data) == ["m1", "m5", "m5-no-econ"]
     for name, s in data.items():
         assert s["episodes"] == 12
-        for key in ("collision", "violation", "relaxed"):
-            lo, hi = s[f"{key}_ci"]
-            assert 0 <= lo <= s[f"{key}_rate"] <= hi <= 1
+        for key in ("collision", "violation", "relaxed"):  # a count out of 12 and its Wilson interval
+            k = s[f"{key}_rate"] * 12
+            assert k == pytest.approx(round(k), abs=1e-9)
+            assert s[f"{key}_ci"] == pytest.approx(list(wilson_interval(round(k), 12)), abs=1e-12)
         for key in ("avg_time_headway", "aave"):
             lo, hi = s[f"{key}_ci"]
             assert lo <= s[key] <= hi
         assert ("threshold_C" in s) == (name == "m5") and ("coverage" in s) == (name == "m5")
-    assert 0 <= data["m5"]["coverage"] <= 1 and data["m5"]["threshold_C"] > 0
+    k_cov = data["m5"]["coverage"] * data["m5"]["coverage_n"]  # a count of covered steps
+    assert data["m5"]["coverage_n"] > 0 and k_cov == pytest.approx(round(k_cov), abs=1e-6)
+    assert data["m5"]["threshold_C"] > 0
     rows = list(csv.DictReader((out / "stress.csv").open()))
     assert len(rows) == 3 * 12 and {r["scenario"] for r in rows} == {"brake"}
     for i in range(12):  # the same episode under every controller

@@ -186,7 +186,8 @@ def test_stress_cli_sumo_writes_the_native_files(tmp_path: Path) -> None:
     for name in nat:
         assert list(sumo[name]) == list(nat[name]), name
         assert sumo[name]["episodes"] == 2
-    assert sumo["m5"]["coverage_n"] == 2 * 40 * 2 and 0 <= sumo["m5"]["coverage"] <= 1
+    k_cov = sumo["m5"]["coverage"] * sumo["m5"]["coverage_n"]  # a count of covered steps
+    assert sumo["m5"]["coverage_n"] == 2 * 40 * 2 and k_cov == pytest.approx(round(k_cov), abs=1e-6)
     rows = {b: list(csv.reader((outs[b] / "stress.csv").open())) for b in outs}
     assert rows["sumo"][0] == rows["native"][0] and len(rows["sumo"]) == len(rows["native"]) == 1 + 2 * 2
     assert [r[:7] for r in rows["sumo"]] == [r[:7] for r in rows["native"]]  # the same episodes

@@ -190,7 +190,9 @@ def test_calibrate_cli_sumo_quick(tmp_path: Path) -> None:
     pred = load_predictor(out / "predictor.pt", build_config().platoon)
     assert pred.provenance["config"]["backend"] == "sumo"
     cov = json.loads((out / "coverage.json").read_text())
-    assert cov["test"]["n"] > 0 and 0 <= cov["test"]["coverage"] <= 1
+    n_test = cov["test"]["n"]
+    k_test = cov["test"]["coverage"] * n_test  # a count of covered rows out of n
+    assert n_test > 0 and k_test == pytest.approx(round(k_test), abs=1e-6) and 0 <= round(k_test) <= n_test
 
 
 def test_episode_chunks_cover_the_batch_in_order() -> None:

@@ -77,8 +77,8 @@ def test_section_schema_on_a_tiny_run() -> None:
         for r in d["randomized"].values():
             assert r["episodes"] == 2
             for key in ("collision", "violation"):
-                lo, hi = r[f"{key}_ci"]
-                assert lo <= r[f"{key}_rate"] <= hi and r[f"{key}s"] == round(r[f"{key}_rate"] * 2)
+                assert r[f"{key}s"] == round(r[f"{key}_rate"] * 2) and r[f"{key}_rate"] * 2 == r[f"{key}s"]
+                assert r[f"{key}_ci"] == pytest.approx(list(sd.wilson(r[f"{key}s"], 2)), abs=1e-12)
         for case in ("case1", "case2"):
             if case in d:
                 assert set(d[case]) == {"m1", "m2"} and "min_h" in d[case]["m1"]
