@@ -1,11 +1,12 @@
 """The results the README reports, pinned on the shipped files: the paper's case studies and
-Table I sine of M1-M5 (shipped ``m2.pt`` .. ``m5.pt`` and ``default.pt``), each number recomputed
+Table I sine of M1-M5 (shipped ``m2.pt`` .. ``m5.pt`` and ``default.pt``) and the case studies of
+the robust-mix policies, each number recomputed
 from the recorded trajectory by a second, plain-numpy derivation (not the metrics accumulator), and
 every paper claim's verdict on that real evidence equal to the full ``reproduce`` run.
 
-Expected values are those of a full ``safeplatoon reproduce`` (``cases.json``, ``table.csv``,
-``claims.json``) and of the README table "What the reproduction finds". Tolerance: ``ABS`` (1e-6
-in m, s, m/s) for every float: the runs are deterministic, the slack only absorbs a different
+Expected values are those of a full ``safeplatoon reproduce`` (``cases.json``, ``extras.json``,
+``table.csv``, ``claims.json``) and of the README table "What the reproduction finds". Tolerance:
+``ABS`` (1e-6 in m, s, m/s) for every float: the runs are deterministic, the slack only absorbs a different
 summation order on another CPU; booleans and step counts are exact. The region claims take the
 region grids of that run (``tests/data/shipped/regions.json``: M1, M2, M4, M5 and the braking
 variants), of which the test re-simulates a whole row per scenario and requires the same cells.
@@ -56,6 +57,19 @@ CASE2 = {
            2.21338111858009),
     "m5": (False, None, 4.482692340621434, -1.7763568394002505e-15, 0.4383758122262651, 0.3314189772850914, 0,
            2.2164163138376187),
+}
+# ---- extras.json: the robust-mix policies (m2-robust.pt, m5-robust.pt) in both case studies
+ROBUST1 = {
+    "m2-robust": (True, 6.7, -10.706956823393528, -15.307347934469407, 0.8223635883971202,
+                  1.126281492420757, 0, -15.307347934469407),
+    "m5-robust": (False, None, 2.500196509701426, -8.881784197001252e-16, 0.5642697524732617,
+                  0.456664084305348, 8, -8.881784197001252e-16),
+}
+ROBUST2 = {
+    "m2-robust": (True, 5.3, -62.05154345479321, -66.77478070474926, -1.1940049959866899,
+                  0.921902033748381, 0, -17.145170243513494),
+    "m5-robust": (False, None, 4.253189773890816, 2.6645352591003757e-15, 0.5060010397670001,
+                  0.37952301634067603, 9, 2.07294215759193),
 }
 # ---- table.csv (Table I sine): avg time headway s, aave m/s
 TABLE = {
@@ -160,6 +174,16 @@ def test_scenario2_case_study_numbers(cases: dict[int, CaseStudy], cfg: Config) 
     """README: M1 and M2 collide at 5.1 s; M3's min h -7.5 m (it collides); M4/M5 min h 0 to 1e-9
     m; HDV 5's min h M5 2.216 vs M4 2.213 m."""
     _check_case(cases[2], CASE2, cfg)
+
+
+@pytest.mark.slow
+def test_robust_mix_policies_case_study_numbers(cfg: Config) -> None:
+    """The robust-mix policies (README "Extra controllers"): M2-robust collides in both scenarios,
+    M5-robust does not (8 and 9 relaxed steps)."""
+    robust = {m: make_controller(m, cfg) for m in ROBUST1}
+    first = min(cfg.platoon.cavs)
+    _check_case(run_case(cfg, "brake", robust, focus=first), ROBUST1, cfg)
+    _check_case(run_case(cfg, "hdv-accel", robust, focus=int(cfg.scenario.vehicle or 5)), ROBUST2, cfg)
 
 
 @pytest.mark.slow
