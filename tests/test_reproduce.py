@@ -92,6 +92,15 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
         assert (out / f).stat().st_size > 1000, f
     for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83", "A braking-aware barrier"):
         assert needle in report
+    # Table I of the report: the paper's value beside the one measured in table.csv, row by row
+    from safeplatoon.evaluation.claims import PAPER_TABLE
+    from safeplatoon.methods import REGISTRY
+
+    for r in rows:
+        p = PAPER_TABLE[r["method"]]
+        line = (f"| {REGISTRY[r['method']].label} | {p['avg_time_headway']:.2f} | "
+                f"{float(r['avg_time_headway']):.2f} | {p['aave']:.2f} | {float(r['aave']):.2f} |")
+        assert line in report.splitlines(), line
 
 
 VOLATILE = {"timings_s", "seconds", "workers"}  # seconds and worker counts differ by construction
