@@ -3,7 +3,8 @@ per controller and driver population), evaluated on the full ``reproduce`` run's
 measurements (``tests/data/shipped``: ``sumo.json`` and the ``measured`` records of
 ``claims.json``), with the statistics recomputed independently: each claim's verdict must be the
 full run's. What this checks is the claim logic on real numbers, not the numbers themselves
-(``test_shipped_results`` and ``test_shipped_coverage`` re-measure the others)."""
+(``test_shipped_results`` and ``test_shipped_coverage`` re-measure the others). Also the coverage
+claims of the four populations on their recorded coverage runs."""
 
 from __future__ import annotations
 
@@ -98,3 +99,31 @@ def test_recorded_verdicts_are_the_readme_ones() -> None:
     assert m["p_values"]["violation"] == pytest.approx(4e-6, rel=0.1)
     assert [RECORDED[f"uncertainty_{p}_cp_improves_safety"]["reproduced"]
             for p in ("paper", "noisy", "heterogeneous", "holdout")] == [False, True, False, False]
+
+
+@pytest.mark.parametrize("pop", ["paper", "noisy", "heterogeneous", "holdout"])
+def test_coverage_claim_on_the_recorded_coverage_runs(pop: str) -> None:
+    """The recorded tolerance is at least the step-level binomial one recomputed from the shipped
+    predictor's calibration scores (equal to it for the paper drivers, where steps are the unit),
+    and the claim's verdict is ``coverage >= 1 - eps - tolerance``, the full run's."""
+    from safeplatoon.config import PlatoonConfig
+    from safeplatoon.conformal import load_predictor
+    from safeplatoon.presets import population_predictor_path
+
+    rec = RECORDED[f"uncertainty_{pop}_coverage"]
+    m = rec["measured"]
+    pred = load_predictor(population_predictor_path("paper").parent / m["predictor"], PlatoonConfig())
+    eps, cavs = m["eps"], 2
+    step_tol = 3 * math.sqrt(eps * (1 - eps) * (cavs / m["n"] + cavs / pred.cal_scores.numel()))
+    assert m["tolerance"] >= step_tol - 1e-12
+    if pop == "paper":
+        assert m["tolerance"] == pytest.approx(step_tol, rel=1e-12)
+    assert m["threshold_C"] == pytest.approx(float(pred.threshold), abs=1e-12)
+    within = m["coverage"] >= 1 - eps - m["tolerance"]
+    assert within is rec["reproduced"]
+    unc = {pop: {"coverage": {**m, "within_tolerance": within}, "predictor": m["predictor"]}}
+    claim = next(c for c in CLAIMS if c.id == f"uncertainty_{pop}_coverage")
+    res = claim.check(Evidence({}, {}, {}, {}, None, uncertainty=unc))
+    assert (res.reproduced, res.evaluated) == (rec["reproduced"], True)
+    for k in ("coverage", "n", "tolerance"):
+        assert res.measured[k] == m[k], k
