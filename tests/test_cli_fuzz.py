@@ -84,6 +84,13 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
                  "--checkpoint": ["--controller", "m2"]}.get(opt, [])
     if cmd == "calibrate" and opt == "--checkpoint":
         args += ["--controller", "m2"]
+    if opt == "--cav-barrier":  # the barrier matters only where a controller has a safety layer
+        flag = {"simulate": "--controller", "regions": "--controllers", "stress": "--controllers",
+                "train": "--method", "sweep": "--methods"}.get(cmd)
+        if flag in args:
+            args[args.index(flag) + 1] = "m4"
+        elif flag is not None:
+            args += [flag, "m4"]
     out = []
     skip = False
     for a in args:  # drop the option under test (and its value) from the base
