@@ -28,10 +28,16 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 from . import threads
@@ -51,6 +57,15 @@ POLL_S = 0.5  # [ours] seconds between progress refreshes while tasks run
 # on 2 niced workers against 295 s in one plain process. The workers do the user's own work, so
 # they run at the driver's priority (0: Ray adds nothing).
 WORKER_NICENESS = 0
+# [ours] seconds a joining session waits for the Ray head at --address to accept a TCP connection
+# and answer with its gRPC (HTTP/2) greeting before the address is refused: a head on a LAN
+# answers in milliseconds; Ray itself retries a dead address without end (warnings only).
+CONNECT_TIMEOUT_S = 3.0
+# [ours] seconds between a worker's checks that its driver still lives (:func:`_watch_driver`),
+# and between the reaper's scans of a local session's processes (:data:`_REAPER`).
+DRIVER_POLL_S = 0.25
+# Exit status of a worker whose driver is gone (128 + SIGKILL, what a killed process reports).
+DRIVER_GONE_EXIT = 137
 
 
 @dataclass(frozen=True)
@@ -77,6 +92,187 @@ def check_address(address: str | None) -> str | None:
             "(e.g. 10.0.0.1:6379, as `ray start --head` prints), ray://HOST:PORT or auto"
         )
     return a
+
+
+def _resolve_auto() -> str | None:
+    """The HOST:PORT that ``address="auto"`` joins (``RAY_ADDRESS``, else the address file the last
+    ``ray start`` on this machine wrote), or ``None`` (Ray then refuses at once: no cluster)."""
+    env = os.environ.get("RAY_ADDRESS", "").strip()
+    if env and env != "auto":
+        return env
+    try:
+        text = Path(os.environ.get("RAY_TMPDIR", "/tmp"), "ray", "ray_current_cluster").read_text()
+    except OSError:
+        return None
+    return text.strip() or None
+
+
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes(3) + b"\x04" + bytes(5)  # + empty SETTINGS
+
+
+def probe_address(address: str | None, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, within about ``timeout`` seconds, an ``address`` where no Ray head answers: a TCP
+    connection to HOST:PORT and the server's HTTP/2 SETTINGS frame (every gRPC server, a Ray head's
+    GCS and the Ray Client server included, sends one first), else one
+    :class:`~safeplatoon.config.ConfigError` line naming ``address``. ``None`` (a local Ray) passes;
+    ``auto`` probes the address it would join. Called before any output folder is created."""
+    a = check_address(address)
+    if a is None:
+        return
+    target = _resolve_auto() if a == "auto" else a
+    if target is None:
+        return
+    host, _, port = target.removeprefix("ray://").rpartition(":")
+    host = host.strip("[]")
+    why, connected = "", False
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout) as sock:
+            connected = True
+            sock.settimeout(timeout)
+            sock.sendall(_HTTP2_PREFACE)
+            head = b""
+            while len(head) < 9:
+                chunk = sock.recv(9 - len(head))
+                if not chunk:
+                    break
+                head += chunk
+            if len(head) < 9 or head[3] != 0x04:
+                why = "it accepted the connection but did not answer as a Ray head (no gRPC greeting)"
+    except TimeoutError:
+        why = f"{'no greeting' if connected else 'no connection'} within {timeout:g} s"
+    except (OSError, ValueError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    if why:
+        shown = a if a == target else f"auto ({target})"
+        raise ConfigError(
+            f"field 'address': no Ray head at {shown}: {why}; start one there with "
+            "`ray start --head --port PORT` or pass the address it prints (HOST:PORT)"
+        )
+
+
+def _start_time(pid: int) -> int | None:
+    """Start time of process ``pid`` (clock ticks since boot, ``/proc/PID/stat``), ``None`` if it
+    is gone (or a zombie) or ``/proc`` is unreadable."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()
+    return None if fields[0] in ("Z", "X") else int(fields[19])
+
+
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
+def driver_identity() -> tuple[str, int, int | None]:
+    """``(boot id, pid, start time)`` of this process: what a worker needs to tell whether its
+    driver still lives (robust to PID reuse: a new process under the same PID starts later)."""
+    return _boot_id(), os.getpid(), _start_time(os.getpid())
+
+
+_watched: list[tuple[str, int, int | None]] = []  # the driver this worker process watches
+
+
+def _watch_loop() -> None:
+    while True:
+        time.sleep(DRIVER_POLL_S)
+        _, pid, start = _watched[-1]
+        if _start_time(pid) != start:
+            os._exit(DRIVER_GONE_EXIT)  # the driver is gone: stop now, as a SIGKILL would
+
+
+def _watch_driver(driver: tuple[str, int, int | None]) -> None:
+    """End this worker process (exit :data:`DRIVER_GONE_EXIT`) within about
+    :data:`DRIVER_POLL_S` of its driver's death, SIGKILL included. Only where the driver is
+    visible here (same machine, same PID namespace, seen alive now): a worker on another machine
+    of a cluster is ended by its raylet when the driver's job ends."""
+    boot, pid, start = driver
+    if start is None or not boot or boot != _boot_id() or _start_time(pid) != start:
+        return
+    first = not _watched
+    _watched.append(driver)
+    if first:
+        threading.Thread(target=_watch_loop, name="safeplatoon-driver-watch", daemon=True).start()
+
+
+# The reaper of a local session: a small process of its own (stdlib only, its own session) that
+# records the driver's descendants (Ray's GCS, raylet, agents and workers) every DRIVER_POLL_S; when
+# the driver dies without saying goodbye on the pipe (SIGKILL), it SIGKILLs the recorded processes
+# that still live (same PID and start time). Without it Ray's dashboard and runtime-env agents
+# outlive a killed driver by about a minute (they wait on the dead GCS to report the raylet's death).
+_REAPER = """
+import os, select, signal, sys, time
+pid, start, poll = int(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+def st(p):
+    try:
+        s = open(f"/proc/{p}/stat").read()
+    except OSError:
+        return None
+    f = s[s.rindex(")") + 2:].split()
+    return None if f[0] in ("Z", "X") else (int(f[1]), f[19])
+known = {}
+while True:
+    r, _, _ = select.select([0], [], [], poll)
+    if r:
+        data = os.read(0, 64)
+        if b"bye" in data:
+            sys.exit(0)
+        if not data:
+            break
+    table = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            s = st(int(name))
+            if s is not None:
+                table[int(name)] = s
+    if pid not in table or table[pid][1] != start:
+        break
+    todo, seen = [pid], set()
+    while todo:
+        p = todo.pop()
+        for c, (pp, cs) in table.items():
+            if pp == p and c not in seen and c != os.getpid():
+                seen.add(c)
+                known[c] = cs
+                todo.append(c)
+for c, cs in known.items():
+    s = st(c)
+    if s is not None and s[1] == cs:
+        try:
+            os.kill(c, signal.SIGKILL)
+        except OSError:
+            pass
+"""
+
+
+def _start_reaper() -> subprocess.Popen[bytes] | None:
+    """The reaper (:data:`_REAPER`) of a local session about to start; ``None`` without ``/proc``."""
+    start = _start_time(os.getpid())
+    if start is None:
+        return None
+    return subprocess.Popen(
+        [sys.executable, "-S", "-c", _REAPER, str(os.getpid()), str(start), str(DRIVER_POLL_S)],
+        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True, close_fds=True)
+
+
+def _stop_reaper(reaper: subprocess.Popen[bytes] | None) -> None:
+    if reaper is None or reaper.stdin is None:
+        return
+    try:
+        reaper.stdin.write(b"bye")
+        reaper.stdin.close()
+    except OSError:
+        pass
+    try:
+        reaper.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        reaper.send_signal(signal.SIGKILL)
+        reaper.wait()
 
 
 def _worker_env() -> dict[str, str]:
@@ -113,25 +309,35 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
         "logging_level": logging.WARNING,
         "configure_logging": True,
     }
+    reaper = None
     if address is None:
         env = _worker_env()
         kw.update(num_cpus=num_cpus or os.cpu_count() or 1, object_store_memory=OBJECT_STORE_BYTES,
                   runtime_env={"env_vars": env}, _system_config={"worker_niceness": WORKER_NICENESS})
+        reaper = _start_reaper()
     else:
+        probe_address(address)  # Ray itself would retry a dead address without end
         kw["address"] = address
     try:
-        ray.init(**kw)
-    except ConnectionError as exc:
-        raise ConfigError(f"field 'address': cannot join the Ray cluster at {address!r}: {exc}") from None
-    try:
-        yield RaySession(address, int(ray.cluster_resources().get("CPU", 0)))
+        try:
+            ray.init(**kw)
+        except ConnectionError as exc:
+            raise ConfigError(f"field 'address': cannot join the Ray cluster at {address!r}: {exc}") from None
+        try:
+            yield RaySession(address, int(ray.cluster_resources().get("CPU", 0)))
+        finally:
+            ray.shutdown()
     finally:
-        ray.shutdown()
+        _stop_reaper(reaper)
 
 
-def _run_task(fn: Callable[..., R], args: tuple[Any, ...], kwargs: dict[str, Any], solver_threads: int) -> R:
-    """Body of every task: the package's thread settings in this worker, the QP solver's pool sized
-    to the task's CPUs (``solver_threads``), then ``fn``."""
+def _run_task(fn: Callable[..., R], args: tuple[Any, ...], kwargs: dict[str, Any], solver_threads: int,
+              driver: tuple[str, int, int | None] | None = None) -> R:
+    """Body of every task: the watch on its ``driver`` (:func:`_watch_driver`), the package's thread
+    settings in this worker, the QP solver's pool sized to the task's CPUs (``solver_threads``),
+    then ``fn``."""
+    if driver is not None:
+        _watch_driver(driver)
     threads.set_environment_defaults()
     threads.apply()
     threads.set_solver_threads(solver_threads)
@@ -192,7 +398,8 @@ def map_tasks(
                              progress=progress)
     remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=0)(_run_task)
     solver = max(1, int(num_cpus_per_task))  # a 1-CPU task's QP pool: 1 thread, not the machine's cores
-    refs = [remote.remote(fn, tuple(a), dict(k), solver) for a, k in zip(args_list, kws, strict=True)]
+    driver = driver_identity()  # each worker ends itself when this process dies (_watch_driver)
+    refs = [remote.remote(fn, tuple(a), dict(k), solver, driver) for a, k in zip(args_list, kws, strict=True)]
     index = {r.hex(): i for i, r in enumerate(refs)}
     results: list[Any] = [None] * len(refs)
     pending = list(refs)

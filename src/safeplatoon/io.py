@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import fcntl
 import io
 import json
 import math
@@ -410,3 +411,73 @@ def staged_output(out: str | Path, field: str = "out") -> Iterator[Path]:
         raise
     finally:
         _active.discard(str(staging))
+
+
+# ------------------------------------------------------------------------------ folder lock
+LOCK_FILE = ".safeplatoon-lock"  # held in a run folder while its one writer runs (folder_lock)
+
+
+def _refuse_locked(folder: Path, fd: int, field: str) -> ConfigError:
+    try:
+        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+    except OSError:
+        holder = "unknown"
+    return ConfigError(
+        f"field '{field}': {str(folder)!r} is being written by another process (pid {holder}); "
+        f"wait for it to end, or use another --{field.replace('_', '-')}"
+    )
+
+
+@contextmanager
+def folder_lock(folder: str | Path, field: str = "out") -> Iterator[Path]:
+    """Hold the one-writer lock of ``folder`` (created if missing) for the block.
+
+    The lock is an exclusive ``flock`` on ``folder/`` :data:`LOCK_FILE`: the kernel releases it
+    when the holder ends in any way (SIGKILL included), so a lock is never left stale. A second
+    writer (another process, or a second block of this one) is refused at once, not queued: one
+    :class:`~safeplatoon.config.ConfigError` line naming ``field`` and the holder's pid. The file
+    holds the holder's pid while it runs and is removed when the block ends (a killed holder
+    leaves it behind, unlocked, for the next writer to take)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_FILE
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            err = _refuse_locked(folder, fd, field)
+            os.close(fd)
+            raise err from None
+        try:  # the holder before us may have removed the file (and another made a new one)
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield folder
+    finally:
+        try:
+            os.unlink(path)  # while still locked: a writer waiting on this file sees it gone
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+def check_unlocked(folder: str | Path, field: str = "out") -> None:
+    """Refuse (as :func:`folder_lock` would) a ``folder`` whose lock another writer holds now;
+    creates and changes nothing."""
+    path = Path(folder) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return  # no lock file: no writer
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise _refuse_locked(Path(folder), fd, field) from None
+    finally:
+        os.close(fd)

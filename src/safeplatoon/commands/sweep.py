@@ -1,19 +1,32 @@
 """``safeplatoon sweep``: train (method, seed) runs as Ray tasks into one folder and summarise them
 (library: :mod:`safeplatoon.evaluation.sweep`).
 
-Everything is checked before Ray starts: the method and seed lists, the numbers, the config
-file, the Ray address, every run folder (a run with other settings is refused); one line, exit 2.
+Everything is checked before Ray starts: the method and seed lists, the number of runs (at most
+:data:`~safeplatoon.evaluation.sweep.MAX_SWEEP_RUNS`), the numbers, the config file, the Ray
+address (a head must answer there within
+:data:`~safeplatoon.distributed.CONNECT_TIMEOUT_S`), every run folder (a run with other settings,
+or one another process is writing, is refused); one line, exit 2. Then it prints the runs and an
+estimate of their CPU time (:func:`~safeplatoon.evaluation.sweep.estimate_seconds`) and starts Ray.
 """
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 
 from ..backends.dispatch import require_native
 from ..config import ConfigError
-from ..distributed import check_address
-from ..evaluation.sweep import cell_config, parse_methods, parse_seeds, plan_cells, sweep
+from ..distributed import check_address, probe_address
+from ..evaluation.sweep import (
+    cell_config,
+    check_sweep_size,
+    estimate_seconds,
+    parse_methods,
+    parse_seeds,
+    plan_cells,
+    sweep,
+)
 from ..io import check_output_folder
 from ..population import check_config
 from .common import check_train_size
@@ -25,10 +38,12 @@ def sweep_command(
     progress: bool | None = None,
 ) -> None:
     mlist, slist = parse_methods(methods), parse_seeds(seeds)
+    check_sweep_size(len(mlist), len(slist), seeds)
     address = check_address(address)
     if address is not None and num_cpus is not None:
         raise ConfigError("field 'num_cpus': only for a local Ray; a cluster's machines declare their CPUs "
                           "at `ray start` (leave --num-cpus out with --address)")
+    probe_address(address)  # a head must answer there; Ray itself would retry without end
     root = check_output_folder(out)
     configs = {(m, k): cell_config(config_file, m, k, episodes=episodes, envs=envs, drivers=drivers,
                                    train_mix=train_mix) for m in mlist for k in slist}
@@ -46,6 +61,12 @@ def sweep_command(
             "config_file": config_file, "address": address, "host": platform.node(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     states = [c.state for c in cells]
+    cpu_s = estimate_seconds(cells)
+    cpus = None if address is not None else num_cpus or os.cpu_count() or 1
+    on = f", about {cpu_s / 60 / min(cpus, len(cells)):.0f} min on {cpus} CPUs" if cpus else ""
+    print(f"sweep: {len(cells)} runs ({len(mlist)} methods x {len(slist)} seeds, {first.mappo.episodes} "
+          f"episodes each; {states.count('done')} finished): estimated {cpu_s / 60:.0f} CPU-min{on}",
+          flush=True)
     res = sweep(cells, root, meta, address=address, num_cpus=num_cpus, progress=progress)
     msg = (f"sweep: {len(cells)} runs ({states.count('done')} already finished, "
            f"{states.count('resume')} resumed, {states.count('fresh')} new) in {res['wall_s']:.0f} s "

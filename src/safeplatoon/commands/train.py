@@ -4,10 +4,11 @@ Bad input (unknown method, bad numbers, bad config, a size above the stated limi
 folder that already holds a run without ``--resume``, a resume whose settings differ from the
 run's) is refused before any work with one line; no folder is created. The run folder follows
 :func:`safeplatoon.marl.mappo.prepare_run_dir`: it is live while training runs (each file atomic,
-``complete.json`` written last), a folder whose run stopped before its first checkpoint is started
-again from scratch (with a note), and a non-finite loss, gradient or parameter stops training with
-one line and exit code 3 (:data:`~safeplatoon.commands.common.EXIT_DIVERGED`), the last good
-checkpoint kept.
+``complete.json`` written last, one writer at a time: a folder another process is training into is
+refused, :func:`safeplatoon.io.folder_lock`), a folder whose run stopped before its first
+checkpoint is started again from scratch (with a note), and a non-finite loss, gradient or
+parameter stops training with one line and exit code 3
+(:data:`~safeplatoon.commands.common.EXIT_DIVERGED`), the last good checkpoint kept.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 from ..backends.dispatch import require_native
 from ..config import ConfigError, build_config
 from ..evaluation.sweep import run_config
+from ..io import check_unlocked
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
 from ..methods import with_barrier
@@ -40,6 +42,8 @@ def train_command(
 ) -> None:
     # --cav-barrier picks the registered variant (m5 + braking -> m5-braking, methods.with_barrier)
     method = with_barrier(method, cav_barrier)
+    if out.strip():  # another process trains into out now (train() itself holds the lock)
+        check_unlocked(out)
     plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
     out_dir = plan.out
     if plan.resume:

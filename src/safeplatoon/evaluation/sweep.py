@@ -48,7 +48,7 @@ from typing import Any
 
 from ..config import Config, ConfigError, build_config, resolve_config
 from ..distributed import map_tasks, ray_session
-from ..io import check_output_folder, write_json, write_with
+from ..io import check_output_folder, check_unlocked, write_json, write_with
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import RUN_COMPLETE, train
 from ..marl.policy import PolicyController, load_policy
@@ -61,6 +61,18 @@ from .robustness import sine_grid, summarise, unseen_training
 SUMMARY_FORMAT = "safeplatoon.sweep/1"
 TRAIN_TAIL = 10  # [ours] updates at the end of a run whose training return is reported
 SINE_AMPLITUDE, SINE_PERIOD = 2.0, 10.0  # [paper Sec. IV-B; SPEC default T] the Table I sine
+# [ours] most runs (methods x seeds) in one sweep: 50 times the paper's 4 x 5 sweep, some 28
+# CPU-hours at the paper's budget (RUN_STEP_S, RUN_EVAL_S). The driver builds and checks every
+# run's config and folder before Ray starts and rewrites the summary (every row) after each run,
+# which grows with the square of the runs; a larger study is several sweeps into several folders.
+MAX_SWEEP_RUNS = 1000
+# [measured, README "Speed": the 20 paper-budget runs of `sweep --methods m2,m3,m4,m5 --seeds 0-4`
+# on one core each of the idle 2-core machine] training seconds per environment step of one run:
+# M2 53-56 s and M3-M5 84-90 s for 450 episodes of 1000 steps, without and with the safety layer
+RUN_STEP_S = {"none": 56 / 450_000, "layer": 90 / 450_000}
+# [measured, same sweep] seconds per run besides training (its evaluation, Ray's start, the task):
+# 942 s of wall on 2 cores (1884 CPU-s) less 1578 s of training, over 20 runs
+RUN_EVAL_S = 15.0
 METRICS: tuple[str, ...] = (
     "train_return", "unseen_return", "unseen_time_headway", "unseen_collisions",
     "sine_sin_time_headway", "sine_sin_max_spacing", "sine_sin_collision",
@@ -75,8 +87,9 @@ def parse_seeds(text: str) -> list[int]:
     bad = ConfigError(f"field 'seeds': got {text!r}; allowed: A-B (inclusive, 0 <= A <= B), k or a,b,c")
     if re.fullmatch(r"\d+-\d+", t):
         a, b = (int(x) for x in t.split("-"))
-        if a > b:
+        if a > b or b > 2**32 - 1:
             raise bad
+        check_sweep_size(1, b - a + 1, text)  # before a list of that many seeds is built
         seeds = list(range(a, b + 1))
     elif re.fullmatch(r"\d+(,\d+)*", t):
         seeds = [int(x) for x in t.split(",")]
@@ -84,7 +97,33 @@ def parse_seeds(text: str) -> list[int]:
         raise bad
     if len(set(seeds)) != len(seeds) or max(seeds) > 2**32 - 1:
         raise bad
+    check_sweep_size(1, len(seeds), text)
     return seeds
+
+
+def check_sweep_size(n_methods: int, n_seeds: int, seeds_text: str | None = None) -> None:
+    """At most :data:`MAX_SWEEP_RUNS` runs (methods x seeds); one :class:`ConfigError` line naming
+    ``seeds`` otherwise (checked before anything is built)."""
+    runs = n_methods * n_seeds
+    if runs > MAX_SWEEP_RUNS:
+        got = f"{seeds_text!r}, " if seeds_text is not None else ""
+        raise ConfigError(
+            f"field 'seeds': got {got}{n_seeds} seeds x {n_methods} method(s) = {runs} runs; allowed: "
+            f"at most {MAX_SWEEP_RUNS} runs per sweep (split a larger study into several sweeps)")
+
+
+def estimate_seconds(cells: Sequence[Cell]) -> float:
+    """CPU-seconds the cells should take (:data:`RUN_STEP_S` per environment step of a run still to
+    train, resumed ones counted whole, plus :data:`RUN_EVAL_S` each): the estimate ``sweep`` prints
+    before Ray starts."""
+    total = 0.0
+    for c in cells:
+        cfg = build_config(c.config)
+        if c.state != "done":
+            cost = RUN_STEP_S["none" if get_method(c.method).safety == "none" else "layer"]
+            total += cfg.mappo.episodes * cfg.platoon.steps * cost
+        total += RUN_EVAL_S
+    return total
 
 
 def parse_methods(text: str) -> list[str]:
@@ -163,6 +202,7 @@ def plan_cells(
             d = run_dir(root, m, k)
             cfg = configs[(m, k)]
             check_output_folder(d)
+            check_unlocked(d)  # a run another process is writing now (an earlier sweep's worker)
             ck_path, done = d / "checkpoint.pt", d / RUN_COMPLETE
             state = "fresh"
             if ck_path.is_file():

@@ -47,7 +47,8 @@ file in it is written atomically: ``log.csv`` after every update, ``checkpoint.p
 first update, every ``checkpoint_every`` updates and after the last, then ``policy.pt`` and,
 last of all, the completion marker :data:`RUN_COMPLETE`. A folder without the marker holds an
 interrupted run: resumable from ``checkpoint.pt`` if there is one, otherwise started again from
-scratch.
+scratch. One writer at a time: :func:`train` holds the folder's lock
+(:func:`safeplatoon.io.folder_lock`, released by the kernel when the writer ends, SIGKILL included).
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ import math
 import shutil
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -68,7 +69,7 @@ from torch import Tensor
 
 from ..config import Config, ConfigError
 from ..env import PlatoonVecEnv
-from ..io import check_output_folder, find_nonfinite, write_json
+from ..io import check_output_folder, find_nonfinite, folder_lock, write_json
 from ..prediction import Prediction
 from ..progress import progress_bar
 from ..seeding import torch_generator
@@ -603,7 +604,9 @@ def train(
     ``log.csv`` is rewritten after every update; ``checkpoint.pt`` (everything a resume needs) after
     the first update, every ``checkpoint_every`` updates and after the last; then ``policy.pt``
     (weights, normalisers, gains and metadata only) and last the marker :data:`RUN_COMPLETE`
-    (method, seed, updates and the sha256 of both files). Each file is written atomically.
+    (method, seed, updates and the sha256 of both files). Each file is written atomically. The
+    run folder's lock (:func:`safeplatoon.io.folder_lock`) is held from before the first write to
+    the end: a second writer on the same folder is refused with one line, not let in.
     ``resume=False`` first removes an earlier attempt's run files (:func:`prepare_run_dir` decides
     whether that is allowed). A non-finite action, loss, gradient or parameter raises
     :class:`TrainingDivergedError` naming what diverged and the last good checkpoint kept; nothing
@@ -613,12 +616,12 @@ def train(
 
     out = Path(out)
     ck_path = out / "checkpoint.pt"
-    with reproducible(mcfg.threads):
+    with reproducible(mcfg.threads), ExitStack() as held:
         trainer = MAPPOTrainer(cfg, mcfg, method, seed)
+        held.enter_context(folder_lock(out))  # one writer per run folder (refused, not queued)
         if resume:
             trainer.load_state_dict(load_checkpoint(ck_path, kind="train"))
             _restore_timings(trainer, out / "log.csv")
-        out.mkdir(parents=True, exist_ok=True)
         if not resume:
             _clear_run(out)
         else:
