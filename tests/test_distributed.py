@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import os
+import socket
+import time
 
 import pytest
 
 from safeplatoon.config import ConfigError
-from safeplatoon.distributed import TaskError, check_address, map_tasks, ray_session
+from safeplatoon.distributed import (
+    CONNECT_TIMEOUT_S,
+    TaskError,
+    check_address,
+    map_tasks,
+    probe_address,
+    ray_session,
+)
 
 
 def _square_and_threads(x: int) -> tuple[int, int, str | None, int, int, int]:
@@ -91,3 +100,35 @@ def test_num_cpus_refused() -> None:
         pass
     with pytest.raises(ConfigError, match="num_cpus"), ray_session(num_cpus=0):
         pass
+
+
+def test_probe_refuses_an_address_without_a_ray_head() -> None:
+    """probe_address: nothing listening is refused at once, a listener that never greets as a gRPC
+    server after CONNECT_TIMEOUT_S; a local session (None) passes; the real head passes."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    t0 = time.monotonic()
+    refused = f"field 'address': no Ray head at 127.0.0.1:{free}: Connection refused"
+    with pytest.raises(ConfigError, match=refused):
+        probe_address(f"127.0.0.1:{free}")
+    with pytest.raises(ConfigError, match=f"no Ray head at ray://127.0.0.1:{free}"):
+        probe_address(f"ray://127.0.0.1:{free}")
+    assert time.monotonic() - t0 < 1
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        t0 = time.monotonic()
+        with pytest.raises(ConfigError, match=f"no greeting within {CONNECT_TIMEOUT_S:g} s") as ei:
+            probe_address(f"127.0.0.1:{srv.getsockname()[1]}")
+        assert CONNECT_TIMEOUT_S - 0.1 < time.monotonic() - t0 < CONNECT_TIMEOUT_S + 2
+        assert "\n" not in str(ei.value)
+    probe_address(None)
+
+
+def test_probe_passes_the_sessions_own_head(session) -> None:
+    import ray
+
+    host, port = ray.get_runtime_context().gcs_address.rsplit(":", 1)
+    probe_address(f"{host}:{port}")
+    probe_address(f"127.0.0.1:{port}")  # the GCS listens on every interface

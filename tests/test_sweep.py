@@ -15,7 +15,19 @@ from hypothesis import strategies as st
 
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import ConfigError
-from safeplatoon.evaluation.sweep import METRICS, aggregate, parse_methods, parse_seeds, t_interval
+from safeplatoon.evaluation.sweep import (
+    MAX_SWEEP_RUNS,
+    METRICS,
+    RUN_EVAL_S,
+    RUN_STEP_S,
+    Cell,
+    aggregate,
+    cell_config,
+    estimate_seconds,
+    parse_methods,
+    parse_seeds,
+    t_interval,
+)
 
 
 def _sha(p: Path) -> str:
@@ -29,6 +41,11 @@ def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
                     "--out", str(sw))
     assert r.returncode == 0, r.stderr
     assert "2 runs (0 already finished, 0 resumed, 2 new)" in r.stdout
+    # the estimate, before Ray starts: 2 x (2 episodes x 1000 steps x RUN_STEP_S + RUN_EVAL_S)
+    est = 2 * (2 * 1000 * RUN_STEP_S["none"] + RUN_EVAL_S) / 60
+    assert r.stdout.splitlines()[0] == (
+        "sweep: 2 runs (1 method(s) x 2 seed(s), 2 episodes each; 0 finished): "
+        f"estimated {est:.1f} CPU-min, about {est / 2:.1f} min on 2 CPUs")
     r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--out", str(tr))
     assert r.returncode == 0, r.stderr
     cell = sw / "m2" / "seed2"
@@ -78,6 +95,9 @@ def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     (("--methods", "m2-robust", "--seeds", "0", "--train-mix", "paper"), "field 'train_mix'"),
     (("--methods", "m2", "--seeds", "0", "--train-mix", "wild"), "train-mix"),
     (("--methods", "m2", "--seeds", "0", "--config", "/nonexistent.yaml"), "field 'config'"),
+    # at most MAX_SWEEP_RUNS runs (methods x seeds), refused before any config is built
+    (("--methods", "m2", "--seeds", "0-100000000"), "at most 1000 runs per sweep"),
+    (("--methods", "m2,m5", "--seeds", "0-500"), "= 1002 runs; allowed: at most 1000"),
     # what `train` refuses for one run, the sweep refuses for its runs before Ray starts
     (("--methods", "m2", "--seeds", "0", "--episodes", "20481"), "field 'mappo.episodes'"),
     (("--methods", "m2", "--seeds", "0", "--episodes", str(2**170)), "field 'mappo.episodes'"),
@@ -173,3 +193,38 @@ def test_a_sweep_run_is_configured_as_train_configures_it() -> None:
         assert cell_config(None, method, 1, **kw) == run_config(None, method, 1, **kw)
     with pytest.raises(ConfigError, match="field 'train_mix'"):
         cell_config(None, "m2-robust", 0, train_mix="paper")
+
+
+def test_run_count_limit_and_estimate() -> None:
+    assert MAX_SWEEP_RUNS == 1000
+    assert len(parse_seeds(f"0-{MAX_SWEEP_RUNS - 1}")) == MAX_SWEEP_RUNS
+    for text in (f"0-{MAX_SWEEP_RUNS}", "5-100000000", ",".join(str(k) for k in range(MAX_SWEEP_RUNS + 1))):
+        with pytest.raises(ConfigError, match=r"field 'seeds'.*at most 1000 runs per sweep"):
+            parse_seeds(text)
+    # the per-run cost: paper budget (450 episodes of 1000 steps), M2 without a layer, M5 with one
+    cells = [Cell(m, 0, "unused", state, cell_config(None, m, 0).model_dump(mode="json"))
+             for m, state in (("m2", "fresh"), ("m5", "resume"), ("m5", "done"))]
+    assert estimate_seconds(cells[:1]) == pytest.approx(56 + RUN_EVAL_S)
+    assert estimate_seconds(cells[1:2]) == pytest.approx(90 + RUN_EVAL_S)
+    assert estimate_seconds(cells[2:]) == pytest.approx(RUN_EVAL_S)  # finished: evaluation only
+
+
+@pytest.mark.slow
+def test_address_where_nothing_listens_refused_fast(tmp_path: Path) -> None:
+    """`--address` of a port where nothing listens: one line naming --address, exit 2, no --out,
+    within seconds (Ray alone retries such an address without end, with warnings only)."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with socket.socket() as s, pytest.raises(ConnectionRefusedError):
+        s.connect(("127.0.0.1", port))  # verified free
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    res = safeplatoon("sweep", "--methods", "m2", "--seeds", "0", "--address", f"127.0.0.1:{port}",
+                      "--out", str(out), timeout=90)
+    assert_refused(res, "field 'address'", f"no Ray head at 127.0.0.1:{port}", "Connection refused")
+    assert not out.exists()
+    assert time.monotonic() - t0 < 90

@@ -63,9 +63,9 @@ def sweep_command(
     states = [c.state for c in cells]
     cpu_s = estimate_seconds(cells)
     cpus = None if address is not None else num_cpus or os.cpu_count() or 1
-    on = f", about {cpu_s / 60 / min(cpus, len(cells)):.0f} min on {cpus} CPUs" if cpus else ""
-    print(f"sweep: {len(cells)} runs ({len(mlist)} methods x {len(slist)} seeds, {first.mappo.episodes} "
-          f"episodes each; {states.count('done')} finished): estimated {cpu_s / 60:.0f} CPU-min{on}",
+    on = f", about {cpu_s / 60 / min(cpus, len(cells)):.1f} min on {cpus} CPUs" if cpus else ""
+    print(f"sweep: {len(cells)} runs ({len(mlist)} method(s) x {len(slist)} seed(s), {first.mappo.episodes} "
+          f"episodes each; {states.count('done')} finished): estimated {cpu_s / 60:.1f} CPU-min{on}",
           flush=True)
     res = sweep(cells, root, meta, address=address, num_cpus=num_cpus, progress=progress)
     msg = (f"sweep: {len(cells)} runs ({states.count('done')} already finished, "
