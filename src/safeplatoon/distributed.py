@@ -11,8 +11,20 @@ starts, so importing this module costs nothing.
   task's progress bar would interleave with the map's), no usage-stats prompt, a small object
   store (the tasks here exchange file paths and small dicts, not arrays), and workers at the
   driver's own priority (:data:`WORKER_NICENESS`; Ray's default nices them to 15).
+  Joining checks the address first (:func:`probe_address`: a TCP connection and the head's gRPC
+  greeting within :data:`CONNECT_TIMEOUT_S`), since Ray itself retries a dead address without end.
 - :func:`map_tasks` runs ``fn(*args)`` for every ``args`` in a list, each as one Ray task, and
   shows done / running / queued with an ETA (:func:`safeplatoon.progress.progress_bar`).
+
+Nothing outlives its driver (SIGKILL included). Every task's worker watches the driver (its PID and
+start time, :func:`_watch_driver`) and exits within :data:`DRIVER_POLL_S` of its death, so a killed
+``sweep`` has no worker left writing into a run folder (each run folder also has one writer at a
+time, enforced by :func:`safeplatoon.io.folder_lock`). A local session also starts a reaper
+(:data:`_REAPER`, a stdlib-only process of its own) that SIGKILLs the Ray processes the driver
+started (GCS, raylet, the dashboard and runtime-env agents, workers) when the driver dies without
+ending the session; Ray's own agents otherwise outlive a killed driver by about a minute. The
+dashboard itself cannot be left out (``include_dashboard=False`` still starts its head process and
+both agents; they die with the rest).
 
 Every task first applies the package's thread settings in its worker (:mod:`safeplatoon.threads`:
 one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS`` says otherwise, numba's workqueue
