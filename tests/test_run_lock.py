@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from cli_helpers import assert_refused, safeplatoon
+from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import ConfigError
+from safeplatoon.distributed import REAPER_SCAN_S
 from safeplatoon.io import LOCK_FILE, check_unlocked, folder_lock
 
 PY = sys.executable
@@ -163,6 +164,21 @@ def test_two_train_processes_on_one_out(tmp_path: Path) -> None:
         pass
 
 
+def test_sweep_refuses_a_run_folder_being_written(tmp_path: Path) -> None:
+    """A sweep whose run folder another writer holds (e.g. a worker of an earlier sweep on a
+    cluster) is refused before Ray starts, and the folder is left as it was."""
+    import ray
+
+    cell = tmp_path / "sw" / "m2" / "seed0"
+    with folder_lock(cell):
+        res = safeplatoon_inprocess("sweep", "--methods", "m2", "--seeds", "0", "--episodes", "2",
+                                    "--out", str(tmp_path / "sw"))
+        assert_refused(res, "field 'out'", str(cell), "being written by another process",
+                       f"pid {os.getpid()}")
+        assert sorted(p.name for p in cell.iterdir()) == [LOCK_FILE]
+    assert not ray.is_initialized() and not (tmp_path / "sw" / "summary.json").exists()
+
+
 # ------------------------------------------------------------------------------ driver death
 _FAKE_DRIVER = """
 import subprocess, sys, time
@@ -189,7 +205,7 @@ def test_reaper_kills_what_a_killed_driver_started(ending: str) -> None:
         if ending == "bye":
             assert drv.stdout.readline().strip() == "stopped"
             assert _wait_until(lambda: _start_time(reaper) is None, 10)
-        time.sleep(4 * 0.25)  # the reaper's scans see the child
+        time.sleep(2.5 * REAPER_SCAN_S)  # the reaper's scans see the child
         drv.send_signal(signal.SIGKILL)
         drv.wait()
         gone = _wait_until(lambda: _start_time(child) != child_start, 3)

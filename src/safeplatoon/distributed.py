@@ -73,9 +73,13 @@ WORKER_NICENESS = 0
 # and answer with its gRPC (HTTP/2) greeting before the address is refused: a head on a LAN
 # answers in milliseconds; Ray itself retries a dead address without end (warnings only).
 CONNECT_TIMEOUT_S = 3.0
-# [ours] seconds between a worker's checks that its driver still lives (:func:`_watch_driver`),
-# and between the reaper's scans of a local session's processes (:data:`_REAPER`).
+# [ours] seconds between a worker's checks that its driver still lives (:func:`_watch_driver`)
 DRIVER_POLL_S = 0.25
+# [ours] seconds between the reaper's scans of a local session's processes (:data:`_REAPER`; it
+# learns of the driver's death at once from its pipe). One scan reads /proc/*/stat: measured 1.6 %
+# of a core at 4 scans/s with ~120 processes; Ray starts its processes at session start, and a
+# worker started in the last second is ended by its own watch on the driver.
+REAPER_SCAN_S = 1.0
 # Exit status of a worker whose driver is gone (128 + SIGKILL, what a killed process reports).
 DRIVER_GONE_EXIT = 137
 
@@ -206,13 +210,13 @@ def _watch_driver(driver: tuple[str, int, int | None]) -> None:
     if start is None or not boot or boot != _boot_id() or _start_time(pid) != start:
         return
     first = not _watched
-    _watched.append(driver)
+    _watched[:] = [driver]  # a worker serves one job (one driver); the latest task's
     if first:
         threading.Thread(target=_watch_loop, name="safeplatoon-driver-watch", daemon=True).start()
 
 
 # The reaper of a local session: a small process of its own (stdlib only, its own session) that
-# records the driver's descendants (Ray's GCS, raylet, agents and workers) every DRIVER_POLL_S; when
+# records the driver's descendants (Ray's GCS, raylet, agents and workers) every REAPER_SCAN_S; when
 # the driver dies without saying goodbye on the pipe (SIGKILL), it SIGKILLs the recorded processes
 # that still live (same PID and start time). Without it Ray's dashboard and runtime-env agents
 # outlive a killed driver by about a minute (they wait on the dead GCS to report the raylet's death).
@@ -267,7 +271,7 @@ def _start_reaper() -> subprocess.Popen[bytes] | None:
     if start is None:
         return None
     return subprocess.Popen(
-        [sys.executable, "-S", "-c", _REAPER, str(os.getpid()), str(start), str(DRIVER_POLL_S)],
+        [sys.executable, "-S", "-c", _REAPER, str(os.getpid()), str(start), str(REAPER_SCAN_S)],
         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         start_new_session=True, close_fds=True)
 
