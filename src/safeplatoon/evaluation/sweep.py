@@ -15,7 +15,10 @@ are byte-identical to ``safeplatoon train --method M --seed k ...`` (tested).
 Resuming (:func:`plan_cells`): a run folder with ``complete.json`` is finished and not trained
 again; one with ``checkpoint.pt`` but no marker was interrupted and resumes from the checkpoint
 (bitwise where an uninterrupted run ends); anything else starts from scratch. A folder whose
-checkpoint was written with other settings is refused before Ray starts.
+checkpoint was written with other settings is refused before Ray starts, and so is one whose lock
+another writer holds (:func:`safeplatoon.io.folder_lock`, which :func:`train` holds in each task).
+At most :data:`MAX_SWEEP_RUNS` runs per sweep; :func:`estimate_seconds` is the CPU time printed
+before Ray starts.
 
 Evaluation of each run (:func:`evaluate_policy`), with the run's own config:
 
