@@ -352,3 +352,26 @@ def test_cli_train_then_simulate_and_resume_checks(
     _refused(_run_cli(capsys, "simulate", "--controller", "m2", "--checkpoint", str(bad),
                       "--out", str(tmp_path / "s3")), "checkpoint")
     assert not (tmp_path / "s2").exists() and not (tmp_path / "s3").exists()
+
+
+@pytest.mark.slow
+def test_cli_resume_with_config_of_a_method_with_its_own_barrier(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--resume`` with the run's own ``--config`` rebuilds the config as the run built it, the
+    method's barrier included (m4-braking records ``safety.cav_barrier: braking``): it continues,
+    while a file that does change a setting is still refused."""
+    yml = tmp_path / "tiny.yaml"
+    yml.write_text("platoon:\n  steps: 10\nmappo:\n  batch_size: 64\n  minibatches: 2\n  epochs: 1\n"
+                   "  hidden: [8]\n")
+    out = tmp_path / "run"
+    args = ["train", "--method", "m4-braking", "--episodes", "8", "--envs", "4", "--config", str(yml),
+            "--out", str(out)]
+    code, _, err = _run_cli(capsys, *args)
+    assert code == 0, err
+    code, _, err = _run_cli(capsys, *args, "--resume")
+    assert code == 0, err
+    other = tmp_path / "other.yaml"
+    other.write_text(yml.read_text().replace("epochs: 1", "epochs: 2"))
+    _refused(_run_cli(capsys, *args[:-4], "--config", str(other), "--out", str(out), "--resume"),
+             "field 'config'", "differs")

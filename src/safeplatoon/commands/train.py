@@ -23,7 +23,7 @@ from ..io import check_unlocked
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
 from ..methods import with_barrier
-from .common import check_barrier_applies, check_train_size, resolve
+from .common import check_barrier_applies, check_train_size
 from .exits import EXIT_DIVERGED, CommandError
 
 
@@ -51,9 +51,13 @@ def train_command(
         ck = load_checkpoint(out_dir / "checkpoint.pt", kind="train")
         cfg = build_config(ck["config"])
         if config_file is not None:  # the file with the run's flags must give the run's config
-            given = resolve(config_file, seed=cfg.seed, **{
-                "mappo.episodes": cfg.mappo.episodes if episodes is None else episodes,
-                "mappo.envs": cfg.mappo.envs if envs is None else envs})
+            # built as the run's own config was (run_config: the method's barrier and training
+            # mix, the population's predictor), so a braking or robust-mix run resumes too
+            given = run_config(
+                config_file, str(ck["method"]), cfg.seed,
+                episodes=cfg.mappo.episodes if episodes is None else episodes,
+                envs=cfg.mappo.envs if envs is None else envs,
+                drivers=cfg.drivers.population if drivers is None else drivers)
             if given.model_dump(mode="json") != cfg.model_dump(mode="json"):
                 raise ConfigError(
                     f"field 'config': differs from the configuration of the run in {str(out_dir)!r} "
