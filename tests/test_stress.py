@@ -20,15 +20,14 @@ from safeplatoon.config import STRESS_MAX_EPISODES, ConfigError, build_config
 from safeplatoon.conformal.predictor import default_predictor_path
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
-from safeplatoon.evaluation.stress import (
+from safeplatoon.evaluation.statistics import bootstrap_ci, wilson_interval
+from safeplatoon.evaluation.stress import stress_test
+from safeplatoon.evaluation.stress_draws import (
     KIND_ACCEL,
     KIND_BRAKE,
-    Episodes,
+    StressDraws,
     StressScenario,
-    bootstrap_ci,
     draw_episodes,
-    stress_test,
-    wilson_interval,
 )
 from safeplatoon.methods import M5, REGISTRY
 from safeplatoon.presets import population_predictor_path, with_drivers
@@ -93,7 +92,7 @@ def test_stress_scenario_matches_the_paper_scenarios() -> None:
     onset = torch.linspace(0.5, 2.0, N, dtype=torch.float64)
     m1 = CarFollowingController(pc)
     for name, kind, veh in (("brake", KIND_BRAKE, 0), ("brake", KIND_BRAKE, 1), ("hdv-accel", KIND_ACCEL, 5)):
-        ep = Episodes(torch.full((N,), kind), torch.full((N,), veh), mag, dur, onset)
+        ep = StressDraws(torch.full((N,), kind), torch.full((N,), veh), mag, dur, onset)
         got = run(cfg, m1, batch_size=N, scenario=StressScenario(cfg, ep), record=True)
         scfg = cfg.scenario.model_copy(update={"name": name, "vehicle": veh})
         ref_s = make_scenario(scfg, pc, N, magnitude=mag, duration=dur, start=onset)
@@ -308,8 +307,7 @@ def test_shipped_population_predictor_covers_fresh_m5_rollouts(population: str) 
     the binomial tolerance around 1 - eps, on both sides: at the step level (tests/test_conformal.py)
     or, the larger, at the rollout level (steps of one rollout share its drawn drivers)."""
     from safeplatoon.conformal import load_predictor
-    from safeplatoon.evaluation.stress import deployed_coverage
-    from safeplatoon.evaluation.uncertainty import coverage_tolerance
+    from safeplatoon.evaluation.uncertainty import coverage_tolerance, deployed_coverage
 
     cfg = with_drivers(build_config({}), population)
     pred = load_predictor(cfg.mappo.predictor_file, cfg.platoon)

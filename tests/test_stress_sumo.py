@@ -17,18 +17,11 @@ from cli_helpers import assert_refused, safeplatoon_inprocess
 from safeplatoon.backends import dispatch
 from safeplatoon.backends import sumo as sb
 from safeplatoon.config import build_config
+from safeplatoon.conformal.coverage import CoverageProbe, conformal_predictor_of, trajectory_coverage
 from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
-from safeplatoon.evaluation.stress import (
-    KIND_ACCEL,
-    KIND_BRAKE,
-    CoverageProbe,
-    StressScenario,
-    conformal_predictor_of,
-    draw_episodes,
-    stress_test,
-    trajectory_coverage,
-)
+from safeplatoon.evaluation.stress import stress_test
+from safeplatoon.evaluation.stress_draws import KIND_ACCEL, KIND_BRAKE, StressScenario, draw_episodes
 from safeplatoon.evaluation.sumo_drivers import SumoEvalConfig, setting_config
 from safeplatoon.presets import with_drivers
 from safeplatoon.rollout import run

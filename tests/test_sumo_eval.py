@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from safeplatoon.config import build_config
 from safeplatoon.evaluation import sumo_drivers as sd
 from safeplatoon.evaluation.claims import CLAIMS, SUMO_CLAIMS, DriverEvidence, evaluate_claims
+from safeplatoon.evaluation.statistics import wilson_interval
 from test_claims import _evidence, _m
 
 
@@ -23,7 +24,7 @@ def test_wilson_ends_solve_the_score_test(n: int, data: st.DataObject) -> None:
     """Each finite end p of the interval satisfies |k/n - p| = z sqrt(p (1 - p) / n) (the roots of
     the score test's quadratic), and the interval holds k/n."""
     k = data.draw(st.integers(0, n))
-    lo, hi = sd.wilson(k, n)
+    lo, hi = wilson_interval(k, n, z=sd.Z95)
     z, ph = sd.Z95, k / n
     assert lo <= ph <= hi
     for p in (lo, hi):

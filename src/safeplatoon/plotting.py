@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import matplotlib
 
@@ -203,6 +203,21 @@ def draw_rates(
     ax.legend(fontsize=8, framealpha=0.9)
     ax.grid(alpha=0.3, axis="y")
     return save(fig, path)
+
+
+STRESS_EVENTS: tuple[str, ...] = ("collision", "violation", "relaxed")
+
+
+def draw_stress_summary(
+    summary: Mapping[str, Mapping[str, Any]], title: str, path: str | Path, *, level: float = 0.95
+) -> Path:
+    """:func:`draw_rates` of the collision, violation and relaxation rates with their intervals,
+    per controller, from ``stress.json`` records (``{event}_rate``, ``{event}_ci``)."""
+    rates = {
+        key: {n: Rate(s[f"{key}_rate"], *s[f"{key}_ci"]) for n, s in summary.items()}
+        for key in STRESS_EVENTS
+    }
+    return draw_rates(rates, title, path, level=level)
 
 
 def draw_conformal(

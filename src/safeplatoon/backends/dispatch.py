@@ -4,25 +4,33 @@
   ``stress``): sets ``backend``, refuses what the backend cannot run before any work
   (:func:`check_backend`) and, for SUMO drivers, points M3-M5 at the predictor calibrated on
   them (:func:`sumo_predictor_path`) unless the config names one (``mappo.predictor_file``).
-- :func:`run_backend`: :func:`safeplatoon.rollout.run` for ``native``,
-  :func:`safeplatoon.backends.sumo.run` for ``sumo`` (split into ``sumo.workers`` Ray tasks
-  when above 1). Every library function that simulates for a command (regions, case studies,
-  predictor data, coverage) goes through it, so no command has per-backend code beyond the flag.
+- :class:`Backend`: what a simulator offers a batched run (:func:`backend_of` gives the one
+  ``cfg.backend`` names): :class:`NativeBackend` (:func:`safeplatoon.rollout.run`: replicated
+  draws and a per-step observer) and :class:`SumoBackend` (:func:`safeplatoon.backends.sumo.run`,
+  split into ``sumo.workers`` Ray tasks when above 1; neither replicas nor an observer, its runs
+  share one Ray session through :meth:`Backend.session`).
+- :func:`run_backend`: :func:`safeplatoon.rollout.run` on the backend of ``cfg``. Every library
+  function that simulates for a command (the experiments of
+  :mod:`safeplatoon.evaluation.experiment`, predictor data, coverage) goes through it, so no
+  command has per-backend code beyond the flag.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
+from collections.abc import Callable, Iterator
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from ..config import Config, ConfigError
 from ..controllers import Controller
-from ..distributed import map_tasks  # imports Ray only when tasks run
+from ..distributed import map_tasks, ray_session  # imports Ray only when tasks run
 from ..rollout import RunResult, run
 from ..scenarios import Scenario
+from ..simulator import PlatoonState
 from . import BACKENDS
 from . import sumo as sumo_backend
 
@@ -74,6 +82,81 @@ def require_native(cfg: Config, what: str) -> None:
         raise ConfigError(f"field 'backend': {what} runs the native simulator only; allowed: native")
 
 
+ObserverFn = Callable[[PlatoonState], None]
+
+
+class Backend(Protocol):
+    """A simulator for batched runs: :meth:`run` takes the arguments of
+    :func:`safeplatoon.rollout.run` and returns its :class:`~safeplatoon.rollout.RunResult`.
+
+    ``replicas``: whether it can repeat one block's drawn drivers, HDV noise and V2V draws for
+    every block of the batch (``run(replicas=C)``); ``observer``: whether it calls an observer
+    with the true state after every step. :meth:`session`: the context several runs share (the
+    SUMO backend's Ray session)."""
+
+    name: str
+    replicas: bool
+    observer: bool
+
+    def run(self, cfg: Config, controller: Controller, *, batch_size: int = 1, steps: int | None = None,
+            scenario: Scenario | None = None, record: bool = False, seed: int | None = None,
+            progress: str | None = None, replicas: int = 1,
+            observer: ObserverFn | None = None) -> RunResult: ...
+
+    def session(self, cfg: Config) -> contextlib.AbstractContextManager[object]: ...
+
+
+class NativeBackend:
+    """The native batched simulator (:func:`safeplatoon.rollout.run`)."""
+
+    name, replicas, observer = "native", True, True
+
+    def run(self, cfg: Config, controller: Controller, *, batch_size: int = 1, steps: int | None = None,
+            scenario: Scenario | None = None, record: bool = False, seed: int | None = None,
+            progress: str | None = None, replicas: int = 1, observer: ObserverFn | None = None) -> RunResult:
+        return run(cfg, controller, batch_size=batch_size, steps=steps, scenario=scenario, record=record,
+                   seed=seed, progress=progress, replicas=replicas, observer=observer)
+
+    def session(self, cfg: Config) -> contextlib.AbstractContextManager[object]:
+        return contextlib.nullcontext()
+
+
+class SumoBackend:
+    """Eclipse SUMO (:func:`safeplatoon.backends.sumo.run`: the episodes one after the other,
+    split into ``sumo.workers`` Ray tasks when above 1, :func:`run_sumo_parallel`)."""
+
+    name, replicas, observer = "sumo", False, False
+
+    def run(self, cfg: Config, controller: Controller, *, batch_size: int = 1, steps: int | None = None,
+            scenario: Scenario | None = None, record: bool = False, seed: int | None = None,
+            progress: str | None = None, replicas: int = 1, observer: ObserverFn | None = None) -> RunResult:
+        bad = [n for n, on in (("observer", observer is not None), ("replicas", replicas != 1)) if on]
+        if bad:
+            raise ConfigError(f"field 'backend': {', '.join(bad)} need the native backend")
+        kw: dict[str, Any] = {"batch_size": batch_size, "steps": steps, "scenario": scenario,
+                              "record": record, "seed": seed, "progress": progress}
+        chunks = episode_chunks(batch_size, cfg.sumo.workers)
+        if len(chunks) == 1:
+            return sumo_backend.run(cfg, controller, **kw)
+        return run_sumo_parallel(cfg, controller, chunks, **kw)
+
+    @contextlib.contextmanager
+    def session(self, cfg: Config) -> Iterator[object]:
+        """One Ray session of ``sumo.workers`` CPUs for the runs of the block (none for 1)."""
+        if cfg.sumo.workers > 1:
+            with ray_session(num_cpus=cfg.sumo.workers) as s:
+                yield s
+        else:
+            yield None
+
+
+def backend_of(cfg: Config) -> Backend:
+    """The :class:`Backend` that ``cfg.backend`` names."""
+    if cfg.backend == "sumo":
+        return SumoBackend()
+    return NativeBackend()
+
+
 def run_backend(
     cfg: Config,
     controller: Controller,
@@ -88,17 +171,12 @@ def run_backend(
 ) -> RunResult:
     """:func:`safeplatoon.rollout.run` on the simulator ``cfg.backend`` names (same arguments,
     same :class:`~safeplatoon.rollout.RunResult`). Options only the native loop has
-    (``native_only``) are refused under ``sumo``."""
-    kw: dict[str, Any] = {"batch_size": batch_size, "steps": steps, "scenario": scenario, "record": record,
-                          "seed": seed, "progress": progress}
-    if cfg.backend == "native":
-        return run(cfg, controller, **kw, **native_only)
-    if native_only:
+    (``native_only``: ``replicas``, ``observer``) are refused under ``sumo``."""
+    backend = backend_of(cfg)
+    if native_only and not backend.observer:
         raise ConfigError(f"field 'backend': {', '.join(sorted(native_only))} need the native backend")
-    chunks = episode_chunks(batch_size, cfg.sumo.workers)
-    if len(chunks) == 1:
-        return sumo_backend.run(cfg, controller, **kw)
-    return run_sumo_parallel(cfg, controller, chunks, **kw)
+    return backend.run(cfg, controller, batch_size=batch_size, steps=steps, scenario=scenario, record=record,
+                       seed=seed, progress=progress, **native_only)
 
 
 def episode_chunks(batch_size: int, workers: int) -> list[range]:

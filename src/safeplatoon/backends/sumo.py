@@ -75,15 +75,13 @@ from torch import Tensor
 
 from ..config import Config, ConfigError
 from ..controllers import Controller
-from ..metrics import MetricsAccumulator, reward
 from ..models import CarFollowingParams
 from ..observation import make_observation_filter
 from ..population import derive_seed
 from ..progress import progress_bar
-from ..rollout import RunResult, Trajectory
+from ..rollout import RunResult, closed_loop, join_trajectories
 from ..scenarios import Scenario, make_scenario
 from ..simulator import PlatoonSimulator, PlatoonState
-from ..view import Layout, make_view
 from .sumo_config import SUMO_MODEL_NAMES, SumoConfig
 
 LIBSUMO_VERSION = "1.28.0"
@@ -352,7 +350,7 @@ def scenario_row(scen: Scenario, b: int, seed: int) -> Scenario:
     """Environment ``b`` of a batched scenario as a ``B = 1`` scenario; its own random stream
     (training head noise) is seeded by ``(seed, b)``. Besides magnitude, duration and start, the
     ``(B,)`` tensors a scenario subclass names in ``per_env_fields`` are sliced too (e.g. the
-    kind and disturbed vehicle of :class:`~safeplatoon.evaluation.stress.StressScenario`)."""
+    kind and disturbed vehicle of :class:`~safeplatoon.evaluation.stress_draws.StressScenario`)."""
     one = copy.copy(scen)
     one.B = 1
     for name in ("magnitude", "duration", "start", *getattr(scen, "per_env_fields", ())):
@@ -420,71 +418,21 @@ def run(
 def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenario,
              params: CarFollowingParams, b: int, s0: Tensor, v0: Tensor, T: int, record: bool,
              seed: int) -> RunResult:
-    """Episode ``b``: the loop of :func:`safeplatoon.rollout.run` for ``B = 1`` until ``T``
-    steps or the first collision."""
+    """Episode ``b``: :func:`safeplatoon.rollout.closed_loop` for ``B = 1`` until ``T`` steps or
+    the first collision (``episode_steps``: the steps simulated)."""
     pc = cfg.platoon
-    layout = Layout.from_config(pc)
-    st = sim.begin(params_row(params, b), s0, v0, sumo_seed(seed, b))
+    sim.begin(params_row(params, b), s0, v0, sumo_seed(seed, b))
     filt = make_observation_filter(cfg.v2v, 1, pc.n, seed=derive_seed(seed, "sumo-v2v", b), dtype=sim.dtype)
-    seen = None if filt is None else filt.reset(st)
-    controller.reset(1)
-    acc = MetricsAccumulator(pc, cfg.reward, 1, sim.dtype)
-    rec_s, rec_v, rec_a = [], [], []
-    rec_o: list[tuple[Tensor, Tensor, Tensor]] = []
-    with torch.no_grad():
-        for k in range(T):
-            st = sim.state
-            assert st is not None
-            acc.observe_action_state(st)
-            if seen is None:
-                u = controller.act(make_view(layout, st, pc.dt))
-            else:
-                u = controller.act(make_view(layout, seen, pc.dt))
-                if record:
-                    rec_o.append((seen.s, seen.v, seen.a))
-            if record:
-                rec_s.append(st.s)
-                rec_v.append(st.v)
-            new = sim.step(u, scen)
-            if record:
-                rec_a.append(new.a)
-            acc.observe_reward(reward(new, pc, cfg.reward)[0])
-            if sim.collided:
-                break
-            if filt is not None and k + 1 < T:
-                seen = filt.observe(new)
-        final = sim.state
-        assert final is not None
-        acc.observe_safety(final)
+    acc, rec = closed_loop(cfg, sim, controller, scen, filt, batch_size=1, steps=T, record=record,
+                           stop=lambda: sim.collided)
+    final = sim.state
+    assert final is not None
     metrics = acc.summary(pc.dt)
     metrics["episode_steps"] = torch.tensor([final.k], dtype=torch.long)
     if filt is not None:
         metrics |= filt.counts()
-    traj = None
-    if record:
-        pad = T - len(rec_s)  # after a collision: the last state frozen, a = 0
-        rec_s += [final.s] * pad
-        rec_v += [final.v] * pad
-        rec_a += [torch.zeros_like(final.v)] * pad
-        traj = Trajectory(torch.stack(rec_s), torch.stack(rec_v), torch.stack(rec_a),
-                          final.s.clone(), final.v.clone(), pc.dt)
-        if rec_o:
-            last = rec_o[-1]
-            rec_o += [last] * (T - len(rec_o))
-            traj.obs_s, traj.obs_v, traj.obs_a = (torch.stack(x) for x in zip(*rec_o, strict=True))
+    traj = rec.trajectory(final, pc.dt, T) if record else None
     return RunResult(metrics, controller.stats(), traj)
-
-
-def _cat_traj(trs: Sequence[Trajectory], dt: float) -> Trajectory:
-    out = Trajectory(
-        torch.cat([t.s for t in trs], 1), torch.cat([t.v for t in trs], 1), torch.cat([t.a for t in trs], 1),
-        torch.cat([t.final_s for t in trs]), torch.cat([t.final_v for t in trs]), dt,
-    )
-    if trs[0].obs_s is not None:
-        out.obs_s = torch.cat([t.obs_s for t in trs], 1)  # type: ignore[misc]
-        out.obs_v = torch.cat([t.obs_v for t in trs], 1)  # type: ignore[misc]
-        out.obs_a = torch.cat([t.obs_a for t in trs], 1)  # type: ignore[misc]
-    return out
 
 
 def merge_results(parts: Sequence[RunResult], *, stacked: bool | None = None) -> RunResult:
@@ -511,7 +459,7 @@ def merge_results(parts: Sequence[RunResult], *, stacked: bool | None = None) ->
         trs = [p.trajectory for p in parts]
         if any(t is None for t in trs):
             raise ValueError("merge_results: every part must be recorded, or none")
-        traj = _cat_traj(trs, parts[0].trajectory.dt)  # type: ignore[arg-type]
+        traj = join_trajectories(trs)  # type: ignore[arg-type]
     return RunResult(metrics, stats, traj)
 
 

@@ -12,9 +12,12 @@ from ..backends.dispatch import check_backend, with_backend
 from ..config import Config, ConfigError
 from ..conformal import load_predictor
 from ..evaluation.controllers import make_controller
-from ..evaluation.stress import CSV_COLUMNS, check_stress, plot_stress, stress_run_config, stress_test
+from ..evaluation.stress import stress_run_config, stress_test
+from ..evaluation.stress_draws import check_stress
+from ..evaluation.stress_results import CSV_COLUMNS
 from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..methods import with_barrier
+from ..plotting import draw_stress_summary
 from ..presets import with_drivers
 from .common import resolve
 from .regions import parse_controllers
@@ -91,8 +94,8 @@ def stress_command(
             "wall_s": round(res.seconds, 3),
             "episodes_per_s": round(sc.episodes * len(names) / max(res.seconds, 1e-9), 1),
         })
-        plot_stress(res, f"stress: {sc.scenario}, drivers {cfg.drivers.population}, N = {sc.episodes}",
-                    st / "stress.png", sc.confidence)
+        draw_stress_summary(summary, f"stress: {sc.scenario}, drivers {cfg.drivers.population}, "
+                            f"N = {sc.episodes}", st / "stress.png", level=sc.confidence)
     line = ", ".join(
         f"{n}: collisions {s['collision_rate']:.3f} [{s['collision_ci'][0]:.3f}, {s['collision_ci'][1]:.3f}]"
         f" violations {s['violation_rate']:.3f}"

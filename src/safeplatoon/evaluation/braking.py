@@ -33,15 +33,13 @@ from torch import Tensor
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..methods import BARRIER_VARIANTS, REGISTRY
-from ..rollout import run
 from ..safety.barriers import braking_h, braking_spacing
-from ..scenarios import make_scenario
 from ..view import CAVView
 from .case_studies import CaseMetrics, plot_case, run_case, sine_table
 from .claims import H_TOL, ClaimResult
+from .experiment import ControllerRun, EpisodeSet, run_experiment
 from .figures import training_summary
 from .regions import DEFAULT_RANGES, Region, plot_regions, safety_regions
-from .stacked import StackedController
 
 PAIRS: tuple[tuple[str, str], ...] = tuple(
     (base, var) for (base, barrier), var in BARRIER_VARIANTS.items() if barrier == "braking"
@@ -105,12 +103,12 @@ class CAVWatch:
         return out
 
 
-def _stats(watch: CAVWatch, env: int) -> dict[str, float]:
-    st = watch.stats()
+def _stats(run: ControllerRun, env: int) -> dict[str, float]:
+    """Episode ``env``'s relaxed steps and CAV minima of a run of a :class:`CAVWatch`."""
     return {
-        "relaxed_steps": float(st.get("relaxed_steps", torch.zeros(env + 1))[env]),
-        "cav_min_h": float(st["cav_min_h"][env]),
-        "cav_min_h_braking": float(st["cav_min_h_braking"][env]),
+        "relaxed_steps": float(run.stat("relaxed_steps")[env]),
+        "cav_min_h": float(run.stats["cav_min_h"][env]),
+        "cav_min_h_braking": float(run.stats["cav_min_h_braking"][env]),
     }
 
 
@@ -129,6 +127,17 @@ def safe_set_sizes(cfg: Config) -> list[dict[str, float]]:
     ]
 
 
+def held_out_episodes(cfg: Config, vehicle: int) -> EpisodeSet:
+    """The :func:`held_out_cases` of braking vehicle ``vehicle`` as episodes (native simulator)."""
+    mine = [c for c in held_out_cases(cfg) if c[0] == vehicle]
+    return EpisodeSet(
+        ScenarioConfig(name="brake", vehicle=vehicle), len(mine),
+        params={"magnitude": torch.tensor([c[1] for c in mine], dtype=torch.float64),
+                "duration": torch.tensor([c[2] for c in mine], dtype=torch.float64)},
+        backend="native",
+    )
+
+
 def held_out(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, dict[str, dict[str, Any]]]:
     """``{case label: {method: {relaxed_steps, cav_min_h, cav_min_h_braking, collision}}}`` of
     :func:`held_out_cases`, one batched run per braking vehicle."""
@@ -136,46 +145,35 @@ def held_out(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, dict[str
     cases = held_out_cases(cfg)
     for veh in sorted({c[0] for c in cases}):
         mine = [c for c in cases if c[0] == veh]
-        n = len(mine)
-        C = len(ctrls)
-        sc = ScenarioConfig(name="brake", vehicle=veh)
-        mag = torch.tensor([c[1] for c in mine] * C, dtype=torch.float64)
-        dur = torch.tensor([c[2] for c in mine] * C, dtype=torch.float64)
-        scen = make_scenario(sc, cfg.platoon, n * C, magnitude=mag, duration=dur)
-        watches = [CAVWatch(c, cfg) for c in ctrls.values()]
-        res = run(
-            cfg.model_copy(update={"scenario": sc}),
-            StackedController(list(watches), [n] * C),
-            batch_size=n * C,
-            scenario=scen,
-        )
+        watches = {n: CAVWatch(c, cfg) for n, c in ctrls.items()}
+        runs = run_experiment(cfg, watches, held_out_episodes(cfg, veh))
         for i, (_, a, d) in enumerate(mine):
             label = f"{'head' if veh == 0 else f'vehicle {veh}'} brakes {a:g} m/s^2 for {d:g} s"
-            out[label] = {}
-            for c, (name, w) in enumerate(zip(ctrls, watches, strict=True)):
-                out[label][name] = {**_stats(w, i), "collision": bool(res.metrics["collision"][c * n + i])}
+            out[label] = {name: {**_stats(r, i), "collision": bool(r.metrics["collision"][i])}
+                          for name, r in runs.items()}
     return out
+
+
+def gap_episodes(cfg: Config, seed: int) -> EpisodeSet:
+    """:data:`GAP_ENVS` episodes of the training disturbance from ``seed``, the head noise drawn
+    by the simulator over the run's batch (native simulator)."""
+    sc = ScenarioConfig(name="training", head_noise_std=cfg.scenario.head_noise_std)
+    return EpisodeSet(sc, GAP_ENVS, from_simulator=True, seed=seed, backend="native")
 
 
 def equilibrium_gap(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, dict[str, float]]:
     """Mean CAV spacing (m), CAV time headway (s), AAVE and return on the training disturbance
     (:data:`GAP_SEEDS` x :data:`GAP_ENVS` episodes each; all controllers in one run per seed: the
     same head-noise law, not the same realisations)."""
-    tcfg = cfg.model_copy(
-        update={"scenario": ScenarioConfig(name="training", head_noise_std=cfg.scenario.head_noise_std)}
-    )
-    C, E = len(ctrls), GAP_ENVS
     acc: dict[str, dict[str, list[Tensor]]] = {n: {} for n in ctrls}
     for seed in GAP_SEEDS:
-        watches = [CAVWatch(c, tcfg) for c in ctrls.values()]
-        res = run(tcfg, StackedController(list(watches), [E] * C), batch_size=C * E, seed=seed)
-        for c, (name, w) in enumerate(zip(ctrls, watches, strict=True)):
-            sl = slice(c * E, (c + 1) * E)
+        runs = run_experiment(cfg, {n: CAVWatch(c, cfg) for n, c in ctrls.items()}, gap_episodes(cfg, seed))
+        for name, r in runs.items():
             vals = {
-                "mean_spacing": w.stats()["cav_mean_spacing"],
-                "avg_time_headway": res.metrics["avg_time_headway"][sl],
-                "aave": res.metrics["aave"][sl],
-                "episode_return": res.metrics["episode_return"][sl],
+                "mean_spacing": r.stats["cav_mean_spacing"],
+                "avg_time_headway": r.metrics["avg_time_headway"],
+                "aave": r.metrics["aave"],
+                "episode_return": r.metrics["episode_return"],
             }
             for k, t in vals.items():
                 acc[name].setdefault(k, []).append(t)

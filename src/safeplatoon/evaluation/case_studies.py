@@ -1,5 +1,6 @@
 """Case studies of the two safety-critical scenarios (paper Sec. IV-B, Figs. 4-6) and the sine
-table (paper Sec. IV-C, Table I). Each runs all its controllers in one batched, recorded run."""
+table (paper Sec. IV-C, Table I). Each runs all its controllers in one batched, recorded run
+(:func:`~.experiment.run_experiment` of :func:`case_episodes`)."""
 
 from __future__ import annotations
 
@@ -10,14 +11,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..backends.dispatch import run_backend
 from ..config import Config
 from ..controllers import Controller
 from ..metrics import cbf_h
 from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
-from ..rollout import RunResult
-from ..scenarios import make_scenario
-from .stacked import StackedController
+from ..rollout import Trajectory, join_trajectories
+from .experiment import ControllerRun, EpisodeSet, run_experiment
 
 
 @dataclass(frozen=True)
@@ -47,23 +46,33 @@ class CaseMetrics:
 
 @dataclass
 class CaseStudy:
+    """One recorded episode per controller (``runs``, in the order run) of ``scenario``."""
+
     scenario: str
-    names: list[str]
-    result: RunResult
+    runs: dict[str, ControllerRun]
     focus: int  # vehicle whose h and spacing the paper plots
     tau: float
 
+    @property
+    def names(self) -> list[str]:
+        return list(self.runs)
+
+    def trajectory(self, name: str) -> Trajectory:
+        """The recorded episode of ``name`` (``B = 1``)."""
+        tr = self.runs[name].trajectory
+        assert tr is not None
+        return tr
+
     def metrics(self, name: str) -> CaseMetrics:
-        b = self.names.index(name)
+        run = self.runs[name]
         out: dict[str, Any] = {}
-        for k, v in self.result.metrics.items():
-            x = v[b].item()
+        for k, v in run.metrics.items():
+            x = v[0].item()
             out[k] = bool(x) if v.dtype == torch.bool else x
         out["first_collision_time"] = None if out["first_collision_time"] < 0 else out["first_collision_time"]
-        tr = self.result.trajectory
-        assert tr is not None
-        s = torch.cat([tr.s[:, b], tr.final_s[b : b + 1]])
-        v = torch.cat([tr.v[:, b], tr.final_v[b : b + 1]])
+        tr = self.trajectory(name)
+        s = torch.cat([tr.s[:, 0], tr.final_s[0:1]])
+        v = torch.cat([tr.v[:, 0], tr.final_v[0:1]])
         f = self.focus
         known = {x.name for x in fields(CaseMetrics)}
         extra = {k: float(out.pop(k)) for k in list(out) if k not in known}  # e.g. SUMO's episode_steps
@@ -72,34 +81,34 @@ class CaseStudy:
             focus_vehicle=f,
             focus_min_h=cbf_h(s[:, f - 1], v[:, f], self.tau).min().item(),
             focus_min_spacing=s[:, f - 1].min().item(),
-            stats={**extra, **{k: float(val[b].item()) for k, val in self.result.stats.items()}},
+            stats={**extra, **{k: float(val[0].item()) for k, val in run.stats.items()}},
         )
+
+
+def case_episodes(cfg: Config, scenario: str) -> EpisodeSet:
+    """One recorded episode of ``scenario`` with its config defaults (paper Sec. IV-B; the sine
+    of Table I)."""
+    return EpisodeSet(cfg.scenario.model_copy(update={"name": scenario}), 1, record=True)
 
 
 def run_case(cfg: Config, scenario: str, controllers: dict[str, Controller], focus: int) -> CaseStudy:
     """Record one run of every controller under ``scenario`` (its config defaults)."""
-    scfg = cfg.scenario.model_copy(update={"name": scenario})
-    cfg = cfg.model_copy(update={"scenario": scfg})
-    C = len(controllers)
-    scen = make_scenario(scfg, cfg.platoon, C)
-    stacked = StackedController(list(controllers.values()), [1] * C)
-    res = run_backend(cfg, stacked, batch_size=C, scenario=scen, record=True)
-    return CaseStudy(scenario, list(controllers), res, focus, cfg.platoon.tau)
+    runs = run_experiment(cfg, controllers, case_episodes(cfg, scenario))
+    return CaseStudy(scenario, runs, focus, cfg.platoon.tau)
 
 
 def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
     """``h`` and spacing of the focus vehicle for every controller (paper Figs. 4 and 5)."""
-    tr = case.result.trajectory
-    assert tr is not None
-    T = tr.s.shape[0]
-    t = np.arange(T) * tr.dt
+    first = case.trajectory(case.names[0])
+    t = np.arange(first.s.shape[0]) * first.dt
     f = case.focus
     paths = []
     for kind, ylabel in (("h", f"h_{f} = s_{f} - tau v_{f} (m)"), ("spacing", f"spacing s_{f} (m)")):
         series = {}
-        for b, name in enumerate(case.names):
-            s = tr.s[:, b, f - 1].numpy()
-            series[name] = cbf_h(s, tr.v[:, b, f].numpy(), cfg.platoon.tau) if kind == "h" else s
+        for name in case.names:
+            tr = case.trajectory(name)
+            s = tr.s[:, 0, f - 1].numpy()
+            series[name] = cbf_h(s, tr.v[:, 0, f].numpy(), cfg.platoon.tau) if kind == "h" else s
         title = f"{case.scenario}: vehicle {f}"
         paths.append(draw_focus(t, series, ylabel=ylabel, title=title, path=out / f"{stem}_{kind}.png"))
     return paths
@@ -107,22 +116,18 @@ def plot_case(case: CaseStudy, cfg: Config, out: Path, stem: str) -> list[Path]:
 
 def plot_positions(case: CaseStudy, cfg: Config, names: list[str], path: Path) -> Path:
     """Positions of every vehicle relative to the head (paper Fig. 6), one panel per controller."""
-    tr = case.result.trajectory
-    assert tr is not None
-    t = np.arange(tr.s.shape[0]) * tr.dt
+    t = np.arange(case.trajectory(names[0]).s.shape[0]) * case.trajectory(names[0]).dt
     panels = {}
     for name in names:
-        b = case.names.index(name)
         # x_i - x_0 = -(s_1 + ... + s_i)
-        panels[f"{name.upper()}, {case.scenario}"] = -np.cumsum(tr.s[:, b].numpy(), axis=1)
+        panels[f"{name.upper()}, {case.scenario}"] = -np.cumsum(case.trajectory(name).s[:, 0].numpy(), axis=1)
     return draw_positions(t, panels, vehicle_kinds(cfg.platoon), path)
 
 
 def animate_case(case: CaseStudy, cfg: Config, path: Path, *, stride: int | None = None) -> Path:
     """Animated GIF of the case study: one lane per controller (see
     :func:`~safeplatoon.plotting.animate_platoon`)."""
-    tr = case.result.trajectory
-    assert tr is not None
+    tr = join_trajectories([case.trajectory(n) for n in case.names])
     return animate_trajectory(
         tr, cfg.platoon, path, envs=range(len(case.names)), lanes=case.names, title=case.scenario,
         stride=stride,

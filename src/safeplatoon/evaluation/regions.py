@@ -2,7 +2,8 @@
 
 Over a grid of disturbance magnitude x duration, a cell is *safe* for a controller when no
 vehicle at or behind the first CAV collides during the run (system-level safety, paper
-Definition 2). Every cell of every controller is simulated in **one** batched run: the batch is
+Definition 2). Every cell of every controller is simulated in **one** batched run
+(:func:`~.experiment.run_experiment` of :func:`region_episodes`): the batch is
 ``controllers x magnitudes x durations`` platoons, each with its own scenario parameters.
 
 Area: grid points are ``linspace(lo, hi, N)`` on each axis; each point stands for a cell of
@@ -20,12 +21,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..backends.dispatch import run_backend
 from ..config import Config, ConfigError
 from ..controllers import Controller
 from ..plotting import SafeSet, draw_regions
-from ..scenarios import make_scenario
-from .stacked import StackedController
+from .experiment import EpisodeSet, run_experiment
 
 # Default grids [ours]. Brake reaches -8 m/s^2 for 8 s because car-following CAVs survive even
 # that (SPEC section 6); hdv-accel spans SPEC's 0.5-4 m/s^2 x 1-8 s.
@@ -83,6 +82,20 @@ def parse_range(text: str | None, field: str, default: tuple[float, float]) -> t
     return lo, hi
 
 
+def region_episodes(cfg: Config, scenario: str, magnitudes: Tensor, durations: Tensor) -> EpisodeSet:
+    """The grid's cells as episodes, ``[magnitude][duration]`` row-major: scenario ``scenario``
+    (the config's section otherwise) with every (magnitude, duration) pair."""
+    if scenario not in REGION_SCENARIOS:
+        raise ConfigError(f"field 'scenario': got {scenario!r}; allowed: {', '.join(REGION_SCENARIOS)}")
+    M, D = len(magnitudes), len(durations)
+    return EpisodeSet(
+        cfg.scenario.model_copy(update={"name": scenario}), M * D,
+        params={"magnitude": magnitudes.to(torch.float64).repeat_interleave(D),
+                "duration": durations.to(torch.float64).repeat(M)},
+        label=f"regions {scenario} ({{runs}} runs)",
+    )
+
+
 def safety_regions(
     cfg: Config,
     controllers: dict[str, Controller],
@@ -91,31 +104,18 @@ def safety_regions(
     durations: Tensor,
 ) -> dict[str, Region]:
     """Simulate every (controller, magnitude, duration) cell in one batched run."""
-    if scenario not in REGION_SCENARIOS:
-        raise ConfigError(f"field 'scenario': got {scenario!r}; allowed: {', '.join(REGION_SCENARIOS)}")
-    M, D, C = len(magnitudes), len(durations), len(controllers)
-    cells = M * D
-    mag = magnitudes.to(torch.float64).repeat_interleave(D).repeat(C)
-    dur = durations.to(torch.float64).repeat(M).repeat(C)
-    scfg = cfg.scenario.model_copy(update={"name": scenario})
-    cfg = cfg.model_copy(update={"scenario": scfg})
-    B = C * cells
-    scen = make_scenario(scfg, cfg.platoon, B, magnitude=mag, duration=dur)
-    stacked = StackedController(list(controllers.values()), [cells] * C)
-    res = run_backend(cfg, stacked, batch_size=B, scenario=scen, progress=f"regions {scenario} ({B} runs)")
-    safe = ~res.metrics["collision"]
-    relaxed = res.stats.get("relaxed_steps", torch.zeros(B))
-    out: dict[str, Region] = {}
-    for c, name in enumerate(controllers):
-        sl = slice(c * cells, (c + 1) * cells)
-        out[name] = Region(
+    runs = run_experiment(cfg, controllers, region_episodes(cfg, scenario, magnitudes, durations))
+    M, D = len(magnitudes), len(durations)
+    return {
+        name: Region(
             magnitudes.clone(),
             durations.clone(),
-            safe[sl].reshape(M, D),
-            res.metrics["min_h"][sl].reshape(M, D),
-            relaxed[sl].reshape(M, D).to(torch.float64),
+            (~r.metrics["collision"]).reshape(M, D),
+            r.metrics["min_h"].reshape(M, D),
+            r.stat("relaxed_steps").reshape(M, D).to(torch.float64),
         )
-    return out
+        for name, r in runs.items()
+    }
 
 
 def plot_regions(regions: dict[str, Region], scenario: str, path: str | Path) -> Path:

@@ -10,7 +10,7 @@ as ``reproduce`` (one batched run per experiment for all of them; regions of M2 
 :class:`~safeplatoon.evaluation.claims.Evidence` per seed, M1 shared (it is not learned).
 :func:`across_seeds` adds ``per_seed`` and ``holds_in`` to each claim record;
 :func:`seed_statistics` gives Table I and the region ratios as mean and 95 % CI over the seeds
-(the Student-t interval of :func:`safeplatoon.evaluation.sweep.t_interval`).
+(the Student-t interval of :func:`safeplatoon.evaluation.statistics.t_interval`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from .claims import Evidence, evaluate_claims
 from .controllers import check_checkpoint, make_controller
 from .figures import training_summary
 from .regions import safety_regions
-from .sweep import t_interval
+from .statistics import t_interval
 
 SEED_METHODS: tuple[str, ...] = ("m2", "m3", "m4", "m5")  # the learned benchmark methods
 # methods whose safety-guaranteed regions are measured per seed: the region claims and the ratio

@@ -22,35 +22,36 @@ Randomized evaluation (:func:`randomized`): ``episodes`` scenario-1 episodes (he
 (:data:`~safeplatoon.evaluation.regions.DEFAULT_RANGES`) by a generator seeded with ``seed``:
 the same draws for every controller and setting (paired). Per controller: collision rate (any
 vehicle at or behind the first CAV) and violation rate (``h < 0`` at some step there), each with
-a Wilson score interval (:func:`wilson`, 95 %).
+a Wilson score interval (:func:`~.statistics.wilson_interval` at :data:`Z95`, 95 %).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 
-from ..backends.dispatch import run_backend, with_backend
+from ..backends.dispatch import with_backend
 from ..backends.sumo import SumoUnavailable, import_libsumo
 from ..config import Config
 from ..controllers import Controller
 from ..distributed import ray_session
 from ..methods import BENCHMARK, REGISTRY
-from ..scenarios import make_scenario
 from .case_studies import CaseMetrics, run_case
 from .claims import DriverEvidence
 from .controllers import make_controller
+from .experiment import EpisodeSet, run_experiment
 from .regions import DEFAULT_RANGES
-from .stacked import StackedController
+from .statistics import wilson_interval
 
 SETTINGS: tuple[str, ...] = ("sumo-idm", "sumo-krauss", "native-idm", "native-fvd")
 # M1-M5 and the classical baseline where the registry has it
 METHODS: tuple[str, ...] = BENCHMARK + tuple(m for m in ("linear",) if m in REGISTRY)
-Z95 = 1.959963984540054  # standard normal 97.5 % quantile (two-sided 95 %)
+# standard normal 97.5 % quantile (two-sided 95 %) as this section has always written it: one ulp
+# above statistics.normal_quantile(0.95); kept so that the section's intervals stay unchanged
+Z95 = 1.959963984540054
 
 
 @dataclass(frozen=True)
@@ -65,18 +66,6 @@ class SumoEvalConfig:
 
 
 QUICK_EVAL = SumoEvalConfig(steps=40, episodes=1, workers=1)  # reproduce --quick (tests)
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion ``k / n`` (Wilson 1927); ``(0, 1)`` for ``n = 0``."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    # exact ends at k = 0 and k = n (the closed form leaves rounding there)
-    return (0.0 if k == 0 else max(0.0, mid - half)), (1.0 if k == n else min(1.0, mid + half))
 
 
 def setting_config(cfg: Config, setting: str, ev: SumoEvalConfig) -> Config:
@@ -105,29 +94,29 @@ def draws(ev: SumoEvalConfig, scenario: str) -> tuple[torch.Tensor, torch.Tensor
     return mlo + (mhi - mlo) * u[0], dlo + (dhi - dlo) * u[1]
 
 
+def randomized_episodes(cfg: Config, ev: SumoEvalConfig, scenario: str) -> EpisodeSet:
+    """The randomized episodes of ``scenario`` (:func:`draws`) under ``cfg``'s backend."""
+    mag, dur = draws(ev, scenario)
+    return EpisodeSet(cfg.scenario.model_copy(update={"name": scenario}), ev.episodes,
+                      params={"magnitude": mag, "duration": dur})
+
+
 def randomized(cfg: Config, ctrls: dict[str, Controller], ev: SumoEvalConfig) -> dict[str, dict[str, Any]]:
     """Collision and violation rates per controller (module docstring), one stacked run per scenario."""
     hits: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
     viol: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
-    C, N = len(ctrls), ev.episodes
     for scen_name in ("brake", "hdv-accel"):
-        mag, dur = draws(ev, scen_name)
-        scfg = cfg.scenario.model_copy(update={"name": scen_name})
-        run_cfg = cfg.model_copy(update={"scenario": scfg})
-        scen = make_scenario(scfg, cfg.platoon, C * N, magnitude=mag.repeat(C), duration=dur.repeat(C))
-        res = run_backend(run_cfg, StackedController(list(ctrls.values()), [N] * C), batch_size=C * N,
-                          scenario=scen)
-        for c, name in enumerate(ctrls):
-            sl = slice(c * N, (c + 1) * N)
-            hits[name].append(res.metrics["collision"][sl])
-            viol[name].append(~res.metrics["h_nonnegative"][sl])
+        for name, r in run_experiment(cfg, ctrls, randomized_episodes(cfg, ev, scen_name)).items():
+            hits[name].append(r.metrics["collision"])
+            viol[name].append(~r.metrics["h_nonnegative"])
     out: dict[str, dict[str, Any]] = {}
     for name in ctrls:
         k_c, k_v = int(torch.cat(hits[name]).sum()), int(torch.cat(viol[name]).sum())
-        n = 2 * N
+        n = 2 * ev.episodes
         out[name] = {"episodes": n, "collisions": k_c, "collision_rate": k_c / n,
-                     "collision_ci": wilson(k_c, n),
-                     "violations": k_v, "violation_rate": k_v / n, "violation_ci": wilson(k_v, n)}
+                     "collision_ci": wilson_interval(k_c, n, z=Z95),
+                     "violations": k_v, "violation_rate": k_v / n,
+                     "violation_ci": wilson_interval(k_v, n, z=Z95)}
     return out
 
 

@@ -28,7 +28,7 @@ Evaluation of each run (:func:`evaluate_policy`), with the run's own config:
   (``sin``: the head's mean speed rises by ``A T / 2 pi``; ``cos``: zero-mean), average CAV time
   headway, largest CAV spacing, collision (:func:`~safeplatoon.evaluation.robustness.sine_grid`).
 
-Aggregation (:func:`t_interval`): mean over the seeds and the two-sided 95 % Student-t interval
+Aggregation (:func:`~.statistics.t_interval`): mean over the seeds and the two-sided 95 % Student-t interval
 ``mean +- t_{0.975, n-1} s / sqrt(n)`` (``s`` the sample standard deviation); with one seed the
 interval is undefined (``NaN`` in the files).
 """
@@ -57,6 +57,7 @@ from ..population import check_config
 from ..presets import with_drivers
 from ..train_mix import TRAIN_MIXES
 from .robustness import sine_grid, summarise, unseen_training
+from .statistics import t_interval
 
 SUMMARY_FORMAT = "safeplatoon.sweep/1"
 TRAIN_TAIL = 10  # [ours] updates at the end of a run whose training return is reported
@@ -228,22 +229,6 @@ def run_cell(cell: Cell) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------- summary
-def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
-    """``(mean, lo, hi)``: two-sided 95 % Student-t interval over the values (NaN for n < 2)."""
-    from scipy import stats
-
-    v = [float(x) for x in values if math.isfinite(float(x))]
-    n = len(v)
-    if n == 0:
-        return math.nan, math.nan, math.nan
-    mean = sum(v) / n
-    if n < 2:
-        return mean, math.nan, math.nan
-    sd = math.sqrt(sum((x - mean) ** 2 for x in v) / (n - 1))
-    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
-    return mean, mean - half, mean + half
-
-
 def aggregate(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per method: ``n`` seeds and ``{metric: {mean, ci95: [lo, hi]}}``."""
     out: dict[str, dict[str, Any]] = {}

@@ -7,11 +7,12 @@ For each driver population of :data:`POPULATIONS` (``paper``, ``noisy``, ``heter
 - a stress run (:func:`~safeplatoon.evaluation.stress.stress_test`) of M3, M4, M5 and the
   ablation ``m5-no-econ`` (M5's policy behind the layer without ``E_con``) on the same episodes;
 - the coverage of the bound M5 applies, on fresh rollouts of M5 itself under the training
-  disturbance (:func:`~safeplatoon.evaluation.stress.deployed_coverage`); for ``holdout`` also
-  that of online adaptive conformal inference (ACI) on the same rollouts;
+  disturbance (:func:`deployed_coverage`); for ``holdout`` also that of online adaptive
+  conformal inference (ACI) on the same rollouts;
 - a verdict on "conformal prediction improves safety", computed by :func:`cp_verdict` from M5
   against the ablation (same policy, same episodes: only the margin differs), with the paired
-  exact McNemar test on the episodes where only one of the two violated (or collided).
+  exact McNemar test (:func:`~.statistics.mcnemar_p`) on the episodes where only one of the two
+  violated (or collided).
 """
 
 from __future__ import annotations
@@ -20,11 +21,19 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import torch
+
 from ..config import Config, StressConfig
-from ..conformal import load_predictor
+from ..conformal import ConformalPredictor, load_predictor
+from ..conformal.coverage import CoverageProbe, conformal_predictor_of
+from ..controllers import Controller
 from ..presets import with_drivers
+from ..view import Layout
 from .controllers import make_controller
-from .stress import StressRun, conformal_predictor_of, deployed_coverage, stress_test
+from .experiment import EpisodeSet, run_experiment
+from .statistics import mcnemar_p
+from .stress import stress_test
+from .stress_results import StressRun
 
 POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
 CONTROLLERS = ("m3", "m4", "m5", "m5-no-econ")
@@ -41,17 +50,6 @@ QUICK_COVERAGE = (2, 100)
 def _separated(a: list[float], b: list[float]) -> int:
     """-1 when interval ``a`` lies entirely below ``b``, +1 entirely above, 0 when they overlap."""
     return -1 if a[1] < b[0] else (1 if a[0] > b[1] else 0)
-
-
-def mcnemar_p(b: int, c: int) -> float:
-    """Exact two-sided McNemar test on the discordant pairs of paired binary outcomes: ``b``
-    episodes with the event under one controller only, ``c`` under the other only; under the null
-    ``b ~ Binomial(b + c, 1/2)``, ``p = min(1, 2 P(X <= min(b, c)))``."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    k = min(b, c)
-    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n)
 
 
 SIGNIFICANCE = 0.05  # [ours] level of the paired test, matching the 95 % intervals
@@ -133,6 +131,52 @@ def coverage_tolerance(
     rows_t, rows_c = max(n_test / m, 1.0), max(n_cal / m, 1.0)
     steps = 3 * math.sqrt(eps * (1 - eps) * (1 / rows_t + 1 / rows_c))
     return max(steps, 3 * rollout_sd * math.sqrt(1 / max(rollouts, 1) + 1 / max(cal_rollouts, 1)))
+
+
+def coverage_episodes(cfg: Config, *, envs: int, steps: int, seed: int) -> EpisodeSet:
+    """``envs`` fresh rollouts of ``steps`` steps from seed ``seed`` under ``cfg``'s scenario and
+    drivers (the scenario drawn by the simulator), on the native simulator."""
+    return EpisodeSet(cfg.scenario, envs, from_simulator=True, seed=seed, steps=steps, backend="native")
+
+
+def deployed_coverage(
+    cfg: Config,
+    controller: Controller,
+    predictor: ConformalPredictor,
+    *,
+    envs: int,
+    steps: int,
+    seed: int,
+    adaptive: bool = False,
+) -> dict[str, Any]:
+    """Coverage of ``predictor``'s bound on fresh rollouts of ``controller`` (e.g. the shipped M5
+    behind its layer: the behaviour the bound is deployed with), :func:`coverage_episodes`.
+    Returns the coverage ``P(R <= C)`` over (step, CAV) pairs
+    (:class:`~safeplatoon.conformal.coverage.CoverageProbe`), ``n``, the spread over rollouts,
+    the mean bound and the rollouts that collided."""
+
+    def probe_of(ctrl: Controller, layout: Layout) -> CoverageProbe:
+        return CoverageProbe(ctrl, predictor, layout, adaptive=adaptive)
+
+    eps = coverage_episodes(cfg, envs=envs, steps=steps, seed=seed)
+    run = run_experiment(cfg, {"controller": controller}, eps, probe_of)["controller"]
+    probe = run.probe
+    assert isinstance(probe, CoverageProbe)
+    n = int(probe.scored.sum())
+    per = probe.covered.to(torch.float64) / probe.scored.clamp_min(1).to(torch.float64)
+    return {
+        "coverage": int(probe.covered.sum()) / n if n else None,
+        "n": n,
+        "rollout_sd": float(per.std()) if envs > 1 else 0.0,
+        "rollouts": envs,
+        "steps": steps,
+        "seed": seed,
+        "mean_bound": float(probe.bound_sum.sum()) / n if n else None,
+        "threshold_C": float(predictor.threshold),
+        "eps": float(predictor.eps),
+        "adaptive": adaptive,
+        "collided_rollouts": int(run.metrics["collision_any_vehicle"].sum()),
+    }
 
 
 def under_uncertainty(
