@@ -17,7 +17,7 @@ import pytest
 
 from safeplatoon.evaluation.case_studies import CaseMetrics
 from safeplatoon.evaluation.claims import CLAIMS, SUMO_CLAIMS, DriverEvidence, Evidence
-from safeplatoon.evaluation.stress import wilson_interval
+from safeplatoon.evaluation.statistics import wilson_interval
 from safeplatoon.evaluation.uncertainty import ABLATION, cp_verdict
 
 DATA = Path(__file__).parent / "data" / "shipped"

@@ -18,9 +18,10 @@ import torch
 
 from safeplatoon.config import build_config
 from safeplatoon.conformal import load_predictor
+from safeplatoon.conformal.coverage import conformal_predictor_of
 from safeplatoon.evaluation.claims import CLAIMS, Evidence
 from safeplatoon.evaluation.controllers import make_controller
-from safeplatoon.evaluation.stress import conformal_predictor_of, deployed_coverage
+from safeplatoon.evaluation.uncertainty import deployed_coverage
 from safeplatoon.presets import population_predictor_path
 
 ENVS, STEPS, SEED = 8, 500, 777
