@@ -128,9 +128,8 @@ def _numpy_metrics(case: CaseStudy, name: str, cfg: Config) -> dict[str, Any]:
     metrics: safety over the vehicles at or behind the first CAV, every state 0..T; headway and
     AAVE over the states 0..T-1 the actions are applied at)."""
     pc = cfg.platoon
-    tr = case.result.trajectory
-    assert tr is not None
-    b = case.names.index(name)
+    tr = case.trajectory(name)  # this controller's episode (B = 1)
+    b = 0
     s = np.concatenate([tr.s[:, b].numpy(), tr.final_s[b : b + 1].numpy()])  # (T+1, n)
     v = np.concatenate([tr.v[:, b].numpy(), tr.final_v[b : b + 1].numpy()])  # (T+1, n+1)
     f = pc.first_cav
@@ -193,14 +192,14 @@ def test_recorded_trajectories_obey_forward_euler(cases: dict[int, CaseStudy], c
     accelerations stay within ``[a_min, a_max]``."""
     pc = cfg.platoon
     for case in cases.values():
-        tr = case.result.trajectory
-        assert tr is not None
-        s = torch.cat([tr.s, tr.final_s[None]]).numpy()
-        v = torch.cat([tr.v, tr.final_v[None]]).numpy()
-        a = tr.a.numpy()
-        assert np.abs(v[1:] - (v[:-1] + pc.dt * a)).max() < 1e-9
-        assert np.abs(s[1:] - (s[:-1] + pc.dt * (v[:-1, :, :-1] - v[:-1, :, 1:]))).max() < 1e-9
-        assert a.min() >= pc.a_min - 1e-9 and a.max() <= pc.a_max + 1e-9
+        for name in case.names:
+            tr = case.trajectory(name)
+            s = torch.cat([tr.s, tr.final_s[None]]).numpy()
+            v = torch.cat([tr.v, tr.final_v[None]]).numpy()
+            a = tr.a.numpy()
+            assert np.abs(v[1:] - (v[:-1] + pc.dt * a)).max() < 1e-9
+            assert np.abs(s[1:] - (s[:-1] + pc.dt * (v[:-1, :, :-1] - v[:-1, :, 1:]))).max() < 1e-9
+            assert a.min() >= pc.a_min - 1e-9 and a.max() <= pc.a_max + 1e-9
 
 
 @pytest.mark.slow
