@@ -1,4 +1,4 @@
-"""The PPO-gap ablation of M2 (issue 13): collect ``safeplatoon sweep`` summaries into the
+"""The PPO-gap ablation of M2: collect ``safeplatoon sweep`` summaries into the
 ``data/policies/ablation.json`` that ``reproduce`` renders ("Why M2 trails a standard PPO").
 
 Each ``--variant LABEL=DIR[:METHOD[:SEEDS]]`` takes the runs of ``METHOD`` (default m2), optionally

@@ -1,4 +1,4 @@
-"""Faults sent to real runs (issue 10): SIGINT or SIGKILL at a random moment (seeded) of
+"""Faults sent to real runs: SIGINT or SIGKILL at a random moment (seeded) of
 ``simulate``, ``regions`` (small grid), ``train`` (tiny budget) and ``reproduce --quick``, run as a
 user runs them (the console script in a subprocess).
 

@@ -1,4 +1,4 @@
-"""Random bad values for every option of every command (issue 10): each is refused with one line on
+"""Random bad values for every option of every command: each is refused with one line on
 stderr, exit code 2, no traceback, and nothing is created.
 
 The options are read from the click command objects, so a new command or flag is covered without

@@ -1,4 +1,4 @@
-"""Every command hardened at the CLI (issue 10): output folders checked before any work and
+"""Every command hardened at the CLI: output folders checked before any work and
 published whole, finite and ranged flags, stated size limits, training faults and restarts,
 deterministic bytes, the umask, exit codes and interrupts.
 

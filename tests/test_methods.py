@@ -18,7 +18,7 @@ def test_registry_is_the_spec_table() -> None:
             "m4": ("coop", True), "m5": ("coop-cp", True)}
     assert BENCHMARK == tuple(spec) and METHOD_IDS[:5] == tuple(spec)
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
-    # the paper's learned methods, the braking-barrier variants (issue 12), the robust-mix ones (issue 13)
+    # the paper's learned methods, the braking-barrier variants, the robust-mix ones
     assert TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-robust")
     assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:])  # the E_con ablation runs m5's policy
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"

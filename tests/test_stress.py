@@ -1,4 +1,4 @@
-"""``safeplatoon stress`` (issue 11): statistics, same episodes for every controller, the
+"""``safeplatoon stress``: statistics, same episodes for every controller, the
 per-environment scenario, the replicated simulator, the CLI and its refusals, and the
 ``--drivers`` preset with its predictor lookup."""
 

@@ -1,4 +1,4 @@
-"""``safeplatoon stress --backend sumo`` (issue 14 item 1, issue 11 item 4): the coverage scored
+"""``safeplatoon stress --backend sumo``: the coverage scored
 from a recorded trajectory (against the native per-step probe), one environment's row of the
 stress scenario, the refusals before any work, and, with libsumo, the same episodes for every
 controller, agreement with the native semi-implicit IDM run and the CLI's files."""

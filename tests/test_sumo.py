@@ -20,7 +20,7 @@ from safeplatoon.rollout import RunResult, run
 from safeplatoon.scenarios import Scenario
 
 D = torch.float64
-TOL_V = 1e-9  # velocity agreement demanded by issue 14
+TOL_V = 1e-9  # velocity agreement demanded of the SUMO backend
 
 
 class ConstantCAVs:

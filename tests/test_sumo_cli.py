@@ -1,4 +1,4 @@
-"""``--backend native|sumo`` as a user runs it (issue 14 phase B): the commands, the one switch
+"""``--backend native|sumo`` as a user runs it: the commands, the one switch
 (:mod:`safeplatoon.backends.dispatch`), the refusals before any work and the predictor lookup for
 SUMO drivers. The runs need the optional extra (skipped without it); the refusals run everywhere.
 """

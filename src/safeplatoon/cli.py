@@ -317,7 +317,7 @@ def calibrate(**kw: Any) -> None:
 @_cav_barrier_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def stress(**kw: Any) -> None:
-    """Randomized safety-critical episodes: rates with intervals per controller (issue 11)."""
+    """Randomized safety-critical episodes: rates with intervals per controller."""
     from .commands.stress import stress_command  # deferred (module docstring)
 
     stress_command(**kw)

@@ -402,7 +402,7 @@ class MAPPOConfig(_Strict):
         return cls.model_validate({k: v for k, v in data.items() if k != "intervention_tol"})
 
 
-# ---------------------------------------------------------------------------- stress (issue 11)
+# ---------------------------------------------------------------------------- stress
 STRESS_MAX_EPISODES = 100_000  # [ours] episodes per controller of one stress run (memory: ~1 kB each)
 StressScenario = Literal["brake", "hdv-accel", "mixed"]
 STRESS_SCENARIOS: tuple[str, ...] = ("brake", "hdv-accel", "mixed")
@@ -410,8 +410,8 @@ Interval = tuple[float, float]
 
 
 class StressConfig(_Strict):
-    """Randomized safety-critical episodes of ``safeplatoon stress`` (issue 11;
-    :mod:`safeplatoon.evaluation.stress`). Every episode draws its disturbance uniformly from the
+    """Randomized safety-critical episodes of ``safeplatoon stress``
+    (:mod:`safeplatoon.evaluation.stress`). Every episode draws its disturbance uniformly from the
     ranges below (``lo == hi`` fixes a value); the same draws serve every controller."""
 
     # "brake": the braking of paper scenario 1; "hdv-accel": the irrational HDV of scenario 2;
@@ -428,12 +428,12 @@ class StressConfig(_Strict):
     # [SPEC 2] who brakes: 0 = the head vehicle (SPEC default) or 1 (the other reading of "HDV 0,
     # the preceding vehicle of CAV 1"); one drawn uniformly per episode
     brake_vehicles: list[int] = [0, 1]
-    accel_magnitude: Interval = (1.0, 4.0)  # [issue 11 experiment] m/s^2 of the irrational HDV
-    accel_duration: Interval = (1.0, 6.0)  # [issue 11 experiment] s
+    accel_magnitude: Interval = (1.0, 4.0)  # [ours: stress experiment] m/s^2 of the irrational HDV
+    accel_duration: Interval = (1.0, 6.0)  # [ours: stress experiment] s
     # [ours] the irrational HDV, drawn uniformly per episode; None = every HDV behind the first CAV
     # (the vehicles the cooperative layer protects; the paper's scenario 2 uses HDV 5)
     accel_vehicles: list[int] | None = None
-    confidence: float = Field(0.95, gt=0, lt=1)  # [issue 11] level of every interval
+    confidence: float = Field(0.95, gt=0, lt=1)  # [ours] level of every interval
     bootstrap: int = Field(1000, ge=100, le=100_000)  # [ours] bootstrap resamples of the mean CIs
     seed: Seed | None = None  # [ours] None = the top-level ``seed``
 
@@ -461,7 +461,7 @@ class Config(_Strict):
     scenario: ScenarioConfig = ScenarioConfig()
     reward: RewardConfig = RewardConfig()
     seed: Seed = 0  # [ours] 0..2**32 - 1, a strict int
-    # [ours, issue 14] what moves the platoon: the native batched simulator or SUMO (HDVs driven by
+    # [ours] what moves the platoon: the native batched simulator or SUMO (HDVs driven by
     # SUMO's own models, section sumo; optional extra); safeplatoon.backends.dispatch.run_backend
     backend: Literal["native", "sumo"] = "native"
     drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
@@ -472,7 +472,7 @@ class Config(_Strict):
     safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
     conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
     mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training
-    stress: StressConfig = StressConfig()  # [issue 11] randomized safety-critical episodes
+    stress: StressConfig = StressConfig()  # [ours] randomized safety-critical episodes
 
 
 def format_validation_error(err: ValidationError, prefix: str = "") -> str:

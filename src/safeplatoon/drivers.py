@@ -138,7 +138,7 @@ class DriversConfig(_Section):
 
     population: PopulationName = "paper"  # [paper Sec. IV-A] deterministic FVD by default
     # [ours] std of the Gaussian acceleration noise of `noisy` drivers (m/s^2). Stochastic
-    # car-following studies put human acceleration noise at 0.1-0.5 m/s^2 (issue 11); 0.3 is the
+    # car-following studies put human acceleration noise at 0.1-0.5 m/s^2; 0.3 is the
     # middle of that band, not a number I can attribute to one paper. For scale: DeeP-LCC adds
     # U(-0.1, 0.1) m/s^2 white noise (std 0.058) to its HDVs (code: acel_noise = 0.1).
     noise_std: float = Field(0.3, ge=0)

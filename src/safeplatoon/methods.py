@@ -127,10 +127,10 @@ M2 = Method("m2", "MARL w/o safety", "none", "mappo", policy="m2", benchmark=Tru
 M3 = Method("m3", "safe-MARL non-cooperative", "noncoop", "mappo", policy="m3", benchmark=True)
 M4 = Method("m4", "safe-MARL w/o CP", "coop", "mappo", policy="m4", benchmark=True)
 M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmark=True)
-# The E_con ablation (issue 11): M5's trained policy (m5.pt) behind the cooperative layer without
+# The E_con ablation: M5's trained policy (m5.pt) behind the cooperative layer without
 # the conformal margin, so that M5 vs this isolates the margin's own effect from the policy's.
 M5_NO_ECON = M5.variant("m5-no-econ", name="M5 policy, layer w/o E_con", safety="coop")
-# M2 and M5 trained on the robust training mix (safeplatoon.train_mix, issue 13)
+# M2 and M5 trained on the robust training mix (safeplatoon.train_mix)
 M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix", policy="m2-robust",
                        display="M2-robust MARL w/o safety, robust training mix",
                        train_mix="robust")
@@ -159,7 +159,7 @@ def _index(*methods: Method) -> dict[str, Method]:
     return out
 
 
-# [ours] M4 / M5 trained and run with the braking-aware CAV barrier (safety/barriers.py; issue 12).
+# [ours] M4 / M5 trained and run with the braking-aware CAV barrier (safety/barriers.py).
 M4_BRAKING = M4.variant("m4-braking", name="safe-MARL w/o CP + braking barrier", policy="m4-braking",
                         cav_barrier="braking")
 M5_BRAKING = M5.variant("m5-braking", name="safe-MARL with CP + braking barrier", policy="m5-braking",

@@ -50,7 +50,7 @@ class SumoConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
-    hdv_model: SumoModel = "idm"  # [ours, issue 14] SUMO car-following model of every HDV
+    hdv_model: SumoModel = "idm"  # [ours] SUMO car-following model of every HDV
     # [SUMO default] Krauss driver imperfection (dawdling) sigma in [0, 1]; only used by krauss
     sigma: float = Field(0.5, ge=0.0, le=1.0)
     vehicle_length: float = Field(5.0, gt=0)  # [SUMO default, passenger car] m, every vehicle

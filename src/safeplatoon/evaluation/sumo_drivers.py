@@ -1,4 +1,4 @@
-"""Evaluation under SUMO drivers (issue 14 item 4): the case studies and a randomized evaluation
+"""Evaluation under SUMO drivers: the case studies and a randomized evaluation
 of the benchmark methods with the HDVs driven by Eclipse SUMO, beside the native simulator.
 
 Driver settings (:data:`SETTINGS`), every one with the same controllers, disturbances and steps:

@@ -1,4 +1,4 @@
-"""``reproduce``'s section "Under uncertainty" (issue 11): does conformal prediction improve safety?
+"""``reproduce``'s section "Under uncertainty": does conformal prediction improve safety?
 
 For each driver population of :data:`POPULATIONS` (``paper``, ``noisy``, ``heterogeneous``,
 ``holdout``), with the shipped predictor of that population
