@@ -404,7 +404,7 @@ class MAPPOConfig(_Strict):
 
 # ---------------------------------------------------------------------------- stress
 STRESS_MAX_EPISODES = 100_000  # [ours] episodes per controller of one stress run (memory: ~1 kB each)
-StressScenario = Literal["brake", "hdv-accel", "mixed"]
+StressKind = Literal["brake", "hdv-accel", "mixed"]
 STRESS_SCENARIOS: tuple[str, ...] = ("brake", "hdv-accel", "mixed")
 Interval = tuple[float, float]
 
@@ -416,7 +416,7 @@ class StressConfig(_Strict):
 
     # "brake": the braking of paper scenario 1; "hdv-accel": the irrational HDV of scenario 2;
     # "mixed": each episode picks one of the two with probability 1/2 [ours].
-    scenario: StressScenario = "mixed"
+    scenario: StressKind = "mixed"
     episodes: int = Field(1000, ge=1, le=STRESS_MAX_EPISODES)  # [ours] episodes per controller
     # [ours] 20 s: the latest onset (5 s) plus the longest brake (2 x 6 s) leaves 3 s of recovery;
     # collisions happen while the disturbance acts (the paper's case studies: within 10 s).

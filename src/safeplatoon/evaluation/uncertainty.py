@@ -1,6 +1,6 @@
 """``reproduce``'s section "Under uncertainty": does conformal prediction improve safety?
 
-For each driver population of :data:`POPULATIONS` (``paper``, ``noisy``, ``heterogeneous``,
+For each driver population of :data:`SECTION_POPULATIONS` (``paper``, ``noisy``, ``heterogeneous``,
 ``holdout``), with the shipped predictor of that population
 (:func:`safeplatoon.presets.with_drivers`):
 
@@ -35,7 +35,8 @@ from .statistics import mcnemar_p
 from .stress import stress_test
 from .stress_results import StressRun
 
-POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
+# the section's populations: drivers.POPULATIONS less "mixed"
+SECTION_POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
 CONTROLLERS = ("m3", "m4", "m5", "m5-no-econ")
 ABLATION = "m5-no-econ"
 # [ours] stress episodes per controller and population of a full reproduce (4 populations x 4
@@ -190,7 +191,7 @@ def under_uncertainty(
     envs, steps = QUICK_COVERAGE if quick else (COVERAGE_ENVS, COVERAGE_STEPS)
     sc: StressConfig = base.stress.model_copy(update={"episodes": N})
     out: dict[str, Any] = {}
-    for pop in POPULATIONS:
+    for pop in SECTION_POPULATIONS:
         cfg = with_drivers(base.model_copy(update={"stress": sc}), pop)
         ctrls = {n: make_controller(n, cfg, None) for n in CONTROLLERS}
         res = stress_test(cfg, ctrls, seed=seed, progress=progress)
