@@ -70,8 +70,12 @@ def reward(state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig) -> tuple[T
 class MetricsAccumulator:
     """Running metrics over a batched run (no trajectory storage, so B can be 100,000).
 
-    Means (time headway, AAVE) run over the states where an action is applied, ``k = 0..T-1``;
-    safety quantities (collision, min spacing, min ``h``) also include the final state ``k = T``.
+    Means (time headway, AAVE) run over the states where an action is applied, ``k = 0..T-1``,
+    and, in a run that collided, only up to the collision: over the states before the first one
+    with a spacing ``s <= 0`` at or behind the first CAV (``first_collision_step``; the native
+    simulator moves on through a collision, and a negative spacing would make a time headway
+    negative). Safety quantities (collision, min spacing, min ``h``) cover every state, the final
+    one ``k = T`` included. The return (``observe_reward``) is the sum over every step.
     """
 
     cfg: PlatoonConfig
@@ -85,6 +89,7 @@ class MetricsAccumulator:
     min_h: Tensor = field(init=False)
     th_sum: Tensor = field(init=False)
     aave_sum: Tensor = field(init=False)
+    mean_steps: Tensor = field(init=False)  # per environment: the states the means run over
     ret: Tensor = field(init=False)
     steps: int = field(init=False, default=0)
 
@@ -99,6 +104,7 @@ class MetricsAccumulator:
         self.min_h = torch.full((B,), math.inf, dtype=dt)
         self.th_sum = torch.zeros(B, dtype=dt)
         self.aave_sum = torch.zeros(B, dtype=dt)
+        self.mean_steps = torch.zeros(B, dtype=torch.long)
         self.ret = torch.zeros(B, dtype=dt)
 
     def observe_safety(self, st: PlatoonState) -> None:
@@ -113,19 +119,25 @@ class MetricsAccumulator:
         self.min_h = torch.minimum(self.min_h, hb.amin(dim=1))
 
     def observe_action_state(self, st: PlatoonState) -> None:
-        """State ``k`` at which the action ``k -> k+1`` is applied."""
+        """State ``k`` at which the action ``k -> k+1`` is applied; it enters the means while no
+        collision has happened (this state included)."""
         self.observe_safety(st)
+        live = ~self.collision
         th = time_headway(st.s[:, self.cav - 1], st.v[:, self.cav], self.cfg.th_v_min)
-        self.th_sum += th.mean(dim=1)
-        self.aave_sum += (st.v[:, 1:] - st.v[:, :1]).abs().mean(dim=1)
+        zero = torch.zeros((), dtype=self.th_sum.dtype)
+        self.th_sum += torch.where(live, th.mean(dim=1), zero)
+        self.aave_sum += torch.where(live, (st.v[:, 1:] - st.v[:, :1]).abs().mean(dim=1), zero)
+        self.mean_steps += live
         self.steps += 1
 
     def observe_reward(self, r: Tensor) -> None:
         self.ret += r
 
     def summary(self, dt: float) -> dict[str, Tensor]:
-        """Per-environment metrics; ``first_collision_time`` is ``-1`` where none happened."""
-        T = max(self.steps, 1)
+        """Per-environment metrics; ``first_collision_time`` is ``-1`` where none happened.
+        ``avg_time_headway`` and ``aave`` are means up to the first collision (class docstring;
+        0 for a run that collided in its initial state, which has no state to average)."""
+        T = self.mean_steps.clamp_min(1).to(self.dtype)
         fct = torch.where(
             self.first_collision_step >= 0,
             self.first_collision_step.to(self.dtype) * dt,
