@@ -6,13 +6,14 @@ here). Layers, top to bottom; a module may import its own layer and the layers b
 
 1. ``safeplatoon.__main__``, ``safeplatoon.cli`` (click wiring only)
 2. ``safeplatoon.commands`` (one module per command)
-3. ``safeplatoon.evaluation``
-4. ``safeplatoon.marl``
-5. ``safeplatoon.conformal``
-6. ``safeplatoon.safety``
-7. core: the package itself and every top-level module (config, methods, threads, simulator,
+3. ``safeplatoon.report`` (the sections of ``reproduce``'s report, its job runner and formatting)
+4. ``safeplatoon.evaluation``
+5. ``safeplatoon.marl``
+6. ``safeplatoon.conformal``
+7. ``safeplatoon.safety``
+8. core: the package itself and every top-level module (config, methods, threads, simulator,
    models, scenarios, metrics, view, prediction, controllers, rollout, env, io, plotting, ...)
-8. ``safeplatoon.qp`` (the QP solver knows nothing of cars)
+9. ``safeplatoon.qp`` (the QP solver knows nothing of cars)
 
 A new sub-package must be placed in :data:`LAYERS` (the test refuses an unplaced one).
 Function-local imports of package modules are allowed only where they defer a heavy import
@@ -37,6 +38,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / PKG
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("safeplatoon.__main__", "safeplatoon.cli"),
     ("safeplatoon.commands",),
+    ("safeplatoon.report",),
     ("safeplatoon.evaluation",),
     ("safeplatoon.marl",),
     ("safeplatoon.conformal",),
@@ -169,6 +171,17 @@ def test_package_imports_point_down_without_cycles() -> None:
     graph = import_graph(module_files())
     assert len(graph) > 40 and sum(map(len, graph.values())) > 150  # the walk found the package
     assert violations(graph) == []
+
+
+def test_report_layer_sits_between_commands_and_evaluation() -> None:
+    graph = import_graph(module_files())
+    assert layer_of("safeplatoon.commands.reproduce") < layer_of("safeplatoon.report.section") < layer_of(
+        "safeplatoon.evaluation.claims")
+    # reproduce reaches the evaluation through the report layer only
+    assert {e.target.split(".")[1] for e in graph["safeplatoon.commands.reproduce"]} & {"report", "evaluation"} == {
+        "report"}
+    assert not [m for m, es in graph.items() if _match(m, "safeplatoon.evaluation")
+                for e in es if _match(e.target, "safeplatoon.report")]
 
 
 def test_no_library_module_imports_cli_or_commands() -> None:

@@ -103,7 +103,7 @@ def test_reproduce_rows_with_the_flag(tmp_path: Path) -> None:
     """``reproduce --cav-barrier braking``: the M4/M5 rows are their braking variants, the others
     (no variant) stay; without the flag every row is the paper method; --retrain trains the variants."""
     from safeplatoon.commands.reproduce import BRAKING, RETRAINED
-    from safeplatoon.commands.reproduce_jobs import Plan
+    from safeplatoon.report.plan import Plan
 
     assert Plan(False, tmp_path, cav_barrier="braking").row_ids() == {
         "m1": "m1", "m2": "m2", "m3": "m3", "m4": "m4-braking", "m5": "m5-braking"}

@@ -1,6 +1,6 @@
-"""The jobs of ``reproduce`` (:mod:`safeplatoon.commands.reproduce_jobs`): every experiment is in
-exactly one job, a plan survives pickling (it crosses to Ray workers), and :func:`run_jobs` gives
-the same results in this process and on Ray workers, errors included."""
+"""The jobs of ``reproduce`` (:mod:`safeplatoon.report`): every experiment is in exactly one job of
+one section, a plan survives pickling (it crosses to Ray workers), and :func:`run_jobs` gives the
+same results in this process and on Ray workers, errors included."""
 
 from __future__ import annotations
 
@@ -11,14 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from safeplatoon.commands.reproduce_jobs import (
-    JOB_SECONDS,
-    SCENARIOS,
-    Job,
-    Plan,
-    jobs,
-    run_jobs,
-)
+from safeplatoon.report.plan import SCENARIOS, Plan
+from safeplatoon.report.reproduction import JOB_SECONDS, jobs
+from safeplatoon.report.runner import Job, run_jobs
 from safeplatoon.config import ConfigError
 from safeplatoon.evaluation.sumo_drivers import SETTINGS
 

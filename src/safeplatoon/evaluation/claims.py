@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from .case_studies import CaseMetrics
 
@@ -60,25 +60,27 @@ class DriverEvidence:
     randomized: Mapping[str, Mapping[str, Any]]
 
 
+E = TypeVar("E")
 Expr = Callable[[Evidence], Any]
 
 
 @dataclass(frozen=True)
-class Claim:
-    """One row of :data:`CLAIMS`: ``paper`` is the paper's value (or an expression of the
-    evidence where it depends on which methods were measured); ``measured`` the numbers shown;
-    ``holds`` the test (``None``: cannot be evaluated on this evidence); ``test`` its wording;
-    ``applies``: whether the claim is listed at all."""
+class Claim(Generic[E]):
+    """One row of :data:`CLAIMS` (or of a report section's claims over its own evidence ``E``):
+    ``paper`` is the paper's value (or an expression of the evidence where it depends on which
+    methods were measured); ``measured`` the numbers shown; ``holds`` the test (``None``: cannot
+    be evaluated on this evidence); ``test`` its wording; ``applies``: whether the claim is listed
+    at all."""
 
     id: str
     text: str
     paper: Any
-    measured: Expr
-    holds: Expr
+    measured: Callable[[E], Any]
+    holds: Callable[[E], Any]
     test: str
-    applies: Expr = lambda ev: True
+    applies: Callable[[E], Any] = lambda ev: True
 
-    def check(self, ev: Evidence) -> ClaimResult:
+    def check(self, ev: E) -> ClaimResult:
         ok = self.holds(ev)
         paper = self.paper(ev) if callable(self.paper) else self.paper
         return ClaimResult(self.id, self.text, paper, self.measured(ev), self.test,
@@ -111,7 +113,7 @@ def _ratio(a: Mapping[str, float]) -> float | None:
     return a["m5"] / a["m2"] if a["m2"] > 0 else float("inf")
 
 
-def _region_claim(scen: str, label: str) -> Claim:
+def _region_claim(scen: str, label: str) -> Claim[Evidence]:
     def area(ev: Evidence) -> Mapping[str, float]:
         return ev.areas.get(scen, {})
 
@@ -161,7 +163,7 @@ def _rates(ev: Evidence, pop: str) -> dict[str, Any]:
     return out
 
 
-def _cp_claim(pop: str) -> Claim:
+def _cp_claim(pop: str) -> Claim[Evidence]:
     return Claim(
         f"uncertainty_{pop}_cp_improves_safety",
         f"Drivers {pop}: conformal prediction improves safety (M5 against its own policy without "
@@ -175,7 +177,7 @@ def _cp_claim(pop: str) -> Claim:
     )
 
 
-def _coverage_claim(pop: str) -> Claim:
+def _coverage_claim(pop: str) -> Claim[Evidence]:
     def measured(ev: Evidence) -> dict[str, Any]:
         c = _unc(ev, pop)["coverage"]
         out = {k: c[k] for k in ("coverage", "n", "threshold_C", "eps", "tolerance")}
@@ -199,7 +201,7 @@ def _coverage_claim(pop: str) -> Claim:
 
 # The claims of Sec. IV in the order of claims.json: (id, text, paper value, measured expression,
 # test, the test's wording).
-CLAIMS: tuple[Claim, ...] = (
+PAPER_CLAIMS: tuple[Claim[Evidence], ...] = (
     Claim(
         "sc1_m2_collides",
         "Scenario 1: MARL without a safety layer (M2) fails to prevent collisions.",
@@ -320,10 +322,14 @@ CLAIMS: tuple[Claim, ...] = (
         "last 10% of updates: mean return within 5% of the total gain of the preceding 10%",
         applies=lambda ev: ev.training is not None,
     ),
-    # ---- "Under uncertainty" (issue 11): appended, so the paper's claims above keep their order
-    *(c for pop in ("paper", "noisy", "heterogeneous", "holdout")
-      for c in (_coverage_claim(pop), _cp_claim(pop))),
 )
+# "Under uncertainty": after the paper's claims, so those keep their order
+UNCERTAINTY_CLAIMS: tuple[Claim[Evidence], ...] = tuple(
+    c
+    for pop in ("paper", "noisy", "heterogeneous", "holdout")
+    for c in (_coverage_claim(pop), _cp_claim(pop))
+)
+CLAIMS: tuple[Claim[Evidence], ...] = PAPER_CLAIMS + UNCERTAINTY_CLAIMS
 
 
 # ---- claims re-checked under SUMO drivers (issue 14): the case-study claims above, evaluated on the
@@ -338,7 +344,7 @@ def _driver(ev: Evidence, setting: str) -> Evidence:
     return Evidence(d.case1, d.case2, {}, {})
 
 
-def _sumo_case_claim(base: Claim, setting: str, label: str) -> Claim:
+def _sumo_case_claim(base: Claim[Evidence], setting: str, label: str) -> Claim[Evidence]:
     return Claim(
         f"sumo_{setting.removeprefix('sumo-')}_{base.id}", f"Under {label}: {base.text}", base.paper,
         lambda ev: base.measured(_driver(ev, setting)), lambda ev: base.holds(_driver(ev, setting)),
@@ -350,7 +356,7 @@ def _rate(ev: Evidence, setting: str, m: str) -> float:
     return ev.sumo[setting].randomized[m]["collision_rate"]  # type: ignore[index]
 
 
-def _sumo_layer_claim(setting: str, label: str) -> Claim:
+def _sumo_layer_claim(setting: str, label: str) -> Claim[Evidence]:
     return Claim(
         f"sumo_{setting.removeprefix('sumo-')}_randomized_m5_fewer_collisions",
         f"Under {label}, randomized scenario 1/2 episodes: the cooperative safety layer (M5) collides "
@@ -365,7 +371,7 @@ def _sumo_layer_claim(setting: str, label: str) -> Claim:
 
 
 _BY_ID = {c.id: c for c in CLAIMS}
-SUMO_CLAIMS: tuple[Claim, ...] = tuple(
+SUMO_CLAIMS: tuple[Claim[Evidence], ...] = tuple(
     claim
     for setting, label in SUMO_SETTINGS.items()
     for claim in (*(_sumo_case_claim(_BY_ID[i], setting, label) for i in SUMO_RECHECKED),

@@ -1,0 +1,1 @@
+"""The sections of the report, one module each, in the order of ``report.md``."""
