@@ -178,8 +178,8 @@ def test_report_layer_sits_between_commands_and_evaluation() -> None:
     assert layer_of("safeplatoon.commands.reproduce") < layer_of("safeplatoon.report.section") < layer_of(
         "safeplatoon.evaluation.claims")
     # reproduce reaches the evaluation through the report layer only
-    assert {e.target.split(".")[1] for e in graph["safeplatoon.commands.reproduce"]} & {"report", "evaluation"} == {
-        "report"}
+    reached = {e.target.split(".")[1] for e in graph["safeplatoon.commands.reproduce"]}
+    assert reached & {"report", "evaluation"} == {"report"}
     assert not [m for m, es in graph.items() if _match(m, "safeplatoon.evaluation")
                 for e in es if _match(e.target, "safeplatoon.report")]
 

@@ -8,6 +8,7 @@ import math
 import re
 import typing
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -47,7 +48,9 @@ def test_table_refuses_a_row_that_does_not_fit_its_header() -> None:
 
 def _claim(i: int, ok: bool, seeds: list[bool] | None = None, evaluated: bool = True) -> ClaimRecord:
     measured = {"ratio": 2.0 + i / 7, "ratio_ci": [1.9, 2.3 + i / 3]}
-    c = ClaimRecord(f"c{i}", f"Claim number {i} holds.", "about 2", measured, "ratio > 1", ok, evaluated, "toy")
+    c = ClaimRecord(
+        f"c{i}", f"Claim number {i} holds.", "about 2", measured, "ratio > 1", ok, evaluated, "toy"
+    )
     if seeds is None:
         return c
     per = tuple(SeedVerdict(k, {"ratio": 2.0 + i / 7 + k / 3}, r) for k, r in enumerate(seeds))
@@ -66,8 +69,13 @@ class Toy(Section):
 
 
 def test_summary_lists_every_claim_once_with_its_verdict_and_seeds() -> None:
-    claims = [_claim(0, True, [True, True, False, True, True]), _claim(1, False, [False] * 5),
-              _claim(2, True), _claim(3, False, evaluated=False), _claim(4, False, [False])]
+    claims = [
+        _claim(0, True, [True, True, False, True, True]),
+        _claim(1, False, [False] * 5),
+        _claim(2, True),
+        _claim(3, False, evaluated=False),
+        _claim(4, False, [False]),
+    ]
     lines = summary(claims, {"toy": Toy()})
     assert lines[0] == "## Summary\n"
     assert lines[1].startswith("2 of 5 claims hold")
@@ -75,7 +83,13 @@ def test_summary_lists_every_claim_once_with_its_verdict_and_seeds() -> None:
     assert len(rows) == 5
     cells = [[x.strip() for x in r.strip("|").split("|")] for r in rows]
     assert [c[0] for c in cells] == [c.claim for c in claims]  # each once, in order
-    assert [c[1] for c in cells] == ["**holds**", "does not hold", "**holds**", "not evaluated", "does not hold"]
+    assert [c[1] for c in cells] == [
+        "**holds**",
+        "does not hold",
+        "**holds**",
+        "not evaluated",
+        "does not hold",
+    ]
     assert [c[2] for c in cells] == ["4/5", "0/5", "-", "-", "-"]  # k/n only where several seeds were checked
     # the key number of a claim checked on 5 seeds: seed 0, then mean and Student-t interval over the seeds
     assert cells[0][3].startswith("ratio 2.00; over 5 seeds 2.67 [")
@@ -93,11 +107,24 @@ def test_key_number_with_a_measured_interval_and_comparisons() -> None:
 
 def test_claim_record_json_is_the_claims_json_record() -> None:
     c = _claim(0, True)
-    assert c.to_json() == {"id": "c0", "claim": c.claim, "paper": "about 2", "measured": c.measured,
-                           "test": "ratio > 1", "reproduced": True, "evaluated": True}
+    assert c.to_json() == {
+        "id": "c0",
+        "claim": c.claim,
+        "paper": "about 2",
+        "measured": c.measured,
+        "test": "ratio > 1",
+        "reproduced": True,
+        "evaluated": True,
+    }
     assert c.holds_in == (1, 1)
-    s = c.with_seeds({"per_seed": [{"seed": 0, "measured": c.measured, "reproduced": True},
-                                   {"seed": 1, "measured": {"ratio": 0.5}, "reproduced": False}]})
+    s = c.with_seeds(
+        {
+            "per_seed": [
+                {"seed": 0, "measured": c.measured, "reproduced": True},
+                {"seed": 1, "measured": {"ratio": 0.5}, "reproduced": False},
+            ]
+        }
+    )
     js = s.to_json()
     assert js["holds_in"] == [1, 2] and js["verdict"] == "holds in 1 of 2 seeds"
     assert js["per_seed"][1] == {"seed": 1, "measured": {"ratio": 0.5}, "reproduced": False}
@@ -111,8 +138,11 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
         ret = typing.get_type_hints(job.fn)["return"]
         assert "Any" not in str(ret), (job.name, ret)
         for t in typing.get_args(ret) or (ret,):
-            typed = t is type(None) or hasattr(t, "__dataclass_fields__") or (
-                typing.get_origin(t) is dict and typing.get_args(t) == (str, float))  # region areas by controller
+            typed = (
+                t is type(None)
+                or hasattr(t, "__dataclass_fields__")
+                or (typing.get_origin(t) is dict and typing.get_args(t) == (str, float))
+            )  # region areas by controller
             assert typed, (job.name, ret)
     assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "seeds"}
 
@@ -121,25 +151,54 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
 
 
 def _case(relaxed: float, cav_min_h: float) -> CaseMetrics:
-    return CaseMetrics(False, False, None, 5.0, 0.5, True, 1.2, 2.0, -1.0, 2, 0.5, 5.0,
-                       {"relaxed_steps": relaxed, "cav_min_h": cav_min_h})
+    return CaseMetrics(
+        False,
+        False,
+        None,
+        5.0,
+        0.5,
+        True,
+        1.2,
+        2.0,
+        -1.0,
+        2,
+        0.5,
+        5.0,
+        {"relaxed_steps": relaxed, "cav_min_h": cav_min_h},
+    )
 
 
 def _grid(safe: list[int], relaxed: float = 0.0, cav_min_h: float | None = 0.1) -> brk.Grid:
-    return brk.Grid(tuple(safe), (relaxed,) * len(safe), None if cav_min_h is None else (cav_min_h,) * len(safe),
-                    sum(safe), len(safe))
+    return brk.Grid(
+        tuple(safe),
+        (relaxed,) * len(safe),
+        None if cav_min_h is None else (cav_min_h,) * len(safe),
+        sum(safe),
+        len(safe),
+    )
 
 
 def _braking_evidence() -> brk.BrakingEvidence:
-    cases = {m: _case(0.0 if m.endswith("braking") else 28.0, 0.1 if m.endswith("braking") else -0.59)
-             for m in brk.FOUR}
+    cases = {
+        m: _case(0.0 if m.endswith("braking") else 28.0, 0.1 if m.endswith("braking") else -0.59)
+        for m in brk.FOUR
+    }
     row = brk.HeldOutRow(0.0, 0.2, 0.1, False)
-    held = {"head brakes 5 m/s^2 for 8 s": {m: row if m.endswith("braking") else replace(row, relaxed_steps=3.0)
-                                            for m in brk.FOUR}}
-    grids = {"brake": {"m1": _grid([1, 1, 1, 1], cav_min_h=None), "m4": _grid([1, 0, 0, 0], 2.0, None),
-                       "m5": _grid([1, 0, 0, 0], 2.0, None), "m4-braking": _grid([1, 1, 1, 0]),
-                       "m5-braking": _grid([1, 1, 1, 1])},
-             "hdv-accel": {"m5": _grid([1, 1, 0, 0], cav_min_h=None), "m5-braking": _grid([1, 0, 1, 0])}}
+    held = {
+        "head brakes 5 m/s^2 for 8 s": {
+            m: row if m.endswith("braking") else replace(row, relaxed_steps=3.0) for m in brk.FOUR
+        }
+    }
+    grids = {
+        "brake": {
+            "m1": _grid([1, 1, 1, 1], cav_min_h=None),
+            "m4": _grid([1, 0, 0, 0], 2.0, None),
+            "m5": _grid([1, 0, 0, 0], 2.0, None),
+            "m4-braking": _grid([1, 1, 1, 0]),
+            "m5-braking": _grid([1, 1, 1, 1]),
+        },
+        "hdv-accel": {"m5": _grid([1, 1, 0, 0], cav_min_h=None), "m5-braking": _grid([1, 0, 1, 0])},
+    }
     gap = {m: brk.Gap(20.0 + (m == "m5"), 1.3, 2.0, -1.0) for m in brk.FOUR}
     training = {v: {"converged": True} for v in brk.VARIANTS}
     return brk.BrakingEvidence(cases, cases, held, grids, gap, training)
@@ -152,10 +211,15 @@ def _verdicts(ev: brk.BrakingEvidence) -> dict[str, tuple[bool, bool]]:
 def test_braking_claims_are_checked_on_their_evidence() -> None:
     ev = _braking_evidence()
     v = _verdicts(ev)
-    assert v == {"braking_sc1_no_relaxation": (True, True), "braking_held_out_no_relaxation": (True, True),
-                 "braking_brake_grid_no_relaxation": (True, True), "braking_brake_region_near_full": (True, True),
-                 "braking_sc2_no_cells_lost": (False, True), "braking_equilibrium_gap_price": (False, True),
-                 "braking_training_converges": (True, True)}
+    assert v == {
+        "braking_sc1_no_relaxation": (True, True),
+        "braking_held_out_no_relaxation": (True, True),
+        "braking_brake_grid_no_relaxation": (True, True),
+        "braking_brake_region_near_full": (True, True),
+        "braking_sc2_no_cells_lost": (False, True),
+        "braking_equilibrium_gap_price": (False, True),
+        "braking_training_converges": (True, True),
+    }
     sc2 = next(c for c in brk.CLAIMS if c.id == "braking_sc2_no_cells_lost").check(ev)
     assert sc2.measured == {"m5_safe_cells": 2, "m5_braking_safe_cells": 2, "lost": 1, "gained": 1}
     # one relaxed step of M5-braking in scenario 1, one failing grid cell: those claims fail
@@ -179,3 +243,21 @@ def test_braking_key_numbers_are_short() -> None:
         text = sec.key_number(rec)
         assert text and "{" not in text, (c.id, text)
         assert all(len(d) <= 3 for d in FLOAT.findall(text)), (c.id, text)
+
+
+# ---- sections on a context ------------------------------------------------------------------------
+
+
+def test_sumo_section_without_libsumo_is_a_note_and_no_claims(tmp_path: Path) -> None:
+    from safeplatoon.evaluation.sumo_drivers import SETTINGS
+    from safeplatoon.report.plan import Plan
+    from safeplatoon.report.section import Context
+
+    plan = Plan(True, tmp_path)
+    ctx = Context(plan, plan.config(), {f"sumo:{s}": None for s in SETTINGS}, {}, tmp_path, False)
+    lines = SECTIONS["sumo"].finish(ctx)
+    assert lines[0] == "## Under SUMO drivers\n" and "libsumo is not installed" in lines[1]
+    assert ctx.claims == [] and not (tmp_path / "sumo.json").exists()
+    ctx = Context(plan, plan.config(), {"paper": {"c1": {}}}, {}, tmp_path, False)
+    with pytest.raises(TypeError, match="job 'paper' returned dict, not PaperResult"):
+        SECTIONS["paper"].finish(ctx)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -92,6 +93,40 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
         assert (out / f).stat().st_size > 1000, f
     for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83", "A braking-aware barrier"):
         assert needle in report
+
+
+@pytest.mark.slow
+def test_reproduce_quick_report_starts_with_a_summary_of_every_claim(quick_results: Path) -> None:
+    report = (quick_results / "report.md").read_text()
+    claims = json.loads((quick_results / "claims.json").read_text())
+    lines = report.splitlines()
+    start = lines.index("## Summary")
+    headings = [i for i, ln in enumerate(lines) if ln.startswith("## ")]
+    assert headings[0] == start  # before any section
+    end = headings[headings.index(start) + 1]
+    rows = [ln for ln in lines[start:end] if ln.startswith("| ")][2:]  # after the header and its rule
+    assert len(rows) == len(claims)
+    held = sum(c["reproduced"] for c in claims)
+    assert f"{held} of {len(claims)} claims hold" in "\n".join(lines[start:end])
+    for c, row in zip(claims, rows, strict=True):
+        text, verdict, seeds, key_number = (x.strip() for x in row.strip("|").split(" | "))
+        assert text == c["claim"]  # each claim once, in claims.json's order, in words
+        expected = "**holds**" if c["reproduced"] else "does not hold" if c["evaluated"] else "not evaluated"
+        assert verdict == expected
+        k, n = c["holds_in"]
+        assert seeds == (f"{k}/{n}" if n > 1 else "-")
+        assert key_number
+    # the paper's claims were checked on every shipped seed, and their key numbers carry the interval
+    region = next(r for c, r in zip(claims, rows, strict=True) if c["id"] == "region_sc1_m5_over_m2")
+    assert re.search(r"ratio M5/M2 \d\.\d\d; over \d seeds \d\.\d\d \[\d\.\d\d, \d\.\d\d\]", region)
+    # raw values live in the JSON files: no record printed as a dict, no float at full precision
+    assert not re.search(r"\{'|\{\"|_ci=|\w=\[", report)
+    assert max(len(d) for d in re.findall(r"\d\.(\d+)", report)) <= 6  # C to 4 significant digits
+    # a run that collided has its headway up to the collision (positive), and the report says so
+    assert "up to the collision" in report
+    for row in (ln for ln in lines if ln.startswith(("| 1 | M", "| 2 | M"))):
+        if row.count("|") == 9:  # the Figs. 4-5 table: collision, ..., avg time headway, relaxed
+            assert float(row.split("|")[7]) > 0, row
 
 
 VOLATILE = {"timings_s", "seconds", "workers"}  # seconds and worker counts differ by construction

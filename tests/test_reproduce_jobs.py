@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from safeplatoon.config import ConfigError
+from safeplatoon.evaluation.sumo_drivers import SETTINGS
 from safeplatoon.report.plan import SCENARIOS, Plan
 from safeplatoon.report.reproduction import JOB_SECONDS, jobs
 from safeplatoon.report.runner import Job, run_jobs
-from safeplatoon.config import ConfigError
-from safeplatoon.evaluation.sumo_drivers import SETTINGS
 
 
 def test_every_experiment_is_one_job_started_longest_first() -> None:

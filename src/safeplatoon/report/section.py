@@ -179,28 +179,32 @@ def _number(x: JSON) -> float | None:
 
 
 def key(
-    label: str, *paths: str, nd: int = 2, unit: str = "", ci: str | None = None, sep: str = " vs "
+    label: str, *paths: str, nd: int | tuple[int, ...] = 2, unit: str = "", ci: str | None = None,
+    sep: str = " vs ",
 ) -> Key:
     """A key number: ``label`` then the measured values at ``paths`` (dotted, into ``measured``)
-    joined by ``sep``, to ``nd`` digits, ``unit`` after them. The first value's interval: the one
-    measured at ``ci`` (e.g. a Wilson interval), else, where the claim was checked on several seeds,
-    the mean and 95 % Student-t interval of that value over the seeds."""
+    joined by ``sep``, to ``nd`` digits (one for all, or one per path), ``unit`` after them. The
+    first value's interval: the one measured at ``ci`` (e.g. a Wilson interval), else, where the
+    claim was checked on several seeds, the mean and 95 % Student-t interval of that value over the
+    seeds."""
+    digits = nd if isinstance(nd, tuple) else (nd,) * len(paths)
+    if len(digits) != len(paths):
+        raise ValueError(f"{len(digits)} precisions for {len(paths)} values")
 
     def show(c: ClaimRecord) -> str:
         vals = [_get(c.measured, p) for p in paths]
-        text = sep.join(
-            fmt.num(v, nd) if isinstance(v, bool | int | float) or v is None else str(v) for v in vals
-        )
+        text = sep.join(fmt.num(v, d) if isinstance(v, bool | int | float) or v is None else str(v)
+                        for v, d in zip(vals, digits, strict=True))
         extra = ""
         if ci is not None:
             lo_hi = _get(c.measured, ci)
             if isinstance(lo_hi, list) and len(lo_hi) == 2:
-                extra = " " + fmt.interval(_number(lo_hi[0]), _number(lo_hi[1]), nd)
+                extra = " " + fmt.interval(_number(lo_hi[0]), _number(lo_hi[1]), digits[0])
         elif len(c.per_seed) > 1:
             per = [_number(_get(r.measured, paths[0])) for r in c.per_seed]
             if all(p is not None and math.isfinite(p) for p in per):
                 mean, lo, hi = t_interval([p for p in per if p is not None])
-                extra = f"; over {len(per)} seeds {fmt.estimate(mean, (lo, hi), nd)}"
+                extra = f"; over {len(per)} seeds {fmt.estimate(mean, (lo, hi), digits[0])}"
         return f"{label} {text}{(' ' + unit) if unit else ''}{extra}"
 
     return show

@@ -341,13 +341,8 @@ CLAIMS: tuple[Claim[BrakingEvidence], ...] = (
 )
 
 KEYS = {
-    "braking_sc1_no_relaxation": key(
-        "relaxed steps / CAV min h, M5-braking",
-        "m5-braking_relaxed_steps",
-        "m5-braking_cav_min_h",
-        sep=" / ",
-        unit="m",
-    ),
+    "braking_sc1_no_relaxation": key("relaxed steps / CAV min h, M5-braking", "m5-braking_relaxed_steps",
+                                     "m5-braking_cav_min_h", nd=(0, fmt.METRES), sep=" / ", unit="m"),
     "braking_brake_grid_no_relaxation": key(
         "failing cells M4- / M5-braking", "cells_failing.m4-braking", "cells_failing.m5-braking", sep=" / "
     ),

@@ -127,7 +127,7 @@ def job_paper(plan: Plan) -> PaperResult:
 
 # the summary's key number of each claim (its measured values: evaluation.claims)
 KEYS = {
-    "sc1_m2_collides": key("M2 min spacing", "m2_min_spacing", unit="m"),
+    "sc1_m2_collides": key("M2 collides:", "m2_collision"),
     "sc1_m1_safe": key("M1 min spacing", "m1_min_spacing", unit="m"),
     "sc1_m5_safe": key("M5 min h", "m5_min_h", unit="m"),
     "sc1_m5_headway_below_m1": key("TH M5 vs M1", "m5_avg_time_headway", "m1_avg_time_headway", unit="s"),
