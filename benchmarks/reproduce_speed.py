@@ -9,7 +9,7 @@ every result file of the two runs: byte for byte, except the fields that hold se
 worker count (``timings_s``, ``seconds``, ``workers``) and the report's timing lines. With
 ``--reference DIR`` the parallel run's files are also compared with an earlier run's folder
 (e.g. one written by an older revision). ``--per-job`` prints the serial run's seconds per job
-(what :data:`safeplatoon.commands.reproduce_jobs.JOB_SECONDS` holds).
+(what :data:`safeplatoon.report.reproduction.JOB_SECONDS` holds).
 
     .venv/bin/python benchmarks/reproduce_speed.py [--workers N] [--quick] [--reference DIR] [--keep DIR]
 """

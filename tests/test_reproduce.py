@@ -13,8 +13,8 @@ import pytest
 from cli_helpers import assert_refused, safeplatoon
 
 METHODS = ["m1", "m2", "m3", "m4", "m5"]
-BRAKING = ["m4-braking", "m5-braking"]  # section "A braking-aware barrier" (issue 12)
-ROBUST = ["m2-robust", "m5-robust"]  # the robust-mix policies (issue 13)
+BRAKING = ["m4-braking", "m5-braking"]  # section "A braking-aware barrier"
+ROBUST = ["m2-robust", "m5-robust"]  # the robust-mix policies
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
     for c in claims:
         assert set(c) >= {"id", "claim", "paper", "measured", "reproduced", "test"}
         assert isinstance(c["reproduced"], bool)
-        # across seeds (issue 13): seed 0 is the record itself; holds_in counts the per-seed verdicts
+        # across seeds: seed 0 is the record itself; holds_in counts the per-seed verdicts
         assert c["per_seed"][0] == {"seed": 0, "measured": c["measured"], "reproduced": c["reproduced"]}
         k = sum(r["reproduced"] for r in c["per_seed"])
         n = len(c["per_seed"])

@@ -332,7 +332,7 @@ UNCERTAINTY_CLAIMS: tuple[Claim[Evidence], ...] = tuple(
 CLAIMS: tuple[Claim[Evidence], ...] = PAPER_CLAIMS + UNCERTAINTY_CLAIMS
 
 
-# ---- claims re-checked under SUMO drivers (issue 14): the case-study claims above, evaluated on the
+# ---- claims re-checked under SUMO drivers: the case-study claims above, evaluated on the
 # SUMO case studies of each driver setting, and the safety layer's effect on the randomized episodes.
 SUMO_RECHECKED = ("sc1_m2_collides", "sc1_m5_safe", "sc2_m1_m2_collide", "sc2_m3_h_negative",
                   "sc2_m4_m5_h_nonnegative")
