@@ -60,8 +60,7 @@ def test_section_skipped_cleanly_without_libsumo(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setitem(sys.modules, "libsumo", None)
     monkeypatch.setattr(sd, "under_sumo_drivers", lambda *a, **k: pytest.fail("ran without libsumo"))
     assert sd.sumo_section_or_none(build_config(), sd.QUICK_EVAL) is None
-    md = sd.sumo_markdown(None, {}, {}, 1000)
-    assert md[0].startswith("## Under SUMO drivers") and "libsumo is not installed" in md[1]
+    # (the report's skip note: test_report.py::test_sumo_section_without_libsumo_is_a_note_and_no_claims)
 
 
 @pytest.mark.slow
@@ -79,14 +78,23 @@ def test_section_schema_on_a_tiny_run() -> None:
             assert r["episodes"] == 2
             for key in ("collision", "violation"):
                 assert r[f"{key}s"] == round(r[f"{key}_rate"] * 2) and r[f"{key}_rate"] * 2 == r[f"{key}s"]
-                assert r[f"{key}_ci"] == pytest.approx(list(sd.wilson(r[f"{key}s"], 2)), abs=1e-12)
+                ci = wilson_interval(r[f"{key}s"], 2, z=sd.Z95)
+                assert r[f"{key}_ci"] == pytest.approx(list(ci), abs=1e-12)
         for case in ("case1", "case2"):
             if case in d:
                 assert set(d[case]) == {"m1", "m2"} and "min_h" in d[case]["m1"]
     assert js["sumo-idm"]["case1"]["m1"]["episode_steps"] == 30  # SUMO's own metric came through
     assert "episode_steps" not in js["native-idm"]["case1"]["m1"]
     assert set(sec.evidence) == {"sumo-idm", "sumo-krauss", "native-idm"}
-    md = sd.sumo_markdown(sec, {}, {}, 1000)
+    from types import SimpleNamespace
+
+    from safeplatoon.report.reproduction import SECTIONS
+    from safeplatoon.report.sections.sumo import SumoSetting
+
+    st = {s: SumoSetting.of(sec.settings[s]) for s in sd.SETTINGS}
+    ctx = SimpleNamespace(result=lambda *_: SimpleNamespace(case1={}, case2={}),
+                          plan=SimpleNamespace(steps=1000))
+    md = SECTIONS["sumo"].render(ctx, st, ev, 0.0)
     assert md[0] == "## Under SUMO drivers\n"
     assert sum(ln.startswith("| 1 | M") or ln.startswith("| 2 | M") for ln in md) == 4
     assert sum(ln.startswith("| M1 |") or ln.startswith("| M2 |") for ln in md) == 2

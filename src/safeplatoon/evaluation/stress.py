@@ -24,13 +24,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from pathlib import Path
-from typing import Any
 
 from ..config import Config, ConfigError
 from ..conformal.coverage import coverage_probe
 from ..controllers import Controller
-from ..plotting import draw_stress_summary
 from .experiment import run_experiment
 from .stress_draws import check_stress, draw_episodes, stress_episodes
 from .stress_results import StressResult, StressRun
@@ -57,9 +54,3 @@ def stress_test(
     runs = run_experiment(cfg, controllers, episodes, coverage_probe)
     wall = time.perf_counter() - t0
     return StressRun(draws, {n: StressResult.of(r) for n, r in runs.items()}, sc.steps, wall)
-
-
-def plot_stress_summary(summary: Mapping[str, Mapping[str, Any]], title: str, path: str | Path,
-                        level: float = 0.95) -> Path:
-    """:func:`~safeplatoon.plotting.draw_stress_summary` (the name ``reproduce`` calls)."""
-    return draw_stress_summary(summary, title, path, level=level)

@@ -190,56 +190,6 @@ NO_SUMO_NOTE = ("*Skipped: libsumo is not installed (`pip install 'safeplatoon[s
                 "not in claims.json.*")
 
 
-def _cell(m: CaseMetrics | None) -> str:
-    if m is None:
-        return "-"
-    return f"{'collides' if m.collision else 'safe'}, min h {m.min_h:.2f}"
-
-
-def _rate_cell(r: dict[str, Any], key: str) -> str:
-    lo, hi = r[f"{key}_ci"]
-    return f"{r[f'{key}_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
-
-
-def sumo_markdown(section: SumoSection | None, native1: dict[str, CaseMetrics],
-                  native2: dict[str, CaseMetrics], native_steps: int) -> list[str]:
-    """The report section "Under SUMO drivers" (``None``: the skip note)."""
-    L = ["## Under SUMO drivers\n"]
-    if section is None:
-        return [*L, NO_SUMO_NOTE, ""]
-    ev, st = section.config, section.settings
-    case_sets = [s for s in ("sumo-idm", "sumo-krauss", "native-idm") if "case1" in st.get(s, {})]
-    L += [
-        "HDVs driven by Eclipse SUMO (libsumo) with its IDM, and with Krauss at its default driver "
-        "imperfection sigma = 0.5 (seeded per episode); CAVs and the head commanded by safeplatoon each "
-        f"step. {ev.steps} steps of 0.1 s; M3-M5 predict with the predictor calibrated on the drivers "
-        "they meet (sumo-idm.pt, sumo-krauss.pt; FVD: default.pt); the policies are the shipped ones "
-        "(trained on FVD drivers). native-idm: the same IDM drivers in the native simulator "
-        f"(semi-implicit, as SUMO). native-fvd case studies: the ones above ({native_steps} steps). "
-        f"Wall time {section.seconds:.0f} s.\n",
-        "| scenario | method | native FVD | " + " | ".join(case_sets) + " |",
-        "| --- " * (3 + len(case_sets)) + "|",
-    ]
-    for label, key, nat in (("1", "case1", native1), ("2", "case2", native2)):
-        for m in st[case_sets[0]][key] if case_sets else []:
-            L.append(f"| {label} | {m.upper()} | {_cell(nat.get(m))} | "
-                     + " | ".join(_cell(st[s][key].get(m)) for s in case_sets) + " |")
-    rand = [s for s in SETTINGS if s in st]
-    L += [
-        "",
-        f"Randomized episodes: {ev.episodes} of scenario 1 and {ev.episodes} of scenario 2 per method and "
-        f"setting (magnitude and duration uniform over the region ranges, seed {ev.seed}, the same draws "
-        "everywhere); rate [Wilson 95 % interval] of collisions / of h < 0 at or behind the first CAV.\n",
-        "| method | " + " | ".join(f"{s} collisions | {s} h < 0" for s in rand) + " |",
-        "| --- " * (1 + 2 * len(rand)) + "|",
-    ]
-    for m in st[rand[0]]["randomized"]:
-        L.append(f"| {m.upper()} | " + " | ".join(
-            f"{_rate_cell(r, 'collision')} | {_rate_cell(r, 'violation')}"
-            for r in (st[s]["randomized"][m] for s in rand)) + " |")
-    return [*L, ""]
-
-
 def _libsumo_installed() -> bool:
     try:
         import_libsumo()

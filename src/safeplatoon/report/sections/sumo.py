@@ -56,6 +56,16 @@ class SumoSetting:
     rates: Mapping[str, Rates]
     randomized: Mapping[str, JSONObject]
 
+    @classmethod
+    def of(cls, d: Mapping[str, JSON]) -> SumoSetting:
+        """From the dict of :func:`~safeplatoon.evaluation.sumo_drivers.sumo_setting`."""
+        randomized: JSONObject = d["randomized"]  # type: ignore[assignment]
+        return cls(
+            str(d["predictor"]), d.get("case1"), d.get("case2"),  # type: ignore[arg-type]
+            {m: Rates.of(r) for m, r in randomized.items()},  # type: ignore[arg-type]
+            randomized,
+        )
+
     def to_json(self) -> JSONObject:
         cases = {
             k: {m: v.to_json() for m, v in c.items()}
@@ -74,15 +84,7 @@ def _eval_config(plan: Plan) -> SumoEvalConfig:
 def job_sumo(plan: Plan, setting: str) -> SumoSetting | None:
     """One driver setting (``None`` without libsumo)."""
     d = sumo_setting_or_none(build_config(), _eval_config(plan), setting)
-    if d is None:
-        return None
-    return SumoSetting(
-        str(d["predictor"]),
-        d.get("case1"),
-        d.get("case2"),
-        {m: Rates.of(r) for m, r in d["randomized"].items()},
-        d["randomized"],
-    )
+    return None if d is None else SumoSetting.of(d)
 
 
 def _cell(m: CaseMetrics | None) -> str:

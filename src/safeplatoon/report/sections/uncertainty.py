@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 from ...config import build_config
 from ...evaluation.claims import UNCERTAINTY_CLAIMS, Evidence
-from ...evaluation.stress import plot_stress_summary
 from ...evaluation.uncertainty import ABLATION, CONTROLLERS, REPRODUCE_EPISODES, under_uncertainty
+from ...plotting import draw_stress_summary
 from .. import fmt
 from ..files import JSON, JSONObject, write_json
 from ..plan import Plan
@@ -138,7 +138,7 @@ def job_uncertainty(plan: Plan) -> UncertaintyResult:
     """ "Under uncertainty" (shipped policies and predictors) with its stress figures."""
     unc = under_uncertainty(build_config({}), quick=plan.quick)
     for pop, u in unc.items():
-        plot_stress_summary(
+        draw_stress_summary(
             u["stress"], f"stress ({pop} drivers, N = {u['episodes']})", plan.fig_dir / f"stress_{pop}.png"
         )
     return UncertaintyResult({p: Population.of(u) for p, u in unc.items()})
