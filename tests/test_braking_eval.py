@@ -1,5 +1,6 @@
-"""``evaluation/braking.py`` (reproduce's section "A braking-aware barrier"): its helpers against
-independent derivations, and its claims on real evidence from the shipped ``m4``/``m5`` and
+"""``evaluation/braking.py`` (the runs of reproduce's section "A braking-aware barrier"): its helpers
+against independent derivations, and the section's declared claims
+(``report/sections/braking.py``) on real evidence from the shipped ``m4``/``m5`` and
 ``m4-braking``/``m5-braking`` policies, whose verdicts and numbers must be those of the full
 ``reproduce`` run (``claims.json``; README: zero relaxed steps and CAV ``h >= 0`` for the
 variants in scenario 1, every held-out case and every brake-grid cell, the brake region 625/625 vs
@@ -28,6 +29,8 @@ from safeplatoon.evaluation.case_studies import run_case
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.figures import training_summary
 from safeplatoon.marl.policy import shipped_log_path
+from safeplatoon.methods import REGISTRY
+from safeplatoon.report.sections import braking as brk
 from safeplatoon.rollout import run
 from safeplatoon.scenarios import make_scenario
 
@@ -155,19 +158,32 @@ def test_cav_watch_tracks_each_cavs_own_minima_without_changing_the_run() -> Non
 def test_pairs_are_the_registered_braking_variants() -> None:
     assert bk.PAIRS == (("m4", "m4-braking"), ("m5", "m5-braking"))
     assert bk.VARIANTS == ("m4-braking", "m5-braking")
-    assert bk.label("m5-braking") != bk.label("m5")
+    assert REGISTRY["m5-braking"].label != REGISTRY["m5"].label  # the section's table labels
 
 
 # ----------------------------------------------------------------------------- claims on real evidence
 def _stored_grids() -> dict[str, dict[str, dict[str, Any]]]:
-    """regions.json records of the full run (the safe strings back to 0/1 rows)."""
+    """regions.json records of the full run (the safe strings back to 0/1 rows; M1 and M2 have no
+    QP layer: the full run records 0 relaxed steps in each of their cells, which the shipped copy
+    leaves out)."""
     raw = json.loads((DATA / "regions.json").read_text())
-    return {s: {m: {**r, "safe": [[int(c) for c in row] for row in r["safe"]]} for m, r in recs.items()}
-            for s, recs in raw.items()}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for s, recs in raw.items():
+        out[s] = {}
+        for m, r in recs.items():
+            safe = [[int(c) for c in row] for row in r["safe"]]
+            zeros = [[0.0] * len(row) for row in safe]
+            out[s][m] = {"relaxed_steps": zeros, **r, "safe": safe}
+    return out
+
+
+def braking_claims(ev: brk.BrakingEvidence) -> list[dict[str, Any]]:
+    """The claims.json records of the section's claims, as ``BrakingSection.finish`` makes them."""
+    return [c.check(ev).to_json() for c in brk.CLAIMS if c.applies(ev)]
 
 
 @pytest.fixture(scope="module")
-def evidence() -> bk.BrakingEvidence:
+def evidence() -> brk.BrakingEvidence:
     cfg: Config = build_config({"platoon": {"steps": 1000}})
     ctrls = {m: make_controller(m, cfg) for m in FOUR}
     first = min(cfg.platoon.cavs)
@@ -176,24 +192,27 @@ def evidence() -> bk.BrakingEvidence:
         case = run_case(cfg, scen, {m: bk.CAVWatch(ctrls[m], cfg) for m in FOUR}, focus=focus)  # type: ignore[misc]
         cases[k] = {m: case.metrics(m) for m in FOUR}
     recorded = json.loads((DATA / "braking_cases.json").read_text())
-    held, gap = recorded["held_out"], recorded["equilibrium_gap"]
+    # the typed results and grids as the section builds them (BrakingResult.of, Grid.of)
+    runs = bk.BrakingRuns(cases, {}, recorded["held_out"], {}, recorded["equilibrium_gap"], [], {})
+    r = brk.BrakingResult.of(runs)
+    grids = {s: {m: brk.Grid.of(rec) for m, rec in recs.items()} for s, recs in _stored_grids().items()}
     training = training_summary({v: shipped_log_path(v) for v in bk.VARIANTS})
-    return bk.BrakingEvidence(cases[1], cases[2], held, _stored_grids(), gap, training)
+    return brk.BrakingEvidence(r.case1, r.case2, r.held_out, grids, r.gap, training)
 
 
 @pytest.mark.slow
-def test_braking_claims_on_the_shipped_policies(evidence: bk.BrakingEvidence) -> None:
-    claims = {c["id"]: c for c in bk.braking_claims(evidence)}
+def test_braking_claims_on_the_shipped_policies(evidence: brk.BrakingEvidence) -> None:
+    claims = {c["id"]: c for c in braking_claims(evidence)}
     assert list(claims) == list(VERDICTS)
     assert {k: (c["reproduced"], c["evaluated"]) for k, c in claims.items()} == {
         k: (v, True) for k, v in VERDICTS.items()}
     for cid, want in MEASURED.items():
         assert close(claims[cid]["measured"], want), (cid, claims[cid]["measured"])
-    assert all(c["paper"] == bk.NOT_IN_PAPER for c in claims.values())
+    assert all(c["paper"] == brk.NOT_IN_PAPER for c in claims.values())
 
 
 @pytest.mark.slow
-def test_held_out_braking_numbers(evidence: bk.BrakingEvidence) -> None:
+def test_held_out_braking_numbers(evidence: brk.BrakingEvidence) -> None:
     """Every held-out case: the braking variants never relax and keep the CAV's h >= 0, the paper
     barrier relaxes in every one (README: zero relaxed steps in every held-out braking case)."""
     held = evidence.held_out
@@ -203,28 +222,28 @@ def test_held_out_braking_numbers(evidence: bk.BrakingEvidence) -> None:
     for lab, r in held.items():
         assert set(r) == set(FOUR)
         for v in bk.VARIANTS:
-            assert r[v]["relaxed_steps"] == 0 and r[v]["cav_min_h"] >= -1e-9, (lab, v)
-            assert not r[v]["collision"], (lab, v)
-        assert r["m4"]["relaxed_steps"] > 0 and r["m5"]["relaxed_steps"] > 0, lab
+            assert r[v].relaxed_steps == 0 and r[v].cav_min_h >= -1e-9, (lab, v)
+            assert not r[v].collision, (lab, v)
+        assert r["m4"].relaxed_steps > 0 and r["m5"].relaxed_steps > 0, lab
     for lab, n in HELD_PAPER_RELAXED.items():
-        assert held[lab]["m4"]["relaxed_steps"] == held[lab]["m5"]["relaxed_steps"] == n
+        assert held[lab]["m4"].relaxed_steps == held[lab]["m5"].relaxed_steps == n
     for (lab, v), h in HELD_CAV_MIN_H.items():
-        assert held[lab][v]["cav_min_h"] == pytest.approx(h, abs=1e-6)
+        assert held[lab][v].cav_min_h == pytest.approx(h, abs=1e-6)
 
 
 @pytest.mark.slow
-def test_braking_claim_verdicts_follow_the_evidence(evidence: bk.BrakingEvidence) -> None:
+def test_braking_claim_verdicts_follow_the_evidence(evidence: brk.BrakingEvidence) -> None:
     """The same real evidence with one number moved past its test flips that verdict only."""
     from dataclasses import replace
 
-    base = {c["id"]: c["reproduced"] for c in bk.braking_claims(evidence)}
+    base = {c["id"]: c["reproduced"] for c in braking_claims(evidence)}
     m5b = evidence.case1["m5-braking"]
     c1 = dict(evidence.case1, **{"m5-braking": replace(m5b, stats={**m5b.stats, "relaxed_steps": 1.0})})
-    gap = dict(evidence.gap, **{"m5-braking": {**evidence.gap["m5-braking"], "mean_spacing": 21.0}})
-    flipped = {c["id"]: c["reproduced"] for c in bk.braking_claims(replace(evidence, case1=c1, gap=gap))}
+    gap = dict(evidence.gap, **{"m5-braking": replace(evidence.gap["m5-braking"], mean_spacing=21.0)})
+    flipped = {c["id"]: c["reproduced"] for c in braking_claims(replace(evidence, case1=c1, gap=gap))}
     assert {k for k in base if base[k] != flipped[k]} == {"braking_sc1_no_relaxation",
                                                           "braking_equilibrium_gap_price"}
-    none = bk.braking_claims(replace(evidence, regions={}, gap={}, training=None))
+    none = braking_claims(replace(evidence, grids={}, gap={}, training=None))
     assert [c["id"] for c in none if not c["evaluated"]] == [
         "braking_brake_grid_no_relaxation", "braking_brake_region_near_full", "braking_sc2_no_cells_lost",
         "braking_equilibrium_gap_price"]
