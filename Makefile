@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet torch==2.13.0
 	# The sumo extra (libsumo, ~314 MB) runs the SUMO tests and reproduce's "Under SUMO drivers".
 	$(PY) -m pip install --quiet -e '.[test,sumo]'
+	# Compile and cache the numba kernels now, so the first reproduce (whose jobs start side by side,
+	# each compiling on a cold cache) runs as fast as a second one (benchmarks/first_run.py).
+	$(PY) -m safeplatoon.commands.warmup
 	touch $(STAMP)
 
 venv: $(STAMP)

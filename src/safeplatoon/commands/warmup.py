@@ -1,0 +1,41 @@
+"""Compile and cache the numba kernels once, ahead of the first real run:
+``python -m safeplatoon.commands.warmup`` (the Makefile's install step runs it).
+
+The QP solver and the fused safety layer are numba kernels compiled on first use and cached on disk
+(``cache=True``: ``__pycache__`` beside their sources, or ``NUMBA_CACHE_DIR``). Without the cache
+every process that first solves a QP compiles them (about 25 CPU-seconds), and ``reproduce`` starts
+its jobs side by side on every core, so each worker pays it at once. This runs the code paths that
+``reproduce`` and the tests compile: the brake scenario under M5 with the paper's CAV barrier and
+with the braking-aware one: the QP forward pass, both CAV kernels, the HDV rows and the expansion,
+every signature a ``reproduce`` run compiles (the QP backward pass is compiled only by tests that
+differentiate through the solver). Nothing is written; the numbers of later runs do not change (a
+cached kernel is the compiled kernel).
+``benchmarks/first_run.py`` measures a first run with and without it.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ..backends.dispatch import run_backend
+from ..config import build_config
+from ..evaluation.controllers import make_controller
+
+WARM_METHODS = ("m5", "m5-braking")  # the paper's CAV barrier and the braking-aware one
+
+
+def warm_caches() -> float:
+    """Run the kernels' code paths once (module doc); the seconds it took."""
+    t0 = time.perf_counter()
+    cfg = build_config({"scenario": {"name": "brake"}})
+    for m in WARM_METHODS:
+        run_backend(cfg, make_controller(m, cfg, None), batch_size=1, record=False)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    print(f"safeplatoon: numba kernels compiled and cached ({warm_caches():.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
