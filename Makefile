@@ -24,9 +24,11 @@ venv: $(STAMP)
 reproduce: $(STAMP)
 	$(VENV)/bin/safeplatoon reproduce --out results
 
+# One pytest-xdist worker per core; tests sharing a module's fixture run on one worker (loadgroup,
+# tests/conftest.py).
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadgroup
 
 clean:
 	rm -rf $(VENV) results

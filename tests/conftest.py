@@ -71,3 +71,40 @@ def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str
 
         monkeypatch.setattr(CBFLayer, "_forward_torch", refuse)
     return request.param
+
+
+# ----------------------------------------------------------------------------- parallel workers
+# `make test` runs pytest-xdist workers with ``--dist loadgroup``. A test module's (or the
+# session's) own fixture that is wider than one test (a ``reproduce --quick`` run, a Ray session,
+# a reference training) is built once per worker that runs one of its tests; so every test using
+# such a fixture goes to one worker (one xdist group per set of tests sharing those fixtures).
+def _shared_fixtures(item: pytest.Item) -> list[str]:
+    here = os.path.dirname(os.path.abspath(__file__))
+    info = getattr(item, "_fixtureinfo", None)
+    out = []
+    for name, defs in (info.name2fixturedefs.items() if info else ()):
+        for d in defs:
+            src = getattr(d.func, "__code__", None)
+            if d.scope != "function" and src is not None and src.co_filename.startswith(here):
+                out.append(f"{d.baseid}::{name}")
+    return out
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    parent: dict[str, str] = {}
+
+    def root(k: str) -> str:
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    shared = {item.nodeid: _shared_fixtures(item) for item in items}
+    for keys in shared.values():
+        for k in keys[1:]:
+            parent[root(k)] = root(keys[0])
+    for item in items:
+        keys = shared[item.nodeid]
+        if keys and not any(m.name == "xdist_group" for m in item.iter_markers()):
+            item.add_marker(pytest.mark.xdist_group(root(keys[0])))
