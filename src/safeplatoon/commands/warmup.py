@@ -7,9 +7,9 @@ every process that first solves a QP compiles them (about 25 CPU-seconds), and `
 its jobs side by side on every core, so each worker pays it at once. This runs the code paths that
 ``reproduce`` and the tests compile: the brake scenario under M5 with the paper's CAV barrier and
 with the braking-aware one: the QP forward pass, both CAV kernels, the HDV rows and the expansion,
-every signature a ``reproduce`` run compiles (the QP backward pass is compiled only by tests that
-differentiate through the solver). Nothing is written; the numbers of later runs do not change (a
-cached kernel is the compiled kernel).
+every signature a ``reproduce`` run compiles; then one differentiated solve (the QP backward pass,
+which the tests that differentiate through the solver compile). Nothing is written; the numbers of
+later runs do not change (a cached kernel is the compiled kernel).
 ``benchmarks/first_run.py`` measures a first run with and without it.
 """
 
@@ -17,19 +17,29 @@ from __future__ import annotations
 
 import time
 
+import torch
+
 from ..backends.dispatch import run_backend
 from ..config import build_config
 from ..evaluation.controllers import make_controller
+from ..qp import solve_qp
 
 WARM_METHODS = ("m5", "m5-braking")  # the paper's CAV barrier and the braking-aware one
+WARM_STEPS = 300  # [ours] 30 s of the brake scenario: its braking makes QPs hard (every kernel runs)
 
 
 def warm_caches() -> float:
     """Run the kernels' code paths once (module doc); the seconds it took."""
     t0 = time.perf_counter()
-    cfg = build_config({"scenario": {"name": "brake"}})
+    cfg = build_config({"scenario": {"name": "brake"}, "platoon": {"steps": WARM_STEPS}})
     for m in WARM_METHODS:
         run_backend(cfg, make_controller(m, cfg, None), batch_size=1, record=False)
+    # min 1/2 w'Qw + p'w s.t. w_1 + w_2 <= -1 (active at the optimum), differentiated in p
+    Q = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=torch.float64).expand(2, 2, 2)
+    p = torch.ones(2, 2, dtype=torch.float64, requires_grad=True)
+    G = torch.ones(2, 1, 2, dtype=torch.float64)
+    h = -torch.ones(2, 1, dtype=torch.float64)
+    solve_qp(Q, p, G, h).sum().backward()
     return time.perf_counter() - t0
 
 
