@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet torch==2.13.0
 	# The sumo extra (libsumo, ~314 MB) runs the SUMO tests and reproduce's "Under SUMO drivers".
 	$(PY) -m pip install --quiet -e '.[test,sumo]'
+	# Compile and cache the numba kernels now, so the first reproduce (whose jobs start side by side,
+	# each compiling on a cold cache) runs as fast as a second one (benchmarks/first_run.py).
+	$(PY) -m safeplatoon.commands.warmup
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -21,9 +24,11 @@ venv: $(STAMP)
 reproduce: $(STAMP)
 	$(VENV)/bin/safeplatoon reproduce --out results
 
+# One pytest-xdist worker per core; tests sharing a module's fixture run on one worker (loadgroup,
+# tests/conftest.py).
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadgroup
 
 clean:
 	rm -rf $(VENV) results
