@@ -36,22 +36,23 @@ ABS = 1e-6
 DATA = Path(__file__).parent / "data" / "shipped"
 METHODS = ("m1", "m2", "m3", "m4", "m5")
 
-# ---- a full reproduce's cases.json (scenario 1: M1, M2, M5; scenario 2: M1-M5), seed 0
+# ---- a full reproduce's cases.json (scenario 1: M1, M2, M5; scenario 2: M1-M5), seed 0; the
+# headway and AAVE of a run that collided are means up to its collision
 # (collision, first collision time s, min spacing m, min h m, avg time headway s, aave m/s,
 #  relaxed steps, focus vehicle's min h m)
 CASE1 = {
     "m1": (False, None, 11.951705542714237, 10.508985130495999, 1.3788894538891328, 0.6121712402155519, 0,
            10.508985130495999),
-    "m2": (True, 5.6, -26.137374892455608, -30.637036941686855, -0.22803751752068274, 0.49197181484456515, 0,
+    "m2": (True, 5.6, -26.137374892455608, -30.637036941686855, 1.1807634188764637, 4.784929170918802, 0,
            -30.637036941686855),
     "m5": (False, None, 0.9734487810489445, -0.5946636671071723, 0.562296741503351, 0.583871196171598, 28,
            -0.5946636671071723),
 }
 CASE2 = {
-    "m1": (True, 5.1, -17.974999999999998, -22.625, 1.3333333333333273, 0.3365533855463486, 0, -22.625),
-    "m2": (True, 5.1, -17.804290445311462, -22.48444278829219, 1.0810436832661272, 0.32705202734464317, 0,
+    "m1": (True, 5.1, -17.974999999999998, -22.625, 1.333333333333334, 1.196805708511356, 0, -22.625),
+    "m2": (True, 5.1, -17.804290445311462, -22.48444278829219, 1.3355652822885513, 1.2243282249523388, 0,
            -22.48444278829219),
-    "m3": (True, 6.6, -2.633167947048684, -7.458027742903388, 0.7192391667870893, 0.37284159987403653, 0,
+    "m3": (True, 6.6, -2.633167947048684, -7.458027742903388, 1.156251448211193, 2.11933895267613, 0,
            -7.458027742903388),
     "m4": (False, None, 4.482674304617382, -8.881784197001252e-16, 0.4387071775497447, 0.33144237409667815, 0,
            2.21338111858009),
@@ -60,14 +61,14 @@ CASE2 = {
 }
 # ---- extras.json: the robust-mix policies (m2-robust.pt, m5-robust.pt) in both case studies
 ROBUST1 = {
-    "m2-robust": (True, 6.7, -10.706956823393528, -15.307347934469407, 0.8223635883971202,
-                  1.126281492420757, 0, -15.307347934469407),
+    "m2-robust": (True, 6.7, -10.706956823393528, -15.307347934469407, 1.3329166618038253,
+                  4.280958530545336, 0, -15.307347934469407),
     "m5-robust": (False, None, 2.500196509701426, -8.881784197001252e-16, 0.5642697524732617,
                   0.456664084305348, 8, -8.881784197001252e-16),
 }
 ROBUST2 = {
-    "m2-robust": (True, 5.3, -62.05154345479321, -66.77478070474926, -1.1940049959866899,
-                  0.921902033748381, 0, -17.145170243513494),
+    "m2-robust": (True, 5.3, -62.05154345479321, -66.77478070474926, 1.2342420396811928,
+                  1.6107256212573797, 0, -17.145170243513494),
     "m5-robust": (False, None, 4.253189773890816, 2.6645352591003757e-15, 0.5060010397670001,
                   0.37952301634067603, 9, 2.07294215759193),
 }
@@ -126,7 +127,7 @@ def table(cfg: Config, ctrls: dict[str, Any]) -> dict[str, dict[str, float]]:
 def _numpy_metrics(case: CaseStudy, name: str, cfg: Config) -> dict[str, Any]:
     """The case study's metrics recomputed from its recorded trajectory with numpy only (SPEC
     metrics: safety over the vehicles at or behind the first CAV, every state 0..T; headway and
-    AAVE over the states 0..T-1 the actions are applied at)."""
+    AAVE over the states 0..T-1 the actions are applied at, before the first collision)."""
     pc = cfg.platoon
     tr = case.trajectory(name)  # this controller's episode (B = 1)
     b = 0
@@ -137,14 +138,18 @@ def _numpy_metrics(case: CaseStudy, name: str, cfg: Config) -> dict[str, Any]:
     hit = np.flatnonzero((sb <= 0).any(axis=1))
     cav = np.array(pc.cavs)
     T = tr.s.shape[0]
-    th = s[:T, cav - 1] / np.maximum(v[:T, cav], pc.th_v_min)
+    # means over the action states 0..T-1 before the first collision (a collided run's headway
+    # and AAVE stop there; 0 for a run collided in its initial state)
+    K = min(int(hit[0]), T) if hit.size else T
+    th = s[:K, cav - 1] / np.maximum(v[:K, cav], pc.th_v_min)
+    aave = np.abs(v[:K, 1:] - v[:K, :1]).mean(axis=1)
     return {
         "collision": hit.size > 0,
         "first_collision_time": float(hit[0] * pc.dt) if hit.size else None,
         "min_spacing": float(sb.min()),
         "min_h": float(hb.min()),
-        "avg_time_headway": float(th.mean(axis=1).mean()),
-        "aave": float(np.abs(v[:T, 1:] - v[:T, :1]).mean(axis=1).mean()),
+        "avg_time_headway": float(th.mean(axis=1).mean()) if K else 0.0,
+        "aave": float(aave.mean()) if K else 0.0,
         "focus_min_h": float((s[:, case.focus - 1] - pc.tau * v[:, case.focus]).min()),
     }
 
