@@ -30,12 +30,12 @@ from ..controllers import CarFollowingController
 from ..io import check_staged_output, staged_output
 from ..marl.mappo import TrainingDivergedError, train
 from ..methods import TRAINABLE, get_method
-from ..report.plan import BRAKING, LEARNED, METHODS, Plan
+from ..report.plan import BRAKING, METHODS, PAPER_LEARNED, Plan
 from ..report.reproduction import reproduce
 from ..report.runner import default_workers, run_local
 from .exits import EXIT_DIVERGED, CommandError
 
-__all__ = ["BRAKING", "LEARNED", "METHODS", "RETRAINED", "reproduce_command", "retrain_all"]
+__all__ = ["BRAKING", "METHODS", "PAPER_LEARNED", "RETRAINED", "reproduce_command", "retrain_all"]
 
 # retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking; m2/m5-robust,
 # each with its own training mix, Method.training_config)

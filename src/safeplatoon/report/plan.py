@@ -16,7 +16,8 @@ from ..marl.policy import shipped_log_path
 from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
-LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)  # M2-M5
+# M2-M5, the learned rows of the tables (methods.LEARNED: every learned registry entry)
+PAPER_LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)
 # the variants of section "A braking-aware barrier" (m4-braking, m5-braking)
 BRAKING = tuple(v for (_, b), v in BARRIER_VARIANTS.items() if b == "braking")
 ROBUST = ("m2-robust", "m5-robust")
@@ -91,7 +92,7 @@ class Plan:
 
     def training_logs(self) -> dict[str, Path]:
         """Logs of M2-M5 (Fig. 7, the convergence claims)."""
-        return self._logs(LEARNED)
+        return self._logs(PAPER_LEARNED)
 
     def braking_logs(self) -> dict[str, Path]:
         """Logs of the braking variants (their convergence claim)."""

@@ -35,7 +35,7 @@ from ..section import ClaimRecord, Context, Section, converged_key, key
 from .paper import PaperResult
 
 # claims.json's "paper" of these claims; its words are part of claims.json and kept as they were
-NOT_IN_PAPER = "not in the paper (issue 12 expectation)"
+NOT_IN_PAPER = "not in the paper (our expectation)"
 BASES: tuple[str, ...] = tuple(b for b, _ in PAIRS)  # m4, m5
 FOUR: tuple[str, ...] = tuple(m for pair in PAIRS for m in pair)  # m4, m4-braking, m5, m5-braking
 
