@@ -27,7 +27,7 @@ reproduce: $(STAMP)
 # One pytest-xdist worker per core; tests sharing a module's fixture run on one worker (loadgroup,
 # tests/conftest.py).
 test: $(STAMP)
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks experiments
 	$(PY) -m pytest -q -n auto --dist loadgroup
 
 clean:

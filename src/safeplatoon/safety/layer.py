@@ -81,7 +81,7 @@ attribute gets its CAV rows' gains capped there (:meth:`CBFLayer._gamma_cav_rows
 capped at ``1 / dt``); the fused path takes its rows as given rows (:func:`.fused.cav_terms_given`).
 Chord rather than the exact row at the applied gain: the exact row depends on the gain (a second
 gradient path through ``u_bar(gamma)``, and it is only valid for gains up to the one it was built
-for, while PPO moves them), and on rollouts the difference is small (``benchmarks/braking_row.py
+for, while PPO moves them), and on rollouts the difference is small (``experiments/braking_row.py
 --sc2-grid``, the shipped M5-braking with each row: scenario 1 time headway 0.613 s chord vs 0.579 s
 exact, AAVE 0.504 vs 0.502 m/s; sine AAVE 2.294 vs 2.303; training disturbance identical; no relaxed
 step with either; scenario-2 region grid 342 vs 352 safe cells of 625, the paper-barrier M5 430, so

@@ -6,7 +6,7 @@ only the comma-separated ``SEEDS``, from the sweep folder ``DIR`` (its ``summary
 reports their unseen-episode return, time headway and Table I sine headway over the seeds (mean,
 95 % Student-t interval, per-seed values). Nothing is trained here.
 
-    PYTHONPATH=src python benchmarks/ppo_gap.py --variant "paper=runs/paper" \\
+    PYTHONPATH=src python experiments/ppo_gap.py --variant "paper=runs/paper" \\
         --variant "minibatches 32=runs/abl-mb32" --setup TEXT --finding TEXT --out ablation.json
 """
 

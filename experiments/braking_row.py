@@ -7,7 +7,7 @@ disturbance, and prints the headway, AAVE, return, min h, relaxed steps, interve
 times (with the exact/chord ratio). ``--sc2-grid``: also the scenario-2 region grid (25 x 25) with
 each row (safe cells, relaxed steps). Usage::
 
-    PYTHONPATH=src python benchmarks/braking_row.py [--controller m5] [--envs 10] [--sc2-grid]
+    PYTHONPATH=src python experiments/braking_row.py [--controller m5] [--envs 10] [--sc2-grid]
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Zero-acceleration CAV, M1, the shipped M2 and the linear CTH-ACC baseline on the 100 unseen
 training-disturbance episodes (paired) and on a grid of sine disturbances (both readings).
 
-    PYTHONPATH=src SAFEPLATOON_TORCH_THREADS=1 python benchmarks/robust_eval.py [--json OUT]
+    PYTHONPATH=src SAFEPLATOON_TORCH_THREADS=1 python experiments/robust_eval.py [--json OUT]
 """
 
 from __future__ import annotations
