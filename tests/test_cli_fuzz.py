@@ -15,9 +15,11 @@ import importlib
 import os
 import re
 import signal
+import socket
 import string
+import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import click
@@ -272,15 +274,47 @@ def test_each_base_command_line_passes_every_check(
     args = base_args(cmd, flag, root)
     if flag == "--out":
         args += ["--out", str(tmp_path / "out")]
-    lines = [[*args, f"{flag}={good_value(cmd, opt, tmp_path)}"]]
-    if opt is BARE_CHECKED.get(cmd):  # the base line without any option under test: once per command
-        lines.append(args)
-    (tmp_path / "tiny.yaml").write_text(TINY_TRAIN)
-    (tmp_path / "cal.yaml").write_text(TINY_CAL)
-    for line in lines:
-        with pytest.raises(ReachedWork):
-            res = cli(*line)
-            pytest.fail(f"{line} did not reach the work: exit {res.returncode}, {res.stderr.strip()}")
+    with ExitStack() as stack:
+        value = good_value(cmd, opt, tmp_path)
+        if flag == "--address":  # a good address has a head that answers: a loopback stand-in
+            value = f"127.0.0.1:{stack.enter_context(_greeting_head())}"
+        lines = [[*args, f"{flag}={value}"]]
+        if opt is BARE_CHECKED.get(cmd):  # the base line without any option under test: once per command
+            lines.append(args)
+        (tmp_path / "tiny.yaml").write_text(TINY_TRAIN)
+        (tmp_path / "cal.yaml").write_text(TINY_CAL)
+        for line in lines:
+            with pytest.raises(ReachedWork):
+                res = cli(*line)
+                pytest.fail(f"{line} did not reach the work: exit {res.returncode}, {res.stderr.strip()}")
+
+
+@contextmanager
+def _greeting_head() -> Iterator[int]:
+    """A loopback listener that answers every connection as a gRPC server does first (an empty
+    HTTP/2 SETTINGS frame), which is what ``distributed.probe_address`` asks of a Ray head; yields
+    its port. (The probe against refused, silent and real heads: tests/test_distributed.py.)"""
+    srv = socket.create_server(("127.0.0.1", 0))
+    srv.settimeout(0.2)
+    done = threading.Event()
+
+    def serve() -> None:
+        while not done.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                conn.sendall(bytes(3) + b"\x04" + bytes(5))
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        yield srv.getsockname()[1]
+    finally:
+        done.set()
+        t.join()
+        srv.close()
 
 
 def test_a_refusal_of_the_base_line_does_not_count_as_naming_the_flag(cli: Runner, root: Path) -> None:
