@@ -75,3 +75,15 @@ def test_bad_environment_value_is_refused(tmp_path: Path, monkeypatch: pytest.Mo
     res = safeplatoon(*REGIONS, "--out", str(tmp_path / "never"))
     assert_refused(res, ENV, "0, 1")
     assert not (tmp_path / "never").exists()
+
+
+def test_laps_record_the_seconds_between_laps() -> None:
+    """``Laps``: each lap is the time since the previous one (or since the start), to 0.01 s."""
+    from safeplatoon.progress import Laps
+
+    clock = iter([10.0, 10.504, 13.0, 13.0])
+    lap = Laps(clock=lambda: next(clock))
+    lap("a")
+    lap("b")
+    lap("c")
+    assert lap.times == {"a": 0.5, "b": 2.5, "c": 0.0}

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import sys
+import time
+from collections.abc import Callable
 from typing import IO
 
 from tqdm import tqdm
@@ -57,3 +59,18 @@ def progress_bar(
         dynamic_ncols=True,
         file=file if file is not None else sys.stderr,
     )
+
+
+class Laps:
+    """Named wall-clock laps of a long job: ``laps("regions")`` records in ``laps.times`` the
+    seconds (rounded to 0.01) since the previous lap, or since the ``Laps`` was made."""
+
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.times: dict[str, float] = {}
+        self._clock = clock
+        self._t0 = clock()
+
+    def __call__(self, name: str) -> None:
+        now = self._clock()
+        self.times[name] = round(now - self._t0, 2)
+        self._t0 = now

@@ -18,7 +18,6 @@ Every number is measured here, with the registered pairs ``(m4, m4-braking)`` an
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from torch import Tensor
 from ..config import Config, ScenarioConfig
 from ..controllers import Controller
 from ..methods import BARRIER_VARIANTS
+from ..progress import Laps
 from ..safety.barriers import braking_h, braking_spacing
 from ..view import CAVView
 from .case_studies import CaseMetrics, plot_case, run_case, sine_table
@@ -210,13 +210,7 @@ def braking_runs(cfg: Config, ctrls: Mapping[str, Controller], grid: int, fig_di
     four = [m for pair in PAIRS for m in pair]
     first = min(cfg.platoon.cavs)
     figs: list[Path] = []
-    times: dict[str, float] = {}
-    t0 = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t0
-        times[name] = round(time.perf_counter() - t0, 2)
-        t0 = time.perf_counter()
+    lap = Laps()
 
     cases = {}
     for k, scen, focus in ((1, "brake", first), (2, "hdv-accel", int(cfg.scenario.vehicle or 5))):
@@ -239,4 +233,4 @@ def braking_runs(cfg: Config, ctrls: Mapping[str, Controller], grid: int, fig_di
     lap("regions")
     gap = equilibrium_gap(cfg, {m: ctrls[m] for m in four})
     lap("equilibrium_gap")
-    return BrakingRuns(cases, sine, held, regions, gap, figs, times)
+    return BrakingRuns(cases, sine, held, regions, gap, figs, lap.times)

@@ -5,7 +5,6 @@ its parts of ``regions.json`` and ``cases.json``."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from ...evaluation.claims import PAPER_CLAIMS, PAPER_REGION_RATIO, PAPER_TABLE, 
 from ...evaluation.figures import conformal_figure, training_figure, training_summary
 from ...evaluation.regions import Region, plot_regions, safety_regions
 from ...methods import REGISTRY
+from ...progress import Laps
 from .. import fmt
 from ..files import JSON, write_csv
 from ..plan import METHODS, Plan
@@ -85,13 +85,7 @@ def job_paper(plan: Plan) -> PaperResult:
     """Figs. 4-6 and the animations, the regions of M1-M5 (Fig. 3), Table I, Figs. 2 and 7."""
     cfg, fig_dir = plan.config(), plan.fig_dir
     ctrls = plan.benchmark_rows(cfg)
-    times: dict[str, float] = {}
-    t0 = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t0
-        times[name] = round(time.perf_counter() - t0, 2)
-        t0 = time.perf_counter()
+    lap = Laps()
 
     first, sc2 = plan.focus(cfg)
     case1 = run_case(cfg, "brake", {m: ctrls[m] for m in ("m1", "m2", "m5")}, focus=first)
@@ -121,7 +115,8 @@ def job_paper(plan: Plan) -> PaperResult:
     training = training_summary(logs)
     lap("figures_2_7")
     return PaperResult(
-        c1, c2, regions, table, fig2, fig7, Fig2Coverage.of(coverage) if coverage else None, training, times
+        c1, c2, regions, table, fig2, fig7, Fig2Coverage.of(coverage) if coverage else None, training,
+        lap.times,
     )
 
 
