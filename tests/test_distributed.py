@@ -72,6 +72,38 @@ def test_map_tasks_failure(session) -> None:
     assert ei.value.index == 1 and isinstance(ei.value.cause, ValueError)
 
 
+def _crash_first(marker: str) -> int:
+    """Kills its own worker process on the first call (the marker file is not there yet)."""
+    if not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(1)
+    return 7
+
+
+def _always_crash() -> int:
+    os._exit(1)
+
+
+def _raise_once(marker: str) -> int:
+    if not os.path.exists(marker):
+        open(marker, "w").close()
+        raise ValueError("first call")
+    return 7
+
+
+def test_a_crashed_worker_is_retried_once_an_exception_never(session, tmp_path) -> None:
+    """WORKER_CRASH_RETRIES: a task whose worker died runs again (and then succeeds); one that
+    keeps crashing fails after 1 + WORKER_CRASH_RETRIES tries; a raised exception is not retried."""
+    from safeplatoon.distributed import WORKER_CRASH_RETRIES
+
+    assert WORKER_CRASH_RETRIES == 1
+    assert map_tasks(_crash_first, [(str(tmp_path / "m"),)], desc="t", progress=False) == [7]
+    with pytest.raises(TaskError, match="WorkerCrashedError"):
+        map_tasks(_always_crash, [()], desc="t", progress=False)
+    with pytest.raises(TaskError, match="ValueError: first call"):
+        map_tasks(_raise_once, [(str(tmp_path / "r"),)], desc="t", progress=False)
+
+
 def test_map_tasks_empty_and_kwargs(session) -> None:
     assert map_tasks(_fail_on, [], desc="t") == []
     assert map_tasks(_fail_on, [(5,)], kwargs_list=[{"bad": 0}], desc="t", progress=False) == [5]

@@ -82,6 +82,13 @@ DRIVER_POLL_S = 0.25
 REAPER_SCAN_S = 1.0
 # Exit status of a worker whose driver is gone (128 + SIGKILL, what a killed process reports).
 DRIVER_GONE_EXIT = 137
+# [ours] times a task runs again when its worker process died under it (Ray's system failure:
+# WorkerCrashedError; an exception raised by the task's function is never retried). Seen, rarely,
+# with two local sessions side by side on 2 cores; Ray's own default is 3. Safe to repeat: an
+# evaluation job is a pure function of its arguments, and a training run either resumes from its
+# last checkpoint or is refused by its run folder's checks (one writer: its lock died with the
+# crashed worker).
+WORKER_CRASH_RETRIES = 1
 
 
 @dataclass(frozen=True)
@@ -412,7 +419,8 @@ def map_tasks(
             return map_tasks(fn, args_list, desc=desc, num_cpus_per_task=num_cpus_per_task,
                              kwargs_list=kws, on_result=on_result, return_exceptions=return_exceptions,
                              progress=progress)
-    remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=0)(_run_task)
+    remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=WORKER_CRASH_RETRIES,
+                        retry_exceptions=False)(_run_task)
     solver = max(1, int(num_cpus_per_task))  # a 1-CPU task's QP pool: 1 thread, not the machine's cores
     driver = driver_identity()  # each worker ends itself when this process dies (_watch_driver)
     refs = [remote.remote(fn, tuple(a), dict(k), solver, driver) for a, k in zip(args_list, kws, strict=True)]
