@@ -8,7 +8,7 @@ assumed (``paper``: not in the paper); its regions join ``regions.json`` (``m4-b
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -50,12 +50,7 @@ class HeldOutRow:
     collision: bool
 
     def to_json(self) -> JSONObject:
-        return {
-            "relaxed_steps": self.relaxed_steps,
-            "cav_min_h": self.cav_min_h,
-            "cav_min_h_braking": self.cav_min_h_braking,
-            "collision": self.collision,
-        }
+        return asdict(self)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -68,12 +63,7 @@ class Gap:
     episode_return: float
 
     def to_json(self) -> JSONObject:
-        return {
-            "mean_spacing": self.mean_spacing,
-            "avg_time_headway": self.avg_time_headway,
-            "aave": self.aave,
-            "episode_return": self.episode_return,
-        }
+        return asdict(self)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
