@@ -186,10 +186,6 @@ def under_sumo_drivers(cfg: Config, ev: SumoEvalConfig = SumoEvalConfig(),
     return sumo_section(settings, ev, time.perf_counter() - t0)
 
 
-NO_SUMO_NOTE = ("*Skipped: libsumo is not installed (`pip install 'safeplatoon[sumo]'`); the SUMO claims are "
-                "not in claims.json.*")
-
-
 def _libsumo_installed() -> bool:
     try:
         import_libsumo()

@@ -13,7 +13,6 @@ from ...config import build_config
 from ...evaluation.case_studies import CaseMetrics
 from ...evaluation.claims import SUMO_CLAIMS, DriverEvidence, Evidence
 from ...evaluation.sumo_drivers import (
-    NO_SUMO_NOTE,
     QUICK_EVAL,
     SETTINGS,
     SumoEvalConfig,
@@ -25,6 +24,10 @@ from ..plan import Plan
 from ..runner import Job
 from ..section import ClaimRecord, Context, Section, key
 from .paper import PaperResult, paper_key
+
+# the section's text where libsumo is missing (its claims are then left out)
+NO_SUMO_NOTE = ("*Skipped: libsumo is not installed (`pip install 'safeplatoon[sumo]'`); the SUMO claims are "
+                "not in claims.json.*")
 
 
 @dataclass(frozen=True)
