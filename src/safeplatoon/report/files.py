@@ -24,3 +24,9 @@ def write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object]
         w.writerow(header)
         for r in rows:
             w.writerow(r)
+
+
+def value_ci(r: Mapping[str, JSON], value_key: str, ci_key: str) -> tuple[float, tuple[float, float]]:
+    """``(value, (lo, hi))`` from a JSON record's ``value_key`` and its ``[lo, hi]`` ``ci_key``."""
+    lo, hi = r[ci_key]  # type: ignore[misc]
+    return float(r[value_key]), (float(lo), float(hi))  # type: ignore[arg-type]

@@ -63,6 +63,11 @@ def estimate(value: float | None, ci: Sequence[float] | None, nd: int = 2) -> st
     return num(value, nd) if ci is None else f"{num(value, nd)} {interval(ci[0], ci[1], nd)}"
 
 
+def with_ci(x: tuple[float, tuple[float, float]], nd: int = RATE) -> str:
+    """A value with its interval, ``(value, (lo, hi))``, as :func:`estimate` writes it."""
+    return estimate(x[0], x[1], nd)
+
+
 def yes_no(x: bool) -> str:
     return "yes" if x else "no"
 

@@ -19,7 +19,7 @@ from ...evaluation.sumo_drivers import (
     sumo_setting_or_none,
 )
 from .. import fmt
-from ..files import JSON, JSONObject, write_json
+from ..files import JSON, JSONObject, value_ci, write_json
 from ..plan import Plan
 from ..runner import Job
 from ..section import ClaimRecord, Context, Section, key
@@ -40,11 +40,8 @@ class Rates:
 
     @classmethod
     def of(cls, r: Mapping[str, JSON]) -> Rates:
-        def rate(k: str) -> tuple[float, tuple[float, float]]:
-            lo, hi = r[f"{k}_ci"]  # type: ignore[misc]
-            return float(r[f"{k}_rate"]), (float(lo), float(hi))  # type: ignore[arg-type]
-
-        return cls(int(r["episodes"]), rate("collision"), rate("violation"))  # type: ignore[arg-type]
+        rates = (value_ci(r, f"{k}_rate", f"{k}_ci") for k in ("collision", "violation"))
+        return cls(int(r["episodes"]), *rates)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -94,10 +91,6 @@ def _cell(m: CaseMetrics | None) -> str:
     return (
         "-" if m is None else f"{'collides' if m.collision else 'safe'}, min h {fmt.num(m.min_h, fmt.METRES)}"
     )
-
-
-def _rate(x: tuple[float, tuple[float, float]]) -> str:
-    return fmt.estimate(x[0], x[1], 2)
 
 
 class SumoSection(Section):
@@ -183,7 +176,8 @@ class SumoSection(Section):
                     *(
                         c
                         for s in rand
-                        for c in (_rate(st[s].rates[m].collision), _rate(st[s].rates[m].violation))
+                        for c in (fmt.with_ci(st[s].rates[m].collision, 2),
+                                  fmt.with_ci(st[s].rates[m].violation, 2))
                     ),
                 ]
                 for m in st[rand[0]].rates

@@ -12,7 +12,7 @@ from ...evaluation.claims import UNCERTAINTY_CLAIMS, Evidence
 from ...evaluation.uncertainty import ABLATION, CONTROLLERS, REPRODUCE_EPISODES, under_uncertainty
 from ...plotting import draw_stress_summary
 from .. import fmt
-from ..files import JSON, JSONObject, write_json
+from ..files import JSON, JSONObject, value_ci, write_json
 from ..plan import Plan
 from ..runner import Job
 from ..section import ClaimRecord, Context, Section, key
@@ -43,19 +43,10 @@ class StressRow:
 
     @classmethod
     def of(cls, s: Mapping[str, JSON]) -> StressRow:
-        def rate(k: str) -> tuple[float, tuple[float, float]]:
-            return _f(s, f"{k}_rate"), _ci(s, f"{k}_ci")
-
-        def mean(k: str) -> tuple[float, tuple[float, float]]:
-            return _f(s, k), _ci(s, f"{k}_ci")
-
         c = s.get("coverage")
         return cls(
-            rate("collision"),
-            rate("violation"),
-            rate("relaxed"),
-            mean("avg_time_headway"),
-            mean("aave"),
+            *(value_ci(s, f"{k}_rate", f"{k}_ci") for k in ("collision", "violation", "relaxed")),
+            *(value_ci(s, k, f"{k}_ci") for k in ("avg_time_headway", "aave")),
             None if c is None else float(c),
         )  # type: ignore[arg-type]
 
@@ -144,10 +135,6 @@ def job_uncertainty(plan: Plan) -> UncertaintyResult:
     return UncertaintyResult({p: Population.of(u) for p, u in unc.items()})
 
 
-def _rate(x: tuple[float, tuple[float, float]], nd: int = fmt.RATE) -> str:
-    return fmt.estimate(x[0], x[1], nd)
-
-
 class UncertaintySection(Section):
     title = "Under uncertainty: driver populations and the measured value of conformal prediction"
 
@@ -197,11 +184,11 @@ class UncertaintySection(Section):
             rows = [
                 [
                     n.upper(),
-                    _rate(s.collision),
-                    _rate(s.violation),
-                    _rate(s.relaxed),
-                    _rate(s.avg_time_headway, fmt.SECONDS),
-                    _rate(s.aave, fmt.SECONDS),
+                    fmt.with_ci(s.collision),
+                    fmt.with_ci(s.violation),
+                    fmt.with_ci(s.relaxed),
+                    fmt.with_ci(s.avg_time_headway, fmt.SECONDS),
+                    fmt.with_ci(s.aave, fmt.SECONDS),
                     fmt.num(s.coverage, fmt.COVERAGE),
                 ]
                 for n, s in u.stress.items()
