@@ -48,9 +48,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baseline import DEFAULT_REF, baseline_module, load_baseline
 from safeplatoon.config import PlatoonConfig
-from safeplatoon.prediction import Prediction
+from safeplatoon.loop.prediction import Prediction
+from safeplatoon.loop.view import CAVView
 from safeplatoon.safety import CBFLayer, SafetyConfig, SafetyOutput
-from safeplatoon.view import CAVView
 
 D = torch.float64
 

@@ -48,8 +48,8 @@ def measure_one(B: int, steps: int) -> dict:
     import torch
 
     from safeplatoon.config import PlatoonConfig
-    from safeplatoon.scenarios import Scenario
-    from safeplatoon.simulator import PlatoonSimulator
+    from safeplatoon.platoon.scenarios import Scenario
+    from safeplatoon.platoon.simulator import PlatoonSimulator
 
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     pc = PlatoonConfig()
@@ -110,7 +110,8 @@ def main() -> None:
             check=True,
         )
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"torch threads per measurement: {sorted({r['threads'] for r in rows})} (safeplatoon.threads)")
+    threads = sorted({r["threads"] for r in rows})
+    print(f"torch threads per measurement: {threads} (safeplatoon.runtime.threads)")
     print(
         f"{'B':>8} {'batched veh-steps/s':>20} {'python loop':>14} {'ratio':>8} {'peak MiB':>9} {'diff':>8}"
     )

@@ -27,11 +27,11 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     args = ap.parse_args()
 
-    from safeplatoon import threads
     from safeplatoon.config import build_config
     from safeplatoon.evaluation.controllers import make_controller
     from safeplatoon.evaluation.stress import stress_test
     from safeplatoon.presets import with_drivers
+    from safeplatoon.runtime import threads
 
     names = args.controllers.split(",")
     print(f"threads: {threads.describe()}")

@@ -10,7 +10,7 @@ scenario 1 (head brakes at -3 m/s^2 for 4 s), float64, ``--steps`` steps:
   metrics, ``libsumo.load`` per episode);
 - ``sumo step only``: the bare :class:`~safeplatoon.backends.sumo.SumoPlatoon` step (SUMO plus
   our reads/commands, no controller or metrics), for where the time goes;
-- ``native B=1``: :func:`safeplatoon.rollout.run` with ``batch_size=1``, the same episodes one
+- ``native B=1``: :func:`safeplatoon.loop.rollout.run` with ``batch_size=1``, the same episodes one
   after the other (``platoon.integrator: semi-implicit``, as SUMO);
 - ``native B=<batch>``: one batched native run of ``--batch`` episodes;
 - ``sumo Ray x<workers>``: the same ``--episodes`` SUMO episodes split over ``--workers`` Ray tasks
@@ -43,10 +43,10 @@ def main() -> None:
 
     from safeplatoon.backends import sumo as sb
     from safeplatoon.config import build_config
-    from safeplatoon.controllers import CarFollowingController
-    from safeplatoon.models import build_params
-    from safeplatoon.rollout import run
-    from safeplatoon.scenarios import make_scenario
+    from safeplatoon.loop.controllers import CarFollowingController
+    from safeplatoon.loop.rollout import run
+    from safeplatoon.platoon.models import build_params
+    from safeplatoon.platoon.scenarios import make_scenario
 
     cfg = build_config({
         "platoon": {"hdv_model": "idm", "m1_model": "idm", "integrator": "semi-implicit",
@@ -91,7 +91,7 @@ def main() -> None:
     t_ray = t_start = None
     if args.workers > 0:
         from safeplatoon.backends.dispatch import run_backend
-        from safeplatoon.distributed import ray_session
+        from safeplatoon.runtime.distributed import ray_session
 
         pcfg = cfg.model_copy(update={"backend": "sumo",
                                       "sumo": cfg.sumo.model_copy(update={"workers": args.workers})})

@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baseline import DEFAULT_REF, baseline_module, load_baseline
 from safeplatoon.config import build_config
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
-from safeplatoon.threads import describe
+from safeplatoon.runtime.threads import describe
 
 
 def measure(method: str, updates: int, envs: int | None, threads: int) -> dict[str, float]:

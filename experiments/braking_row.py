@@ -20,10 +20,10 @@ import torch
 from torch import Tensor
 
 from safeplatoon.config import Config, build_config
-from safeplatoon.controllers import Controller
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
-from safeplatoon.rollout import run
+from safeplatoon.loop.controllers import Controller
+from safeplatoon.loop.rollout import run
 from safeplatoon.safety.barriers import BrakingBarrier, braking_cav_row
 from safeplatoon.safety.cbf import CAVRows
 

@@ -14,10 +14,10 @@ import torch
 from torch import Tensor
 
 from safeplatoon.config import Config
-from safeplatoon.controllers import CarFollowingController, LinearController
 from safeplatoon.evaluation.robustness import paired_wins, sine_grid, summarise, unseen_training
+from safeplatoon.loop.controllers import CarFollowingController, LinearController
+from safeplatoon.loop.view import CAVView
 from safeplatoon.marl.policy import PolicyController, load_policy
-from safeplatoon.view import CAVView
 
 
 class ZeroController:

@@ -1,7 +1,7 @@
 """Shared fixtures: platoon layouts and the CLI runners of ``cli_helpers``.
 
 Thread settings are not made here: importing ``safeplatoon`` applies them
-(:mod:`safeplatoon.threads`, one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS``).
+(:mod:`safeplatoon.runtime.threads`, one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS``).
 """
 
 from __future__ import annotations

@@ -17,11 +17,11 @@ import warnings
 
 import torch
 
-from safeplatoon.prediction import Prediction
+from safeplatoon.loop.prediction import Prediction
+from safeplatoon.loop.view import CAVView, make_view
+from safeplatoon.platoon.simulator import PlatoonState
 from safeplatoon.qp import STATUS_OPTIMAL, solve_qp
 from safeplatoon.safety import CBFLayer, SafetyOutput
-from safeplatoon.simulator import PlatoonState
-from safeplatoon.view import CAVView, make_view
 
 D = torch.float64
 

@@ -11,9 +11,14 @@ here). Layers, top to bottom; a module may import its own layer and the layers b
 5. ``safeplatoon.marl``
 6. ``safeplatoon.conformal``
 7. ``safeplatoon.safety``
-8. core: the package itself and every top-level module (config, methods, threads, simulator,
-   models, scenarios, metrics, view, prediction, controllers, rollout, env, io, plotting, ...)
-9. ``safeplatoon.qp`` (the QP solver knows nothing of cars)
+8. core: the package itself and its top-level modules (methods, presets, plotting) and
+   ``safeplatoon.backends`` (the SUMO simulator beside the native one)
+9. ``safeplatoon.rl`` (the RL environment over the platoon)
+10. ``safeplatoon.loop`` (the closed loop: view, V2V filter, prediction, controllers, rollout, metrics)
+11. ``safeplatoon.platoon`` (the platoon model: simulator, car-following models, scenarios, drivers)
+12. ``safeplatoon.runtime`` (files, threads, progress, seeds, Ray; knows nothing of platoons)
+13. ``safeplatoon.config`` (the one config and its sections)
+14. ``safeplatoon.qp`` (the QP solver knows nothing of cars)
 
 A new sub-package must be placed in :data:`LAYERS` (the test refuses an unplaced one).
 Function-local imports of package modules are allowed only where they defer a heavy import
@@ -44,6 +49,11 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("safeplatoon.conformal",),
     ("safeplatoon.safety",),
     ("<core>", "safeplatoon.backends"),  # backends: the SUMO simulator beside the native one
+    ("safeplatoon.rl",),
+    ("safeplatoon.loop",),
+    ("safeplatoon.platoon",),
+    ("safeplatoon.runtime",),
+    ("safeplatoon.config",),
     ("safeplatoon.qp",),
 )
 CORE = next(i for i, layer in enumerate(LAYERS) if "<core>" in layer)

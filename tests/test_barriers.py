@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 from hypothesis.errors import NoSuchExample
 
 from safeplatoon.config import PlatoonConfig
+from safeplatoon.platoon.scenarios import HeadCommand
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.safety.barriers import (
     braking_cav_row,
     braking_h,
@@ -23,8 +25,6 @@ from safeplatoon.safety.barriers import (
     cav_row_fn,
     paper_cav_row,
 )
-from safeplatoon.scenarios import HeadCommand
-from safeplatoon.simulator import PlatoonSimulator, PlatoonState
 
 D = torch.float64
 TAU, A_MIN, A_MAX, DT = 0.3, -5.0, 5.0, 0.1

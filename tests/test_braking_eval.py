@@ -23,16 +23,16 @@ import pytest
 import torch
 
 from safeplatoon.config import Config, PlatoonConfig, build_config
-from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation import braking as bk
 from safeplatoon.evaluation.case_studies import run_case
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.figures import training_summary
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import shipped_log_path
 from safeplatoon.methods import REGISTRY
+from safeplatoon.platoon.scenarios import make_scenario
 from safeplatoon.report.sections import braking as brk
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import make_scenario
 
 DATA = Path(__file__).parent / "data" / "shipped"
 FOUR = ("m4", "m4-braking", "m5", "m5-braking")

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import pytest
 
-from safeplatoon.io import OUTPUT_MARKER
 from safeplatoon.marl.mappo import RUN_COMPLETE
+from safeplatoon.runtime.io import OUTPUT_MARKER
 
 pytestmark = pytest.mark.slow
 

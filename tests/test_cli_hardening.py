@@ -30,8 +30,8 @@ from cli_helpers import assert_refused, safeplatoon
 from conftest import Runner
 from safeplatoon.commands import common
 from safeplatoon.config import ConfigError
-from safeplatoon.io import OUTPUT_MARKER
 from safeplatoon.marl.mappo import RUN_COMPLETE
+from safeplatoon.runtime.io import OUTPUT_MARKER
 
 # A training of 2 updates of 16 transitions (steps 8, episodes 4, envs 2), a few seconds.
 TINY_TRAIN = (

@@ -29,11 +29,11 @@ from safeplatoon.conformal import (
     threshold_at_levels,
     window_gather,
 )
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.prediction import AccelerationPredictor, OraclePredictor
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import CAVView, Layout, make_view
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.prediction import AccelerationPredictor, OraclePredictor
+from safeplatoon.loop.view import CAVView, Layout, make_view
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 # --------------------------------------------------------------------------- threshold
 

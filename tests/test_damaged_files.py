@@ -19,9 +19,9 @@ import torch
 from cli_helpers import assert_refused, safeplatoon
 from safeplatoon.config import ConfigError
 from safeplatoon.conformal.predictor import default_predictor_path, load_predictor
-from safeplatoon.io import RUN_COMPLETE, load_torch_file
 from safeplatoon.marl.checkpoint import load_checkpoint
 from safeplatoon.marl.policy import load_policy, shipped_policy_path
+from safeplatoon.runtime.io import RUN_COMPLETE, load_torch_file
 
 
 def _record_span(raw: bytes, info: zipfile.ZipInfo) -> tuple[int, int]:

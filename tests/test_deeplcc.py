@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from safeplatoon.config import HDVParams, PlatoonConfig, ScenarioConfig
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 DATA = Path(__file__).parent / "data" / "deeplcc-brake"
 

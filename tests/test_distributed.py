@@ -1,4 +1,4 @@
-"""safeplatoon.distributed: the Ray session and the task map (one local session for the module)."""
+"""safeplatoon.runtime.distributed: the Ray session and the task map (one local session for the module)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 import pytest
 
 from safeplatoon.config import ConfigError
-from safeplatoon.distributed import (
+from safeplatoon.runtime.distributed import (
     CONNECT_TIMEOUT_S,
     TaskError,
     check_address,
@@ -56,7 +56,7 @@ def test_map_tasks_order_threads_and_callback(session) -> None:
                     on_result=lambda i, r: seen.append((i, r[0])))
     assert [r[0] for r in res] == [i * i for i in range(6)]  # results in argument order
     assert sorted(seen) == [(i, i * i) for i in range(6)]  # one callback per task
-    assert {r[1] for r in res} == {1}  # every worker runs 1 torch thread (safeplatoon.threads)
+    assert {r[1] for r in res} == {1}  # every worker runs 1 torch thread (safeplatoon.runtime.threads)
     assert {r[2] for r in res} == {"workqueue"}
     assert all(r[3] != os.getpid() for r in res)  # really in other processes
     assert {r[4] for r in res} == {os.nice(0)}  # at the driver's priority, not Ray's niced 15
@@ -94,7 +94,7 @@ def _raise_once(marker: str) -> int:
 def test_a_crashed_worker_is_retried_once_an_exception_never(session, tmp_path) -> None:
     """WORKER_CRASH_RETRIES: a task whose worker died runs again (and then succeeds); one that
     keeps crashing fails after 1 + WORKER_CRASH_RETRIES tries; a raised exception is not retried."""
-    from safeplatoon.distributed import WORKER_CRASH_RETRIES
+    from safeplatoon.runtime.distributed import WORKER_CRASH_RETRIES
 
     assert WORKER_CRASH_RETRIES == 1
     assert map_tasks(_crash_first, [(str(tmp_path / "m"),)], desc="t", progress=False) == [7]

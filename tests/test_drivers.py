@@ -1,4 +1,5 @@
-"""Driver populations (safeplatoon.drivers / safeplatoon.population) against independent references."""
+"""Driver populations (safeplatoon.config.drivers / safeplatoon.platoon.population) against
+independent references."""
 
 from __future__ import annotations
 
@@ -12,17 +13,17 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from cli_helpers import assert_refused, safeplatoon
-from safeplatoon import population
 from safeplatoon.config import Config, ConfigError, PlatoonConfig, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.drivers import DriversConfig
-from safeplatoon.env import PlatoonVecEnv
-from safeplatoon.models import MODEL_KINDS, build_params, hdv_acceleration
-from safeplatoon.population import build_hdv_params, check_config
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import Scenario, make_scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import Layout, make_view
+from safeplatoon.config.drivers import DriversConfig
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon import population
+from safeplatoon.platoon.models import MODEL_KINDS, build_params, hdv_acceleration
+from safeplatoon.platoon.population import build_hdv_params, check_config
+from safeplatoon.platoon.scenarios import Scenario, make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
+from safeplatoon.rl.env import PlatoonVecEnv
 
 D = torch.float64
 DRAWN = ("heterogeneous", "mixed", "holdout")
@@ -154,7 +155,7 @@ def test_mixed_model_frequencies_are_uniform() -> None:
 
 
 def _ref_accel(kind: int, q: dict[str, float], s: float, v: float, vp: float) -> float:
-    """Scalar reference of the three models, written independently of safeplatoon.models."""
+    """Scalar reference of the three models, written independently of safeplatoon.platoon.models."""
     if kind in (0, 1):
         if s <= q["s_st"]:
             V = 0.0

@@ -8,11 +8,11 @@ import torch
 from pettingzoo.test import parallel_api_test
 
 from safeplatoon.config import Config, build_config
-from safeplatoon.env import PlatoonVecEnv
-from safeplatoon.metrics import reward
-from safeplatoon.pettingzoo_env import PlatoonParallelEnv
-from safeplatoon.simulator import PlatoonState
-from safeplatoon.view import Layout, make_view
+from safeplatoon.loop.metrics import reward
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon.simulator import PlatoonState
+from safeplatoon.rl.env import PlatoonVecEnv
+from safeplatoon.rl.pettingzoo_env import PlatoonParallelEnv
 
 
 def test_pettingzoo_parallel_api() -> None:

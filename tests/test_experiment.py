@@ -17,13 +17,13 @@ import torch
 from safeplatoon.backends import dispatch
 from safeplatoon.config import Config, build_config
 from safeplatoon.conformal.coverage import CoverageProbe, coverage_probe
-from safeplatoon.controllers import CarFollowingController, Controller, LinearController
 from safeplatoon.evaluation import experiment
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.experiment import EpisodeSet, run_experiment
 from safeplatoon.evaluation.stress import stress_test
-from safeplatoon.rollout import RunResult, join_trajectories, run
-from safeplatoon.scenarios import Scenario, make_scenario
+from safeplatoon.loop.controllers import CarFollowingController, Controller, LinearController
+from safeplatoon.loop.rollout import RunResult, join_trajectories, run
+from safeplatoon.platoon.scenarios import Scenario, make_scenario
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "safeplatoon"
 

@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.config import ConfigError, PlatoonConfig, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import Scenario
-from safeplatoon.simulator import PlatoonSimulator, PlatoonState
-from safeplatoon.view import Layout, make_view
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon.scenarios import Scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 
 D = torch.float64
 

@@ -1,4 +1,4 @@
-"""safeplatoon.io and seeding: output folders checked before work and published whole (staging folder,
+"""safeplatoon.runtime.io and seeding: output folders checked before work and published whole (staging folder,
 atomic swap, stale leftovers cleaned, earlier result kept on failure and on SIGKILL), file modes
 that follow the umask, deterministic torch bytes, non-finite tensors refused, big seeds."""
 
@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import torch
 
-import safeplatoon.io as sio
+import safeplatoon.runtime.io as sio
 from safeplatoon.config import ConfigError, build_config
-from safeplatoon.io import (
+from safeplatoon.runtime.io import (
     OUTPUT_MARKER,
     atomic_open,
     check_output_folder,
@@ -31,7 +31,7 @@ from safeplatoon.io import (
     torch_bytes,
     write_json,
 )
-from safeplatoon.seeding import SEED_MAX, stream_seed, torch_generator
+from safeplatoon.runtime.seeding import SEED_MAX, stream_seed, torch_generator
 
 SRC = str(Path(sio.__file__).resolve().parents[1])
 
@@ -175,7 +175,7 @@ def test_failure_keeps_the_earlier_result_and_leaves_nothing(tmp_path: Path, err
 
 _KILLED = """
 import os, signal, sys
-from safeplatoon.io import staged_output
+from safeplatoon.runtime.io import staged_output
 with staged_output(sys.argv[1]) as st:
     (st / "trajectory.csv").write_text("half")
     if sys.argv[2] == "aside":  # die between the two renames of the fallback publication
@@ -424,9 +424,9 @@ def test_stream_seeds_keep_small_values_and_stay_valid_at_the_top() -> None:
 
 
 def test_seed_at_the_top_of_the_range_runs_everything() -> None:
-    from safeplatoon.controllers import CarFollowingController
+    from safeplatoon.loop.controllers import CarFollowingController
+    from safeplatoon.loop.rollout import run
     from safeplatoon.marl import MAPPOTrainer
-    from safeplatoon.rollout import run
 
     cfg = build_config({"platoon": {"steps": 5}, "mappo": {"envs": 2, "batch_size": 4, "hidden": [4]}})
     res = run(cfg, CarFollowingController(cfg.platoon), batch_size=2, seed=SEED_MAX)

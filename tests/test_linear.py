@@ -1,4 +1,4 @@
-"""The classical CTH-ACC baseline (:class:`safeplatoon.controllers.LinearController`): the closed
+"""The classical CTH-ACC baseline (:class:`safeplatoon.loop.controllers.LinearController`): the closed
 loop against the analytic solution of the discretised linear system, the equilibrium fixed point,
 the actuator bounds, batched == single, and behind each safety layer."""
 
@@ -13,14 +13,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import Tensor
 
-from safeplatoon.baselines import LinearConfig
 from safeplatoon.config import Config, ConfigError, PlatoonConfig, build_config
-from safeplatoon.controllers import LinearController
-from safeplatoon.rollout import run
+from safeplatoon.config.linear import LinearConfig
+from safeplatoon.loop.controllers import LinearController
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon.scenarios import Scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 from safeplatoon.safety.controller import SafeController, with_safety
-from safeplatoon.scenarios import Scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import Layout, make_view
 
 D = torch.float64
 

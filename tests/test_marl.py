@@ -13,13 +13,13 @@ import torch
 
 from safeplatoon.cli import main
 from safeplatoon.config import Config, ConfigError, build_config
-from safeplatoon.env import PlatoonVecEnv
+from safeplatoon.loop.view import make_view
 from safeplatoon.marl import MAPPOConfig, MAPPOTrainer, PolicyController, train
 from safeplatoon.marl.buffer import PPOBatch, compute_gae
 from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_checkpoint
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
 from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
-from safeplatoon.view import make_view
+from safeplatoon.rl.env import PlatoonVecEnv
 
 
 def _has_layer() -> bool:
@@ -127,9 +127,9 @@ def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -
     d = dict(d)
     d["view_s"] = d["view_s"] * 0.2
     idx = torch.arange(adv.shape[0])
+    from safeplatoon.loop.prediction import Prediction
+    from safeplatoon.loop.view import CAVView
     from safeplatoon.marl.networks import gaussian_log_prob
-    from safeplatoon.prediction import Prediction
-    from safeplatoon.view import CAVView
 
     with torch.no_grad():  # re-score the stored actions under the current policy: ratio = 1
         view = CAVView(tr.layout, d["view_s"], d["view_v"], d["view_v_prev"], d["view_a_last"], 0, 0.1)

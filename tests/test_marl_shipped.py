@@ -10,15 +10,15 @@ import pytest
 import torch
 
 from safeplatoon.config import build_config
-from safeplatoon.controllers import CarFollowingController
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.metrics import cbf_h
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import Layout, make_view
 from safeplatoon.marl import PolicyController, load_policy, shipped_policy_path
 from safeplatoon.methods import TRAINABLE as METHODS
 from safeplatoon.methods import get_method
-from safeplatoon.metrics import cbf_h
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import Layout, make_view
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 
 def test_every_trainable_method_is_shipped() -> None:

@@ -7,9 +7,9 @@ import torch
 
 from safeplatoon.config import build_config
 from safeplatoon.evaluation.controllers import make_controller
+from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_policy_path
 from safeplatoon.methods import BENCHMARK, LEARNED, M1, M5, METHOD_IDS, REGISTRY, TRAINABLE, Method, _index
-from safeplatoon.rollout import run
 
 
 def test_registry_is_the_spec_table() -> None:

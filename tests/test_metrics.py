@@ -1,4 +1,4 @@
-"""``safeplatoon.metrics``: the means of a run that collided run up to the collision."""
+"""``safeplatoon.loop.metrics``: the means of a run that collided run up to the collision."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from safeplatoon.config import build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.rollout import run
-from safeplatoon.view import CAVView
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import CAVView
 
 
 class FullThrottle:

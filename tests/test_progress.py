@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli_helpers import assert_refused, safeplatoon
-from safeplatoon.progress import ENV, progress_bar, progress_enabled
+from safeplatoon.runtime.progress import ENV, progress_bar, progress_enabled
 
 
 class _Terminal(io.StringIO):
@@ -79,7 +79,7 @@ def test_bad_environment_value_is_refused(tmp_path: Path, monkeypatch: pytest.Mo
 
 def test_laps_record_the_seconds_between_laps() -> None:
     """``Laps``: each lap is the time since the previous one (or since the start), to 0.01 s."""
-    from safeplatoon.progress import Laps
+    from safeplatoon.runtime.progress import Laps
 
     clock = iter([10.0, 10.504, 13.0, 13.0])
     lap = Laps(clock=lambda: next(clock))

@@ -11,10 +11,10 @@ import torch
 from cli_helpers import assert_refused, safeplatoon
 from conftest import Runner
 from safeplatoon.config import build_config
-from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.regions import safety_regions
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import Scenario
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.platoon.scenarios import Scenario
 
 
 def test_batched_region_equals_single_runs() -> None:

@@ -196,7 +196,7 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
         assert pol["config"]["safety"]["cav_barrier"] == ("braking" if m in BRAKING else "paper")
         # each trained on its own mix (the robust ones' events inside the quick episodes)
         assert pol["config"]["train_mix"]["name"] == ("robust" if m in ROBUST else "paper")
-        # trained in the staging folder that was then published as out (safeplatoon.io.staged_output)
+        # trained in the staging folder that was then published as out (safeplatoon.runtime.io.staged_output)
         pfile = Path(pol["config"]["mappo"]["predictor_file"])
         assert pfile.parts[-2:] == ("retrain", "predictor.pt") and pfile.parent.parent.name.startswith(
             f".{out.name}.staging-")

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from safeplatoon.config import ScenarioConfig, build_config
-from safeplatoon.controllers import LinearController
 from safeplatoon.evaluation.robustness import paired_wins, sine_grid, summarise, unseen_training
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import make_scenario
+from safeplatoon.loop.controllers import LinearController
+from safeplatoon.loop.rollout import run
+from safeplatoon.platoon.scenarios import make_scenario
 
 
 def test_unseen_training_is_the_readme_protocol_and_pairs_episodes() -> None:
@@ -43,7 +43,6 @@ def test_unseen_training_many_equals_one_by_one() -> None:
     """All controllers in one batched run per seed (blocks with the same head draws) give each
     controller the episodes unseen_training gives it alone."""
     from safeplatoon.config import Config
-    from safeplatoon.controllers import CarFollowingController, LinearController
     from safeplatoon.evaluation.controllers import make_controller
     from safeplatoon.evaluation.robustness import (
         sine_grid,
@@ -51,6 +50,7 @@ def test_unseen_training_many_equals_one_by_one() -> None:
         unseen_training,
         unseen_training_many,
     )
+    from safeplatoon.loop.controllers import CarFollowingController, LinearController
 
     cfg = Config(platoon={"steps": 200})
     ctrls = {"m1": CarFollowingController(cfg.platoon), "linear": LinearController(cfg.platoon, cfg.linear),

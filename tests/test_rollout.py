@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 
 from safeplatoon.config import build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.rollout import closed_loop, join_trajectories, run
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import closed_loop, join_trajectories, run
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 
 def test_closed_loop_stopped_early_freezes_the_recording() -> None:

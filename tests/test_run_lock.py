@@ -1,6 +1,7 @@
 """One writer per run folder, and no Ray process outliving its driver: the run-folder lock
-(safeplatoon.io.folder_lock) held by `train` and every sweep task, the worker's watch on its driver
-and the reaper of a local session (safeplatoon.distributed), and a sweep driver killed with SIGKILL."""
+(safeplatoon.runtime.io.folder_lock) held by `train` and every sweep task, the worker's watch on its
+driver and the reaper of a local session (safeplatoon.runtime.distributed), and a sweep driver killed
+with SIGKILL."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ import pytest
 
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import ConfigError
-from safeplatoon.distributed import REAPER_SCAN_S
-from safeplatoon.io import LOCK_FILE, check_unlocked, folder_lock
+from safeplatoon.runtime.distributed import REAPER_SCAN_S
+from safeplatoon.runtime.io import LOCK_FILE, check_unlocked, folder_lock
 
 PY = sys.executable
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -73,7 +74,7 @@ def _wait_until(cond, timeout: float, step: float = 0.1) -> bool:
 
 def _holder(folder: Path) -> subprocess.Popen[str]:
     """Another process that takes ``folder``'s lock, says ``held`` and then sleeps."""
-    code = ("import sys, time\nfrom safeplatoon.io import folder_lock\n"
+    code = ("import sys, time\nfrom safeplatoon.runtime.io import folder_lock\n"
             "with folder_lock(sys.argv[1]):\n    print('held', flush=True)\n    time.sleep(120)\n")
     p = subprocess.Popen([PY, "-c", code, str(folder)], stdout=subprocess.PIPE, text=True, env=_env())
     assert p.stdout is not None and p.stdout.readline().strip() == "held"
@@ -182,7 +183,7 @@ def test_sweep_refuses_a_run_folder_being_written(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------ driver death
 _FAKE_DRIVER = """
 import subprocess, sys, time
-from safeplatoon import distributed
+from safeplatoon.runtime import distributed
 reaper = distributed._start_reaper()
 child = subprocess.Popen(["sleep", "120"])
 print(child.pid, reaper.pid, flush=True)
@@ -217,11 +218,11 @@ def test_reaper_kills_what_a_killed_driver_started(ending: str) -> None:
 
 def test_worker_watch_ends_the_worker_when_its_driver_dies() -> None:
     """_watch_driver ends its process (exit DRIVER_GONE_EXIT) promptly after the driver's SIGKILL."""
-    from safeplatoon.distributed import DRIVER_GONE_EXIT, _boot_id
+    from safeplatoon.runtime.distributed import DRIVER_GONE_EXIT, _boot_id
 
     driver = subprocess.Popen(["sleep", "120"])
     ident = (_boot_id(), driver.pid, int(_start_time(driver.pid) or 0))
-    code = ("import sys, time\nfrom safeplatoon.distributed import _watch_driver\n"
+    code = ("import sys, time\nfrom safeplatoon.runtime.distributed import _watch_driver\n"
             f"_watch_driver({ident!r})\nprint('watching', flush=True)\ntime.sleep(60)\n")
     worker = subprocess.Popen([PY, "-c", code], stdout=subprocess.PIPE, text=True, env=_env())
     try:

@@ -10,8 +10,11 @@ import pytest
 import torch
 
 from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.qp import STATUS_MAX_ITER
 from safeplatoon.safety import (
     CBFLayer,
@@ -21,9 +24,6 @@ from safeplatoon.safety import (
     share_nominal_actions,
 )
 from safeplatoon.safety import layer as layer_mod
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator, PlatoonState
-from safeplatoon.view import Layout, make_view
 from test_safety_support import (
     D,
     gather_slots,

@@ -178,7 +178,7 @@ def test_fused_kernels_are_keyed_on_the_maths_source() -> None:
     import hashlib
     from pathlib import Path
 
-    from safeplatoon import metrics
+    from safeplatoon.loop import metrics
     from safeplatoon.safety import cbf, fused
 
     src = Path(cbf.__file__).read_bytes() + Path(metrics.__file__).read_bytes()

@@ -25,12 +25,12 @@ from torch import Tensor
 
 from reference_layer import random_inputs
 from safeplatoon.config import PlatoonConfig, build_config
-from safeplatoon.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.view import KIND_CAV, make_view
+from safeplatoon.platoon.scenarios import HeadCommand
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.safety import CBFLayer, SafetyConfig
 from safeplatoon.safety.barriers import BrakingBarrier, braking_h, braking_spacing
-from safeplatoon.scenarios import HeadCommand
-from safeplatoon.simulator import PlatoonSimulator, PlatoonState
-from safeplatoon.view import KIND_CAV, make_view
 from test_safety_support import D, gather_slots, set_gains
 
 LAYOUTS = [{}, {"n": 9, "cavs": [2, 4, 5, 8], "comm_ahead": 2, "comm_behind": 3}]

@@ -22,9 +22,9 @@ import torch
 
 from reference_layer import legacy_forward, random_inputs
 from safeplatoon.config import PlatoonConfig
-from safeplatoon.prediction import Prediction
+from safeplatoon.loop.prediction import Prediction
+from safeplatoon.loop.view import CAVView
 from safeplatoon.safety import CBFLayer, SafetyConfig, SafetyOutput
-from safeplatoon.view import CAVView
 
 LAYOUTS = [
     {},  # paper: n = 7, CAVs {2, 4}, whole-platoon range

@@ -7,11 +7,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.config import PlatoonConfig
-from safeplatoon.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.view import KIND_CAV, make_view
+from safeplatoon.platoon.scenarios import HeadCommand
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.safety import CBFLayer, SafetyConfig
-from safeplatoon.scenarios import HeadCommand
-from safeplatoon.simulator import PlatoonSimulator, PlatoonState
-from safeplatoon.view import KIND_CAV, make_view
 from test_safety_support import D, gather_slots, set_gains
 
 TOL = 1e-9

@@ -10,12 +10,12 @@ import torch
 
 from safeplatoon.cli import main
 from safeplatoon.config import Config, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.prediction import OraclePredictor, Prediction
+from safeplatoon.loop.view import CAVView, Layout, make_view
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 from safeplatoon.safety import CBFLayer, SafeController, SafetyConfig, e_con
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.view import CAVView, Layout, make_view
 
 
 def _scenario2(mode: str, printed_sign: bool = False) -> dict[str, float | bool | int]:

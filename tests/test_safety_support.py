@@ -7,10 +7,10 @@ import torch
 from scipy.optimize import linprog, minimize, nnls
 
 from safeplatoon.config import PlatoonConfig
-from safeplatoon.prediction import Prediction
+from safeplatoon.loop.prediction import Prediction
+from safeplatoon.loop.view import Layout, make_view
+from safeplatoon.platoon.simulator import PlatoonState
 from safeplatoon.safety import CBFLayer, SafetyConfig
-from safeplatoon.simulator import PlatoonState
-from safeplatoon.view import Layout, make_view
 
 D = torch.float64
 

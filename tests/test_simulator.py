@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.config import HDVParams, PlatoonConfig, ScenarioConfig, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.models import IDM_DEFAULTS, build_params, hdv_acceleration, optimal_velocity
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import Scenario, make_scenario
-from safeplatoon.simulator import PlatoonSimulator
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.platoon.models import IDM_DEFAULTS, build_params, hdv_acceleration, optimal_velocity
+from safeplatoon.platoon.scenarios import Scenario, make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 D = torch.float64
 

@@ -12,8 +12,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
-from safeplatoon.scenarios import Scenario, make_scenario
-from safeplatoon.simulator import PlatoonSimulator
+from safeplatoon.platoon.scenarios import Scenario, make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 
 
 def euler_head_velocity(

@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import STRESS_MAX_EPISODES, ConfigError, build_config
 from safeplatoon.conformal.predictor import default_predictor_path
-from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.statistics import bootstrap_ci, wilson_interval
 from safeplatoon.evaluation.stress import stress_test
@@ -29,11 +28,12 @@ from safeplatoon.evaluation.stress_draws import (
     StressScenario,
     draw_episodes,
 )
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
 from safeplatoon.methods import M5, REGISTRY
+from safeplatoon.platoon.scenarios import make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
 from safeplatoon.presets import population_predictor_path, with_drivers
-from safeplatoon.rollout import run
-from safeplatoon.scenarios import make_scenario
-from safeplatoon.simulator import PlatoonSimulator
 
 Z95 = 1.959963984540054  # the 97.5 % quantile of N(0, 1)
 

@@ -18,14 +18,14 @@ from safeplatoon.backends import dispatch
 from safeplatoon.backends import sumo as sb
 from safeplatoon.config import build_config
 from safeplatoon.conformal.coverage import CoverageProbe, conformal_predictor_of, trajectory_coverage
-from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.stress import stress_test
 from safeplatoon.evaluation.stress_draws import KIND_ACCEL, KIND_BRAKE, StressScenario, draw_episodes
 from safeplatoon.evaluation.sumo_drivers import SumoEvalConfig, setting_config
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import Layout
 from safeplatoon.presets import with_drivers
-from safeplatoon.rollout import run
-from safeplatoon.view import Layout
 
 FIELDS = ("collision", "violation", "relaxed_steps", "min_h", "min_spacing", "avg_time_headway", "aave",
           "covered", "scored")

@@ -15,9 +15,9 @@ import torch
 from safeplatoon.backends import sumo as sb
 from safeplatoon.commands.simulate import metrics_to_json, trajectory_rows
 from safeplatoon.config import Config, ConfigError, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.rollout import RunResult, run
-from safeplatoon.scenarios import Scenario
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import RunResult, run
+from safeplatoon.platoon.scenarios import Scenario
 
 D = torch.float64
 TOL_V = 1e-9  # velocity agreement demanded of the SUMO backend
@@ -210,9 +210,9 @@ def test_override_then_release_agrees() -> None:
 def test_sumo_idm_is_textbook_idm_with_emergency_clamp() -> None:
     """One SUMO step of an IDM driver from random states against the textbook IDM
     ``a (1 - (v/v0)^delta - (s*/s)^2)``, ``s* = s0 + max(0, v T + v (v - v_l) / (2 sqrt(a b)))``,
-    clipped below at ``-emergencyDecel`` (written out here, not taken from safeplatoon.models),
+    clipped below at ``-emergencyDecel`` (written out here, not taken from safeplatoon.platoon.models),
     and our ``models.idm`` against the same formula."""
-    from safeplatoon.models import build_params, hdv_acceleration
+    from safeplatoon.platoon.models import build_params, hdv_acceleration
 
     cfg = _idm_cfg(platoon={"n": 2, "cavs": [2], "steps": 1})
     pc = cfg.platoon

@@ -17,10 +17,10 @@ from safeplatoon.backends import dispatch
 from safeplatoon.backends import sumo as sb
 from safeplatoon.commands.simulate import metrics_to_json
 from safeplatoon.config import ConfigError, build_config
-from safeplatoon.controllers import CarFollowingController
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.regions import safety_regions
 from safeplatoon.evaluation.stacked import StackedController
+from safeplatoon.loop.controllers import CarFollowingController
 
 
 def _no_work(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -160,7 +160,7 @@ def test_stacked_controllers_run_alone_per_episode() -> None:
     mags = torch.tensor([3.0, 6.0], dtype=torch.float64)
     durs = torch.tensor([2.0, 6.0], dtype=torch.float64)
     regs = safety_regions(cfg, ctrls, "brake", mags, durs)
-    from safeplatoon.scenarios import make_scenario
+    from safeplatoon.platoon.scenarios import make_scenario
 
     scfg = cfg.scenario.model_copy(update={"name": "brake"})
     bcfg = cfg.model_copy(update={"scenario": scfg})
@@ -209,8 +209,8 @@ def test_ray_parallel_equals_sequential() -> None:
     SUMO) gives exactly the sequential run: metrics, statistics and trajectories, for a stacked
     run of two controllers (one with a CBF layer) under Krauss drivers (random, seeded per episode)."""
     pytest.importorskip("libsumo")
-    from safeplatoon.distributed import ray_session
-    from safeplatoon.scenarios import make_scenario
+    from safeplatoon.platoon.scenarios import make_scenario
+    from safeplatoon.runtime.distributed import ray_session
 
     cfg = build_config({"backend": "sumo", "sumo": {"hdv_model": "krauss"}, "platoon": {"steps": 80},
                         "scenario": {"name": "hdv-accel"}})

@@ -1,4 +1,4 @@
-"""Thread settings (safeplatoon.threads): applied on import, one home, refused when malformed."""
+"""Thread settings (safeplatoon.runtime.threads): applied on import, one home, refused when malformed."""
 
 from __future__ import annotations
 
@@ -13,14 +13,14 @@ import torch
 
 from cli_helpers import assert_refused
 from conftest import Runner
-from safeplatoon import threads
+from safeplatoon.runtime import threads
 
 PROBE = """
 import json, os, sys
 import safeplatoon, torch
 from safeplatoon.config import build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.rollout import run
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.rollout import run
 from safeplatoon.safety import with_safety
 before = torch.get_num_threads()
 cfg = build_config({"platoon": {"steps": 20}, "safety": {"mode": "coop"}, "scenario": {"name": "brake"}})

@@ -10,7 +10,7 @@ import pytest
 
 from cli_helpers import assert_refused, safeplatoon
 from safeplatoon.config import ConfigError, PlatoonConfig, ScenarioConfig, build_config
-from safeplatoon.scenarios import TRACE_T_MAX, TRACE_V_MAX, make_scenario, read_velocity_trace
+from safeplatoon.platoon.scenarios import TRACE_T_MAX, TRACE_V_MAX, make_scenario, read_velocity_trace
 
 
 def _refusal(tmp_path: Path, text: str) -> str:

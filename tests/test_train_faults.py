@@ -15,7 +15,6 @@ import pytest
 import torch
 
 from safeplatoon.config import ConfigError, build_config
-from safeplatoon.io import find_nonfinite
 from safeplatoon.marl import MAPPOTrainer, train
 from safeplatoon.marl.checkpoint import load_checkpoint
 from safeplatoon.marl.mappo import (
@@ -25,6 +24,7 @@ from safeplatoon.marl.mappo import (
     TrainingDivergedError,
     prepare_run_dir,
 )
+from safeplatoon.runtime.io import find_nonfinite
 
 # 5 updates of 64 transitions (6 episodes of 50 steps); checkpoints after updates 1, 2, 4 and 5
 TINY: dict[str, Any] = {

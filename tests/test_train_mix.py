@@ -1,4 +1,4 @@
-"""The robust training mix (``train_mix``, :mod:`safeplatoon.mixture`): paper unchanged, draws
+"""The robust training mix (``train_mix``, :mod:`safeplatoon.rl.mixture`): paper unchanged, draws
 reproducible / per environment / batch-size independent, held-out tuples excluded exactly,
 every component against the scenario (or closed form) it stands for, redraws at episode resets,
 exact resume, one-line refusals, and ``train`` with the robust mix from the CLI."""
@@ -15,8 +15,11 @@ from hypothesis import strategies as st
 
 from cli_helpers import assert_refused, safeplatoon
 from safeplatoon.config import ConfigError, build_config
-from safeplatoon.env import PlatoonVecEnv
-from safeplatoon.mixture import (
+from safeplatoon.config.train_mix import COMPONENTS, TrainMixConfig
+from safeplatoon.platoon.scenarios import Scenario, make_scenario
+from safeplatoon.platoon.simulator import PlatoonSimulator
+from safeplatoon.rl.env import PlatoonVecEnv
+from safeplatoon.rl.mixture import (
     BRAKE,
     CRUISE,
     HDV_ACCEL,
@@ -27,9 +30,6 @@ from safeplatoon.mixture import (
     build_training_mix,
     held_out,
 )
-from safeplatoon.scenarios import Scenario, make_scenario
-from safeplatoon.simulator import PlatoonSimulator
-from safeplatoon.train_mix import COMPONENTS, TrainMixConfig
 
 D = torch.float64
 ROBUST = {"train_mix": {"name": "robust"}}

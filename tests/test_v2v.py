@@ -1,4 +1,4 @@
-"""V2V / sensing imperfections (safeplatoon.observation): exact delay and hold semantics,
+"""V2V / sensing imperfections (safeplatoon.loop.observation): exact delay and hold semantics,
 frequencies and noise statistics within binomial / chi-square tolerances, truth untouched."""
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from scipy import stats
 
 from cli_helpers import assert_refused, safeplatoon
 from safeplatoon.config import ConfigError, build_config
-from safeplatoon.controllers import CarFollowingController
-from safeplatoon.drivers import NOISE_STD_S_MAX, NOISE_STD_V_MAX, V2VConfig
-from safeplatoon.env import PlatoonVecEnv, global_state
-from safeplatoon.observation import ObservationFilter, make_observation_filter
-from safeplatoon.rollout import run
-from safeplatoon.simulator import PlatoonState
-from safeplatoon.view import CAVView, Layout, make_view
+from safeplatoon.config.drivers import NOISE_STD_S_MAX, NOISE_STD_V_MAX, V2VConfig
+from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.loop.observation import ObservationFilter, make_observation_filter
+from safeplatoon.loop.rollout import run
+from safeplatoon.loop.view import CAVView, Layout, make_view
+from safeplatoon.platoon.simulator import PlatoonState
+from safeplatoon.rl.env import PlatoonVecEnv, global_state
 
 D = torch.float64
 V2V_KEYS = {"v2v_delayed_steps", "v2v_dropped", "v2v_noisy", "v2v_clamped"}

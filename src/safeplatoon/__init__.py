@@ -3,12 +3,12 @@
 Implements "Enforcing Cooperative Safety for Reinforcement Learning-based Mixed-Autonomy
 Platoon Control" (Zhou, Yan, Liang, Yang) as specified in SPEC.md.
 
-Side effect of importing the package (see :mod:`safeplatoon.threads`): torch is set to one
+Side effect of importing the package (see :mod:`safeplatoon.runtime.threads`): torch is set to one
 intra-op thread (``SAFEPLATOON_TORCH_THREADS`` overrides), and ``NUMBA_THREADING_LAYER`` /
 ``OMP_WAIT_POLICY`` get defaults (``workqueue`` / ``PASSIVE``) unless already set.
 """
 
-from . import threads as _threads
+from .runtime import threads as _threads
 
 # before torch loads (apply() imports it), so that OpenMP still reads OMP_WAIT_POLICY
 _threads.set_environment_defaults()

@@ -11,7 +11,7 @@ in the message and in ``--help``.
 
 Exit codes (:mod:`safeplatoon.commands.common`): 0 done, 2 bad input, 3 training diverged, 130
 interrupted. Ctrl-C (SIGINT) and SIGTERM raise :class:`KeyboardInterrupt` in the main thread, so
-a staging folder is removed on the way out (:func:`safeplatoon.io.staged_output`), and end the
+a staging folder is removed on the way out (:func:`safeplatoon.runtime.io.staged_output`), and end the
 command with the one line ``safeplatoon: interrupted``. Once the command is done, a real process
 (``main()`` with no ``argv``) flushes stdout/stderr and leaves with ``os._exit``: the interpreter's
 exit callbacks (the QP thread pool's join, where a Ctrl-C used to print a ``KeyboardInterrupt``
@@ -33,14 +33,14 @@ from typing import Any
 import click
 from pydantic import BaseModel
 
-from . import threads
 from .backends import BACKENDS
 from .commands.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, CommandError
 from .config import SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, Config, ConfigError
-from .drivers import POPULATIONS
+from .config.drivers import POPULATIONS
+from .config.train_mix import TRAIN_MIXES
 from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE
-from .progress import progress_enabled
-from .train_mix import TRAIN_MIXES
+from .runtime import threads
+from .runtime.progress import progress_enabled
 
 INTERRUPTED = "safeplatoon: interrupted"
 
@@ -335,7 +335,7 @@ def _exit_interrupted(signum: int, frame: Any) -> None:
 def _run(argv: list[str] | None) -> int:
     """The command's exit code (refusals print their one line)."""
     try:
-        threads.check()  # the package applied the thread settings on import (safeplatoon.threads)
+        threads.check()  # the package applied the thread settings on import (safeplatoon.runtime.threads)
     except ValueError as e:
         click.echo(f"safeplatoon: error: {e}", err=True)
         return EXIT_BAD_INPUT

@@ -41,7 +41,7 @@ class Method:
     ``coop-cp``, :class:`~safeplatoon.config.SafetyConfig` ``mode``); for a learned method it is
     also the layer it is trained with (SPEC 4: M2-M5 are each trained with their own layer).
     ``controller``: ``car-following`` (CAVs drive the HDV model, M1), ``linear`` (the classical
-    CTH-ACC feedback, :class:`~safeplatoon.controllers.LinearController`) or ``mappo`` (a trained
+    CTH-ACC feedback, :class:`~safeplatoon.loop.controllers.LinearController`) or ``mappo`` (a trained
     policy). ``policy``: id of the trained policy it runs (its checkpoint's ``method`` and the
     shipped ``data/policies/<policy>.pt``); ``None`` for an unlearned method. ``train_mix``: the
     training mix (config ``train_mix.name``) a trainable method is trained with, ``None``: the
@@ -130,14 +130,14 @@ M5 = Method("m5", "safe-MARL with CP", "coop-cp", "mappo", policy="m5", benchmar
 # The E_con ablation: M5's trained policy (m5.pt) behind the cooperative layer without
 # the conformal margin, so that M5 vs this isolates the margin's own effect from the policy's.
 M5_NO_ECON = M5.variant("m5-no-econ", name="M5 policy, layer w/o E_con", safety="coop")
-# M2 and M5 trained on the robust training mix (safeplatoon.train_mix)
+# M2 and M5 trained on the robust training mix (safeplatoon.config.train_mix)
 M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix", policy="m2-robust",
                        display="M2-robust MARL w/o safety, robust training mix",
                        train_mix="robust")
 M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
                        display="M5-robust safe-MARL with CP, robust training mix",
                        train_mix="robust")
-# The classical CAV baseline (safeplatoon.baselines): alone and behind each safety layer.
+# The classical CAV baseline (safeplatoon.config.linear): alone and behind each safety layer.
 LINEAR_LABEL = "CTH-ACC (Milanés & Shladover 2014)"
 LINEAR = Method("linear", "CTH-ACC", "none", "linear", display=LINEAR_LABEL)
 LINEAR_VARIANTS = (

@@ -33,9 +33,9 @@ from matplotlib.animation import PillowWriter
 from PIL import Image
 
 from .config import PlatoonConfig
-from .io import write_with
-from .metrics import cbf_h
-from .rollout import Trajectory
+from .loop.metrics import cbf_h
+from .loop.rollout import Trajectory
+from .runtime.io import write_with
 
 # Animation defaults [ours]: display only, no effect on any number.
 VEHICLE_LENGTH = 4.5  # m, drawn box length (the model's spacing is bumper to bumper, SPEC section 1)

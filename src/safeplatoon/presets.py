@@ -5,7 +5,7 @@
 (:data:`POPULATION_PREDICTORS`), so that M3-M5 predict the
 drivers they meet. ``paper`` (the default) changes nothing: the shipped ``default.pt`` and every
 number of the reproduction stay as they are. Checks across sections
-(:func:`safeplatoon.population.check_config`) run here too, before any work.
+(:func:`safeplatoon.platoon.population.check_config`) run here too, before any work.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from .config import Config, ConfigError, format_validation_error
-from .drivers import DriversConfig
-from .population import check_config
+from .config.drivers import DriversConfig
+from .platoon.population import check_config
 
 # The shipped predictor calibrated for each driver population (under safeplatoon/data/predictors;
 # how each was made: the README there). ``paper`` is the paper's default.pt, unchanged. ``mixed``

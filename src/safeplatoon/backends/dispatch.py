@@ -5,11 +5,11 @@
   (:func:`check_backend`) and, for SUMO drivers, points M3-M5 at the predictor calibrated on
   them (:func:`sumo_predictor_path`) unless the config names one (``mappo.predictor_file``).
 - :class:`Backend`: what a simulator offers a batched run (:func:`backend_of` gives the one
-  ``cfg.backend`` names): :class:`NativeBackend` (:func:`safeplatoon.rollout.run`: replicated
+  ``cfg.backend`` names): :class:`NativeBackend` (:func:`safeplatoon.loop.rollout.run`: replicated
   draws and a per-step observer) and :class:`SumoBackend` (:func:`safeplatoon.backends.sumo.run`,
   split into ``sumo.workers`` Ray tasks when above 1; neither replicas nor an observer, its runs
   share one Ray session through :meth:`Backend.session`).
-- :func:`run_backend`: :func:`safeplatoon.rollout.run` on the backend of ``cfg``. Every library
+- :func:`run_backend`: :func:`safeplatoon.loop.rollout.run` on the backend of ``cfg``. Every library
   function that simulates for a command (the experiments of
   :mod:`safeplatoon.evaluation.experiment`, predictor data, coverage) goes through it, so no
   command has per-backend code beyond the flag.
@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from ..config import Config, ConfigError
-from ..controllers import Controller
-from ..distributed import map_tasks, ray_session  # imports Ray only when tasks run
-from ..rollout import RunResult, run
-from ..scenarios import Scenario
-from ..simulator import PlatoonState
+from ..loop.controllers import Controller
+from ..loop.rollout import RunResult, run
+from ..platoon.scenarios import Scenario
+from ..platoon.simulator import PlatoonState
+from ..runtime.distributed import map_tasks, ray_session  # imports Ray only when tasks run
 from . import BACKENDS
 from . import sumo as sumo_backend
 
@@ -87,7 +87,7 @@ ObserverFn = Callable[[PlatoonState], None]
 
 class Backend(Protocol):
     """A simulator for batched runs: :meth:`run` takes the arguments of
-    :func:`safeplatoon.rollout.run` and returns its :class:`~safeplatoon.rollout.RunResult`.
+    :func:`safeplatoon.loop.rollout.run` and returns its :class:`~safeplatoon.loop.rollout.RunResult`.
 
     ``replicas``: whether it can repeat one block's drawn drivers, HDV noise and V2V draws for
     every block of the batch (``run(replicas=C)``); ``observer``: whether it calls an observer
@@ -107,7 +107,7 @@ class Backend(Protocol):
 
 
 class NativeBackend:
-    """The native batched simulator (:func:`safeplatoon.rollout.run`)."""
+    """The native batched simulator (:func:`safeplatoon.loop.rollout.run`)."""
 
     name, replicas, observer = "native", True, True
 
@@ -169,8 +169,8 @@ def run_backend(
     progress: str | None = None,
     **native_only: Any,
 ) -> RunResult:
-    """:func:`safeplatoon.rollout.run` on the simulator ``cfg.backend`` names (same arguments,
-    same :class:`~safeplatoon.rollout.RunResult`). Options only the native loop has
+    """:func:`safeplatoon.loop.rollout.run` on the simulator ``cfg.backend`` names (same arguments,
+    same :class:`~safeplatoon.loop.rollout.RunResult`). Options only the native loop has
     (``native_only``: ``replicas``, ``observer``) are refused under ``sumo``."""
     backend = backend_of(cfg)
     if native_only and not backend.observer:
@@ -198,7 +198,7 @@ def _sumo_part(cfg: Config, controller: Controller, envs: range, kw: dict[str, A
 def run_sumo_parallel(cfg: Config, controller: Controller, chunks: list[range], *,
                       progress: str | None = None, scenario: Scenario | None = None, **kw: Any) -> RunResult:
     """:func:`safeplatoon.backends.sumo.run` with the batch split into ``chunks``, one Ray task
-    each (:func:`safeplatoon.distributed.map_tasks`; libsumo holds one simulation per process),
+    each (:func:`safeplatoon.runtime.distributed.map_tasks`; libsumo holds one simulation per process),
     joined by :func:`~safeplatoon.backends.sumo.merge_results`. Episode ``b`` depends only on
     ``(cfg, seed, b)``, so the result equals the sequential run's (``tests/test_sumo_cli.py``).
     The scenario travels without its generator: every episode draws from its own, seeded by

@@ -1,7 +1,7 @@
-"""SUMO backend: the platoon of :mod:`safeplatoon.simulator` driven by Eclipse SUMO (``libsumo``).
+"""SUMO backend: the platoon of :mod:`safeplatoon.platoon.simulator` driven by Eclipse SUMO (``libsumo``).
 
 The HDVs are moved by SUMO's own car-following model (``sumo.hdv_model``: IDM, EIDM or Krauss
-with its ``sigma``; parameter mapping in :mod:`safeplatoon.backends.sumo_config`); the head
+with its ``sigma``; parameter mapping in :mod:`safeplatoon.config.sumo`); the head
 vehicle follows the scenario's disturbance and the CAVs' accelerations are commanded every
 step, exactly as in the native simulator. States and collisions are read back from SUMO.
 
@@ -40,7 +40,7 @@ Episodes and batches
 libsumo holds one simulation per process, so :func:`run` runs the ``B`` episodes of a batch one
 after the other (``libsumo.load`` resets the simulation between them). Episode ``b`` depends on
 ``(cfg, seed, b)`` only: its drivers and start state are row ``b`` of the native simulator's
-(the same population draw as :func:`safeplatoon.rollout.run`), its scenario parameters row
+(the same population draw as :func:`safeplatoon.loop.rollout.run`), its scenario parameters row
 ``b`` of the batched scenario, its SUMO ``--seed`` and any random stream of its own (training
 head noise, V2V filter) derived from ``(seed, b)``. So a batch can be split across processes
 (``envs=``) and the parts joined with :func:`merge_results`, giving the same rows.
@@ -74,15 +74,15 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError
-from ..controllers import Controller
-from ..models import CarFollowingParams
-from ..observation import make_observation_filter
-from ..population import derive_seed
-from ..progress import progress_bar
-from ..rollout import RunResult, closed_loop, join_trajectories
-from ..scenarios import Scenario, make_scenario
-from ..simulator import PlatoonSimulator, PlatoonState
-from .sumo_config import SUMO_MODEL_NAMES, SumoConfig
+from ..config.sumo import SUMO_MODEL_NAMES, SumoConfig
+from ..loop.controllers import Controller
+from ..loop.observation import make_observation_filter
+from ..loop.rollout import RunResult, closed_loop, join_trajectories
+from ..platoon.models import CarFollowingParams
+from ..platoon.population import derive_seed
+from ..platoon.scenarios import Scenario, make_scenario
+from ..platoon.simulator import PlatoonSimulator, PlatoonState
+from ..runtime.progress import progress_bar
 
 LIBSUMO_VERSION = "1.28.0"
 INSTALL_HINT = (
@@ -232,7 +232,7 @@ class SumoPlatoon:
     """One SUMO simulation holding one platoon (libsumo: one simulation per process).
 
     :meth:`begin` (re)loads the simulation with an episode's drivers and start state;
-    :meth:`step` mirrors :meth:`safeplatoon.simulator.PlatoonSimulator.step` for ``B = 1``.
+    :meth:`step` mirrors :meth:`safeplatoon.platoon.simulator.PlatoonSimulator.step` for ``B = 1``.
     Use as a context manager (or call :meth:`close`).
     """
 
@@ -376,7 +376,7 @@ def run(
     envs: Iterable[int] | None = None,
     progress: str | None = None,
 ) -> RunResult:
-    """:func:`safeplatoon.rollout.run` with SUMO moving the platoon: episodes ``envs`` (default
+    """:func:`safeplatoon.loop.rollout.run` with SUMO moving the platoon: episodes ``envs`` (default
     all ``0..batch_size-1``) of the batch, one after the other; rows in the order of ``envs``.
 
     A controller that drives blocks of environments with different controllers
@@ -418,7 +418,7 @@ def run(
 def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenario,
              params: CarFollowingParams, b: int, s0: Tensor, v0: Tensor, T: int, record: bool,
              seed: int) -> RunResult:
-    """Episode ``b``: :func:`safeplatoon.rollout.closed_loop` for ``B = 1`` until ``T`` steps or
+    """Episode ``b``: :func:`safeplatoon.loop.rollout.closed_loop` for ``B = 1`` until ``T`` steps or
     the first collision (``episode_steps``: the steps simulated)."""
     pc = cfg.platoon
     sim.begin(params_row(params, b), s0, v0, sumo_seed(seed, b))

@@ -15,6 +15,6 @@ Nothing below this package imports it (see the layer test in ``tests/test_archit
   and the size limits; :mod:`.exits`: the exit codes and :class:`~.exits.CommandError`
 
 Output folders: every command but ``train`` checks ``--out`` (the raw string) with
-:func:`safeplatoon.io.check_staged_output` before any work and writes through
-:func:`safeplatoon.io.staged_output`; ``train`` uses :func:`safeplatoon.marl.mappo.prepare_run_dir`.
+:func:`safeplatoon.runtime.io.check_staged_output` before any work and writes through
+:func:`safeplatoon.runtime.io.staged_output`; ``train`` uses :func:`safeplatoon.marl.mappo.prepare_run_dir`.
 """

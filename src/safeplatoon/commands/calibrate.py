@@ -11,9 +11,9 @@ from ..conformal.calibrate import fit_predictor, plot_conformal
 from ..conformal.config import QUICK
 from ..conformal.data import VehicleSet
 from ..evaluation.controllers import check_checkpoint, make_controller
-from ..io import check_staged_output, staged_output, write_json
+from ..loop.view import Layout
 from ..presets import with_drivers
-from ..view import Layout
+from ..runtime.io import check_staged_output, staged_output, write_json
 from .common import check_calibrate_size, resolve
 
 
@@ -46,7 +46,7 @@ def calibrate_command(
     # ---- all input validated (fit_predictor builds the data scenario before its first step and
     # refuses a bad one before any work): work starts here
     res = fit_predictor(cfg, ctrl, ccfg)
-    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.runtime.io)
         res.predictor.save(out_dir / "predictor.pt")
         cov = dict(res.coverage)
         cov["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}

@@ -34,7 +34,7 @@ from typing import Any
 
 from ..config import Config, ConfigError, resolve_config
 from ..methods import BARRIER_VARIANTS, METHOD_IDS, get_method
-from ..population import check_config
+from ..platoon.population import check_config
 
 MEMORY_BUDGET = 4 * 2**30  # [ours] bytes a command may plan to hold (4 GiB)
 SIMULATE_BYTES = 600  # [ours, measured 535] per recorded vehicle-step of ``simulate``
@@ -47,7 +47,7 @@ MAX_REGION_STEPS = 100_000  # [ours] steps per run of ``regions`` (100 x the pap
 
 def resolve(config_file: str | None, **flags: Any) -> Config:
     """The command's config (:func:`~safeplatoon.config.resolve_config`: file, then flags) with
-    the checks that need several sections (:func:`safeplatoon.population.check_config`: driver
+    the checks that need several sections (:func:`safeplatoon.platoon.population.check_config`: driver
     population against the platoon), so every command refuses a bad combination before any work."""
     cfg = resolve_config(config_file, **flags)
     check_config(cfg)

@@ -9,12 +9,12 @@ import torch
 
 from ..backends.dispatch import with_backend
 from ..config import Config, ConfigError, split_list
-from ..controllers import Controller
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
-from ..io import check_staged_output, staged_output, write_json
+from ..loop.controllers import Controller
 from ..methods import METHOD_IDS, with_barrier
 from ..presets import with_drivers
+from ..runtime.io import check_staged_output, staged_output, write_json
 from .common import check_barrier_applies, check_regions_size, resolve
 
 
@@ -65,7 +65,7 @@ def regions_command(
     t0 = time.perf_counter()
     regs = safety_regions(cfg, ctrls, scenario, mags, durs)
     wall = time.perf_counter() - t0
-    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.runtime.io)
         write_json(out_dir / "regions.json", {n: r.to_json() for n, r in regs.items()})
         plot_regions(regs, scenario, out_dir / "regions.png")
     summary = ", ".join(

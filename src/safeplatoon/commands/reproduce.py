@@ -8,7 +8,7 @@ drivers", "A braking-aware barrier", the seeds and extra controllers) and writes
 (a one-screen summary of every claim first, then one part per section, figures embedded),
 ``claims.json``, ``table.csv``, ``regions.json``, ``cases.json`` and each section's files.
 Everything is written into a staging folder beside ``--out`` and published as a whole at the end
-(:func:`safeplatoon.io.staged_output`): an interrupted run leaves the earlier result or nothing.
+(:func:`safeplatoon.runtime.io.staged_output`): an interrupted run leaves the earlier result or nothing.
 
 The experiments run as independent jobs side by side on ``--workers`` local processes (Ray
 tasks; default: this machine's cores), or one after the other in this process with
@@ -26,13 +26,13 @@ from pathlib import Path
 from ..config import Config, MAPPOConfig
 from ..conformal import fit_predictor
 from ..conformal.config import QUICK
-from ..controllers import CarFollowingController
-from ..io import check_staged_output, staged_output
+from ..loop.controllers import CarFollowingController
 from ..marl.mappo import TrainingDivergedError, train
 from ..methods import TRAINABLE, get_method
 from ..report.plan import BRAKING, METHODS, PAPER_LEARNED, Plan
 from ..report.reproduction import reproduce
 from ..report.runner import default_workers, run_local
+from ..runtime.io import check_staged_output, staged_output
 from .exits import EXIT_DIVERGED, CommandError
 
 __all__ = ["BRAKING", "METHODS", "PAPER_LEARNED", "RETRAINED", "reproduce_command", "retrain_all"]

@@ -11,12 +11,12 @@ import torch
 from ..backends.dispatch import run_backend, with_backend
 from ..config import Config, ConfigError, parse_cavs
 from ..evaluation.controllers import check_checkpoint, make_controller
-from ..io import atomic_open, check_staged_output, staged_output, write_json
+from ..loop.metrics import cbf_h
+from ..loop.rollout import RunResult
 from ..methods import METHOD_IDS, get_method, with_barrier
-from ..metrics import cbf_h
+from ..platoon.scenarios import make_scenario
 from ..presets import with_drivers
-from ..rollout import RunResult
-from ..scenarios import make_scenario
+from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
 from .common import check_barrier_applies, check_simulate_size, resolve
 
 
@@ -107,7 +107,7 @@ def simulate_command(
     # ---- the config is validated; run() refuses a bad scenario (e.g. a replay trace) before its
     # first step, and nothing is written before it returns
     res = run_backend(cfg, ctrl, batch_size=1, record=True)
-    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.io)
+    with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.runtime.io)
         _write(res, cfg, controller, safety_mode, out_dir, plot=plot, animate=animate,
                cav_barrier=cav_barrier)
     if own is None and sc.mode == "coop-cp":

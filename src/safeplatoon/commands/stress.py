@@ -15,10 +15,10 @@ from ..evaluation.controllers import make_controller
 from ..evaluation.stress import stress_run_config, stress_test
 from ..evaluation.stress_draws import check_stress
 from ..evaluation.stress_results import CSV_COLUMNS
-from ..io import atomic_open, check_staged_output, staged_output, write_json
 from ..methods import with_barrier
 from ..plotting import draw_stress_summary
 from ..presets import with_drivers
+from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
 from .common import check_barrier_applies, resolve
 from .regions import parse_controllers
 

@@ -4,7 +4,7 @@
 Everything is checked before Ray starts: the method and seed lists, the number of runs (at most
 :data:`~safeplatoon.evaluation.sweep.MAX_SWEEP_RUNS`), the numbers, the config file, the Ray
 address (a head must answer there within
-:data:`~safeplatoon.distributed.CONNECT_TIMEOUT_S`), every run folder (a run with other settings,
+:data:`~safeplatoon.runtime.distributed.CONNECT_TIMEOUT_S`), every run folder (a run with other settings,
 or one another process is writing, is refused); one line, exit 2. Then it prints the runs and an
 estimate of their CPU time (:func:`~safeplatoon.evaluation.sweep.estimate_seconds`) and starts Ray.
 """
@@ -17,7 +17,6 @@ import time
 
 from ..backends.dispatch import require_native
 from ..config import ConfigError
-from ..distributed import check_address, probe_address
 from ..evaluation.sweep import (
     cell_config,
     check_sweep_size,
@@ -27,8 +26,9 @@ from ..evaluation.sweep import (
     plan_cells,
     sweep,
 )
-from ..io import check_output_folder
-from ..population import check_config
+from ..platoon.population import check_config
+from ..runtime.distributed import check_address, probe_address
+from ..runtime.io import check_output_folder
 from .common import check_train_size
 
 

@@ -5,7 +5,7 @@ folder that already holds a run without ``--resume``, a resume whose settings di
 run's) is refused before any work with one line; no folder is created. The run folder follows
 :func:`safeplatoon.marl.mappo.prepare_run_dir`: it is live while training runs (each file atomic,
 ``complete.json`` written last, one writer at a time: a folder another process is training into is
-refused, :func:`safeplatoon.io.folder_lock`), a folder whose run stopped before its first
+refused, :func:`safeplatoon.runtime.io.folder_lock`), a folder whose run stopped before its first
 checkpoint is started again from scratch (with a note), and a non-finite loss, gradient or
 parameter stops training with one line and exit code 3
 (:data:`~safeplatoon.commands.common.EXIT_DIVERGED`), the last good checkpoint kept.
@@ -19,10 +19,10 @@ from typing import Any
 from ..backends.dispatch import require_native
 from ..config import ConfigError, build_config
 from ..evaluation.sweep import run_config
-from ..io import check_unlocked
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
 from ..methods import with_barrier
+from ..runtime.io import check_unlocked
 from .common import check_barrier_applies, check_train_size
 from .exits import EXIT_DIVERGED, CommandError
 

@@ -22,11 +22,11 @@ from torch import Tensor
 from .. import __version__
 from ..backends.dispatch import run_backend
 from ..config import Config, ScenarioConfig
-from ..controllers import Controller
+from ..loop.controllers import Controller
+from ..loop.view import CAVView, Layout
 from ..plotting import draw_conformal
-from ..seeding import torch_generator
-from ..threads import limited
-from ..view import CAVView, Layout
+from ..runtime.seeding import torch_generator
+from ..runtime.threads import limited
 from .config import ConformalConfig
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
 from .nets import EnsembleMLP, TrainData, train_ensemble

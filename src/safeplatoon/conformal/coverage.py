@@ -14,10 +14,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..controllers import Controller
-from ..rollout import Trajectory
-from ..simulator import PlatoonState
-from ..view import CAVView, Layout, make_view
+from ..loop.controllers import Controller
+from ..loop.rollout import Trajectory
+from ..loop.view import CAVView, Layout, make_view
+from ..platoon.simulator import PlatoonState
 from .predictor import ConformalPredictor
 from .threshold import nonconformity_scores, window_gather
 

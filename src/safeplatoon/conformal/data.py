@@ -3,14 +3,14 @@
 Pipeline (paper Sec. III-C.1, SPEC 8):
 
 1. :func:`collect_rollouts` runs ``envs`` platoons at once for ``steps`` steps with
-   :func:`safeplatoon.rollout.run` (one loop over time, everything inside a step batched over
+   :func:`safeplatoon.loop.rollout.run` (one loop over time, everything inside a step batched over
    environments and vehicles) under ``conformal.scenario`` (the training disturbance by default)
    and the platoon of the config (heterogeneous / noisy HDVs through ``platoon.hdv_params`` and
-   ``platoon.hdv_noise_std``). The CAVs are driven by any :class:`~safeplatoon.controllers.Controller`
-   (default M1, :class:`~safeplatoon.controllers.CarFollowingController`; a trained MAPPO policy
+   ``platoon.hdv_noise_std``). The CAVs are driven by any :class:`~safeplatoon.loop.controllers.Controller`
+   (default M1, :class:`~safeplatoon.loop.controllers.CarFollowingController`; a trained MAPPO policy
    later, see :func:`safeplatoon.conformal.calibrate.recalibrate_for_controller`).
 2. Each sample is one ``(rollout, step k)``: the observation ``y^k`` of every vehicle in range
-   (what a CAV's :class:`~safeplatoon.view.CAVView` holds at step ``k``) and the target, the
+   (what a CAV's :class:`~safeplatoon.loop.view.CAVView` holds at step ``k``) and the target, the
    acceleration that vehicle applies from ``k`` to ``k+1`` (the simulator's effective
    acceleration ``(v(k+1) - v(k)) / dt``), i.e. the paper's ``a^{t}`` predicted from ``y^{t-1}``.
 3. :func:`split_envs` splits the *rollouts* (never time steps of one rollout) into train /
@@ -29,9 +29,9 @@ from torch import Tensor
 
 from ..backends.dispatch import run_backend
 from ..config import Config
-from ..controllers import Controller
-from ..simulator import PlatoonState
-from ..view import KIND_CAV, CAVView, Layout, make_view
+from ..loop.controllers import Controller
+from ..loop.view import KIND_CAV, CAVView, Layout, make_view
+from ..platoon.simulator import PlatoonState
 from .config import ConformalConfig
 
 FEATURES = ("s", "v", "v_prev", "a_last")  # observation y of a CAV; an HDV's is the first three
@@ -124,7 +124,7 @@ class RolloutData:
 
     def flat_view(self, layout: Layout, envs: Tensor) -> CAVView:
         """The CAV views of every ``(step, env)`` of ``envs`` as one batch of ``T * len(envs)``
-        rows (time-major), through :func:`safeplatoon.view.make_view` like a live run."""
+        rows (time-major), through :func:`safeplatoon.loop.view.make_view` like a live run."""
         n = self.s.shape[-1]
         st = PlatoonState(
             self.s[:, envs].reshape(-1, n),

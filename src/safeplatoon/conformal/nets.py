@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..progress import progress_bar
+from ..runtime.progress import progress_bar
 
 ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu, "silu": nn.functional.silu}
 STD_FLOOR = 1e-6  # [ours] normalisation never divides by a (near-)constant feature's std

@@ -1,6 +1,6 @@
 """The calibrated conformal acceleration predictor (paper Sec. III-C) and its checkpoint.
 
-:class:`ConformalPredictor` implements :class:`safeplatoon.prediction.AccelerationPredictor`:
+:class:`ConformalPredictor` implements :class:`safeplatoon.loop.prediction.AccelerationPredictor`:
 ``predict(view)`` returns ``a_hat (B, m, W)``, the predicted acceleration ``a_hat^{t|t-1} =
 xi_i(y_i^{t-1})`` of every window slot (the ego's own slot included, padded slots 0), and
 ``bound (B, m)``, the conformal threshold ``C`` of paper Eq. (prediction error regions) per CAV.
@@ -18,7 +18,7 @@ xi_i(y_i^{t-1})`` of every window slot (the ego's own slot included, padded slot
 
 Checkpoints are one ``torch.save`` file of plain tensors / dicts (``weights_only=True``), with
 deterministic bytes (serialised in memory under a fixed archive name,
-:func:`safeplatoon.io.save_torch_file`); a file holding a non-finite tensor is refused on load and
+:func:`safeplatoon.runtime.io.save_torch_file`); a file holding a non-finite tensor is refused on load and
 never written.
 """
 
@@ -33,9 +33,9 @@ import torch
 from torch import Tensor
 
 from ..config import ConfigError, PlatoonConfig
-from ..io import find_nonfinite, load_torch_file, save_torch_file
-from ..prediction import Prediction
-from ..view import CAVView, Layout
+from ..loop.prediction import Prediction
+from ..loop.view import CAVView, Layout
+from ..runtime.io import find_nonfinite, load_torch_file, save_torch_file
 from .data import CAV_INPUTS, HDV_INPUTS, VehicleSet
 from .nets import EnsembleMLP
 from .threshold import conformal_threshold, nonconformity_scores, threshold_at_levels
@@ -218,7 +218,7 @@ class ConformalPredictor:
 
     def save(self, path: str | Path) -> None:
         """Write the checkpoint atomically with deterministic bytes
-        (:func:`safeplatoon.io.save_torch_file`; refuses non-finite tensors)."""
+        (:func:`safeplatoon.runtime.io.save_torch_file`; refuses non-finite tensors)."""
         save_torch_file(path, self.to_checkpoint())
 
     @classmethod
@@ -312,7 +312,7 @@ def load_predictor(
     aci_max_bound: float | None = None,
 ) -> ConformalPredictor:
     """Load a checkpoint written by :meth:`ConformalPredictor.save` (``weights_only=True``); a
-    missing, unreadable or non-finite file is refused (:func:`safeplatoon.io.load_torch_file`)."""
+    missing, unreadable or non-finite file is refused (:func:`safeplatoon.runtime.io.load_torch_file`)."""
     p = Path(path)
     ck = load_torch_file(p, field="predictor")
     return ConformalPredictor.from_checkpoint(

@@ -16,8 +16,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..loop.view import Layout
 from ..safety.cbf import e_con
-from ..view import Layout
 
 __all__ = ["conformal_index", "conformal_threshold", "e_con", "nonconformity_scores", "score_mask",
            "threshold_at_levels", "window_gather"]

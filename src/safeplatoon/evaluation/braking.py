@@ -27,11 +27,11 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ScenarioConfig
-from ..controllers import Controller
+from ..loop.controllers import Controller
+from ..loop.view import CAVView
 from ..methods import BARRIER_VARIANTS
-from ..progress import Laps
+from ..runtime.progress import Laps
 from ..safety.barriers import braking_h, braking_spacing
-from ..view import CAVView
 from .case_studies import CaseMetrics, plot_case, run_case, sine_table
 from .experiment import ControllerRun, EpisodeSet, run_experiment
 from .regions import DEFAULT_RANGES, safety_regions

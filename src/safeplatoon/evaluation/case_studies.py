@@ -12,17 +12,17 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..controllers import Controller
-from ..metrics import cbf_h
+from ..loop.controllers import Controller
+from ..loop.metrics import cbf_h
+from ..loop.rollout import Trajectory, join_trajectories
 from ..plotting import animate_trajectory, draw_focus, draw_positions, vehicle_kinds
-from ..rollout import Trajectory, join_trajectories
 from .experiment import ControllerRun, EpisodeSet, run_experiment
 
 
 @dataclass(frozen=True)
 class CaseMetrics:
     """Metrics of one controller in one case study (safety metrics over the vehicles at or behind
-    the first CAV, :class:`~safeplatoon.metrics.MetricsAccumulator`), its focus vehicle's minima
+    the first CAV, :class:`~safeplatoon.loop.metrics.MetricsAccumulator`), its focus vehicle's minima
     and the controller's statistics. :meth:`to_json` is its record in ``cases.json``."""
 
     collision: bool

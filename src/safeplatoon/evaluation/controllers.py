@@ -6,9 +6,9 @@ from __future__ import annotations
 from typing import Any
 
 from ..config import Config, ConfigError
-from ..controllers import CarFollowingController, Controller, LinearController
-from ..io import load_torch_file
+from ..loop.controllers import CarFollowingController, Controller, LinearController
 from ..methods import get_method, with_barrier
+from ..runtime.io import load_torch_file
 
 
 def check_checkpoint(path: str | None) -> dict[str, Any] | None:

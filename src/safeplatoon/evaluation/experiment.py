@@ -14,7 +14,7 @@ Pairing (the same episode ``i`` for every controller):
   the tiled training noise); ``from_simulator``: the run draws it from the simulator's generator
   over the whole batch (the same law for every controller, not the same realisations);
 - ``replicas``: the simulator draws the drivers, HDV noise and V2V imperfections for one block and
-  repeats them (:class:`~safeplatoon.simulator.PlatoonSimulator`). A backend that cannot (SUMO)
+  repeats them (:class:`~safeplatoon.platoon.simulator.PlatoonSimulator`). A backend that cannot (SUMO)
   runs each controller alone on the ``N`` episodes from the same seed instead: its episode ``i``
   depends only on ``(cfg, seed, i)`` (:mod:`safeplatoon.backends.sumo`), so it again meets the same
   drivers and disturbance under every controller.
@@ -45,15 +45,15 @@ from torch import Tensor
 
 from ..backends.dispatch import Backend, backend_of
 from ..config import Config, ConfigError, ScenarioConfig
-from ..controllers import Controller
-from ..drivers import DriversConfig, V2VConfig
-from ..rollout import Trajectory
-from ..scenarios import Scenario, make_scenario
-from ..simulator import PlatoonState
-from ..view import CAVView, Layout
+from ..config.drivers import DriversConfig, V2VConfig
+from ..loop.controllers import Controller
+from ..loop.rollout import Trajectory
+from ..loop.view import CAVView, Layout
+from ..platoon.scenarios import Scenario, make_scenario
+from ..platoon.simulator import PlatoonState
 from .stacked import StackedController
 
-# the per-episode overrides make_scenario takes (safeplatoon.scenarios.make_scenario)
+# the per-episode overrides make_scenario takes (safeplatoon.platoon.scenarios.make_scenario)
 EPISODE_PARAMS: tuple[str, ...] = ("magnitude", "duration", "start")
 
 ScenarioBuilder = Callable[[Config, int], Scenario]
@@ -146,7 +146,7 @@ ProbeFactory = Callable[[Controller, Layout], Probe | None]
 
 @dataclass(frozen=True, eq=False)
 class ControllerRun:
-    """One controller's episodes: ``metrics`` (:class:`~safeplatoon.metrics.MetricsAccumulator`,
+    """One controller's episodes: ``metrics`` (:class:`~safeplatoon.loop.metrics.MetricsAccumulator`,
     each ``(N,)``), the controller's counters ``stats`` (float64 ``(N,)``), the recorded
     ``trajectory`` (``(T, N, ...)``, when recorded) and its ``probe`` (when one was attached)."""
 

@@ -13,7 +13,7 @@ from ..config import Config
 from ..conformal import collect_rollouts, coverage_report, load_predictor
 from ..conformal.calibrate import plot_conformal
 from ..conformal.predictor import default_predictor_path
-from ..controllers import CarFollowingController
+from ..loop.controllers import CarFollowingController
 from ..marl.logs import plot_training_curves, read_log_csv
 
 

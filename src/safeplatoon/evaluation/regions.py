@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError
-from ..controllers import Controller
+from ..loop.controllers import Controller
 from ..plotting import SafeSet, draw_regions
 from .experiment import EpisodeSet, run_experiment
 

@@ -22,10 +22,10 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ScenarioConfig
-from ..controllers import Controller
-from ..scenarios import HeadCommand, Scenario
-from ..seeding import torch_generator
-from ..simulator import DTYPES
+from ..loop.controllers import Controller
+from ..platoon.scenarios import HeadCommand, Scenario
+from ..platoon.simulator import DTYPES
+from ..runtime.seeding import torch_generator
 from .experiment import ControllerRun, EpisodeSet, run_experiment
 
 UNSEEN_SEEDS: tuple[int, ...] = tuple(range(1001, 1011))  # [policies README] test seeds

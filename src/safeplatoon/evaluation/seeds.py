@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from ..config import Config
-from ..controllers import Controller
+from ..loop.controllers import Controller
 from ..methods import REGISTRY
 from .case_studies import CaseMetrics, run_case, sine_table
 from .claims import Evidence, evaluate_claims

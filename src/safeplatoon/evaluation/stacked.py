@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..controllers import Controller
-from ..view import CAVView
+from ..loop.controllers import Controller
+from ..loop.view import CAVView
 
 
 class StackedController:

@@ -27,7 +27,7 @@ from collections.abc import Mapping
 
 from ..config import Config, ConfigError
 from ..conformal.coverage import coverage_probe
-from ..controllers import Controller
+from ..loop.controllers import Controller
 from .experiment import run_experiment
 from .stress_draws import check_stress, draw_episodes, stress_episodes
 from .stress_results import StressResult, StressRun

@@ -17,8 +17,8 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError, StressConfig
-from ..population import derive_seed
-from ..scenarios import HeadCommand, Scenario
+from ..platoon.population import derive_seed
+from ..platoon.scenarios import HeadCommand, Scenario
 from .experiment import EpisodeSet
 
 KIND_BRAKE, KIND_ACCEL = 0, 1
@@ -104,7 +104,7 @@ def draw_episodes(cfg: Config, N: int, seed: int) -> StressDraws:
 
 
 class StressScenario(Scenario):
-    """Per-environment scenario 1 or 2 (:class:`~safeplatoon.scenarios.Scenario` with the kind
+    """Per-environment scenario 1 or 2 (:class:`~safeplatoon.platoon.scenarios.Scenario` with the kind
     and the disturbed vehicle per environment).
 
     ``kind == brake``: vehicle 0 brakes through :meth:`head`, a follower through

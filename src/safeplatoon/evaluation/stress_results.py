@@ -24,7 +24,7 @@ from torch import Tensor
 
 from ..config import StressConfig
 from ..conformal.coverage import CoverageProbe
-from ..population import derive_seed
+from ..platoon.population import derive_seed
 from .claims import H_TOL
 from .experiment import ControllerRun
 from .statistics import bootstrap_ci, wilson_interval

@@ -4,7 +4,7 @@ of the benchmark methods with the HDVs driven by Eclipse SUMO, beside the native
 Driver settings (:data:`SETTINGS`), every one with the same controllers, disturbances and steps:
 
 - ``sumo-idm``: SUMO's IDM (``sumo.hdv_model: idm``; the IDM fields of each HDV, mapping in
-  :mod:`safeplatoon.backends.sumo_config`);
+  :mod:`safeplatoon.config.sumo`);
 - ``sumo-krauss``: SUMO's Krauss at its default driver imperfection ``sigma = 0.5`` (random,
   seeded per episode: :func:`safeplatoon.backends.sumo.sumo_seed`);
 - ``native-idm``: the native simulator with the same IDM drivers, semi-implicit (SUMO's update):
@@ -36,9 +36,9 @@ import torch
 from ..backends.dispatch import with_backend
 from ..backends.sumo import SumoUnavailable, import_libsumo
 from ..config import Config
-from ..controllers import Controller
-from ..distributed import ray_session
+from ..loop.controllers import Controller
 from ..methods import BENCHMARK, REGISTRY
+from ..runtime.distributed import ray_session
 from .case_studies import CaseMetrics, run_case
 from .claims import DriverEvidence
 from .controllers import make_controller

@@ -16,7 +16,7 @@ Resuming (:func:`plan_cells`): a run folder with ``complete.json`` is finished a
 again; one with ``checkpoint.pt`` but no marker was interrupted and resumes from the checkpoint
 (bitwise where an uninterrupted run ends); anything else starts from scratch. A folder whose
 checkpoint was written with other settings is refused before Ray starts, and so is one whose lock
-another writer holds (:func:`safeplatoon.io.folder_lock`, which :func:`train` holds in each task).
+another writer holds (:func:`safeplatoon.runtime.io.folder_lock`, which :func:`train` holds in each task).
 At most :data:`MAX_SWEEP_RUNS` runs per sweep; :func:`estimate_seconds` is the CPU time printed
 before Ray starts.
 
@@ -50,15 +50,15 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, ConfigError, build_config, resolve_config, split_list
-from ..distributed import map_tasks, ray_session
-from ..io import check_output_folder, check_unlocked, write_json, write_with
+from ..config.train_mix import TRAIN_MIXES
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import RUN_COMPLETE, train
 from ..marl.policy import PolicyController, load_policy
 from ..methods import TRAINABLE, get_method
-from ..population import check_config
+from ..platoon.population import check_config
 from ..presets import with_drivers
-from ..train_mix import TRAIN_MIXES
+from ..runtime.distributed import map_tasks, ray_session
+from ..runtime.io import check_output_folder, check_unlocked, write_json, write_with
 from .robustness import sine_grid, summarise, unseen_training
 from .statistics import t_interval
 
@@ -149,7 +149,7 @@ def run_config(
     """The config of one training run, the one place ``safeplatoon train --method method --seed
     seed --episodes --envs --drivers --config`` and every run of ``safeplatoon sweep`` (which adds
     ``--train-mix``) build it: the file and flags (checked across sections,
-    :func:`~safeplatoon.population.check_config`), the driver population (with its shipped
+    :func:`~safeplatoon.platoon.population.check_config`), the driver population (with its shipped
     predictor for M3-M5, :func:`~safeplatoon.presets.with_drivers`), then the method's barrier and
     training mix (:meth:`~safeplatoon.methods.Method.training_config`)."""
     if train_mix is not None and train_mix not in TRAIN_MIXES:

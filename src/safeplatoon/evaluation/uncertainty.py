@@ -26,9 +26,9 @@ import torch
 from ..config import Config, StressConfig
 from ..conformal import ConformalPredictor, load_predictor
 from ..conformal.coverage import CoverageProbe, conformal_predictor_of
-from ..controllers import Controller
+from ..loop.controllers import Controller
+from ..loop.view import Layout
 from ..presets import with_drivers
-from ..view import Layout
 from .controllers import make_controller
 from .experiment import EpisodeSet, run_experiment
 from .statistics import mcnemar_p

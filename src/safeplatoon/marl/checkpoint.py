@@ -13,7 +13,7 @@ holding a NaN or an infinity in any tensor is refused on load, and never written
 
 Bytes are deterministic: the data holds no wall-clock value (the update timings live in
 ``log.csv`` only) and it is serialised in memory under a fixed archive name
-(:func:`safeplatoon.io.save_torch_file`), so the same seed, settings and code give byte-identical
+(:func:`safeplatoon.runtime.io.save_torch_file`), so the same seed, settings and code give byte-identical
 ``checkpoint.pt`` and ``policy.pt``.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError
-from ..io import find_nonfinite, load_torch_file, save_torch_file
+from ..runtime.io import find_nonfinite, load_torch_file, save_torch_file
 
 FORMAT = "safeplatoon.mappo/1"
 _REQUIRED = {
@@ -37,7 +37,7 @@ _POLICY_KEYS = ("method", "seed", "config", "mappo", "predictor", "dims", "actor
 
 def save_checkpoint(path: str | Path, state: dict[str, Any], kind: str) -> None:
     """Write ``state`` tagged with the format and ``kind`` atomically, with deterministic bytes
-    (:func:`safeplatoon.io.save_torch_file`). A state holding a non-finite tensor is refused
+    (:func:`safeplatoon.runtime.io.save_torch_file`). A state holding a non-finite tensor is refused
     (ValueError naming the tensor) and nothing is written."""
     data = {"format": FORMAT, "kind": kind, **state}
     save_torch_file(path, data)

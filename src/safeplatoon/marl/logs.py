@@ -8,9 +8,9 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from ..io import atomic_open
 from ..methods import BENCHMARK, REGISTRY
 from ..plotting import draw_training_curves
+from ..runtime.io import atomic_open
 from .policy import shipped_log_path
 
 

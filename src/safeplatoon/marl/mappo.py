@@ -1,7 +1,7 @@
 """MAPPO for mixed-autonomy platoons with the differentiable CBF safety layer in the loop.
 
 One file, top to bottom, CleanRL style: :class:`MAPPOTrainer` collects a batch from the batched
-:class:`~safeplatoon.env.PlatoonVecEnv` (paper Sec. III-A, Dec-POMDP) and runs PPO epochs on it
+:class:`~safeplatoon.rl.env.PlatoonVecEnv` (paper Sec. III-A, Dec-POMDP) and runs PPO epochs on it
 (paper Eqs. (critic loss), (L^clip)); :func:`train` drives it, logs and checkpoints.
 
 Actor, critic (CTDE, paper Sec. II-A): one actor shared by the CAVs on their local observations
@@ -32,7 +32,7 @@ collision terminates without bootstrap; verified against the env's auto-reset in
 
 Reproducibility: the environment's generator (simulator and head disturbance) is seeded with
 ``seed``, network initialisation with ``seed + 1``, action sampling and minibatch shuffling
-with ``seed + 2`` (:func:`safeplatoon.seeding.stream_seed`); torch runs with ``threads`` threads
+with ``seed + 2`` (:func:`safeplatoon.runtime.seeding.stream_seed`); torch runs with ``threads`` threads
 and deterministic algorithms. A checkpoint holds every piece of state, so a resumed run ends
 bitwise where an uninterrupted one ends; it holds no wall-clock value (the timing columns
 :data:`TIMING_COLUMNS` are in ``log.csv`` only), so the same seed, settings and code give
@@ -48,7 +48,7 @@ first update, every ``checkpoint_every`` updates and after the last, then ``poli
 last of all, the completion marker :data:`RUN_COMPLETE`. A folder without the marker holds an
 interrupted run: resumable from ``checkpoint.pt`` if there is one, otherwise started again from
 scratch. One writer at a time: :func:`train` holds the folder's lock
-(:func:`safeplatoon.io.folder_lock`, released by the kernel when the writer ends, SIGKILL included).
+(:func:`safeplatoon.runtime.io.folder_lock`, released by the kernel when the writer ends, SIGKILL included).
 """
 
 from __future__ import annotations
@@ -68,14 +68,14 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError
-from ..env import PlatoonVecEnv
-from ..io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
-from ..prediction import Prediction
-from ..progress import progress_bar
-from ..seeding import torch_generator
-from ..simulator import PlatoonState
-from ..threads import limited
-from ..view import CAVView
+from ..loop.prediction import Prediction
+from ..loop.view import CAVView
+from ..platoon.simulator import PlatoonState
+from ..rl.env import PlatoonVecEnv
+from ..runtime.io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
+from ..runtime.progress import progress_bar
+from ..runtime.seeding import torch_generator
+from ..runtime.threads import limited
 from .buffer import Minibatch, PPOBatch, Rollout, compute_gae
 from .checkpoint import export_policy, load_checkpoint, save_checkpoint
 from .config import MAPPOConfig
@@ -94,7 +94,7 @@ LOG_COLUMNS: tuple[str, ...] = (
 )
 # Wall-clock columns: in log.csv, never in a checkpoint (the checkpoint bytes stay deterministic).
 TIMING_COLUMNS: tuple[str, ...] = ("env_steps_per_s", "wall_s")
-# RUN_COMPLETE (safeplatoon.io): written last into a run folder by :func:`train`: the run finished.
+# RUN_COMPLETE (safeplatoon.runtime.io): written last into a run folder by :func:`train`: the run finished.
 RUN_FORMAT = "safeplatoon.run/1"
 # What a run writes into its folder besides checkpoint.pt and the marker.
 _RUN_LEFTOVERS = ("log.csv", "tb", "policy.pt")
@@ -533,7 +533,7 @@ def prepare_run_dir(out: str | Path, resume: bool) -> RunPlan:
     ========================================  ====================  =================================
 
     Refusals are one :class:`~safeplatoon.config.ConfigError` line naming ``out`` (also an empty
-    path, a file, an unwritable place: :func:`safeplatoon.io.check_output_folder`). The caller still
+    path, a file, an unwritable place: :func:`safeplatoon.runtime.io.check_output_folder`). The caller still
     checks that a resumed run's settings match its checkpoint.
     """
     p = check_output_folder(out)
@@ -604,13 +604,13 @@ def train(
     the first update, every ``checkpoint_every`` updates and after the last; then ``policy.pt``
     (weights, normalisers, gains and metadata only) and last the marker :data:`RUN_COMPLETE`
     (method, seed, updates and the sha256 of both files). Each file is written atomically. The
-    run folder's lock (:func:`safeplatoon.io.folder_lock`) is held from before the first write to
+    run folder's lock (:func:`safeplatoon.runtime.io.folder_lock`) is held from before the first write to
     the end: a second writer on the same folder is refused with one line, not let in.
     ``resume=False`` first removes an earlier attempt's run files (:func:`prepare_run_dir` decides
     whether that is allowed). A non-finite action, loss, gradient or parameter raises
     :class:`TrainingDivergedError` naming what diverged and the last good checkpoint kept; nothing
     non-finite is ever written. Returns the path of ``policy.pt``. ``progress``: a bar over the
-    updates where :func:`~safeplatoon.progress.progress_enabled` allows one (``False``: never).
+    updates where :func:`~safeplatoon.runtime.progress.progress_enabled` allows one (``False``: never).
     """
 
     out = Path(out)

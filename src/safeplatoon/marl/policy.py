@@ -1,4 +1,4 @@
-"""A trained MAPPO policy as a :class:`~safeplatoon.controllers.Controller` (benchmarks M2-M5).
+"""A trained MAPPO policy as a :class:`~safeplatoon.loop.controllers.Controller` (benchmarks M2-M5).
 
 It acts with the deterministic mean through its own safety layer (SPEC.md section 7:
 evaluation uses the deterministic mean), ``u = layer(actor(norm(obs)), view, pred).u``, and
@@ -16,9 +16,9 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError, PlatoonConfig
-from ..env import observation
+from ..loop.view import CAVView, Layout
 from ..methods import LEARNED, get_method
-from ..view import CAVView, Layout
+from ..rl.env import observation
 from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
 from .networks import Actor

@@ -17,7 +17,7 @@ the commands pick the method from the ``--cav-barrier`` flag (:func:`safeplatoon
 Predictions come from the shipped conformal predictor (:func:`safeplatoon.conformal.
 load_default_predictor`) when it exists; M3/M4 use its point predictions with the bound zeroed,
 M5 its bound as well. Without the shipped predictor M2-M4 fall back to
-:class:`~safeplatoon.prediction.LastAccelerationPredictor`; M5 refuses (it needs the bound).
+:class:`~safeplatoon.loop.prediction.LastAccelerationPredictor`; M5 refuses (it needs the bound).
 What was used is recorded in :attr:`SafetyHead.predictor_info` and in every checkpoint.
 """
 
@@ -33,10 +33,10 @@ from torch import Tensor, nn
 
 from ..config import Config, ConfigError
 from ..conformal import default_predictor_path, load_default_predictor, load_predictor
+from ..loop.prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
+from ..loop.view import CAVView
 from ..methods import get_method
-from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
 from ..safety import CBFLayer
-from ..view import CAVView
 
 
 @dataclass

@@ -1,5 +1,5 @@
 """The report's files: JSON values (the raw numbers live here, never in ``report.md``) and CSV
-tables, each written atomically into the staging folder (:mod:`safeplatoon.io`)."""
+tables, each written atomically into the staging folder (:mod:`safeplatoon.runtime.io`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TypeAlias
 
-from ..io import atomic_open, write_json
+from ..runtime.io import atomic_open, write_json
 
 # a value of a JSON file as the sections hand it over (``write_json`` cleans tuples and NaN)
 JSON: TypeAlias = "bool | int | float | str | Sequence[JSON] | Mapping[str, JSON] | None"

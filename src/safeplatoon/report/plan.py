@@ -9,9 +9,9 @@ from pathlib import Path
 import torch
 
 from ..config import Config, build_config
-from ..controllers import Controller
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.regions import DEFAULT_RANGES
+from ..loop.controllers import Controller
 from ..marl.policy import shipped_log_path
 from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from ..io import atomic_open
+from ..runtime.io import atomic_open
 from . import fmt
 from .files import write_json
 from .plan import Plan

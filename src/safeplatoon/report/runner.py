@@ -3,7 +3,7 @@
 A :class:`Job` is a module-level function of the plan (and its own arguments) that returns a
 typed result; no job reads another's result, so they run in any order and on any worker.
 :func:`run_local` runs a list of calls one after the other in this process (``workers = 1``) or
-as Ray tasks over ``workers`` local processes (:func:`safeplatoon.distributed.map_tasks`, in the
+as Ray tasks over ``workers`` local processes (:func:`safeplatoon.runtime.distributed.map_tasks`, in the
 order given: the caller sorts them longest first). Either way the results are the same and come
 back in order; a call's own error is raised as itself, not in Ray's wrapper.
 """
@@ -16,8 +16,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
-from ..distributed import TaskError, map_tasks, ray_session  # Ray itself loads only when a session starts
-from ..progress import progress_bar
+from ..runtime.distributed import (  # Ray itself loads only when a session starts
+    TaskError,
+    map_tasks,
+    ray_session,
+)
+from ..runtime.progress import progress_bar
 
 P = TypeVar("P")
 

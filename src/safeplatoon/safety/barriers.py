@@ -8,7 +8,7 @@ Both return one CAV constraint row in the layer's form (paper Eq. cbf_CAV, SPEC.
 as ``(h, Lf, Lg)``: :func:`paper_cav_row` and :func:`braking_cav_row` share one signature,
 :data:`CAV_ROWS` maps the name (``"paper"``, ``"braking"``) to the function.
 
-Dynamics (:mod:`safeplatoon.simulator`, forward Euler with clip and velocity floor), for the ego
+Dynamics (:mod:`safeplatoon.platoon.simulator`, forward Euler with clip and velocity floor), for the ego
 CAV (spacing ``s``, velocity ``v``, command ``u``) behind the vehicle ahead (velocity ``v_l``,
 acceleration ``a_l``)::
 

@@ -24,7 +24,7 @@ engine.
 Formulas (``tau`` time headway, ``k_i`` the gain of ``S_i``, ``s = +1`` [SPEC correction]):
 
 * candidate (paper Sec. III-B): :math:`h_i = s_i - \tau v_i` -- :func:`h`
-  (:func:`safeplatoon.metrics.cbf_h`, in the core so that metrics use it too);
+  (:func:`safeplatoon.loop.metrics.cbf_h`, in the core so that metrics use it too);
 * CAV ``j`` (paper Eq. cbf_CAV_expand with the SPEC correction ``gamma (s_j - tau v_j)``):
   :math:`L_f h_j = v_{j-1} - v_j` (:func:`lf_h`), :math:`L_g h_j = -\tau` (:func:`lg_cav`); the
   row :math:`L_f h_j + L_g h_j u_j + \gamma_j h_j \ge 0` comes from a pluggable
@@ -60,7 +60,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..metrics import cbf_h as h
+from ..loop.metrics import cbf_h as h
 
 _X = TypeVar("_X", Tensor, np.ndarray, float)
 

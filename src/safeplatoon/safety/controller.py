@@ -6,9 +6,9 @@ import torch
 from torch import Tensor
 
 from ..config import Config
-from ..controllers import Controller
-from ..prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
-from ..view import KIND_CAV, CAVView, Layout
+from ..loop.controllers import Controller
+from ..loop.prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
+from ..loop.view import KIND_CAV, CAVView, Layout
 from .config import SafetyConfig
 from .layer import CBFLayer, SafetyOutput
 
@@ -25,7 +25,7 @@ def share_nominal_actions(pred: Prediction, u_nom: Tensor, layout: Layout) -> Pr
 
 
 class SafeController:
-    """``u = u_nom + u_safe``: a nominal :class:`~safeplatoon.controllers.Controller` corrected by
+    """``u = u_nom + u_safe``: a nominal :class:`~safeplatoon.loop.controllers.Controller` corrected by
     a :class:`CBFLayer`, with a predictor (default :class:`LastAccelerationPredictor`).
 
     :meth:`stats` gives per-environment counters since :meth:`reset`: ``relaxed_steps`` (steps where

@@ -21,7 +21,7 @@ solver's answer for that case (``-0.0``).
 
 numba keys a cached kernel on its own source file and code, not on the functions it inlines, so
 :func:`cav_terms` and :func:`hdv_rows` close over :data:`MATHS_STAMP` (a hash of the sources of
-:mod:`.cbf` and :mod:`safeplatoon.metrics`), which numba does key on: editing the maths recompiles
+:mod:`.cbf` and :mod:`safeplatoon.loop.metrics`), which numba does key on: editing the maths recompiles
 them instead of running a stale cache.
 """
 
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from .. import metrics
+from ..loop import metrics
 from . import cbf
 
 _JIT = {"cache": True, "error_model": "numpy"}

@@ -50,9 +50,9 @@ import torch
 from torch import Tensor, nn
 
 from ..config import PlatoonConfig
-from ..prediction import Prediction
+from ..loop.prediction import Prediction
+from ..loop.view import CAVView, Layout
 from ..qp import STATUS_OPTIMAL, solve_qp
-from ..view import CAVView, Layout
 from . import cbf, fused
 from .barriers import BrakingBarrier
 from .cbf import CAVBarrier, CAVRows, PaperBarrier, e_con

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from ..config import ConfigError
-from ..view import KIND_CAV, KIND_HDV, Layout
+from ..loop.view import KIND_CAV, KIND_HDV, Layout
 from . import cbf
 
 

@@ -21,7 +21,7 @@ from ...evaluation.claims import PAPER_CLAIMS, PAPER_REGION_RATIO, PAPER_TABLE, 
 from ...evaluation.figures import conformal_figure, training_figure, training_summary
 from ...evaluation.regions import Region, plot_regions, safety_regions
 from ...methods import REGISTRY
-from ...progress import Laps
+from ...runtime.progress import Laps
 from .. import fmt
 from ..files import JSON, write_csv
 from ..plan import METHODS, Plan

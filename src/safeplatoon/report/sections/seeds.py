@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ...config import Config
-from ...controllers import Controller
 from ...evaluation.case_studies import CaseMetrics, plot_case, run_case, sine_table
 from ...evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE
 from ...evaluation.regions import plot_regions, safety_regions
@@ -26,6 +25,7 @@ from ...evaluation.seeds import (
     seed_statistics,
     shipped_seeds,
 )
+from ...loop.controllers import Controller
 from ...marl.policy import shipped_policy_path
 from ...methods import LINEAR, LINEAR_VARIANTS, REGISTRY
 from .. import fmt

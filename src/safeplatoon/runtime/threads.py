@@ -85,7 +85,7 @@ def limited(threads: int) -> Iterator[None]:
 
 def set_solver_threads(n: int) -> None:
     """Threads of the QP solver's pool (numba's thread count) from now on: ``n``, within 1 and
-    numba's maximum (a Ray task's CPUs, :mod:`safeplatoon.distributed`). Results do not depend on it
+    numba's maximum (a Ray task's CPUs, :mod:`safeplatoon.runtime.distributed`). Results do not depend on it
     (each QP is solved on its own); only the time does."""
     import numba
 

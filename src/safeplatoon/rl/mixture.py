@@ -1,7 +1,7 @@
-"""The robust training mix (config section ``train_mix``, :mod:`safeplatoon.train_mix`): per-episode,
+"""The robust training mix (config section ``train_mix``, :mod:`safeplatoon.config.train_mix`): per-episode,
 per-environment draws of a disturbance component and of a driver population.
 
-:func:`build_training_mix` is the one hook: :class:`~safeplatoon.env.PlatoonVecEnv` calls it and
+:func:`build_training_mix` is the one hook: :class:`~safeplatoon.rl.env.PlatoonVecEnv` calls it and
 gets ``None`` for ``train_mix.name = paper`` (the environment is then exactly what it was), else a
 :class:`TrainingMix` whose :class:`PopulationMix` feeds the simulator's HDV parameters and whose
 :class:`MixtureScenario` drives the head vehicle and the HDV events.
@@ -16,7 +16,7 @@ Draws
   and the simulator's own generator (HDV noise, the paper component's per-step ``w_t``) is
   shared with nothing else of the mix.
 - A masked reset redraws the whole batch and keeps the rows of the environments that reset
-  (as :mod:`safeplatoon.population` does).
+  (as :mod:`safeplatoon.platoon.population` does).
 - Time inside an episode is counted from each environment's own reset (``k - k0_b``), because
   the RL environment's simulator keeps one step counter for all environments.
 """
@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import SCENARIO_DEFAULTS, Config, ConfigError, PlatoonConfig
-from .drivers import DriversConfig
-from .models import CarFollowingParams, build_params
-from .population import build_hdv_params, check_drivers, derive_seed
-from .scenarios import HeadCommand, Scenario
-from .train_mix import COMPONENTS, TrainMixConfig
+from ..config import SCENARIO_DEFAULTS, Config, ConfigError, PlatoonConfig
+from ..config.drivers import DriversConfig
+from ..config.train_mix import COMPONENTS, TrainMixConfig
+from ..platoon.models import CarFollowingParams, build_params
+from ..platoon.population import build_hdv_params, check_drivers, derive_seed
+from ..platoon.scenarios import HeadCommand, Scenario
 
 PAPER, BRAKE, SINE, HDV_ACCEL, CRUISE = range(len(COMPONENTS))
 # columns of the one uniform draw per episode
@@ -127,7 +127,7 @@ def check_train_mix(cfg: Config) -> None:
 class PopulationMix:
     """HDV parameters ``(B, n)`` for simulator draw ``j``: each environment's population is drawn
     from ``train_mix.population_weights`` (one ``torch.rand(B)``), its parameters as
-    :func:`~safeplatoon.population.build_hdv_params` gives them for that population."""
+    :func:`~safeplatoon.platoon.population.build_hdv_params` gives them for that population."""
 
     def __init__(self, tm: TrainMixConfig, drivers: DriversConfig, pc: PlatoonConfig, batch: int,
                  seed: int, dtype: torch.dtype) -> None:
@@ -283,7 +283,7 @@ class MixtureScenario(Scenario):
 
 @dataclass
 class TrainingMix:
-    """What :class:`~safeplatoon.env.PlatoonVecEnv` needs for a robust mix."""
+    """What :class:`~safeplatoon.rl.env.PlatoonVecEnv` needs for a robust mix."""
 
     cfg: Config
     batch: int

@@ -1,8 +1,8 @@
 """Controller interface, the car-following controller M1 (paper Sec. IV, benchmark M1) and the
 classical CTH-ACC baseline :class:`LinearController` (config section ``linear``,
-:mod:`safeplatoon.baselines`).
+:mod:`safeplatoon.config.linear`).
 
-A controller maps what the CAVs may see (:class:`~safeplatoon.view.CAVView`) to their commanded
+A controller maps what the CAVs may see (:class:`~safeplatoon.loop.view.CAVView`) to their commanded
 accelerations ``(B, m)``. It never reads the simulator or the HDV models. Controllers that
 intervene (safety layers) count what they did in :meth:`Controller.stats`.
 """
@@ -14,10 +14,10 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from .baselines import LinearConfig
-from .config import ConfigError, PlatoonConfig
-from .models import build_params, hdv_acceleration
-from .simulator import DTYPES
+from ..config import ConfigError, PlatoonConfig
+from ..config.linear import LinearConfig
+from ..platoon.models import build_params, hdv_acceleration
+from ..platoon.simulator import DTYPES
 from .view import CAVView
 
 
@@ -62,7 +62,7 @@ class CarFollowingController:
 
 class LinearController:
     """Classical baseline: constant-time-headway ACC feedback on each CAV's own ``(s, v, v_prev)``
-    (Milanés & Shladover 2014; gains, time headway and spacing rule in :mod:`safeplatoon.baselines`)::
+    (Milanés & Shladover 2014; gains, time headway and spacing rule in :mod:`safeplatoon.config.linear`)::
 
         u = clip( k_s (s - s_0 - T_h v) + k_v (v_prev - v), a_min, a_max ),
 

@@ -28,7 +28,7 @@ ours            SUMO                   note
 
 HDVs are driven by ``hdv_model`` whatever their model in ``platoon`` (SUMO has no FVD/OVM):
 an HDV takes the IDM fields of its own parameters, which for an FVD/OVM driver are the IDM
-defaults of :mod:`safeplatoon.models` (equilibrium ``s = 20`` m at ``v = 15`` m/s, the paper's
+defaults of :mod:`safeplatoon.platoon.models` (equilibrium ``s = 20`` m at ``v = 15`` m/s, the paper's
 ``s*, v*``). The head and the CAVs are of types ``length = vehicle_length``, ``minGap = 0``,
 ``accel = decel = apparentDecel = emergencyDecel = max(a_max, -a_min)``, ``maxSpeed`` = the
 lane's; they are commanded every step in speed mode 0 (see the backend).

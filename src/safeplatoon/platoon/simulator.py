@@ -32,12 +32,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import PlatoonConfig
-from .drivers import DriversConfig
+from ..config import PlatoonConfig
+from ..config.drivers import DriversConfig
+from ..runtime.seeding import torch_generator
 from .models import CarFollowingParams, equilibrium_spacing, hdv_acceleration
 from .population import build_hdv_params, select_rows
 from .scenarios import Scenario
-from .seeding import torch_generator
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -87,7 +87,7 @@ class PlatoonSimulator:
         self.drivers = drivers if drivers is not None and drivers.drawn else None
         self._draws = 0
         # hdv_source(j): the (B, n) parameters of draw j, instead of the driver population (the
-        # robust training mix, safeplatoon.mixture.PopulationMix); its `noisy` attribute says
+        # robust training mix, safeplatoon.rl.mixture.PopulationMix); its `noisy` attribute says
         # whether any draw may carry noise
         self._source = hdv_source
         if hdv_source is not None and replicas != 1:
@@ -124,7 +124,7 @@ class PlatoonSimulator:
 
     def _drawn_equilibrium_spacing(self, p: CarFollowingParams) -> Tensor:
         """``(B, n)``: each HDV at the equilibrium spacing of its drawn parameters at ``v*``,
-        CAVs at ``s*`` (see :mod:`safeplatoon.population`)."""
+        CAVs at ``s*`` (see :mod:`safeplatoon.platoon.population`)."""
         s_e = equilibrium_spacing(p, self.cfg.v_star).to(self.dtype)
         return torch.where(self.is_cav, torch.full_like(s_e, self.cfg.s_star), s_e)
 

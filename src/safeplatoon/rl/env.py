@@ -1,7 +1,7 @@
 """Batched multi-agent environment over the simulator (Dec-POMDP of paper Sec. III-A).
 
 :class:`PlatoonVecEnv` steps ``num_envs`` platoons at once; the agents are the CAVs. It is the
-fast path used for training; :mod:`safeplatoon.pettingzoo_env` wraps one platoon in the
+fast path used for training; :mod:`safeplatoon.rl.pettingzoo_env` wraps one platoon in the
 PettingZoo ``ParallelEnv`` API for other tools.
 
 Observation of CAV ``j`` [SPEC default, section 5]: for every slot of its communication window
@@ -11,12 +11,12 @@ velocity ``v_{j-1} - v*``, and a one-hot agent id. The centralised critic's stat
 
 Driver populations (``cfg.drivers``) are redrawn by the simulator at every episode reset; with
 ``cfg.v2v`` on, the actors' observations and the views (safety layer, predictors) come from the
-:class:`~safeplatoon.observation.ObservationFilter`'s observed state, reset with each episode,
+:class:`~safeplatoon.loop.observation.ObservationFilter`'s observed state, reset with each episode,
 while the reward, the collision check and the critic's state use the truth.
 
-Training mix (``cfg.train_mix``, :mod:`safeplatoon.train_mix`): ``paper`` (default) builds the
+Training mix (``cfg.train_mix``, :mod:`safeplatoon.config.train_mix`): ``paper`` (default) builds the
 scenario of ``cfg.scenario`` as before; ``robust`` (when no ``scenario`` is passed) builds a
-:class:`~safeplatoon.mixture.MixtureScenario` and feeds the simulator the mix's driver
+:class:`~safeplatoon.rl.mixture.MixtureScenario` and feeds the simulator the mix's driver
 populations; both are redrawn per environment at every episode reset
 (:meth:`Scenario.begin_episodes`, a no-op for the other scenarios).
 
@@ -33,13 +33,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import Config
-from .metrics import reward
+from ..config import Config
+from ..loop.metrics import reward
+from ..loop.observation import make_observation_filter
+from ..loop.view import CAVView, Layout, make_view
+from ..platoon.scenarios import Scenario, make_scenario
+from ..platoon.simulator import DTYPES, PlatoonSimulator, PlatoonState
 from .mixture import MixtureScenario, build_training_mix
-from .observation import make_observation_filter
-from .scenarios import Scenario, make_scenario
-from .simulator import DTYPES, PlatoonSimulator, PlatoonState
-from .view import CAVView, Layout, make_view
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """Config section ``train_mix``: which disturbances the RL environment trains on.
 
 Only the pydantic model lives here, so that :mod:`safeplatoon.config` can import it; the
-per-episode draws are in :mod:`safeplatoon.mixture` (:class:`~safeplatoon.mixture.MixtureScenario`,
-:class:`~safeplatoon.mixture.PopulationMix`), used by :class:`~safeplatoon.env.PlatoonVecEnv`.
+per-episode draws are in :mod:`safeplatoon.rl.mixture` (:class:`~safeplatoon.rl.mixture.MixtureScenario`,
+:class:`~safeplatoon.rl.mixture.PopulationMix`), used by :class:`~safeplatoon.rl.env.PlatoonVecEnv`.
 
 ``paper`` (default)  the paper's training disturbance (Sec. IV-A): ``v_0 = v* + w_t``,
                      ``w_t ~ N(0, scenario.head_noise_std^2)``. Nothing below is read, no random

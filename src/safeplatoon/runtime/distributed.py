@@ -14,19 +14,19 @@ starts, so importing this module costs nothing.
   Joining checks the address first (:func:`probe_address`: a TCP connection and the head's gRPC
   greeting within :data:`CONNECT_TIMEOUT_S`), since Ray itself retries a dead address without end.
 - :func:`map_tasks` runs ``fn(*args)`` for every ``args`` in a list, each as one Ray task, and
-  shows done / running / queued with an ETA (:func:`safeplatoon.progress.progress_bar`).
+  shows done / running / queued with an ETA (:func:`safeplatoon.runtime.progress.progress_bar`).
 
 Nothing outlives its driver (SIGKILL included). Every task's worker watches the driver (its PID and
 start time, :func:`_watch_driver`) and exits within :data:`DRIVER_POLL_S` of its death, so a killed
 ``sweep`` has no worker left writing into a run folder (each run folder also has one writer at a
-time, enforced by :func:`safeplatoon.io.folder_lock`). A local session also starts a reaper
+time, enforced by :func:`safeplatoon.runtime.io.folder_lock`). A local session also starts a reaper
 (:data:`_REAPER`, a stdlib-only process of its own) that SIGKILLs the Ray processes the driver
 started (GCS, raylet, the dashboard and runtime-env agents, workers) when the driver dies without
 ending the session; Ray's own agents otherwise outlive a killed driver by about a minute. The
 dashboard itself cannot be left out (``include_dashboard=False`` still starts its head process and
 both agents; they die with the rest).
 
-Every task first applies the package's thread settings in its worker (:mod:`safeplatoon.threads`:
+Every task first applies the package's thread settings in its worker (:mod:`safeplatoon.runtime.threads`:
 one torch intra-op thread unless ``SAFEPLATOON_TORCH_THREADS`` says otherwise, numba's workqueue
 layer, passive OpenMP waiting) and sizes the QP solver's pool to the task's CPUs
 (``num_cpus_per_task``, rounded down, at least 1) instead of the machine's cores, so that tasks
@@ -52,8 +52,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ..config import ConfigError
 from . import threads
-from .config import ConfigError
 from .progress import progress_bar
 
 R = TypeVar("R")

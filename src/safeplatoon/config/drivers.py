@@ -1,10 +1,10 @@
 """Config sections ``drivers`` (HDV driver populations) and ``v2v`` (what the CAVs observe).
 
 This module holds only the pydantic models, so that :mod:`safeplatoon.config` can import it.
-The code that uses them lives in :mod:`safeplatoon.population` (per-episode, per-vehicle HDV
-parameter draws; :func:`~safeplatoon.population.build_hdv_params`) and
-:mod:`safeplatoon.observation` (the batched V2V / sensing filter,
-:class:`~safeplatoon.observation.ObservationFilter`).
+The code that uses them lives in :mod:`safeplatoon.platoon.population` (per-episode, per-vehicle HDV
+parameter draws; :func:`~safeplatoon.platoon.population.build_hdv_params`) and
+:mod:`safeplatoon.loop.observation` (the batched V2V / sensing filter,
+:class:`~safeplatoon.loop.observation.ObservationFilter`).
 
 Populations (``drivers.population``)
 ------------------------------------
@@ -22,7 +22,7 @@ Populations (``drivers.population``)
                    ``noisy``, ``heterogeneous`` or ``mixed`` has seen (distribution-shift test).
 
 Drawn populations start every episode at the equilibrium of the drawn parameters at ``v*``
-(see :mod:`safeplatoon.population`). Ranges are ``[lo, hi]`` pairs; a draw is
+(see :mod:`safeplatoon.platoon.population`). Ranges are ``[lo, hi]`` pairs; a draw is
 ``lo + (hi - lo) U`` with ``U ~ U[0, 1)``; ``lo == hi`` fixes the value.
 """
 
@@ -42,7 +42,7 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
-# (lower limit, strict?) of every ranged parameter; "a_hi" etc. as in safeplatoon.models
+# (lower limit, strict?) of every ranged parameter; "a_hi" etc. as in safeplatoon.platoon.models
 _LIMITS: dict[str, tuple[float, bool]] = {
     "alpha": (0.0, True),
     "beta": (0.0, False),
@@ -182,7 +182,7 @@ class V2VConfig(_Section):
     built and every run is bit-for-bit as before. Applied per observed vehicle ``0..n`` (the
     packet of vehicle ``i``: ``s_i``, ``v_i`` and its last acceleration ``a_i``), in the order
     delay -> sensor noise (a velocity reading below 0 is read as 0) -> packet loss (see
-    :class:`safeplatoon.observation.ObservationFilter`)."""
+    :class:`safeplatoon.loop.observation.ObservationFilter`)."""
 
     delay_steps: int = Field(0, ge=0, le=50)  # [ours] observation delay k (steps of platoon.dt)
     loss_prob: float = Field(0.0, ge=0.0, lt=1.0)  # [ours] packet loss p per (env, vehicle, step)

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .config import ConfigError, PlatoonConfig, ScenarioConfig, scenario_value
+from ..config import ConfigError, PlatoonConfig, ScenarioConfig, scenario_value
 
 
 @dataclass
@@ -244,7 +244,7 @@ class Scenario:
     def begin_episodes(self, mask: Tensor | None, k: int) -> None:
         """New episodes start at simulator step ``k`` where ``mask (B,)`` is True (all if None):
         called by the RL environment at every reset. A no-op here (these scenarios draw nothing
-        per episode); :class:`~safeplatoon.mixture.MixtureScenario` redraws."""
+        per episode); :class:`~safeplatoon.rl.mixture.MixtureScenario` redraws."""
         return None
 
     # ------------------------------------------------------------------ followers

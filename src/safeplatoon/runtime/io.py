@@ -65,7 +65,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-from .config import ConfigError
+from ..config import ConfigError
 
 OUTPUT_MARKER = ".safeplatoon-output"  # written last into every published output folder
 _STAGING = "staging"
@@ -82,7 +82,7 @@ _SIBLING_TAIL = 1 + 7 + 1 + 8  # "-" pid (<= 7 digits) "-" token (8 hex digits)
 OUTPUT_PATH_RESERVE = 256
 _NAME_MAX_DEFAULT = 255  # where os.pathconf cannot tell (POSIX systems: ext4, xfs, tmpfs, ...)
 _PATH_MAX_DEFAULT = 4096  # Linux's PATH_MAX, with the terminating NUL
-_PACKAGE = Path(__file__).resolve().parent  # the installed package (its data/ holds shipped files)
+_PACKAGE = Path(__file__).resolve().parents[1]  # the installed package (its data/ holds shipped files)
 _umask_lock = threading.Lock()
 _active: set[str] = set()  # staging folders of this process that are in use
 

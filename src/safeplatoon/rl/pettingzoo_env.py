@@ -1,7 +1,7 @@
 """PettingZoo ``ParallelEnv`` over one platoon (agents = CAVs), for tools that expect that API.
 
-A thin wrapper over :class:`~safeplatoon.env.PlatoonVecEnv` with one environment; the batched
-env stays the fast path. Observations are float32 vectors (see :mod:`safeplatoon.env`), actions
+A thin wrapper over :class:`~safeplatoon.rl.env.PlatoonVecEnv` with one environment; the batched
+env stays the fast path. Observations are float32 vectors (see :mod:`safeplatoon.rl.env`), actions
 are one acceleration per CAV in ``[a_min, a_max]``; the reward of every agent is the team reward
 of paper Eq. (global reward); ``state()`` is the centralised critic's state.
 """
@@ -15,7 +15,7 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .config import Config
+from ..config import Config
 from .env import PlatoonVecEnv
 
 

@@ -16,7 +16,7 @@ from typing import IO
 
 from tqdm import tqdm
 
-from .config import ConfigError
+from ..config import ConfigError
 
 ENV = "SAFEPLATOON_PROGRESS"
 

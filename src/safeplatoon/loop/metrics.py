@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .config import PlatoonConfig, RewardConfig
-from .simulator import PlatoonState
+from ..config import PlatoonConfig, RewardConfig
+from ..platoon.simulator import PlatoonState
 
 _X = TypeVar("_X", Tensor, np.ndarray, float)
 

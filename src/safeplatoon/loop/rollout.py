@@ -6,8 +6,8 @@ used by ``simulate``, the safety regions and the evaluation) and the SUMO backen
 step through it; everything inside a step is batched over environments and vehicles.
 
 :func:`run` builds the simulator with ``cfg.drivers`` (driver population, drawn afresh for the
-run by the simulator's reset; :mod:`safeplatoon.population`) and, when ``cfg.v2v`` is on, puts an
-:class:`~safeplatoon.observation.ObservationFilter` between the true state and the CAVs' view;
+run by the simulator's reset; :mod:`safeplatoon.platoon.population`) and, when ``cfg.v2v`` is on, puts an
+:class:`~safeplatoon.loop.observation.ObservationFilter` between the true state and the CAVs' view;
 its counters then join the metrics (``v2v_delayed_steps``, ``v2v_dropped``, ``v2v_noisy``,
 ``v2v_clamped``: only present when the filter is, so that default runs report exactly the same
 keys as before).
@@ -22,13 +22,13 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor
 
-from .config import Config
+from ..config import Config
+from ..platoon.scenarios import Scenario, make_scenario
+from ..platoon.simulator import PlatoonSimulator, PlatoonState
+from ..runtime.progress import progress_bar
 from .controllers import Controller
 from .metrics import MetricsAccumulator, reward
 from .observation import ObservationFilter, make_observation_filter
-from .progress import progress_bar
-from .scenarios import Scenario, make_scenario
-from .simulator import PlatoonSimulator, PlatoonState
 from .view import Layout, make_view
 
 
@@ -90,7 +90,7 @@ class RunResult:
 
 
 class Stepper(Protocol):
-    """What :func:`closed_loop` steps: the native :class:`~safeplatoon.simulator.PlatoonSimulator`
+    """What :func:`closed_loop` steps: the native :class:`~safeplatoon.platoon.simulator.PlatoonSimulator`
     or one SUMO simulation (:class:`safeplatoon.backends.sumo.SumoPlatoon`)."""
 
     @property
@@ -202,10 +202,10 @@ def run(
 ) -> RunResult:
     """Simulate ``batch_size`` platoons for ``steps`` steps (default ``platoon.steps``).
 
-    ``progress``: label of a bar over the steps (:func:`~safeplatoon.progress.progress_bar`: shown
+    ``progress``: label of a bar over the steps (:func:`~safeplatoon.runtime.progress.progress_bar`: shown
     on a terminal only, removed when done); ``None`` (default): no bar, no per-step cost.
     ``replicas``: the batch is that many copies of ``batch_size / replicas`` episodes with the same
-    drawn drivers, HDV noise and V2V draws (:class:`~safeplatoon.simulator.PlatoonSimulator`);
+    drawn drivers, HDV noise and V2V draws (:class:`~safeplatoon.platoon.simulator.PlatoonSimulator`);
     the scenario's own draws are not repeated. ``observer``: called with the true state after
     every step (e.g. to score predictions against the accelerations applied)."""
     pc = cfg.platoon

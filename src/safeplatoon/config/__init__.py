@@ -19,9 +19,9 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .backends.sumo_config import SumoConfig
-from .baselines import LinearConfig
 from .drivers import DriversConfig, V2VConfig
+from .linear import LinearConfig
+from .sumo import SumoConfig
 from .train_mix import TrainMixConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
@@ -78,7 +78,7 @@ class PlatoonConfig(_Strict):
     # list, e.g. to check it against recorded HDV data); controllers need at least one CAV.
     cavs: list[int] = [2, 4]
     dt: float = Field(0.1, gt=0, le=1.0)  # [paper Sec. IV-A] step length
-    # [SPEC default] forward Euler; "semi-implicit" = SUMO's default update (safeplatoon.simulator)
+    # [SPEC default] forward Euler; "semi-implicit" = SUMO's default update (safeplatoon.platoon.simulator)
     integrator: Literal["euler", "semi-implicit"] = "euler"
     steps: int = Field(1000, ge=1)  # [paper Sec. IV-A] episode length (100 s)
     s_star: float = Field(20.0, gt=0)  # [paper Sec. IV-A] equilibrium spacing (m)
@@ -286,7 +286,7 @@ class ConformalConfig(_Strict):
     test_frac: float = Field(0.1, gt=0, lt=1)  # [SPEC 8] held-out coverage check
     seed: Seed | None = None  # [ours] None = the top-level ``seed``
     # [ours] torch (and numba QP-pool) threads while collecting and training, applied by
-    # safeplatoon.threads.limited and restored afterwards; part of the calibration's recorded
+    # safeplatoon.runtime.threads.limited and restored afterwards; part of the calibration's recorded
     # settings. These tensors are tiny: on a loaded machine 2 threads made an Adam step 25x slower.
     threads: int = Field(1, ge=1, le=64)
     # ---- online adaptive conformal inference (Gibbs & Candes 2021), off by default [ours]
@@ -366,7 +366,7 @@ class MAPPOConfig(_Strict):
     predictor_file: str | None = None
     # ---- bookkeeping
     checkpoint_every: int = Field(10, ge=1)  # [ours] updates between checkpoints
-    # [ours] torch and numba QP-pool threads of the training loop (safeplatoon.threads.limited):
+    # [ours] torch and numba QP-pool threads of the training loop (safeplatoon.runtime.threads.limited):
     # part of the reproducibility (the shipped weights were trained with 1, bit for bit).
     threads: int = Field(1, ge=1, le=64)
     tensorboard: bool = True  # [ours] also write TensorBoard events
@@ -464,11 +464,11 @@ class Config(_Strict):
     # [ours] what moves the platoon: the native batched simulator or SUMO (HDVs driven by
     # SUMO's own models, section sumo; optional extra); safeplatoon.backends.dispatch.run_backend
     backend: Literal["native", "sumo"] = "native"
-    drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.drivers)
-    v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.drivers)
-    sumo: SumoConfig = SumoConfig()  # SUMO backend (safeplatoon.backends.sumo_config)
-    linear: LinearConfig = LinearConfig()  # classical CTH-ACC baseline (safeplatoon.baselines)
-    train_mix: TrainMixConfig = TrainMixConfig()  # RL training disturbances (safeplatoon.train_mix)
+    drivers: DriversConfig = DriversConfig()  # HDV driver population (safeplatoon.config.drivers)
+    v2v: V2VConfig = V2VConfig()  # V2V / sensing imperfections of the CAVs' view (safeplatoon.config.drivers)
+    sumo: SumoConfig = SumoConfig()  # SUMO backend (safeplatoon.config.sumo)
+    linear: LinearConfig = LinearConfig()  # classical CTH-ACC baseline (safeplatoon.config.linear)
+    train_mix: TrainMixConfig = TrainMixConfig()  # RL training disturbances (safeplatoon.config.train_mix)
     safety: SafetyConfig = SafetyConfig()  # [SPEC 6] the CBF safety layer
     conformal: ConformalConfig = ConformalConfig()  # [SPEC 8] the conformal predictor
     mappo: MAPPOConfig = MAPPOConfig()  # [SPEC 5] MAPPO training

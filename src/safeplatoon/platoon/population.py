@@ -1,10 +1,10 @@
 """HDV driver populations: the one place the simulator's HDV parameters come from the config.
 
-:func:`build_hdv_params` is what :class:`~safeplatoon.simulator.PlatoonSimulator` calls, at
-construction and at every reset; :func:`~safeplatoon.rollout.run` and
-:class:`~safeplatoon.env.PlatoonVecEnv` hand it ``cfg.drivers``, so every command that simulates
+:func:`build_hdv_params` is what :class:`~safeplatoon.platoon.simulator.PlatoonSimulator` calls, at
+construction and at every reset; :func:`~safeplatoon.loop.rollout.run` and
+:class:`~safeplatoon.rl.env.PlatoonVecEnv` hand it ``cfg.drivers``, so every command that simulates
 through them gets the population with no code of its own. Populations: see
-:mod:`safeplatoon.drivers`.
+:mod:`safeplatoon.config.drivers`.
 
 Draws (``heterogeneous``, ``mixed``, ``holdout``)
 ------------------------------------------------
@@ -18,7 +18,7 @@ Draws (``heterogeneous``, ``mixed``, ``holdout``)
 - A masked reset (an RL environment whose episode ended) redraws the whole batch and keeps the
   rows of the environments that reset.
 - Episodes start at the equilibrium of the drawn parameters at ``v*``: every HDV at its own
-  :func:`~safeplatoon.models.equilibrium_spacing`, CAVs at ``s*``, every vehicle at ``v*``
+  :func:`~safeplatoon.platoon.models.equilibrium_spacing`, CAVs at ``s*``, every vehicle at ``v*``
   (DeeP-LCC does the same, ``s_star`` from each HDV's parameters). Starting at ``s*`` would
   put a transient into every episode's first seconds that no scenario asked for.
 - CAV columns hold the default parameters of the population's first model (ignored by the
@@ -36,8 +36,8 @@ import hashlib
 import torch
 from torch import Tensor
 
-from .config import Config, ConfigError, PlatoonConfig
-from .drivers import DriversConfig, FVDRanges, IDMRanges, OVMRanges
+from ..config import Config, ConfigError, PlatoonConfig
+from ..config.drivers import DriversConfig, FVDRanges, IDMRanges, OVMRanges
 from .models import MODEL_KINDS, PARAM_FIELDS, CarFollowingParams, build_params, default_values
 
 # (model, parameter) -> column of the uniform draw; column 0 picks the model
@@ -148,7 +148,7 @@ def build_hdv_params(
 ) -> CarFollowingParams:
     """The simulator's HDV parameters for population ``d`` (``None`` = ``paper``).
 
-    ``paper``: :func:`~safeplatoon.models.build_params` exactly as before (``(n,)`` tensors, no
+    ``paper``: :func:`~safeplatoon.platoon.models.build_params` exactly as before (``(n,)`` tensors, no
     random numbers). ``noisy``: the same with ``drivers.noise_std`` as ``platoon.hdv_noise_std``.
     Drawn populations: draw number ``draw`` with its own generator (module docstring).
     """

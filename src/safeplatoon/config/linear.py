@@ -1,4 +1,5 @@
-"""Config section ``linear``: the classical CAV baseline (:class:`~safeplatoon.controllers.LinearController`).
+"""Config section ``linear``: the classical CAV baseline
+(:class:`~safeplatoon.loop.controllers.LinearController`).
 
 Only the pydantic model lives here, so that :mod:`safeplatoon.config` can import it.
 

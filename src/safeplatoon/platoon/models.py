@@ -35,7 +35,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
-from .config import HDVParams, PlatoonConfig
+from ..config import HDVParams, PlatoonConfig
 
 MODEL_KINDS: tuple[str, ...] = ("fvd", "ovm", "idm")
 
@@ -86,7 +86,7 @@ class CarFollowingParams:
 
     Each tensor is ``(n,)`` (one platoon of parameters shared by the batch, as built by
     :func:`build_params`) or ``(B, n)`` (per environment and vehicle, as drawn by
-    :mod:`safeplatoon.population`); the models broadcast either against ``(B, n)`` states.
+    :mod:`safeplatoon.platoon.population`); the models broadcast either against ``(B, n)`` states.
     ``kind`` indexes :data:`MODEL_KINDS`. Entries of CAV columns are ignored by the simulator.
     """
 

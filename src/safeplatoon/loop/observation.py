@@ -2,8 +2,8 @@
 
 :func:`make_observation_filter` returns ``None`` when ``cfg.v2v`` is all off (the default), and
 then the callers build the view from the true state exactly as before. Otherwise the filter
-turns each true :class:`~safeplatoon.simulator.PlatoonState` into the *observed* one, from which
-:func:`~safeplatoon.view.make_view` builds what the CAVs see: the policy input and the safety
+turns each true :class:`~safeplatoon.platoon.simulator.PlatoonState` into the *observed* one, from which
+:func:`~safeplatoon.loop.view.make_view` builds what the CAVs see: the policy input and the safety
 layer's state (and the predictors' input). The simulator, the metrics and the reward keep the
 truth; the centralised critic's state (training only, CTDE) stays the truth too.
 
@@ -46,9 +46,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .drivers import V2VConfig
-from .population import derive_seed
-from .simulator import PlatoonState
+from ..config.drivers import V2VConfig
+from ..platoon.population import derive_seed
+from ..platoon.simulator import PlatoonState
 
 
 class ObservationFilter:

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import ConfigError, PlatoonConfig
-from .simulator import PlatoonState
+from ..config import ConfigError, PlatoonConfig
+from ..platoon.simulator import PlatoonState
 
 KIND_PAD, KIND_CAV, KIND_HDV = -1, 1, 2
 
