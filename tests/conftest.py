@@ -61,7 +61,7 @@ def cli_subprocess() -> Runner:
 @pytest.fixture(params=["fused", "torch"])
 def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a safety-layer test on the fused numba path (and check that it is taken) or on the
-    tensor path (tests/test_safety_fastpath.py, tests/test_safety_barrier.py)."""
+    tensor path (tests/test_safety_layer_fastpath.py, tests/test_safety_cbf.py)."""
     from safeplatoon.safety import CBFLayer  # the numba solver loads only for the tests using it
 
     if request.param == "torch":

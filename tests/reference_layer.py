@@ -4,7 +4,7 @@
 overhead work and before the CBF maths moved to :mod:`safeplatoon.safety.cbf`): one
 ``torch.isfinite`` scan per input, eleven gathers, three einsums, ``Q`` and ``G`` expanded to
 ``(B m, ...)`` copies, its own ``h = s - tau v``, Lie derivatives and ``E_con``. It runs on a
-:class:`CBFLayer`'s structure and gains. ``tests/test_safety_fastpath.py`` holds both paths of the
+:class:`CBFLayer`'s structure and gains. ``tests/test_safety_layer_fastpath.py`` holds both paths of the
 layer to it to the last bit; ``benchmarks/safety_layer.py`` times it as the oldest baseline. It is
 an oracle, not an implementation: do not "fix" it to follow a change of the layer.
 

@@ -293,7 +293,7 @@ def test_each_base_command_line_passes_every_check(
 def _greeting_head() -> Iterator[int]:
     """A loopback listener that answers every connection as a gRPC server does first (an empty
     HTTP/2 SETTINGS frame), which is what ``distributed.probe_address`` asks of a Ray head; yields
-    its port. (The probe against refused, silent and real heads: tests/test_distributed.py.)"""
+    its port. (The probe against refused, silent and real heads: tests/test_runtime_distributed.py.)"""
     srv = socket.create_server(("127.0.0.1", 0))
     srv.settimeout(0.2)
     done = threading.Event()

@@ -2,11 +2,11 @@
 published whole, finite and ranged flags, stated size limits, training faults and restarts,
 deterministic bytes, the umask, exit codes and interrupts.
 
-Classes of the issue covered elsewhere (not repeated here): non-finite config values and the YAML
-cases of the issue (``tests/test_config_typed.py``), a replay row without its value
-(``tests/test_traces.py::test_cli_replay_refuses_a_trace_row_without_value``), the staging and
-publish rules themselves and SIGKILL mid-publish (``tests/test_io_hardening.py``), divergence and
-byte-identical files in the library (``tests/test_train_faults.py``). Random bad flags:
+Classes covered elsewhere (not repeated here): non-finite config values and the YAML cases
+(``tests/test_config.py``), a replay row without its value
+(``tests/test_platoon_scenarios_traces.py::test_cli_replay_refuses_a_trace_row_without_value``), the
+staging and publish rules themselves and SIGKILL mid-publish (``tests/test_runtime_io.py``), divergence and
+byte-identical files in the library (``tests/test_marl_train_faults.py``). Random bad flags:
 ``tests/test_cli_fuzz.py``; signals sent to real runs: ``tests/test_cli_faults.py``.
 """
 
@@ -105,7 +105,7 @@ def _no_work(*a: Any, **k: Any) -> None:
 # ------------------------------------------------------------------ second pass: limits and nonsense
 # (the file system's name and path limits, the package's own folder, empty list items, --trace
 # outside replay or too short, --cav-barrier without a layer; YAML keys given twice:
-# tests/test_config_typed.py)
+# tests/test_config.py)
 WORK = {  # the work of each command: never reached by a refusal
     "simulate": "simulate.run_backend", "regions": "regions.safety_regions",
     "calibrate": "calibrate.fit_predictor", "train": "train.train", "reproduce": "reproduce._reproduce",
@@ -313,7 +313,7 @@ def test_cav_barrier_without_a_layer_is_refused(
 def test_cav_barrier_with_a_layer_somewhere_still_runs(tmp_path: Path, cli: Runner) -> None:
     """m2 behind --safety takes the barrier (its layer runs it), and so does m1 behind a layer of
     the config file, while m2 alone is refused. (A list with one layered controller:
-    tests/test_braking_methods.py.)"""
+    tests/test_methods_braking.py.)"""
     assert_refused(cli("simulate", "--controller", "m2", "--cav-barrier", "braking", "--steps", "5",
                        "--out", str(tmp_path / "x")), "field 'safety.cav_barrier'", "m2 runs without")
     res = cli("simulate", "--controller", "m2", "--safety", "coop", "--cav-barrier", "braking",

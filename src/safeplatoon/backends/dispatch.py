@@ -200,7 +200,7 @@ def run_sumo_parallel(cfg: Config, controller: Controller, chunks: list[range], 
     """:func:`safeplatoon.backends.sumo.run` with the batch split into ``chunks``, one Ray task
     each (:func:`safeplatoon.runtime.distributed.map_tasks`; libsumo holds one simulation per process),
     joined by :func:`~safeplatoon.backends.sumo.merge_results`. Episode ``b`` depends only on
-    ``(cfg, seed, b)``, so the result equals the sequential run's (``tests/test_sumo_cli.py``).
+    ``(cfg, seed, b)``, so the result equals the sequential run's (``tests/test_backends_dispatch.py``).
     The scenario travels without its generator: every episode draws from its own, seeded by
     ``(seed, b)`` (:func:`~safeplatoon.backends.sumo.scenario_row`)."""
     if scenario is not None:

@@ -29,7 +29,7 @@ One step (``--step-length platoon.dt``, SUMO's default semi-implicit update)
   below at ``v - dt emergencyDecel``; then every vehicle moves ``x += dt v(k+1)``.
 
 So with IDM drivers of the same parameters this is the native simulator with
-``platoon.integrator: semi-implicit`` (``tests/test_sumo.py`` checks it to 1e-9 in velocity).
+``platoon.integrator: semi-implicit`` (``tests/test_backends_sumo.py`` checks it to 1e-9 in velocity).
 SUMO always integrates semi-implicitly, whatever ``platoon.integrator`` says.
 
 States: ``x_i`` = ``getLanePosition`` (front bumper), ``s_i = x_{i-1} - length - x_i``

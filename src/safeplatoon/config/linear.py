@@ -26,7 +26,7 @@ Behind a predecessor at constant speed ``v_p``, with ``x = s - s_des(v_p)`` and 
 ``lambda^2 + (k_s T_h + k_v) lambda + k_s``: at the defaults ``lambda = -0.1615 +- 0.4516 i``
 (damping ratio 0.34, period 13.9 s). Under the simulator's forward Euler the error evolves as
 ``(x, y)_{k+1} = [[1, -dt], [dt k_s, 1 - dt (k_s T_h + k_v)]] (x, y)_k``, which
-``tests/test_linear.py`` checks the closed loop against.
+``tests/test_loop_controllers_linear.py`` checks the closed loop against.
 """
 
 from __future__ import annotations

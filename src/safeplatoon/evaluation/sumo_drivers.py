@@ -8,7 +8,7 @@ Driver settings (:data:`SETTINGS`), every one with the same controllers, disturb
 - ``sumo-krauss``: SUMO's Krauss at its default driver imperfection ``sigma = 0.5`` (random,
   seeded per episode: :func:`safeplatoon.backends.sumo.sumo_seed`);
 - ``native-idm``: the native simulator with the same IDM drivers, semi-implicit (SUMO's update):
-  the like-for-like comparison of ``sumo-idm`` (they agree to ~1e-13 m/s, ``tests/test_sumo.py``);
+  the like-for-like comparison of ``sumo-idm`` (they agree to ~1e-13 m/s, ``tests/test_backends_sumo.py``);
 - ``native-fvd``: the native simulator with the paper's FVD drivers (randomized evaluation only;
   its case studies are ``reproduce``'s own).
 

@@ -46,7 +46,7 @@ enters every term with coefficient 1, so ``S_B(v, v_l) = -min_m (s_m - s - tau e
 spacing the barrier needs (:func:`braking_spacing`), and ``L_f``, ``L_g`` below do not depend on
 ``s``, like the paper's.
 
-Properties (each proven here, each tested in ``tests/test_barriers.py``):
+Properties (each proven here, each tested in ``tests/test_safety_barriers.py``):
 
 (P1) ``h_B <= h``: the ``m = 0`` term is ``s - tau v = h``. So ``h_B >= 0`` implies the paper's
      ``h >= 0``, hence ``s >= tau v >= 0``.

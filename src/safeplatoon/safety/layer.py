@@ -73,7 +73,7 @@ CAV_BARRIERS: dict[str, BarrierFactory] = {
 """CAV barriers by ``safety.cav_barrier`` name: ``factory(platoon, safety) -> CAVBarrier``. A new
 barrier is one entry: a callable ``(s_j, v_j, v_{j-1}) -> CAVRows(h_j, L_f h_j, L_g h_j)`` with
 ``L_g h_j < 0`` (a float or a tensor); the QP assembly, the exact relaxation and both paths take
-its rows whatever they are (tests/test_safety_barrier.py). A barrier with a ``gamma_max``
+its rows whatever they are (tests/test_safety_cbf.py). A barrier with a ``gamma_max``
 attribute gets its CAV rows' gains capped there (:meth:`CBFLayer._gamma_cav_rows`).
 
 ``"braking"``: :class:`~.barriers.BrakingBarrier` with ``lead_brake`` = ``safety.lead_brake``
@@ -88,7 +88,7 @@ step with either; scenario-2 region grid 342 vs 352 safe cells of 625, the paper
 the exact row wins back 10 of the 88 cells the braking barrier costs there; the exact row's rollouts
 took 0.85-3.1x the chord's wall time). With the chord the gains
 enter the rows as ``gamma_j h_B,j`` only, exactly as for the paper's barrier
-(tests/test_safety_braking.py: gradient vs finite differences)."""
+(tests/test_safety_layer_braking.py: gradient vs finite differences)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:

@@ -3,7 +3,7 @@ per controller and driver population), evaluated on the full ``reproduce`` run's
 measurements (``tests/data/shipped``: ``sumo.json`` and the ``measured`` records of
 ``claims.json``), with the statistics recomputed independently: each claim's verdict must be the
 full run's. What this checks is the claim logic on real numbers, not the numbers themselves
-(``test_shipped_results`` and ``test_shipped_coverage`` re-measure the others). Also the coverage
+(``test_data_results`` and ``test_data_predictors`` re-measure the others). Also the coverage
 claims of the four populations on their recorded coverage runs."""
 
 from __future__ import annotations

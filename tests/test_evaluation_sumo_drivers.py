@@ -16,7 +16,7 @@ from safeplatoon.config import build_config
 from safeplatoon.evaluation import sumo_drivers as sd
 from safeplatoon.evaluation.claims import CLAIMS, SUMO_CLAIMS, DriverEvidence, evaluate_claims
 from safeplatoon.evaluation.statistics import wilson_interval
-from test_claims import _evidence, _m
+from test_evaluation_claims import _evidence, _m
 
 
 @given(st.integers(1, 400), st.data())

@@ -118,7 +118,7 @@ def test_train_refuses_a_folder_another_process_writes(tmp_path: Path) -> None:
     """The library's train() (what every sweep task runs) holds the lock: with another holder it
     writes nothing."""
     from safeplatoon.marl import train
-    from test_train_faults import tiny
+    from test_marl_train_faults import tiny
 
     run = tmp_path / "run"
     p = _holder(run)

@@ -7,7 +7,7 @@ variants in scenario 1, every held-out case and every brake-grid cell, the brake
 M5's 280, 342 vs 430 safe cells in scenario 2 and no larger gap, 20.29 vs 20.53 m).
 
 The case studies of the four are simulated here; the region grids (``tests/data/shipped/regions.json``,
-of which ``test_shipped_results`` re-simulates cells), the held-out braking runs and the equilibrium
+of which ``test_data_results`` re-simulates cells), the held-out braking runs and the equilibrium
 gap (``braking_cases.json``: the full run's ``cases.json`` records; six 1000-step runs of four
 layered controllers, minutes of CPU, too slow to repeat here) are the full run's measurements.
 Tolerance 1e-6 on every float (deterministic runs), exact on counts and verdicts.

@@ -12,7 +12,7 @@ from safeplatoon.loop.view import KIND_CAV, make_view
 from safeplatoon.platoon.scenarios import HeadCommand
 from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.safety import CBFLayer, SafetyConfig
-from test_safety_support import D, gather_slots, set_gains
+from safety_support import D, gather_slots, set_gains
 
 TOL = 1e-9
 

@@ -1,6 +1,6 @@
 """The braking barrier behind the layer (``safety.cav_barrier = "braking"``), tested at the LAYER level.
 
-The row maths is tested in ``tests/test_barriers.py``; here the layer as a rollout uses it:
+The row maths is tested in ``tests/test_safety_barriers.py``; here the layer as a rollout uses it:
 
 * property (hypothesis): any layout and communication range, any state inside the braking-aware
   safe set (``h_B,j >= 0`` for every CAV, velocities down to the floor 0), any head / HDV
@@ -31,7 +31,7 @@ from safeplatoon.platoon.scenarios import HeadCommand
 from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
 from safeplatoon.safety import CBFLayer, SafetyConfig
 from safeplatoon.safety.barriers import BrakingBarrier, braking_h, braking_spacing
-from test_safety_support import D, gather_slots, set_gains
+from safety_support import D, gather_slots, set_gains
 
 LAYOUTS = [{}, {"n": 9, "cavs": [2, 4, 5, 8], "comm_ahead": 2, "comm_behind": 3}]
 TOL = 1e-9  # m: rounding of "h >= 0" (the layer's relax_tol is 1e-6 m/s)

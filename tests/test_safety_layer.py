@@ -24,7 +24,7 @@ from safeplatoon.safety import (
     share_nominal_actions,
 )
 from safeplatoon.safety import layer as layer_mod
-from test_safety_support import (
+from safety_support import (
     D,
     gather_slots,
     k_of,
