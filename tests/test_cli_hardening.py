@@ -313,7 +313,7 @@ def test_cav_barrier_without_a_layer_is_refused(
 def test_cav_barrier_with_a_layer_somewhere_still_runs(tmp_path: Path, cli: Runner) -> None:
     """m2 behind --safety takes the barrier (its layer runs it), and so does m1 behind a layer of
     the config file, while m2 alone is refused. (A list with one layered controller:
-    tests/test_methods_braking.py.)"""
+    tests/test_commands_regions.py, tests/test_commands_stress.py.)"""
     assert_refused(cli("simulate", "--controller", "m2", "--cav-barrier", "braking", "--steps", "5",
                        "--out", str(tmp_path / "x")), "field 'safety.cav_barrier'", "m2 runs without")
     res = cli("simulate", "--controller", "m2", "--safety", "coop", "--cav-barrier", "braking",

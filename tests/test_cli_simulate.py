@@ -153,3 +153,28 @@ def test_simulate_animate_writes_gif(tmp_path: Path) -> None:
         im.seek(80)  # t = 8 s: HDV 5 has run into CAV 4
         assert _red_pixels(im) > red0 + 20
         assert np.asarray(im.convert("RGB")).tobytes() != first.tobytes()
+
+
+def test_simulate_flag_runs_the_matching_policy(cli: Runner, tmp_path: Path) -> None:
+    """``--controller m5 --cav-barrier braking`` runs m5-braking: scenario 1 without relaxation and
+    with the CAVs' h >= 0; ``--controller m1 --safety coop --cav-barrier braking`` puts M1 behind a
+    braking layer. Refusals: m3 has no braking variant; an unknown barrier."""
+    res = cli("simulate", "--scenario", "brake", "--controller", "m5", "--cav-barrier", "braking",
+              "--out", str(tmp_path / "a"))
+    assert res.returncode == 0, res.stderr
+    met = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert (met["controller"], met["cav_barrier"], met["relaxed_steps"]) == ("m5-braking", "braking", 0)
+    assert met["min_h"] >= -1e-9 and not met["collision"]
+    res = cli("simulate", "--scenario", "brake", "--steps", "200", "--controller", "m1", "--safety", "coop",
+              "--cav-barrier", "braking", "--out", str(tmp_path / "b"))
+    assert res.returncode == 0, res.stderr
+    met = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert met["cav_barrier"] == "braking"
+    cfg = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert cfg["safety"]["cav_barrier"] == "braking"
+    res = cli("simulate", "--controller", "m5", "--steps", "5", "--out", str(tmp_path / "c"))
+    assert "cav_barrier" not in json.loads((tmp_path / "c" / "metrics.json").read_text())  # as before
+    res = cli("simulate", "--controller", "m3", "--cav-barrier", "braking", "--out", str(tmp_path / "d"))
+    assert_refused(res, "field 'safety.cav_barrier'", "m3")
+    assert_refused(cli("simulate", "--cav-barrier", "cbf", "--out", str(tmp_path / "e")), "cav-barrier")
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()

@@ -1,6 +1,6 @@
 """``safeplatoon stress``: statistics, same episodes for every controller, the
 per-environment scenario, the replicated simulator, the CLI and its refusals, and the
-``--drivers`` preset with its predictor lookup."""
+``--drivers`` preset with its predictor lookup, ``--cav-barrier``."""
 
 from __future__ import annotations
 
@@ -389,3 +389,16 @@ def test_paired_verdict_uses_the_discordant_episodes() -> None:
     assert v["p_values"]["violation"] < 1e-5 and v["p_values"]["collision"] > 0.05
     worse = {**paired, "collision_m5_only": 30, "collision_m5-no-econ_only": 2}
     assert cp_verdict(m5, abl, worse)["verdict"] == "mixed"
+
+
+def test_stress_cav_barrier_runs_the_braking_variants(tmp_path: Path) -> None:
+    """``stress --cav-barrier braking``: m5 runs as its registered variant (the result's key)."""
+    out = tmp_path / "s"
+    res = safeplatoon("stress", "--controllers", "m1,m5", "--episodes", "2", "--cav-barrier", "braking",
+                      "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "stress.json").read_text())
+    assert set(summary) == {"m1", "m5-braking"}
+    bad = safeplatoon("stress", "--controllers", "m5,m5-braking", "--episodes", "2", "--cav-barrier",
+                      "braking", "--out", str(tmp_path / "t"))
+    assert bad.returncode == 2 and "field 'controllers'" in bad.stderr and not (tmp_path / "t").exists()

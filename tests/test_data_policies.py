@@ -1,6 +1,7 @@
 """The shipped MAPPO policies (safeplatoon/data/policies): they load, are small, match their logs,
 M2 beats M1 on the training disturbance over unseen seeds, and M5 keeps every CAV's ``h >= 0``
-after every step its QP was not relaxed in scenarios 1 and 2."""
+after every step its QP was not relaxed in scenarios 1 and 2; the braking-barrier variants were
+trained with that barrier and run behind it."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.metrics import cbf_h
 from safeplatoon.loop.rollout import run
 from safeplatoon.loop.view import Layout, make_view
-from safeplatoon.marl import PolicyController, load_policy, shipped_policy_path
+from safeplatoon.marl import PolicyController, load_policy, shipped_log_path, shipped_policy_path
 from safeplatoon.methods import TRAINABLE as METHODS
 from safeplatoon.methods import get_method
 from safeplatoon.platoon.scenarios import make_scenario
@@ -97,3 +98,28 @@ def test_shipped_seeds_are_the_paper_runs_of_their_seed() -> None:
             assert ck["progress"]["update"] == 220 and ck["config"]["train_mix"]["name"] == "paper"
             assert len(list(csv.DictReader(log.open()))) == 220
             assert pol.read_bytes() != shipped_policy_path(m).read_bytes()
+
+
+@pytest.mark.parametrize("base", ["m4", "m5"])
+def test_shipped_braking_policies(base: str) -> None:
+    """The shipped files exist, hold the variant's policy, were trained with the braking barrier at
+    the paper budget (seed 0, 450 episodes) with the shipped predictor, and the controller a config
+    with the braking barrier builds for ``m5`` runs them behind a braking layer."""
+    from safeplatoon.conformal import default_predictor_path
+    from safeplatoon.evaluation.controllers import make_controller
+    from safeplatoon.safety.barriers import BrakingBarrier
+
+    vid = f"{base}-braking"
+    assert shipped_policy_path(vid).is_file() and shipped_log_path(vid).is_file()
+    ck = load_policy(vid)
+    assert ck["method"] == vid and ck["seed"] == 0
+    assert ck["config"]["safety"]["cav_barrier"] == "braking" and ck["config"]["mappo"]["episodes"] == 450
+    import hashlib
+
+    assert ck["predictor"]["sha256"] == hashlib.sha256(default_predictor_path().read_bytes()).hexdigest()
+    ctrl = make_controller(base, build_config({"safety": {"cav_barrier": "braking"}}))
+    assert ctrl.name == vid  # type: ignore[attr-defined]
+    assert isinstance(ctrl.head.layer.barrier, BrakingBarrier)  # type: ignore[attr-defined]
+    paper = make_controller(base, build_config({}))
+    assert paper.head.layer.barrier.name == "paper"  # type: ignore[attr-defined]
+    assert not torch.equal(ctrl.actor.net[0].weight, paper.actor.net[0].weight)  # type: ignore[attr-defined]

@@ -1,15 +1,10 @@
-"""Safety-guaranteed regions: one batched run equals independent single runs; CLI schema."""
+"""Safety-guaranteed regions (:mod:`safeplatoon.evaluation.regions`): one batched run equals
+independent single runs. The command is tested in ``tests/test_commands_regions.py``."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-import pytest
 import torch
 
-from cli_helpers import assert_refused, safeplatoon
-from conftest import Runner
 from safeplatoon.config import build_config
 from safeplatoon.evaluation.regions import safety_regions
 from safeplatoon.loop.controllers import CarFollowingController
@@ -43,47 +38,3 @@ def test_batched_region_equals_single_runs() -> None:
     assert 0 < regs["a"].safe.sum().item() < 12  # the grid spans safe and unsafe cells
 
 
-@pytest.mark.slow
-def test_regions_cli_schema(tmp_path: Path) -> None:
-    out = tmp_path / "reg"
-    res = safeplatoon(
-        "regions",
-        "--scenario",
-        "brake",
-        "--controllers",
-        "m1",
-        "--grid",
-        "3",
-        "--steps",
-        "150",
-        "--out",
-        str(out),
-    )
-    assert res.returncode == 0, res.stderr
-    d = json.loads((out / "regions.json").read_text())
-    assert set(d) == {"m1"}
-    r = d["m1"]
-    assert r["magnitudes"] == [1.0, 4.5, 8.0] and r["durations"] == [1.0, 4.5, 8.0]
-    assert len(r["safe"]) == 3 and all(len(row) == 3 for row in r["safe"])
-    assert r["area"] == sum(map(sum, r["safe"])) * 3.5 * 3.5
-    assert (out / "regions.png").stat().st_size > 1000
-
-
-def test_regions_cli_bad_input(tmp_path: Path, cli: Runner) -> None:
-    out = tmp_path / "never"
-    assert_refused(
-        cli("regions", "--scenario", "brake", "--controllers", "m1,m9", "--out", str(out)),
-        "controllers",
-        "m1, m2",
-    )
-    assert_refused(
-        cli("regions", "--scenario", "sine", "--controllers", "m1", "--out", str(out)), "--scenario"
-    )
-    assert_refused(
-        cli(
-            "regions", "--scenario", "brake", "--controllers", "m1", "--durations", "5", "--out", str(out)
-        ),
-        "durations",
-        "LO:HI",
-    )
-    assert not out.exists()

@@ -1,15 +1,29 @@
-"""The method registry (safeplatoon.methods): SPEC section 4, and a variant is one entry."""
+"""The method registry (safeplatoon.methods): SPEC section 4, a variant is one entry, and the
+braking-barrier variants `m4-braking` / `m5-braking` with their one lookup."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from safeplatoon.config import build_config
+from safeplatoon.config import ConfigError, build_config
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_policy_path
-from safeplatoon.methods import BENCHMARK, LEARNED, M1, M5, METHOD_IDS, REGISTRY, TRAINABLE, Method, _index
+from safeplatoon.methods import (
+    BARRIER_VARIANTS,
+    BENCHMARK,
+    LEARNED,
+    M1,
+    M5,
+    METHOD_IDS,
+    REGISTRY,
+    TRAINABLE,
+    Method,
+    _index,
+    get_method,
+    with_barrier,
+)
 
 
 def test_registry_is_the_spec_table() -> None:
@@ -74,3 +88,24 @@ def test_issue13_entries() -> None:
                    "linear-cp": "coop-cp"}
     assert all(REGISTRY[k].controller == "linear" and not REGISTRY[k].learned for k in lin)
     assert REGISTRY["linear"].label == "CTH-ACC (Milanés & Shladover 2014)"
+
+
+def test_registry_variants_and_the_one_lookup() -> None:
+    for base in ("m4", "m5"):
+        v = get_method(f"{base}-braking")
+        assert (v.base, v.cav_barrier, v.policy, v.safety) == (base, "braking", f"{base}-braking",
+                                                                get_method(base).safety)
+        assert v.policy_file == f"{base}-braking.pt" and v.trainable and not v.benchmark
+        assert with_barrier(base, "braking") == v.id and with_barrier(v.id, "paper") == base
+        assert with_barrier(v.id, "braking") == v.id and with_barrier(v.id, None) == v.id
+        assert "braking" in v.label.lower()
+    assert {k: v for k, v in BARRIER_VARIANTS.items() if k[1] == "braking"} == {
+        ("m4", "braking"): "m4-braking", ("m5", "braking"): "m5-braking"}
+    for bare in ("m1", "m2"):  # no layer: the barrier is irrelevant
+        assert with_barrier(bare, "braking") == bare
+    msg = r"^field 'safety.cav_barrier': no m3 with the braking barrier.*m4, m5$"
+    with pytest.raises(ConfigError, match=msg):
+        with_barrier("m3", "braking")
+    assert {"m4-braking", "m5-braking"} <= set(TRAINABLE)
+    for m in REGISTRY.values():  # every other method runs the paper's barrier
+        assert m.cav_barrier == ("braking" if m.id.endswith("-braking") else "paper")

@@ -1,26 +1,21 @@
 """The report layer (:mod:`safeplatoon.report`): number formatting, the summary (every claim once,
-its verdict, k/n seeds, its key number with an interval), the typed claim records, the typed job
-results of every section and the braking section's declared claims."""
+its verdict, k/n seeds, its key number with an interval), the typed claim records and the typed job
+results of every section (the braking section's declared claims:
+``tests/test_report_sections_braking.py``)."""
 
 from __future__ import annotations
 
 import math
-import re
 import typing
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from safeplatoon.evaluation.case_studies import CaseMetrics
 from safeplatoon.report import fmt
 from safeplatoon.report.reproduction import SECTIONS, jobs
 from safeplatoon.report.section import ClaimRecord, Section, SeedVerdict, key
-from safeplatoon.report.sections import braking as brk
 from safeplatoon.report.summary import summary
-
-FLOAT = re.compile(r"-?\d+\.(\d+)")
-
 
 # ---- fmt -------------------------------------------------------------------------------------------
 
@@ -145,104 +140,6 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
             )  # region areas by controller
             assert typed, (job.name, ret)
     assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "seeds"}
-
-
-# ---- the braking section's declared claims ---------------------------------------------------------
-
-
-def _case(relaxed: float, cav_min_h: float) -> CaseMetrics:
-    return CaseMetrics(
-        False,
-        False,
-        None,
-        5.0,
-        0.5,
-        True,
-        1.2,
-        2.0,
-        -1.0,
-        2,
-        0.5,
-        5.0,
-        {"relaxed_steps": relaxed, "cav_min_h": cav_min_h},
-    )
-
-
-def _grid(safe: list[int], relaxed: float = 0.0, cav_min_h: float | None = 0.1) -> brk.Grid:
-    return brk.Grid(
-        tuple(safe),
-        (relaxed,) * len(safe),
-        None if cav_min_h is None else (cav_min_h,) * len(safe),
-        sum(safe),
-        len(safe),
-    )
-
-
-def _braking_evidence() -> brk.BrakingEvidence:
-    cases = {
-        m: _case(0.0 if m.endswith("braking") else 28.0, 0.1 if m.endswith("braking") else -0.59)
-        for m in brk.FOUR
-    }
-    row = brk.HeldOutRow(0.0, 0.2, 0.1, False)
-    held = {
-        "head brakes 5 m/s^2 for 8 s": {
-            m: row if m.endswith("braking") else replace(row, relaxed_steps=3.0) for m in brk.FOUR
-        }
-    }
-    grids = {
-        "brake": {
-            "m1": _grid([1, 1, 1, 1], cav_min_h=None),
-            "m4": _grid([1, 0, 0, 0], 2.0, None),
-            "m5": _grid([1, 0, 0, 0], 2.0, None),
-            "m4-braking": _grid([1, 1, 1, 0]),
-            "m5-braking": _grid([1, 1, 1, 1]),
-        },
-        "hdv-accel": {"m5": _grid([1, 1, 0, 0], cav_min_h=None), "m5-braking": _grid([1, 0, 1, 0])},
-    }
-    gap = {m: brk.Gap(20.0 + (m == "m5"), 1.3, 2.0, -1.0) for m in brk.FOUR}
-    training = {v: {"converged": True} for v in brk.VARIANTS}
-    return brk.BrakingEvidence(cases, cases, held, grids, gap, training)
-
-
-def _verdicts(ev: brk.BrakingEvidence) -> dict[str, tuple[bool, bool]]:
-    return {c.id: (r.reproduced, r.evaluated) for c in brk.CLAIMS if c.applies(ev) for r in [c.check(ev)]}
-
-
-def test_braking_claims_are_checked_on_their_evidence() -> None:
-    ev = _braking_evidence()
-    v = _verdicts(ev)
-    assert v == {
-        "braking_sc1_no_relaxation": (True, True),
-        "braking_held_out_no_relaxation": (True, True),
-        "braking_brake_grid_no_relaxation": (True, True),
-        "braking_brake_region_near_full": (True, True),
-        "braking_sc2_no_cells_lost": (False, True),
-        "braking_equilibrium_gap_price": (False, True),
-        "braking_training_converges": (True, True),
-    }
-    sc2 = next(c for c in brk.CLAIMS if c.id == "braking_sc2_no_cells_lost").check(ev)
-    assert sc2.measured == {"m5_safe_cells": 2, "m5_braking_safe_cells": 2, "lost": 1, "gained": 1}
-    # one relaxed step of M5-braking in scenario 1, one failing grid cell: those claims fail
-    bad1 = dict(ev.case1, **{"m5-braking": _case(1.0, 0.1)})
-    grids = {**ev.grids, "brake": {**ev.grids["brake"], "m5-braking": _grid([1, 1, 1, 1], cav_min_h=-0.01)}}
-    v2 = _verdicts(replace(ev, case1=bad1, grids=grids))
-    assert v2["braking_sc1_no_relaxation"] == (False, True)
-    assert v2["braking_brake_grid_no_relaxation"] == (False, True)
-    # without the grids the grid claims are not evaluated; without training logs no training claim
-    v3 = _verdicts(replace(ev, grids={}, training=None))
-    assert v3["braking_brake_grid_no_relaxation"] == (False, False)
-    assert v3["braking_brake_region_near_full"] == (False, False)
-    assert "braking_training_converges" not in v3
-
-
-def test_braking_key_numbers_are_short() -> None:
-    ev = _braking_evidence()
-    sec = SECTIONS["braking"]
-    for c in brk.CLAIMS:
-        rec = ClaimRecord.of(c.check(ev), "braking")
-        text = sec.key_number(rec)
-        assert text and "{" not in text, (c.id, text)
-        assert all(len(d) <= 3 for d in FLOAT.findall(text)), (c.id, text)
 
 
 # ---- sections on a context ------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The jobs of ``reproduce`` (:mod:`safeplatoon.report`): every experiment is in exactly one job of
-one section, a plan survives pickling (it crosses to Ray workers), and :func:`run_jobs` gives the
-same results in this process and on Ray workers, errors included."""
+one section, a plan survives pickling (it crosses to Ray workers) and names the rows' methods
+(``--cav-barrier``), and :func:`run_jobs` gives the same results in this process and on Ray
+workers, errors included."""
 
 from __future__ import annotations
 
@@ -62,3 +63,17 @@ def test_run_jobs_same_results_in_process_and_on_ray(tmp_path: Path, monkeypatch
     for workers in (1, 2):  # a job's own error comes back as itself (one line), not wrapped by Ray
         with pytest.raises(ConfigError, match="field 'demo'"):
             run_jobs(plan, workers, [Job("ok", _square, (1,)), Job("bad", _refuse)])
+
+
+def test_reproduce_rows_with_the_flag(tmp_path: Path) -> None:
+    """``reproduce --cav-barrier braking``: the M4/M5 rows are their braking variants, the others
+    (no variant) stay; without the flag every row is the paper method; --retrain trains the variants."""
+    from safeplatoon.commands.reproduce import BRAKING, RETRAINED
+    from safeplatoon.report.plan import Plan
+
+    assert Plan(False, tmp_path, cav_barrier="braking").row_ids() == {
+        "m1": "m1", "m2": "m2", "m3": "m3", "m4": "m4-braking", "m5": "m5-braking"}
+    for flag in (None, "paper"):
+        ids = Plan(False, tmp_path, cav_barrier=flag).row_ids()
+        assert ids == {m: m for m in ("m1", "m2", "m3", "m4", "m5")}
+    assert BRAKING == ("m4-braking", "m5-braking") and set(BRAKING) <= set(RETRAINED)

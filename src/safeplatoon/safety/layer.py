@@ -88,7 +88,7 @@ step with either; scenario-2 region grid 342 vs 352 safe cells of 625, the paper
 the exact row wins back 10 of the 88 cells the braking barrier costs there; the exact row's rollouts
 took 0.85-3.1x the chord's wall time). With the chord the gains
 enter the rows as ``gamma_j h_B,j`` only, exactly as for the paper's barrier
-(tests/test_safety_layer_braking.py: gradient vs finite differences)."""
+(tests/test_safety_barriers.py: gradient vs finite differences)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
