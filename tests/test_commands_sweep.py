@@ -34,19 +34,27 @@ def _sha(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
+# Episodes of SWEEP_STEPS steps (the paper's are 1000): the sweep's runs, their evaluation and the
+# resume are the same code at any length, and a fifth of the steps is a fifth of their rollouts.
+SWEEP_STEPS = 200
+
+
 @pytest.mark.slow
 def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     sw, tr = tmp_path / "sw", tmp_path / "tr"
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text(f"platoon:\n  steps: {SWEEP_STEPS}\n")
     r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
-                    "--out", str(sw))
+                    "--config", str(cfg), "--out", str(sw))
     assert r.returncode == 0, r.stderr
     assert "2 runs (0 already finished, 0 resumed, 2 new)" in r.stdout
-    # the estimate, before Ray starts: 2 x (2 episodes x 1000 steps x RUN_STEP_S + RUN_EVAL_S)
-    est = 2 * (2 * 1000 * RUN_STEP_S["none"] + RUN_EVAL_S) / 60
+    # the estimate, before Ray starts: 2 x (2 episodes x SWEEP_STEPS steps x RUN_STEP_S + RUN_EVAL_S)
+    est = 2 * (2 * SWEEP_STEPS * RUN_STEP_S["none"] + RUN_EVAL_S) / 60
     assert r.stdout.splitlines()[0] == (
         "sweep: 2 runs (1 method(s) x 2 seed(s), 2 episodes each; 0 finished): "
         f"estimated {est:.1f} CPU-min, about {est / 2:.1f} min on 2 CPUs")
-    r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--out", str(tr))
+    r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--config", str(cfg),
+                    "--out", str(tr))
     assert r.returncode == 0, r.stderr
     cell = sw / "m2" / "seed2"
     for f in ("policy.pt", "checkpoint.pt"):
@@ -58,13 +66,14 @@ def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     (cell / "policy.pt").unlink()
     (cell / "complete.json").unlink()
     r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
-                    "--out", str(sw))
+                    "--config", str(cfg), "--out", str(sw))
     assert r.returncode == 0, r.stderr
     assert "(1 already finished, 1 resumed, 0 new)" in r.stdout
     assert _sha(cell / "policy.pt") == ref
     # everything finished and evaluated: nothing runs (no Ray), same summary
     before = (sw / "summary.csv").read_text()
-    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--out", str(sw))
+    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--config", str(cfg),
+                    "--out", str(sw))
     assert r.returncode == 0 and "(2 already finished, 0 resumed, 0 new)" in r.stdout
     assert (sw / "summary.csv").read_text() == before
     summary = json.loads((sw / "summary.json").read_text())
