@@ -109,3 +109,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         keys = shared[item.nodeid]
         if keys and not any(m.name == "xdist_group" for m in item.iter_markers()):
             item.add_marker(pytest.mark.xdist_group(root(keys[0])))
+    # Longest first: the scheduler hands out the groups (largest first), then the single tests in
+    # collection order, each worker holding a few tests ahead; a long test handed out last keeps
+    # one worker busy while the other has nothing left. So on the workers (whose collection order
+    # the scheduler reads) the tests marked slow, and the groups holding one, come first; each
+    # group keeps its order, everything else its place. Not in a one-process run, where a module's
+    # tests stay together around its module fixtures.
+    if hasattr(config, "workerinput"):
+        def scope(item: pytest.Item) -> str:
+            mark = item.get_closest_marker("xdist_group")
+            return item.nodeid if mark is None else f"@{mark.args[0] if mark.args else mark.kwargs}"
+
+        slow = {scope(item) for item in items if item.get_closest_marker("slow")}
+        items.sort(key=lambda item: scope(item) not in slow)

@@ -391,6 +391,7 @@ def test_paired_verdict_uses_the_discordant_episodes() -> None:
     assert cp_verdict(m5, abl, worse)["verdict"] == "mixed"
 
 
+@pytest.mark.slow
 def test_stress_cav_barrier_runs_the_braking_variants(tmp_path: Path) -> None:
     """``stress --cav-barrier braking``: m5 runs as its registered variant (the result's key)."""
     out = tmp_path / "s"

@@ -48,6 +48,7 @@ def _refuse(plan: Plan) -> None:
     raise ConfigError("field 'demo': refused in a job")
 
 
+@pytest.mark.slow
 def test_run_jobs_same_results_in_process_and_on_ray(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # the Ray workers import this test module to unpickle its functions: put tests/ on their path
     here = str(Path(__file__).resolve().parent)

@@ -271,6 +271,7 @@ def test_bad_mixes_are_refused_with_one_line(data: dict, needle: str) -> None:
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_cli_train_with_the_robust_mix_is_reproducible_and_refuses_bad_input(tmp_path: Path) -> None:
     cfgf = tmp_path / "robust.toml"
     cfgf.write_text('[platoon]\nsteps = 128\n[train_mix]\nname = "robust"\nonset = [0.0, 5.0]\n'

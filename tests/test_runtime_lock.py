@@ -194,6 +194,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ending", ["sigkill", "bye"])
 def test_reaper_kills_what_a_killed_driver_started(ending: str) -> None:
     """A local session's reaper SIGKILLs the driver's descendants when the driver dies without

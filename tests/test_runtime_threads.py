@@ -39,6 +39,7 @@ def _probe(**env: str) -> dict[str, object]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_import_applies_the_settings_and_the_qp_kernels_keep_them() -> None:
     assert _probe() == {"before": 1, "after": 1, "omp": "PASSIVE", "layer": "workqueue"}
     got = _probe(SAFEPLATOON_TORCH_THREADS="2", OMP_WAIT_POLICY="ACTIVE")
