@@ -1,25 +1,22 @@
-"""``safeplatoon stress``: statistics, same episodes for every controller, the
-per-environment scenario, the replicated simulator, the CLI and its refusals, and the
-``--drivers`` preset with its predictor lookup, ``--cav-barrier``."""
+"""``safeplatoon stress``: same episodes for every controller, the per-environment scenario, the
+replicated simulator, the CLI and its refusals, the ``--drivers`` preset with its predictor lookup,
+``--cav-barrier``. (Its statistics: ``tests/test_evaluation_statistics.py``; the verdicts of
+"Under uncertainty": ``tests/test_evaluation_uncertainty.py``.)"""
 
 from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import STRESS_MAX_EPISODES, ConfigError, build_config
 from safeplatoon.conformal.predictor import default_predictor_path
 from safeplatoon.evaluation.controllers import make_controller
-from safeplatoon.evaluation.statistics import bootstrap_ci, wilson_interval
+from safeplatoon.evaluation.statistics import wilson_interval
 from safeplatoon.evaluation.stress import stress_test
 from safeplatoon.evaluation.stress_draws import (
     KIND_ACCEL,
@@ -34,46 +31,6 @@ from safeplatoon.methods import M5, REGISTRY
 from safeplatoon.platoon.scenarios import make_scenario
 from safeplatoon.platoon.simulator import PlatoonSimulator
 from safeplatoon.presets import population_predictor_path, with_drivers
-
-Z95 = 1.959963984540054  # the 97.5 % quantile of N(0, 1)
-
-
-# --------------------------------------------------------------------------- statistics
-@given(st.integers(1, 5000), st.data())
-@settings(max_examples=60, deadline=None)
-def test_wilson_interval_is_the_score_test_inversion(n: int, data: st.DataObject) -> None:
-    """The Wilson interval is the set of p with (p_hat - p)^2 <= z^2 p (1 - p) / n: its ends are
-    the roots of (1 + z^2/n) p^2 - (2 p_hat + z^2/n) p + p_hat^2 = 0 (solved here by numpy)."""
-    k = data.draw(st.integers(0, n))
-    lo, hi = wilson_interval(k, n, 0.95)
-    p = k / n
-    a = 1 + Z95**2 / n
-    roots = np.sort(np.roots([a, -(2 * p + Z95**2 / n), p * p]).real)
-    assert lo == pytest.approx(max(0.0, roots[0]), abs=1e-9)
-    assert hi == pytest.approx(min(1.0, roots[1]), abs=1e-9)
-    assert 0 <= lo <= p <= hi <= 1
-
-
-def test_wilson_interval_known_values() -> None:
-    # k = 0: [0, z^2 / (n + z^2)] (the "rule of three" neighbourhood: 3.84 / (n + 3.84))
-    assert wilson_interval(0, 100) == pytest.approx((0.0, Z95**2 / (100 + Z95**2)))
-    # symmetric around 1/2 for k = n/2
-    lo, hi = wilson_interval(50, 100)
-    assert lo + hi == pytest.approx(1.0) and hi - lo == pytest.approx(2 * Z95 * 0.5 / math.sqrt(100 + Z95**2))
-    with pytest.raises(ValueError):
-        wilson_interval(3, 2)
-
-
-def test_bootstrap_ci_is_seeded_contains_the_mean_and_has_the_normal_width() -> None:
-    g = torch.Generator().manual_seed(5)
-    x = torch.randn(2000, generator=g, dtype=torch.float64) * 2.0 + 1.0
-    a = bootstrap_ci(x, 0.95, 1000, seed=11)
-    assert a == bootstrap_ci(x, 0.95, 1000, seed=11)  # same seed, same interval
-    assert a != bootstrap_ci(x, 0.95, 1000, seed=12)
-    lo, hi = a
-    assert lo < float(x.mean()) < hi
-    se = float(x.std()) / math.sqrt(x.numel())
-    assert (hi - lo) == pytest.approx(2 * Z95 * se, rel=0.15)  # CLT width of the mean's interval
 
 
 # --------------------------------------------------------------------------- scenario
@@ -324,71 +281,6 @@ def test_shipped_population_predictor_covers_fresh_m5_rollouts(population: str) 
     assert tol < 0.025  # a test that can fail (half the bound covers far less, see README)
     assert rep["n"] == E * T * 2 and rep["collided_rollouts"] == 0
     assert 1 - pred.eps - tol <= rep["coverage"] <= 1 - pred.eps + 1 / (n_cal + 1) + tol, (rep, tol)
-
-
-# --------------------------------------------------------------------------- verdict and claims
-def _summary(viol: int, coll: int, n: int = 1000) -> dict:
-    return {"violation_rate": viol / n, "violation_ci": list(wilson_interval(viol, n)),
-            "collision_rate": coll / n, "collision_ci": list(wilson_interval(coll, n)),
-            "avg_time_headway": 1.0, "aave": 1.0}
-
-
-@pytest.mark.parametrize(
-    ("m5", "abl", "verdict"),
-    [((100, 50), (200, 60), "improves"), ((200, 60), (100, 50), "worsens"),
-     ((100, 50), (110, 55), "no difference"), ((100, 90), (200, 40), "mixed")],
-)
-def test_cp_verdict_follows_the_interval_test(m5: tuple, abl: tuple, verdict: str) -> None:
-    from safeplatoon.evaluation.uncertainty import cp_verdict
-
-    v = cp_verdict(_summary(*m5), _summary(*abl))
-    assert v["verdict"] == verdict
-    assert v["violation_diff"] == pytest.approx((m5[0] - abl[0]) / 1000)
-
-
-def test_uncertainty_claims_are_appended_and_computed() -> None:
-    from safeplatoon.evaluation.claims import CLAIMS, Evidence
-    from safeplatoon.evaluation.uncertainty import cp_verdict
-
-    ids = [c.id for c in CLAIMS]
-    assert ids[-8:] == [f"uncertainty_{p}_{k}" for p in ("paper", "noisy", "heterogeneous", "holdout")
-                        for k in ("coverage", "cp_improves_safety")]
-    m5, abl = _summary(100, 50), _summary(200, 60)
-    rec = {"episodes": 1000, "predictor": "noisy.pt", "stress": {"m5": m5, "m5-no-econ": abl},
-           "verdict": cp_verdict(m5, abl),
-           "coverage": {"coverage": 0.95, "n": 1000, "threshold_C": 1.0, "eps": 0.01, "tolerance": 0.01,
-                        "within_tolerance": False}}
-    ev = Evidence({}, {}, {}, {}, None, uncertainty={"noisy": rec})
-    results = [c.check(ev) for c in CLAIMS if c.id.startswith("uncertainty_") and c.applies(ev)]
-    assert [r.id for r in results] == ["uncertainty_noisy_coverage", "uncertainty_noisy_cp_improves_safety"]
-    assert [r.reproduced for r in results] == [False, True]  # coverage short, verdict "improves"
-    assert results[1].measured["m5_violation_ci"] == m5["violation_ci"]
-
-
-def test_mcnemar_exact_p_values() -> None:
-    from safeplatoon.evaluation.uncertainty import mcnemar_p
-
-    assert mcnemar_p(0, 19) == pytest.approx(2 * 0.5**19)
-    assert mcnemar_p(3, 5) == pytest.approx(2 * sum(math.comb(8, i) for i in range(4)) / 2**8)  # 0.727
-    assert mcnemar_p(4, 4) == 1.0 and mcnemar_p(0, 0) == 1.0
-    assert mcnemar_p(2, 9) == mcnemar_p(9, 2)
-    stats = pytest.importorskip("scipy.stats")  # an independent reference: the exact binomial test
-    for b, c in ((0, 19), (3, 5), (2, 9), (7, 30), (12, 13)):
-        assert mcnemar_p(b, c) == pytest.approx(stats.binomtest(b, b + c, 0.5).pvalue, rel=1e-9)
-
-
-def test_paired_verdict_uses_the_discordant_episodes() -> None:
-    from safeplatoon.evaluation.uncertainty import cp_verdict
-
-    m5, abl = _summary(322, 249), _summary(341, 252)  # overlapping intervals
-    assert cp_verdict(m5, abl)["verdict"] == "no difference"
-    paired = {"violation_m5_only": 0, "violation_m5-no-econ_only": 19,
-              "collision_m5_only": 1, "collision_m5-no-econ_only": 4}
-    v = cp_verdict(m5, abl, paired)
-    assert v["verdict"] == "improves" and v["lower_for_m5"] == ["violation"]
-    assert v["p_values"]["violation"] < 1e-5 and v["p_values"]["collision"] > 0.05
-    worse = {**paired, "collision_m5_only": 30, "collision_m5-no-econ_only": 2}
-    assert cp_verdict(m5, abl, worse)["verdict"] == "mixed"
 
 
 @pytest.mark.slow

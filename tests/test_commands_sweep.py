@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -132,17 +131,6 @@ def test_folder_of_other_settings_refused(tmp_path: Path) -> None:
                                 "--out", str(tmp_path / "sw"))
     assert_refused(res, "field 'out'", "other settings")
     assert _sha(cell / "checkpoint.pt") == before and not (tmp_path / "sw" / "summary.json").exists()
-
-
-def test_t_interval_known_values() -> None:
-    # t_{0.975, 2} = 4.302652729749464 (Student-t table); s = 1 for [1, 2, 3]
-    mean, lo, hi = t_interval([1.0, 2.0, 3.0])
-    assert mean == 2.0
-    assert hi - mean == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
-    assert mean - lo == pytest.approx(hi - mean)
-    m1, lo1, hi1 = t_interval([5.0])
-    assert m1 == 5.0 and math.isnan(lo1) and math.isnan(hi1)
-    assert all(math.isnan(x) for x in t_interval([]))
 
 
 def test_aggregate_per_method() -> None:
