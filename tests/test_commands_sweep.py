@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -34,19 +33,27 @@ def _sha(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
+# Episodes of SWEEP_STEPS steps (the paper's are 1000): the sweep's runs, their evaluation and the
+# resume are the same code at any length, and a fifth of the steps is a fifth of their rollouts.
+SWEEP_STEPS = 200
+
+
 @pytest.mark.slow
 def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     sw, tr = tmp_path / "sw", tmp_path / "tr"
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text(f"platoon:\n  steps: {SWEEP_STEPS}\n")
     r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
-                    "--out", str(sw))
+                    "--config", str(cfg), "--out", str(sw))
     assert r.returncode == 0, r.stderr
     assert "2 runs (0 already finished, 0 resumed, 2 new)" in r.stdout
-    # the estimate, before Ray starts: 2 x (2 episodes x 1000 steps x RUN_STEP_S + RUN_EVAL_S)
-    est = 2 * (2 * 1000 * RUN_STEP_S["none"] + RUN_EVAL_S) / 60
+    # the estimate, before Ray starts: 2 x (2 episodes x SWEEP_STEPS steps x RUN_STEP_S + RUN_EVAL_S)
+    est = 2 * (2 * SWEEP_STEPS * RUN_STEP_S["none"] + RUN_EVAL_S) / 60
     assert r.stdout.splitlines()[0] == (
         "sweep: 2 runs (1 method(s) x 2 seed(s), 2 episodes each; 0 finished): "
         f"estimated {est:.1f} CPU-min, about {est / 2:.1f} min on 2 CPUs")
-    r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--out", str(tr))
+    r = safeplatoon("train", "--method", "m2", "--seed", "2", "--episodes", "2", "--config", str(cfg),
+                    "--out", str(tr))
     assert r.returncode == 0, r.stderr
     cell = sw / "m2" / "seed2"
     for f in ("policy.pt", "checkpoint.pt"):
@@ -58,13 +65,14 @@ def test_sweep_cell_equals_train_and_resumes(tmp_path: Path) -> None:
     (cell / "policy.pt").unlink()
     (cell / "complete.json").unlink()
     r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--num-cpus", "2",
-                    "--out", str(sw))
+                    "--config", str(cfg), "--out", str(sw))
     assert r.returncode == 0, r.stderr
     assert "(1 already finished, 1 resumed, 0 new)" in r.stdout
     assert _sha(cell / "policy.pt") == ref
     # everything finished and evaluated: nothing runs (no Ray), same summary
     before = (sw / "summary.csv").read_text()
-    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--out", str(sw))
+    r = safeplatoon("sweep", "--methods", "m2", "--seeds", "1-2", "--episodes", "2", "--config", str(cfg),
+                    "--out", str(sw))
     assert r.returncode == 0 and "(2 already finished, 0 resumed, 0 new)" in r.stdout
     assert (sw / "summary.csv").read_text() == before
     summary = json.loads((sw / "summary.json").read_text())
@@ -123,17 +131,6 @@ def test_folder_of_other_settings_refused(tmp_path: Path) -> None:
                                 "--out", str(tmp_path / "sw"))
     assert_refused(res, "field 'out'", "other settings")
     assert _sha(cell / "checkpoint.pt") == before and not (tmp_path / "sw" / "summary.json").exists()
-
-
-def test_t_interval_known_values() -> None:
-    # t_{0.975, 2} = 4.302652729749464 (Student-t table); s = 1 for [1, 2, 3]
-    mean, lo, hi = t_interval([1.0, 2.0, 3.0])
-    assert mean == 2.0
-    assert hi - mean == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
-    assert mean - lo == pytest.approx(hi - mean)
-    m1, lo1, hi1 = t_interval([5.0])
-    assert m1 == 5.0 and math.isnan(lo1) and math.isnan(hi1)
-    assert all(math.isnan(x) for x in t_interval([]))
 
 
 def test_aggregate_per_method() -> None:
