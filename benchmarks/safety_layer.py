@@ -50,6 +50,7 @@ from baseline import DEFAULT_REF, baseline_module, load_baseline
 from safeplatoon.config import PlatoonConfig
 from safeplatoon.loop.prediction import Prediction
 from safeplatoon.loop.view import CAVView
+from safeplatoon.methods import get_method
 from safeplatoon.safety import CBFLayer, SafetyConfig, SafetyOutput
 
 D = torch.float64
@@ -138,7 +139,7 @@ def mappo_inputs(seed: int = 0) -> tuple[CBFLayer, Sampler, PlatoonConfig]:
     mc = cfg.mappo
     with reproducible(mc.threads), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = MAPPOTrainer(cfg, mc, "m5", seed)
+        tr = MAPPOTrainer(cfg, mc, get_method("m5"), seed)
         tr.iterate()
         buf, _ = tr.collect()
     d = buf.flat()

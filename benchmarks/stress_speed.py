@@ -30,6 +30,7 @@ def main() -> None:
     from safeplatoon.config import build_config
     from safeplatoon.evaluation.controllers import make_controller
     from safeplatoon.evaluation.stress import stress_test
+    from safeplatoon.methods import get_method
     from safeplatoon.presets import with_drivers
     from safeplatoon.runtime import threads
 
@@ -40,18 +41,20 @@ def main() -> None:
         return with_drivers(build_config({"stress": {"episodes": n}}), args.drivers)
 
     warm = cfg_for(8)
-    stress_test(warm, {n: make_controller(n, warm) for n in names}, progress=False)
+    stress_test(warm, {n: make_controller(get_method(n), warm) for n in names}, progress=False)
 
     cfg = cfg_for(args.episodes)
 
     def sequential() -> tuple[float, dict]:
         t0 = time.perf_counter()
-        out = {n: stress_test(cfg, {n: make_controller(n, cfg)}, progress=False).results[n] for n in names}
+        out = {n: stress_test(cfg, {n: make_controller(get_method(n), cfg)}, progress=False).results[n]
+               for n in names}
         return time.perf_counter() - t0, out
 
     def batched() -> tuple[float, dict]:
         t0 = time.perf_counter()
-        out = stress_test(cfg, {n: make_controller(n, cfg) for n in names}, progress=False).results
+        ctrls = {n: make_controller(get_method(n), cfg) for n in names}
+        out = stress_test(cfg, ctrls, progress=False).results
         return time.perf_counter() - t0, out
 
     t_seq, t_bat = float("inf"), float("inf")

@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baseline import DEFAULT_REF, baseline_module, load_baseline
 from safeplatoon.config import build_config
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
+from safeplatoon.methods import get_method
 from safeplatoon.runtime.threads import describe
 
 
@@ -50,7 +51,7 @@ def measure(method: str, updates: int, envs: int | None, threads: int) -> dict[s
     mc = cfg.mappo
     with reproducible(mc.threads):
         t0 = time.perf_counter()
-        tr = MAPPOTrainer(cfg, mc, method, 0)
+        tr = MAPPOTrainer(cfg, mc, get_method(method), 0)
         tr.iterate()  # warm-up: JIT compilation and caches, not timed
         warm = time.perf_counter() - t0
         t_col = t_upd = 0.0
@@ -78,7 +79,7 @@ def _trainer(pkg: ModuleType | None, method: str, envs: int | None, threads: int
     over = {"tensorboard": False, "threads": threads, **({"envs": envs} if envs else {})}
     if pkg is None:
         cfg = build_config({"mappo": over})
-        tr = MAPPOTrainer(cfg, cfg.mappo, method, 0)
+        tr = MAPPOTrainer(cfg, cfg.mappo, get_method(method), 0)
     else:
         cfg = baseline_module(pkg, "config").build_config({"mappo": over})
         marl = baseline_module(pkg, "marl")  # revisions before the typed config had mappo_config()

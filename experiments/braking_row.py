@@ -24,6 +24,7 @@ from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
 from safeplatoon.loop.controllers import Controller
 from safeplatoon.loop.rollout import run
+from safeplatoon.methods import resolve_method
 from safeplatoon.safety.barriers import BrakingBarrier, braking_cav_row
 from safeplatoon.safety.cbf import CAVRows
 
@@ -57,12 +58,13 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=10, help="environments of the training disturbance")
     ap.add_argument("--sc2-grid", action="store_true", help="also the hdv-accel 25 x 25 region grid")
     args = ap.parse_args()
+    method = resolve_method(args.controller, "braking", "controller")  # m5 -> m5-braking (the configs')
     for scen in ("brake", "sine", "training"):
         cfg = build_config({"platoon": {"steps": 1000}, "scenario": {"name": scen},
                             "safety": {"cav_barrier": "braking"}})
         walls = {}
         for kind in ("chord", "exact"):
-            ctrl = _with_row(make_controller(args.controller, cfg, None), cfg, kind)
+            ctrl = _with_row(make_controller(method, cfg, None), cfg, kind)
             g = float(ctrl.head.layer.gamma_cav.detach().max())  # type: ignore[attr-defined]
             B = args.envs if scen == "training" else 1
             run(cfg, ctrl, batch_size=B, seed=1001, steps=5)  # compile / warm up
@@ -80,7 +82,7 @@ def main() -> None:
         (a, b), (c, d) = DEFAULT_RANGES["hdv-accel"]
         mags = torch.linspace(a, b, 25, dtype=torch.float64)
         durs = torch.linspace(c, d, 25, dtype=torch.float64)
-        ctrls = {k: _with_row(make_controller(args.controller, cfg, None), cfg, k)
+        ctrls = {k: _with_row(make_controller(method, cfg, None), cfg, k)
                  for k in ("chord", "exact")}
         regs = safety_regions(cfg, ctrls, "hdv-accel", mags, durs)
         for k, r in regs.items():

@@ -18,6 +18,7 @@ from safeplatoon.evaluation.robustness import paired_wins, sine_grid, summarise,
 from safeplatoon.loop.controllers import CarFollowingController, LinearController
 from safeplatoon.loop.view import CAVView
 from safeplatoon.marl.policy import PolicyController, load_policy
+from safeplatoon.methods import get_method
 
 
 class ZeroController:
@@ -44,7 +45,7 @@ def main() -> None:
     ctrls = {
         "zero": ZeroController(),
         "m1": CarFollowingController(cfg.platoon),
-        "m2": PolicyController(load_policy("m2"), cfg, "m2"),
+        "m2": PolicyController(load_policy(get_method("m2")), cfg, get_method("m2")),
         "linear": LinearController(cfg.platoon, cfg.linear),
     }
     out: dict[str, object] = {"unseen": {}, "sine": {}}

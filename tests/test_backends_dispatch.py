@@ -21,6 +21,7 @@ from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.regions import safety_regions
 from safeplatoon.evaluation.stacked import StackedController
 from safeplatoon.loop.controllers import CarFollowingController
+from safeplatoon.methods import get_method
 
 
 def _no_work(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -156,7 +157,7 @@ def test_stacked_controllers_run_alone_per_episode() -> None:
     """Regions under SUMO (one stacked run of several controllers) equal each controller's own run."""
     pytest.importorskip("libsumo")
     cfg = build_config({"backend": "sumo", "platoon": {"steps": 150}})
-    ctrls = {"m1": make_controller("m1", cfg), "m2": make_controller("m2", cfg)}
+    ctrls = {"m1": make_controller(get_method("m1"), cfg), "m2": make_controller(get_method("m2"), cfg)}
     mags = torch.tensor([3.0, 6.0], dtype=torch.float64)
     durs = torch.tensor([2.0, 6.0], dtype=torch.float64)
     regs = safety_regions(cfg, ctrls, "brake", mags, durs)
@@ -214,7 +215,8 @@ def test_ray_parallel_equals_sequential() -> None:
 
     cfg = build_config({"backend": "sumo", "sumo": {"hdv_model": "krauss"}, "platoon": {"steps": 80},
                         "scenario": {"name": "hdv-accel"}})
-    ctrl = StackedController([make_controller("m1", cfg), make_controller("m3", cfg)], [2, 3])
+    ctrl = StackedController([make_controller(get_method("m1"), cfg), make_controller(get_method("m3"), cfg)],
+                             [2, 3])
     mags = torch.linspace(1.0, 4.0, 5, dtype=torch.float64)
     scen = make_scenario(cfg.scenario, cfg.platoon, 5, magnitude=mags)
     seq = dispatch.run_backend(cfg, ctrl, batch_size=5, scenario=scen, record=True)

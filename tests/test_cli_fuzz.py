@@ -31,6 +31,7 @@ from cli_helpers import assert_refused
 from conftest import Runner
 from safeplatoon.cli import Number
 from safeplatoon.cli import cli as group
+from safeplatoon.methods import get_method
 
 TINY_TRAIN = (
     "platoon:\n  steps: 8\nmappo:\n  batch_size: 16\n  minibatches: 1\n  epochs: 1\n  hidden: [8]\n"
@@ -232,7 +233,8 @@ def good_value(cmd: str, opt: click.Option, root: Path) -> str:
     trace.write_text("t,v\n0,15\n100,15\n")
     config = root / ("cal.yaml" if cmd == "calibrate" else "tiny.yaml")
     good = {"out": str(root / "new"), "config_file": str(config),
-            "checkpoint": str(shipped_policy_path("m2")), "predictor": str(default_predictor_path()),
+            "checkpoint": str(shipped_policy_path(get_method("m2"))),
+            "predictor": str(default_predictor_path()),
             "trace": str(trace), "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2",
             "methods": "m2", "seeds": "0", "address": "127.0.0.1:6379", "n": "7"}
     t = opt.type

@@ -30,7 +30,7 @@ from safeplatoon.evaluation.stress_draws import (
 )
 from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.rollout import run
-from safeplatoon.methods import M5, REGISTRY
+from safeplatoon.methods import M5, REGISTRY, get_method
 from safeplatoon.platoon.scenarios import make_scenario
 from safeplatoon.platoon.simulator import PlatoonSimulator
 from safeplatoon.presets import population_predictor_path, with_drivers
@@ -151,7 +151,7 @@ def test_replicated_batch_repeats_one_run_exactly(population: str) -> None:
 # --------------------------------------------------------------------------- stress_test
 def test_a_controller_compared_with_itself_gives_identical_rows() -> None:
     cfg = with_drivers(build_config({"stress": {"episodes": 30, "steps": 120}}), "noisy")
-    ctrls = {"m4": make_controller("m4", cfg), "m4-again": make_controller("m4", cfg),
+    ctrls = {"m4": make_controller(get_method("m4"), cfg), "m4-again": make_controller(get_method("m4"), cfg),
              "m1": CarFollowingController(cfg.platoon)}
     res = stress_test(cfg, ctrls, seed=4, progress=False)
     a, b = res.results["m4"], res.results["m4-again"]
@@ -278,7 +278,7 @@ def test_drivers_preset_and_predictor_lookup(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"platoon\.hdv_noise_std"):
         with_drivers(build_config({"platoon": {"hdv_noise_std": 0.1}}), "noisy")
     # M5 under --drivers noisy runs the noisy predictor's bound
-    m5 = make_controller("m5", with_drivers(base, "noisy"))
+    m5 = make_controller(get_method("m5"), with_drivers(base, "noisy"))
     assert m5.head.predictor_info["file"] == "noisy.pt"
 
 
@@ -317,7 +317,7 @@ def test_shipped_population_predictor_covers_fresh_m5_rollouts(population: str) 
     assert pred.provenance["controller"] == "m5"  # fitted on M5's own rollouts (README)
     assert pred.provenance["config"]["drivers"]["population"] == population
     E, T = 40, 250
-    rep = deployed_coverage(cfg, make_controller("m5", cfg), pred, envs=E, steps=T, seed=2024)
+    rep = deployed_coverage(cfg, make_controller(get_method("m5"), cfg), pred, envs=E, steps=T, seed=2024)
     n_cal = pred.cal_scores.numel()
     tol = coverage_tolerance(pred.eps, rep["n"], n_cal, len(cfg.platoon.cavs), rollout_sd=rep["rollout_sd"],
                              rollouts=E, cal_rollouts=pred.provenance["rollouts"]["cal"])

@@ -28,6 +28,7 @@ from safeplatoon.evaluation.sweep import (
     parse_seeds,
     t_interval,
 )
+from safeplatoon.methods import get_method
 
 
 def _sha(p: Path) -> str:
@@ -151,7 +152,7 @@ def test_parse_seeds_range(a: int, n: int) -> None:
 
 
 def test_parse_methods() -> None:
-    assert parse_methods("m2, m5,m5-robust") == ["m2", "m5", "m5-robust"]
+    assert parse_methods("m2, m5,m5-robust") == [get_method("m2"), get_method("m5"), get_method("m5-robust")]
     with pytest.raises(ConfigError, match="field 'methods'"):
         parse_methods("")
 
@@ -167,13 +168,13 @@ def test_robust_mix_resume_is_bitwise(tmp_path: Path) -> None:
     cfg = build_config({"train_mix": {"name": "robust", "onset": [0.0, 5.0]}, "platoon": {"steps": 100},
                         "mappo": {"episodes": 41, "tensorboard": False}})  # 2 updates
     mc = cfg.mappo
-    train(cfg, mc, "m2", 0, tmp_path / "a", progress=False)
+    train(cfg, mc, get_method("m2"), 0, tmp_path / "a", progress=False)
     with reproducible(mc.threads):
-        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         tr.iterate()
         (tmp_path / "b").mkdir()
         save_checkpoint(tmp_path / "b" / "checkpoint.pt", tr.state_dict(), kind="train")
-    train(cfg, mc, "m2", 0, tmp_path / "b", resume=True, progress=False)
+    train(cfg, mc, get_method("m2"), 0, tmp_path / "b", resume=True, progress=False)
     for f in ("policy.pt", "checkpoint.pt"):
         assert _sha(tmp_path / "a" / f) == _sha(tmp_path / "b" / f)
 
@@ -184,15 +185,15 @@ def test_a_sweep_run_is_configured_as_train_configures_it() -> None:
     the sweep set only ``drivers.population`` and left ``safety.cav_barrier`` at ``paper``.)"""
     from safeplatoon.evaluation.sweep import cell_config, run_config
 
-    noisy = cell_config(None, "m5", 3, drivers="noisy")
+    noisy = cell_config(None, get_method("m5"), 3, drivers="noisy")
     assert noisy.drivers.population == "noisy" and noisy.seed == 3
     assert noisy.mappo.predictor_file is not None and noisy.mappo.predictor_file.endswith("noisy.pt")
-    assert cell_config(None, "m5-braking", 0).safety.cav_barrier == "braking"
-    assert cell_config(None, "m2-robust", 0).train_mix.name == "robust"
+    assert cell_config(None, get_method("m5-braking"), 0).safety.cav_barrier == "braking"
+    assert cell_config(None, get_method("m2-robust"), 0).train_mix.name == "robust"
     for method, kw in (("m5", {"drivers": "noisy"}), ("m4-braking", {}), ("m2", {"episodes": 9})):
-        assert cell_config(None, method, 1, **kw) == run_config(None, method, 1, **kw)
+        assert cell_config(None, get_method(method), 1, **kw) == run_config(None, get_method(method), 1, **kw)
     with pytest.raises(ConfigError, match="field 'train_mix'"):
-        cell_config(None, "m2-robust", 0, train_mix="paper")
+        cell_config(None, get_method("m2-robust"), 0, train_mix="paper")
 
 
 def test_run_count_limit_and_estimate() -> None:
@@ -202,7 +203,8 @@ def test_run_count_limit_and_estimate() -> None:
         with pytest.raises(ConfigError, match=r"field 'seeds'.*at most 1000 runs per sweep"):
             parse_seeds(text)
     # the per-run cost: paper budget (450 episodes of 1000 steps), M2 without a layer, M5 with one
-    cells = [Cell(m, 0, "unused", state, cell_config(None, m, 0).model_dump(mode="json"))
+    cells = [Cell(get_method(m), 0, "unused", state,
+                  cell_config(None, get_method(m), 0).model_dump(mode="json"))
              for m, state in (("m2", "fresh"), ("m5", "resume"), ("m5", "done"))]
     assert estimate_seconds(cells[:1]) == pytest.approx(56 + RUN_EVAL_S)
     assert estimate_seconds(cells[1:2]) == pytest.approx(90 + RUN_EVAL_S)

@@ -23,14 +23,14 @@ from safeplatoon.platoon.simulator import PlatoonSimulator
 
 def test_every_trainable_method_is_shipped() -> None:
     """No test below is skipped for a missing file: every trainable method ships its policy."""
-    assert [m for m in METHODS if not shipped_policy_path(m).is_file()] == []
+    assert [m for m in METHODS if not shipped_policy_path(get_method(m)).is_file()] == []
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
-    path = shipped_policy_path(method)
+    path = shipped_policy_path(get_method(method))
     assert path.stat().st_size < 100_000
-    ck = load_policy(method)
+    ck = load_policy(get_method(method))
     assert ck["kind"] == "policy" and ck["method"] == method and ck["seed"] == 0
     assert ck["mappo"]["episodes"] == 450 and ck["config"]["platoon"]["steps"] == 1000
     assert ck["progress"]["update"] == ck["progress"]["num_updates"] == 220
@@ -38,7 +38,7 @@ def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
     assert ck["config"].get("train_mix", {}).get("name", "paper") == (get_method(method).train_mix or "paper")
     rows = list(csv.DictReader(path.with_suffix(".log.csv").open()))
     assert len(rows) == 220 and float(rows[-1]["episode"]) >= 450
-    ctrl = PolicyController(ck, build_config({}), method)
+    ctrl = PolicyController(ck, build_config({}), get_method(method))
     assert ctrl.name == method
 
 
@@ -46,7 +46,8 @@ def test_shipped_m2_beats_m1_on_the_training_disturbance_unseen_seed() -> None:
     cfg = build_config({"platoon": {"steps": 1000}})
     seed = 777_001  # not a training seed (training used seed 0)
     m1 = run(cfg, CarFollowingController(cfg.platoon), batch_size=24, seed=seed)
-    m2 = run(cfg, PolicyController(load_policy("m2"), cfg, "m2"), batch_size=24, seed=seed)
+    m2 = run(cfg, PolicyController(load_policy(get_method("m2")), cfg, get_method("m2")), batch_size=24,
+             seed=seed)
     r1, r2 = m1.metrics["episode_return"], m2.metrics["episode_return"]
     assert not bool(m2.metrics["collision"].any())
     assert float(r2.mean()) > float(r1.mean()), (float(r2.mean()), float(r1.mean()))
@@ -58,7 +59,7 @@ def test_shipped_m5_keeps_cav_h_nonnegative_whenever_unrelaxed(scenario: str) ->
     was not relaxed, ``h_j(k+1) >= 0``; and no collision."""
     cfg = build_config({"scenario": {"name": scenario}})
     pc = cfg.platoon
-    ctrl = PolicyController(load_policy("m5"), cfg, "m5")
+    ctrl = PolicyController(load_policy(get_method("m5")), cfg, get_method("m5"))
     sim = PlatoonSimulator(pc, 1, seed=0)
     scen = make_scenario(cfg.scenario, pc, 1, generator=sim.generator, dtype=sim.dtype)
     lay = Layout.from_config(pc)
@@ -92,8 +93,8 @@ def test_shipped_seeds_are_the_paper_runs_of_their_seed() -> None:
     for k, files in seeds.items():
         for m in SEED_METHODS:
             pol, log = files[m]
-            ck = load_policy(m, pol)
+            ck = load_policy(get_method(m), pol)
             assert ck["method"] == m and ck["seed"] == k and ck["config"]["seed"] == k
             assert ck["progress"]["update"] == 220 and ck["config"]["train_mix"]["name"] == "paper"
             assert len(list(csv.DictReader(log.open()))) == 220
-            assert pol.read_bytes() != shipped_policy_path(m).read_bytes()
+            assert pol.read_bytes() != shipped_policy_path(get_method(m)).read_bytes()

@@ -18,6 +18,7 @@ import torch
 from safeplatoon.evaluation.sweep import run_config
 from safeplatoon.marl import load_policy, shipped_log_path
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
+from safeplatoon.methods import get_method
 
 UPDATES = 2  # PPO updates retrained (about 1 s each for M2 on one core, 2.5 s for M5)
 COLUMNS = ("env_steps", "episodes_done", "ep_return", "reward_mean", "reward_global_mean",
@@ -30,14 +31,15 @@ def _float(x: str) -> float:
 
 
 def _retrained_rows(method: str, seed: int = 0, updates: int = UPDATES) -> list[dict[str, float]]:
-    cfg = run_config(None, method, seed)  # what `safeplatoon train --method <method> --seed <seed>` runs
+    # what `safeplatoon train --method <method> --seed <seed>` runs
+    cfg = run_config(None, get_method(method), seed)
     with reproducible(cfg.mappo.threads):
-        tr = MAPPOTrainer(cfg, cfg.mappo, method, seed)
+        tr = MAPPOTrainer(cfg, cfg.mappo, get_method(method), seed)
         return [tr.iterate() for _ in range(updates)]
 
 
 def _assert_rows_match(method: str, got: list[dict[str, float]]) -> None:
-    shipped = list(csv.DictReader(shipped_log_path(method).open()))
+    shipped = list(csv.DictReader(shipped_log_path(get_method(method)).open()))
     for k, (row, ref) in enumerate(zip(got, shipped, strict=False)):
         for col in COLUMNS:
             want = _float(ref[col])
@@ -52,7 +54,7 @@ def test_first_updates_retrain_to_the_shipped_log(method: str) -> None:
 
 def test_another_seed_does_not_match_the_shipped_log() -> None:
     """The comparison can fail: seed 1's first update is not seed 0's row."""
-    shipped = next(iter(csv.DictReader(shipped_log_path("m2").open())))
+    shipped = next(iter(csv.DictReader(shipped_log_path(get_method("m2")).open())))
     row = _retrained_rows("m2", seed=1, updates=1)[0]
     assert float(row["reward_mean"]) != pytest.approx(_float(shipped["reward_mean"]), rel=1e-3)
 
@@ -63,8 +65,8 @@ SHIPPED = ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-
 @pytest.mark.parametrize("method", SHIPPED)
 def test_shipped_weights_are_the_end_of_their_log(method: str) -> None:
     """The actor's log-std and the layer's CBF gains in the weights equal the last row of the log."""
-    ck = load_policy(method)
-    last = list(csv.DictReader(shipped_log_path(method).open()))[-1]
+    ck = load_policy(get_method(method))
+    last = list(csv.DictReader(shipped_log_path(get_method(method)).open()))[-1]
     assert int(last["update"]) == 220
     assert float(ck["actor"]["log_std"].exp().mean()) == pytest.approx(float(last["std"]), rel=1e-8)
     safety = ck["safety"]

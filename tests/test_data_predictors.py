@@ -22,6 +22,7 @@ from safeplatoon.conformal.coverage import conformal_predictor_of
 from safeplatoon.evaluation.claims import CLAIMS, Evidence
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.uncertainty import deployed_coverage
+from safeplatoon.methods import get_method
 from safeplatoon.presets import population_predictor_path
 
 ENVS, STEPS, SEED = 8, 500, 777
@@ -52,7 +53,7 @@ def test_shipped_thresholds_are_the_conformal_rank_of_their_scores() -> None:
 @pytest.mark.slow
 def test_default_predictor_does_not_cover_m5s_own_steps() -> None:
     cfg = _cfg()
-    m5 = make_controller("m5", cfg)
+    m5 = make_controller(get_method("m5"), cfg)
     pred = conformal_predictor_of(m5)  # the very predictor M5's layer uses: default.pt
     assert pred is not None and float(pred.threshold) == pytest.approx(0.0015021088477489286, abs=1e-12)
     rep = deployed_coverage(cfg, m5, pred, envs=ENVS, steps=STEPS, seed=SEED)
@@ -77,7 +78,8 @@ def test_paper_m5_predictor_covers_m5s_own_steps() -> None:
     cfg = _cfg()
     pred = load_predictor(population_predictor_path("paper").parent / "paper-m5.pt", cfg.platoon)
     assert pred.provenance["controller"] == "m5"
-    rep = deployed_coverage(cfg, make_controller("m5", cfg), pred, envs=ENVS, steps=STEPS, seed=SEED)
+    rep = deployed_coverage(cfg, make_controller(get_method("m5"), cfg), pred, envs=ENVS, steps=STEPS,
+                            seed=SEED)
     m = len(cfg.platoon.cavs)
     assert rep["n"] == ENVS * STEPS * m
     eps = pred.eps

@@ -31,6 +31,7 @@ from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.evaluation.figures import training_summary
 from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
 from safeplatoon.marl.policy import shipped_log_path
+from safeplatoon.methods import get_method
 
 ABS = 1e-6
 DATA = Path(__file__).parent / "data" / "shipped"
@@ -106,7 +107,7 @@ def cfg() -> Config:
 
 @pytest.fixture(scope="module")
 def ctrls(cfg: Config) -> dict[str, Any]:
-    return {m: make_controller(m, cfg) for m in METHODS}
+    return {m: make_controller(get_method(m), cfg) for m in METHODS}
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +185,7 @@ def test_scenario2_case_study_numbers(cases: dict[int, CaseStudy], cfg: Config) 
 def test_robust_mix_policies_case_study_numbers(cfg: Config) -> None:
     """The robust-mix policies (README "Extra controllers"): M2-robust collides in both scenarios,
     M5-robust does not (8 and 9 relaxed steps)."""
-    robust = {m: make_controller(m, cfg) for m in ROBUST1}
+    robust = {m: make_controller(get_method(m), cfg) for m in ROBUST1}
     first = min(cfg.platoon.cavs)
     _check_case(run_case(cfg, "brake", robust, focus=first), ROBUST1, cfg)
     _check_case(run_case(cfg, "hdv-accel", robust, focus=int(cfg.scenario.vehicle or 5)), ROBUST2, cfg)
@@ -217,7 +218,7 @@ def test_table1_sine_numbers(table: dict[str, dict[str, float]]) -> None:
 
 
 def _training() -> dict[str, dict[str, Any]]:
-    return training_summary({m: shipped_log_path(m) for m in METHODS[1:]})
+    return training_summary({m: shipped_log_path(get_method(m)) for m in METHODS[1:]})
 
 
 def test_training_convergence_recomputed_from_the_shipped_logs() -> None:
@@ -226,7 +227,7 @@ def test_training_convergence_recomputed_from_the_shipped_logs() -> None:
     by at most 5 % of the gain over the first tenth."""
     summ = _training()
     for m in METHODS[1:]:
-        rows = list(csv.DictReader(shipped_log_path(m).open()))
+        rows = list(csv.DictReader(shipped_log_path(get_method(m)).open()))
         assert len(rows) == 220
         ys = [float(r["ep_return"]) for r in rows if r["ep_return"] != ""]
         w = len(ys) // 10
@@ -272,7 +273,7 @@ def test_stored_region_row_is_what_the_shipped_policies_give(scen: str, cfg: Con
         assert stored[m]["durations"] == pytest.approx(durs.tolist(), abs=1e-12)
         assert _grid(stored[m]).sum() == stored[m]["safe_cells"] and stored[m]["cells"] == 625
     row, cols = CHECK_ROW[scen], list(CHECK_COLS[scen])
-    watches = grid_watch(cfg, {m: make_controller(m, cfg) for m in CHECKED})
+    watches = grid_watch(cfg, {m: make_controller(get_method(m), cfg) for m in CHECKED})
     regs = safety_regions(cfg, dict(watches), scen, torch.tensor(mags[row : row + 1]),  # type: ignore[arg-type]
                           torch.tensor(durs[cols]))
     for m in CHECKED:

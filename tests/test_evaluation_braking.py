@@ -30,7 +30,7 @@ from safeplatoon.evaluation.figures import training_summary
 from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import shipped_log_path
-from safeplatoon.methods import REGISTRY
+from safeplatoon.methods import REGISTRY, get_method
 from safeplatoon.platoon.scenarios import make_scenario
 from safeplatoon.report.sections import braking as brk
 
@@ -185,7 +185,7 @@ def braking_claims(ev: brk.BrakingEvidence) -> list[dict[str, Any]]:
 @pytest.fixture(scope="module")
 def evidence() -> brk.BrakingEvidence:
     cfg: Config = build_config({"platoon": {"steps": 1000}})
-    ctrls = {m: make_controller(m, cfg) for m in FOUR}
+    ctrls = {m: make_controller(get_method(m), cfg) for m in FOUR}
     first = min(cfg.platoon.cavs)
     cases = {}
     for k, scen, focus in ((1, "brake", first), (2, "hdv-accel", 5)):  # as braking_runs
@@ -196,7 +196,7 @@ def evidence() -> brk.BrakingEvidence:
     runs = bk.BrakingRuns(cases, {}, recorded["held_out"], {}, recorded["equilibrium_gap"], [], {})
     r = brk.BrakingResult.of(runs)
     grids = {s: {m: brk.Grid.of(rec) for m, rec in recs.items()} for s, recs in _stored_grids().items()}
-    training = training_summary({v: shipped_log_path(v) for v in bk.VARIANTS})
+    training = training_summary({v: shipped_log_path(get_method(v)) for v in bk.VARIANTS})
     return brk.BrakingEvidence(r.case1, r.case2, r.held_out, grids, r.gap, training)
 
 

@@ -23,6 +23,7 @@ from safeplatoon.evaluation.experiment import EpisodeSet, run_experiment
 from safeplatoon.evaluation.stress import stress_test
 from safeplatoon.loop.controllers import CarFollowingController, Controller, LinearController
 from safeplatoon.loop.rollout import RunResult, join_trajectories, run
+from safeplatoon.methods import get_method
 from safeplatoon.platoon.scenarios import Scenario, make_scenario
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "safeplatoon"
@@ -59,7 +60,8 @@ def test_stacked_controllers_get_exactly_their_own_runs() -> None:
 
 def test_stats_are_float64_with_zeros_for_a_counter_a_controller_lacks() -> None:
     cfg = build_config({"platoon": {"steps": 80}})
-    runs = run_experiment(cfg, {"m1": CarFollowingController(cfg.platoon), "m4": make_controller("m4", cfg)},
+    runs = run_experiment(cfg, {"m1": CarFollowingController(cfg.platoon),
+                                "m4": make_controller(get_method("m4"), cfg)},
                           _brake(cfg))
     zeros = torch.zeros(3, dtype=torch.float64)
     assert torch.equal(runs["m1"].stats["relaxed_steps"], zeros)  # stacked: zeros for M4's counter
@@ -98,7 +100,7 @@ def test_a_backend_without_replicas_runs_each_controller_alone_and_scores_the_re
     """Paper drivers (nothing drawn): the per-controller runs see the same episodes as the stacked
     replicated run, and the coverage scored from each recording equals the live probe's counts."""
     cfg = build_config({"stress": {"episodes": 5, "steps": 90, "scenario": "brake"}})
-    ctrls = {"m5": make_controller("m5", cfg), "m1": CarFollowingController(cfg.platoon)}
+    ctrls = {"m5": make_controller(get_method("m5"), cfg), "m1": CarFollowingController(cfg.platoon)}
     live = stress_test(cfg, ctrls, seed=2, progress=False)
     fake = _NoObserver()
     monkeypatch.setattr(experiment, "backend_of", lambda c: fake)
@@ -116,9 +118,10 @@ def test_a_backend_without_replicas_runs_each_controller_alone_and_scores_the_re
 
 def test_probes_see_only_their_block() -> None:
     cfg = build_config({"platoon": {"steps": 60}})
-    m5 = make_controller("m5", cfg)
+    m5 = make_controller(get_method("m5"), cfg)
     one = run_experiment(cfg, {"m5": m5}, _brake(cfg), coverage_probe)["m5"]
-    two = run_experiment(cfg, {"m1": CarFollowingController(cfg.platoon), "m5": make_controller("m5", cfg)},
+    two = run_experiment(cfg, {"m1": CarFollowingController(cfg.platoon),
+                               "m5": make_controller(get_method("m5"), cfg)},
                          _brake(cfg), coverage_probe)
     assert two["m1"].probe is None
     p1, p2 = one.probe, two["m5"].probe

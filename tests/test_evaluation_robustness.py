@@ -9,6 +9,7 @@ from safeplatoon.config import ScenarioConfig, build_config
 from safeplatoon.evaluation.robustness import paired_wins, sine_grid, summarise, unseen_training
 from safeplatoon.loop.controllers import LinearController
 from safeplatoon.loop.rollout import run
+from safeplatoon.methods import get_method
 from safeplatoon.platoon.scenarios import make_scenario
 
 
@@ -54,7 +55,7 @@ def test_unseen_training_many_equals_one_by_one() -> None:
 
     cfg = Config(platoon={"steps": 200})
     ctrls = {"m1": CarFollowingController(cfg.platoon), "linear": LinearController(cfg.platoon, cfg.linear),
-             "m2": make_controller("m2", cfg), "m5": make_controller("m5", cfg)}
+             "m2": make_controller(get_method("m2"), cfg), "m5": make_controller(get_method("m5"), cfg)}
     grid = sine_grid_many(cfg, ctrls, (1.0, 3.5), (10.0, 20.0))
     for name, c in ctrls.items():
         for a, b in zip(grid[name], sine_grid(cfg, c, (1.0, 3.5), (10.0, 20.0)), strict=True):

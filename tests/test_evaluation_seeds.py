@@ -16,12 +16,13 @@ from safeplatoon.evaluation.figures import training_summary
 from safeplatoon.evaluation.regions import safety_regions
 from safeplatoon.evaluation.seeds import SEED_METHODS, across_seeds, seed_evidence, seed_statistics
 from safeplatoon.marl.policy import shipped_log_path, shipped_policy_path
+from safeplatoon.methods import get_method
 
 
 @pytest.mark.slow
 def test_seed_copy_of_seed0_measures_the_same() -> None:
     cfg = build_config({"platoon": {"steps": 300}})
-    ctrls = {m: make_controller(m, cfg) for m in ("m1", *SEED_METHODS)}
+    ctrls = {m: make_controller(get_method(m), cfg) for m in ("m1", *SEED_METHODS)}
     grids = {s: (torch.linspace(1, 6, 3, dtype=torch.float64), torch.linspace(1, 8, 3, dtype=torch.float64))
              for s in ("brake", "hdv-accel")}
     case1, case2 = run_case(cfg, "brake", ctrls, 2), run_case(cfg, "hdv-accel", ctrls, 5)
@@ -29,9 +30,9 @@ def test_seed_copy_of_seed0_measures_the_same() -> None:
     c2 = {n: case2.metrics(n) for n in ctrls}
     areas = {s: {n: r.area for n, r in safety_regions(cfg, ctrls, s, *g).items()} for s, g in grids.items()}
     table = sine_table(cfg, ctrls)
-    training = training_summary({m: shipped_log_path(m) for m in SEED_METHODS})
+    training = training_summary({m: shipped_log_path(get_method(m)) for m in SEED_METHODS})
     base = Evidence(c1, c2, areas, table, training)
-    files = {m: (shipped_policy_path(m), shipped_log_path(m)) for m in SEED_METHODS}
+    files = {m: (shipped_policy_path(get_method(m)), shipped_log_path(get_method(m))) for m in SEED_METHODS}
     ev, _ = seed_evidence(cfg, {3: files}, base, grids, (2, 5))
     claims = across_seeds(check_claims(c1, c2, areas, table, training), ev)
     for c in claims:

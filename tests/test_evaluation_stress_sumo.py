@@ -25,6 +25,7 @@ from safeplatoon.evaluation.sumo_drivers import SumoEvalConfig, setting_config
 from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.rollout import run
 from safeplatoon.loop.view import Layout
+from safeplatoon.methods import get_method
 from safeplatoon.presets import with_drivers
 
 FIELDS = ("collision", "violation", "relaxed_steps", "min_h", "min_spacing", "avg_time_headway", "aave",
@@ -48,7 +49,7 @@ def test_trajectory_coverage_equals_the_per_step_probe(v2v: dict) -> None:
     filter acted) = the probe's scores during the run, exactly; the bound covers some steps and
     misses others, so the equality is not between two trivial counts."""
     cfg = with_drivers(build_config({"platoon": {"steps": 100}, "v2v": v2v}), "noisy")
-    ctrl = make_controller("m5", cfg)
+    ctrl = make_controller(get_method("m5"), cfg)
     pred = conformal_predictor_of(ctrl)
     assert pred is not None
     layout = Layout.from_config(cfg.platoon)
@@ -127,7 +128,7 @@ def test_same_episodes_for_every_controller_under_sumo() -> None:
     pytest.importorskip("libsumo")
     base = build_config({"stress": {"episodes": 3, "steps": 60}, "sumo": {"hdv_model": "krauss"}})
     cfg = dispatch.with_backend(base, "sumo")
-    ctrls = {"m5": make_controller("m5", cfg), "m5-again": make_controller("m5", cfg),
+    ctrls = {"m5": make_controller(get_method("m5"), cfg), "m5-again": make_controller(get_method("m5"), cfg),
              "m1": CarFollowingController(cfg.platoon)}
     res = stress_test(cfg, ctrls, seed=4, progress=False)
     a, b = res.results["m5"], res.results["m5-again"]
@@ -201,7 +202,7 @@ def test_sumo_workers_give_the_sequential_rows() -> None:
     for workers in (1, 2):
         cfg = dispatch.with_backend(base.model_copy(update={"sumo": base.sumo.model_copy(
             update={"workers": workers})}), "sumo")
-        ctrls = {"m1": CarFollowingController(cfg.platoon), "m5": make_controller("m5", cfg)}
+        ctrls = {"m1": CarFollowingController(cfg.platoon), "m5": make_controller(get_method("m5"), cfg)}
         res[workers] = stress_test(cfg, ctrls, seed=1, progress=False)
     for name in ("m1", "m5"):
         one, two = res[1].results[name], res[2].results[name]

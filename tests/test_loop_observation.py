@@ -19,6 +19,7 @@ from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.observation import ObservationFilter, make_observation_filter
 from safeplatoon.loop.rollout import run
 from safeplatoon.loop.view import CAVView, Layout, make_view
+from safeplatoon.methods import resolve_method
 from safeplatoon.platoon.simulator import PlatoonState
 from safeplatoon.rl.env import PlatoonVecEnv, global_state
 
@@ -351,7 +352,7 @@ def test_layered_controllers_cope_with_every_v2v_setting(v2v: dict[str, float], 
 
     cfg = build_config({"v2v": v2v, "safety": {"cav_barrier": barrier}, "platoon": {"steps": 60},
                         "scenario": {"name": "brake", "magnitude": 5.0, "duration": 6.0, "start": 1.0}})
-    ctrl = _Recording(make_controller("m5", cfg))
+    ctrl = _Recording(make_controller(resolve_method("m5", barrier), cfg))
     res = run(cfg, ctrl, batch_size=4, steps=60, seed=2, record=True)
     u = torch.stack(ctrl.outputs)
     assert u.shape == (60, 4, len(cfg.platoon.cavs)) and bool(torch.isfinite(u).all())

@@ -19,6 +19,7 @@ from safeplatoon.marl.buffer import PPOBatch, compute_gae
 from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_checkpoint
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
 from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
+from safeplatoon.methods import get_method
 from safeplatoon.rl.env import PlatoonVecEnv
 
 
@@ -73,7 +74,7 @@ def test_env_auto_reset_semantics_used_for_bootstrapping() -> None:
     terminates (not truncated); otherwise final_state equals the next stored state."""
     cfg, mc = tiny(steps=10, envs=2, batch_size=32)
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         buf, _ = tr.collect()
     T = buf.reward.shape[0]
     assert T == 16
@@ -117,7 +118,7 @@ def test_running_mean_std_matches_batch_statistics() -> None:
 def test_actor_loss_gradient_reaches_cbf_gains_and_matches_finite_difference() -> None:
     cfg, mc = tiny(envs=4, batch_size=32, minibatches=1)
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, mc, "m4", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m4"), 0)
         buf, _ = tr.collect()
         d, adv, ret_n, old_v_n, ev = tr.prepare(buf)
     tr.actor.double()
@@ -169,7 +170,7 @@ def test_short_training_improves_return() -> None:
     cfg, mc = tiny(steps=200, episodes=60, envs=4, batch_size=800, minibatches=4, epochs=10,
                    hidden=[32, 32])
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         rows = [tr.iterate() for _ in range(tr.num_updates)]
     assert all(math.isfinite(r["ep_return"]) for r in rows)  # every update ends 4 episodes
     first = rows[0]["ep_return"]
@@ -200,8 +201,8 @@ def test_resume_equals_uninterrupted_run_and_same_seed_same_result(
 ) -> None:
     cfg, mc = tiny(episodes=6)  # 300 transitions / 64 = 5 updates, checkpoints at 2 and 4
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    train(cfg, mc, method, 3, a, progress=False)
-    train(cfg, mc, method, 3, c, progress=False)
+    train(cfg, mc, get_method(method), 3, a, progress=False)
+    train(cfg, mc, get_method(method), 3, c, progress=False)
     wa, wc = _weights(a / "checkpoint.pt"), _weights(c / "checkpoint.pt")
     assert wa.keys() == wc.keys() and all(torch.equal(wa[k], wc[k]) for k in wa)
 
@@ -216,10 +217,10 @@ def test_resume_equals_uninterrupted_run_and_same_seed_same_result(
 
     monkeypatch.setattr(MAPPOTrainer, "iterate", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train(cfg, mc, method, 3, b, progress=False)
+        train(cfg, mc, get_method(method), 3, b, progress=False)
     monkeypatch.setattr(MAPPOTrainer, "iterate", real)
     assert load_checkpoint(b / "checkpoint.pt", kind="train")["progress"]["update"] == 2
-    train(cfg, mc, method, 3, b, resume=True, progress=False)
+    train(cfg, mc, get_method(method), 3, b, resume=True, progress=False)
     wb = _weights(b / "checkpoint.pt")
     assert all(torch.equal(wa[k], wb[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wb[k])]
     assert _log_rows(a / "log.csv") == _log_rows(b / "log.csv")
@@ -234,11 +235,11 @@ def test_resume_equals_uninterrupted_run_and_same_seed_same_result(
 def test_checkpoint_round_trip_keeps_normalisers_and_policy_acts_like_trainer(tmp_path: Path) -> None:
     cfg, mc = tiny()
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         tr.iterate()
         save_checkpoint(tmp_path / "ck.pt", tr.state_dict(), kind="train")
         save_checkpoint(tmp_path / "pol.pt", export_policy(tr.state_dict()), kind="policy")
-        tr2 = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr2 = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         tr2.load_state_dict(load_checkpoint(tmp_path / "ck.pt", kind="train"))
     for name in ("obs_rms", "state_rms", "value_norm"):
         s1, s2 = getattr(tr, name).state_dict(), getattr(tr2, name).state_dict()
@@ -247,7 +248,7 @@ def test_checkpoint_round_trip_keeps_normalisers_and_policy_acts_like_trainer(tm
     assert torch.equal(tr.obs_n, tr2.obs_n) and torch.equal(tr.env.sim.state.s, tr2.env.sim.state.s)
     pol = load_checkpoint(tmp_path / "pol.pt", kind="policy")
     assert (tmp_path / "pol.pt").stat().st_size < 100_000
-    ctrl = PolicyController(pol, cfg, "m2")
+    ctrl = PolicyController(pol, cfg, get_method("m2"))
     ctrl.reset(mc.envs)
     view = make_view(tr.layout, tr.env.sim.state, cfg.platoon.dt)
     with torch.no_grad():
@@ -260,14 +261,14 @@ def test_checkpoint_round_trip_keeps_normalisers_and_policy_acts_like_trainer(tm
 def test_policy_refuses_mismatched_or_corrupt_checkpoint(tmp_path: Path) -> None:
     cfg, mc = tiny()
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, mc, "m2", 0)
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
     pol = export_policy(tr.state_dict())
     pol = {"format": "safeplatoon.mappo/1", "kind": "policy", **pol}
     with pytest.raises(ConfigError, match="holds a m2 policy, not m3"):
-        PolicyController(pol, cfg, "m3")
+        PolicyController(pol, cfg, get_method("m3"))
     other = build_config({"platoon": {"n": 5, "cavs": [1, 3]}})
     with pytest.raises(ConfigError, match=r"platoon\.n=7"):
-        PolicyController(pol, other, "m2")
+        PolicyController(pol, other, get_method("m2"))
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match="not a readable checkpoint"):

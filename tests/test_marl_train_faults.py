@@ -24,6 +24,7 @@ from safeplatoon.marl.mappo import (
     TrainingDivergedError,
     prepare_run_dir,
 )
+from safeplatoon.methods import get_method
 from safeplatoon.runtime.io import find_nonfinite
 
 # 5 updates of 64 transitions (6 episodes of 50 steps); checkpoints after updates 1, 2, 4 and 5
@@ -60,13 +61,13 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One uninterrupted m2 run with seed 3."""
     out = tmp_path_factory.mktemp("ref") / "run"
     cfg, mc = tiny()
-    train(cfg, mc, "m2", 3, out, progress=False)
+    train(cfg, mc, get_method("m2"), 3, out, progress=False)
     return out
 
 
 def test_same_seed_gives_byte_identical_files(reference: Path, tmp_path: Path) -> None:
     cfg, mc = tiny()
-    train(cfg, mc, "m2", 3, tmp_path / "b", progress=False)
+    train(cfg, mc, get_method("m2"), 3, tmp_path / "b", progress=False)
     for name in ("policy.pt", "checkpoint.pt", RUN_COMPLETE):
         assert sha(reference / name) == sha(tmp_path / "b" / name), name
     ck = load_checkpoint(reference / "checkpoint.pt", kind="train")
@@ -90,13 +91,14 @@ def test_non_finite_setting_stops_with_one_line_and_writes_nothing(
     bad = mc.model_copy(update={field: value})  # no validation: the config may refuse it one day
     out = tmp_path / "run"
     with pytest.raises(TrainingDivergedError) as exc:
-        train(cfg, bad, method, 0, out, progress=False)
+        train(cfg, bad, get_method(method), 0, out, progress=False)
     _assert_one_line(exc, *needles, "no checkpoint was written", "can be started again")
     assert isinstance(exc.value, ConfigError)
     assert not any((out / n).exists() for n in ("policy.pt", "checkpoint.pt", RUN_COMPLETE))
     plan = prepare_run_dir(out, resume=False)
     assert plan.resume is False
-    train(cfg, mc.model_copy(update={"episodes": 2}), method, 0, out, progress=False)  # starts again
+    # starts again
+    train(cfg, mc.model_copy(update={"episodes": 2}), get_method(method), 0, out, progress=False)
     assert (out / RUN_COMPLETE).is_file()
 
 
@@ -125,7 +127,7 @@ def test_divergence_keeps_last_good_checkpoint_and_resume_matches_uninterrupted(
     out = tmp_path / "run"
     _fault_at(monkeypatch, 3, kind)
     with pytest.raises(TrainingDivergedError) as exc:
-        train(cfg, mc, "m2", 3, out, progress=False)
+        train(cfg, mc, get_method("m2"), 3, out, progress=False)
     _assert_one_line(exc, "update 3, epoch 1, minibatch 1", needle,
                      f"kept the last good checkpoint {str(out / 'checkpoint.pt')!r} (update 2)")
     ck = load_checkpoint(out / "checkpoint.pt", kind="train")
@@ -136,7 +138,7 @@ def test_divergence_keeps_last_good_checkpoint_and_resume_matches_uninterrupted(
     monkeypatch.undo()
     plan = prepare_run_dir(out, resume=True)
     assert plan.resume is True and plan.note is None
-    train(cfg, mc, "m2", 3, out, resume=plan.resume, progress=False)
+    train(cfg, mc, get_method("m2"), 3, out, resume=plan.resume, progress=False)
     for name in ("policy.pt", "checkpoint.pt", RUN_COMPLETE):
         assert sha(out / name) == sha(reference / name), name
     assert timings(out / "log.csv")[:2] == before  # earlier timings survive the resume
@@ -156,11 +158,11 @@ def test_checkpoint_after_first_update(
 
     monkeypatch.setattr(MAPPOTrainer, "iterate", killed)
     with pytest.raises(KeyboardInterrupt):
-        train(cfg, mc, "m2", 3, out, progress=False)
+        train(cfg, mc, get_method("m2"), 3, out, progress=False)
     monkeypatch.undo()
     assert load_checkpoint(out / "checkpoint.pt", kind="train")["progress"]["update"] == 1
     assert not (out / RUN_COMPLETE).exists()
-    train(cfg, mc, "m2", 3, out, resume=prepare_run_dir(out, True).resume, progress=False)
+    train(cfg, mc, get_method("m2"), 3, out, resume=prepare_run_dir(out, True).resume, progress=False)
     ref = load_checkpoint(reference / "checkpoint.pt", kind="train")
     got = load_checkpoint(out / "checkpoint.pt", kind="train")
     for part in ("actor", "critic", "obs_rms", "state_rms", "value_norm"):
@@ -203,7 +205,7 @@ def test_fresh_start_replaces_only_the_earlier_attempts_files(tmp_path: Path) ->
     (out / "log.csv").write_text("update\n99\n")
     (out / "notes.txt").write_text("mine")
     cfg, mc = tiny(episodes=2)
-    train(cfg, mc, "m2", 0, out, resume=prepare_run_dir(out, False).resume, progress=False)
+    train(cfg, mc, get_method("m2"), 0, out, resume=prepare_run_dir(out, False).resume, progress=False)
     assert (out / "notes.txt").read_text() == "mine" and not (out / "tb").exists()
     rows = list(csv.DictReader((out / "log.csv").open()))
     assert [r["update"] for r in rows] == ["1", "2"]

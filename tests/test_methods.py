@@ -9,7 +9,18 @@ from safeplatoon.config import build_config
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_policy_path
-from safeplatoon.methods import BENCHMARK, LEARNED, M1, M5, METHOD_IDS, REGISTRY, TRAINABLE, Method, _index
+from safeplatoon.methods import (
+    BENCHMARK,
+    LEARNED,
+    M1,
+    M5,
+    METHOD_IDS,
+    REGISTRY,
+    TRAINABLE,
+    Method,
+    _index,
+    get_method,
+)
 
 
 def test_registry_is_the_spec_table() -> None:
@@ -23,7 +34,8 @@ def test_registry_is_the_spec_table() -> None:
     assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:])  # the E_con ablation runs m5's policy
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
     for m in TRAINABLE:
-        assert shipped_policy_path(m).name == f"{m}.pt" and shipped_log_path(m).name == f"{m}.log.csv"
+        mt = get_method(m)
+        assert shipped_policy_path(mt).name == f"{m}.pt" and shipped_log_path(mt).name == f"{m}.log.csv"
 
 
 def test_bad_entries_are_refused() -> None:
@@ -43,9 +55,9 @@ def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     assert (v.base, v.policy, v.benchmark, v.trainable, v.policy_file) == ("m5", "m5", False, False, "m5.pt")
     monkeypatch.setitem(REGISTRY, v.id, v)
     cfg = build_config({"platoon": {"steps": 60}, "scenario": {"name": "brake"}})
-    ctrl = make_controller(v.id, cfg)
+    ctrl = make_controller(get_method(v.id), cfg)
     assert isinstance(ctrl, PolicyController) and ctrl.name == v.id and ctrl.head.mode == "coop"
-    m5 = make_controller("m5", cfg)
+    m5 = make_controller(get_method("m5"), cfg)
     assert m5.head.mode == "coop-cp"
     # same weights, only the margin differs: the bound the ablation's layer sees is zero
     assert all(torch.equal(a, b) for a, b in zip(ctrl.actor.state_dict().values(),
@@ -55,7 +67,7 @@ def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     # M1 behind a layer is one entry too: the factory wraps the car-following CAVs
     c = M1.variant("m1-coop", name="car-following + cooperative layer", safety="coop")
     monkeypatch.setitem(REGISTRY, c.id, c)
-    assert make_controller(c.id, cfg).layer.mode == "coop"
+    assert make_controller(get_method(c.id), cfg).layer.mode == "coop"
 
 
 def test_issue13_entries() -> None:

@@ -47,17 +47,18 @@ def test_shipped_braking_policies(base: str) -> None:
     from safeplatoon.safety.barriers import BrakingBarrier
 
     vid = f"{base}-braking"
-    assert shipped_policy_path(vid).is_file() and shipped_log_path(vid).is_file()
-    ck = load_policy(vid)
+    assert shipped_policy_path(get_method(vid)).is_file() and shipped_log_path(get_method(vid)).is_file()
+    ck = load_policy(get_method(vid))
     assert ck["method"] == vid and ck["seed"] == 0
     assert ck["config"]["safety"]["cav_barrier"] == "braking" and ck["config"]["mappo"]["episodes"] == 450
     import hashlib
 
     assert ck["predictor"]["sha256"] == hashlib.sha256(default_predictor_path().read_bytes()).hexdigest()
-    ctrl = make_controller(base, build_config({"safety": {"cav_barrier": "braking"}}))
+    ctrl = make_controller(get_method(base).with_barrier("braking"),
+                           build_config({"safety": {"cav_barrier": "braking"}}))
     assert ctrl.name == vid  # type: ignore[attr-defined]
     assert isinstance(ctrl.head.layer.barrier, BrakingBarrier)  # type: ignore[attr-defined]
-    paper = make_controller(base, build_config({}))
+    paper = make_controller(get_method(base), build_config({}))
     assert paper.head.layer.barrier.name == "paper"  # type: ignore[attr-defined]
     assert not torch.equal(ctrl.actor.net[0].weight, paper.actor.net[0].weight)  # type: ignore[attr-defined]
 

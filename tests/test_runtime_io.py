@@ -18,6 +18,7 @@ import torch
 
 import safeplatoon.runtime.io as sio
 from safeplatoon.config import ConfigError, build_config
+from safeplatoon.methods import get_method
 from safeplatoon.runtime.io import (
     OUTPUT_MARKER,
     atomic_open,
@@ -390,7 +391,7 @@ def test_policy_checkpoint_with_nan_weights_refused(tmp_path: Path) -> None:
     from safeplatoon.marl import load_policy
     from safeplatoon.marl.checkpoint import load_checkpoint, save_checkpoint, validate_checkpoint
 
-    ck = load_policy("m2")
+    ck = load_policy(get_method("m2"))
     name = next(iter(ck["actor"]))
     ck["actor"][name] = torch.full_like(ck["actor"][name], float("nan"))
     with pytest.raises(ConfigError, match=f"non-finite tensor .* at 'actor.{name}'"):
@@ -431,5 +432,5 @@ def test_seed_at_the_top_of_the_range_runs_everything() -> None:
     cfg = build_config({"platoon": {"steps": 5}, "mappo": {"envs": 2, "batch_size": 4, "hidden": [4]}})
     res = run(cfg, CarFollowingController(cfg.platoon), batch_size=2, seed=SEED_MAX)
     assert bool(torch.isfinite(res.metrics["episode_return"]).all())
-    tr = MAPPOTrainer(cfg, cfg.mappo, "m2", 2**64 - 1)  # offsets wrap instead of overflowing
+    tr = MAPPOTrainer(cfg, cfg.mappo, get_method("m2"), 2**64 - 1)  # offsets wrap instead of overflowing
     assert tr.sample_gen.initial_seed() == 1

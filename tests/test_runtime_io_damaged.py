@@ -21,6 +21,7 @@ from safeplatoon.config import ConfigError
 from safeplatoon.conformal.predictor import default_predictor_path, load_predictor
 from safeplatoon.marl.checkpoint import load_checkpoint
 from safeplatoon.marl.policy import load_policy, shipped_policy_path
+from safeplatoon.methods import get_method
 from safeplatoon.runtime.io import RUN_COMPLETE, load_torch_file
 
 
@@ -75,7 +76,7 @@ def _changed_tensors(good: Path, bad: Path) -> list[str]:
 def damaged(tmp_path: Path) -> dict[str, Path | str]:
     """A shipped policy (m5) and the shipped predictor, each copied intact and with one flipped
     byte inside a weight tensor."""
-    pol, pred = shipped_policy_path("m5"), default_predictor_path()
+    pol, pred = shipped_policy_path(get_method("m5")), default_predictor_path()
     out: dict[str, Path | str] = {}
     for key, src in (("policy", pol), ("predictor", pred)):
         good, bad = tmp_path / f"good-{key}.pt", tmp_path / f"bad-{key}.pt"
@@ -104,12 +105,12 @@ def test_python_loaders_refuse_a_flipped_tensor_byte(damaged) -> None:
         assert msg == (f"field '{field}': {str(bad)!r} is damaged: record "
                        f"{damaged[f'{key}_record']!r} fails its CRC-32 check"), msg
     with pytest.raises(ConfigError, match="fails its CRC-32 check"):
-        load_policy("m5", damaged["bad_policy"])
+        load_policy(get_method("m5"), damaged["bad_policy"])
 
 
 def test_intact_copies_load_as_the_shipped_files(damaged) -> None:
     ck = load_checkpoint(damaged["good_policy"], kind="policy")
-    ref = load_policy("m5")
+    ref = load_policy(get_method("m5"))
     assert all(torch.equal(ck["actor"][k], ref["actor"][k]) for k in ref["actor"])
     pred = load_predictor(damaged["good_predictor"])
     assert pred.threshold == load_predictor(default_predictor_path()).threshold
@@ -134,7 +135,7 @@ def test_recorded_sha256_catches_damage_outside_every_record(tmp_path: Path) -> 
     run = tmp_path / "run"
     run.mkdir()
     pol = run / "policy.pt"
-    shutil.copyfile(shipped_policy_path("m5"), pol)
+    shutil.copyfile(shipped_policy_path(get_method("m5")), pol)
     good = pol.read_bytes()
     (run / RUN_COMPLETE).write_text(json.dumps({"policy_sha256": hashlib.sha256(good).hexdigest()}))
     assert load_checkpoint(pol, kind="policy")["method"] == "m5"
@@ -145,7 +146,7 @@ def test_recorded_sha256_catches_damage_outside_every_record(tmp_path: Path) -> 
     pol.write_bytes(bytes(raw))
     with zipfile.ZipFile(pol) as zf:
         assert zf.testzip() is None  # every record's CRC-32 still holds
-    assert _changed_tensors(tmp_path / "run" / "policy.pt", shipped_policy_path("m5")) == []
+    assert _changed_tensors(tmp_path / "run" / "policy.pt", shipped_policy_path(get_method("m5"))) == []
     with pytest.raises(ConfigError) as exc:
         load_checkpoint(pol)
     assert str(exc.value) == (f"field 'checkpoint': {str(pol)!r} is damaged: its sha256 differs from "

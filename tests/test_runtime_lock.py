@@ -16,6 +16,7 @@ import pytest
 
 from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from safeplatoon.config import ConfigError
+from safeplatoon.methods import get_method
 from safeplatoon.runtime.distributed import REAPER_SCAN_S
 from safeplatoon.runtime.io import LOCK_FILE, check_unlocked, folder_lock
 
@@ -125,13 +126,13 @@ def test_train_refuses_a_folder_another_process_writes(tmp_path: Path) -> None:
     try:
         cfg, mc = tiny(episodes=2)
         with pytest.raises(ConfigError, match=rf"field 'out'.*pid {p.pid}"):
-            train(cfg, mc, "m2", 0, run, progress=False)
+            train(cfg, mc, get_method("m2"), 0, run, progress=False)
         assert sorted(x.name for x in run.iterdir()) == [LOCK_FILE]
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
     cfg, mc = tiny(episodes=2)
-    train(cfg, mc, "m2", 0, run, progress=False)  # free again: trains, and leaves no lock file
+    train(cfg, mc, get_method("m2"), 0, run, progress=False)  # free again: trains, and leaves no lock file
     assert (run / "complete.json").is_file() and not (run / LOCK_FILE).exists()
 
 

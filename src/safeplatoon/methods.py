@@ -117,6 +117,14 @@ class Method:
                 f"{explicit_mix!r}; allowed: {self.train_mix} (or leave it out)")
         return build_config(cfg.model_dump(mode="json"), {"train_mix": {"name": self.train_mix}})
 
+    def with_barrier(self, cav_barrier: str | None) -> Method:
+        """The registered method that runs this one with the CAV barrier ``cav_barrier``: the one
+        rule behind every ``--cav-barrier`` flag (``m5`` with ``braking`` -> ``m5-braking``;
+        ``m5-braking`` with ``paper`` -> ``m5``). ``None``, or a method without a layer (its
+        barrier is irrelevant): this method. A layered method with no variant for that barrier is
+        one :class:`ConfigError` line."""
+        return _barrier_variant(self, cav_barrier)
+
     def variant(self, id: str, **changes: object) -> Method:
         """This method with ``changes`` (not a benchmark method unless ``benchmark=True``)."""
         return dataclasses.replace(self, id=id, base=self.id, **{"benchmark": False, **changes})
@@ -192,16 +200,23 @@ def _barrier_variants() -> dict[tuple[str, str], str]:
 
 BARRIER_VARIANTS: dict[tuple[str, str], str] = _barrier_variants()
 
+# The named sets of methods every command, section and test reads (ids, in registry order):
+# M2-M5, the learned rows of the paper's tables (Fig. 7, the per-seed policies)
+PAPER_LEARNED: tuple[str, ...] = tuple(k for k in BENCHMARK if REGISTRY[k].learned)
+# M1-M5 and the classical CTH-ACC baseline (the SUMO section's rows)
+BENCHMARK_WITH_LINEAR: tuple[str, ...] = (*BENCHMARK, LINEAR.id)
+# the variants with the braking-aware CAV barrier (m4-braking, m5-braking)
+BRAKING: tuple[str, ...] = tuple(v for (_, b), v in BARRIER_VARIANTS.items() if b == "braking")
+# the methods without a safety layer of their own (simulate's --safety puts one behind them)
+UNLAYERED: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.layer is None)
+# the policies trained on the robust training mix (m2-robust, m5-robust)
+ROBUST: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.train_mix == "robust")
 
-def with_barrier(method_id: str, cav_barrier: str | None, field: str = "method") -> str:
-    """The registered method that runs ``method_id`` with the CAV barrier ``cav_barrier``: the one
-    lookup behind every ``--cav-barrier`` flag (``--controller m5 --cav-barrier braking`` ->
-    ``m5-braking``, whose shipped policy is ``m5-braking.pt``; ``m5-braking`` with ``paper`` ->
-    ``m5``). ``None``, or a method without a layer (its barrier is irrelevant): ``method_id``
-    unchanged. A layered method with no variant for that barrier is one :class:`ConfigError` line."""
-    m = get_method(method_id, field)
+
+def _barrier_variant(m: Method, cav_barrier: str | None) -> Method:
+    """:meth:`Method.with_barrier` (module level: it reads :data:`REGISTRY`)."""
     if cav_barrier is None or m.layer is None:
-        return m.id
+        return m
     if cav_barrier not in CAV_BARRIER_NAMES:
         raise ConfigError(
             f"field 'safety.cav_barrier': got {cav_barrier!r}; allowed: {', '.join(CAV_BARRIER_NAMES)}"
@@ -211,10 +226,39 @@ def with_barrier(method_id: str, cav_barrier: str | None, field: str = "method")
     if found is None:
         have = sorted({k for (k, b) in BARRIER_VARIANTS if b == cav_barrier})
         raise ConfigError(
-            f"field 'safety.cav_barrier': no {method_id} with the {cav_barrier} barrier is registered; "
+            f"field 'safety.cav_barrier': no {m.id} with the {cav_barrier} barrier is registered; "
             f"{cav_barrier} is available for: {', '.join(have) or 'none'}"
         )
-    return found
+    return REGISTRY[found]
+
+
+def resolve_method(method_id: str, cav_barrier: str | None = None, field: str = "method") -> Method:
+    """The one lookup of a user's method name, where it enters (a command's ``--controller`` /
+    ``--method`` / ``--controllers``, the report's plan): the registered method ``method_id`` with
+    the CAV barrier ``cav_barrier`` applied (:meth:`Method.with_barrier`). Everything below takes
+    the :class:`Method` it returns, never the name. An unknown id, or a barrier the method has no
+    variant for, is one :class:`ConfigError` line naming ``field`` (or ``safety.cav_barrier``) and
+    the allowed values."""
+    return get_method(method_id, field).with_barrier(cav_barrier)
+
+
+def with_barrier(method_id: str, cav_barrier: str | None, field: str = "method") -> str:
+    """The id of :func:`resolve_method` (``--controller m5 --cav-barrier braking`` ->
+    ``"m5-braking"``, whose shipped policy is ``m5-braking.pt``; ``m5-braking`` with ``paper`` ->
+    ``"m5"``)."""
+    return resolve_method(method_id, cav_barrier, field).id
+
+
+def require_method(method: object, where: str) -> Method:
+    """``method`` itself if it is a :class:`Method`; otherwise a :class:`TypeError` saying that
+    ``where`` takes a resolved method (:func:`resolve_method`), not a name: the layers below the
+    commands never look a name up again."""
+    if not isinstance(method, Method):
+        hint = (f" (resolve it once: safeplatoon.methods.resolve_method({method!r}))"
+                if isinstance(method, str) else "")
+        raise TypeError(
+            f"{where} takes a safeplatoon.methods.Method, got {type(method).__name__} {method!r}{hint}")
+    return method
 
 
 def get_method(method_id: str, field: str = "method") -> Method:

@@ -12,9 +12,10 @@ from ..conformal.config import QUICK
 from ..conformal.data import VehicleSet
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..loop.view import Layout
+from ..methods import resolve_method
 from ..presets import with_drivers
 from ..runtime.io import check_staged_output, staged_output, write_json
-from .common import check_calibrate_size, resolve
+from .common import check_calibrate_size, resolve, under_config
 
 
 def calibrate_command(
@@ -34,7 +35,8 @@ def calibrate_command(
     cfg = with_backend(with_drivers(resolve(config_file, seed=seed, **quick_flags), drivers), backend,
                        predictor=False)
     ccfg = cfg.conformal
-    ctrl = make_controller(controller, cfg, check_checkpoint(checkpoint))
+    method = under_config(resolve_method(controller, None, "controller"), cfg)  # the one lookup
+    ctrl = make_controller(method, cfg, check_checkpoint(checkpoint))
     vs = VehicleSet.from_layout(Layout.from_config(cfg.platoon))
     if ccfg.plot_vehicle not in vs.vehicles.tolist():
         raise ConfigError(

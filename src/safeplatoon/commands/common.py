@@ -33,7 +33,7 @@ import math
 from typing import Any
 
 from ..config import Config, ConfigError, resolve_config
-from ..methods import BARRIER_VARIANTS, METHOD_IDS, get_method
+from ..methods import BARRIER_VARIANTS, UNLAYERED, Method
 from ..platoon.population import check_config
 
 MEMORY_BUDGET = 4 * 2**30  # [ours] bytes a command may plan to hold (4 GiB)
@@ -113,22 +113,34 @@ def check_calibrate_size(cfg: Config) -> None:
                  f"rollouts of {steps} steps, {CALIBRATE_BYTES} B per vehicle-step, n = {pc.n}")
 
 
-def check_barrier_applies(cav_barrier: str | None, controllers: list[str], safety: str | None = None) -> None:
+def check_barrier_applies(
+    cav_barrier: str | None, controllers: list[Method], safety: str | None = None
+) -> None:
     """Refuse ``--cav-barrier`` where no controller of the run has a safety layer (``m2``, ``m1``
-    without ``--safety``): the barrier would do nothing. ``controllers``: the ids the run uses
-    (after :func:`~safeplatoon.methods.with_barrier`); ``safety``: for a command with ``--safety``
-    (``simulate``), the layer mode a layer-less controller runs behind (``"none"``: no layer).
-    One line in the words of :func:`~safeplatoon.methods.with_barrier`'s refusal (m3 with braking)."""
+    without ``--safety``): the barrier would do nothing. ``controllers``: the methods the run uses
+    (resolved with the flag, :func:`~safeplatoon.methods.resolve_method`); ``safety``: for a
+    command with ``--safety`` (``simulate``), the layer mode a layer-less controller runs behind
+    (``"none"``: no layer). One line in the words of :meth:`~safeplatoon.methods.Method.with_barrier`'s
+    refusal (m3 with braking)."""
     if cav_barrier is None or safety not in (None, "none"):
         return
-    if any(get_method(c).layer is not None for c in controllers):
+    if any(c.layer is not None for c in controllers):
         return
-    have = sorted({k for (k, b) in BARRIER_VARIANTS if b == cav_barrier and get_method(k).layer is not None})
-    bare = ", ".join(m for m in METHOD_IDS if get_method(m).layer is None)
+    have = sorted({k for (k, b) in BARRIER_VARIANTS if b == cav_barrier and k not in UNLAYERED})
+    bare = ", ".join(UNLAYERED)
     also = f"; or {bare} with --safety" if safety is not None else ""
-    names = ", ".join(controllers)
+    names = ", ".join(c.id for c in controllers)
     raise ConfigError(
         f"field 'safety.cav_barrier': {names} run{'s' if len(controllers) == 1 else ''} without a safety "
         f"layer, so the {cav_barrier} barrier would do nothing; {cav_barrier} is available for: "
         f"{', '.join(have) or 'none'}{also}"
     )
+
+
+def under_config(method: Method, cfg: Config) -> Method:
+    """The method a command runs for ``method`` (resolved from the user's name and
+    ``--cav-barrier``) under ``cfg``: its variant with the config's ``safety.cav_barrier`` where a
+    config file sets one other than the paper's (with the flag the config holds the flag's
+    barrier, and this is ``method`` itself)."""
+    b = cfg.safety.cav_barrier
+    return method.with_barrier(b if b != "paper" else None)

@@ -12,10 +12,10 @@ from ..config import Config, ConfigError, split_list
 from ..evaluation.controllers import make_controller
 from ..evaluation.regions import DEFAULT_RANGES, parse_range, plot_regions, safety_regions
 from ..loop.controllers import Controller
-from ..methods import METHOD_IDS, with_barrier
+from ..methods import METHOD_IDS, Method, resolve_method
 from ..presets import with_drivers
 from ..runtime.io import check_staged_output, staged_output, write_json
-from .common import check_barrier_applies, check_regions_size, resolve
+from .common import check_barrier_applies, check_regions_size, resolve, under_config
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -29,8 +29,11 @@ def parse_controllers(text: str) -> list[str]:
     return names
 
 
-def build_controllers(names: list[str], cfg: Config) -> dict[str, Controller]:
-    return {n: make_controller(n, cfg, None) for n in names}
+def build_controllers(methods: list[Method], cfg: Config) -> dict[str, Controller]:
+    """The controllers of ``regions`` and ``stress``, keyed by the id each method was resolved to
+    (with ``--cav-barrier``), each its variant under the config's barrier
+    (:func:`~safeplatoon.commands.common.under_config`)."""
+    return {m.id: make_controller(under_config(m, cfg), cfg, None) for m in methods}
 
 
 def regions_command(
@@ -50,15 +53,16 @@ def regions_command(
     cfg = resolve(config_file, **{"platoon.steps": steps, "safety.cav_barrier": cav_barrier})
     cfg = with_backend(with_drivers(cfg, drivers), backend)
     # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the regions' keys)
-    names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
-    if len(set(names)) != len(names):
+    # the one lookup of each --controllers name (with --cav-barrier)
+    methods = [resolve_method(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    if len({m.id for m in methods}) != len(methods):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
-    check_barrier_applies(cav_barrier, names)  # none of them has a layer: the flag would do nothing
+    check_barrier_applies(cav_barrier, methods)  # none of them has a layer: the flag would do nothing
     (m_def, d_def) = DEFAULT_RANGES[scenario]
     m_lo, m_hi = parse_range(magnitudes, "magnitudes", m_def)
     d_lo, d_hi = parse_range(durations, "durations", d_def)
-    check_regions_size(cfg, grid, len(names))
-    ctrls = build_controllers(names, cfg)  # refuses unavailable controllers before work
+    check_regions_size(cfg, grid, len(methods))
+    ctrls = build_controllers(methods, cfg)  # refuses unavailable controllers before work
     check_staged_output(out)  # the raw string: "" is refused, not read as "."
     mags = torch.linspace(m_lo, m_hi, grid, dtype=torch.float64)
     durs = torch.linspace(d_lo, d_hi, grid, dtype=torch.float64)

@@ -28,8 +28,8 @@ from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..loop.controllers import CarFollowingController
 from ..marl.mappo import TrainingDivergedError, train
-from ..methods import TRAINABLE, get_method
-from ..report.plan import BRAKING, METHODS, PAPER_LEARNED, Plan
+from ..methods import BRAKING, PAPER_LEARNED, REGISTRY, TRAINABLE, Method
+from ..report.plan import METHODS, Plan
 from ..report.reproduction import reproduce
 from ..report.runner import default_workers, run_local
 from ..runtime.io import check_staged_output, staged_output
@@ -45,9 +45,9 @@ RETRAINED = TRAINABLE
 QUICK_MIX_ONSET_FRACTION = 0.5
 
 
-def _train_one(cfg: Config, mcfg: MAPPOConfig, method: str, out: Path) -> Path:
+def _train_one(cfg: Config, mcfg: MAPPOConfig, method: Method, out: Path) -> Path:
     """One retraining (seed 0) into ``out``, with the method's barrier and mix: its policy file."""
-    return train(get_method(method).training_config(cfg), mcfg, method, 0, out, progress=False)
+    return train(method.training_config(cfg), mcfg, method, 0, out, progress=False)
 
 
 def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers: int = 1) -> dict[str, Path]:
@@ -69,7 +69,8 @@ def retrain_all(cfg: Config, work: Path, *, quick: bool, log: list[str], workers
         onset = (0.0, QUICK_MIX_ONSET_FRACTION * cfg.platoon.steps * cfg.platoon.dt)
         tcfg = tcfg.model_copy(update={"train_mix": tcfg.train_mix.model_copy(update={"onset": onset})})
     mcfg = tcfg.mappo.model_copy(update={"tensorboard": False, **({"episodes": 7} if quick else {})})
-    done = run_local([(_train_one, (tcfg, mcfg, m, work / m)) for m in RETRAINED], workers, "retrain")
+    done = run_local([(_train_one, (tcfg, mcfg, REGISTRY[m], work / m)) for m in RETRAINED], workers,
+                     "retrain")
     paths = {}
     for m, (path, seconds) in zip(RETRAINED, done, strict=True):
         paths[m] = path

@@ -13,11 +13,11 @@ from ..config import Config, ConfigError, parse_cavs
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..loop.metrics import cbf_h
 from ..loop.rollout import RunResult
-from ..methods import METHOD_IDS, get_method, with_barrier
+from ..methods import UNLAYERED, Method, resolve_method
 from ..platoon.scenarios import make_scenario
 from ..presets import with_drivers
 from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
-from .common import check_barrier_applies, check_simulate_size, resolve
+from .common import check_barrier_applies, check_simulate_size, resolve, under_config
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -71,7 +71,8 @@ def simulate_command(
     cav_barrier: str | None = None,
 ) -> None:
     # --cav-barrier: the layer's CAV barrier, and for m4/m5 their variant trained with it (registry)
-    controller = with_barrier(controller, cav_barrier, "controller")
+    # the one lookup of the user's --controller (with --cav-barrier); below it a Method
+    method = resolve_method(controller, cav_barrier, "controller")
     cfg = resolve(
         config_file,
         **{
@@ -86,17 +87,16 @@ def simulate_command(
     # refuses an unknown population, a missing SUMO extra or a bad sumo section now
     cfg = with_backend(with_drivers(cfg, drivers), backend)
     sc = cfg.safety
-    own = get_method(controller).layer  # the method's own layer (m3-m5), None for m1, m2
+    own = method.layer  # the method's own layer (m3-m5), None for m1, m2
     if own is not None and safety not in (None, "none"):
-        bare = ", ".join(m for m in METHOD_IDS if get_method(m).layer is None)
         raise ConfigError(
-            f"field 'safety': controller {controller} carries its own {own} layer; "
-            f"--safety applies to {bare}"
+            f"field 'safety': controller {method.id} carries its own {own} layer; "
+            f"--safety applies to {', '.join(UNLAYERED)}"
         )
-    check_barrier_applies(cav_barrier, [controller], sc.mode)  # m1/m2 without a layer: refused
+    check_barrier_applies(cav_barrier, [method], sc.mode)  # m1/m2 without a layer: refused
     safety_mode = own or sc.mode
     ck = check_checkpoint(checkpoint)
-    ctrl = make_controller(controller, cfg, ck)
+    ctrl = make_controller(under_config(method, cfg), cfg, ck)
     if own is None and sc.enabled:
         from ..safety import with_safety  # deferred: the numba QP solver loads only with a layer
 
@@ -108,23 +108,24 @@ def simulate_command(
     # first step, and nothing is written before it returns
     res = run_backend(cfg, ctrl, batch_size=1, record=True)
     with staged_output(out) as out_dir:  # published as a whole at the end (safeplatoon.runtime.io)
-        _write(res, cfg, controller, safety_mode, out_dir, plot=plot, animate=animate,
+        _write(res, cfg, method, safety_mode, out_dir, plot=plot, animate=animate,
                cav_barrier=cav_barrier)
     if own is None and sc.mode == "coop-cp":
         print("note: coop-cp without a calibrated conformal predictor: the default last-acceleration "
               "predictor gives bound C = 0, so E_con = 0 (same as coop)")
     m = metrics_to_json(res)
     print(
-        f"{controller} on {cfg.scenario.name}: collision={m['collision']} "
+        f"{method.id} on {cfg.scenario.name}: collision={m['collision']} "
         f"min_h={m['min_h']:.3f} aave={m['aave']:.3f} -> {Path(out)}"
     )
 
 
 def _write(
-    res: RunResult, cfg: Config, controller: str, safety_mode: str, out_dir: Path, *,
+    res: RunResult, cfg: Config, method: Method, safety_mode: str, out_dir: Path, *,
     plot: bool, animate: bool, cav_barrier: str | None = None,
 ) -> None:
     """Every file of ``simulate`` into ``out_dir`` (the staging folder)."""
+    controller = method.id
     write_trajectory_csv(out_dir / "trajectory.csv", trajectory_rows(res, cfg))
     metrics = metrics_to_json(res)
     metrics.update({"controller": controller, "scenario": cfg.scenario.name, "steps": cfg.platoon.steps})
@@ -132,8 +133,7 @@ def _write(
         metrics["backend"] = f"{cfg.backend} ({cfg.sumo.hdv_model} HDVs)"
     metrics["safety"] = safety_mode
     if cav_barrier is not None or cfg.safety.cav_barrier != "paper":  # (default runs: the same keys)
-        own = get_method(controller).layer
-        metrics["cav_barrier"] = get_method(controller).cav_barrier if own else cfg.safety.cav_barrier
+        metrics["cav_barrier"] = method.cav_barrier if method.layer else cfg.safety.cav_barrier
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
     if plot:

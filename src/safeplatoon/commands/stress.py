@@ -11,16 +11,15 @@ import csv
 from ..backends.dispatch import check_backend, with_backend
 from ..config import Config, ConfigError
 from ..conformal import load_predictor
-from ..evaluation.controllers import make_controller
 from ..evaluation.stress import stress_run_config, stress_test
 from ..evaluation.stress_draws import check_stress
 from ..evaluation.stress_results import CSV_COLUMNS
-from ..methods import with_barrier
+from ..methods import resolve_method
 from ..plotting import draw_stress_summary
 from ..presets import with_drivers
 from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
 from .common import check_barrier_applies, resolve
-from .regions import parse_controllers
+from .regions import build_controllers, parse_controllers
 
 
 def check_stress_backend(cfg: Config) -> None:
@@ -62,13 +61,15 @@ def stress_command(
     check_stress(cfg)
     check_stress_backend(cfg)
     # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the result keys)
-    names = [with_barrier(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    # the one lookup of each --controllers name (with --cav-barrier)
+    methods = [resolve_method(n, cav_barrier, "controllers") for n in parse_controllers(controllers)]
+    names = [m.id for m in methods]
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
-    check_barrier_applies(cav_barrier, names)  # none of them has a layer: the flag would do nothing
+    check_barrier_applies(cav_barrier, methods)  # none of them has a layer: the flag would do nothing
     if predictor is not None:
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
-    ctrls = {n: make_controller(n, cfg, None) for n in names}  # refuses unavailable controllers
+    ctrls = build_controllers(methods, cfg)  # refuses unavailable controllers
     check_staged_output(out)
     if not any(True for _ in ctrls):
         raise ConfigError("field 'controllers': at least one controller")

@@ -55,8 +55,9 @@ def sweep_command(
     # ---- everything is validated; from here on Ray runs the trainings
     root.mkdir(parents=True, exist_ok=True)
     first = next(iter(configs.values()))
-    meta = {"methods": mlist, "seeds": slist, "episodes": first.mappo.episodes, "envs": first.mappo.envs,
-            "drivers": first.drivers.population, "train_mix": {m: configs[(m, slist[0])].train_mix.name
+    meta = {"methods": [m.id for m in mlist], "seeds": slist, "episodes": first.mappo.episodes,
+            "envs": first.mappo.envs,
+            "drivers": first.drivers.population, "train_mix": {m.id: configs[(m, slist[0])].train_mix.name
                                                                for m in mlist},
             "config_file": config_file, "address": address, "host": platform.node(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S")}

@@ -21,7 +21,7 @@ from ..config import ConfigError, build_config
 from ..evaluation.sweep import run_config
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
-from ..methods import with_barrier
+from ..methods import get_method, resolve_method
 from ..runtime.io import check_unlocked
 from .common import check_barrier_applies, check_train_size
 from .exits import EXIT_DIVERGED, CommandError
@@ -40,9 +40,10 @@ def train_command(
     resume: bool, out: str, progress: bool = True, drivers: str | None = None,
     cav_barrier: str | None = None,
 ) -> None:
-    # --cav-barrier picks the registered variant (m5 + braking -> m5-braking, methods.with_barrier)
-    method = with_barrier(method, cav_barrier)
-    check_barrier_applies(cav_barrier, [method])  # m2 has no layer: the flag would do nothing
+    # the one lookup of --method; --cav-barrier picks the registered variant (m5 + braking ->
+    # m5-braking, methods.resolve_method)
+    m = resolve_method(method, cav_barrier)
+    check_barrier_applies(cav_barrier, [m])  # m2 has no layer: the flag would do nothing
     if out.strip():  # another process trains into out now (train() itself holds the lock)
         check_unlocked(out)
     plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
@@ -54,7 +55,7 @@ def train_command(
             # built as the run's own config was (run_config: the method's barrier and training
             # mix, the population's predictor), so a braking or robust-mix run resumes too
             given = run_config(
-                config_file, str(ck["method"]), cfg.seed,
+                config_file, get_method(str(ck["method"]), "checkpoint"), cfg.seed,
                 episodes=cfg.mappo.episodes if episodes is None else episodes,
                 envs=cfg.mappo.envs if envs is None else envs,
                 drivers=cfg.drivers.population if drivers is None else drivers)
@@ -64,7 +65,7 @@ def train_command(
                     "(a resumed run keeps its settings)"
                 )
         mcfg = cfg.mappo
-        _check_same("method", method, ck["method"], out_dir)
+        _check_same("method", m.id, ck["method"], out_dir)
         _check_same("seed", seed, ck["seed"], out_dir)
         _check_same("episodes", episodes, mcfg.episodes, out_dir)
         _check_same("envs", envs, mcfg.envs, out_dir)
@@ -73,7 +74,7 @@ def train_command(
     else:
         # the run's config as every training builds it (each sweep run too): the method's barrier
         # recorded, the population's predictor, m2-robust / m5-robust their training mix
-        cfg = run_config(config_file, method, seed, episodes=episodes, envs=envs, drivers=drivers)
+        cfg = run_config(config_file, m, seed, episodes=episodes, envs=envs, drivers=drivers)
         mcfg = cfg.mappo
         run_seed = cfg.seed
     require_native(cfg, "train")
@@ -83,7 +84,7 @@ def train_command(
     # ---- the config is validated; train() builds the trainer (environments, layer, predictor),
     # which refuses a bad layout or predictor file, before it creates or writes anything in out
     try:
-        path = train(cfg, mcfg, method, run_seed, out_dir, resume=plan.resume, progress=progress)
+        path = train(cfg, mcfg, m, run_seed, out_dir, resume=plan.resume, progress=progress)
     except TrainingDivergedError as exc:
         raise CommandError(str(exc), EXIT_DIVERGED) from None
-    print(f"{method}: trained {mcfg.episodes} episodes (seed {run_seed}, {mcfg.envs} envs) -> {path}")
+    print(f"{m.id}: trained {mcfg.episodes} episodes (seed {run_seed}, {mcfg.envs} envs) -> {path}")

@@ -22,9 +22,10 @@ import torch
 from ..backends.dispatch import run_backend
 from ..config import build_config
 from ..evaluation.controllers import make_controller
+from ..methods import M5, M5_BRAKING
 from ..qp import solve_qp
 
-WARM_METHODS = ("m5", "m5-braking")  # the paper's CAV barrier and the braking-aware one
+WARM_METHODS = (M5, M5_BRAKING)  # the paper's CAV barrier and the braking-aware one
 WARM_STEPS = 300  # [ours] 30 s of the brake scenario: its braking makes QPs hard (every kernel runs)
 
 

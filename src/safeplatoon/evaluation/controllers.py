@@ -7,7 +7,7 @@ from typing import Any
 
 from ..config import Config, ConfigError
 from ..loop.controllers import CarFollowingController, Controller, LinearController
-from ..methods import get_method, with_barrier
+from ..methods import Method, require_method
 from ..runtime.io import load_torch_file
 
 
@@ -21,20 +21,25 @@ def check_checkpoint(path: str | None) -> dict[str, Any] | None:
     return ck
 
 
-def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
-    """The controller of method ``name`` for this config: the car-following CAVs or the classical
-    CTH-ACC feedback (config ``linear``), behind the method's layer if it has one, or the method's
-    MAPPO policy from ``checkpoint``, else the
-    shipped one (``safeplatoon/data/policies/<policy>.pt``), behind its own layer. A config with
-    ``safety.cav_barrier`` other than ``"paper"`` runs the method's variant with that barrier
-    (:func:`~safeplatoon.methods.with_barrier`: ``m5`` -> ``m5-braking``)."""
-    # a non-default safety.cav_barrier selects the method's variant with that barrier (registry)
-    barrier = cfg.safety.cav_barrier if cfg.safety.cav_barrier != "paper" else None
-    method = get_method(with_barrier(name, barrier, "controller"), "controller")
-    name = method.id
+def make_controller(method: Method, cfg: Config, checkpoint: dict[str, Any] | None = None) -> Controller:
+    """The controller of ``method`` (resolved once where its name entered,
+    :func:`~safeplatoon.methods.resolve_method`) for this config: the car-following CAVs or the
+    classical CTH-ACC feedback (config ``linear``), behind the method's layer if it has one, or the
+    method's MAPPO policy from ``checkpoint``, else the shipped one
+    (``safeplatoon/data/policies/<policy>.pt``), behind its own layer. A config whose
+    ``safety.cav_barrier`` is not ``"paper"`` must come with the method's variant with that barrier
+    (``resolve_method("m5", "braking")`` -> ``m5-braking``); a layered method with another barrier
+    is one :class:`ConfigError` line."""
+    method = require_method(method, "make_controller")
+    barrier = cfg.safety.cav_barrier
+    if barrier != "paper" and method.layer is not None and method.cav_barrier != barrier:
+        raise ConfigError(
+            f"field 'safety.cav_barrier': the config has the {barrier} barrier, controller {method.id} "
+            f"runs the {method.cav_barrier} one; resolve the controller with that barrier "
+            f"(safeplatoon.methods.resolve_method({method.id!r}, {barrier!r}))")
     if not method.learned:
         if checkpoint is not None:
-            raise ConfigError(f"field 'checkpoint': controller {name} takes no checkpoint")
+            raise ConfigError(f"field 'checkpoint': controller {method.id} takes no checkpoint")
         ctrl: Controller = (LinearController(cfg.platoon, cfg.linear) if method.controller == "linear"
                             else CarFollowingController(cfg.platoon))
         if method.layer is None:
@@ -47,4 +52,4 @@ def make_controller(name: str, cfg: Config, checkpoint: dict[str, Any] | None = 
     # method, so an m1 command starts ~0.15 s faster
     from ..marl.policy import PolicyController, load_policy
 
-    return PolicyController(checkpoint if checkpoint is not None else load_policy(name), cfg, name)
+    return PolicyController(checkpoint if checkpoint is not None else load_policy(method), cfg, method)

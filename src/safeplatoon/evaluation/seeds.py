@@ -24,7 +24,7 @@ import torch
 
 from ..config import Config
 from ..loop.controllers import Controller
-from ..methods import REGISTRY
+from ..methods import PAPER_LEARNED, REGISTRY
 from .case_studies import CaseMetrics, run_case, sine_table
 from .claims import Evidence, evaluate_claims
 from .controllers import check_checkpoint, make_controller
@@ -32,7 +32,7 @@ from .figures import training_summary
 from .regions import safety_regions
 from .statistics import t_interval
 
-SEED_METHODS: tuple[str, ...] = ("m2", "m3", "m4", "m5")  # the learned benchmark methods
+SEED_METHODS: tuple[str, ...] = PAPER_LEARNED  # the learned benchmark methods (registry)
 # methods whose safety-guaranteed regions are measured per seed: the region claims and the ratio
 # read only M5 and M2 (M1 is the same in every seed); M3/M4's areas are seed 0's only
 REGION_METHODS: tuple[str, ...] = ("m2", "m5")
@@ -62,7 +62,7 @@ SeedFiles = Mapping[int, Mapping[str, tuple[Path, Path]]]
 
 
 def seed_controllers(cfg: Config, seeds: SeedFiles) -> dict[str, Controller]:
-    return {seed_name(m, k): make_controller(m, cfg, check_checkpoint(str(files[m][0])))
+    return {seed_name(m, k): make_controller(REGISTRY[m], cfg, check_checkpoint(str(files[m][0])))
             for k, files in seeds.items() for m in SEED_METHODS}
 
 

@@ -37,7 +37,7 @@ from ..backends.dispatch import with_backend
 from ..backends.sumo import SumoUnavailable, import_libsumo
 from ..config import Config
 from ..loop.controllers import Controller
-from ..methods import BENCHMARK, REGISTRY
+from ..methods import BENCHMARK_WITH_LINEAR, REGISTRY, Method
 from ..runtime.distributed import ray_session
 from .case_studies import CaseMetrics, run_case
 from .claims import DriverEvidence
@@ -47,8 +47,8 @@ from .regions import DEFAULT_RANGES
 from .statistics import wilson_interval
 
 SETTINGS: tuple[str, ...] = ("sumo-idm", "sumo-krauss", "native-idm", "native-fvd")
-# M1-M5 and the classical baseline where the registry has it
-METHODS: tuple[str, ...] = BENCHMARK + tuple(m for m in ("linear",) if m in REGISTRY)
+# M1-M5 and the classical baseline (methods.BENCHMARK_WITH_LINEAR), the section's rows
+METHODS: tuple[Method, ...] = tuple(REGISTRY[m] for m in BENCHMARK_WITH_LINEAR)
 # standard normal 97.5 % quantile (two-sided 95 %) as this section has always written it: one ulp
 # above statistics.normal_quantile(0.95); kept so that the section's intervals stay unchanged
 Z95 = 1.959963984540054
@@ -147,12 +147,12 @@ class SumoSection:
 
 
 def sumo_setting(cfg: Config, ev: SumoEvalConfig, setting: str,
-                 methods: tuple[str, ...] = METHODS) -> dict[str, Any]:
+                 methods: tuple[Method, ...] = METHODS) -> dict[str, Any]:
     """One driver setting of :data:`SETTINGS`: its predictor, case metrics (``case1``, ``case2``;
     not for ``native-fvd``) and randomized rates. A SUMO setting's batches run as ``ev.workers``
     Ray tasks in the caller's Ray session (one process without one)."""
     scfg = setting_config(cfg, setting, ev)
-    ctrls = {m: make_controller(m, scfg, None) for m in methods}
+    ctrls = {m.id: make_controller(m, scfg, None) for m in methods}
     d: dict[str, Any] = {"predictor": scfg.mappo.predictor_file or "default.pt (shipped)"}
     if ev.case_studies and setting != "native-fvd":
         d["case1"], d["case2"] = _case(scfg, ctrls)
@@ -169,7 +169,7 @@ def sumo_section(settings: dict[str, dict[str, Any]], ev: SumoEvalConfig, second
 
 
 def under_sumo_drivers(cfg: Config, ev: SumoEvalConfig = SumoEvalConfig(),
-                       methods: tuple[str, ...] = METHODS) -> SumoSection:
+                       methods: tuple[Method, ...] = METHODS) -> SumoSection:
     """Run every setting of :data:`SETTINGS` (SUMO ones in one Ray session of ``ev.workers``
     CPUs when above 1). Needs libsumo (:func:`~safeplatoon.backends.dispatch.check_backend`)."""
     t0 = time.perf_counter()

@@ -54,7 +54,7 @@ from ..config.train_mix import TRAIN_MIXES
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import RUN_COMPLETE, train
 from ..marl.policy import PolicyController, load_policy
-from ..methods import TRAINABLE, get_method
+from ..methods import TRAINABLE, Method, get_method, require_method
 from ..platoon.population import check_config
 from ..presets import with_drivers
 from ..runtime.distributed import map_tasks, ray_session
@@ -124,14 +124,15 @@ def estimate_seconds(cells: Sequence[Cell]) -> float:
     for c in cells:
         cfg = build_config(c.config)
         if c.state != "done":
-            cost = RUN_STEP_S["none" if get_method(c.method).safety == "none" else "layer"]
+            cost = RUN_STEP_S["none" if c.method.safety == "none" else "layer"]
             total += cfg.mappo.episodes * cfg.platoon.steps * cost
         total += RUN_EVAL_S
     return total
 
 
-def parse_methods(text: str) -> list[str]:
-    """Comma-separated trainable method ids (registry :data:`~safeplatoon.methods.TRAINABLE`)."""
+def parse_methods(text: str) -> list[Method]:
+    """Comma-separated trainable method ids (registry :data:`~safeplatoon.methods.TRAINABLE`), each
+    resolved once to its :class:`~safeplatoon.methods.Method`."""
     allowed = ", ".join(TRAINABLE)
     items = split_list(text, "methods", f"distinct ids of {allowed}")
     if not items or len(set(items)) != len(items):
@@ -139,11 +140,11 @@ def parse_methods(text: str) -> list[str]:
     for m in items:
         if m not in TRAINABLE:
             raise ConfigError(f"field 'methods': got {m!r}; allowed: {allowed}")
-    return items
+    return [get_method(m, "methods") for m in items]
 
 
 def run_config(
-    config_file: str | None, method: str, seed: int | None, *, episodes: int | None = None,
+    config_file: str | None, method: Method, seed: int | None, *, episodes: int | None = None,
     envs: int | None = None, drivers: str | None = None, train_mix: str | None = None,
 ) -> Config:
     """The config of one training run, the one place ``safeplatoon train --method method --seed
@@ -158,11 +159,11 @@ def run_config(
         "mappo.episodes": episodes, "mappo.envs": envs, "train_mix.name": train_mix})
     check_config(cfg)
     cfg = with_drivers(cfg, drivers)
-    return get_method(method).training_config(cfg, explicit_mix=train_mix)
+    return require_method(method, "run_config").training_config(cfg, explicit_mix=train_mix)
 
 
 def cell_config(
-    config_file: str | None, method: str, seed: int, *, episodes: int | None = None,
+    config_file: str | None, method: Method, seed: int, *, episodes: int | None = None,
     envs: int | None = None, drivers: str | None = None, train_mix: str | None = None,
 ) -> Config:
     """The config of one (method, seed) run of a sweep: :func:`run_config`, what ``safeplatoon
@@ -174,9 +175,10 @@ def cell_config(
 @dataclass(frozen=True)
 class Cell:
     """One (method, seed) run of a sweep and what :func:`plan_cells` found in its folder:
-    ``state`` is ``done`` (``complete.json``), ``resume`` (``checkpoint.pt``, no marker) or ``fresh``."""
+    ``state`` is ``done`` (``complete.json``), ``resume`` (``checkpoint.pt``, no marker) or ``fresh``.
+    ``method``: the resolved method (a frozen dataclass: the cell pickles into its Ray task)."""
 
-    method: str
+    method: Method
     seed: int
     out: str
     state: str
@@ -191,19 +193,20 @@ def eval_path(root: str | Path, method: str, seed: int) -> Path:
     return Path(root) / "eval" / method / f"seed{seed}.json"
 
 
-def _same_settings(ck: dict[str, Any], method: str, seed: int, cfg: Config) -> bool:
-    return (ck.get("method") == method and int(ck.get("seed", -1)) == seed
+def _same_settings(ck: dict[str, Any], method: Method, seed: int, cfg: Config) -> bool:
+    return (ck.get("method") == method.id and int(ck.get("seed", -1)) == seed
             and build_config(ck["config"]).model_dump(mode="json") == cfg.model_dump(mode="json"))
 
 
 def plan_cells(
-    root: str | Path, methods: Sequence[str], seeds: Sequence[int], configs: dict[tuple[str, int], Config]
+    root: str | Path, methods: Sequence[Method], seeds: Sequence[int],
+    configs: dict[tuple[Method, int], Config],
 ) -> list[Cell]:
     """Inspect every run folder (creates nothing); refuses a folder whose run has other settings."""
     cells = []
     for m in methods:
         for k in seeds:
-            d = run_dir(root, m, k)
+            d = run_dir(root, m.id, k)
             cfg = configs[(m, k)]
             check_output_folder(d)
             check_unlocked(d)  # a run another process is writing now (an earlier sweep's worker)
@@ -228,7 +231,7 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def evaluate_policy(cfg: Config, method: str, policy_path: str | Path) -> dict[str, float]:
+def evaluate_policy(cfg: Config, method: Method, policy_path: str | Path) -> dict[str, float]:
     """The evaluation metrics of one trained policy (module docstring), deterministic."""
     ck = load_policy(method, policy_path)
     ctrl = PolicyController(ck, cfg, method)
@@ -264,7 +267,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         train(cfg, cfg.mappo, cell.method, cell.seed, out, resume=cell.state == "resume", progress=False)
     t_train = time.perf_counter() - t0
     policy = out / "policy.pt"
-    row: dict[str, Any] = {"method": cell.method, "seed": cell.seed, "policy_sha256": _sha256(policy),
+    row: dict[str, Any] = {"method": cell.method.id, "seed": cell.seed, "policy_sha256": _sha256(policy),
                            "trained_now": cell.state != "done", "task_train_s": t_train}
     row.update(_train_metrics(out))
     row.update(evaluate_policy(cfg, cell.method, policy))
@@ -311,7 +314,7 @@ def write_summary(root: str | Path, rows: Sequence[dict[str, Any]], meta: dict[s
 
 
 def _cached_eval(root: Path, cell: Cell) -> dict[str, Any] | None:
-    p = eval_path(root, cell.method, cell.seed)
+    p = eval_path(root, cell.method.id, cell.seed)
     if cell.state != "done" or not p.is_file():
         return None
     try:
@@ -339,16 +342,16 @@ def sweep(
         if cached is None:
             todo.append(c)
         else:
-            rows[(c.method, c.seed)] = cached
+            rows[(c.method.id, c.seed)] = cached
     t0 = time.perf_counter()
 
     def finished(i: int, row: Any) -> None:
         if isinstance(row, BaseException):
             return
         c = todo[i]
-        eval_path(root, c.method, c.seed).parent.mkdir(parents=True, exist_ok=True)
-        write_json(eval_path(root, c.method, c.seed), row)
-        rows[(c.method, c.seed)] = row
+        eval_path(root, c.method.id, c.seed).parent.mkdir(parents=True, exist_ok=True)
+        write_json(eval_path(root, c.method.id, c.seed), row)
+        rows[(c.method.id, c.seed)] = row
         write_summary(root, list(rows.values()), {**meta, "complete": False})
 
     failures: list[str] = []
@@ -356,11 +359,11 @@ def sweep(
         with ray_session(address=address, num_cpus=num_cpus):
             res = map_tasks(run_cell, [(c,) for c in todo], desc=f"sweep ({len(todo)} runs)",
                             on_result=finished, return_exceptions=True, progress=progress)
-        failures = [f"{c.method}/seed{c.seed}: {type(r).__name__}: {r}".replace("\n", " ")
+        failures = [f"{c.method.id}/seed{c.seed}: {type(r).__name__}: {r}".replace("\n", " ")
                     for c, r in zip(todo, res, strict=True) if isinstance(r, BaseException)]
     wall = time.perf_counter() - t0
     done_meta = {**meta, "complete": not failures, "failures": failures, "wall_s": wall,
-                 "trained": sum(1 for c in todo if c.state != "done" and (c.method, c.seed) in rows),
+                 "trained": sum(1 for c in todo if c.state != "done" and (c.method.id, c.seed) in rows),
                  "skipped": len(cells) - len(todo)}
     write_summary(root, list(rows.values()), done_meta)
     return done_meta

@@ -28,6 +28,7 @@ from ..conformal import ConformalPredictor, load_predictor
 from ..conformal.coverage import CoverageProbe, conformal_predictor_of
 from ..loop.controllers import Controller
 from ..loop.view import Layout
+from ..methods import M5, REGISTRY
 from ..presets import with_drivers
 from .controllers import make_controller
 from .experiment import EpisodeSet, run_experiment
@@ -193,14 +194,14 @@ def under_uncertainty(
     out: dict[str, Any] = {}
     for pop in SECTION_POPULATIONS:
         cfg = with_drivers(base.model_copy(update={"stress": sc}), pop)
-        ctrls = {n: make_controller(n, cfg, None) for n in CONTROLLERS}
+        ctrls = {n: make_controller(REGISTRY[n], cfg, None) for n in CONTROLLERS}
         res = stress_test(cfg, ctrls, seed=seed, progress=progress)
         summ = res.to_json(sc, seed)
         pred = conformal_predictor_of(ctrls["m5"])
         assert pred is not None
         pfile = cfg.mappo.predictor_file
         cov_cfg = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"name": "training"})})
-        cov = deployed_coverage(cov_cfg, make_controller("m5", cfg, None), pred, envs=envs, steps=steps,
+        cov = deployed_coverage(cov_cfg, make_controller(M5, cfg, None), pred, envs=envs, steps=steps,
                                 seed=COVERAGE_SEED)
         m = len(cfg.platoon.cavs)
         cal_rollouts = int(pred.provenance.get("rollouts", {}).get("cal", 1))
@@ -223,7 +224,7 @@ def under_uncertainty(
             aci = load_predictor(path, cfg.platoon, adaptive=True) if path else None
             if aci is not None:
                 entry["coverage_aci"] = deployed_coverage(
-                    cov_cfg, make_controller("m5", cfg, None), aci, envs=envs, steps=steps,
+                    cov_cfg, make_controller(M5, cfg, None), aci, envs=envs, steps=steps,
                     seed=COVERAGE_SEED, adaptive=True,
                 )
         out[pop] = entry

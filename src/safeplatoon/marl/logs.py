@@ -8,7 +8,7 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from ..methods import BENCHMARK, REGISTRY
+from ..methods import PAPER_LEARNED, REGISTRY
 from ..plotting import draw_training_curves
 from ..runtime.io import atomic_open
 from .policy import shipped_log_path
@@ -41,7 +41,7 @@ def read_log_csv(path: str | Path) -> dict[str, list[float]]:
 def shipped_logs() -> dict[str, Path]:
     """``{"M2": path, ...}``: the training logs shipped with the learned benchmark policies
     (for Fig. 7)."""
-    paths = {m.upper(): shipped_log_path(m) for m in BENCHMARK if REGISTRY[m].learned}
+    paths = {m.upper(): shipped_log_path(REGISTRY[m]) for m in PAPER_LEARNED}
     return {k: p for k, p in paths.items() if p.is_file()}
 
 

@@ -70,6 +70,7 @@ from torch import Tensor
 from ..config import Config, ConfigError
 from ..loop.prediction import Prediction
 from ..loop.view import CAVView
+from ..methods import Method, require_method
 from ..platoon.simulator import PlatoonState
 from ..rl.env import PlatoonVecEnv
 from ..runtime.io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
@@ -189,8 +190,9 @@ def _unpack_inf(obj: Any) -> Any:
 class MAPPOTrainer:
     """State of one training run; :meth:`iterate` = one rollout + one PPO update."""
 
-    def __init__(self, cfg: Config, mcfg: MAPPOConfig, method: str, seed: int) -> None:
-        self.cfg, self.mcfg, self.method, self.seed = cfg, mcfg, method, int(seed)
+    def __init__(self, cfg: Config, mcfg: MAPPOConfig, method: Method, seed: int) -> None:
+        self.cfg, self.mcfg, self.seed = cfg, mcfg, int(seed)
+        self.method = require_method(method, "MAPPOTrainer")
         pc = cfg.platoon
         self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed)
         self.layout = self.env.layout
@@ -443,7 +445,7 @@ class MAPPOTrainer:
         """Everything a resume needs (plain tensors / containers: ``weights_only`` loadable)."""
         st = self.env.sim.state
         sd: dict[str, Any] = {
-            "method": self.method,
+            "method": self.method.id,  # files store the id string
             "seed": self.seed,
             "config": self.cfg.model_dump(mode="json"),
             "mappo": self.mcfg.model_dump(mode="json"),
@@ -595,7 +597,7 @@ def _sha256(path: Path) -> str:
 
 
 def train(
-    cfg: Config, mcfg: MAPPOConfig, method: str, seed: int, out: str | Path, *,
+    cfg: Config, mcfg: MAPPOConfig, method: Method, seed: int, out: str | Path, *,
     resume: bool = False, progress: bool = True,
 ) -> Path:
     """Train ``method`` and write ``out/{log.csv, checkpoint.pt, policy.pt, complete.json, tb/}``.
@@ -613,6 +615,7 @@ def train(
     updates where :func:`~safeplatoon.runtime.progress.progress_enabled` allows one (``False``: never).
     """
 
+    require_method(method, "train")
     out = Path(out)
     ck_path = out / "checkpoint.pt"
     with reproducible(mcfg.threads), ExitStack() as held:
@@ -648,7 +651,7 @@ def train(
             from torch.utils.tensorboard import SummaryWriter
 
             writer = SummaryWriter(str(out / "tb"), purge_step=trainer.update + 1 if resume else None)
-        bar = progress_bar(trainer.num_updates, f"train {method}", unit="upd", initial=trainer.update,
+        bar = progress_bar(trainer.num_updates, f"train {method.id}", unit="upd", initial=trainer.update,
                            force=None if progress else False)
         try:
             while trainer.update < trainer.num_updates:
@@ -660,7 +663,7 @@ def train(
                 if writer is not None:
                     for k, v in row.items():
                         if k != "update" and isinstance(v, int | float) and math.isfinite(v):
-                            writer.add_scalar(f"{method}/{k}", v, trainer.update)
+                            writer.add_scalar(f"{method.id}/{k}", v, trainer.update)
                 last = next((r["ep_return"] for r in reversed(trainer.log) if math.isfinite(r["ep_return"])),
                             math.nan)
                 bar.set_postfix(episode=f"{row['episode']:.1f}/{mcfg.episodes}", ret=f"{last:.1f}",
@@ -676,7 +679,7 @@ def train(
         policy_path = out / "policy.pt"
         save_checkpoint(policy_path, export_policy(trainer.state_dict()), kind="policy")
         write_json(out / RUN_COMPLETE, {
-            "format": RUN_FORMAT, "method": method, "seed": trainer.seed, "updates": trainer.update,
+            "format": RUN_FORMAT, "method": method.id, "seed": trainer.seed, "updates": trainer.update,
             "episodes": mcfg.episodes, "policy_sha256": _sha256(policy_path),
             "checkpoint_sha256": _sha256(ck_path),
         })

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ..config import Config, ConfigError, PlatoonConfig
 from ..loop.view import CAVView, Layout
-from ..methods import LEARNED, get_method
+from ..methods import LEARNED, Method, get_method, require_method
 from ..rl.env import observation
 from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
@@ -33,27 +33,28 @@ def _shipped(name: str) -> Path:
     return Path(str(resources.files("safeplatoon") / "data" / "policies" / name))
 
 
-def shipped_policy_path(method: str) -> Path:
+def shipped_policy_path(method: Method) -> Path:
     """Path of the shipped policy of the learned ``method`` (registry ``policy_file``)."""
-    m = get_method(method)
+    m = require_method(method, "shipped_policy_path")
     if m.policy_file is None:
-        raise ConfigError(f"field 'method': {method} is not a learned method; allowed: {', '.join(LEARNED)}")
+        raise ConfigError(f"field 'method': {m.id} is not a learned method; allowed: {', '.join(LEARNED)}")
     return _shipped(m.policy_file)
 
 
-def shipped_log_path(method: str) -> Path:
+def shipped_log_path(method: Method) -> Path:
     """Path of the shipped training log (``log.csv``) of the learned ``method``'s policy."""
-    return shipped_policy_path(method).with_name(get_method(method).log_file or "")
+    return shipped_policy_path(method).with_name(method.log_file or "")
 
 
-def load_policy(method: str, path: str | Path | None = None) -> dict[str, Any]:
+def load_policy(method: Method, path: str | Path | None = None) -> dict[str, Any]:
     """Load ``path`` (default: the shipped policy of ``method``, registry ``policy_file``) and
     validate it."""
+    require_method(method, "load_policy")
     if path is None:
         path = shipped_policy_path(method)
         if not path.is_file():
             raise ConfigError(
-                f"field 'checkpoint': no shipped {method} policy ({path.name}); pass --checkpoint"
+                f"field 'checkpoint': no shipped {method.id} policy ({path.name}); pass --checkpoint"
             )
     return load_checkpoint(path)
 
@@ -65,16 +66,17 @@ class PolicyController:
     hold that method's ``policy``, and the layer is the method's (a variant may run another
     method's weights behind another layer)."""
 
-    def __init__(self, ck: dict[str, Any], cfg: Config, method: str | None = None) -> None:
+    def __init__(self, ck: dict[str, Any], cfg: Config, method: Method | None = None) -> None:
         ck = validate_checkpoint(ck, "the checkpoint")
-        got = ck["method"]
+        got = ck["method"]  # the id string the checkpoint stores: resolved here, once, on loading
         if got not in LEARNED:
             raise ConfigError(f"field 'checkpoint': unknown method {got!r} in the checkpoint")
-        name = got if method is None else method
-        if get_method(name).policy != got:
-            raise ConfigError(f"field 'checkpoint': the checkpoint holds a {got} policy, not {method}")
+        m = get_method(got, "checkpoint") if method is None else require_method(method, "PolicyController")
+        if m.policy != got:
+            raise ConfigError(f"field 'checkpoint': the checkpoint holds a {got} policy, not {m.id}")
         check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon)
-        self.name = name
+        self.method = m
+        self.name = m.id
         self.cfg = cfg
         mcfg = MAPPOConfig.from_checkpoint(ck["mappo"])
         self.layout = Layout.from_config(cfg.platoon)
@@ -83,7 +85,7 @@ class PolicyController:
             dims["obs_dim"], mcfg.hidden, mcfg.activation, mcfg.init_log_std, torch.Generator()
         )
         # the layer is built for the *current* config (scenario, safety settings) with the trained gains
-        self.head = SafetyHead(name, cfg)
+        self.head = SafetyHead(m, cfg)
         try:
             self.actor.load_state_dict(ck["actor"])
             self.head.load_state_dict(ck["safety"])

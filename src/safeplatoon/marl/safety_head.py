@@ -12,7 +12,7 @@ M5    ``mode="coop-cp"``     point predictions and the conformal bound ``C`` (Eq
 
 The layer's CAV barrier is the method's (registry ``cav_barrier``: ``m4-braking`` / ``m5-braking``
 use the braking-aware barrier, the others the paper's), whatever ``cfg.safety.cav_barrier`` says;
-the commands pick the method from the ``--cav-barrier`` flag (:func:`safeplatoon.methods.with_barrier`).
+the commands pick the method from the ``--cav-barrier`` flag (:func:`safeplatoon.methods.resolve_method`).
 
 Predictions come from the shipped conformal predictor (:func:`safeplatoon.conformal.
 load_default_predictor`) when it exists; M3/M4 use its point predictions with the bound zeroed,
@@ -35,7 +35,7 @@ from ..config import Config, ConfigError
 from ..conformal import default_predictor_path, load_default_predictor, load_predictor
 from ..loop.prediction import AccelerationPredictor, LastAccelerationPredictor, Prediction
 from ..loop.view import CAVView
-from ..methods import get_method
+from ..methods import Method, require_method
 from ..safety import CBFLayer
 
 
@@ -63,11 +63,11 @@ def _zero_bound(pred: Prediction) -> Prediction:
 class SafetyHead(nn.Module):
     """Wraps the method's CBF layer (trainable gains inside) and its predictor."""
 
-    def __init__(self, method: str, cfg: Config) -> None:
+    def __init__(self, method: Method, cfg: Config) -> None:
         super().__init__()
-        self.method = method
-        self.mode = get_method(method).layer  # None: no layer
-        self.cav_barrier = get_method(method).cav_barrier  # the method's CAV barrier (registry)
+        self.method = require_method(method, "SafetyHead")
+        self.mode = method.layer  # None: no layer
+        self.cav_barrier = method.cav_barrier  # the method's CAV barrier (registry)
         self.layer: nn.Module | None = None
         predictor, info = self._predictor(cfg)
         self.predictor: AccelerationPredictor = predictor
@@ -89,7 +89,7 @@ class SafetyHead(nn.Module):
         except ConfigError as exc:
             if self.mode == "coop-cp":
                 raise ConfigError(
-                    f"field 'method': {self.method} needs the shipped predictor: {exc}"
+                    f"field 'method': {self.method.id} needs the shipped predictor: {exc}"
                 ) from None
         return LastAccelerationPredictor(), {"kind": "last-acceleration", **_file_info(None)}
 

@@ -13,14 +13,9 @@ from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.regions import DEFAULT_RANGES
 from ..loop.controllers import Controller
 from ..marl.policy import shipped_log_path
-from ..methods import BARRIER_VARIANTS, BENCHMARK, REGISTRY
+from ..methods import BARRIER_VARIANTS, BENCHMARK, BRAKING, PAPER_LEARNED, get_method
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
-# M2-M5, the learned rows of the tables (methods.LEARNED: every learned registry entry)
-PAPER_LEARNED = tuple(m for m in METHODS if REGISTRY[m].learned)
-# the variants of section "A braking-aware barrier" (m4-braking, m5-braking)
-BRAKING = tuple(v for (_, b), v in BARRIER_VARIANTS.items() if b == "braking")
-ROBUST = ("m2-robust", "m5-robust")
 SCENARIOS = ("brake", "hdv-accel")
 # Sines of the robust table: A in {2, 3.5} m/s^2 x T in {10, 20} s, both readings. The mix draws
 # A in [0.5, 3], T in [5, 15] (train_mix defaults) and holds out (2, 10): every cell is unseen,
@@ -77,8 +72,10 @@ class Plan:
         return out
 
     def controller(self, name: str, cfg: Config) -> Controller:
+        """The controller of the registered method ``name`` (the report's names enter here: one
+        lookup, then a :class:`~safeplatoon.methods.Method`), its retrained policy if any."""
         path = self.checkpoints.get(name)
-        return make_controller(name, cfg, check_checkpoint(path) if path is not None else None)
+        return make_controller(get_method(name), cfg, check_checkpoint(path) if path is not None else None)
 
     def row_ids(self) -> dict[str, str]:
         """The registry id behind each M1-M5 row: with ``--cav-barrier`` a method's registered
@@ -99,4 +96,4 @@ class Plan:
         return self._logs(BRAKING)
 
     def _logs(self, methods: tuple[str, ...]) -> dict[str, Path]:
-        return {m: self.logs[m] if self.retrain else shipped_log_path(m) for m in methods}
+        return {m: self.logs[m] if self.retrain else shipped_log_path(get_method(m)) for m in methods}

@@ -26,10 +26,10 @@ from ...evaluation.case_studies import CaseMetrics
 from ...evaluation.claims import H_TOL, Claim
 from ...evaluation.figures import training_summary
 from ...evaluation.regions import Region, plot_regions
-from ...methods import REGISTRY
+from ...methods import BRAKING, REGISTRY
 from .. import fmt
 from ..files import JSON, JSONObject, write_csv
-from ..plan import BRAKING, METHODS, Plan
+from ..plan import METHODS, Plan
 from ..runner import Job
 from ..section import ClaimRecord, Context, Section, converged_key, key
 from .paper import PaperResult

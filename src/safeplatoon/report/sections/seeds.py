@@ -27,10 +27,10 @@ from ...evaluation.seeds import (
 )
 from ...loop.controllers import Controller
 from ...marl.policy import shipped_policy_path
-from ...methods import LINEAR, LINEAR_VARIANTS, REGISTRY
+from ...methods import LINEAR, LINEAR_VARIANTS, M2, REGISTRY, ROBUST, get_method
 from .. import fmt
 from ..files import JSON, JSONObject, write_csv, write_json
-from ..plan import OUTSIDE_SINES, ROBUST, SCENARIOS, Plan
+from ..plan import OUTSIDE_SINES, SCENARIOS, Plan
 from ..runner import Job
 from ..section import Context, Section
 from .paper import PaperResult
@@ -92,7 +92,7 @@ class SeedCases:
 
 def _robust_ids(plan: Plan) -> list[str]:
     """The robust-mix policies there are: retrained (``--retrain``) or shipped."""
-    return [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(m).is_file()]
+    return [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(get_method(m)).is_file()]
 
 
 def extra_controllers(plan: Plan, cfg: Config) -> dict[str, Controller]:
@@ -173,7 +173,7 @@ def job_seeds_regions(plan: Plan, scenario: str) -> dict[str, float] | None:
 
 def ablation_path() -> Path:
     """The shipped PPO-gap ablation (measured by ``safeplatoon sweep``, not rerun by reproduce)."""
-    return shipped_policy_path("m2").with_name("ablation.json")
+    return shipped_policy_path(M2).with_name("ablation.json")
 
 
 def _ci_text(d: Mapping[str, JSON], nd: int = 2) -> str:
