@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cli_helpers import assert_refused, safeplatoon
+from cli_helpers import assert_refused, safeplatoon, safeplatoon_inprocess
 from conftest import Runner
 
 METRIC_KEYS = {
@@ -153,3 +153,42 @@ def test_simulate_animate_writes_gif(tmp_path: Path) -> None:
         im.seek(80)  # t = 8 s: HDV 5 has run into CAV 4
         assert _red_pixels(im) > red0 + 20
         assert np.asarray(im.convert("RGB")).tobytes() != first.tobytes()
+
+
+def test_the_controller_name_is_resolved_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``simulate --controller m5 --cav-barrier braking``: the name is looked up in the registry
+    once (``methods.get_method``, spied on in every module that holds it), at the command, and the
+    run is m5-braking's; below it the Method is passed down. An unknown name given to the command
+    itself is the one ConfigError line of before."""
+    import sys
+
+    import safeplatoon.commands.simulate as sim
+    import safeplatoon.evaluation.controllers
+    import safeplatoon.marl.policy
+    import safeplatoon.marl.safety_head  # noqa: F401  (every module that could look a name up)
+    import safeplatoon.methods as methods
+    from safeplatoon.config import ConfigError
+
+    looked_up: list[str] = []
+    real = methods.get_method
+
+    def spy(method_id: str, field: str = "method") -> methods.Method:
+        looked_up.append(method_id)
+        return real(method_id, field)
+
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("safeplatoon") and getattr(mod, "get_method", None) is real:
+            monkeypatch.setattr(mod, "get_method", spy)
+    res = safeplatoon_inprocess("simulate", "--scenario", "brake", "--controller", "m5", "--cav-barrier",
+                                "braking", "--steps", "40", "--out", str(tmp_path / "a"))
+    assert res.returncode == 0, res.stderr
+    assert looked_up == ["m5"]
+    met = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert (met["controller"], met["cav_barrier"], met["safety"]) == ("m5-braking", "braking", "coop-cp")
+    with pytest.raises(ConfigError) as err:
+        sim.simulate_command(scenario=None, magnitude=None, duration=None, start=None, vehicle=None,
+                             period=None, trace=None, controller="m9", checkpoint=None, steps=None,
+                             seed=None, n_vehicles=None, cavs=None, config_file=None, plot=False,
+                             out=str(tmp_path / "b"))
+    assert str(err.value) == f"field 'controller': got 'm9'; allowed: {', '.join(methods.METHOD_IDS)}"
+    assert not (tmp_path / "b").exists()

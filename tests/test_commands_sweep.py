@@ -26,6 +26,7 @@ from safeplatoon.evaluation.sweep import (
     estimate_seconds,
     parse_methods,
     parse_seeds,
+    plan_cells,
     t_interval,
 )
 from safeplatoon.methods import get_method
@@ -155,6 +156,21 @@ def test_parse_methods() -> None:
     assert parse_methods("m2, m5,m5-robust") == [get_method("m2"), get_method("m5"), get_method("m5-robust")]
     with pytest.raises(ConfigError, match="field 'methods'"):
         parse_methods("")
+
+
+def test_cells_carry_the_resolved_method_across_ray(tmp_path: Path) -> None:
+    """``--methods`` is resolved once (parse_methods); each cell holds its Method, which pickles
+    into the Ray task unchanged, while folders and rows keep the id."""
+    import pickle
+
+    methods = parse_methods("m2,m5-braking")
+    configs = {(m, 0): cell_config(None, m, 0) for m in methods}
+    cells = plan_cells(tmp_path, methods, [0], configs)
+    assert [c.method for c in cells] == [get_method("m2"), get_method("m5-braking")]
+    assert [Path(c.out).relative_to(tmp_path).as_posix() for c in cells] == ["m2/seed0", "m5-braking/seed0"]
+    again = pickle.loads(pickle.dumps(cells))
+    assert again == cells and again[1].method.cav_barrier == "braking" and again[1].method.layer == "coop-cp"
+    assert not any(tmp_path.iterdir())  # planning creates nothing
 
 
 def test_robust_mix_resume_is_bitwise(tmp_path: Path) -> None:

@@ -277,6 +277,34 @@ def test_policy_refuses_mismatched_or_corrupt_checkpoint(tmp_path: Path) -> None
         PolicyController({"format": "x"}, cfg)
 
 
+def test_the_marl_stack_takes_a_method_not_a_name(tmp_path: Path) -> None:
+    """Below the commands the MAPPO stack takes the resolved Method (the checkpoint's stored id is
+    resolved once on loading, ``PolicyController(ck, cfg)``); a name is one TypeError line naming
+    the function and the way out, before any work (``train`` creates no folder)."""
+    from safeplatoon.marl.policy import load_policy, shipped_log_path, shipped_policy_path
+    from safeplatoon.marl.safety_head import SafetyHead
+
+    cfg, mc = tiny()
+    ck = load_policy(get_method("m2"))
+    assert PolicyController(ck, cfg).method is get_method("m2")  # the file's id, resolved on loading
+    calls = [  # (the function that refuses, the call)
+        ("MAPPOTrainer", lambda: MAPPOTrainer(cfg, mc, "m2", 0)),  # type: ignore[arg-type]
+        ("train", lambda: train(cfg, mc, "m2", 0, tmp_path / "run", progress=False)),  # type: ignore[arg-type]
+        ("SafetyHead", lambda: SafetyHead("m2", cfg)),  # type: ignore[arg-type]
+        ("PolicyController", lambda: PolicyController(ck, cfg, "m2")),  # type: ignore[arg-type]
+        ("load_policy", lambda: load_policy("m2")),  # type: ignore[arg-type]
+        ("shipped_policy_path", lambda: shipped_policy_path("m2")),  # type: ignore[arg-type]
+        ("shipped_policy_path", lambda: shipped_log_path("m2")),  # type: ignore[arg-type]
+    ]
+    for where, call in calls:
+        msg = (rf"^{where} takes a safeplatoon\.methods\.Method, got str 'm2' "
+               r"\(resolve it once: safeplatoon\.methods\.resolve_method\('m2'\)\)$")
+        with pytest.raises(TypeError, match=msg):
+            call()
+    assert not (tmp_path / "run").exists()
+    assert shipped_log_path(get_method("m2")).name == "m2.log.csv"
+
+
 # ------------------------------------------------------------------------------------- CLI
 def _run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
     with pytest.raises(SystemExit) as exc:

@@ -5,21 +5,30 @@ from __future__ import annotations
 import pytest
 import torch
 
-from safeplatoon.config import build_config
+from safeplatoon.config import ConfigError, build_config
 from safeplatoon.evaluation.controllers import make_controller
 from safeplatoon.loop.rollout import run
 from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_policy_path
 from safeplatoon.methods import (
     BENCHMARK,
+    BENCHMARK_WITH_LINEAR,
+    BRAKING,
     LEARNED,
     M1,
+    M2,
     M5,
+    M5_BRAKING,
     METHOD_IDS,
+    PAPER_LEARNED,
     REGISTRY,
+    ROBUST,
     TRAINABLE,
+    UNLAYERED,
     Method,
     _index,
     get_method,
+    require_method,
+    resolve_method,
 )
 
 
@@ -86,3 +95,38 @@ def test_issue13_entries() -> None:
                    "linear-cp": "coop-cp"}
     assert all(REGISTRY[k].controller == "linear" and not REGISTRY[k].learned for k in lin)
     assert REGISTRY["linear"].label == "CTH-ACC (Milanés & Shladover 2014)"
+
+
+def test_resolve_method_is_the_one_lookup() -> None:
+    """A user's name with its ``--cav-barrier``: the registered method, the barrier variant applied
+    (a method without a layer is itself); the refusals are the one-line ConfigErrors of before."""
+    assert resolve_method("m5", "braking", "controller") is M5_BRAKING
+    assert resolve_method("m5-braking", "paper") is M5 and resolve_method("m5-braking") is M5_BRAKING
+    assert resolve_method("m2", "braking") is M2 and resolve_method("m1", None) is M1
+    assert M5.with_barrier("braking") is M5_BRAKING and M5_BRAKING.with_barrier(None) is M5_BRAKING
+    with pytest.raises(ConfigError) as err:
+        resolve_method("m9", None, "controller")
+    assert str(err.value) == f"field 'controller': got 'm9'; allowed: {', '.join(METHOD_IDS)}"
+    with pytest.raises(ConfigError) as err:
+        resolve_method("m3", "braking", "controllers")
+    assert str(err.value) == ("field 'safety.cav_barrier': no m3 with the braking barrier is registered; "
+                              "braking is available for: m4, m5")
+    with pytest.raises(ConfigError, match=r"^field 'safety.cav_barrier': got 'chord'; allowed: paper"):
+        resolve_method("m5", "chord")
+    assert require_method(M5, "x") is M5
+    with pytest.raises(TypeError, match=r"^x takes a safeplatoon\.methods\.Method, got NoneType None$"):
+        require_method(None, "x")
+
+
+def test_named_sets_live_in_the_registry() -> None:
+    """The method sets the sections, the commands and the evaluation read are the registry's."""
+    from safeplatoon.commands import reproduce
+    from safeplatoon.evaluation import seeds, sumo_drivers
+    from safeplatoon.report import plan
+
+    assert PAPER_LEARNED == ("m2", "m3", "m4", "m5") and BRAKING == ("m4-braking", "m5-braking")
+    assert ROBUST == ("m2-robust", "m5-robust") and BENCHMARK_WITH_LINEAR == (*BENCHMARK, "linear")
+    assert UNLAYERED == ("m1", "m2", "m2-robust", "linear")
+    assert seeds.SEED_METHODS is PAPER_LEARNED and plan.METHODS is BENCHMARK
+    assert reproduce.BRAKING is BRAKING and reproduce.PAPER_LEARNED is PAPER_LEARNED
+    assert tuple(m.id for m in sumo_drivers.METHODS) == BENCHMARK_WITH_LINEAR
