@@ -10,8 +10,8 @@ import torch
 
 from cli_helpers import assert_refused, safeplatoon
 from conftest import Runner
-from safeplatoon.config import build_config
-from safeplatoon.evaluation.regions import safety_regions
+from safeplatoon.config import REGION_SCENARIOS, ConfigError, build_config
+from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
 from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.rollout import run
 from safeplatoon.platoon.scenarios import Scenario
@@ -87,3 +87,19 @@ def test_regions_cli_bad_input(tmp_path: Path, cli: Runner) -> None:
         "LO:HI",
     )
     assert not out.exists()
+
+
+def test_the_region_scenarios_are_the_configs() -> None:
+    """One scenario set (config.REGION_SCENARIOS, paper Figs. 3-6) behind the default grid ranges,
+    reproduce's grids, the ``regions --scenario`` choices and the refusal of another scenario."""
+    from safeplatoon.cli import regions
+    from safeplatoon.report.plan import Plan
+
+    assert REGION_SCENARIOS == ("brake", "hdv-accel") == tuple(DEFAULT_RANGES)
+    assert tuple(Plan(True, Path("unused")).grids()) == REGION_SCENARIOS
+    scenario = next(p for p in regions.params if p.name == "scenario")
+    assert tuple(scenario.type.choices) == REGION_SCENARIOS  # type: ignore[attr-defined]
+    cfg = build_config({"platoon": {"steps": 10}})
+    one = torch.ones(1, dtype=torch.float64)
+    with pytest.raises(ConfigError, match=r"^field 'scenario': got 'sine'; allowed: brake, hdv-accel$"):
+        safety_regions(cfg, {"m1": CarFollowingController(cfg.platoon)}, "sine", one, one)

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from safeplatoon.config import REGION_SCENARIOS as SCENARIOS
 from safeplatoon.config import ConfigError
 from safeplatoon.evaluation.sumo_drivers import SETTINGS
-from safeplatoon.report.plan import SCENARIOS, Plan
+from safeplatoon.report.plan import Plan
 from safeplatoon.report.reproduction import JOB_SECONDS, jobs
 from safeplatoon.report.runner import Job, run_jobs
 

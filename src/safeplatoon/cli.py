@@ -35,7 +35,7 @@ from pydantic import BaseModel
 
 from .backends import BACKENDS
 from .commands.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, CommandError
-from .config import SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, Config, ConfigError
+from .config import REGION_SCENARIOS, SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, Config, ConfigError
 from .config.drivers import POPULATIONS
 from .config.train_mix import TRAIN_MIXES
 from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE
@@ -260,7 +260,7 @@ def sweep(**kw: Any) -> None:
 @cli.command()
 @click.option("--backend", type=click.Choice(BACKENDS), default=None,
               help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
-@click.option("--scenario", type=click.Choice(("brake", "hdv-accel")), required=True)
+@click.option("--scenario", type=click.Choice(REGION_SCENARIOS), required=True)
 @click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m1,m2,m5.")
 @click.option("--grid", type=(_t := Number(int, 2, 400, field="grid")), default=25, show_default=True,
               help=_num("Points per axis (memory: grid^2 x controllers x (n + 1) x 400 B <= 4 GiB).", _t))

@@ -27,6 +27,10 @@ from .train_mix import TrainMixConfig
 ModelName = Literal["fvd", "ovm", "idm"]
 ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
 SCENARIOS: tuple[str, ...] = ("training", "brake", "hdv-accel", "sine", "replay")
+# [paper Sec. IV-A, Figs. 3-6] the two safety-critical scenarios of the safety-guaranteed regions
+# and the case studies (1: the head brakes, 2: an HDV accelerates): the scenario set every region
+# grid, case study and randomized rate runs over
+REGION_SCENARIOS: tuple[str, ...] = ("brake", "hdv-accel")
 SafetyMode = Literal["none", "noncoop", "coop", "coop-cp"]
 SAFETY_MODES: tuple[str, ...] = ("none", "noncoop", "coop", "coop-cp")
 

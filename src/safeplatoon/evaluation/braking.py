@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..config import Config, ScenarioConfig
+from ..config import REGION_SCENARIOS, Config, ScenarioConfig
 from ..loop.controllers import Controller
 from ..loop.view import CAVView
 from ..methods import BARRIER_VARIANTS
@@ -223,7 +223,7 @@ def braking_runs(cfg: Config, ctrls: Mapping[str, Controller], grid: int, fig_di
     held = held_out(cfg, {m: ctrls[m] for m in four})
     lap("held_out")
     regions: dict[str, dict[str, dict[str, Any]]] = {}
-    for scen in ("brake", "hdv-accel"):
+    for scen in REGION_SCENARIOS:
         (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scen]
         mags = torch.linspace(mlo, mhi, grid, dtype=torch.float64)
         durs = torch.linspace(dlo, dhi, grid, dtype=torch.float64)

@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, Generic, TypeVar
 
+from ..methods import BENCHMARK
 from .case_studies import CaseMetrics
 
 H_TOL = 1e-9  # m, rounding tolerance of "h >= 0"
@@ -135,7 +136,7 @@ def _th(ev: Evidence, k: str) -> float:
     return ev.table[k]["avg_time_headway"]
 
 
-ALL = ("m1", "m2", "m3", "m4", "m5")
+ALL = BENCHMARK  # M1-M5 (the registry), the rows of Table I
 
 
 def _unc(ev: Evidence, pop: str) -> Mapping[str, Any]:

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..config import Config, ConfigError
+from ..config import REGION_SCENARIOS, Config, ConfigError
 from ..loop.controllers import Controller
 from ..plotting import SafeSet, draw_regions
 from .experiment import EpisodeSet, run_experiment
@@ -32,7 +32,6 @@ DEFAULT_RANGES: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
     "brake": ((1.0, 8.0), (1.0, 8.0)),
     "hdv-accel": ((0.5, 4.0), (1.0, 8.0)),
 }
-REGION_SCENARIOS = tuple(DEFAULT_RANGES)
 
 
 @dataclass

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from ..config import Config
+from ..config import REGION_SCENARIOS, Config
 from ..loop.controllers import Controller
 from ..methods import PAPER_LEARNED, REGISTRY
 from .case_studies import CaseMetrics, run_case, sine_table
@@ -151,7 +151,7 @@ def seed_statistics(evidence: Mapping[int, Evidence], methods: Sequence[str]) ->
     table = {m: {q: _ci([float(evidence[k].table[m][q]) for k in ks]) for q in ("avg_time_headway", "aave")}
              for m in methods}
     ratios = {}
-    for scen in ("brake", "hdv-accel"):
+    for scen in REGION_SCENARIOS:
         vals = []
         for k in ks:
             a = evidence[k].areas[scen]

@@ -35,7 +35,7 @@ import torch
 
 from ..backends.dispatch import with_backend
 from ..backends.sumo import SumoUnavailable, import_libsumo
-from ..config import Config
+from ..config import REGION_SCENARIOS, Config
 from ..loop.controllers import Controller
 from ..methods import BENCHMARK_WITH_LINEAR, REGISTRY, Method
 from ..runtime.distributed import ray_session
@@ -105,7 +105,7 @@ def randomized(cfg: Config, ctrls: dict[str, Controller], ev: SumoEvalConfig) ->
     """Collision and violation rates per controller (module docstring), one stacked run per scenario."""
     hits: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
     viol: dict[str, list[torch.Tensor]] = {n: [] for n in ctrls}
-    for scen_name in ("brake", "hdv-accel"):
+    for scen_name in REGION_SCENARIOS:
         for name, r in run_experiment(cfg, ctrls, randomized_episodes(cfg, ev, scen_name)).items():
             hits[name].append(r.metrics["collision"])
             viol[name].append(~r.metrics["h_nonnegative"])

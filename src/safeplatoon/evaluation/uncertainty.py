@@ -28,7 +28,7 @@ from ..conformal import ConformalPredictor, load_predictor
 from ..conformal.coverage import CoverageProbe, conformal_predictor_of
 from ..loop.controllers import Controller
 from ..loop.view import Layout
-from ..methods import M5, REGISTRY
+from ..methods import M5, M5_NO_ECON, REGISTRY
 from ..presets import with_drivers
 from .controllers import make_controller
 from .experiment import EpisodeSet, run_experiment
@@ -38,8 +38,10 @@ from .stress_results import StressRun
 
 # the section's populations: drivers.POPULATIONS less "mixed"
 SECTION_POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
+# [section-specific] the section's rows: the paper's methods with a layer (M3-M5) and the E_con
+# ablation (M5's policy behind the layer without the conformal margin), the one it is compared with
 CONTROLLERS = ("m3", "m4", "m5", "m5-no-econ")
-ABLATION = "m5-no-econ"
+ABLATION = M5_NO_ECON.id
 # [ours] stress episodes per controller and population of a full reproduce (4 populations x 4
 # controllers x 1000 episodes x 200 steps: about 1-2 minutes on 2 cores); Wilson half-width at a
 # rate of 0.2: about 0.025. --quick: 8 episodes.

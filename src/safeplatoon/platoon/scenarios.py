@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..config import ConfigError, PlatoonConfig, ScenarioConfig, scenario_value
+from ..config import SCENARIOS, ConfigError, PlatoonConfig, ScenarioConfig, scenario_value
 
 
 @dataclass
@@ -172,10 +172,8 @@ class Scenario:
         dtype: torch.dtype = torch.float64,
         trace_file: str | None = None,
     ) -> None:
-        if name not in ("training", "brake", "hdv-accel", "sine", "replay"):
-            raise ConfigError(
-                f"field 'scenario': got {name!r}; allowed: training, brake, hdv-accel, sine, replay"
-            )
+        if name not in SCENARIOS:
+            raise ConfigError(f"field 'scenario': got {name!r}; allowed: {', '.join(SCENARIOS)}")
         self.name = name
         self.p = platoon
         self.B = batch_size

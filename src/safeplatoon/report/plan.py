@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from ..config import Config, build_config
+from ..config import REGION_SCENARIOS, Config, build_config
 from ..evaluation.controllers import check_checkpoint, make_controller
 from ..evaluation.regions import DEFAULT_RANGES
 from ..loop.controllers import Controller
@@ -16,7 +16,6 @@ from ..marl.policy import shipped_log_path
 from ..methods import BARRIER_VARIANTS, BENCHMARK, BRAKING, PAPER_LEARNED, get_method
 
 METHODS = BENCHMARK  # M1-M5, the rows of every table
-SCENARIOS = ("brake", "hdv-accel")
 # Sines of the robust table: A in {2, 3.5} m/s^2 x T in {10, 20} s, both readings. The mix draws
 # A in [0.5, 3], T in [5, 15] (train_mix defaults) and holds out (2, 10): every cell is unseen,
 # three of the four lie outside the mix's ranges.
@@ -63,7 +62,7 @@ class Plan:
     def grids(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """``(magnitudes, durations)`` of the region grid of each scenario."""
         out = {}
-        for scen in SCENARIOS:
+        for scen in REGION_SCENARIOS:
             (mlo, mhi), (dlo, dhi) = DEFAULT_RANGES[scen]
             out[scen] = (
                 torch.linspace(mlo, mhi, self.grid, dtype=torch.float64),

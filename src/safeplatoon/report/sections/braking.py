@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from ...config import REGION_SCENARIOS
 from ...evaluation.braking import (
     GAP_ENVS,
     GAP_SEEDS,
@@ -202,6 +203,7 @@ def _grid(ev: BrakingEvidence) -> dict[str, JSON]:
     }
 
 
+# [section-specific] the rows whose brake-grid regions the "nearly full" claim reads
 NEAR_FULL = ("m1", "m5", "m5-braking")
 
 
@@ -495,7 +497,7 @@ class BrakingSection(Section):
         rows += [
             [lab, *(cell(x[m].relaxed_steps, x[m].cav_min_h) for m in FOUR)] for lab, x in ev.held_out.items()
         ]
-        for scen in ("brake", "hdv-accel"):
+        for scen in REGION_SCENARIOS:
             g = ev.grids.get(scen, {})
             rows.append(
                 [
@@ -516,7 +518,7 @@ class BrakingSection(Section):
             "",
             f"**Regions** ({grid} x {grid}): safe cells",
         ]
-        for scen in ("brake", "hdv-accel"):
+        for scen in REGION_SCENARIOS:
             g = ev.grids.get(scen, {})
             L.append(
                 f"- {scen}: "

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...config import Config
+from ...config import REGION_SCENARIOS, Config
 from ...evaluation.case_studies import CaseMetrics, plot_case, run_case, sine_table
 from ...evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE
 from ...evaluation.regions import plot_regions, safety_regions
@@ -30,7 +30,7 @@ from ...marl.policy import shipped_policy_path
 from ...methods import LINEAR, LINEAR_VARIANTS, M2, REGISTRY, ROBUST, get_method
 from .. import fmt
 from ..files import JSON, JSONObject, write_csv, write_json
-from ..plan import OUTSIDE_SINES, SCENARIOS, Plan
+from ..plan import OUTSIDE_SINES, Plan
 from ..runner import Job
 from ..section import Context, Section
 from .paper import PaperResult
@@ -228,7 +228,7 @@ class SeedsSection(Section):
             Job("extra_controllers", job_extra_controllers),
             Job("robust", job_robust),
             Job("seeds_cases", job_seeds_cases),
-            *(Job(f"seeds_regions:{s}", job_seeds_regions, (s,)) for s in SCENARIOS),
+            *(Job(f"seeds_regions:{s}", job_seeds_regions, (s,)) for s in REGION_SCENARIOS),
         ]
 
     def finish(self, ctx: Context) -> list[str]:
@@ -236,7 +236,7 @@ class SeedsSection(Section):
         extra = ctx.result("extra_controllers", ExtraResult)
         robust = ctx.result("robust", RobustResult)
         runs = ctx.results["seeds_cases"]
-        areas = {s: ctx.results[f"seeds_regions:{s}"] for s in SCENARIOS}
+        areas = {s: ctx.results[f"seeds_regions:{s}"] for s in REGION_SCENARIOS}
         have = isinstance(runs, SeedCases) and all(isinstance(a, dict) for a in areas.values())
         seeds = shipped_seeds() if have else {}
         seed_ev = seed_evidence_from(seeds, base, runs.runs(), areas) if have else {}  # type: ignore[union-attr,arg-type]
