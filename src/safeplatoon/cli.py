@@ -47,7 +47,7 @@ INTERRUPTED = "safeplatoon: interrupted"
 
 def _cav_barrier_option(f: Any) -> Any:
     """``--cav-barrier`` (``safety.cav_barrier``): a learned method runs / trains its registered
-    variant with that barrier (``m5`` -> ``m5-braking``, :func:`safeplatoon.methods.with_barrier`)."""
+    variant with that barrier (``m5`` -> ``m5-braking``, :func:`safeplatoon.methods.resolve_method`)."""
     return click.option(
         "--cav-barrier", "cav_barrier", type=click.Choice(CAV_BARRIER_NAMES), default=None,
         help="CAV barrier of the safety layer: paper (h = s - tau v, default) or braking "
