@@ -24,14 +24,14 @@ from safeplatoon.platoon.simulator import PlatoonSimulator
 
 def test_every_trainable_method_is_shipped() -> None:
     """No test below is skipped for a missing file: every trainable method ships its policy."""
-    assert [m for m in METHODS if not shipped_policy_path(m).is_file()] == []
+    assert [m for m in METHODS if not shipped_policy_path(get_method(m)).is_file()] == []
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
-    path = shipped_policy_path(method)
+    path = shipped_policy_path(get_method(method))
     assert path.stat().st_size < 100_000
-    ck = load_policy(method)
+    ck = load_policy(get_method(method))
     assert ck["kind"] == "policy" and ck["method"] == method and ck["seed"] == 0
     assert ck["mappo"]["episodes"] == 450 and ck["config"]["platoon"]["steps"] == 1000
     assert ck["progress"]["update"] == ck["progress"]["num_updates"] == 220
@@ -39,7 +39,7 @@ def test_shipped_policy_loads_and_matches_its_log(method: str) -> None:
     assert ck["config"].get("train_mix", {}).get("name", "paper") == (get_method(method).train_mix or "paper")
     rows = list(csv.DictReader(path.with_suffix(".log.csv").open()))
     assert len(rows) == 220 and float(rows[-1]["episode"]) >= 450
-    ctrl = PolicyController(ck, build_config({}), method)
+    ctrl = PolicyController(ck, build_config({}), get_method(method))
     assert ctrl.name == method
 
 
@@ -47,7 +47,8 @@ def test_shipped_m2_beats_m1_on_the_training_disturbance_unseen_seed() -> None:
     cfg = build_config({"platoon": {"steps": 1000}})
     seed = 777_001  # not a training seed (training used seed 0)
     m1 = run(cfg, CarFollowingController(cfg.platoon), batch_size=24, seed=seed)
-    m2 = run(cfg, PolicyController(load_policy("m2"), cfg, "m2"), batch_size=24, seed=seed)
+    m2 = run(cfg, PolicyController(load_policy(get_method("m2")), cfg, get_method("m2")), batch_size=24,
+             seed=seed)
     r1, r2 = m1.metrics["episode_return"], m2.metrics["episode_return"]
     assert not bool(m2.metrics["collision"].any())
     assert float(r2.mean()) > float(r1.mean()), (float(r2.mean()), float(r1.mean()))
@@ -59,7 +60,7 @@ def test_shipped_m5_keeps_cav_h_nonnegative_whenever_unrelaxed(scenario: str) ->
     was not relaxed, ``h_j(k+1) >= 0``; and no collision."""
     cfg = build_config({"scenario": {"name": scenario}})
     pc = cfg.platoon
-    ctrl = PolicyController(load_policy("m5"), cfg, "m5")
+    ctrl = PolicyController(load_policy(get_method("m5")), cfg, get_method("m5"))
     sim = PlatoonSimulator(pc, 1, seed=0)
     scen = make_scenario(cfg.scenario, pc, 1, generator=sim.generator, dtype=sim.dtype)
     lay = Layout.from_config(pc)
@@ -93,11 +94,11 @@ def test_shipped_seeds_are_the_paper_runs_of_their_seed() -> None:
     for k, files in seeds.items():
         for m in SEED_METHODS:
             pol, log = files[m]
-            ck = load_policy(m, pol)
+            ck = load_policy(get_method(m), pol)
             assert ck["method"] == m and ck["seed"] == k and ck["config"]["seed"] == k
             assert ck["progress"]["update"] == 220 and ck["config"]["train_mix"]["name"] == "paper"
             assert len(list(csv.DictReader(log.open()))) == 220
-            assert pol.read_bytes() != shipped_policy_path(m).read_bytes()
+            assert pol.read_bytes() != shipped_policy_path(get_method(m)).read_bytes()
 
 
 @pytest.mark.parametrize("base", ["m4", "m5"])
@@ -110,16 +111,17 @@ def test_shipped_braking_policies(base: str) -> None:
     from safeplatoon.safety.barriers import BrakingBarrier
 
     vid = f"{base}-braking"
-    assert shipped_policy_path(vid).is_file() and shipped_log_path(vid).is_file()
-    ck = load_policy(vid)
+    assert shipped_policy_path(get_method(vid)).is_file() and shipped_log_path(get_method(vid)).is_file()
+    ck = load_policy(get_method(vid))
     assert ck["method"] == vid and ck["seed"] == 0
     assert ck["config"]["safety"]["cav_barrier"] == "braking" and ck["config"]["mappo"]["episodes"] == 450
     import hashlib
 
     assert ck["predictor"]["sha256"] == hashlib.sha256(default_predictor_path().read_bytes()).hexdigest()
-    ctrl = make_controller(base, build_config({"safety": {"cav_barrier": "braking"}}))
+    ctrl = make_controller(get_method(base).with_barrier("braking"),
+                           build_config({"safety": {"cav_barrier": "braking"}}))
     assert ctrl.name == vid  # type: ignore[attr-defined]
     assert isinstance(ctrl.head.layer.barrier, BrakingBarrier)  # type: ignore[attr-defined]
-    paper = make_controller(base, build_config({}))
+    paper = make_controller(get_method(base), build_config({}))
     assert paper.head.layer.barrier.name == "paper"  # type: ignore[attr-defined]
     assert not torch.equal(ctrl.actor.net[0].weight, paper.actor.net[0].weight)  # type: ignore[attr-defined]

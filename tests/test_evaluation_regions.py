@@ -3,10 +3,13 @@ independent single runs. The command is tested in ``tests/test_commands_regions.
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
 import torch
 
-from safeplatoon.config import build_config
-from safeplatoon.evaluation.regions import safety_regions
+from safeplatoon.config import REGION_SCENARIOS, ConfigError, build_config
+from safeplatoon.evaluation.regions import DEFAULT_RANGES, safety_regions
 from safeplatoon.loop.controllers import CarFollowingController
 from safeplatoon.loop.rollout import run
 from safeplatoon.platoon.scenarios import Scenario
@@ -38,3 +41,17 @@ def test_batched_region_equals_single_runs() -> None:
     assert 0 < regs["a"].safe.sum().item() < 12  # the grid spans safe and unsafe cells
 
 
+def test_the_region_scenarios_are_the_configs() -> None:
+    """One scenario set (config.REGION_SCENARIOS, paper Figs. 3-6) behind the default grid ranges,
+    reproduce's grids, the ``regions --scenario`` choices and the refusal of another scenario."""
+    from safeplatoon.cli import regions
+    from safeplatoon.report.plan import Plan
+
+    assert REGION_SCENARIOS == ("brake", "hdv-accel") == tuple(DEFAULT_RANGES)
+    assert tuple(Plan(True, Path("unused")).grids()) == REGION_SCENARIOS
+    scenario = next(p for p in regions.params if p.name == "scenario")
+    assert tuple(scenario.type.choices) == REGION_SCENARIOS  # type: ignore[attr-defined]
+    cfg = build_config({"platoon": {"steps": 10}})
+    one = torch.ones(1, dtype=torch.float64)
+    with pytest.raises(ConfigError, match=r"^field 'scenario': got 'sine'; allowed: brake, hdv-accel$"):
+        safety_regions(cfg, {"m1": CarFollowingController(cfg.platoon)}, "sine", one, one)

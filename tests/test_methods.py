@@ -13,15 +13,24 @@ from safeplatoon.marl.policy import PolicyController, shipped_log_path, shipped_
 from safeplatoon.methods import (
     BARRIER_VARIANTS,
     BENCHMARK,
+    BENCHMARK_WITH_LINEAR,
+    BRAKING,
     LEARNED,
     M1,
+    M2,
     M5,
+    M5_BRAKING,
     METHOD_IDS,
+    PAPER_LEARNED,
     REGISTRY,
+    ROBUST,
     TRAINABLE,
+    UNLAYERED,
     Method,
     _index,
     get_method,
+    require_method,
+    resolve_method,
     with_barrier,
 )
 
@@ -37,7 +46,8 @@ def test_registry_is_the_spec_table() -> None:
     assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:])  # the E_con ablation runs m5's policy
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
     for m in TRAINABLE:
-        assert shipped_policy_path(m).name == f"{m}.pt" and shipped_log_path(m).name == f"{m}.log.csv"
+        mt = get_method(m)
+        assert shipped_policy_path(mt).name == f"{m}.pt" and shipped_log_path(mt).name == f"{m}.log.csv"
 
 
 def test_bad_entries_are_refused() -> None:
@@ -57,9 +67,9 @@ def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     assert (v.base, v.policy, v.benchmark, v.trainable, v.policy_file) == ("m5", "m5", False, False, "m5.pt")
     monkeypatch.setitem(REGISTRY, v.id, v)
     cfg = build_config({"platoon": {"steps": 60}, "scenario": {"name": "brake"}})
-    ctrl = make_controller(v.id, cfg)
+    ctrl = make_controller(get_method(v.id), cfg)
     assert isinstance(ctrl, PolicyController) and ctrl.name == v.id and ctrl.head.mode == "coop"
-    m5 = make_controller("m5", cfg)
+    m5 = make_controller(get_method("m5"), cfg)
     assert m5.head.mode == "coop-cp"
     # same weights, only the margin differs: the bound the ablation's layer sees is zero
     assert all(torch.equal(a, b) for a, b in zip(ctrl.actor.state_dict().values(),
@@ -69,7 +79,7 @@ def test_a_variant_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     # M1 behind a layer is one entry too: the factory wraps the car-following CAVs
     c = M1.variant("m1-coop", name="car-following + cooperative layer", safety="coop")
     monkeypatch.setitem(REGISTRY, c.id, c)
-    assert make_controller(c.id, cfg).layer.mode == "coop"
+    assert make_controller(get_method(c.id), cfg).layer.mode == "coop"
 
 
 def test_issue13_entries() -> None:
@@ -109,3 +119,36 @@ def test_registry_variants_and_the_one_lookup() -> None:
     assert {"m4-braking", "m5-braking"} <= set(TRAINABLE)
     for m in REGISTRY.values():  # every other method runs the paper's barrier
         assert m.cav_barrier == ("braking" if m.id.endswith("-braking") else "paper")
+def test_resolve_method_is_the_one_lookup() -> None:
+    """A user's name with its ``--cav-barrier``: the registered method, the barrier variant applied
+    (a method without a layer is itself); the refusals are the one-line ConfigErrors of before."""
+    assert resolve_method("m5", "braking", "controller") is M5_BRAKING
+    assert resolve_method("m5-braking", "paper") is M5 and resolve_method("m5-braking") is M5_BRAKING
+    assert resolve_method("m2", "braking") is M2 and resolve_method("m1", None) is M1
+    assert M5.with_barrier("braking") is M5_BRAKING and M5_BRAKING.with_barrier(None) is M5_BRAKING
+    with pytest.raises(ConfigError) as err:
+        resolve_method("m9", None, "controller")
+    assert str(err.value) == f"field 'controller': got 'm9'; allowed: {', '.join(METHOD_IDS)}"
+    with pytest.raises(ConfigError) as err:
+        resolve_method("m3", "braking", "controllers")
+    assert str(err.value) == ("field 'safety.cav_barrier': no m3 with the braking barrier is registered; "
+                              "braking is available for: m4, m5")
+    with pytest.raises(ConfigError, match=r"^field 'safety.cav_barrier': got 'chord'; allowed: paper"):
+        resolve_method("m5", "chord")
+    assert require_method(M5, "x") is M5
+    with pytest.raises(TypeError, match=r"^x takes a safeplatoon\.methods\.Method, got NoneType None$"):
+        require_method(None, "x")
+
+
+def test_named_sets_live_in_the_registry() -> None:
+    """The method sets the sections, the commands and the evaluation read are the registry's."""
+    from safeplatoon.commands import reproduce
+    from safeplatoon.evaluation import seeds, sumo_drivers
+    from safeplatoon.report import plan
+
+    assert PAPER_LEARNED == ("m2", "m3", "m4", "m5") and BRAKING == ("m4-braking", "m5-braking")
+    assert ROBUST == ("m2-robust", "m5-robust") and BENCHMARK_WITH_LINEAR == (*BENCHMARK, "linear")
+    assert UNLAYERED == ("m1", "m2", "m2-robust", "linear")
+    assert seeds.SEED_METHODS is PAPER_LEARNED and plan.METHODS is BENCHMARK
+    assert reproduce.BRAKING is BRAKING and reproduce.PAPER_LEARNED is PAPER_LEARNED
+    assert tuple(m.id for m in sumo_drivers.METHODS) == BENCHMARK_WITH_LINEAR

@@ -28,6 +28,7 @@ from ..conformal import ConformalPredictor, load_predictor
 from ..conformal.coverage import CoverageProbe, conformal_predictor_of
 from ..loop.controllers import Controller
 from ..loop.view import Layout
+from ..methods import M5, M5_NO_ECON, REGISTRY
 from ..presets import with_drivers
 from .controllers import make_controller
 from .experiment import EpisodeSet, run_experiment
@@ -37,8 +38,10 @@ from .stress_results import StressRun
 
 # the section's populations: drivers.POPULATIONS less "mixed"
 SECTION_POPULATIONS = ("paper", "noisy", "heterogeneous", "holdout")
+# [section-specific] the section's rows: the paper's methods with a layer (M3-M5) and the E_con
+# ablation (M5's policy behind the layer without the conformal margin), the one it is compared with
 CONTROLLERS = ("m3", "m4", "m5", "m5-no-econ")
-ABLATION = "m5-no-econ"
+ABLATION = M5_NO_ECON.id
 # [ours] stress episodes per controller and population of a full reproduce (4 populations x 4
 # controllers x 1000 episodes x 200 steps: about 1-2 minutes on 2 cores); Wilson half-width at a
 # rate of 0.2: about 0.025. --quick: 8 episodes.
@@ -193,14 +196,14 @@ def under_uncertainty(
     out: dict[str, Any] = {}
     for pop in SECTION_POPULATIONS:
         cfg = with_drivers(base.model_copy(update={"stress": sc}), pop)
-        ctrls = {n: make_controller(n, cfg, None) for n in CONTROLLERS}
+        ctrls = {n: make_controller(REGISTRY[n], cfg, None) for n in CONTROLLERS}
         res = stress_test(cfg, ctrls, seed=seed, progress=progress)
         summ = res.to_json(sc, seed)
         pred = conformal_predictor_of(ctrls["m5"])
         assert pred is not None
         pfile = cfg.mappo.predictor_file
         cov_cfg = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"name": "training"})})
-        cov = deployed_coverage(cov_cfg, make_controller("m5", cfg, None), pred, envs=envs, steps=steps,
+        cov = deployed_coverage(cov_cfg, make_controller(M5, cfg, None), pred, envs=envs, steps=steps,
                                 seed=COVERAGE_SEED)
         m = len(cfg.platoon.cavs)
         cal_rollouts = int(pred.provenance.get("rollouts", {}).get("cal", 1))
@@ -223,7 +226,7 @@ def under_uncertainty(
             aci = load_predictor(path, cfg.platoon, adaptive=True) if path else None
             if aci is not None:
                 entry["coverage_aci"] = deployed_coverage(
-                    cov_cfg, make_controller("m5", cfg, None), aci, envs=envs, steps=steps,
+                    cov_cfg, make_controller(M5, cfg, None), aci, envs=envs, steps=steps,
                     seed=COVERAGE_SEED, adaptive=True,
                 )
         out[pop] = entry

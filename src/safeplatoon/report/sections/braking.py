@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from ...config import REGION_SCENARIOS
 from ...evaluation.braking import (
     GAP_ENVS,
     GAP_SEEDS,
@@ -26,10 +27,10 @@ from ...evaluation.case_studies import CaseMetrics
 from ...evaluation.claims import H_TOL, Claim
 from ...evaluation.figures import training_summary
 from ...evaluation.regions import Region, plot_regions
-from ...methods import REGISTRY
+from ...methods import BRAKING, REGISTRY
 from .. import fmt
 from ..files import JSON, JSONObject, write_csv
-from ..plan import BRAKING, METHODS, Plan
+from ..plan import METHODS, Plan
 from ..runner import Job
 from ..section import ClaimRecord, Context, Section, converged_key, key
 from .paper import PaperResult
@@ -202,6 +203,7 @@ def _grid(ev: BrakingEvidence) -> dict[str, JSON]:
     }
 
 
+# [section-specific] the rows whose brake-grid regions the "nearly full" claim reads
 NEAR_FULL = ("m1", "m5", "m5-braking")
 
 
@@ -495,7 +497,7 @@ class BrakingSection(Section):
         rows += [
             [lab, *(cell(x[m].relaxed_steps, x[m].cav_min_h) for m in FOUR)] for lab, x in ev.held_out.items()
         ]
-        for scen in ("brake", "hdv-accel"):
+        for scen in REGION_SCENARIOS:
             g = ev.grids.get(scen, {})
             rows.append(
                 [
@@ -516,7 +518,7 @@ class BrakingSection(Section):
             "",
             f"**Regions** ({grid} x {grid}): safe cells",
         ]
-        for scen in ("brake", "hdv-accel"):
+        for scen in REGION_SCENARIOS:
             g = ev.grids.get(scen, {})
             L.append(
                 f"- {scen}: "

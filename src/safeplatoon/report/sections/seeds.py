@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...config import Config
+from ...config import REGION_SCENARIOS, Config
 from ...evaluation.case_studies import CaseMetrics, plot_case, run_case, sine_table
 from ...evaluation.claims import PAPER_REGION_RATIO, PAPER_TABLE
 from ...evaluation.regions import plot_regions, safety_regions
@@ -27,10 +27,10 @@ from ...evaluation.seeds import (
 )
 from ...loop.controllers import Controller
 from ...marl.policy import shipped_policy_path
-from ...methods import LINEAR, LINEAR_VARIANTS, REGISTRY
+from ...methods import LINEAR, LINEAR_VARIANTS, M2, REGISTRY, ROBUST, get_method
 from .. import fmt
 from ..files import JSON, JSONObject, write_csv, write_json
-from ..plan import OUTSIDE_SINES, ROBUST, SCENARIOS, Plan
+from ..plan import OUTSIDE_SINES, Plan
 from ..runner import Job
 from ..section import Context, Section
 from .paper import PaperResult
@@ -92,7 +92,7 @@ class SeedCases:
 
 def _robust_ids(plan: Plan) -> list[str]:
     """The robust-mix policies there are: retrained (``--retrain``) or shipped."""
-    return [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(m).is_file()]
+    return [m for m in ROBUST if m in plan.checkpoints or shipped_policy_path(get_method(m)).is_file()]
 
 
 def extra_controllers(plan: Plan, cfg: Config) -> dict[str, Controller]:
@@ -173,7 +173,7 @@ def job_seeds_regions(plan: Plan, scenario: str) -> dict[str, float] | None:
 
 def ablation_path() -> Path:
     """The shipped PPO-gap ablation (measured by ``safeplatoon sweep``, not rerun by reproduce)."""
-    return shipped_policy_path("m2").with_name("ablation.json")
+    return shipped_policy_path(M2).with_name("ablation.json")
 
 
 def _ci_text(d: Mapping[str, JSON], nd: int = 2) -> str:
@@ -228,7 +228,7 @@ class SeedsSection(Section):
             Job("extra_controllers", job_extra_controllers),
             Job("robust", job_robust),
             Job("seeds_cases", job_seeds_cases),
-            *(Job(f"seeds_regions:{s}", job_seeds_regions, (s,)) for s in SCENARIOS),
+            *(Job(f"seeds_regions:{s}", job_seeds_regions, (s,)) for s in REGION_SCENARIOS),
         ]
 
     def finish(self, ctx: Context) -> list[str]:
@@ -236,7 +236,7 @@ class SeedsSection(Section):
         extra = ctx.result("extra_controllers", ExtraResult)
         robust = ctx.result("robust", RobustResult)
         runs = ctx.results["seeds_cases"]
-        areas = {s: ctx.results[f"seeds_regions:{s}"] for s in SCENARIOS}
+        areas = {s: ctx.results[f"seeds_regions:{s}"] for s in REGION_SCENARIOS}
         have = isinstance(runs, SeedCases) and all(isinstance(a, dict) for a in areas.values())
         seeds = shipped_seeds() if have else {}
         seed_ev = seed_evidence_from(seeds, base, runs.runs(), areas) if have else {}  # type: ignore[union-attr,arg-type]
