@@ -9,6 +9,8 @@ results into arrays and call in here.
 - :func:`draw_focus`: one series per controller, e.g. ``h`` of a focus vehicle (paper Figs. 4, 5);
 - :func:`draw_positions`: positions relative to the head, one panel per controller (Fig. 6);
 - :func:`draw_regions`: overlaid safety-guaranteed regions (Fig. 3);
+- :func:`draw_over_reference`: each controller's safe cells over a reference's (``regions
+  --grid-of reference``, the report's reference section);
 - :func:`draw_conformal`: prediction, ``a_hat +- C`` and truth (Fig. 2);
 - :func:`draw_training_curves`: episode return over training (Fig. 7);
 - :func:`draw_rates`: event rates with their confidence intervals per controller (``stress``);
@@ -30,6 +32,7 @@ import matplotlib.patches as mpatches
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.animation import PillowWriter
+from matplotlib.colors import ListedColormap
 from PIL import Image
 
 from .config import PlatoonConfig
@@ -168,6 +171,61 @@ def draw_regions(regions: Mapping[str, SafeSet], scenario: str, path: str | Path
     ax.set_title(f"safety-guaranteed regions, {scenario}")
     ax.legend(handles=handles, fontsize=8, loc="upper right", framealpha=0.9)
     ax.grid(alpha=0.3)
+    return save(fig, path)
+
+
+def _edges(x: np.ndarray) -> np.ndarray:
+    """Cell edges of grid points ``x`` (evenly spaced): midpoints, half a step beyond the ends."""
+    x = np.asarray(x, dtype=np.float64)
+    h = (x[1] - x[0]) / 2 if len(x) > 1 else 0.5
+    return np.concatenate([x - h, x[-1:] + h])
+
+
+def _outline(mask: np.ndarray, xe: np.ndarray, ye: np.ndarray) -> list[tuple[tuple[float, float], ...]]:
+    """The cell edges between ``mask`` (``[x, y]``) and its outside, as ``((x0, x1), (y0, y1))``."""
+    m = np.pad(mask, 1)
+    out = []
+    for i, j in zip(*np.nonzero(mask), strict=True):
+        if not m[i, j + 1]:  # left neighbour (x - 1) is outside
+            out.append(((xe[i], xe[i]), (ye[j], ye[j + 1])))
+        if not m[i + 2, j + 1]:
+            out.append(((xe[i + 1], xe[i + 1]), (ye[j], ye[j + 1])))
+        if not m[i + 1, j]:
+            out.append(((xe[i], xe[i + 1]), (ye[j], ye[j])))
+        if not m[i + 1, j + 2]:
+            out.append(((xe[i], xe[i + 1]), (ye[j + 1], ye[j + 1])))
+    return out
+
+
+def draw_over_reference(
+    reference: SafeSet, bound: np.ndarray | None, regions: Mapping[str, SafeSet], scenario: str,
+    path: str | Path,
+) -> Path:
+    """One panel per controller on the reference's grid: the reference's saved cells in grey, the
+    controller's saved cells as blue squares (red crosses where the reference does not save the
+    cell), and the necessary bound (``bound``, where given) as a dashed outline."""
+    names = list(regions)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names) + 0.4, 3.4), squeeze=False)
+    xe, ye = _edges(reference.magnitudes), _edges(reference.durations)
+    ref = np.asarray(reference.safe, dtype=np.float64) > 0.5
+    mx, dy = np.meshgrid(reference.magnitudes, reference.durations, indexing="ij")  # [magnitude, duration]
+    for ax, name in zip(axes[0], names, strict=True):
+        safe = np.asarray(regions[name].safe, dtype=np.float64) > 0.5
+        ax.pcolormesh(xe, ye, ref.T.astype(np.float64), cmap=ListedColormap(["white", "#d0d0d0"]),
+                      vmin=0, vmax=1, edgecolors="#f0f0f0", linewidth=0.3)
+        if bound is not None:
+            for (x0, x1), (y0, y1) in _outline(np.asarray(bound, dtype=np.float64) > 0.5, xe, ye):
+                ax.plot([x0, x1], [y0, y1], color="#404040", linestyle="--", linewidth=1.0)
+        inside, outside = safe & ref, safe & ~ref
+        ax.scatter(mx[inside], dy[inside], marker="s", s=22, color="#1f77b4", label="saved")
+        if outside.any():
+            ax.scatter(mx[outside], dy[outside], marker="x", s=30, color="#d62728")
+        ax.set_title(f"{name.upper()}: {int(safe.sum())} of {safe.size} (ref. {int(ref.sum())})", fontsize=9)
+        ax.set_xlabel("magnitude (m/s^2)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0][0].set_ylabel("duration (s)", fontsize=8)
+    fig.suptitle(f"{scenario}: saved cells over the reference (grey)"
+                 + ("; dashed: necessary bound" if bound is not None else ""), fontsize=9)
     return save(fig, path)
 
 
