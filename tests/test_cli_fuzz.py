@@ -86,6 +86,8 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
                  "--checkpoint": ["--controller", "m2"]}.get(opt, [])
     if cmd == "calibrate" and opt == "--checkpoint":
         args += ["--controller", "m2"]
+    if cmd == "regions" and opt == "--grid-of":  # it sets the grid and needs the reference's 1000 steps
+        args = ["--scenario", "brake", "--controllers", "m1"]
     if opt == "--cav-barrier":  # the barrier matters only where a controller has a safety layer
         flag = {"simulate": "--controller", "regions": "--controllers", "stress": "--controllers",
                 "train": "--method", "sweep": "--methods"}.get(cmd)

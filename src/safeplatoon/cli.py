@@ -262,8 +262,13 @@ def sweep(**kw: Any) -> None:
               help="Simulator: native, or sumo (HDVs driven by SUMO; extra 'sumo'). Default: from --config.")
 @click.option("--scenario", type=click.Choice(("brake", "hdv-accel")), required=True)
 @click.option("--controllers", type=str, required=True, help="Comma-separated, e.g. m1,m2,m5.")
-@click.option("--grid", type=(_t := Number(int, 2, 400, field="grid")), default=25, show_default=True,
-              help=_num("Points per axis (memory: grid^2 x controllers x (n + 1) x 400 B <= 4 GiB).", _t))
+@click.option("--grid", type=(_t := Number(int, 2, 400, field="grid")), default=None,
+              help=_num("Points per axis, default 25 (memory: grid^2 x controllers x (n + 1) x 400 B "
+                        "<= 4 GiB).", _t))
+@click.option("--grid-of", "grid_of", type=click.Choice(("reference",)), default=None,
+              help="reference: the shipped clairvoyant reference's 12 x 12 grid (1-8 on both axes); each "
+                   "controller's cells are set against it and drawn over it. Not with --grid, --magnitudes, "
+                   "--durations.")
 @click.option("--magnitudes", type=str, default=None, help="LO:HI in m/s^2 (default per scenario).")
 @click.option("--durations", type=str, default=None, help="LO:HI in s (default 1:8).")
 @click.option("--steps", type=(_t := config_number("platoon.steps", int)), default=None,

@@ -1,0 +1,82 @@
+"""``safeplatoon regions --grid-of reference``: the reference's 12 x 12 grid, each controller set
+against the shipped reference; bad values refused with one line before any work."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cli_helpers import assert_refused
+from conftest import Runner
+from safeplatoon.evaluation.reference_regions import load_reference
+
+
+@pytest.mark.slow
+def test_grid_of_reference_writes_the_comparison(cli: Runner, tmp_path: Path) -> None:
+    out = tmp_path / "ref"
+    res = cli("regions", "--scenario", "hdv-accel", "--controllers", "m1", "--grid-of", "reference",
+              "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    line = "m1: 38/144 saved (reference 85), 47 missed, 0 beyond the reference, 0 outside the necessary bound"
+    assert line in res.stdout
+    d = json.loads((out / "regions.json").read_text())
+    ref = load_reference()
+    assert list(d) == ["m1"]
+    m1 = d["m1"]
+    assert m1["magnitudes"] == m1["durations"] == ref.magnitudes.tolist()  # exactly the file's grid
+    assert m1["safe_cells"] == 38 and m1["cells"] == 144
+    c = m1["reference"]
+    assert (c["saved"], c["cells"], c["reference_saved"], c["necessary_allowed"]) == (38, 144, 85, 95)
+    assert c["beyond"] == [] and c["outside_bound"] == []
+    # missed: exactly the cells the reference saves and M1's safe matrix does not
+    oracle = ref.saved["hdv-accel"]
+    want = [[i, j] for i in range(12) for j in range(12) if oracle[i, j] and not m1["safe"][i][j]]
+    assert c["missed"] == want and len(want) == 47
+    assert (out / "regions.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    ("extra", "needles"),
+    [
+        (["--grid-of", "exact"], ("--grid-of", "'exact' is not 'reference'")),
+        (["--grid-of", "reference", "--grid", "12"], ("field 'grid_of'", "without --grid")),
+        (["--grid-of", "reference", "--magnitudes", "1:8"], ("field 'grid_of'", "without --magnitudes")),
+        (["--grid-of", "reference", "--durations", "1:8", "--grid", "3"],
+         ("field 'grid_of'", "without --grid, --durations")),
+        (["--grid-of", "reference", "--steps", "300"], ("field 'platoon.steps'", "1000 only")),
+        (["--grid-of", "reference", "--drivers", "noisy"], ("field 'drivers.population'", "paper drivers")),
+        (["--grid-of", "reference", "--backend", "sumo"], ("field 'backend'", "native only")),
+    ],
+)
+def test_grid_of_reference_refuses_bad_values(
+    cli: Runner, tmp_path: Path, extra: list[str], needles: tuple[str, ...]
+) -> None:
+    out = tmp_path / "ref"
+    res = cli("regions", "--scenario", "brake", "--controllers", "m1", *extra, "--out", str(out))
+    assert_refused(res, *needles)
+    assert not out.exists()
+
+
+def test_grid_of_reference_refuses_a_damaged_shipped_file(
+    cli: Runner, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeplatoon.evaluation.reference_regions as rr
+
+    bad = tmp_path / "regions.json"
+    bad.write_text('{"grid": []}')
+    monkeypatch.setattr(rr.load_reference, "__defaults__", (bad,))
+    out = tmp_path / "ref"
+    args = ("--scenario", "brake", "--controllers", "m1", "--grid-of", "reference", "--out", str(out))
+    res = cli("regions", *args)
+    assert_refused(res, "reference regions", "missing key(s) rows, cols, cell_area, brake, hdv-accel")
+    assert not out.exists()
+
+
+def test_plain_regions_keeps_its_default_grid(cli: Runner, tmp_path: Path) -> None:
+    out = tmp_path / "plain"
+    res = cli("regions", "--scenario", "brake", "--controllers", "m1", "--steps", "5", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    d = json.loads((out / "regions.json").read_text())
+    assert "reference" not in d["m1"] and d["m1"]["cells"] == 625  # 25 x 25 without --grid
