@@ -93,6 +93,15 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
         assert (out / f).stat().st_size > 1000, f
     for needle in ("Table I", "Fig. 3", "Fig. 2", "Fig. 7", "2.29", "3.83", "A braking-aware barrier"):
         assert needle in report
+    # the clairvoyant reference's 12 x 12 grids, even in --quick (300-step episodes): M1, M5, M5-braking
+    refr = json.loads((out / "reference_regions.json").read_text())
+    assert refr["steps"] == 300 and "Against a clairvoyant reference" in report
+    for scen, total in (("brake", 144), ("hdv-accel", 85)):
+        assert list(refr[scen]) == ["m1", "m5", "m5-braking"]
+        for c in refr[scen].values():
+            assert c["cells"] == 144 and c["reference_saved"] == total and c["outside_bound"] == []
+            assert c["saved"] + len(c["missed"]) - len(c["beyond"]) == total
+    assert (refr["brake"]["m5"]["saved"], refr["hdv-accel"]["m5"]["saved"]) == (65, 70)
     # Table I of the report: the paper's value beside the one measured in table.csv, row by row
     from safeplatoon.evaluation.claims import PAPER_TABLE
     from safeplatoon.methods import REGISTRY

@@ -144,7 +144,7 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
                 or (typing.get_origin(t) is dict and typing.get_args(t) == (str, float))
             )  # region areas by controller
             assert typed, (job.name, ret)
-    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "seeds"}
+    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "reference", "seeds"}
 
 
 # ---- the braking section's declared claims ---------------------------------------------------------
@@ -261,3 +261,53 @@ def test_sumo_section_without_libsumo_is_a_note_and_no_claims(tmp_path: Path) ->
     ctx = Context(plan, plan.config(), {"paper": {"c1": {}}}, {}, tmp_path, False)
     with pytest.raises(TypeError, match="job 'paper' returned dict, not PaperResult"):
         SECTIONS["paper"].finish(ctx)
+
+
+# ---- the reference section on hand-made evidence ---------------------------------------------------
+
+
+def test_reference_section_on_hand_made_comparisons(tmp_path: Path) -> None:
+    import json
+
+    from safeplatoon.evaluation.reference_regions import Comparison
+    from safeplatoon.report.plan import Plan
+    from safeplatoon.report.section import Context
+    from safeplatoon.report.sections.reference import ReferenceResult
+
+    def comp(scen: str, saved: int, ref: int, missed: int, beyond: int, outside: int) -> Comparison:
+        cells = tuple((k // 12, k % 12) for k in range(missed + beyond + outside))
+        return Comparison(scen, saved, 144, ref, 95 if scen == "hdv-accel" else None, cells[:missed],
+                          cells[missed:missed + beyond + outside], cells[missed + beyond:])
+
+    comps = {
+        "brake": {"m1": comp("brake", 144, 144, 0, 0, 0), "m5": comp("brake", 61, 144, 83, 0, 0),
+                  "m5-braking": comp("brake", 140, 144, 4, 0, 0)},
+        "hdv-accel": {"m1": comp("hdv-accel", 37, 85, 48, 0, 0), "m5": comp("hdv-accel", 72, 85, 15, 2, 0),
+                      "m5-braking": comp("hdv-accel", 50, 85, 36, 0, 1)},
+    }
+    fig = tmp_path / "figures" / "reference_regions_brake.png"
+    fig.parent.mkdir()
+    fig.write_bytes(b"png")
+    plan = Plan(False, tmp_path)
+    result = ReferenceResult(comps, 1000, (fig,))
+    ctx = Context(plan, plan.config(), {"reference": result}, {}, tmp_path, False)
+    lines = SECTIONS["reference"].finish(ctx)
+    assert lines[0] == "## Against a clairvoyant reference\n"
+    assert "saves 144 of 144 brake cells, 85 of 144 hdv-accel cells" in lines[1]
+    assert "at most 95 hdv-accel cells" in lines[1] and "quick budget" not in lines[1]
+    rows = [ln for ln in lines if ln.startswith("| ")]
+    assert rows[0] == ("| controller | brake: saved of 144 | brake: missed | brake: beyond the reference "
+                       "| hdv-accel: saved of 144 | hdv-accel: missed | hdv-accel: beyond the reference "
+                       "| hdv-accel: outside the necessary bound |")
+    assert rows[2] == "| reference (clairvoyant) | 144 | - | - | 85 | - | - | - |"
+    assert rows[3] == "| M1 (CAVs drive FVD) | 144 | 0 | 0 | 37 | 48 | 0 | 0 |"
+    assert rows[4] == "| M5 (paper barrier) | 61 | 83 | 0 | 72 | 15 | 2 | 0 |"
+    assert rows[5] == "| M5-braking | 140 | 4 | 0 | 50 | 36 | 1 | 1 |"
+    assert "![saved cells over the reference, brake](figures/reference_regions_brake.png)\n" in lines
+    assert ctx.claims == []  # numbers, no claims
+    d = json.loads((tmp_path / "reference_regions.json").read_text())
+    assert d["steps"] == 1000
+    assert d["hdv-accel"]["m5-braking"]["outside_bound"] == [[3, 0]]
+    assert d["hdv-accel"]["m5"]["beyond"] == [[1, 3], [1, 4]] and d["brake"]["m5"]["saved"] == 61
+    quick = Context(plan, plan.config(), {"reference": ReferenceResult(comps, 300, ())}, {}, tmp_path, False)
+    assert "quick budget: the reference's episodes last 1000" in SECTIONS["reference"].finish(quick)[1]

@@ -9,6 +9,7 @@ Jobs (seconds of each on the idle 2-core machine, full run, in :data:`JOB_SECOND
 ============================  =======================================================================
 ``paper``                     case studies (Figs. 4-6, animations), regions (Fig. 3), Table I, Figs. 2/7
 ``braking``                   the braking-aware barrier's runs (:func:`~..evaluation.braking.braking_runs`)
+``reference``                 M1, M5, M5-braking on the clairvoyant reference's 12 x 12 grids
 ``uncertainty``               "Under uncertainty" (stress runs and coverage per driver population)
 ``sumo:<setting>``            "Under SUMO drivers", one job per driver setting
 ``extra_controllers``         the CTH-ACC baseline and the robust-mix policies: case studies, regions,
@@ -32,6 +33,7 @@ from .runner import Job, run_jobs
 from .section import Context, Section
 from .sections.braking import BrakingSection
 from .sections.paper import PaperSection
+from .sections.reference import ReferenceSection
 from .sections.seeds import SeedsSection
 from .sections.sumo import SumoSection
 from .sections.uncertainty import UncertaintySection
@@ -43,6 +45,7 @@ SECTIONS: dict[str, Section] = {
     "uncertainty": UncertaintySection(),
     "sumo": SumoSection(),
     "braking": BrakingSection(),
+    "reference": ReferenceSection(),
     "seeds": SeedsSection(),
 }
 
@@ -60,6 +63,7 @@ JOB_SECONDS: dict[str, float] = {
     "seeds_regions:brake": 20.3,
     "seeds_regions:hdv-accel": 20.3,
     "sumo:sumo-idm": 20.3,
+    "reference": 10.0,
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,
 }
