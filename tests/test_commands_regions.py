@@ -66,7 +66,7 @@ def test_grid_of_reference_refuses_a_damaged_shipped_file(
 
     bad = tmp_path / "regions.json"
     bad.write_text('{"grid": []}')
-    monkeypatch.setattr(rr.load_reference, "__defaults__", (bad,))
+    monkeypatch.setattr(rr, "REFERENCE_FILE", bad)
     out = tmp_path / "ref"
     args = ("--scenario", "brake", "--controllers", "m1", "--grid-of", "reference", "--out", str(out))
     res = cli("regions", *args)

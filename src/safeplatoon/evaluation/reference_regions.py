@@ -87,10 +87,11 @@ def _matrix(path: Path, x: Any, where: str) -> Tensor:
     return torch.tensor(x, dtype=torch.bool)
 
 
-def load_reference(path: str | Path = REFERENCE_FILE) -> ReferenceRegions:
-    """Read and validate the reference file (module docstring); a missing, unreadable or damaged
-    file, or one whose grid, cells or totals are not the README's, is refused with one line."""
-    p = Path(path)
+def load_reference(path: str | Path | None = None) -> ReferenceRegions:
+    """Read and validate the reference file (``None``: the shipped :data:`REFERENCE_FILE`; module
+    docstring); a missing, unreadable or damaged file, or one whose grid, cells or totals are not
+    the README's, is refused with one line."""
+    p = Path(REFERENCE_FILE if path is None else path)
     try:
         d = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as e:
