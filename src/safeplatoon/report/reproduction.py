@@ -63,6 +63,8 @@ JOB_SECONDS: dict[str, float] = {
     "seeds_regions:brake": 20.3,
     "seeds_regions:hdv-accel": 20.3,
     "sumo:sumo-idm": 20.3,
+    # not measured idle: 81 s in a full run on a machine loaded about 9x (the other jobs ran 7-12x
+    # their idle seconds there); its simulations alone took 9.4 CPU s
     "reference": 10.0,
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,
