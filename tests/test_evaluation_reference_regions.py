@@ -177,6 +177,16 @@ def test_no_controller_saves_a_cell_the_reference_rules_out(tmp_path: Path) -> N
             assert c.saved + len(c.missed) == c.reference_saved
     assert {n: c.saved for n, c in got["brake"].items()} == {"m1": 144, "m5": 65, "m5-braking": 144}
     assert {n: c.saved for n, c in got["hdv-accel"].items()} == {"m1": 38, "m5": 70, "m5-braking": 53}
+    # the stacked run of the learned M5 equals its own single runs (a saved and a lost cell)
+    pc = cfg.platoon
+    for i, j, saved in ((0, 11, True), (11, 11, False)):
+        scen = Scenario("brake", pc, 1, magnitude=ref.magnitudes[i].item(), duration=ref.durations[j].item(),
+                        start=1.0, vehicle=0)
+        one = run(cfg, make_controller("m5", cfg, None), scenario=scen)
+        assert bool(regs["brake"]["m5"].safe[i, j]) == (not bool(one.metrics["collision"][0])) == saved
+        # a batch of 432 platoons there, of 1 here: equal to rounding (5e-8 m measured), not bit for bit
+        got = regs["brake"]["m5"].min_h[i, j].item()
+        assert got == pytest.approx(one.metrics["min_h"][0].item(), abs=1e-6)
     path = plot_over_reference(regs["hdv-accel"], ref, "hdv-accel", tmp_path / "r.png")
     assert path.stat().st_size > 1000
 
