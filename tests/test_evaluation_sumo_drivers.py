@@ -16,6 +16,7 @@ from safeplatoon.config import build_config
 from safeplatoon.evaluation import sumo_drivers as sd
 from safeplatoon.evaluation.claims import CLAIMS, SUMO_CLAIMS, DriverEvidence, evaluate_claims
 from safeplatoon.evaluation.statistics import wilson_interval
+from safeplatoon.methods import M1, M2
 from test_evaluation_claims import _evidence, _m
 
 
@@ -67,7 +68,7 @@ def test_section_skipped_cleanly_without_libsumo(monkeypatch: pytest.MonkeyPatch
 def test_section_schema_on_a_tiny_run() -> None:
     pytest.importorskip("libsumo")
     ev = sd.SumoEvalConfig(steps=30, episodes=1, workers=1)
-    sec = sd.under_sumo_drivers(build_config(), ev, methods=("m1", "m2"))
+    sec = sd.under_sumo_drivers(build_config(), ev, methods=(M1, M2))
     js = sec.to_json()
     assert set(js) == {"config", "seconds", *sd.SETTINGS}
     assert js["config"]["steps"] == 30
