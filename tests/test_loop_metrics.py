@@ -61,3 +61,55 @@ def test_means_of_a_run_that_collided_stop_at_the_collision() -> None:
     whole = (tr.s[:, 0, cav - 1] / tr.v[:, 0, cav].clamp_min(pc.th_v_min)).mean()
     assert float(whole) < float(crash.metrics["avg_time_headway"][0])
     assert float(tr.s[k:, 0, cav - 1].min()) < 0
+
+
+# --------------------------------------------------------------------------- fuel (Bowyer et al. 1985)
+@pytest.mark.parametrize(
+    ("v", "a", "expected"),
+    [
+        # R = 0.333 + 0.00108 v^2 + 1.2 a; f = 0.444 + 0.09 R v + 0.054 max(a, 0)^2 v, by hand
+        (15.0, 0.0, 0.444 + 0.09 * (0.333 + 0.243) * 15),  # 1.2216 mL/s: cruise at v*
+        (15.0, 1.0, 0.444 + 0.09 * (0.333 + 0.243 + 1.2) * 15 + 0.054 * 15),  # 3.6516
+        (10.0, 0.5, 0.444 + 0.09 * (0.333 + 0.108 + 0.6) * 10 + 0.054 * 0.25 * 10),  # 1.5159
+        (20.0, -0.5, 0.444 + 0.09 * (0.333 + 0.432 - 0.6) * 20),  # R = 0.165 > 0, no a^2 term: 0.741
+        (0.0, 0.0, 0.444),  # standing: the idle rate
+        (15.0, -1.0, 0.444),  # R = -0.624 <= 0: the idle rate
+        (5.0, -5.0, 0.444),  # R = -5.64 <= 0
+    ],
+)
+def test_fuel_rate_is_the_closed_form(v: float, a: float, expected: float) -> None:
+    from safeplatoon.loop.metrics import fuel_rate
+
+    got = fuel_rate(torch.tensor([v], dtype=torch.float64), torch.tensor([a], dtype=torch.float64))
+    assert float(got[0]) == pytest.approx(expected, abs=1e-12)
+
+
+def test_fuel_rate_values_spelt_out() -> None:
+    from safeplatoon.loop.metrics import fuel_rate
+
+    v = torch.tensor([[15.0, 15.0], [10.0, 20.0]], dtype=torch.float64)
+    a = torch.tensor([[0.0, 1.0], [0.5, -0.5]], dtype=torch.float64)
+    assert fuel_rate(v, a).flatten().tolist() == pytest.approx([1.2216, 3.6516, 1.5159, 0.741], abs=1e-12)
+
+
+def test_fuel_metric_pairs_each_state_with_the_step_it_starts_and_stops_at_the_collision() -> None:
+    from safeplatoon.loop.metrics import fuel_rate
+
+    cfg = build_config({"platoon": {"steps": 400}, "scenario": {"name": "training"}})
+    pc = cfg.platoon
+    safe = CarFollowingController(pc)
+    ks = []
+    for ctrl in (FullThrottle(safe, 20), FullThrottle(safe, 10**9)):  # collides / does not
+        r = run(cfg, ctrl, batch_size=1, record=True, seed=3)
+        tr = r.trajectory
+        assert tr is not None
+        fct = float(r.metrics["first_collision_time"][0])
+        k = int(fct / pc.dt + 0.5) if fct >= 0 else pc.steps  # states before the first collision
+        # state j's speeds with the acceleration applied from j to j + 1 (tr.a[j]), followers 1..n
+        per_state = fuel_rate(tr.v[:k, 0, 1:], tr.a[:k, 0, 1:]).mean(dim=1)
+        assert float(r.metrics["fuel_rate"][0]) == pytest.approx(float(per_state.mean()), rel=1e-12)
+        # not the head's, nor an off-by-one pairing with the acceleration that led to the state
+        shifted = fuel_rate(tr.v[1:k, 0, 1:], tr.a[: k - 1, 0, 1:]).mean(dim=1).mean()
+        assert float(r.metrics["fuel_rate"][0]) != pytest.approx(float(shifted), rel=1e-6)
+        ks.append(k)
+    assert 20 < ks[0] < pc.steps == ks[1]  # the means of the first run stop at its collision

@@ -37,6 +37,7 @@ class CaseMetrics:
     focus_vehicle: int
     focus_min_h: float  # m
     focus_min_spacing: float  # m
+    fuel_rate: float | None = None  # mL/s per vehicle behind the head (loop.metrics.fuel_rate)
     stats: dict[str, float] = field(default_factory=dict)  # e.g. interventions, relaxed_steps
 
     def to_json(self) -> dict[str, Any]:

@@ -40,6 +40,30 @@ def time_to_collision(s: Tensor, v: Tensor, v_prev: Tensor) -> Tensor:
     return torch.where(closing > 0, s / closing.clamp_min(1e-12), torch.full_like(s, math.inf))
 
 
+# Instantaneous fuel model of Bowyer, Akcelik & Biggs (1985), "Guide to Fuel Consumption Analysis
+# for Urban Traffic Management", ARRB Special Report SR 32, with the coefficients of a 1200 kg car
+# as DeeP-LCC uses them (Wang et al., "DeeP-LCC: Data-EnabLEd Predictive Leading Cruise Control in
+# Connected and Automated Vehicles", IEEE T-RO 2023, Sec. VI; soc-ucsd/DeeP-LCC
+# plot_figure/Figure_NEDC_Statistics.m: R = 0.333 + 0.00108 v^2 + 1.2 a, F = 0.444 + 0.09 R v +
+# 0.054 max(0, a)^2 v, F = 0.444 where R <= 0).
+FUEL_IDLE = 0.444  # mL/s, alpha: the idle rate
+FUEL_BETA1 = 0.090  # mL/kJ, beta_1: fuel per unit of energy drawn from the engine
+FUEL_BETA2 = 0.054  # mL/(kJ m/s^2), beta_2 M / 1000: the extra fuel of a positive acceleration
+FUEL_B1 = 0.333  # kN, rolling resistance
+FUEL_B2 = 0.00108  # kN/(m/s)^2, aerodynamic drag
+FUEL_MASS = 1.200  # t, M / 1000: inertia force (kN) per m/s^2
+
+
+def fuel_rate(v: Tensor, a: Tensor) -> Tensor:
+    """Instantaneous fuel consumption (mL/s) at speed ``v`` (m/s) and acceleration ``a`` (m/s^2),
+    elementwise (any shape): ``f = alpha + beta_1 R_T v + [beta_2 M a^2 v / 1000]_{a > 0}`` where
+    the total tractive force ``R_T = b_1 + b_2 v^2 + M a / 1000`` (kN) is positive, else the idle
+    rate ``alpha`` (Bowyer, Akcelik & Biggs 1985; the constants above)."""
+    r = FUEL_B1 + FUEL_B2 * v**2 + FUEL_MASS * a
+    f = FUEL_IDLE + FUEL_BETA1 * r * v + FUEL_BETA2 * a.clamp_min(0.0) ** 2 * v
+    return torch.where(r > 0, f, torch.full_like(f, FUEL_IDLE))
+
+
 def reward(state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig) -> tuple[Tensor, Tensor, Tensor]:
     """Paper Eq. (global reward): ``R = w_g R_global + w_l sum_i R_i,local`` per environment.
 
@@ -70,12 +94,17 @@ def reward(state: PlatoonState, cfg: PlatoonConfig, rc: RewardConfig) -> tuple[T
 class MetricsAccumulator:
     """Running metrics over a batched run (no trajectory storage, so B can be 100,000).
 
-    Means (time headway, AAVE) run over the states where an action is applied, ``k = 0..T-1``,
+    Means (time headway, AAVE, fuel rate) run over the states where an action is applied, ``k = 0..T-1``,
     and, in a run that collided, only up to the collision: over the states before the first one
     with a spacing ``s <= 0`` at or behind the first CAV (``first_collision_step``; the native
     simulator moves on through a collision, and a negative spacing would make a time headway
     negative). Safety quantities (collision, min spacing, min ``h``) cover every state, the final
     one ``k = T`` included. The return (``observe_reward``) is the sum over every step.
+
+    ``fuel_rate`` (mL/s): :func:`fuel_rate` of each vehicle behind the head (``1..n``, as AAVE),
+    averaged over them, for the step ``k -> k+1`` from the state ``k`` where the action is applied
+    (its speed ``v_i(k)`` and the effective acceleration ``(v_i(k+1) - v_i(k)) / dt``), averaged
+    over the same states as the other means. Times the averaged span it is a vehicle's fuel (mL).
     """
 
     cfg: PlatoonConfig
@@ -89,6 +118,7 @@ class MetricsAccumulator:
     min_h: Tensor = field(init=False)
     th_sum: Tensor = field(init=False)
     aave_sum: Tensor = field(init=False)
+    fuel_sum: Tensor = field(init=False)
     mean_steps: Tensor = field(init=False)  # per environment: the states the means run over
     ret: Tensor = field(init=False)
     steps: int = field(init=False, default=0)
@@ -104,10 +134,18 @@ class MetricsAccumulator:
         self.min_h = torch.full((B,), math.inf, dtype=dt)
         self.th_sum = torch.zeros(B, dtype=dt)
         self.aave_sum = torch.zeros(B, dtype=dt)
+        self.fuel_sum = torch.zeros(B, dtype=dt)
+        self._v_prev: Tensor | None = None  # followers' speeds at the previous state (fuel)
         self.mean_steps = torch.zeros(B, dtype=torch.long)
         self.ret = torch.zeros(B, dtype=dt)
 
     def observe_safety(self, st: PlatoonState) -> None:
+        """Every state once, ``k = 0..T`` (also the fuel of the step that led to it: its
+        acceleration ``st.a`` at the previous state's speed, while that state was live)."""
+        if self._v_prev is not None:
+            fuel = fuel_rate(self._v_prev, st.a[:, 1:]).mean(dim=1)
+            self.fuel_sum += torch.where(~self.collision, fuel, torch.zeros((), dtype=fuel.dtype))
+        self._v_prev = st.v[:, 1:]
         sb = st.s[:, self.f - 1 :]
         hb = cbf_h(sb, st.v[:, self.f :], self.cfg.tau)
         col = (sb <= 0).any(dim=1)
@@ -135,8 +173,8 @@ class MetricsAccumulator:
 
     def summary(self, dt: float) -> dict[str, Tensor]:
         """Per-environment metrics; ``first_collision_time`` is ``-1`` where none happened.
-        ``avg_time_headway`` and ``aave`` are means up to the first collision (class docstring;
-        0 for a run that collided in its initial state, which has no state to average)."""
+        ``avg_time_headway``, ``aave`` and ``fuel_rate`` are means up to the first collision (class
+        docstring; 0 for a run that collided in its initial state, which has no state to average)."""
         T = self.mean_steps.clamp_min(1).to(self.dtype)
         fct = torch.where(
             self.first_collision_step >= 0,
@@ -153,4 +191,5 @@ class MetricsAccumulator:
             "avg_time_headway": self.th_sum / T,
             "aave": self.aave_sum / T,
             "episode_return": self.ret,
+            "fuel_rate": self.fuel_sum / T,
         }
