@@ -169,6 +169,9 @@ def cli() -> None:
               help=_num("Disturbed vehicle index (brake: 0..n, hdv-accel: 1..n).", _t))
 @click.option("--period", type=(_t := config_number("scenario.period", float)), default=None,
               help=_num("Sine period (s).", _t))
+@click.option("--speed", type=(_t := config_number("scenario.speed", float)), default=None,
+              help=_num("Head-velocity profiles (m/s): cruise-up/-down the change of cruise speed, "
+                        "stop-and-go the low speed, urban/highway the speed a standstill maps to.", _t))
 @click.option("--trace", type=str, default=None, help="CSV head-velocity trace (replay).")
 @click.option("--controller", type=click.Choice(METHOD_IDS), default="m1", show_default=True)
 @click.option("--checkpoint", type=str, default=None, help="Policy checkpoint (m2-m5).")

@@ -64,6 +64,7 @@ def write_trajectory_csv(path: Path, rows: list[list[Any]]) -> None:
 def simulate_command(
     *, scenario: str | None, magnitude: float | None, duration: float | None,
     start: float | None, vehicle: int | None, period: float | None, trace: str | None,
+    speed: float | None = None,
     controller: str, checkpoint: str | None, steps: int | None, seed: int | None,
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
@@ -77,7 +78,8 @@ def simulate_command(
         **{
             "scenario.name": scenario, "scenario.magnitude": magnitude,
             "scenario.duration": duration, "scenario.start": start, "scenario.vehicle": vehicle,
-            "scenario.period": period, "scenario.trace": trace, "platoon.steps": steps,
+            "scenario.period": period, "scenario.speed": speed, "scenario.trace": trace,
+            "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
             "platoon.cavs": parse_cavs(cavs) if cavs is not None else None,
             "safety.mode": safety, "safety.cav_barrier": cav_barrier,
@@ -116,7 +118,7 @@ def simulate_command(
     m = metrics_to_json(res)
     print(
         f"{controller} on {cfg.scenario.name}: collision={m['collision']} "
-        f"min_h={m['min_h']:.3f} aave={m['aave']:.3f} -> {Path(out)}"
+        f"min_h={m['min_h']:.3f} aave={m['aave']:.3f} fuel={m['fuel_rate']:.3f} mL/s -> {Path(out)}"
     )
 
 

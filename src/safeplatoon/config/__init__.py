@@ -25,8 +25,17 @@ from .sumo import SumoConfig
 from .train_mix import TrainMixConfig
 
 ModelName = Literal["fvd", "ovm", "idm"]
-ScenarioName = Literal["training", "brake", "hdv-accel", "sine", "replay"]
-SCENARIOS: tuple[str, ...] = ("training", "brake", "hdv-accel", "sine", "replay")
+ScenarioName = Literal[
+    "training", "brake", "hdv-accel", "sine", "replay", "cruise-up", "cruise-down", "stop-and-go", "urban",
+    "highway",
+]
+SCENARIOS: tuple[str, ...] = (
+    "training", "brake", "hdv-accel", "sine", "replay", "cruise-up", "cruise-down", "stop-and-go", "urban",
+    "highway",
+)
+# the head-velocity profiles among them (safeplatoon.platoon.scenarios: the head tracks a
+# piecewise-linear velocity table at a bounded acceleration)
+PROFILES: tuple[str, ...] = ("cruise-up", "cruise-down", "stop-and-go", "urban", "highway")
 SafetyMode = Literal["none", "noncoop", "coop", "coop-cp"]
 SAFETY_MODES: tuple[str, ...] = ("none", "noncoop", "coop", "coop-cp")
 
@@ -134,11 +143,15 @@ class ScenarioConfig(_Strict):
     """Disturbance scenario (SPEC.md section 2). ``None`` fields take the scenario default."""
 
     name: ScenarioName = "training"
-    magnitude: float | None = Field(None, ge=0)  # m/s^2 (brake, hdv-accel, sine amplitude)
-    duration: float | None = Field(None, ge=0)  # s
+    # m/s^2 (brake, hdv-accel, sine amplitude; profiles: the head's acceleration bound)
+    magnitude: float | None = Field(None, ge=0)
+    duration: float | None = Field(None, ge=0)  # s (stop-and-go: time held at the low speed)
     start: float | None = Field(None, ge=0)  # s
     vehicle: int | None = Field(None, ge=0)  # disturbed vehicle (brake: 0 = head)
     period: float | None = Field(None, gt=0)  # s (sine)
+    # m/s (cruise-up/-down: the change of cruise speed; stop-and-go: the low speed; urban,
+    # highway: the speed a standstill of the cycle maps to); platoon.scenarios.PROFILES
+    speed: float | None = Field(None, ge=0)
     trace: str | None = None  # CSV of a recorded head-vehicle velocity (replay)
     # sine reading [SPEC section 2 note]: "sin" a_0 = A sin(2 pi t / T) (today's, raises the head's
     # mean speed by A T / (2 pi)); "cos" a_0 = A cos(2 pi t / T), v_0 oscillates around v*
@@ -165,6 +178,20 @@ SCENARIO_DEFAULTS: dict[str, dict[str, float]] = {
     # [paper Sec. IV-C] A = 2; [SPEC default] T = 10 s; start 0 [ours]
     "sine": {"magnitude": 2.0, "period": 10.0, "start": 0.0},
     "replay": {"start": 0.0},
+    # Head-velocity profiles [ours] (safeplatoon.platoon.scenarios): the head ramps at about
+    # 1 m/s^2, the rate of the cruise-speed changes the learned controllers were measured on; the
+    # cruise speed changes by 5 m/s (a third of v*, "a few m/s"), from t = 10 s.
+    "cruise-up": {"magnitude": 1.0, "speed": 5.0, "start": 10.0},
+    "cruise-down": {"magnitude": 1.0, "speed": 5.0, "start": 10.0},
+    # slows to 5 m/s (a third of v*: a crawl, where TH = s / v still means something; speed 0
+    # stops), holds it 10 s, back to v* [ours]
+    "stop-and-go": {"magnitude": 1.0, "speed": 5.0, "duration": 10.0, "start": 10.0},
+    # the normalised ECE-15 / EUDC tables (scenarios.URBAN_CYCLE, HIGHWAY_CYCLE): standstills at
+    # 5 m/s as stop-and-go's; the bound 1.5 m/s^2 is above both tables' steepest slope at any
+    # speed >= 0 (1.125 m/s^2: the urban cycle with its standstills kept, speed 0), so the head
+    # follows the table exactly [ours]
+    "urban": {"magnitude": 1.5, "speed": 5.0},
+    "highway": {"magnitude": 1.5, "speed": 5.0},
 }
 
 
