@@ -176,6 +176,23 @@ def test_stress_summary_rates_match_the_rows() -> None:
     assert "threshold_C" not in s and "coverage" not in s
 
 
+def test_stress_fuel_rate_mean_interval_and_rows() -> None:
+    from safeplatoon.evaluation.stress_results import CSV_COLUMNS
+    from safeplatoon.loop.metrics import FUEL_IDLE
+
+    cfg = build_config({"stress": {"episodes": 20, "steps": 80, "scenario": "brake"}})
+    res = stress_test(cfg, {"m1": CarFollowingController(cfg.platoon)}, seed=1, progress=False)
+    s = res.to_json(cfg.stress, 1)["m1"]
+    r = res.results["m1"]
+    assert r.fuel_rate is not None and r.fuel_rate.shape == (20,)
+    assert s["fuel_rate"] == pytest.approx(float(r.fuel_rate.mean()), rel=1e-12)
+    lo, hi = s["fuel_rate_ci"]
+    assert lo <= s["fuel_rate"] <= hi and lo < hi  # episodes brake differently: a spread
+    assert bool((r.fuel_rate > FUEL_IDLE).all())  # moving vehicles burn more than idling
+    col = CSV_COLUMNS.index("fuel_rate")
+    assert [float(row[col]) for row in res.rows()] == pytest.approx(r.fuel_rate.tolist(), abs=1e-6)
+
+
 # --------------------------------------------------------------------------- the CLI
 @pytest.mark.slow
 def test_stress_cli_as_a_user_runs_it(tmp_path: Path) -> None:

@@ -6,8 +6,9 @@ Per controller (:class:`StressResult`, :meth:`StressResult.summary`, the ``stres
 - ``violation``: some vehicle at or behind the first CAV has ``h = s - tau v < 0`` at some step,
   up to the rounding tolerance :data:`~safeplatoon.evaluation.claims.H_TOL` (``h < -1e-9 m``);
 - ``relaxed``: the layer relaxed some CAV constraint at some step (``relaxed_steps > 0``);
-- rates with Wilson intervals (:func:`~.statistics.wilson_interval`), the mean time headway and
-  AAVE with seeded percentile-bootstrap intervals (:func:`~.statistics.bootstrap_ci`);
+- rates with Wilson intervals (:func:`~.statistics.wilson_interval`), the mean time headway,
+  AAVE and fuel rate (mL/s per vehicle behind the head, :func:`~safeplatoon.loop.metrics.fuel_rate`)
+  with seeded percentile-bootstrap intervals (:func:`~.statistics.bootstrap_ci`);
 - for a controller that applies a conformal bound (coop-cp): ``threshold_C`` and ``coverage``,
   the fraction of (step, CAV) pairs whose true neighbour accelerations all lie within ``C`` of
   the prediction (:mod:`safeplatoon.conformal.coverage`), over the steps before any collision of
@@ -33,7 +34,7 @@ from .stress_draws import KIND_NAMES, StressDraws
 CSV_COLUMNS = (
     "episode", "controller", "scenario", "vehicle", "magnitude", "duration", "onset", "collision",
     "violation", "relaxed_steps", "min_h", "min_spacing", "avg_time_headway", "aave",
-    "covered_steps", "scored_steps",
+    "covered_steps", "scored_steps", "fuel_rate",
 )
 
 
@@ -52,6 +53,7 @@ class StressResult:
     threshold_C: float | None = None
     covered: Tensor | None = None
     scored: Tensor | None = None
+    fuel_rate: Tensor | None = None
 
     @classmethod
     def of(cls, run: ControllerRun) -> StressResult:
@@ -71,6 +73,7 @@ class StressResult:
             threshold_C=None if cov is None else float(cov.pred.threshold),
             covered=None if cov is None else cov.covered.clone(),
             scored=None if cov is None else cov.scored.clone(),
+            fuel_rate=met["fuel_rate"].clone() if "fuel_rate" in met else None,
         )
 
     @property
@@ -86,7 +89,10 @@ class StressResult:
             k = int(ev.sum())
             out[f"{key}_rate"] = k / N
             out[f"{key}_ci"] = list(wilson_interval(k, N, level))
-        for key, x in (("avg_time_headway", self.avg_time_headway), ("aave", self.aave)):
+        means = [("avg_time_headway", self.avg_time_headway), ("aave", self.aave)]
+        if self.fuel_rate is not None:
+            means.append(("fuel_rate", self.fuel_rate))
+        for key, x in means:
             out[key] = float(x.mean())
             bseed = derive_seed(seed, f"bootstrap:{key}")
             out[f"{key}_ci"] = list(bootstrap_ci(x, level, resamples, seed=bseed))
@@ -118,6 +124,7 @@ class StressRun:
         rows: list[list[Any]] = []
         for name, r in self.results.items():
             cov = r.covered.tolist() if r.covered is not None else None
+            fuel = r.fuel_rate.tolist() if r.fuel_rate is not None else None
             sco = r.scored.tolist() if r.scored is not None else None
             cols = [r.collision.tolist(), r.violation.tolist(), r.relaxed_steps.tolist(), r.min_h.tolist(),
                     r.min_spacing.tolist(), r.avg_time_headway.tolist(), r.aave.tolist()]
@@ -128,5 +135,6 @@ class StressRun:
                     int(cols[0][i]), int(cols[1][i]), int(cols[2][i]), f"{cols[3][i]:.6f}",
                     f"{cols[4][i]:.6f}", f"{cols[5][i]:.6f}", f"{cols[6][i]:.6f}",
                     "" if cov is None else cov[i], "" if sco is None else sco[i],
+                    "" if fuel is None else f"{fuel[i]:.6f}",
                 ])
         return rows
