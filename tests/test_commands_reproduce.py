@@ -68,7 +68,10 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
         assert c["holds_in"] == [k, n] and c["verdict"] == f"holds in {k} of {n} seeds"
         assert [r["seed"] for r in c["per_seed"]] == sorted({r["seed"] for r in c["per_seed"]})
     braking = [c["id"] for c in claims if c["id"].startswith("braking_")]
-    assert braking == [c["id"] for c in claims[-len(braking):]]  # after the paper's claims
+    cycles = [c["id"] for c in claims if c["id"].startswith("cycles_")]  # section "Drive cycles", last
+    # after the paper's claims
+    assert braking + cycles == [c["id"] for c in claims[-len(braking) - len(cycles):]]
+    assert len(cycles) == 5 and json.loads((out / "cycles.json").read_text())["steps"] == 300
     assert {"braking_sc1_no_relaxation", "braking_brake_grid_no_relaxation", "braking_sc2_no_cells_lost",
             "braking_equilibrium_gap_price"} <= set(braking)
     brows = list(csv.DictReader((out / "table_braking.csv").open()))

@@ -144,7 +144,7 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
                 or (typing.get_origin(t) is dict and typing.get_args(t) == (str, float))
             )  # region areas by controller
             assert typed, (job.name, ret)
-    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "seeds"}
+    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "seeds", "cycles"}
 
 
 # ---- the braking section's declared claims ---------------------------------------------------------

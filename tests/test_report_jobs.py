@@ -22,7 +22,8 @@ def test_every_experiment_is_one_job_started_longest_first() -> None:
     names = [j.name for j in jobs()]
     assert len(names) == len(set(names))
     assert set(names) == {"paper", "braking", "uncertainty", "extra_controllers", "robust", "seeds_cases",
-                          *(f"sumo:{s}" for s in SETTINGS), *(f"seeds_regions:{s}" for s in SCENARIOS)}
+                          "cycles", *(f"sumo:{s}" for s in SETTINGS),
+                          *(f"seeds_regions:{s}" for s in SCENARIOS)}
     secs = [JOB_SECONDS.get(n, 0.0) for n in names]
     assert secs == sorted(secs, reverse=True)
     assert set(JOB_SECONDS) == set(names)  # measured for each job: the start order is not a guess

@@ -30,8 +30,9 @@ The factories (functions that build an :class:`EpisodeSet`): the region grids
 (:func:`~.robustness.unseen_episodes`, :func:`~.robustness.sine_episodes`), the stress draws
 (:func:`~.stress_draws.stress_episodes`), the held-out braking cases and the equilibrium gap
 (:func:`~.braking.held_out_episodes`, :func:`~.braking.gap_episodes`), the randomized SUMO
-evaluation (:func:`~.sumo_drivers.randomized_episodes`) and the coverage rollouts
-(:func:`~.uncertainty.coverage_episodes`).
+evaluation (:func:`~.sumo_drivers.randomized_episodes`), the coverage rollouts
+(:func:`~.uncertainty.coverage_episodes`) and the head-velocity profiles
+(:func:`~.cycles.cycle_episodes`).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ from ..platoon.simulator import PlatoonState
 from .stacked import StackedController
 
 # the per-episode overrides make_scenario takes (safeplatoon.platoon.scenarios.make_scenario)
-EPISODE_PARAMS: tuple[str, ...] = ("magnitude", "duration", "start")
+EPISODE_PARAMS: tuple[str, ...] = ("magnitude", "duration", "start", "speed")
 
 ScenarioBuilder = Callable[[Config, int], Scenario]
 """``(run config, blocks) -> the batch's scenario``: ``blocks`` copies of the ``N`` episodes."""

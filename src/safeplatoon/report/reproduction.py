@@ -16,6 +16,7 @@ Jobs (seconds of each on the idle 2-core machine, full run, in :data:`JOB_SECOND
 ``robust``                    the robust-mix table (unseen training episodes, sines outside the mix)
 ``seeds_cases``               every shipped extra seed: case studies and Table I
 ``seeds_regions:<scenario>``  every shipped extra seed: the M2/M5 regions of one scenario
+``cycles``                    "Drive cycles": M1-M5 on every head-velocity profile, one batched run
 ============================  =======================================================================
 """
 
@@ -31,6 +32,7 @@ from .plan import Plan
 from .runner import Job, run_jobs
 from .section import Context, Section
 from .sections.braking import BrakingSection
+from .sections.cycles import CyclesSection
 from .sections.paper import PaperSection
 from .sections.seeds import SeedsSection
 from .sections.sumo import SumoSection
@@ -43,6 +45,7 @@ SECTIONS: dict[str, Section] = {
     "uncertainty": UncertaintySection(),
     "sumo": SumoSection(),
     "braking": BrakingSection(),
+    "cycles": CyclesSection(),
     "seeds": SeedsSection(),
 }
 
@@ -60,6 +63,7 @@ JOB_SECONDS: dict[str, float] = {
     "seeds_regions:brake": 20.3,
     "seeds_regions:hdv-accel": 20.3,
     "sumo:sumo-idm": 20.3,
+    "cycles": 4.0,
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,
 }
