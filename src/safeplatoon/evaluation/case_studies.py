@@ -37,12 +37,14 @@ class CaseMetrics:
     focus_vehicle: int
     focus_min_h: float  # m
     focus_min_spacing: float  # m
-    fuel_rate: float | None = None  # mL/s per vehicle behind the head (loop.metrics.fuel_rate)
     stats: dict[str, float] = field(default_factory=dict)  # e.g. interventions, relaxed_steps
+    fuel_rate: float | None = None  # mL/s per vehicle behind the head (loop.metrics.fuel_rate)
 
     def to_json(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "stats"}
-        return {**out, **self.stats}
+        """The record: the fields in order, the statistics, then the fuel rate (where measured)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("stats", "fuel_rate")}
+        fuel = {} if self.fuel_rate is None else {"fuel_rate": self.fuel_rate}
+        return {**out, **self.stats, **fuel}
 
 
 @dataclass
