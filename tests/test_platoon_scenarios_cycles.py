@@ -167,3 +167,14 @@ def test_cli_simulate_a_cycle_writes_the_fuel_metric_and_refuses_a_bad_speed(tmp
                                   "cruise-down: 0..15 m/s (v*)")
     res = _cli("simulate", "--scenario", "stop-and-go", "--speed", "-1", "--out", str(bad))
     assert res.returncode == 2 and not bad.exists() and "scenario.speed" in res.stderr
+
+
+def test_one_environment_of_a_profile_batch_for_the_sumo_backend() -> None:
+    from safeplatoon.backends.sumo import scenario_row
+
+    mag = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    batch = make_scenario(ScenarioConfig(name="stop-and-go"), PC, 3, magnitude=mag)
+    for b in range(3):
+        one = scenario_row(batch, b, seed=0)
+        assert one.B == 1 and one._table_t is not None and one._table_t.shape[0] == 1
+        assert torch.equal(head_velocity(one, 500)[:, 0], head_velocity(batch, 500)[:, b])
