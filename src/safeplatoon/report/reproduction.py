@@ -63,7 +63,7 @@ JOB_SECONDS: dict[str, float] = {
     "seeds_regions:brake": 20.3,
     "seeds_regions:hdv-accel": 20.3,
     "sumo:sumo-idm": 20.3,
-    "cycles": 4.0,
+    "cycles": 4.0,  # not on an idle machine: 1.7-2.3x sumo:native-fvd's time in the same loaded runs
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,
 }
