@@ -22,10 +22,10 @@ from ..section import ClaimRecord, Context, Section
 
 NOT_IN_PAPER = "not in the paper (our expectation)"
 # [ours] steps of each profile in the full report: 130 s covers both cruise steps and the
-# stop-and-go (their tables end by 40 s), the urban cycle's first 130 s (two of its standstills, at
-# climbs after them) and the highway cycle's climbs to 120 km/h and its deceleration to the final
-# standstill (at 129 s); sized so the section's one batched run stays near 4 CPU-s on the idle
-# 2-core machine. --quick: the plan's 300 steps.
+# stop-and-go (their tables end by 40 s), the urban cycle's first 130 s (two of its standstills,
+# at 5 m/s, and the climbs after them) and the highway cycle's climbs to 120 km/h and its
+# deceleration to the final standstill (at 129 s); sized so the section's one batched run stays
+# near 4 CPU-s on the idle 2-core machine. --quick: the plan's 300 steps.
 CYCLE_STEPS = 1300
 # the reward's efficiency threshold (paper Sec. III-A: r_eff = -1 when TH >= 2.5 s)
 TH_LIMIT = RewardConfig().th_threshold
