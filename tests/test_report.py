@@ -139,7 +139,7 @@ def test_every_job_returns_a_typed_result_not_a_dict_of_any() -> None:
                 or (typing.get_origin(t) is dict and typing.get_args(t) == (str, float))
             )  # region areas by controller
             assert typed, (job.name, ret)
-    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "reference", "seeds"}
+    assert set(SECTIONS) == {"paper", "uncertainty", "sumo", "braking", "reference", "cycles", "seeds"}
 
 
 # ---- sections on a context ------------------------------------------------------------------------

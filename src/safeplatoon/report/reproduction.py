@@ -17,6 +17,7 @@ Jobs (seconds of each on the idle 2-core machine, full run, in :data:`JOB_SECOND
 ``robust``                    the robust-mix table (unseen training episodes, sines outside the mix)
 ``seeds_cases``               every shipped extra seed: case studies and Table I
 ``seeds_regions:<scenario>``  every shipped extra seed: the M2/M5 regions of one scenario
+``cycles``                    "Drive cycles": M1-M5 on every head-velocity profile, one batched run
 ============================  =======================================================================
 """
 
@@ -32,6 +33,7 @@ from .plan import Plan
 from .runner import Job, run_jobs
 from .section import Context, Section
 from .sections.braking import BrakingSection
+from .sections.cycles import CyclesSection
 from .sections.paper import PaperSection
 from .sections.reference import ReferenceSection
 from .sections.seeds import SeedsSection
@@ -46,6 +48,7 @@ SECTIONS: dict[str, Section] = {
     "sumo": SumoSection(),
     "braking": BrakingSection(),
     "reference": ReferenceSection(),
+    "cycles": CyclesSection(),
     "seeds": SeedsSection(),
 }
 
@@ -66,6 +69,7 @@ JOB_SECONDS: dict[str, float] = {
     # not measured idle: 81 s in a full run on a machine loaded about 9x (the other jobs ran 7-12x
     # their idle seconds there); its simulations alone took 9.4 CPU s
     "reference": 10.0,
+    "cycles": 4.0,  # not on an idle machine: 1.7-2.3x sumo:native-fvd's time in the same loaded runs
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,
 }
