@@ -202,3 +202,66 @@ def test_one_intervention_tolerance() -> None:
 
 def test_layout_fixture_builds_each_layout(layout: PlatoonConfig) -> None:
     assert all(1 <= c <= layout.n for c in layout.cavs) and layout.hdvs
+
+
+# ---------------------------------------------------------------------------- mappo presets
+def test_paper_preset_is_the_default_and_sets_nothing() -> None:
+    """``mappo.preset: paper`` gives exactly the defaults (the paper's settings)."""
+    default = MAPPOConfig()
+    assert default.preset == "paper" and default.observation == "paper"
+    assert MAPPOConfig(preset="paper") == default
+    assert MAPPOConfig(preset="paper").minibatches == 4
+
+
+def test_candidate_preset_fills_the_fields_not_given() -> None:
+    from safeplatoon.config import MAPPO_PRESETS
+
+    m = build_config({"mappo": {"preset": "candidate"}}).mappo
+    assert MAPPO_PRESETS["candidate"]  # the candidate sets something
+    for k, v in MAPPO_PRESETS["candidate"].items():
+        assert getattr(m, k) == v, k
+    assert (m.minibatches, m.observation) == (32, "relative")
+    # fields the preset does not name keep their defaults
+    assert (m.epochs, m.batch_size, m.actor_lr) == (10, 2048, 3e-4)
+
+
+@pytest.mark.parametrize("source", ["file", "flag"])
+def test_explicit_fields_win_over_the_preset(tmp_path: Path, source: str) -> None:
+    """A field given explicitly (in the file, or as a flag override) is kept; the rest of the
+    preset still applies."""
+    from safeplatoon.config import load_config
+
+    f = tmp_path / "c.yaml"
+    if source == "file":
+        f.write_text("mappo: {preset: candidate, minibatches: 8}\n")
+        m = load_config(f).mappo
+    else:
+        f.write_text("mappo: {preset: candidate}\n")
+        m = load_config(f, {"mappo": {"observation": "paper"}}).mappo
+    if source == "file":
+        assert (m.minibatches, m.observation) == (8, "relative")
+    else:
+        assert (m.minibatches, m.observation) == (32, "paper")
+
+
+def test_a_preset_survives_a_dump_and_reload() -> None:
+    """Configs are rebuilt from their dumps (methods, sweeps, checkpoints): the same settings."""
+    cfg = build_config({"mappo": {"preset": "candidate", "minibatches": 16}})
+    again = build_config(cfg.model_dump(mode="json"))
+    assert again == cfg and again.mappo.minibatches == 16 and again.mappo.observation == "relative"
+
+
+@pytest.mark.parametrize(("yaml_line", "field", "allowed"), [
+    ("mappo: {preset: fast}", "mappo.preset", "'paper' or 'candidate'"),
+    ("mappo: {preset: [candidate]}", "mappo.preset", "'paper' or 'candidate'"),
+    ("mappo: {observation: absolute}", "mappo.observation", "'paper' or 'relative'"),
+    ("mappo: {relative_headway: 0}", "mappo.relative_headway", "greater than 0"),
+])
+def test_bad_preset_or_observation_refused(
+    tmp_path: Path, cli: Runner, yaml_line: str, field: str, allowed: str
+) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml_line + "\n")
+    out = tmp_path / "never"
+    assert_refused(cli("simulate", "--config", str(f), "--out", str(out)), f"field '{field}'", allowed)
+    assert not out.exists()

@@ -375,3 +375,94 @@ def test_cli_resume_with_config_of_a_method_with_its_own_barrier(
     other.write_text(yml.read_text().replace("epochs: 1", "epochs: 2"))
     _refused(_run_cli(capsys, *args[:-4], "--config", str(other), "--out", str(out), "--resume"),
              "field 'config'", "differs")
+
+
+# ------------------------------------------------------------------------ observation kind
+def test_checkpoint_records_the_observation_and_a_policy_refuses_another(tmp_path: Path) -> None:
+    """A ``relative`` run's checkpoint says so, its policy acts on relative observations, and a
+    config of another kind (or another ``relative_headway``) is refused with one line; a paper
+    run's checkpoint holds none of the newer fields (its bytes stay those of the shipped runs)."""
+    cfg_r, mc_r = tiny(observation="relative")
+    cfg_p, mc_p = tiny()
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg_r, mc_r, "m2", 0)
+        tr.iterate()
+        paper = MAPPOTrainer(cfg_p, mc_p, "m2", 0)
+    assert tr.env.obs_kind == "relative" and paper.env.obs_kind == "paper"
+    sd = tr.state_dict()
+    assert sd["mappo"]["observation"] == "relative" and sd["config"]["mappo"]["observation"] == "relative"
+    sd_p = paper.state_dict()
+    for k in ("observation", "preset", "relative_headway"):
+        assert k not in sd_p["mappo"] and k not in sd_p["config"]["mappo"], k
+    save_checkpoint(tmp_path / "pol.pt", export_policy(sd), kind="policy")
+    pol = load_checkpoint(tmp_path / "pol.pt", kind="policy")
+    ctrl = PolicyController(pol, cfg_r, "m2")
+    view = make_view(tr.layout, tr.env.sim.state, cfg_r.platoon.dt)
+    with torch.no_grad():
+        obs_n = tr.obs_rms.normalize(tr.env._obs(tr.env.sim.state)[0])
+        u_tr, _ = tr.safe_mean(obs_n, view, tr.head.predict(view))
+    torch.testing.assert_close(ctrl.act(view).float(), u_tr.float())
+    with pytest.raises(ConfigError, match=r"^field 'mappo.observation': the policy was trained with "
+                                          r"observation 'relative', the config has 'paper'"):
+        PolicyController(pol, cfg_p, "m2")
+    other_h = build_config({**cfg_r.model_dump(mode="json"), "mappo": {**TINY, "observation": "relative",
+                                                                         "relative_headway": 1.5}})
+    with pytest.raises(ConfigError, match=r"^field 'mappo.relative_headway'"):
+        PolicyController(pol, other_h, "m2")
+    pol_p = {"format": "safeplatoon.mappo/1", "kind": "policy", **export_policy(sd_p)}
+    PolicyController(pol_p, cfg_p, "m2")  # read as paper
+    with pytest.raises(ConfigError, match="trained with observation 'paper', the config has 'relative'"):
+        PolicyController(pol_p, cfg_r, "m2")
+
+
+def test_old_checkpoints_read_as_paper_observation() -> None:
+    """The shipped policies were written before the field: they load under the default config and
+    are refused under ``relative`` (the candidate preset included)."""
+    from safeplatoon.marl import load_policy
+
+    ck = load_policy("m2")
+    assert "observation" not in ck["mappo"]
+    PolicyController(ck, Config(), "m2")
+    for over in ({"observation": "relative"}, {"preset": "candidate"}):
+        with pytest.raises(ConfigError, match="trained with observation 'paper'"):
+            PolicyController(ck, build_config({"mappo": over}), "m2")
+
+
+def test_cli_simulate_refuses_a_relative_policy_under_the_paper_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg_r, mc_r = tiny(observation="relative")
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg_r, mc_r, "m2", 0)
+    save_checkpoint(tmp_path / "pol.pt", export_policy(tr.state_dict()), kind="policy")
+    out = tmp_path / "never"
+    sim = ("simulate", "--controller", "m2", "--checkpoint", str(tmp_path / "pol.pt"), "--steps", "5")
+    _refused(_run_cli(capsys, *sim, "--out", str(out)), "field 'mappo.observation'",
+             "set mappo.observation: relative")
+    assert not out.exists()
+    cf = tmp_path / "c.yaml"
+    cf.write_text("mappo: {observation: relative}\n")
+    code, _, err = _run_cli(capsys, *sim, "--config", str(cf), "--out", str(tmp_path / "ok"))
+    assert code == 0, err
+    assert (tmp_path / "ok" / "metrics.json").is_file()
+
+
+def test_candidate_preset_trains_with_its_minibatches() -> None:
+    """The preset reaches the trainer: 32 minibatches per epoch (explicit 2 in TINY wins otherwise)."""
+    mappo = {**{k: v for k, v in TINY.items() if k != "minibatches"}, "preset": "candidate"}
+    cfg = build_config({"platoon": {"steps": 50}, "mappo": mappo})
+    assert cfg.mappo.minibatches == 32 and cfg.mappo.observation == "relative"
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, cfg.mappo, "m2", 0)
+        n = 0
+        real = tr.minibatch_loss
+
+        def counting(mb: Any) -> Any:
+            nonlocal n
+            n += 1
+            assert mb.adv.shape[0] == 2  # 64 transitions / 32 minibatches
+            return real(mb)
+
+        tr.minibatch_loss = counting  # type: ignore[method-assign]
+        tr.iterate()
+    assert n == 32 * cfg.mappo.epochs and tr.env.obs_kind == "relative"

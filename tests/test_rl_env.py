@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test
 
 from safeplatoon.config import Config, build_config
 from safeplatoon.loop.metrics import reward
 from safeplatoon.loop.view import Layout, make_view
 from safeplatoon.platoon.simulator import PlatoonState
-from safeplatoon.rl.env import PlatoonVecEnv
+from safeplatoon.rl.env import PlatoonVecEnv, equilibrium_spacing, global_state, observation
 from safeplatoon.rl.pettingzoo_env import PlatoonParallelEnv
 
 
@@ -83,3 +86,93 @@ def test_view_window_and_comm_range() -> None:
     view = make_view(lay, st, 0.1)
     assert view.s[0, 0].tolist() == [1, 2, 3, 4] and view.v[0, 1].tolist() == [13, 14, 15, 16]
     assert view.v_prev[0, 0].tolist() == [10, 11, 12, 13]
+
+
+# ---------------------------------------------------------------------------- observation kinds
+_SHIFT_LAYOUTS = {"full": {}, "window": {"comm_ahead": 1, "comm_behind": 2}}
+
+
+def _both(cfg: Config, s: torch.Tensor, v: torch.Tensor, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+    pc, h = cfg.platoon, cfg.mappo.relative_headway
+    lay = Layout.from_config(pc)
+    state = PlatoonState(s, v, torch.zeros_like(v), 0)
+    obs = observation(lay, make_view(lay, state, pc.dt), pc.s_star, pc.v_star, kind, h)  # type: ignore[arg-type]
+    return obs, global_state(state, pc.s_star, pc.v_star, kind, h)  # type: ignore[arg-type]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    shift=st.floats(0.5, 8.0) | st.floats(-8.0, -0.5),
+    layout=st.sampled_from(sorted(_SHIFT_LAYOUTS)),
+    equilibrium=st.booleans(),
+)
+def test_relative_observation_ignores_the_cruise_speed(
+    seed: int, shift: float, layout: str, equilibrium: bool
+) -> None:
+    """Shifting every vehicle by ``(T_h dv, dv)`` (from an equilibrium ``(s_eq(v), v)`` of the CAV's
+    rule to another, or any state by the same amount) leaves the ``relative`` observation and
+    critic state unchanged; the ``paper`` ones move with the shift."""
+    cfg = build_config({"platoon": _SHIFT_LAYOUTS[layout]})
+    pc, h = cfg.platoon, cfg.mappo.relative_headway
+    g = torch.Generator().manual_seed(seed)
+    if equilibrium:
+        v = torch.full((3, pc.n + 1), pc.v_star, dtype=torch.float64)
+        s = equilibrium_spacing(v[:, 1:], pc.s_star, pc.v_star, h)
+    else:
+        v = 10.0 + 10.0 * torch.rand(3, pc.n + 1, generator=g, dtype=torch.float64)
+        s = 8.0 + 30.0 * torch.rand(3, pc.n, generator=g, dtype=torch.float64)
+    s2, v2 = s + h * shift, v + shift
+    o1, x1 = _both(cfg, s, v, "relative")
+    o2, x2 = _both(cfg, s2, v2, "relative")
+    torch.testing.assert_close(o2, o1, atol=1e-5, rtol=0)
+    torch.testing.assert_close(x2, x1, atol=1e-5, rtol=0)
+    if equilibrium:  # at an equilibrium of the rule every deviation is zero
+        lay = Layout.from_config(pc)
+        assert float(o2[..., : 2 * lay.W].abs().max()) < 1e-5
+        assert float(o2[..., 3 * lay.W].abs().max()) < 1e-5  # v_prev of the ego
+    p1, y1 = _both(cfg, s, v, "paper")
+    p2, y2 = _both(cfg, s2, v2, "paper")
+    assert float((p2 - p1).abs().max()) >= 0.5 * abs(shift) - 1e-6
+    assert float((y2 - y1).abs().max()) >= abs(shift) - 1e-6
+
+
+def test_relative_observation_by_hand() -> None:
+    """One state: ``v_ref`` = the mean velocity of the window, spacings against ``s_eq(v_ref)``."""
+    cfg = build_config({"platoon": {"comm_ahead": 1, "comm_behind": 1}})
+    h = cfg.mappo.relative_headway
+    s = torch.tensor([[20.0, 22.0, 18.0, 21.0, 20.0, 19.0, 20.0]], dtype=torch.float64)
+    v = torch.tensor([[16.0, 15.0, 14.0, 13.0, 12.0, 15.0, 15.0, 15.0]], dtype=torch.float64)
+    obs, x = _both(cfg, s, v, "relative")
+    # CAV 2 sees vehicles 1, 2, 3 (v = 15, 14, 13): v_ref = 14, s_eq = 20 + 1.1 (14 - 15) = 18.9
+    v_ref, s_ref = 14.0, 20.0 + h * (14.0 - 15.0)
+    W = 3
+    assert obs[0, 0, :W].tolist() == pytest.approx([20.0 - s_ref, 22.0 - s_ref, 18.0 - s_ref], abs=1e-5)
+    assert obs[0, 0, W : 2 * W].tolist() == pytest.approx([1.0, 0.0, -1.0], abs=1e-6)
+    assert float(obs[0, 0, 3 * W]) == pytest.approx(15.0 - v_ref, abs=1e-6)  # v_prev of CAV 2 = v_1
+    vm = float(v.mean())  # the critic: the whole platoon, head included
+    assert x[0].tolist() == pytest.approx(
+        [*(float(a) - 20.0 - h * (vm - 15.0) for a in s[0]), *(float(b) - vm for b in v[0])], abs=1e-5)
+    with pytest.raises(ValueError, match=r"mappo\.observation"):
+        _both(cfg, s, v, "absolute")
+
+
+def test_env_uses_the_configured_observation() -> None:
+    """At the paper's equilibrium both kinds agree (zero deviations); once the head has moved the
+    platoon to another speed they differ, and the env follows ``mappo.observation``."""
+    out = {}
+    for kind in ("paper", "relative"):
+        env = PlatoonVecEnv(build_config({"mappo": {"observation": kind}}), 2, seed=3)
+        obs0, state0, _ = env.reset()
+        out[kind] = (obs0, state0)
+        assert env.obs_kind == kind
+    torch.testing.assert_close(out["paper"][0], out["relative"][0])
+    torch.testing.assert_close(out["paper"][1], out["relative"][1])
+    env = PlatoonVecEnv(build_config({"mappo": {"preset": "candidate"}}), 1, seed=0)
+    assert env.obs_kind == "relative"
+    st0 = env.sim.state
+    shifted = PlatoonState(st0.s + 1.1 * 2.0, st0.v + 2.0, st0.a, 0)
+    rel = env._obs(shifted)
+    env_p = PlatoonVecEnv(Config(), 1, seed=0)
+    pap = env_p._obs(shifted)
+    assert float(rel[0][..., :26].abs().max()) < 1e-5 and float(pap[0][..., :26].abs().max()) > 1.0

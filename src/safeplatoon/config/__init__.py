@@ -327,9 +327,42 @@ class ConformalConfig(_Strict):
 # steps of each environment), so a run makes ``ceil(episodes * steps / batch_size)`` updates
 # (220 for the paper's budget). A collision ends an episode early; the freed steps go to the next
 # episode (the budget is in transitions, not in finished episodes).
+# Named MAPPO presets: the fields each sets when the user did not set them explicitly (a field
+# given in the file or by a flag wins; MAPPOConfig._apply_preset). "paper" sets nothing: the
+# defaults below are the paper's settings (Section IV reproduction, every shipped policy).
+# "candidate" [ours, measured]: the recipe proposed as the next default, from the project's
+# ablation (data/policies/ablation.json: 32 minibatches of 64, SB3's minibatch size, 320 gradient
+# steps per 2048-transition update, closes the gap to a standard PPO) and the observation that does
+# not depend on the cruise speed (observation "relative", safeplatoon.rl.env). Recommendations of
+# the MAPPO paper (Yu et al. 2022) and "The 37 implementation details of PPO" (Huang et al. 2022)
+# already in the defaults: value and input normalisation, advantage normalisation, orthogonal init,
+# Adam eps 1e-5, lr annealing, state-independent log-std; not adopted, as not measured here: reward
+# scaling by the return's running std, grad-norm 0.5, no value clipping, entropy 0.
+MAPPO_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "candidate": {"minibatches": 32, "observation": "relative"},
+}
+MAPPOPreset = Literal["paper", "candidate"]
+# What the actor and the critic see (safeplatoon.rl.env.observation / global_state): "paper" =
+# deviations from the fixed equilibrium (s*, v*) [SPEC 5 default]; "relative" [ours] = deviations
+# from the current traffic state (the window's mean velocity and the spacing the CAV's own CTH rule
+# wants at it), the same at every cruise speed.
+ObservationKind = Literal["paper", "relative"]
+OBSERVATION_KINDS: tuple[str, ...] = ("paper", "relative")
+
+
 class MAPPOConfig(_Strict):
     """MAPPO hyper-parameters (paper Sec. III-A, IV-A; SPEC.md section 5)."""
 
+    # [ours] named preset (MAPPO_PRESETS above): fills the fields not set explicitly
+    preset: MAPPOPreset = "paper"
+    # ---- observation (what the actor and the critic see; safeplatoon.rl.env)
+    observation: ObservationKind = "paper"  # [SPEC 5 default] "paper"; "relative" [ours]
+    # [ours] T_h (s) of the CAV's own constant-time-headway spacing rule that "relative" measures
+    # spacings against: s_eq(v) = s* + T_h (v - v*), the CTH line through the paper's (s*, v*)
+    # with the linear baseline's time gap (section linear, Milanes & Shladover 2014: 1.1 s,
+    # standstill 3.5 m); the CAV never reads the HDV model (paper Sec. II-A)
+    relative_headway: float = Field(1.1, gt=0)
     # ---- budget and data collection
     episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see above)
     envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
@@ -370,6 +403,18 @@ class MAPPOConfig(_Strict):
     # part of the reproducibility (the shipped weights were trained with 1, bit for bit).
     threads: int = Field(1, ge=1, le=64)
     tensorboard: bool = True  # [ours] also write TensorBoard events
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        """The preset's fields where ``data`` does not set them (explicit fields win)."""
+        if not isinstance(data, dict):
+            return data
+        name = data.get("preset", "paper")
+        fill = MAPPO_PRESETS.get(name) if isinstance(name, str) else None  # unknown: the field refuses it
+        if not fill:
+            return data
+        return {**fill, **data}
 
     @model_validator(mode="after")
     def _check(self) -> MAPPOConfig:

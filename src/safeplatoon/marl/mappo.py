@@ -186,13 +186,32 @@ def _unpack_inf(obj: Any) -> Any:
     return obj
 
 
+# Fields of the mappo section newer than the shipped policies, with their paper values: a
+# checkpoint holds each only where it differs from that value, so that a paper run's checkpoint
+# keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
+_NEWER_MAPPO_FIELDS: dict[str, object] = {"preset": "paper", "observation": "paper", "relative_headway": 1.1}
+
+
+def _mappo_dump(mcfg: MAPPOConfig) -> dict[str, Any]:
+    """``mcfg`` as a checkpoint stores it (see :data:`_NEWER_MAPPO_FIELDS`)."""
+    d = mcfg.model_dump(mode="json")
+    return {k: v for k, v in d.items() if not (k in _NEWER_MAPPO_FIELDS and v == _NEWER_MAPPO_FIELDS[k])}
+
+
+def _config_dump(cfg: Config) -> dict[str, Any]:
+    d = cfg.model_dump(mode="json")
+    d["mappo"] = _mappo_dump(cfg.mappo)
+    return d
+
+
 class MAPPOTrainer:
     """State of one training run; :meth:`iterate` = one rollout + one PPO update."""
 
     def __init__(self, cfg: Config, mcfg: MAPPOConfig, method: str, seed: int) -> None:
         self.cfg, self.mcfg, self.method, self.seed = cfg, mcfg, method, int(seed)
         pc = cfg.platoon
-        self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed)
+        self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
+                                 headway=mcfg.relative_headway)
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
@@ -445,8 +464,8 @@ class MAPPOTrainer:
         sd: dict[str, Any] = {
             "method": self.method,
             "seed": self.seed,
-            "config": self.cfg.model_dump(mode="json"),
-            "mappo": self.mcfg.model_dump(mode="json"),
+            "config": _config_dump(self.cfg),
+            "mappo": _mappo_dump(self.mcfg),
             "predictor": dict(self.head.predictor_info),
             "dims": {"obs_dim": self.obs_dim, "state_dim": self.state_dim, "m": self.m, "W": self.W},
             "actor": self.actor.state_dict(),

@@ -77,6 +77,8 @@ class PolicyController:
         self.name = name
         self.cfg = cfg
         mcfg = MAPPOConfig.from_checkpoint(ck["mappo"])
+        check_observation(mcfg, cfg.mappo)
+        self.obs_kind, self.headway = mcfg.observation, mcfg.relative_headway
         self.layout = Layout.from_config(cfg.platoon)
         dims = ck["dims"]
         self.actor = Actor(
@@ -108,7 +110,7 @@ class PolicyController:
     @torch.no_grad()
     def act(self, view: CAVView) -> Tensor:
         pc = self.cfg.platoon
-        obs = observation(self.layout, view, pc.s_star, pc.v_star)
+        obs = observation(self.layout, view, pc.s_star, pc.v_star, self.obs_kind, self.headway)
         u_rl = self.actor(self.obs_rms.normalize(obs))
         out = self.head(u_rl.to(view.s.dtype), view, self.head.predict(view))
         if self._relaxed.shape[0] != u_rl.shape[0]:
@@ -130,3 +132,19 @@ def check_layout(trained: PlatoonConfig, now: PlatoonConfig) -> None:
             raise ConfigError(
                 f"field 'checkpoint': policy was trained with platoon.{f}={a!r}, the config has {b!r}"
             )
+
+
+def check_observation(trained: MAPPOConfig, now: MAPPOConfig) -> None:
+    """Refuse a policy trained on another observation (``mappo.observation``, and its
+    ``relative_headway`` under ``relative``) than the config's: its inputs would mean something else.
+    A checkpoint without the fields (written before them) was trained on the paper's."""
+    if trained.observation != now.observation:
+        raise ConfigError(
+            f"field 'mappo.observation': the policy was trained with observation {trained.observation!r}, "
+            f"the config has {now.observation!r}; set mappo.observation: {trained.observation}"
+        )
+    if trained.observation == "relative" and trained.relative_headway != now.relative_headway:
+        raise ConfigError(
+            f"field 'mappo.relative_headway': the policy was trained with {trained.relative_headway!r}, "
+            f"the config has {now.relative_headway!r}"
+        )

@@ -4,10 +4,24 @@
 fast path used for training; :mod:`safeplatoon.rl.pettingzoo_env` wraps one platoon in the
 PettingZoo ``ParallelEnv`` API for other tools.
 
-Observation of CAV ``j`` [SPEC default, section 5]: for every slot of its communication window
-``(s - s*, v - v*)`` masked to 0 on padded slots, the slot mask, the ego's preceding-vehicle
-velocity ``v_{j-1} - v*``, and a one-hot agent id. The centralised critic's state is
-``(s - s*, v - v*)`` of every follower and ``v_0 - v*``.
+Observation of CAV ``j`` (``mappo.observation``), for every slot of its communication window
+``(s - s_ref, v - v_ref)`` masked to 0 on padded slots, the slot mask, the ego's preceding-vehicle
+velocity ``v_{j-1} - v_ref``, and a one-hot agent id. The centralised critic's state is
+``(s - s_ref, v - v_ref)`` of every follower and ``v_0 - v_ref``. The reference:
+
+- ``paper`` [SPEC default, section 5]: the fixed equilibrium, ``(s_ref, v_ref) = (s*, v*)``. A
+  platoon cruising at another speed is out of the training distribution.
+- ``relative`` [ours]: the current traffic state. The actor's ``v_ref`` is the mean velocity of
+  the vehicles in its window (what it observes; the head vehicle 0 is never a slot, its velocity
+  enters as the predecessor velocity of vehicle 1 when that is the ego), and ``s_ref =
+  s_eq(v_ref) = s* + T_h (v_ref - v*)``, the spacing of the CAV's *own* constant-time-headway rule
+  through ``(s*, v*)`` (``mappo.relative_headway`` = ``T_h``): the CAV does not know the HDV model
+  (paper Sec. II-A), so the equilibrium spacing at another speed cannot be the HDVs' own. The
+  critic (CTDE: it may use the truth) takes ``v_ref`` = the mean velocity of the whole platoon,
+  head included, and the same ``s_eq``. Shifting every vehicle by ``(T_h dv, dv)`` (e.g. from
+  ``(s*, v*)`` to another point ``(s_eq(v'), v')`` of the rule) leaves both unchanged. The paper's
+  reward needs no counterpart: it references no ``v*`` (relative velocities to the predecessor, time
+  headway, TTC; :func:`safeplatoon.loop.metrics.reward`).
 
 Driver populations (``cfg.drivers``) are redrawn by the simulator at every episode reset; with
 ``cfg.v2v`` on, the actors' observations and the views (safety layer, predictors) come from the
@@ -33,7 +47,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..config import Config
+from ..config import OBSERVATION_KINDS, Config, ConfigError, ObservationKind
 from ..loop.metrics import reward
 from ..loop.observation import make_observation_filter
 from ..loop.view import CAVView, Layout, make_view
@@ -57,27 +71,61 @@ class EnvStep:
     collision: Tensor  # (E,) bool
 
 
-def observation(layout: Layout, view: CAVView, s_star: float, v_star: float) -> Tensor:
-    """Actor observations ``(B, m, 2W + W + 1 + m)`` (see module docstring)."""
+def equilibrium_spacing(v: Tensor, s_star: float, v_star: float, headway: float) -> Tensor:
+    """``s_eq(v) = s* + T_h (v - v*)``: the CAV's constant-time-headway spacing rule through the
+    paper's equilibrium (module docstring, ``relative``)."""
+    return s_star + headway * (v - v_star)
+
+
+def observation(
+    layout: Layout, view: CAVView, s_star: float, v_star: float, kind: ObservationKind = "paper",
+    headway: float = 1.1,
+) -> Tensor:
+    """Actor observations ``(B, m, 2W + W + 1 + m)`` of ``kind`` (see module docstring)."""
     mask = layout.mask.to(view.s.dtype).expand_as(view.s)
-    ds = (view.s - s_star) * mask
-    dv = (view.v - v_star) * mask
     e = layout.ego_slot
-    vp = view.v_prev[..., e : e + 1] - v_star
+    if kind == "paper":
+        ds = (view.s - s_star) * mask
+        dv = (view.v - v_star) * mask
+        vp = view.v_prev[..., e : e + 1] - v_star
+    elif kind == "relative":
+        v_ref = (view.v * mask).sum(-1, keepdim=True) / mask.sum(-1, keepdim=True)  # (B, m, 1)
+        s_ref = equilibrium_spacing(v_ref, s_star, v_star, headway)
+        ds = (view.s - s_ref) * mask
+        dv = (view.v - v_ref) * mask
+        vp = view.v_prev[..., e : e + 1] - v_ref
+    else:
+        raise ConfigError(f"field 'mappo.observation': got {kind!r}; allowed: {', '.join(OBSERVATION_KINDS)}")
     B = view.s.shape[0]
     agent = torch.eye(layout.m, dtype=view.s.dtype).expand(B, layout.m, layout.m)
     return torch.cat([ds, dv, mask, vp, agent], dim=-1).float()
 
 
-def global_state(st: PlatoonState, s_star: float, v_star: float) -> Tensor:
-    return torch.cat([st.s - s_star, st.v - v_star], dim=1).float()
+def global_state(
+    st: PlatoonState, s_star: float, v_star: float, kind: ObservationKind = "paper", headway: float = 1.1
+) -> Tensor:
+    """The critic's state ``(B, 2n + 1)`` of ``kind`` (see module docstring)."""
+    if kind == "paper":
+        return torch.cat([st.s - s_star, st.v - v_star], dim=1).float()
+    if kind != "relative":
+        raise ConfigError(f"field 'mappo.observation': got {kind!r}; allowed: {', '.join(OBSERVATION_KINDS)}")
+    v_ref = st.v.mean(dim=1, keepdim=True)
+    s_ref = equilibrium_spacing(v_ref, s_star, v_star, headway)
+    return torch.cat([st.s - s_ref, st.v - v_ref], dim=1).float()
 
 
 class PlatoonVecEnv:
     """``num_envs`` independent platoons under one scenario (default: training disturbance)."""
 
-    def __init__(self, cfg: Config, num_envs: int, seed: int = 0, scenario: Scenario | None = None):
+    def __init__(
+        self, cfg: Config, num_envs: int, seed: int = 0, scenario: Scenario | None = None,
+        observation: ObservationKind | None = None, headway: float | None = None,
+    ):
+        """``observation`` / ``headway``: the observation kind and its ``T_h`` (default: the config's
+        ``mappo.observation`` / ``mappo.relative_headway``)."""
         self.cfg = cfg
+        self.obs_kind: ObservationKind = cfg.mappo.observation if observation is None else observation
+        self.headway = cfg.mappo.relative_headway if headway is None else headway
         self.pc = cfg.platoon
         self.E = num_envs
         mix = None if scenario is not None else build_training_mix(cfg, num_envs, seed, DTYPES[self.pc.dtype])
@@ -109,9 +157,10 @@ class PlatoonVecEnv:
         ``st`` itself, or (V2V on) from the filter's current observed state of it."""
         seen = st if self.obs_filter is None or self.obs_filter.observed is None else self.obs_filter.observed
         view = make_view(self.layout, seen, self.pc.dt)
+        pc, kind, h = self.pc, self.obs_kind, self.headway
         return (
-            observation(self.layout, view, self.pc.s_star, self.pc.v_star),
-            global_state(st, self.pc.s_star, self.pc.v_star),
+            observation(self.layout, view, pc.s_star, pc.v_star, kind, h),
+            global_state(st, pc.s_star, pc.v_star, kind, h),
             view,
         )
 
