@@ -189,7 +189,9 @@ def _unpack_inf(obj: Any) -> Any:
 # Fields of the mappo section newer than the shipped policies, with their paper values: a
 # checkpoint holds each only where it differs from that value, so that a paper run's checkpoint
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
-_NEWER_MAPPO_FIELDS: dict[str, object] = {"preset": "paper", "observation": "paper", "relative_headway": 1.1}
+_NEWER_MAPPO_FIELDS: dict[str, object] = {
+    k: MAPPOConfig.model_fields[k].default for k in ("preset", "observation", "relative_headway")
+}
 
 
 def _mappo_dump(mcfg: MAPPOConfig) -> dict[str, Any]:
