@@ -36,6 +36,7 @@ from typing import Any
 from safeplatoon.config import build_config
 from safeplatoon.evaluation.sweep import evaluate_policy
 from safeplatoon.marl.mappo import MAPPOTrainer, reproducible
+from safeplatoon.methods import M2, resolve_method
 
 
 def write_traces(folder: Path, v_star: float = 15.0, delta: float = 3.0, rate: float = 1.0,
@@ -81,7 +82,7 @@ def cmd_eval(args: argparse.Namespace) -> dict[str, Any]:
         path, _, preset = rest.partition(":")
         preset = preset or "paper"
         cfg = build_config({"mappo": {"preset": preset}})
-        r: dict[str, Any] = {"path": path, "preset": preset, **evaluate_policy(cfg, "m2", path)}
+        r: dict[str, Any] = {"path": path, "preset": preset, **evaluate_policy(cfg, M2, path)}
         for tr in args.trace:
             r[f"replay_{Path(tr).stem}"] = replay(path, preset, tr, args.tail, tuple(cfg.platoon.cavs))
         res[label] = r
@@ -96,7 +97,7 @@ def cmd_time(args: argparse.Namespace) -> dict[str, Any]:
         with reproducible(1):
             for preset in ("paper", "candidate"):
                 cfg = build_config({"mappo": {"preset": preset, "tensorboard": False}})
-                trs[preset] = MAPPOTrainer(cfg, cfg.mappo, method, 0)
+                trs[preset] = MAPPOTrainer(cfg, cfg.mappo, resolve_method(method), 0)
                 trs[preset].iterate()  # warm-up (JIT, caches)
             acc = {p: {"collect_wall": 0.0, "update_wall": 0.0, "collect_cpu": 0.0, "update_cpu": 0.0}
                    for p in trs}

@@ -414,9 +414,9 @@ def test_checkpoint_records_the_observation_and_a_policy_refuses_another(tmp_pat
     cfg_r, mc_r = tiny(observation="relative")
     cfg_p, mc_p = tiny()
     with reproducible(1):
-        tr = MAPPOTrainer(cfg_r, mc_r, "m2", 0)
+        tr = MAPPOTrainer(cfg_r, mc_r, get_method("m2"), 0)
         tr.iterate()
-        paper = MAPPOTrainer(cfg_p, mc_p, "m2", 0)
+        paper = MAPPOTrainer(cfg_p, mc_p, get_method("m2"), 0)
     assert tr.env.obs_kind == "relative" and paper.env.obs_kind == "paper"
     sd = tr.state_dict()
     assert sd["mappo"]["observation"] == "relative" and sd["config"]["mappo"]["observation"] == "relative"
@@ -425,7 +425,7 @@ def test_checkpoint_records_the_observation_and_a_policy_refuses_another(tmp_pat
         assert k not in sd_p["mappo"] and k not in sd_p["config"]["mappo"], k
     save_checkpoint(tmp_path / "pol.pt", export_policy(sd), kind="policy")
     pol = load_checkpoint(tmp_path / "pol.pt", kind="policy")
-    ctrl = PolicyController(pol, cfg_r, "m2")
+    ctrl = PolicyController(pol, cfg_r, get_method("m2"))
     view = make_view(tr.layout, tr.env.sim.state, cfg_r.platoon.dt)
     with torch.no_grad():
         obs_n = tr.obs_rms.normalize(tr.env._obs(tr.env.sim.state)[0])
@@ -433,15 +433,15 @@ def test_checkpoint_records_the_observation_and_a_policy_refuses_another(tmp_pat
     torch.testing.assert_close(ctrl.act(view).float(), u_tr.float())
     with pytest.raises(ConfigError, match=r"^field 'mappo.observation': the policy was trained with "
                                           r"observation 'relative', the config has 'paper'"):
-        PolicyController(pol, cfg_p, "m2")
+        PolicyController(pol, cfg_p, get_method("m2"))
     other_h = build_config({**cfg_r.model_dump(mode="json"), "mappo": {**TINY, "observation": "relative",
                                                                          "relative_headway": 1.5}})
     with pytest.raises(ConfigError, match=r"^field 'mappo.relative_headway'"):
-        PolicyController(pol, other_h, "m2")
+        PolicyController(pol, other_h, get_method("m2"))
     pol_p = {"format": "safeplatoon.mappo/1", "kind": "policy", **export_policy(sd_p)}
-    PolicyController(pol_p, cfg_p, "m2")  # read as paper
+    PolicyController(pol_p, cfg_p, get_method("m2"))  # read as paper
     with pytest.raises(ConfigError, match="trained with observation 'paper', the config has 'relative'"):
-        PolicyController(pol_p, cfg_r, "m2")
+        PolicyController(pol_p, cfg_r, get_method("m2"))
 
 
 def test_old_checkpoints_read_as_paper_observation() -> None:
@@ -449,12 +449,12 @@ def test_old_checkpoints_read_as_paper_observation() -> None:
     are refused under ``relative`` (the candidate preset included)."""
     from safeplatoon.marl import load_policy
 
-    ck = load_policy("m2")
+    ck = load_policy(get_method("m2"))
     assert "observation" not in ck["mappo"]
-    PolicyController(ck, Config(), "m2")
+    PolicyController(ck, Config(), get_method("m2"))
     for over in ({"observation": "relative"}, {"preset": "candidate"}):
         with pytest.raises(ConfigError, match="trained with observation 'paper'"):
-            PolicyController(ck, build_config({"mappo": over}), "m2")
+            PolicyController(ck, build_config({"mappo": over}), get_method("m2"))
 
 
 def test_cli_simulate_refuses_a_relative_policy_under_the_paper_config(
@@ -462,7 +462,7 @@ def test_cli_simulate_refuses_a_relative_policy_under_the_paper_config(
 ) -> None:
     cfg_r, mc_r = tiny(observation="relative")
     with reproducible(1):
-        tr = MAPPOTrainer(cfg_r, mc_r, "m2", 0)
+        tr = MAPPOTrainer(cfg_r, mc_r, get_method("m2"), 0)
     save_checkpoint(tmp_path / "pol.pt", export_policy(tr.state_dict()), kind="policy")
     out = tmp_path / "never"
     sim = ("simulate", "--controller", "m2", "--checkpoint", str(tmp_path / "pol.pt"), "--steps", "5")
@@ -482,7 +482,7 @@ def test_candidate_preset_trains_with_its_minibatches() -> None:
     cfg = build_config({"platoon": {"steps": 50}, "mappo": mappo})
     assert cfg.mappo.minibatches == 32 and cfg.mappo.observation == "relative"
     with reproducible(1):
-        tr = MAPPOTrainer(cfg, cfg.mappo, "m2", 0)
+        tr = MAPPOTrainer(cfg, cfg.mappo, get_method("m2"), 0)
         n = 0
         real = tr.minibatch_loss
 
