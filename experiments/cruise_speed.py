@@ -2,11 +2,12 @@
 MAPPO recipe cost? Measures the ``mappo.preset`` / ``mappo.observation`` options (nothing is
 trained here; train the policies first with ``safeplatoon train`` or ``sweep``).
 
-``eval``: for each ``--policy LABEL=PATH[:PRESET]`` (``PRESET``: the ``mappo.preset`` the policy
-was trained with, default ``paper``; its config is ``{mappo: {preset: PRESET}}``), the sweep's
+``eval``: for each ``--policy LABEL=PATH[:PRESET[/OBSERVATION]]`` (the ``mappo.preset`` and
+``mappo.observation`` the policy was trained with, default ``paper``), the sweep's
 evaluation (:func:`safeplatoon.evaluation.sweep.evaluate_policy`: mean return on the 100 unseen
 training-disturbance episodes, seeds 1001-1010 x 10 envs, and the Table I sine under both
 readings), then ``safeplatoon simulate --scenario replay --trace T`` for every ``--trace T``
+(``--trace scenario:NAME`` runs the head-velocity profile ``NAME`` instead, e.g. ``cruise-down``)
 (collision, first collision time, the CAVs' mean time headway over the last ``--tail`` seconds
 before the end or the first collision, and the largest CAV spacing). ``--write-traces DIR``
 writes the two cruise-speed ramps used in the report (15 m/s held 10 s, then -3 / +3 m/s at
@@ -54,12 +55,22 @@ def write_traces(folder: Path, v_star: float = 15.0, delta: float = 3.0, rate: f
     return out
 
 
+def mappo_section(spec: str) -> dict[str, str]:
+    """``PRESET[/OBSERVATION]`` -> the ``mappo`` section the policy was trained with."""
+    preset, _, obs = spec.partition("/")
+    return {"preset": preset or "paper", **({"observation": obs} if obs else {})}
+
+
 def replay(path: str, preset: str, trace: str, tail_s: float, cavs: tuple[int, ...]) -> dict[str, Any]:
+    """``trace``: a velocity trace file (``--scenario replay``) or ``scenario:NAME`` (a profile)."""
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "cfg.yaml"
-        cfg.write_text(f"mappo:\n  preset: {preset}\n", encoding="utf-8")
+        cfg.write_text("mappo:\n" + "".join(f"  {k}: {v}\n" for k, v in mappo_section(preset).items()),
+                       encoding="utf-8")
         out = Path(tmp) / "sim"
-        cmd = [sys.executable, "-m", "safeplatoon", "simulate", "--scenario", "replay", "--trace", trace,
+        scen = (["--scenario", trace.partition(":")[2]] if trace.startswith("scenario:")
+                else ["--scenario", "replay", "--trace", trace])
+        cmd = [sys.executable, "-m", "safeplatoon", "simulate", *scen,
                "--controller", "m2", "--checkpoint", path, "--config", str(cfg), "--out", str(out)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         met = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
@@ -81,10 +92,11 @@ def cmd_eval(args: argparse.Namespace) -> dict[str, Any]:
         label, _, rest = spec.partition("=")
         path, _, preset = rest.partition(":")
         preset = preset or "paper"
-        cfg = build_config({"mappo": {"preset": preset}})
+        cfg = build_config({"mappo": mappo_section(preset)})
         r: dict[str, Any] = {"path": path, "preset": preset, **evaluate_policy(cfg, M2, path)}
         for tr in args.trace:
-            r[f"replay_{Path(tr).stem}"] = replay(path, preset, tr, args.tail, tuple(cfg.platoon.cavs))
+            key = tr.partition(":")[2] if tr.startswith("scenario:") else f"replay_{Path(tr).stem}"
+            r[key] = replay(path, preset, tr, args.tail, tuple(cfg.platoon.cavs))
         res[label] = r
         print(label, json.dumps(r), flush=True)
     return res

@@ -106,13 +106,14 @@ def _both(cfg: Config, s: torch.Tensor, v: torch.Tensor, kind: str) -> tuple[tor
     shift=st.floats(0.5, 8.0) | st.floats(-8.0, -0.5),
     layout=st.sampled_from(sorted(_SHIFT_LAYOUTS)),
     equilibrium=st.booleans(),
+    kind=st.sampled_from(["relative", "predecessor"]),
 )
 def test_relative_observation_ignores_the_cruise_speed(
-    seed: int, shift: float, layout: str, equilibrium: bool
+    seed: int, shift: float, layout: str, equilibrium: bool, kind: str
 ) -> None:
     """Shifting every vehicle by ``(T_h dv, dv)`` (from an equilibrium ``(s_eq(v), v)`` of the CAV's
-    rule to another, or any state by the same amount) leaves the ``relative`` observation and
-    critic state unchanged; the ``paper`` ones move with the shift."""
+    rule to another, or any state by the same amount) leaves the ``relative`` and ``predecessor``
+    observations and critic states unchanged; the ``paper`` ones move with the shift."""
     cfg = build_config({"platoon": _SHIFT_LAYOUTS[layout]})
     pc, h = cfg.platoon, cfg.mappo.relative_headway
     g = torch.Generator().manual_seed(seed)
@@ -123,8 +124,8 @@ def test_relative_observation_ignores_the_cruise_speed(
         v = 10.0 + 10.0 * torch.rand(3, pc.n + 1, generator=g, dtype=torch.float64)
         s = 8.0 + 30.0 * torch.rand(3, pc.n, generator=g, dtype=torch.float64)
     s2, v2 = s + h * shift, v + shift
-    o1, x1 = _both(cfg, s, v, "relative")
-    o2, x2 = _both(cfg, s2, v2, "relative")
+    o1, x1 = _both(cfg, s, v, kind)
+    o2, x2 = _both(cfg, s2, v2, kind)
     torch.testing.assert_close(o2, o1, atol=1e-5, rtol=0)
     torch.testing.assert_close(x2, x1, atol=1e-5, rtol=0)
     if equilibrium:  # at an equilibrium of the rule every deviation is zero
@@ -155,6 +156,26 @@ def test_relative_observation_by_hand() -> None:
         [*(float(a) - 20.0 - h * (vm - 15.0) for a in s[0]), *(float(b) - vm for b in v[0])], abs=1e-5)
     with pytest.raises(ValueError, match=r"mappo\.observation"):
         _both(cfg, s, v, "absolute")
+
+
+def test_predecessor_observation_by_hand() -> None:
+    """The same state under ``predecessor``: each CAV's ``v_ref`` is its predecessor's velocity
+    ``v_{j-1}``, the critic's the head's ``v_0``; spacings against ``s_eq(v_ref)``."""
+    cfg = build_config({"platoon": {"comm_ahead": 1, "comm_behind": 1}})
+    h = cfg.mappo.relative_headway
+    s = torch.tensor([[20.0, 22.0, 18.0, 21.0, 20.0, 19.0, 20.0]], dtype=torch.float64)
+    v = torch.tensor([[16.0, 15.0, 14.0, 13.0, 12.0, 15.0, 15.0, 15.0]], dtype=torch.float64)
+    obs, x = _both(cfg, s, v, "predecessor")
+    W = 3
+    # CAV 2 (window: vehicles 1, 2, 3) follows vehicle 1 (v = 15); CAV 4 (3, 4, 5) follows 3 (v = 13)
+    for j, (v_ref, sl, vl) in enumerate([(15.0, [20.0, 22.0, 18.0], [15.0, 14.0, 13.0]),
+                                          (13.0, [18.0, 21.0, 20.0], [13.0, 12.0, 15.0])]):
+        s_ref = 20.0 + h * (v_ref - 15.0)
+        assert obs[0, j, :W].tolist() == pytest.approx([a - s_ref for a in sl], abs=1e-5)
+        assert obs[0, j, W : 2 * W].tolist() == pytest.approx([b - v_ref for b in vl], abs=1e-5)
+        assert float(obs[0, j, 3 * W]) == pytest.approx(0.0, abs=1e-6)  # v_prev - v_ref = 0 by definition
+    assert x[0].tolist() == pytest.approx(
+        [*(float(a) - 20.0 - h * (16.0 - 15.0) for a in s[0]), *(float(b) - 16.0 for b in v[0])], abs=1e-5)
 
 
 def test_env_uses_the_configured_observation() -> None:

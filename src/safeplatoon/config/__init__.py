@@ -378,8 +378,8 @@ MAPPOPreset = Literal["paper", "candidate"]
 # deviations from the fixed equilibrium (s*, v*) [SPEC 5 default]; "relative" [ours] = deviations
 # from the current traffic state (the window's mean velocity and the spacing the CAV's own CTH rule
 # wants at it), the same at every cruise speed.
-ObservationKind = Literal["paper", "relative"]
-OBSERVATION_KINDS: tuple[str, ...] = ("paper", "relative")
+ObservationKind = Literal["paper", "relative", "predecessor"]
+OBSERVATION_KINDS: tuple[str, ...] = ("paper", "relative", "predecessor")
 
 
 class MAPPOConfig(_Strict):
@@ -388,7 +388,7 @@ class MAPPOConfig(_Strict):
     # [ours] named preset (MAPPO_PRESETS above): fills the fields not set explicitly
     preset: MAPPOPreset = "paper"
     # ---- observation (what the actor and the critic see; safeplatoon.rl.env)
-    observation: ObservationKind = "paper"  # [SPEC 5 default] "paper"; "relative" [ours]
+    observation: ObservationKind = "paper"  # [SPEC 5 default] "paper"; "relative", "predecessor" [ours]
     # [ours] T_h (s) of the CAV's own constant-time-headway spacing rule that "relative" measures
     # spacings against: s_eq(v) = s* + T_h (v - v*), the CTH line through the paper's (s*, v*)
     # with the linear baseline's time gap (section linear, Milanes & Shladover 2014: 1.1 s,

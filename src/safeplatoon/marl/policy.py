@@ -145,7 +145,7 @@ def check_observation(trained: MAPPOConfig, now: MAPPOConfig) -> None:
             f"field 'mappo.observation': the policy was trained with observation {trained.observation!r}, "
             f"the config has {now.observation!r}; set mappo.observation: {trained.observation}"
         )
-    if trained.observation == "relative" and trained.relative_headway != now.relative_headway:
+    if trained.observation != "paper" and trained.relative_headway != now.relative_headway:
         raise ConfigError(
             f"field 'mappo.relative_headway': the policy was trained with {trained.relative_headway!r}, "
             f"the config has {now.relative_headway!r}"

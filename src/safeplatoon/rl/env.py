@@ -22,6 +22,12 @@ velocity ``v_{j-1} - v_ref``, and a one-hot agent id. The centralised critic's s
   ``(s*, v*)`` to another point ``(s_eq(v'), v')`` of the rule) leaves both unchanged. The paper's
   reward needs no counterpart: it references no ``v*`` (relative velocities to the predecessor, time
   headway, TTC; :func:`safeplatoon.loop.metrics.reward`).
+- ``predecessor`` [ours]: as ``relative``, but the actor's ``v_ref`` is the velocity of the
+  vehicle the CAV follows, ``v_{j-1}`` (always observed), and the critic's the head's ``v_0``: the
+  speed the platoon is asked to follow. Under ``relative`` the window mean also holds the CAV's own
+  followers, so on a slow-down the reference lags behind the predecessor by the followers' speed
+  (measured: the candidate M2 settled about 1 m/s above its predecessor on a 3 m/s ramp down and
+  closed in on it); the predecessor's velocity has no such feedback.
 
 Driver populations (``cfg.drivers``) are redrawn by the simulator at every episode reset; with
 ``cfg.v2v`` on, the actors' observations and the views (safety layer, predictors) come from the
@@ -88,8 +94,11 @@ def observation(
         ds = (view.s - s_star) * mask
         dv = (view.v - v_star) * mask
         vp = view.v_prev[..., e : e + 1] - v_star
-    elif kind == "relative":
-        v_ref = (view.v * mask).sum(-1, keepdim=True) / mask.sum(-1, keepdim=True)  # (B, m, 1)
+    elif kind in ("relative", "predecessor"):
+        if kind == "relative":
+            v_ref = (view.v * mask).sum(-1, keepdim=True) / mask.sum(-1, keepdim=True)  # (B, m, 1)
+        else:
+            v_ref = view.v_prev[..., e : e + 1]  # v_{j-1}, (B, m, 1)
         s_ref = equilibrium_spacing(v_ref, s_star, v_star, headway)
         ds = (view.s - s_ref) * mask
         dv = (view.v - v_ref) * mask
@@ -107,9 +116,9 @@ def global_state(
     """The critic's state ``(B, 2n + 1)`` of ``kind`` (see module docstring)."""
     if kind == "paper":
         return torch.cat([st.s - s_star, st.v - v_star], dim=1).float()
-    if kind != "relative":
+    if kind not in ("relative", "predecessor"):
         raise ConfigError(f"field 'mappo.observation': got {kind!r}; allowed: {', '.join(OBSERVATION_KINDS)}")
-    v_ref = st.v.mean(dim=1, keepdim=True)
+    v_ref = st.v.mean(dim=1, keepdim=True) if kind == "relative" else st.v[:, :1]
     s_ref = equilibrium_spacing(v_ref, s_star, v_star, headway)
     return torch.cat([st.s - s_ref, st.v - v_ref], dim=1).float()
 
