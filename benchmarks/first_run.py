@@ -7,14 +7,18 @@ first on ``PYTHONPATH``, a fresh ``MPLCONFIGDIR``):
 1. ``cold``: ``reproduce`` on the fresh copy, as the first run on a fresh clone without a warm-up;
 2. ``warm``: the same command again (every cache in place);
 3. ``warm-up`` then ``after warm-up``: a second fresh copy, ``python -m safeplatoon.commands.warmup``
-   (what the Makefile's install step runs), then ``reproduce`` (the first run after ``make``).
+   (what the Makefile's install step runs), then ``reproduce`` (the first run after ``make``);
+   with ``--after-warm-up`` only these, then ``second run`` (the same command again) as the
+   baseline: two reproduce runs instead of three.
 
 For each it prints the wall seconds and the CPU seconds (user + system) of the process and of
-everything it started (Ray's processes included: this script is a child subreaper, so orphaned
-grandchildren are reaped here and their CPU time counted). On a busy machine the wall seconds are
-inflated, the CPU seconds much less: compare the CPU columns. ``--quick`` runs the tiny budget.
+every process it started, Ray's workers, raylet, GCS and agents included, also by group: the tree
+is sampled from ``/proc`` (``getrusage`` misses Ray's workers, which their killed raylet never
+reaps), and processes left behind are followed (this script is a child subreaper). On a busy
+machine the wall seconds are inflated, the CPU seconds much less: compare the CPU columns.
+``--quick`` runs the tiny budget; ``--keep DIR`` keeps the first run's folder after the warm-up.
 
-    .venv/bin/python benchmarks/first_run.py [--quick] [--workers N]
+    .venv/bin/python benchmarks/first_run.py [--quick] [--workers N] [--after-warm-up] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -22,7 +26,6 @@ from __future__ import annotations
 import argparse
 import ctypes
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -35,27 +38,86 @@ import safeplatoon
 PR_SET_CHILD_SUBREAPER = 36  # linux/prctl.h
 
 
-def _reap_orphans(grace: float = 30.0) -> None:
-    """Wait (up to ``grace`` s) for the processes re-parented to this one (Ray's, after shutdown)."""
-    end = time.monotonic() + grace
-    while time.monotonic() < end:
+TICK = os.sysconf("SC_CLK_TCK")
+# the /proc sampling period: a process's last <= 0.2 s of CPU (or all of a shorter life) is missed
+SAMPLE_S = 0.2
+
+
+def _table() -> dict[int, tuple[int, str, str, float]]:
+    """``{pid: (parent pid, start time, name, user + system CPU seconds)}`` of every live process."""
+    out = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
         try:
-            pid, _ = os.waitpid(-1, os.WNOHANG)
-        except ChildProcessError:
-            return  # no children left
-        if pid == 0:
-            time.sleep(0.1)
+            s = Path(f"/proc/{name}/stat").read_text()
+        except OSError:
+            continue
+        comm = s[s.index("(") + 1:s.rindex(")")]
+        f = s[s.rindex(")") + 2:].split()
+        if f[0] in ("Z", "X"):
+            continue
+        out[int(name)] = (int(f[1]), f[19], comm, (int(f[11]) + int(f[12])) / TICK)
+    return out
 
 
-def timed(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
-    """Run ``cmd``; its wall seconds and the CPU seconds of it and everything it started."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+def _descendants(table: dict[int, tuple[int, str, str, float]], root: int) -> set[int]:
+    kids: dict[int, list[int]] = {}
+    for pid, (ppid, *_) in table.items():
+        kids.setdefault(ppid, []).append(pid)
+    out, todo = set(), [root]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def _group(pid: int, comm: str, driver: int) -> str:
+    if pid == driver:
+        return "driver"
+    return "Ray workers" if comm.startswith("ray::") else "other (Ray's raylet, GCS, agents)"
+
+
+def timed(cmd: list[str], env: dict[str, str], grace: float = 30.0) -> tuple[float, float, dict[str, float]]:
+    """Run ``cmd``; its wall seconds, the CPU seconds (user + system) of it and of every process it
+    started, and those seconds by group (driver, Ray workers, the rest).
+
+    The process tree is sampled from ``/proc`` every :data:`SAMPLE_S` (each process's last value
+    counts), while the command runs and then while processes it left behind (re-parented to this
+    subreaper) live, up to ``grace`` s; then they are reaped. ``getrusage(RUSAGE_CHILDREN)`` alone
+    misses Ray's workers: they are reaped by their raylet, which is killed, not waited for."""
+    me = os.getpid()
+    seen: dict[tuple[int, str], tuple[int, str, float]] = {}
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
-    wall = time.perf_counter() - t0
-    _reap_orphans()
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
+    end = None
+    while True:
+        table = _table()
+        tree = _descendants(table, me)
+        for pid in tree:
+            _, start, comm, cpu = table[pid]
+            seen[(pid, start)] = (pid, comm, cpu)
+        if end is None and proc.poll() is not None:
+            end = time.perf_counter()
+        if end is not None and (not tree or time.perf_counter() - end > grace):
+            break
+        while end is not None:  # reap the orphans re-parented here (the command is reaped by poll)
+            try:
+                pid, _ = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+        time.sleep(SAMPLE_S)
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, cmd)
+    groups: dict[str, float] = {}
+    for pid, comm, cpu in seen.values():
+        g = _group(pid, comm, proc.pid)
+        groups[g] = groups.get(g, 0.0) + cpu
+    return end - t0, sum(groups.values()), groups
 
 
 def fresh_copy(root: Path) -> dict[str, str]:
@@ -72,29 +134,44 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="reproduce --quick (tiny budget)")
     ap.add_argument("--workers", type=int, default=None, help="reproduce --workers (default: its own)")
+    ap.add_argument("--after-warm-up", action="store_true",
+                    help="only what `make` does: warm-up, first run, second run (two reproduce runs)")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="copy the first run's folder (after the warm-up) here, e.g. for compare_results")
     a = ap.parse_args()
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) != 0:
-        print("note: not a child subreaper: CPU seconds of orphaned processes are missed")
+        print("note: not a child subreaper: processes left behind by a run are not followed")
     extra = (["--quick"] if a.quick else []) + (["--workers", str(a.workers)] if a.workers else [])
-    rows = []
+    rows: dict[str, tuple[float, float, dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="first-run-") as tmp:
         t = Path(tmp)
         repro = [sys.executable, "-m", "safeplatoon", "reproduce", *extra]
-        env = fresh_copy(t / "a")
-        rows.append(("cold", *timed([*repro, "--out", str(t / "a" / "r1")], env)))
-        rows.append(("warm", *timed([*repro, "--out", str(t / "a" / "r2")], env)))
+        if not a.after_warm_up:
+            env = fresh_copy(t / "a")
+            rows["cold"] = timed([*repro, "--out", str(t / "a" / "r1")], env)
+            rows["warm"] = timed([*repro, "--out", str(t / "a" / "r2")], env)
         env = fresh_copy(t / "b")
-        rows.append(("warm-up", *timed([sys.executable, "-m", "safeplatoon.commands.warmup"], env)))
-        rows.append(("after warm-up", *timed([*repro, "--out", str(t / "b" / "r1")], env)))
+        rows["warm-up"] = timed([sys.executable, "-m", "safeplatoon.commands.warmup"], env)
+        rows["after warm-up"] = timed([*repro, "--out", str(t / "b" / "r1")], env)
+        if a.after_warm_up:
+            rows["second run"] = timed([*repro, "--out", str(t / "b" / "r2")], env)
+        if a.keep is not None:
+            shutil.copytree(t / "b" / "r1", a.keep, dirs_exist_ok=True)
     print(f"reproduce {' '.join(extra)} on {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} at the end")
-    print(f"{'run':<15}{'wall s':>10}{'CPU s':>10}")
-    for name, wall, cpu in rows:
-        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}")
-    cold, warm = rows[0][2], rows[1][2]
-    print(f"first-run cost: {cold - warm:.1f} CPU s without the warm-up, "
-          f"{rows[3][2] - warm:+.1f} CPU s after it (the warm-up itself: {rows[2][2]:.1f} CPU s)")
+    groups = sorted({g for _, _, gs in rows.values() for g in gs})
+    print(f"{'run':<15}{'wall s':>10}{'CPU s':>10}" + "".join(f"{g:>36}" for g in groups))
+    for name, (wall, cpu, gs) in rows.items():
+        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}" + "".join(f"{gs.get(g, 0.0):>36.1f}" for g in groups))
+    base = rows["warm"] if "warm" in rows else rows["second run"]
+    first = rows["after warm-up"]
+    print(f"first run after the warm-up / {'warm' if 'warm' in rows else 'second'} run: "
+          f"wall {first[0] / base[0]:.3f}, CPU {first[1] / base[1]:.3f} ({first[1] - base[1]:+.1f} CPU s)")
+    if "cold" in rows:
+        cold = rows["cold"]
+        print(f"cold (no warm-up) / warm run: wall {cold[0] / base[0]:.3f}, CPU {cold[1] / base[1]:.3f} "
+              f"({cold[1] - base[1]:+.1f} CPU s; the warm-up itself: {rows['warm-up'][1]:.1f} CPU s)")
 
 
 if __name__ == "__main__":
