@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import os
 import shutil
 import subprocess
@@ -120,6 +121,17 @@ def timed(cmd: list[str], env: dict[str, str], grace: float = 30.0) -> tuple[flo
     return end - t0, sum(groups.values()), groups
 
 
+def _kernel_files(root: Path) -> int:
+    """numba's cache files under ``root`` (``*.nbc``: one per compiled signature)."""
+    return sum(1 for _ in root.rglob("*.nbc"))
+
+
+def _job_seconds(out: Path) -> dict[str, float]:
+    """The seconds of each job of a reproduce folder (``cases.json``'s ``timings_s``)."""
+    t = json.loads((out / "cases.json").read_text())["timings_s"]
+    return {k: v for k, v in t.items() if k != "workers"}
+
+
 def fresh_copy(root: Path) -> dict[str, str]:
     """The package's sources under ``root/src`` without caches; the environment that runs them."""
     pkg = Path(safeplatoon.__file__).resolve().parent
@@ -144,30 +156,46 @@ def main() -> None:
         print("note: not a child subreaper: processes left behind by a run are not followed")
     extra = (["--quick"] if a.quick else []) + (["--workers", str(a.workers)] if a.workers else [])
     rows: dict[str, tuple[float, float, dict[str, float]]] = {}
+    kernels: dict[str, int] = {}  # numba cache files (one per compiled signature) each run added
     with tempfile.TemporaryDirectory(prefix="first-run-") as tmp:
         t = Path(tmp)
         repro = [sys.executable, "-m", "safeplatoon", "reproduce", *extra]
+
+        def run(name: str, cmd: list[str], root: Path, env: dict[str, str]) -> None:
+            n = _kernel_files(root)
+            rows[name] = timed(cmd, env)
+            kernels[name] = _kernel_files(root) - n
+
         if not a.after_warm_up:
             env = fresh_copy(t / "a")
-            rows["cold"] = timed([*repro, "--out", str(t / "a" / "r1")], env)
-            rows["warm"] = timed([*repro, "--out", str(t / "a" / "r2")], env)
+            run("cold", [*repro, "--out", str(t / "a" / "r1")], t / "a", env)
+            run("warm", [*repro, "--out", str(t / "a" / "r2")], t / "a", env)
         env = fresh_copy(t / "b")
-        rows["warm-up"] = timed([sys.executable, "-m", "safeplatoon.commands.warmup"], env)
-        rows["after warm-up"] = timed([*repro, "--out", str(t / "b" / "r1")], env)
+        run("warm-up", [sys.executable, "-m", "safeplatoon.commands.warmup"], t / "b", env)
+        run("after warm-up", [*repro, "--out", str(t / "b" / "r1")], t / "b", env)
         if a.after_warm_up:
-            rows["second run"] = timed([*repro, "--out", str(t / "b" / "r2")], env)
+            run("second run", [*repro, "--out", str(t / "b" / "r2")], t / "b", env)
+        pair = (t / "b" / "r1", t / "b" / "r2") if a.after_warm_up else (t / "a" / "r1", t / "a" / "r2")
+        jobs = [_job_seconds(d) for d in pair]
         if a.keep is not None:
             shutil.copytree(t / "b" / "r1", a.keep, dirs_exist_ok=True)
     print(f"reproduce {' '.join(extra)} on {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} at the end")
     groups = sorted({g for _, _, gs in rows.values() for g in gs})
-    print(f"{'run':<15}{'wall s':>10}{'CPU s':>10}" + "".join(f"{g:>36}" for g in groups))
+    print(f"{'run':<15}{'wall s':>10}{'CPU s':>10}{'kernels':>9}" + "".join(f"{g:>36}" for g in groups))
     for name, (wall, cpu, gs) in rows.items():
-        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}" + "".join(f"{gs.get(g, 0.0):>36.1f}" for g in groups))
+        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}{kernels[name]:>9}"
+              + "".join(f"{gs.get(g, 0.0):>36.1f}" for g in groups))
+    print("kernels: numba signatures the run compiled and cached (new *.nbc files)")
     base = rows["warm"] if "warm" in rows else rows["second run"]
     first = rows["after warm-up"]
     print(f"first run after the warm-up / {'warm' if 'warm' in rows else 'second'} run: "
           f"wall {first[0] / base[0]:.3f}, CPU {first[1] / base[1]:.3f} ({first[1] - base[1]:+.1f} CPU s)")
+    names = ("after warm-up", "second run") if a.after_warm_up else ("cold", "warm")
+    print(f"seconds of each job (cases.json), {names[0]} / {names[1]}:")
+    for k, v in jobs[0].items():
+        w = jobs[1].get(k, float("nan"))
+        print(f"  {k:<26}{v:>8.1f}{w:>8.1f}{v / w if w else float('nan'):>8.3f}")
     if "cold" in rows:
         cold = rows["cold"]
         print(f"cold (no warm-up) / warm run: wall {cold[0] / base[0]:.3f}, CPU {cold[1] / base[1]:.3f} "
