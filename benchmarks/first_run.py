@@ -16,9 +16,11 @@ every process it started, Ray's workers, raylet, GCS and agents included, also b
 is sampled from ``/proc`` (``getrusage`` misses Ray's workers, which their killed raylet never
 reaps), and processes left behind are followed (this script is a child subreaper). On a busy
 machine the wall seconds are inflated, the CPU seconds much less: compare the CPU columns.
-``--quick`` runs the tiny budget; ``--keep DIR`` keeps the first run's folder after the warm-up.
+``--quick`` runs the tiny budget; ``--keep DIR`` keeps the first run's folder after the warm-up;
+``--jobs FIRST BASE`` only compares each job's seconds in two existing ``reproduce`` folders.
 
     .venv/bin/python benchmarks/first_run.py [--quick] [--workers N] [--after-warm-up] [--keep DIR]
+    .venv/bin/python benchmarks/first_run.py --jobs FIRST_RESULTS BASE_RESULTS
 """
 
 from __future__ import annotations
@@ -132,6 +134,14 @@ def _job_seconds(out: Path) -> dict[str, float]:
     return {k: v for k, v in t.items() if k != "workers"}
 
 
+def print_jobs(first: str, base: str, jobs: list[dict[str, float]]) -> None:
+    """Each job's seconds in two runs and their ratio, in the first run's order."""
+    print(f"seconds of each job (cases.json): {first}, {base}, {first} / {base}")
+    for k, v in jobs[0].items():
+        w = jobs[1].get(k, float("nan"))
+        print(f"  {k:<26}{v:>8.1f}{w:>8.1f}{v / w if w else float('nan'):>8.3f}")
+
+
 def fresh_copy(root: Path) -> dict[str, str]:
     """The package's sources under ``root/src`` without caches; the environment that runs them."""
     pkg = Path(safeplatoon.__file__).resolve().parent
@@ -150,7 +160,12 @@ def main() -> None:
                     help="only what `make` does: warm-up, first run, second run (two reproduce runs)")
     ap.add_argument("--keep", type=Path, default=None,
                     help="copy the first run's folder (after the warm-up) here, e.g. for compare_results")
+    ap.add_argument("--jobs", type=Path, nargs=2, metavar=("FIRST", "BASE"), default=None,
+                    help="only print each job's seconds of two existing reproduce folders and their ratio")
     a = ap.parse_args()
+    if a.jobs is not None:
+        print_jobs(str(a.jobs[0]), str(a.jobs[1]), [_job_seconds(d) for d in a.jobs])
+        return
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) != 0:
         print("note: not a child subreaper: processes left behind by a run are not followed")
@@ -192,10 +207,7 @@ def main() -> None:
     print(f"first run after the warm-up / {'warm' if 'warm' in rows else 'second'} run: "
           f"wall {first[0] / base[0]:.3f}, CPU {first[1] / base[1]:.3f} ({first[1] - base[1]:+.1f} CPU s)")
     names = ("after warm-up", "second run") if a.after_warm_up else ("cold", "warm")
-    print(f"seconds of each job (cases.json), {names[0]} / {names[1]}:")
-    for k, v in jobs[0].items():
-        w = jobs[1].get(k, float("nan"))
-        print(f"  {k:<26}{v:>8.1f}{w:>8.1f}{v / w if w else float('nan'):>8.3f}")
+    print_jobs(*names, jobs)
     if "cold" in rows:
         cold = rows["cold"]
         print(f"cold (no warm-up) / warm run: wall {cold[0] / base[0]:.3f}, CPU {cold[1] / base[1]:.3f} "
