@@ -123,9 +123,9 @@ def timed(cmd: list[str], env: dict[str, str], grace: float = 30.0) -> tuple[flo
     return end - t0, sum(groups.values()), groups
 
 
-def _kernel_files(root: Path) -> int:
-    """numba's cache files under ``root`` (``*.nbc``: one per compiled signature)."""
-    return sum(1 for _ in root.rglob("*.nbc"))
+def _cache_files(root: Path) -> set[Path]:
+    """The files under the copy's sources and matplotlib folder (byte code, numba's cache, fonts)."""
+    return {f for d in ("src", "mpl") for f in (root / d).rglob("*") if f.is_file()}
 
 
 def _job_seconds(out: Path) -> dict[str, float]:
@@ -171,15 +171,15 @@ def main() -> None:
         print("note: not a child subreaper: processes left behind by a run are not followed")
     extra = (["--quick"] if a.quick else []) + (["--workers", str(a.workers)] if a.workers else [])
     rows: dict[str, tuple[float, float, dict[str, float]]] = {}
-    kernels: dict[str, int] = {}  # numba cache files (one per compiled signature) each run added
+    new: dict[str, set[Path]] = {}  # the cache files each run wrote into its copy
     with tempfile.TemporaryDirectory(prefix="first-run-") as tmp:
         t = Path(tmp)
         repro = [sys.executable, "-m", "safeplatoon", "reproduce", *extra]
 
         def run(name: str, cmd: list[str], root: Path, env: dict[str, str]) -> None:
-            n = _kernel_files(root)
+            n = _cache_files(root)
             rows[name] = timed(cmd, env)
-            kernels[name] = _kernel_files(root) - n
+            new[name] = _cache_files(root) - n
 
         if not a.after_warm_up:
             env = fresh_copy(t / "a")
@@ -197,11 +197,14 @@ def main() -> None:
     print(f"reproduce {' '.join(extra)} on {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} at the end")
     groups = sorted({g for _, _, gs in rows.values() for g in gs})
-    print(f"{'run':<15}{'wall s':>10}{'CPU s':>10}{'kernels':>9}" + "".join(f"{g:>36}" for g in groups))
+    head = f"{'run':<15}{'wall s':>10}{'CPU s':>10}{'kernels':>9}{'files':>7}"
+    print(head + "".join(f"{g:>36}" for g in groups))
     for name, (wall, cpu, gs) in rows.items():
-        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}{kernels[name]:>9}"
+        k = sum(f.suffix == ".nbc" for f in new[name])
+        print(f"{name:<15}{wall:>10.1f}{cpu:>10.1f}{k:>9}{len(new[name]):>7}"
               + "".join(f"{gs.get(g, 0.0):>36.1f}" for g in groups))
-    print("kernels: numba signatures the run compiled and cached (new *.nbc files)")
+    print("kernels: numba signatures the run compiled and cached (new *.nbc files); files: every file it "
+          "wrote into the copy's sources and matplotlib folder (byte code, numba's cache, font list)")
     base = rows["warm"] if "warm" in rows else rows["second run"]
     first = rows["after warm-up"]
     print(f"first run after the warm-up / {'warm' if 'warm' in rows else 'second'} run: "
