@@ -254,7 +254,7 @@ def test_a_preset_survives_a_dump_and_reload() -> None:
 @pytest.mark.parametrize(("yaml_line", "field", "allowed"), [
     ("mappo: {preset: fast}", "mappo.preset", "'paper' or 'candidate'"),
     ("mappo: {preset: [candidate]}", "mappo.preset", "'paper' or 'candidate'"),
-    ("mappo: {observation: absolute}", "mappo.observation", "'paper' or 'relative'"),
+    ("mappo: {observation: absolute}", "mappo.observation", "'paper', 'relative' or 'predecessor'"),
     ("mappo: {relative_headway: 0}", "mappo.relative_headway", "greater than 0"),
 ])
 def test_bad_preset_or_observation_refused(
