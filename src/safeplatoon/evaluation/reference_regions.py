@@ -37,7 +37,7 @@ from torch import Tensor
 from ..config import Config, ConfigError, PlatoonConfig
 from ..config.drivers import DriversConfig
 from ..loop.controllers import Controller
-from ..plotting import SafeSet, draw_over_reference
+from ..plotting import draw_over_reference
 from .regions import REGION_SCENARIOS, Region, safety_regions
 
 REFERENCE_FILE = Path(__file__).resolve().parent.parent / "data" / "oracle-regions" / "regions.json"
@@ -219,10 +219,6 @@ def reference_region(ref: ReferenceRegions, scenario: str) -> Region:
     return Region(ref.magnitudes.clone(), ref.durations.clone(), safe.clone(), z, z.clone())
 
 
-def _safe_set(r: Region) -> SafeSet:
-    return SafeSet(r.magnitudes.numpy(), r.durations.numpy(), r.safe.to(torch.float64).numpy(), r.area)
-
-
 def plot_over_reference(
     regions: Mapping[str, Region], ref: ReferenceRegions, scenario: str, path: str | Path
 ) -> Path:
@@ -230,5 +226,5 @@ def plot_over_reference(
     :func:`~safeplatoon.plotting.draw_over_reference`)."""
     b = ref.necessary[scenario]
     bound = None if b is None else b.to(torch.float64).numpy()
-    sets = {n: _safe_set(r) for n, r in regions.items()}
-    return draw_over_reference(_safe_set(reference_region(ref, scenario)), bound, sets, scenario, path)
+    sets = {n: r.safe_set() for n, r in regions.items()}
+    return draw_over_reference(reference_region(ref, scenario).safe_set(), bound, sets, scenario, path)

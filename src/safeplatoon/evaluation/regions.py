@@ -65,6 +65,11 @@ class Region:
             "relaxed_steps": self.relaxed_steps.tolist(),
         }
 
+    def safe_set(self) -> SafeSet:
+        """The safe set as :mod:`safeplatoon.plotting` draws it."""
+        return SafeSet(self.magnitudes.numpy(), self.durations.numpy(), self.safe.to(torch.float64).numpy(),
+                       self.area)
+
 
 def parse_range(text: str | None, field: str, default: tuple[float, float]) -> tuple[float, float]:
     if text is None:
@@ -119,8 +124,4 @@ def safety_regions(
 
 def plot_regions(regions: dict[str, Region], scenario: str, path: str | Path) -> Path:
     """Overlay of the safe sets (paper Fig. 3); see :func:`~safeplatoon.plotting.draw_regions`."""
-    sets = {
-        n: SafeSet(r.magnitudes.numpy(), r.durations.numpy(), r.safe.to(torch.float64).numpy(), r.area)
-        for n, r in regions.items()
-    }
-    return draw_regions(sets, scenario, path)
+    return draw_regions({n: r.safe_set() for n, r in regions.items()}, scenario, path)
