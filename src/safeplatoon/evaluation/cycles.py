@@ -106,7 +106,5 @@ def run_cycles(
 ) -> dict[str, dict[str, CycleRow]]:
     """``rows[profile][controller]``: every controller on every profile (module docstring)."""
     runs = run_experiment(cfg, controllers, cycle_episodes(profiles, steps))
-    run_cfg = cfg if steps is None else cfg.model_copy(
-        update={"platoon": cfg.platoon.model_copy(update={"steps": steps})})
-    per = {n: cycle_rows(r, run_cfg, profiles) for n, r in runs.items()}
+    per = {n: cycle_rows(r, cfg, profiles) for n, r in runs.items()}
     return {p: {n: per[n][p] for n in runs} for p in profiles}
