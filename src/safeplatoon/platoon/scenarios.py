@@ -315,6 +315,13 @@ def check_profile(
         )
 
 
+def track_velocity(v_target: Tensor, v0: Tensor, dt: float, bound: Tensor) -> Tensor:
+    """The head's acceleration towards ``v_target`` in one step, at ``|a| <= bound``:
+    ``clip((v_target - v0) / dt, -bound, bound)`` (the profiles here and the robust training mix's
+    cruise component, :mod:`safeplatoon.rl.mixture`)."""
+    return torch.minimum(torch.maximum((v_target - v0) / dt, -bound), bound)
+
+
 def _interp_rows(t_tab: Tensor, v_tab: Tensor, t: float) -> Tensor:
     """``v_tab`` interpolated at time ``t`` in every row (held outside the table), ``(B,)``."""
     B, K = t_tab.shape
@@ -415,8 +422,8 @@ class Scenario:
         t = k * self.p.dt
         zero = torch.zeros(self.B, dtype=self.dtype)
         if self._table_t is not None:  # a head-velocity profile: track v_ref at |a| <= magnitude
-            want = (self.profile_velocity((k + 1) * self.p.dt) - v0) / self.p.dt
-            return HeadCommand("accel", torch.minimum(torch.maximum(want, -self.magnitude), self.magnitude))
+            target = self.profile_velocity((k + 1) * self.p.dt)
+            return HeadCommand("accel", track_velocity(target, v0, self.p.dt, self.magnitude))
         if self.name == "training":
             w = torch.randn(self.B, generator=self.generator, dtype=self.dtype)
             return HeadCommand("velocity", self.p.v_star + self.head_noise_std * w)

@@ -34,7 +34,7 @@ from ..config.drivers import DriversConfig
 from ..config.train_mix import COMPONENTS, TrainMixConfig
 from ..platoon.models import CarFollowingParams, build_params
 from ..platoon.population import build_hdv_params, check_drivers, derive_seed
-from ..platoon.scenarios import HeadCommand, Scenario
+from ..platoon.scenarios import HeadCommand, Scenario, track_velocity
 
 PAPER, BRAKE, SINE, HDV_ACCEL, CRUISE = range(len(COMPONENTS))
 # columns of the one uniform draw per episode
@@ -260,8 +260,7 @@ class MixtureScenario(Scenario):
         ph = 2 * math.pi * tr / P["sine_T"]
         a_sine = torch.where(on, P["sine_A"] * torch.where(P["sine_cos"], torch.cos(ph), torch.sin(ph)), zero)
         # cruise-speed change: ramp at the drawn rate to the new cruise speed, then hold it
-        r = P["cruise_rate"]
-        a_cruise = torch.where(on, torch.minimum(torch.maximum((P["cruise_v"] - v0) / pc.dt, -r), r), zero)
+        a_cruise = torch.where(on, track_velocity(P["cruise_v"], v0, pc.dt, P["cruise_rate"]), zero)
         comp = P["component"]
         return torch.where(comp == BRAKE, a_brake, torch.where(comp == SINE, a_sine,
                            torch.where(comp == CRUISE, a_cruise, zero)))
