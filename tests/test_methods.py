@@ -31,7 +31,6 @@ from safeplatoon.methods import (
     get_method,
     require_method,
     resolve_method,
-    with_barrier,
 )
 
 
@@ -106,16 +105,16 @@ def test_registry_variants_and_the_one_lookup() -> None:
         assert (v.base, v.cav_barrier, v.policy, v.safety) == (base, "braking", f"{base}-braking",
                                                                 get_method(base).safety)
         assert v.policy_file == f"{base}-braking.pt" and v.trainable and not v.benchmark
-        assert with_barrier(base, "braking") == v.id and with_barrier(v.id, "paper") == base
-        assert with_barrier(v.id, "braking") == v.id and with_barrier(v.id, None) == v.id
+        assert resolve_method(base, "braking").id == v.id and resolve_method(v.id, "paper").id == base
+        assert resolve_method(v.id, "braking").id == v.id and resolve_method(v.id, None).id == v.id
         assert "braking" in v.label.lower()
     assert {k: v for k, v in BARRIER_VARIANTS.items() if k[1] == "braking"} == {
         ("m4", "braking"): "m4-braking", ("m5", "braking"): "m5-braking"}
     for bare in ("m1", "m2"):  # no layer: the barrier is irrelevant
-        assert with_barrier(bare, "braking") == bare
+        assert resolve_method(bare, "braking").id == bare
     msg = r"^field 'safety.cav_barrier': no m3 with the braking barrier.*m4, m5$"
     with pytest.raises(ConfigError, match=msg):
-        with_barrier("m3", "braking")
+        resolve_method("m3", "braking")
     assert {"m4-braking", "m5-braking"} <= set(TRAINABLE)
     for m in REGISTRY.values():  # every other method runs the paper's barrier
         assert m.cav_barrier == ("braking" if m.id.endswith("-braking") else "paper")

@@ -242,13 +242,6 @@ def resolve_method(method_id: str, cav_barrier: str | None = None, field: str = 
     return get_method(method_id, field).with_barrier(cav_barrier)
 
 
-def with_barrier(method_id: str, cav_barrier: str | None, field: str = "method") -> str:
-    """The id of :func:`resolve_method` (``--controller m5 --cav-barrier braking`` ->
-    ``"m5-braking"``, whose shipped policy is ``m5-braking.pt``; ``m5-braking`` with ``paper`` ->
-    ``"m5"``)."""
-    return resolve_method(method_id, cav_barrier, field).id
-
-
 def require_method(method: object, where: str) -> Method:
     """``method`` itself if it is a :class:`Method`; otherwise a :class:`TypeError` saying that
     ``where`` takes a resolved method (:func:`resolve_method`), not a name: the layers below the
