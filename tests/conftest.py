@@ -35,9 +35,12 @@ Runner = Callable[..., CompletedProcess[str]]
 # each run (``derandomize``), so a submission passes or fails on its code, not on the draw; on a
 # developer's machine the draws stay random, which is how new failing inputs are found (the CLI
 # fuzz found `sweep --episodes <huge>` starting Ray that way). A failing draw prints its blob.
-settings.register_profile("ci", derandomize=True, print_blob=True)
-if os.environ.get("CI"):
-    settings.load_profile("ci")
+# No per-example deadline anywhere: the tests check correctness, not timings, and on the shared
+# 2-core machine one draw (a first call that compiles or imports, or a busy neighbour) can take 40x
+# another (355 ms against 9 ms measured), which Hypothesis reports as a flaky failure.
+settings.register_profile("dev", deadline=None)
+settings.register_profile("ci", derandomize=True, print_blob=True, deadline=None)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
 @pytest.fixture(params=list(LAYOUTS), ids=list(LAYOUTS))

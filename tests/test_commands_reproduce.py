@@ -150,40 +150,30 @@ def test_reproduce_quick_report_starts_with_a_summary_of_every_claim(quick_resul
             assert float(row.split("|")[7]) > 0, row
 
 
-VOLATILE = {"timings_s", "seconds", "workers"}  # seconds and worker counts differ by construction
-
-
-def _strip(x: object) -> object:
-    if isinstance(x, dict):
-        return {k: _strip(v) for k, v in x.items() if k not in VOLATILE}
-    return [_strip(v) for v in x] if isinstance(x, list) else x
+# Real jobs of the quick plan that touch each kind of state a process could carry from one job to
+# the next: libsumo (a SUMO run), the learned policies with the QP layer and its compiled kernels
+# (the seeds' regions, the clairvoyant reference with the braking barrier), the drive cycles.
+SAME_ON_RAY = ("sumo:sumo-idm", "sumo:native-fvd", "seeds_regions:brake", "reference", "cycles")
 
 
 @pytest.mark.slow
-def test_reproduce_quick_same_numbers_on_one_worker(quick_results: Path, tmp_path: Path) -> None:
-    """``--workers 1`` (every job in the command's own process, no Ray) writes the numbers of the
-    default run (jobs as Ray tasks side by side): every result file equal but for seconds and
-    worker counts, the report equal but for its timing lines."""
-    one = tmp_path / "one"
-    res = safeplatoon("reproduce", "--quick", "--workers", "1", "--out", str(one))
-    assert res.returncode == 0, res.stderr
-    assert json.loads((one / "cases.json").read_text())["timings_s"]["workers"] == 1
-    files = sorted(p.name for p in quick_results.iterdir() if p.suffix in (".json", ".csv"))
-    assert files == sorted(p.name for p in one.iterdir() if p.suffix in (".json", ".csv"))
-    assert {"claims.json", "regions.json", "seeds.json", "extras.json", "uncertainty.json"} <= set(files)
-    for name in files:
-        a, b = quick_results / name, one / name
-        if name.endswith(".json"):
-            assert _strip(json.loads(a.read_text())) == _strip(json.loads(b.read_text())), name
-        else:
-            assert a.read_bytes() == b.read_bytes(), name
+def test_real_jobs_same_results_in_process_and_on_ray(tmp_path: Path) -> None:
+    """``--workers 1`` runs every job in the command's own process, one after the other; the
+    default runs them as Ray tasks side by side. The typed results (hence every file and report
+    line built from them) of these real jobs are equal either way, for jobs that run after other
+    jobs in the same process as much as for the first."""
+    from safeplatoon.report.plan import Plan
+    from safeplatoon.report.reproduction import jobs
+    from safeplatoon.report.runner import run_jobs
 
-    def text(p: Path) -> list[str]:
-        lines = p.read_text().splitlines()
-        cut = lines.index("## Timings (s)")
-        return [ln for ln in lines[:cut] + lines[cut + 5:] if "Wall time" not in ln]
-
-    assert text(quick_results / "report.md") == text(one / "report.md")
+    pick = [j for j in jobs() if j.name in SAME_ON_RAY]
+    assert sorted(j.name for j in pick) == sorted(SAME_ON_RAY)
+    plan = Plan(True, tmp_path)
+    plan.fig_dir.mkdir()
+    one, ray = run_jobs(plan, 1, pick), run_jobs(plan, 2, pick)
+    assert list(one) == list(ray) == [j.name for j in pick]
+    for name in one:
+        assert one[name][0] == ray[name][0], name
 
 
 def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:
@@ -197,8 +187,11 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
     import torch
 
     out = tmp_path / "results"
-    res = safeplatoon("reproduce", "--quick", "--retrain", "--out", str(out))
+    # --workers 1: the trainings and the jobs in this process (the default's Ray tasks give the
+    # same results: test_real_jobs_same_results_in_process_and_on_ray, test_report_jobs)
+    res = safeplatoon("reproduce", "--quick", "--retrain", "--workers", "1", "--out", str(out))
     assert res.returncode == 0, res.stderr
+    assert json.loads((out / "cases.json").read_text())["timings_s"]["workers"] == 1
     work = out / "retrain"
     assert (work / "predictor.pt").is_file()
     own = hashlib.sha256((work / "predictor.pt").read_bytes()).hexdigest()
