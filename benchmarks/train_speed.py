@@ -13,6 +13,18 @@ to skip) the same trainer of the package at that git revision (:mod:`baseline`) 
 working tree's, update by update alternately (same seed, same work), and ``today / new`` is the
 ratio of their seconds per update (>= 1: no slowdown).
 
+``--presets`` times M5 under the paper's MAPPO settings (``mappo.preset: paper``, 4 minibatches x
+10 epochs = 40 gradient steps per update) and under ``mappo.preset: candidate`` (32 minibatches x
+10 epochs = 320 steps, relative observation), update by update alternately in one process, in CPU
+seconds (user + sys of the process: the machine is shared, wall times are not comparable) and
+prints candidate / paper per update and for the paper's full budget (warm-up included); target
+<= 2x. With ``--presets-before REV`` the package at ``REV`` runs the same two presets in the same
+rounds (the ratio before and after a change, one run). Then one profiled update of each preset
+says where the time goes: rollout vs update, and inside the update minibatch gathering, the
+actor and critic forward, the safety layer's forward, the backward pass (and the QP's share of
+it), the optimiser, the gradient norms and clip with the finiteness checks (cProfile cumulative
+times: the profiler inflates small calls, read the shares, not the seconds).
+
 With ``--envs-list 16,32,64`` M2 and M5 are also timed at each of those environment counts,
 alternating method by method in the same run, with the ratio of env-steps/s to the default's
 (16). More environments per batched step amortise the per-step overheads, but they change the
@@ -22,12 +34,15 @@ of a finished ``safeplatoon sweep`` (``DIR/summary.json``) and the sum of its ru
 
     .venv/bin/python benchmarks/train_speed.py [--updates 4] [--envs 8] [--threads 1] [--json F]
         [--baseline REV] [--envs-list 16,32,64] [--sweep DIR]
+        [--presets [--presets-before REV] [--method m5]]
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
+import pstats
 import statistics
 import sys
 import time
@@ -111,6 +126,120 @@ def compare(base: ModuleType, method: str, updates: int, envs: int | None, threa
             "same_weights": same}
 
 
+def _preset_trainer(pkg: ModuleType | None, method: str, preset: str, threads: int) -> Any:
+    """A trainer of the working tree's package (``pkg`` None) or of ``pkg`` with ``mappo.preset``."""
+    over = {"tensorboard": False, "threads": threads, "preset": preset}
+    if pkg is None:
+        cfg = build_config({"mappo": over})
+        return MAPPOTrainer(cfg, cfg.mappo, get_method(method), 0)
+    cfg = baseline_module(pkg, "config").build_config({"mappo": over})
+    methods = baseline_module(pkg, "methods")
+    return baseline_module(pkg, "marl.mappo").MAPPOTrainer(cfg, cfg.mappo, methods.get_method(method), 0)
+
+
+def _cpu_update(tr: Any) -> tuple[float, float]:
+    """CPU seconds (user + sys of this process) of one rollout and of one PPO update."""
+    c0 = time.process_time()
+    buf, _ = tr.collect()
+    c1 = time.process_time()
+    tr.ppo_update(buf)
+    tr.update += 1
+    return c1 - c0, time.process_time() - c1
+
+
+# cProfile entries whose cumulative time each part of an update is (file suffix, function name)
+_PARTS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
+    ("prepare (critic pass, GAE, normalisation)", (("marl/mappo.py", "prepare"),)),
+    ("minibatch gathering", (("marl/buffer.py", "minibatches"), ("marl/buffer.py", "minibatch"))),
+    ("actor + critic forward", (("marl/networks.py", "forward"),)),
+    ("safety layer forward (QP solve)", (("marl/safety_head.py", "forward"),)),
+    ("backward (all)", (("torch/autograd/__init__.py", "backward"),)),
+    ("  of it: QP backward", (("qp/layer.py", "backward"),)),
+    ("optimiser (Adam steps)", (("torch/optim/optimizer.py", "wrapper"),)),
+    ("gradient norms, clip, finiteness", (("marl/mappo.py", "_grad_norm"), ("marl/mappo.py", "_nonfinite"),
+                                          ("nn/utils/clip_grad.py", "clip_grads_with_norm_"),
+                                          ("nn/utils/clip_grad.py", "clip_grad_norm_"))),
+)
+
+
+def where_time_goes(method: str, preset: str, threads: int) -> dict[str, float]:
+    """cProfile cumulative seconds of one rollout, one update and the parts of the update."""
+    with reproducible(threads):
+        tr = _preset_trainer(None, method, preset, threads)
+        tr.iterate()
+        prof = cProfile.Profile()
+        prof.enable()
+        buf, _ = tr.collect()
+        tr.ppo_update(buf)
+        prof.disable()
+    st = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+
+    def cum(keys: tuple[tuple[str, str], ...]) -> float:
+        return sum(v[3] for (f, _, name), v in st.items()
+                   if any(f.replace("\\", "/").endswith(suf) and name == fn for suf, fn in keys))
+
+    out = {"rollout": cum((("marl/mappo.py", "collect"),)), "update": cum((("marl/mappo.py", "ppo_update"),))}
+    for label, keys in _PARTS:
+        out[label] = cum(keys)
+    return out
+
+
+def presets(method: str, updates: int, threads: int, before: str | None) -> dict[str, Any]:
+    """CPU seconds per update of the paper and the candidate preset (and, with ``before``, of the
+    package at that revision), alternating update by update in one process."""
+    base = load_baseline(before) if before else None
+    keys = [("new", "paper"), ("new", "candidate")] + ([("before", "paper"), ("before", "candidate")]
+                                                       if base else [])
+    with reproducible(threads):
+        trs, warm = {}, {}
+        for k in keys:
+            c0 = time.process_time()
+            trs[k] = _preset_trainer(base if k[0] == "before" else None, method, k[1], threads)
+            trs[k].iterate()  # warm-up: JIT compilation and caches
+            warm[k] = time.process_time() - c0
+        secs: dict[tuple[str, str], list[tuple[float, float]]] = {k: [] for k in keys}
+        for _ in range(updates):
+            for k in keys:
+                secs[k].append(_cpu_update(trs[k]))
+    cfg = build_config({"mappo": {"preset": "paper"}})
+    n_upd = cfg.mappo.num_updates(cfg.platoon.steps)
+    rows: dict[str, dict[str, float]] = {}
+    for k in keys:
+        col = statistics.median(c for c, _ in secs[k])
+        upd = statistics.median(u for _, u in secs[k])
+        rows[f"{k[0]}/{k[1]}"] = {
+            "collect_cpu_s": col, "update_cpu_s": upd, "per_update_cpu_s": col + upd, "warmup_cpu_s": warm[k],
+            "full_budget_cpu_min": (n_upd * (col + upd) + warm[k]) / 60}
+    print(f"\n{method.upper()} at the paper budget ({n_upd} updates of {cfg.mappo.batch_size} transitions), "
+          f"CPU seconds (user+sys), median of {updates} alternating updates, threads={threads}")
+    for name, r in rows.items():
+        print(f"  {name:17s} rollout {r['collect_cpu_s']:.3f} s + update {r['update_cpu_s']:.3f} s = "
+              f"{r['per_update_cpu_s']:.3f} s / update; full budget ~ {r['full_budget_cpu_min']:.1f} CPU-min")
+    ratios = {}
+    for tag in ("before", "new"):
+        if f"{tag}/paper" in rows:
+            p, c = rows[f"{tag}/paper"], rows[f"{tag}/candidate"]
+            ratios[tag] = {"per_update": c["per_update_cpu_s"] / p["per_update_cpu_s"],
+                           "update_only": c["update_cpu_s"] / p["update_cpu_s"],
+                           "full_budget": c["full_budget_cpu_min"] / p["full_budget_cpu_min"]}
+            label = f"git {before}" if tag == "before" else "working tree"
+            print(f"  candidate / paper ({label}): {ratios[tag]['full_budget']:.2f}x full budget, "
+                  f"{ratios[tag]['per_update']:.2f}x per update, {ratios[tag]['update_only']:.2f}x "
+                  "PPO update alone (target <= 2x full budget)")
+    parts = {p: where_time_goes(method, p, threads) for p in ("paper", "candidate")}
+    print("\nwhere the time goes (cProfile cumulative s of one rollout + one update; the profiler "
+          "inflates small calls)")
+    print(f"  {'':42s} {'paper':>8s} {'candidate':>10s}")
+    for label in parts["paper"]:
+        a, b = parts["paper"][label], parts["candidate"][label]
+        ref_a = parts["paper"]["update"] if label not in ("rollout", "update") else 1.0
+        ref_b = parts["candidate"]["update"] if label not in ("rollout", "update") else 1.0
+        share = ("" if label in ("rollout", "update")
+                 else f"   ({a / ref_a:4.0%} / {b / ref_b:4.0%} of the update)")
+        print(f"  {label:42s} {a:8.3f} {b:10.3f}{share}")
+    return {"method": method, "rows": rows, "ratios": ratios, "profile": parts}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--updates", type=int, default=4, help="timed updates per method")
@@ -121,7 +250,18 @@ def main() -> None:
                     help="git revision to time beside the working tree ('none': skip)")
     ap.add_argument("--envs-list", default=None, help="also time M2/M5 at these env counts, e.g. 16,32,64")
     ap.add_argument("--sweep", default=None, help="a finished sweep folder: print its wall time")
+    ap.add_argument("--presets", action="store_true",
+                    help="only time the paper vs the candidate MAPPO preset (CPU s, one run); profile")
+    ap.add_argument("--presets-before", default=None,
+                    help="with --presets: also time the package at this git revision")
+    ap.add_argument("--method", default="m5", help="with --presets: the method (default m5)")
     args = ap.parse_args()
+    if args.presets:
+        res = presets(args.method, args.updates, args.threads, args.presets_before)
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(res, fh, indent=2)
+        return
     if args.sweep:
         sweep_wall(Path(args.sweep))
     print(f"{describe()}; training runs with --threads {args.threads} (mappo.threads)")

@@ -162,6 +162,17 @@ def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
     return None
 
 
+def _grad_norm(params: list[Tensor]) -> Tensor:
+    """Total 2-norm of the gradients of ``params``, as :func:`torch.nn.utils.clip_grad_norm_`
+    computes it (0 without gradients)."""
+    return torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+
+
+def _where(update: int, epoch: int, mb: int) -> str:
+    """Where in the run a PPO step is, for a divergence message (built only when one is raised)."""
+    return f"update {update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
+
+
 _INF_KEY = "__inf_packed__"
 
 
@@ -409,9 +420,8 @@ class MAPPOTrainer:
         count = 0
         for epoch in range(mc.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
-            for mb, idx in enumerate(perm.chunk(mc.minibatches)):
-                where = f"update {self.update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
-                L = self.minibatch_loss(batch.minibatch(idx))
+            for mb, minibatch in enumerate(batch.minibatches(perm, mc.minibatches)):
+                L = self.minibatch_loss(minibatch)
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
@@ -419,20 +429,28 @@ class MAPPOTrainer:
                     bad = [k for k, v in (("policy", L.pg), ("entropy", L.entropy), ("value", L.value))
                            if not bool(torch.isfinite(v))]
                     raise TrainingDivergedError(
-                        f"training diverged ({where}): non-finite loss ({', '.join(bad)} term)")
+                        f"training diverged ({_where(self.update, epoch, mb)}): non-finite loss "
+                        f"({', '.join(bad)} term)")
                 loss.backward()
-                name = _nonfinite(self.named_params, grad=True)
-                if name is not None:
-                    raise TrainingDivergedError(f"training diverged ({where}): non-finite gradient of {name}")
+                # each optimiser's gradient norm, once: the non-finite check reads it and the clip
+                # scales by it (what clip_grad_norm_ computes itself; the same numbers)
+                norms = [_grad_norm(ps) for ps in (actor_params, critic_params)]
+                if not all(math.isfinite(float(n)) for n in norms):
+                    name = _nonfinite(self.named_params, grad=True)
+                    if name is not None:
+                        raise TrainingDivergedError(
+                            f"training diverged ({_where(self.update, epoch, mb)}): non-finite gradient "
+                            f"of {name}")
                 if mc.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
-                    torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
+                    for ps, n in zip((actor_params, critic_params), norms, strict=True):
+                        torch.nn.utils.clip_grads_with_norm_(ps, mc.max_grad_norm, n)
                 self.actor_opt.step()
                 self.critic_opt.step()
                 name = _nonfinite(self.named_params, grad=False)
                 if name is not None:
                     raise TrainingDivergedError(
-                        f"training diverged ({where}): non-finite parameter {name} after the optimiser step")
+                        f"training diverged ({_where(self.update, epoch, mb)}): non-finite parameter "
+                        f"{name} after the optimiser step")
                 with torch.no_grad():
                     sums["pg_loss"] += float(L.pg)
                     sums["value_loss"] += float(L.value)
