@@ -150,7 +150,7 @@ def _cpu_update(tr: Any) -> tuple[float, float]:
 # cProfile entries whose cumulative time each part of an update is (file suffix, function name)
 _PARTS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("prepare (critic pass, GAE, normalisation)", (("marl/mappo.py", "prepare"),)),
-    ("minibatch gathering", (("marl/buffer.py", "minibatches"), ("marl/buffer.py", "minibatch"))),
+    ("minibatch gathering", (("marl/buffer.py", "minibatch"),)),
     ("actor + critic forward", (("marl/networks.py", "forward"),)),
     ("safety layer forward (QP solve)", (("marl/safety_head.py", "forward"),)),
     ("backward (all)", (("torch/autograd/__init__.py", "backward"),)),

@@ -495,3 +495,72 @@ def test_candidate_preset_trains_with_its_minibatches() -> None:
         tr.minibatch_loss = counting  # type: ignore[method-assign]
         tr.iterate()
     assert n == 32 * cfg.mappo.epochs and tr.env.obs_kind == "relative"
+
+
+# ------------------------------------------------------------------ the update's fast path
+def _reference_update(tr: MAPPOTrainer, buf: Any) -> None:
+    """The PPO update as first written: one gather per minibatch, ``clip_grad_norm_`` on each
+    optimiser's parameters, the single-tensor Adam loop (the trainer's optimisers are rebuilt so)."""
+    mc = tr.mcfg
+    batch = tr.prepare(buf)
+    N = batch.adv.shape[0]
+    actor_params = [p for g in tr.actor_opt.param_groups for p in g["params"]]
+    critic_params = list(tr.critic.parameters())
+    for _ in range(mc.epochs):
+        perm = torch.randperm(N, generator=tr.sample_gen)
+        for idx in perm.chunk(mc.minibatches):
+            L = tr.minibatch_loss(batch.minibatch(idx))
+            tr.actor_opt.zero_grad(set_to_none=True)
+            tr.critic_opt.zero_grad(set_to_none=True)
+            (L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value).backward()
+            torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
+            tr.actor_opt.step()
+            tr.critic_opt.step()
+
+
+@pytest.mark.parametrize("method", ["m2", pytest.param("m5", marks=needs_layer)])
+@pytest.mark.parametrize("preset", ["paper", "candidate"])
+def test_ppo_update_gives_the_weights_of_the_update_as_first_written(method: str, preset: str) -> None:
+    """The update's speed-ups (gradient norms shared by the check and the clip, foreach Adam)
+    change no bit: weights, CBF gains and Adam moments after two
+    updates equal those of the plain loop with single-tensor Adam, for both presets."""
+    mappo = {k: v for k, v in TINY.items() if k not in ("minibatches", "epochs")}
+    cfg = build_config({"platoon": {"steps": 50}, "mappo": {**mappo, "preset": preset, "epochs": 3}})
+    mc = cfg.mappo
+    with reproducible(1):
+        fast = MAPPOTrainer(cfg, mc, get_method(method), 0)
+        ref = MAPPOTrainer(cfg, mc, get_method(method), 0)
+        for opt in (ref.actor_opt, ref.critic_opt):
+            for g in opt.param_groups:  # torch's single-tensor loop, whatever the trainer asks for
+                g["foreach"], g["fused"] = False, None
+        for _ in range(2):
+            fast.ppo_update(fast.collect()[0])
+            _reference_update(ref, ref.collect()[0])
+            fast.update += 1
+            ref.update += 1
+    a, b = fast.state_dict(), ref.state_dict()
+    for part in ("actor", "critic", "safety"):
+        assert a[part].keys() == b[part].keys()
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    for opt in ("actor_opt", "critic_opt"):
+        sa, sb = a[opt]["state"], b[opt]["state"]
+        assert sa.keys() == sb.keys() and len(sa) > 0
+        assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i]), opt
+    assert fast.actor.log_std.grad is not None and float(fast.actor.log_std.grad.abs()) > 0
+
+
+def test_checkpoint_stores_adam_without_its_foreach_flag_and_a_resume_gets_it_back() -> None:
+    """The foreach flag is how Adam runs, not state: a checkpoint stores torch's default (so its
+    bytes are those of the runs before the flag), and a trainer loading it runs foreach again."""
+    cfg, mc = tiny()
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        tr.iterate()
+        sd = tr.state_dict()
+        flags = [g["foreach"] for o in ("actor_opt", "critic_opt") for g in sd[o]["param_groups"]]
+        assert flags == [None, None]
+        assert all(g["foreach"] is True for o in (tr.actor_opt, tr.critic_opt) for g in o.param_groups)
+        back = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        back.load_state_dict(sd)
+        assert all(g["foreach"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)

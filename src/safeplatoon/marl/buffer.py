@@ -123,19 +123,11 @@ class PPOBatch(NamedTuple):
     old_v_n: Tensor
     explained_var: float
 
-    def columns(self) -> tuple[Tensor, ...]:
-        """The batch tensors in the order of :class:`Minibatch` (rows = transitions)."""
-        d = self.data
-        return (d["obs"], d["state"], d["action"], d["log_prob"], d["view_s"], d["view_v"],
-                d["view_v_prev"], d["view_a_last"], d["pred_a_hat"], d["pred_bound"],
-                self.adv, self.ret_n, self.old_v_n)
-
     def minibatch(self, idx: Tensor) -> Minibatch:
-        return Minibatch(*(x[idx] for x in self.columns()))
-
-    def minibatches(self, perm: Tensor, k: int) -> list[Minibatch]:
-        """``[self.minibatch(idx) for idx in perm.chunk(k)]``, the same rows and values, gathered
-        in one pass: every field is permuted once and cut into ``k`` contiguous chunks (one gather
-        per field and epoch instead of one per field and minibatch)."""
-        cut = [x[perm].chunk(k) for x in self.columns()]
-        return [Minibatch(*parts) for parts in zip(*cut, strict=True)]
+        d = self.data
+        return Minibatch(
+            d["obs"][idx], d["state"][idx], d["action"][idx], d["log_prob"][idx],
+            d["view_s"][idx], d["view_v"][idx], d["view_v_prev"][idx], d["view_a_last"][idx],
+            d["pred_a_hat"][idx], d["pred_bound"][idx],
+            self.adv[idx], self.ret_n[idx], self.old_v_n[idx],
+        )

@@ -162,6 +162,29 @@ def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
     return None
 
 
+# Adam runs its moment updates as multi-tensor (foreach) operations instead of a Python loop over
+# the parameters [ours, measured]: the same operations in the same order, so bit for bit the same
+# weights (tests/test_marl_mappo.py), with less overhead per gradient step (the candidate preset
+# makes 320 per update). The flag is how Adam runs, not training state: a checkpoint stores torch's
+# default (None) so that its bytes stay those of the runs before the change, and loading puts the
+# flag back (:func:`_opt_state`, :func:`_load_opt`).
+_ADAM_FOREACH = True
+
+
+def _opt_state(opt: torch.optim.Optimizer) -> dict[str, Any]:
+    """``opt.state_dict()`` with the ``foreach`` execution flag stored as torch's default."""
+    sd = opt.state_dict()
+    sd["param_groups"] = [{**g, "foreach": None} if "foreach" in g else g for g in sd["param_groups"]]
+    return sd
+
+
+def _load_opt(opt: torch.optim.Optimizer, sd: dict[str, Any]) -> None:
+    """``opt.load_state_dict(sd)`` keeping the trainer's ``foreach`` flag (see :data:`_ADAM_FOREACH`)."""
+    opt.load_state_dict(sd)
+    for g in opt.param_groups:
+        g["foreach"] = _ADAM_FOREACH
+
+
 def _grad_norm(params: list[Tensor]) -> Tensor:
     """Total 2-norm of the gradients of ``params``, as :func:`torch.nn.utils.clip_grad_norm_`
     computes it (0 without gradients)."""
@@ -243,10 +266,10 @@ class MAPPOTrainer:
         if cbf:
             lr = mcfg.cbf_lr or mcfg.actor_lr
             groups.append({"params": cbf, "lr": lr, "name": "cbf", "lr0": lr})
-        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps)
+        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps, foreach=_ADAM_FOREACH)
         self.critic_opt = torch.optim.Adam(
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
-              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps)
+              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, foreach=_ADAM_FOREACH)
         self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
@@ -420,8 +443,11 @@ class MAPPOTrainer:
         count = 0
         for epoch in range(mc.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
-            for mb, minibatch in enumerate(batch.minibatches(perm, mc.minibatches)):
-                L = self.minibatch_loss(minibatch)
+            # one gather per minibatch into fresh tensors: a minibatch cut as a view out of a batch
+            # permuted once was measured to change the critic's rounding where its rows do not start
+            # on a 64-byte boundary (the linear layers' vector kernels depend on the alignment)
+            for mb, idx in enumerate(perm.chunk(mc.minibatches)):
+                L = self.minibatch_loss(batch.minibatch(idx))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
@@ -496,8 +522,8 @@ class MAPPOTrainer:
             "obs_rms": self.obs_rms.state_dict(),
             "state_rms": self.state_rms.state_dict(),
             "value_norm": self.value_norm.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": _opt_state(self.actor_opt),
+            "critic_opt": _opt_state(self.critic_opt),
             "progress": {"update": self.update, "num_updates": self.num_updates,
                          "env_steps": self.env_steps, "episodes_done": self.episodes_done},
             "env": {"s": st.s.clone(), "v": st.v.clone(), "a": st.a.clone(), "k": st.k,
@@ -523,8 +549,8 @@ class MAPPOTrainer:
         self.obs_rms.load_state_dict(ck["obs_rms"])
         self.state_rms.load_state_dict(ck["state_rms"])
         self.value_norm.load_state_dict(ck["value_norm"])
-        self.actor_opt.load_state_dict(ck["actor_opt"])
-        self.critic_opt.load_state_dict(ck["critic_opt"])
+        _load_opt(self.actor_opt, ck["actor_opt"])
+        _load_opt(self.critic_opt, ck["critic_opt"])
         p = ck["progress"]
         self.update, self.env_steps, self.episodes_done = p["update"], p["env_steps"], p["episodes_done"]
         e = ck["env"]
