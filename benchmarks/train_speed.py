@@ -226,6 +226,18 @@ def presets(method: str, updates: int, threads: int, before: str | None) -> dict
             print(f"  candidate / paper ({label}): {ratios[tag]['full_budget']:.2f}x full budget, "
                   f"{ratios[tag]['per_update']:.2f}x per update, {ratios[tag]['update_only']:.2f}x "
                   "PPO update alone (target <= 2x full budget)")
+    # Both presets make the same passes over the data (10 epochs of 2048 transitions) and differ in
+    # the number of gradient steps, so U = steps x c + D: c is the fixed cost of one gradient step
+    # (forward, backward and optimiser calls, whatever the minibatch size), D the work per sample.
+    new_p, new_c = rows["new/paper"], rows["new/candidate"]
+    cfg_c = build_config({"mappo": {"preset": "candidate"}}).mappo
+    k_p, k_c = cfg.mappo.epochs * cfg.mappo.minibatches, cfg_c.epochs * cfg_c.minibatches
+    c = (new_c["update_cpu_s"] - new_p["update_cpu_s"]) / (k_c - k_p)
+    D = new_p["update_cpu_s"] - k_p * c
+    R = (new_p["collect_cpu_s"] + new_c["collect_cpu_s"]) / 2
+    c_max = (R + D) / (k_c - 2 * k_p)  # (R + k_c c + D) <= 2 (R + k_p c + D)
+    print(f"  fixed cost per gradient step c = {c * 1e3:.2f} ms ({k_p} vs {k_c} steps per update), "
+          f"per-sample work D = {D:.3f} s per update; 2x needs c <= {c_max * 1e3:.2f} ms")
     parts = {p: where_time_goes(method, p, threads) for p in ("paper", "candidate")}
     print("\nwhere the time goes (cProfile cumulative s of one rollout + one update; the profiler "
           "inflates small calls)")
@@ -237,7 +249,8 @@ def presets(method: str, updates: int, threads: int, before: str | None) -> dict
         share = ("" if label in ("rollout", "update")
                  else f"   ({a / ref_a:4.0%} / {b / ref_b:4.0%} of the update)")
         print(f"  {label:42s} {a:8.3f} {b:10.3f}{share}")
-    return {"method": method, "rows": rows, "ratios": ratios, "profile": parts}
+    return {"method": method, "rows": rows, "ratios": ratios, "step_cost_s": c, "step_cost_for_2x_s": c_max,
+            "profile": parts}
 
 
 def main() -> None:
