@@ -19,7 +19,9 @@ ratio of their seconds per update (>= 1: no slowdown).
 seconds (user + sys of the process: the machine is shared, wall times are not comparable) and
 prints candidate / paper per update and for the paper's full budget (warm-up included); target
 <= 2x. With ``--presets-before REV`` the package at ``REV`` runs the same two presets in the same
-rounds (the ratio before and after a change, one run). Then one profiled update of each preset
+rounds (the ratio before and after a change, one run); ``--fused-adam`` adds the candidate with
+``mappo.adam_fused`` (torch's fused Adam kernel: other rounding, so not the default). Then one
+profiled update of each preset
 says where the time goes: rollout vs update, and inside the update minibatch gathering, the
 actor and critic forward, the safety layer's forward, the backward pass (and the QP's share of
 it), the optimiser, the gradient norms and clip with the finiteness checks (cProfile cumulative
@@ -34,7 +36,7 @@ of a finished ``safeplatoon sweep`` (``DIR/summary.json``) and the sum of its ru
 
     .venv/bin/python benchmarks/train_speed.py [--updates 4] [--envs 8] [--threads 1] [--json F]
         [--baseline REV] [--envs-list 16,32,64] [--sweep DIR]
-        [--presets [--presets-before REV] [--method m5]]
+        [--presets [--presets-before REV] [--method m5] [--fused-adam]]
 """
 
 from __future__ import annotations
@@ -127,8 +129,11 @@ def compare(base: ModuleType, method: str, updates: int, envs: int | None, threa
 
 
 def _preset_trainer(pkg: ModuleType | None, method: str, preset: str, threads: int) -> Any:
-    """A trainer of the working tree's package (``pkg`` None) or of ``pkg`` with ``mappo.preset``."""
-    over = {"tensorboard": False, "threads": threads, "preset": preset}
+    """A trainer of the working tree's package (``pkg`` None) or of ``pkg`` with ``mappo.preset``
+    (``"candidate+fused"``: the candidate with ``mappo.adam_fused``)."""
+    name, _, extra = preset.partition("+")
+    over = {"tensorboard": False, "threads": threads, "preset": name,
+            **({"adam_fused": True} if extra else {})}
     if pkg is None:
         cfg = build_config({"mappo": over})
         return MAPPOTrainer(cfg, cfg.mappo, get_method(method), 0)
@@ -184,12 +189,14 @@ def where_time_goes(method: str, preset: str, threads: int) -> dict[str, float]:
     return out
 
 
-def presets(method: str, updates: int, threads: int, before: str | None) -> dict[str, Any]:
+def presets(method: str, updates: int, threads: int, before: str | None,
+            fused: bool = False) -> dict[str, Any]:
     """CPU seconds per update of the paper and the candidate preset (and, with ``before``, of the
-    package at that revision), alternating update by update in one process."""
+    package at that revision; with ``fused``, of the candidate with fused Adam), alternating
+    update by update in one process."""
     base = load_baseline(before) if before else None
-    keys = [("new", "paper"), ("new", "candidate")] + ([("before", "paper"), ("before", "candidate")]
-                                                       if base else [])
+    keys = [("new", "paper"), ("new", "candidate")] + ([("new", "candidate+fused")] if fused else []) + (
+        [("before", "paper"), ("before", "candidate")] if base else [])
     with reproducible(threads):
         trs, warm = {}, {}
         for k in keys:
@@ -226,6 +233,14 @@ def presets(method: str, updates: int, threads: int, before: str | None) -> dict
             print(f"  candidate / paper ({label}): {ratios[tag]['full_budget']:.2f}x full budget, "
                   f"{ratios[tag]['per_update']:.2f}x per update, {ratios[tag]['update_only']:.2f}x "
                   "PPO update alone (target <= 2x full budget)")
+    if "new/candidate+fused" in rows:
+        f, p = rows["new/candidate+fused"], rows["new/paper"]
+        ratios["new_fused"] = {"per_update": f["per_update_cpu_s"] / p["per_update_cpu_s"],
+                               "update_only": f["update_cpu_s"] / p["update_cpu_s"],
+                               "full_budget": f["full_budget_cpu_min"] / p["full_budget_cpu_min"]}
+        rf = ratios["new_fused"]
+        print(f"  candidate with mappo.adam_fused / paper (working tree; other rounding, not the default): "
+              f"{rf['per_update']:.2f}x per update, {rf['update_only']:.2f}x PPO update alone")
     # Both presets make the same passes over the data (10 epochs of 2048 transitions) and differ in
     # the number of gradient steps, so U = steps x c + D: c is the fixed cost of one gradient step
     # (forward, backward and optimiser calls, whatever the minibatch size), D the work per sample.
@@ -268,9 +283,11 @@ def main() -> None:
     ap.add_argument("--presets-before", default=None,
                     help="with --presets: also time the package at this git revision")
     ap.add_argument("--method", default="m5", help="with --presets: the method (default m5)")
+    ap.add_argument("--fused-adam", action="store_true",
+                    help="with --presets: also time the candidate with mappo.adam_fused")
     args = ap.parse_args()
     if args.presets:
-        res = presets(args.method, args.updates, args.threads, args.presets_before)
+        res = presets(args.method, args.updates, args.threads, args.presets_before, args.fused_adam)
         if args.json:
             with open(args.json, "w", encoding="utf-8") as fh:
                 json.dump(res, fh, indent=2)

@@ -564,3 +564,27 @@ def test_checkpoint_stores_adam_without_its_foreach_flag_and_a_resume_gets_it_ba
         back = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
         back.load_state_dict(sd)
         assert all(g["foreach"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)
+
+
+@needs_layer
+def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_when_on() -> None:
+    """``mappo.adam_fused``: the trainer's Adam runs torch's fused kernel (other rounding: the
+    weights after two updates differ from the default's, by less than 1e-5); a checkpoint records
+    the field only when it is on, and loading keeps the fused kernel."""
+    out = {}
+    for fused in (False, True):
+        cfg, mc = tiny(adam_fused=fused)
+        with reproducible(1):
+            tr = MAPPOTrainer(cfg, mc, get_method("m5"), 0)
+            tr.iterate()
+            tr.iterate()
+        out[fused] = tr
+    a, b = out[False].state_dict(), out[True].state_dict()
+    assert "adam_fused" not in a["mappo"] and b["mappo"]["adam_fused"] is True
+    diffs = [float((a["actor"][k] - b["actor"][k]).abs().max()) for k in a["actor"]]
+    assert 0 < max(diffs) < 1e-5
+    assert all(g["fused"] is True and not g["foreach"] for g in out[True].actor_opt.param_groups)
+    cfg, mc = tiny(adam_fused=True)
+    back = MAPPOTrainer(cfg, mc, get_method("m5"), 0)
+    back.load_state_dict(b)
+    assert all(g["fused"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)

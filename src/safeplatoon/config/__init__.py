@@ -418,6 +418,11 @@ class MAPPOConfig(_Strict):
     value_clip: float | None = Field(0.2, gt=0)  # [MAPPO] value clipping (= clip); None = off
     max_grad_norm: float | None = Field(10.0, gt=0)  # [MAPPO] grad-norm clipping; None = off
     adam_eps: float = Field(1e-5, gt=0)  # [MAPPO] opti_eps
+    # [ours, measured: benchmarks/train_speed.py --presets --fused-adam] torch's fused CPU Adam (one
+    # kernel per parameter; the optimiser step ~3x faster than the multi-tensor loop); its rounding
+    # differs from the loop's (weights ~1e-7 apart after a few updates), so off by default: the
+    # paper's weights and every shipped policy stay bit for bit what the loop gives
+    adam_fused: bool = False
     # ---- networks
     hidden: list[int] = Field(default_factory=lambda: [64, 64])  # [MAPPO] hidden_size 64
     activation: Literal["tanh", "relu"] = "tanh"  # [ours] (MAPPO: ReLU; CleanRL: tanh)

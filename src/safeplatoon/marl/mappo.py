@@ -167,22 +167,30 @@ def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
 # weights (tests/test_marl_mappo.py), with less overhead per gradient step (the candidate preset
 # makes 320 per update). The flag is how Adam runs, not training state: a checkpoint stores torch's
 # default (None) so that its bytes stay those of the runs before the change, and loading puts the
-# flag back (:func:`_opt_state`, :func:`_load_opt`).
+# flag back (:func:`_opt_state`, :func:`_load_opt`). ``mappo.adam_fused`` picks torch's fused kernel
+# instead (faster, other rounding; the config records it).
 _ADAM_FOREACH = True
+_ADAM_FLAGS = ("foreach", "fused")
+
+
+def _adam_flags(mcfg: MAPPOConfig) -> dict[str, bool | None]:
+    """How the trainer's Adam runs: foreach (:data:`_ADAM_FOREACH`) or fused (``mappo.adam_fused``)."""
+    return {"foreach": None, "fused": True} if mcfg.adam_fused else {"foreach": _ADAM_FOREACH, "fused": None}
 
 
 def _opt_state(opt: torch.optim.Optimizer) -> dict[str, Any]:
-    """``opt.state_dict()`` with the ``foreach`` execution flag stored as torch's default."""
+    """``opt.state_dict()`` with the execution flags (``foreach``, ``fused``) stored as torch's
+    default, None."""
     sd = opt.state_dict()
-    sd["param_groups"] = [{**g, "foreach": None} if "foreach" in g else g for g in sd["param_groups"]]
+    sd["param_groups"] = [{**g, **{k: None for k in _ADAM_FLAGS if k in g}} for g in sd["param_groups"]]
     return sd
 
 
-def _load_opt(opt: torch.optim.Optimizer, sd: dict[str, Any]) -> None:
-    """``opt.load_state_dict(sd)`` keeping the trainer's ``foreach`` flag (see :data:`_ADAM_FOREACH`)."""
+def _load_opt(opt: torch.optim.Optimizer, sd: dict[str, Any], flags: dict[str, bool | None]) -> None:
+    """``opt.load_state_dict(sd)`` keeping the trainer's execution ``flags`` (:func:`_adam_flags`)."""
     opt.load_state_dict(sd)
     for g in opt.param_groups:
-        g["foreach"] = _ADAM_FOREACH
+        g.update(flags)
 
 
 def _grad_norm(params: list[Tensor]) -> Tensor:
@@ -225,7 +233,8 @@ def _unpack_inf(obj: Any) -> Any:
 # checkpoint holds each only where it differs from that value, so that a paper run's checkpoint
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
-    k: MAPPOConfig.model_fields[k].default for k in ("preset", "observation", "relative_headway")
+    k: MAPPOConfig.model_fields[k].default
+    for k in ("preset", "observation", "relative_headway", "adam_fused")
 }
 
 
@@ -266,10 +275,11 @@ class MAPPOTrainer:
         if cbf:
             lr = mcfg.cbf_lr or mcfg.actor_lr
             groups.append({"params": cbf, "lr": lr, "name": "cbf", "lr0": lr})
-        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps, foreach=_ADAM_FOREACH)
+        self.adam_flags = _adam_flags(mcfg)
+        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps, **self.adam_flags)
         self.critic_opt = torch.optim.Adam(
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
-              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, foreach=_ADAM_FOREACH)
+              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, **self.adam_flags)
         self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
@@ -549,8 +559,8 @@ class MAPPOTrainer:
         self.obs_rms.load_state_dict(ck["obs_rms"])
         self.state_rms.load_state_dict(ck["state_rms"])
         self.value_norm.load_state_dict(ck["value_norm"])
-        _load_opt(self.actor_opt, ck["actor_opt"])
-        _load_opt(self.critic_opt, ck["critic_opt"])
+        _load_opt(self.actor_opt, ck["actor_opt"], self.adam_flags)
+        _load_opt(self.critic_opt, ck["critic_opt"], self.adam_flags)
         p = ck["progress"]
         self.update, self.env_steps, self.episodes_done = p["update"], p["env_steps"], p["episodes_done"]
         e = ck["env"]
