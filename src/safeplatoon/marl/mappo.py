@@ -162,6 +162,48 @@ def _nonfinite(named: list[tuple[str, Tensor]], grad: bool) -> str | None:
     return None
 
 
+# Adam runs its moment updates as multi-tensor (foreach) operations instead of a Python loop over
+# the parameters [ours, measured]: the same operations in the same order, so bit for bit the same
+# weights (tests/test_marl_mappo.py), with less overhead per gradient step (the candidate preset
+# makes 320 per update). The flag is how Adam runs, not training state: a checkpoint stores torch's
+# default (None) so that its bytes stay those of the runs before the change, and loading puts the
+# flag back (:func:`_opt_state`, :func:`_load_opt`). ``mappo.adam_fused`` picks torch's fused kernel
+# instead (faster, other rounding; the config records it).
+_ADAM_FOREACH = True
+_ADAM_FLAGS = ("foreach", "fused")
+
+
+def _adam_flags(mcfg: MAPPOConfig) -> dict[str, bool | None]:
+    """How the trainer's Adam runs: foreach (:data:`_ADAM_FOREACH`) or fused (``mappo.adam_fused``)."""
+    return {"foreach": None, "fused": True} if mcfg.adam_fused else {"foreach": _ADAM_FOREACH, "fused": None}
+
+
+def _opt_state(opt: torch.optim.Optimizer) -> dict[str, Any]:
+    """``opt.state_dict()`` with the execution flags (``foreach``, ``fused``) stored as torch's
+    default, None."""
+    sd = opt.state_dict()
+    sd["param_groups"] = [{**g, **{k: None for k in _ADAM_FLAGS if k in g}} for g in sd["param_groups"]]
+    return sd
+
+
+def _load_opt(opt: torch.optim.Optimizer, sd: dict[str, Any], flags: dict[str, bool | None]) -> None:
+    """``opt.load_state_dict(sd)`` keeping the trainer's execution ``flags`` (:func:`_adam_flags`)."""
+    opt.load_state_dict(sd)
+    for g in opt.param_groups:
+        g.update(flags)
+
+
+def _grad_norm(params: list[Tensor]) -> Tensor:
+    """Total 2-norm of the gradients of ``params``, as :func:`torch.nn.utils.clip_grad_norm_`
+    computes it (0 without gradients)."""
+    return torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+
+
+def _where(update: int, epoch: int, mb: int) -> str:
+    """Where in the run a PPO step is, for a divergence message (built only when one is raised)."""
+    return f"update {update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
+
+
 _INF_KEY = "__inf_packed__"
 
 
@@ -191,7 +233,8 @@ def _unpack_inf(obj: Any) -> Any:
 # checkpoint holds each only where it differs from that value, so that a paper run's checkpoint
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
-    k: MAPPOConfig.model_fields[k].default for k in ("preset", "observation", "relative_headway")
+    k: MAPPOConfig.model_fields[k].default
+    for k in ("preset", "observation", "relative_headway", "adam_fused")
 }
 
 
@@ -232,10 +275,11 @@ class MAPPOTrainer:
         if cbf:
             lr = mcfg.cbf_lr or mcfg.actor_lr
             groups.append({"params": cbf, "lr": lr, "name": "cbf", "lr0": lr})
-        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps)
+        self.adam_flags = _adam_flags(mcfg)
+        self.actor_opt = torch.optim.Adam(groups, eps=mcfg.adam_eps, **self.adam_flags)
         self.critic_opt = torch.optim.Adam(
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
-              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps)
+              "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, **self.adam_flags)
         self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
@@ -409,8 +453,10 @@ class MAPPOTrainer:
         count = 0
         for epoch in range(mc.epochs):
             perm = torch.randperm(N, generator=self.sample_gen)
+            # one gather per minibatch into fresh tensors: a minibatch cut as a view out of a batch
+            # permuted once was measured to change the critic's rounding where its rows do not start
+            # on a 64-byte boundary (the linear layers' vector kernels depend on the alignment)
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
-                where = f"update {self.update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
                 L = self.minibatch_loss(batch.minibatch(idx))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
@@ -419,20 +465,28 @@ class MAPPOTrainer:
                     bad = [k for k, v in (("policy", L.pg), ("entropy", L.entropy), ("value", L.value))
                            if not bool(torch.isfinite(v))]
                     raise TrainingDivergedError(
-                        f"training diverged ({where}): non-finite loss ({', '.join(bad)} term)")
+                        f"training diverged ({_where(self.update, epoch, mb)}): non-finite loss "
+                        f"({', '.join(bad)} term)")
                 loss.backward()
-                name = _nonfinite(self.named_params, grad=True)
-                if name is not None:
-                    raise TrainingDivergedError(f"training diverged ({where}): non-finite gradient of {name}")
+                # each optimiser's gradient norm, once: the non-finite check reads it and the clip
+                # scales by it (what clip_grad_norm_ computes itself; the same numbers)
+                norms = [_grad_norm(ps) for ps in (actor_params, critic_params)]
+                if not all(math.isfinite(float(n)) for n in norms):
+                    name = _nonfinite(self.named_params, grad=True)
+                    if name is not None:
+                        raise TrainingDivergedError(
+                            f"training diverged ({_where(self.update, epoch, mb)}): non-finite gradient "
+                            f"of {name}")
                 if mc.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(actor_params, mc.max_grad_norm)
-                    torch.nn.utils.clip_grad_norm_(critic_params, mc.max_grad_norm)
+                    for ps, n in zip((actor_params, critic_params), norms, strict=True):
+                        torch.nn.utils.clip_grads_with_norm_(ps, mc.max_grad_norm, n)
                 self.actor_opt.step()
                 self.critic_opt.step()
                 name = _nonfinite(self.named_params, grad=False)
                 if name is not None:
                     raise TrainingDivergedError(
-                        f"training diverged ({where}): non-finite parameter {name} after the optimiser step")
+                        f"training diverged ({_where(self.update, epoch, mb)}): non-finite parameter "
+                        f"{name} after the optimiser step")
                 with torch.no_grad():
                     sums["pg_loss"] += float(L.pg)
                     sums["value_loss"] += float(L.value)
@@ -478,8 +532,8 @@ class MAPPOTrainer:
             "obs_rms": self.obs_rms.state_dict(),
             "state_rms": self.state_rms.state_dict(),
             "value_norm": self.value_norm.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": _opt_state(self.actor_opt),
+            "critic_opt": _opt_state(self.critic_opt),
             "progress": {"update": self.update, "num_updates": self.num_updates,
                          "env_steps": self.env_steps, "episodes_done": self.episodes_done},
             "env": {"s": st.s.clone(), "v": st.v.clone(), "a": st.a.clone(), "k": st.k,
@@ -505,8 +559,8 @@ class MAPPOTrainer:
         self.obs_rms.load_state_dict(ck["obs_rms"])
         self.state_rms.load_state_dict(ck["state_rms"])
         self.value_norm.load_state_dict(ck["value_norm"])
-        self.actor_opt.load_state_dict(ck["actor_opt"])
-        self.critic_opt.load_state_dict(ck["critic_opt"])
+        _load_opt(self.actor_opt, ck["actor_opt"], self.adam_flags)
+        _load_opt(self.critic_opt, ck["critic_opt"], self.adam_flags)
         p = ck["progress"]
         self.update, self.env_steps, self.episodes_done = p["update"], p["env_steps"], p["episodes_done"]
         e = ck["env"]
