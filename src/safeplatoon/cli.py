@@ -50,8 +50,10 @@ def _cav_barrier_option(f: Any) -> Any:
     variant with that barrier (``m5`` -> ``m5-braking``, :func:`safeplatoon.methods.resolve_method`)."""
     return click.option(
         "--cav-barrier", "cav_barrier", type=click.Choice(CAV_BARRIER_NAMES), default=None,
-        help="CAV barrier of the safety layer: paper (h = s - tau v, default) or braking "
-             "(braking-aware); m4/m5 then use their variant trained with it (m5-braking.pt).",
+        help="CAV barrier of the safety layer: paper (h = s - tau v, default), braking "
+             "(braking-aware) or informed (braking-aware with the braking ahead bounded by the "
+             "prediction); m4/m5 then use their variant with it (m5-braking.pt; informed runs "
+             "m5.pt).",
     )(f)
 
 

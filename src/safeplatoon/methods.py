@@ -172,10 +172,18 @@ M4_BRAKING = M4.variant("m4-braking", name="safe-MARL w/o CP + braking barrier",
                         cav_barrier="braking")
 M5_BRAKING = M5.variant("m5-braking", name="safe-MARL with CP + braking barrier", policy="m5-braking",
                         cav_barrier="braking")
+# [ours] M4 / M5's policies (trained with the paper barrier; no policy is trained with this one)
+# run behind the layer with the informed CAV barrier (safety/barriers.py, section 4).
+M4_INFORMED = M4.variant("m4-informed", name="M4 policy + informed barrier", cav_barrier="informed")
+M5_INFORMED = M5.variant("m5-informed", name="M5 policy + informed barrier", cav_barrier="informed")
+M4_JERK = M4.variant("m4-jerk", name="M4 policy + jerk-bounded barrier", cav_barrier="jerk")
+M5_JERK = M5.variant("m5-jerk", name="M5 policy + jerk-bounded barrier", cav_barrier="jerk")
 
 # Every method, in the order the CLI and the report list them. One entry per method or variant.
 REGISTRY: dict[str, Method] = _index(
-    M1, M2, M3, M4, M5, M5_NO_ECON, M4_BRAKING, M5_BRAKING, M2_ROBUST, M5_ROBUST, LINEAR, *LINEAR_VARIANTS
+    M1, M2, M3, M4, M5, M5_NO_ECON, M4_BRAKING, M5_BRAKING, M4_INFORMED, M5_INFORMED, M4_JERK,
+    M5_JERK, M2_ROBUST,
+    M5_ROBUST, LINEAR, *LINEAR_VARIANTS
 )
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)

@@ -273,11 +273,25 @@ class SafetyConfig(_Strict):
     # forward Euler with clip and velocity floor): its row is feasible with u >= a_min at every
     # state of its set, so the layer never relaxes it while the vehicle ahead brakes no harder than
     # lead_brake, and h_B >= 0 implies the paper's h >= 0. The HDV rows keep the paper's h_suf.
-    cav_barrier: Literal["paper", "braking"] = "paper"
+    # "informed" = the braking barrier's continuation with the vehicle ahead braking no harder than
+    # what is known of it this step (an HDV ahead in range: its prediction minus the conformal
+    # bound; otherwise lead_brake), between the two (h_B <= h_I <= h); no policy is trained with it
+    # (m4-informed / m5-informed run m4.pt / m5.pt).
+    # "jerk" = the braking continuation with the deceleration of an HDV ahead in range growing from
+    # its last observed value by at most lead_jerk (otherwise lead_brake from the start).
+    cav_barrier: Literal["paper", "braking", "informed", "jerk"] = "paper"
     # [ours] worst-case deceleration (m/s^2, > 0) of the vehicle ahead assumed by the braking
     # barrier (Ames et al. 2017 assume the lead car's braking bound likewise); None = |platoon.a_min|,
     # the simulator's own bound on every vehicle. Unused by the paper barrier.
     lead_brake: float | None = Field(None, gt=0)
+    # [ours] bound (m/s^3, >= 0) on how fast the deceleration of an HDV ahead grows, assumed by the
+    # "jerk" barrier (0: it never brakes harder than last observed). Chosen by measurement (stress,
+    # 1000 episodes, M5's policy, paper drivers): the largest of 0, 1, 2, 3, 5, 10 whose hdv-accel
+    # collision rate stays at or below the paper-barrier M5's (j = 2: 0.218; 3: 0.224; 5: 0.259;
+    # 10: 0.311; M5 0.223), brake 0.000 for all. The paper drivers exceed it: behind a head braking
+    # at 5 m/s^2 their acceleration falls by up to 0.45 m/s^2 per 0.1 s step (4.5 m/s^3), so there
+    # the barrier's invariance proof does not apply (README, "A jerk-bounded barrier").
+    lead_jerk: float = Field(2.0, ge=0)
 
     @property
     def enabled(self) -> bool:

@@ -350,6 +350,232 @@ class BrakingBarrier:
         return _CAVRows(r.h, r.Lf, r.Lg)
 
 
+def _lead_bound(lead_accel_lo: Tensor, lead_brake: float) -> Tensor:
+    """``b_l = clip(-lead_accel_lo, 0, lead_brake)``: the deceleration of the vehicle ahead that
+    the informed barrier's continuation assumes (module docstring, section 4); ``-inf`` (nothing
+    known) gives ``lead_brake``. NaN is refused."""
+    if bool(torch.isnan(lead_accel_lo).any()):
+        raise ValueError("field 'lead_accel_lo': NaN; allowed: a number or -inf (nothing known)")
+    return (-lead_accel_lo).clamp(0.0, lead_brake)
+
+
+def _offsets_b(v: Tensor, v_l: Tensor, b_l: Tensor, *, tau: float, b_e: float, dt: float, M: int) -> Tensor:
+    """:func:`_offsets` with a per-element deceleration ``b_l`` of the vehicle ahead (same shape
+    as ``v``): the same operations, so with ``b_l = lead_brake`` everywhere the same numbers."""
+    m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
+    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
+    w = (v_l[..., None] - m * (b_l[..., None] * dt)).clamp_min(0.0)
+    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
+    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
+    return D - tau * e
+
+
+def _ego_horizon(v_e: Tensor, b_e: float, dt: float) -> int:
+    """``K_e + 1``, ``K_e`` the step by which the ego's continuation has stopped: from there on
+    every term of the minimum is non-decreasing (``s_{m+1} - s_m = dt w_m >= 0``, ``e_m = 0``),
+    whatever the vehicle ahead does, so ``m = 0..K_e`` suffice (section 4)."""
+    if v_e.numel() == 0:
+        return 1
+    hi, lo = torch.stack([v_e.amax(), v_e.amin()]).tolist()
+    if not (math.isfinite(hi) and lo >= 0):
+        raise ValueError("field 'v': velocities must be finite and >= 0 (the simulator's floor)")
+    K = max(math.ceil(hi / (b_e * dt)), 0)
+    if K + 1 > MAX_HORIZON:
+        raise ValueError(f"field 'v': braking horizon {K + 1} steps exceeds {MAX_HORIZON}")
+    return K + 1
+
+
+def informed_h(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel_lo: Tensor, *, tau: float, a_min: float,
+    lead_brake: float, dt: float,
+) -> Tensor:
+    """Informed barrier ``h_I = min_m (s_m - tau e_m)`` (module docstring, section 4): the braking
+    barrier's continuation with the vehicle ahead braking at ``b_l = clip(-lead_accel_lo, 0,
+    lead_brake)`` per element (``lead_accel_lo``: a lower bound on its acceleration this step,
+    ``-inf`` where nothing is known). ``h_B <= h_I <= s - tau v``."""
+    _check(tau, a_min, None, lead_brake, dt)
+    s, v, v_l, lo = torch.broadcast_tensors(s, v, v_l, lead_accel_lo)
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_l = _lead_bound(lo.to(v.dtype), lead_brake)
+    M = _ego_horizon(v, -a_min, dt)
+    return s + _offsets_b(v, v_l, b_l, tau=tau, b_e=-a_min, dt=dt, M=M).amin(-1)
+
+
+def informed_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel_lo: Tensor, *, tau: float, a_min: float,
+    a_max: float, lead_brake: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_I, Lf, Lg)`` of the informed barrier (module docstring, section 4): the chord row
+    of :func:`braking_cav_row` (``gamma=None``) with the vehicle ahead's deceleration ``b_l`` of
+    :func:`informed_h` per element. If the vehicle ahead accelerates by at least ``-b_l`` this
+    step, ``Lf + Lg u + gamma h_I >= 0`` with ``u`` in ``[a_min, a_max]`` and ``0 <= gamma dt <= 1``
+    implies ``h_I(x_{k+1}; b_l) >= (1 - gamma dt) h_I(x_k; b_l)``, and at every state with
+    ``h_I >= 0`` the row holds at ``u = a_min``. Where ``b_l = lead_brake`` it is
+    :func:`braking_cav_row`'s chord row."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    s, v, v_l, lo = torch.broadcast_tensors(s, v, v_l, lead_accel_lo)
+    b_e = -a_min
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_l = _lead_bound(lo.to(v.dtype), lead_brake)
+    v_hi = (v + dt * a_max).clamp_min(0.0)
+    w_1 = (v_l - b_l * dt).clamp_min(0.0)
+    M = _ego_horizon(v_hi, b_e, dt)  # v_hi >= v: covers x_k's continuation too
+    f0 = _offsets_b(v, v_l, b_l, tau=tau, b_e=b_e, dt=dt, M=M)
+    min_all = f0.amin(-1)
+    h = s + min_all
+    u_0 = (-v / dt).clamp_min(a_min)
+    ds = dt * (v_l - v)
+    vu = (v + dt * a_max).clamp_min(0.0)
+    phi_hi = ds + _offsets_b(vu, w_1, b_l, tau=tau, b_e=b_e, dt=dt, M=M).amin(-1)
+    phi_lo = f0[..., 1:].amin(-1)
+    slope = (phi_hi - phi_lo) / (a_max - u_0)
+    Lf = (phi_lo - u_0 * slope - min_all) / dt
+    return CAVRow(h, Lf, slope / dt)
+
+
+@dataclass(frozen=True)
+class InformedBarrier:
+    """The informed barrier as the layer's CAV barrier: ``(s_j, v_j, v_{j-1}, lead_accel_lo) ->
+    CAVRows`` of :func:`informed_cav_row`. ``lead_input = "prediction"``: the layer passes, per QP CAV, a
+    lower bound on the acceleration of the vehicle ahead this step (:meth:`CBFLayer._lead_accel
+    <safeplatoon.safety.layer.CBFLayer._lead_accel>`: ``a_hat - C`` of an HDV ahead in the
+    window, ``-inf`` for the head, a CAV ahead or a vehicle out of range). ``gamma_max = 1 / dt``
+    as for :class:`BrakingBarrier`."""
+
+    tau: float
+    a_min: float
+    a_max: float
+    lead_brake: float
+    dt: float
+    name: str = "informed"
+    lead_input: str = "prediction"
+
+    def __post_init__(self) -> None:
+        _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
+
+    @property
+    def gamma_max(self) -> float:
+        return 1.0 / self.dt
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel_lo: Tensor | None = None) -> _CAVRows:
+        lo = torch.full_like(s, -math.inf) if lead_accel_lo is None else lead_accel_lo
+        r = informed_cav_row(s, v, v_prev, lo, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                             lead_brake=self.lead_brake, dt=self.dt)
+        return _CAVRows(r.h, r.Lf, r.Lg)
+
+
+def _jerk_lead(v_l: Tensor, b_0: Tensor, *, lead_brake: float, lead_jerk: float, dt: float, M: int) -> Tensor:
+    """``w_0..w_{M+1}`` ``(..., M+2)``: the vehicle ahead's velocities along the jerk-bounded
+    continuation (section 5), its deceleration during step ``i`` (from ``k + i`` to ``k + i + 1``)
+    ``c_i = min(lead_brake, b_0 + lead_jerk dt (i + 1))``, ``w_m = max(0, v_l - dt sum_{i<m} c_i)``
+    (the floored recursion in closed form, every decrement being >= 0)."""
+    i = torch.arange(1, M + 2, dtype=v_l.dtype, device=v_l.device)
+    c = (b_0[..., None] + (lead_jerk * dt) * i).clamp_max(lead_brake) * dt
+    drop = torch.cat([torch.zeros_like(c[..., :1]), torch.cumsum(c, dim=-1)], dim=-1)
+    return (v_l[..., None] - drop[..., : M + 2]).clamp_min(0.0)
+
+
+def _offsets_w(v: Tensor, w: Tensor, *, tau: float, b_e: float, dt: float) -> Tensor:
+    """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` with the vehicle ahead's velocities ``w``
+    ``(..., M+1)`` given and the ego braking at ``b_e``."""
+    M = w.shape[-1] - 1
+    m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
+    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
+    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
+    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
+    return D - tau * e
+
+
+def _check_jerk(lead_jerk: float) -> None:
+    if not (math.isfinite(lead_jerk) and lead_jerk >= 0):
+        raise ValueError(f"field 'lead_jerk': got {lead_jerk!r}; allowed: finite >= 0")
+
+
+def jerk_h(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, *, tau: float, a_min: float,
+    lead_brake: float, lead_jerk: float, dt: float,
+) -> Tensor:
+    """Jerk-bounded barrier ``h_J = min_m (s_m - tau e_m)`` (module docstring, section 5): the
+    braking barrier's continuation with the vehicle ahead's deceleration growing from
+    ``b_0 = clip(-lead_accel, 0, lead_brake)`` (``lead_accel``: its last observed acceleration,
+    ``-inf`` where unknown) by at most ``lead_jerk`` (m/s^3) up to ``lead_brake``.
+    ``h_B <= h_J <= s - tau v``."""
+    _check(tau, a_min, None, lead_brake, dt)
+    _check_jerk(lead_jerk)
+    s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    M = _ego_horizon(v, -a_min, dt)
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
+    return s + _offsets_w(v, w[..., : M + 1], tau=tau, b_e=-a_min, dt=dt).amin(-1)
+
+
+def jerk_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, *, tau: float, a_min: float,
+    a_max: float, lead_brake: float, lead_jerk: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_J, Lf, Lg)`` of the jerk-bounded barrier (module docstring, section 5): the chord
+    of ``phi(u) = h_J(x_{k+1})`` through ``u_0 = max(a_min, -v / dt)`` and ``a_max``, the vehicle
+    ahead at its continuation's worst case (``v_l' = w_1``, observed deceleration
+    ``min(lead_brake, b_0 + lead_jerk dt)`` at ``k + 1``). If the vehicle ahead keeps to that
+    bound this step, ``Lf + Lg u + gamma h_J >= 0`` with ``u`` in ``[a_min, a_max]`` and
+    ``0 <= gamma dt <= 1`` implies ``h_J(x_{k+1}) >= (1 - gamma dt) h_J(x_k)`` (the next step's
+    ``h_J`` from the next observation), and at every state with ``h_J >= 0`` the row holds at
+    ``u = a_min``."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    _check_jerk(lead_jerk)
+    s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
+    b_e = -a_min
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    v_hi = (v + dt * a_max).clamp_min(0.0)
+    M = _ego_horizon(v_hi, b_e, dt)  # v_hi >= v: covers x_k's continuation too
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
+    f0 = _offsets_w(v, w[..., : M + 1], tau=tau, b_e=b_e, dt=dt)
+    min_all = f0.amin(-1)
+    h = s + min_all
+    u_0 = (-v / dt).clamp_min(a_min)
+    ds = dt * (v_l - v)
+    phi_hi = ds + _offsets_w(v_hi, w[..., 1:], tau=tau, b_e=b_e, dt=dt).amin(-1)  # the suffix lead
+    phi_lo = f0[..., 1:].amin(-1)
+    slope = (phi_hi - phi_lo) / (a_max - u_0)
+    Lf = (phi_lo - u_0 * slope - min_all) / dt
+    return CAVRow(h, Lf, slope / dt)
+
+
+@dataclass(frozen=True)
+class JerkBarrier:
+    """The jerk-bounded barrier as the layer's CAV barrier: ``(s_j, v_j, v_{j-1}, lead_accel) ->
+    CAVRows`` of :func:`jerk_cav_row`. ``lead_input = "observed"``: the layer passes, per QP CAV,
+    the last observed acceleration of the vehicle ahead where it is an HDV in the window, ``-inf``
+    (``lead_brake`` from the start) for the head, a CAV ahead or a vehicle out of range
+    (:meth:`CBFLayer._lead_accel <safeplatoon.safety.layer.CBFLayer._lead_accel>`).
+    ``gamma_max = 1 / dt`` as for :class:`BrakingBarrier`."""
+
+    tau: float
+    a_min: float
+    a_max: float
+    lead_brake: float
+    lead_jerk: float
+    dt: float
+    name: str = "jerk"
+    lead_input: str = "observed"
+
+    def __post_init__(self) -> None:
+        _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
+        _check_jerk(self.lead_jerk)
+
+    @property
+    def gamma_max(self) -> float:
+        return 1.0 / self.dt
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel: Tensor | None = None) -> _CAVRows:
+        a = torch.full_like(s, -math.inf) if lead_accel is None else lead_accel
+        r = jerk_cav_row(s, v, v_prev, a, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                         lead_brake=self.lead_brake, lead_jerk=self.lead_jerk, dt=self.dt)
+        return _CAVRows(r.h, r.Lf, r.Lg)
+
+
 CAV_ROWS: dict[str, CAVRowFn] = {"paper": paper_cav_row, "braking": braking_cav_row}
 
 

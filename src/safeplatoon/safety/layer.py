@@ -51,10 +51,10 @@ from torch import Tensor, nn
 
 from ..config import PlatoonConfig
 from ..loop.prediction import Prediction
-from ..loop.view import CAVView, Layout
+from ..loop.view import KIND_HDV, CAVView, Layout
 from ..qp import STATUS_OPTIMAL, solve_qp
 from . import cbf, fused
-from .barriers import BrakingBarrier
+from .barriers import BrakingBarrier, InformedBarrier, JerkBarrier
 from .cbf import CAVBarrier, CAVRows, PaperBarrier, e_con
 from .config import SafetyConfig
 from .structure import QPStructure, build_structure, linear_form
@@ -66,6 +66,14 @@ BarrierFactory = Callable[[PlatoonConfig, SafetyConfig], CAVBarrier]
 CAV_BARRIERS: dict[str, BarrierFactory] = {
     "paper": lambda platoon, safety: PaperBarrier(float(platoon.tau)),
     "braking": lambda platoon, safety: BrakingBarrier(
+        float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
+        safety.lead_brake_for(platoon.a_min), float(platoon.dt),
+    ),
+    "jerk": lambda platoon, safety: JerkBarrier(
+        float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
+        safety.lead_brake_for(platoon.a_min), float(safety.lead_jerk), float(platoon.dt),
+    ),
+    "informed": lambda platoon, safety: InformedBarrier(
         float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
         safety.lead_brake_for(platoon.a_min), float(platoon.dt),
     ),
@@ -88,7 +96,13 @@ step with either; scenario-2 region grid 342 vs 352 safe cells of 625, the paper
 the exact row wins back 10 of the 88 cells the braking barrier costs there; the exact row's rollouts
 took 0.85-3.1x the chord's wall time). With the chord the gains
 enter the rows as ``gamma_j h_B,j`` only, exactly as for the paper's barrier
-(tests/test_safety_barriers.py: gradient vs finite differences)."""
+(tests/test_safety_barriers.py: gradient vs finite differences).
+
+``"informed"``: :class:`~.barriers.InformedBarrier`, the braking barrier's chord row with the
+deceleration of the vehicle ahead bounded per QP CAV and step by what the layer knows of it
+(:meth:`CBFLayer._lead_accel`): an HDV ahead in the window brakes no harder than its predicted
+acceleration minus the conformal bound (``a_hat - C``), anything else (the head, a CAV ahead, a
+vehicle out of range) at ``lead_brake``."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
@@ -333,7 +347,11 @@ class CBFLayer(nn.Module):
         B, m, _ = view.s.shape
         idx = self._cav_slot.expand(B, m, self.structure.NC)
         s, v, vp = (t.to(dt).gather(2, idx) for t in (view.s, view.v, view.v_prev))
-        r = self.barrier(s, v, vp)
+        lead_input = getattr(self.barrier, "lead_input", None)
+        if lead_input is not None:
+            r = self.barrier(s, v, vp, self._lead_accel(view, pred, lead_input))  # type: ignore[call-arg]
+        else:
+            r = self.barrier(s, v, vp)
         ok = self._cav_okf
         lg = float(r.lg) if isinstance(r.lg, float | int) else r.lg.to(dt).expand(B, m, self.structure.NC)
         rows = CAVRows(r.h.to(dt) * ok, r.lf.to(dt) * ok, lg)
@@ -346,6 +364,32 @@ class CBFLayer(nn.Module):
         if bool(((lg_t.detach() >= 0) & self._cav_ok).any()):
             raise ValueError(f"CBFLayer: CAV barrier {name!r} gave L_g h_j >= 0; it must be < 0")
         return rows
+
+    def _lead_accel(self, view: CAVView, pred: Prediction, lead_input: str) -> Tensor:
+        """``(B, m, NC)``: what is known of the acceleration of the vehicle ahead of each QP CAV,
+        for a barrier with a ``lead_input`` attribute, where that vehicle is an HDV in the window:
+        ``"prediction"`` (:class:`~.barriers.InformedBarrier`): a lower bound on it this step, its
+        prediction minus the QP's conformal bound ``a_hat - C`` (``C = 0`` without a calibrated
+        predictor); ``"observed"`` (:class:`~.barriers.JerkBarrier`): its last observed
+        acceleration ``a_last`` (from the shared velocities). ``-inf`` (nothing known: the barrier
+        assumes ``lead_brake``) for the head (vehicle 0, never in a window), a vehicle out of range
+        and a CAV ahead (its command of this step is decided by its own QP, in parallel, which may
+        brake to ``a_min`` at once). Detached: a state-only term like the rows' ``L_f``."""
+        dt = self.dtype
+        B, m, _ = view.s.shape
+        NC = self.structure.NC
+        lay = self.layout
+        lead = (self._cav_slot - 1).clamp_min(0)  # (m, NC) window slot of the vehicle ahead
+        rows = torch.arange(m)[:, None].expand_as(lead)
+        known = (self._cav_slot >= 1) & lay.mask[rows, lead] & (lay.kind[rows, lead] == KIND_HDV)
+        idx = lead.expand(B, m, NC)
+        if lead_input == "prediction":
+            a = pred.a_hat.detach().to(dt).gather(2, idx) - pred.bound.detach().to(dt)[..., None]
+        elif lead_input == "observed":
+            a = view.a_last.detach().to(dt).gather(2, idx)
+        else:
+            raise ValueError(f"CBFLayer: lead_input {lead_input!r}; allowed: prediction, observed")
+        return torch.where(known, a, torch.full_like(a, -math.inf))
 
     def _lg_rows(self, lg: Tensor | float, n: int) -> Tensor | None:
         """``L_g h_j`` of the CAV rows as ``(n, NC)`` (``n = B m`` QPs) where the CAV rows of ``G``
