@@ -42,7 +42,9 @@ def test_registry_is_the_spec_table() -> None:
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
     # the paper's learned methods, the braking-barrier variants, the robust-mix ones
     assert TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-robust")
-    assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:])  # the E_con ablation runs m5's policy
+    # the E_con ablation and the lead-bounded barrier variants run m4's / m5's policies
+    lead = ("m4-informed", "m5-informed", "m4-jerk", "m5-jerk")
+    assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:6], *lead, *TRAINABLE[6:])
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
     for m in TRAINABLE:
         mt = get_method(m)
@@ -117,7 +119,29 @@ def test_registry_variants_and_the_one_lookup() -> None:
         resolve_method("m3", "braking")
     assert {"m4-braking", "m5-braking"} <= set(TRAINABLE)
     for m in REGISTRY.values():  # every other method runs the paper's barrier
-        assert m.cav_barrier == ("braking" if m.id.endswith("-braking") else "paper")
+        want = next((b for b in ("braking", "informed", "jerk") if m.id.endswith(f"-{b}")), "paper")
+        assert m.cav_barrier == want
+
+
+def test_lead_bounded_barrier_variants_run_the_paper_policies() -> None:
+    """``--cav-barrier informed|jerk``: m4/m5 run their own (paper-barrier) policies behind the
+    layer with that barrier; no policy is trained with it (not trainable, m4.pt / m5.pt)."""
+    for b in ("informed", "jerk"):
+        assert {k: v for k, v in BARRIER_VARIANTS.items() if k[1] == b} == {
+            ("m4", b): f"m4-{b}", ("m5", b): f"m5-{b}"}
+        for base in ("m4", "m5"):
+            v = resolve_method(base, b)
+            assert (v.id, v.base, v.cav_barrier, v.policy, v.safety) == (
+                f"{base}-{b}", base, b, base, get_method(base).safety)
+            assert v.policy_file == f"{base}.pt" and not v.trainable and not v.benchmark
+            assert resolve_method(v.id, "paper").id == base
+            assert resolve_method(v.id, "braking").id == f"{base}-braking"
+        msg = rf"^field 'safety.cav_barrier': no m3 with the {b} barrier.*m4, m5$"
+        with pytest.raises(ConfigError, match=msg):
+            resolve_method("m3", b)
+    msg = r"^field 'safety.cav_barrier': got 'nope'; allowed: paper, braking, informed, jerk$"
+    with pytest.raises(ConfigError, match=msg):
+        resolve_method("m5", "nope")
 def test_resolve_method_is_the_one_lookup() -> None:
     """A user's name with its ``--cav-barrier``: the registered method, the barrier variant applied
     (a method without a layer is itself); the refusals are the one-line ConfigErrors of before."""

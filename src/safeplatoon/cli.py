@@ -51,9 +51,10 @@ def _cav_barrier_option(f: Any) -> Any:
     return click.option(
         "--cav-barrier", "cav_barrier", type=click.Choice(CAV_BARRIER_NAMES), default=None,
         help="CAV barrier of the safety layer: paper (h = s - tau v, default), braking "
-             "(braking-aware) or informed (braking-aware with the braking ahead bounded by the "
-             "prediction); m4/m5 then use their variant with it (m5-braking.pt; informed runs "
-             "m5.pt).",
+             "(braking-aware), informed (braking-aware, the braking ahead bounded by the "
+             "prediction) or jerk (braking-aware, the braking ahead growing from its observed "
+             "value by at most safety.lead_jerk); m4/m5 then use their variant with it "
+             "(m5-braking.pt; informed and jerk run m5.pt).",
     )(f)
 
 

@@ -1,5 +1,6 @@
-r"""CAV barrier functions for the safety layer: the paper's ``h = s - tau v`` and a braking-aware
-barrier that keeps the CAV constraint feasible for the discrete-time dynamics as simulated.
+r"""CAV barrier functions for the safety layer: the paper's ``h = s - tau v``, a braking-aware
+barrier that keeps the CAV constraint feasible for the discrete-time dynamics as simulated, and
+two variants of it that bound the vehicle ahead's braking by what is known of it (sections 4, 5).
 
 Both return one CAV constraint row in the layer's form (paper Eq. cbf_CAV, SPEC.md section 6)
 
@@ -137,6 +138,63 @@ for the CAVs ahead (``h_suf,i >= 0`` and ``h_j >= 0`` give ``h_i >= k sum h_j >=
 ``h_j >= h_B,j >= 0`` now holds at every step without relaxation; (c) at equilibrium with
 ``b_l = b_e`` the two barriers coincide, so nothing changes there. The HDV rows keep their slack;
 only the CAV rows are hard, and the braking row is the one that is never infeasible inside the set.
+
+4. The informed barrier (``"informed"``)
+----------------------------------------
+The braking barrier's continuation with the vehicle ahead braking at a per-element, per-step
+``b_l = clip(-a_lo, 0, lead_brake)`` instead of ``lead_brake``, ``a_lo`` a lower bound on its
+acceleration this step: ``a_hat - C`` (its prediction minus the conformal bound) for an HDV ahead
+in the window, ``-inf`` (``b_l = lead_brake``) for the head, a CAV ahead or a vehicle out of
+range (:meth:`safeplatoon.safety.layer.CBFLayer._lead_accel`)::
+
+    h_I(x; b_l) = min_m (s_m - tau e_m),   w_m = max(0, v_l - m b_l dt)
+
+(:func:`informed_h`, :func:`informed_cav_row`: the chord row of section 2 with this ``b_l``).
+Horizon: once the ego has stopped (``m >= K_e = ceil(v / (b_e dt))``) every term is non-decreasing
+(``s_{m+1} - s_m = dt w_m >= 0``), so ``m = 0..K_e`` suffice whatever ``b_l`` (0 included).
+
+*Guaranteed* (the proofs of section 2 with ``b_l`` fixed): (I1) ``h_B <= h_I <= h`` (``w_m`` is
+non-increasing in ``b_l``; the ``m = 0`` term); (I2) if ``h_I(x_k; b_l) >= 0`` the row holds at
+``u = a_min`` (no relaxation); (I3) if the vehicle ahead accelerates by at least ``-b_l`` this
+step, the row with ``0 <= gamma dt <= 1`` gives ``h_I(x_{k+1}; b_l) >= (1 - gamma dt) h_I(x_k;
+b_l)``; (I4) with ``b_l = lead_brake`` the row is the braking row, bit for bit.
+*Not guaranteed*: invariance across steps. ``b_l`` is re-read every step and ``h_I`` decreases
+when it grows, so ``h_I(x_{k+1}; b_{l,k+1})`` may be negative even where (I3) holds; nor does the
+conformal bound cover emergencies: the shipped predictor's HDV net sees ``(s, v, v_prev)`` only
+and, behind a head braking at 5 m/s^2, predicts about -0.5 m/s^2 for HDV 1 while it brakes at
+-4.9 (``a_hat - C`` about -0.5). Measured (stress brake, 1000 episodes, M5's policy): no safer
+than the paper's barrier (README, "Lead-bounded CAV barriers").
+
+5. The jerk-bounded barrier (``"jerk"``)
+----------------------------------------
+What is known of the vehicle ahead without a model: its last observed acceleration ``a_obs``
+(``CAVView.a_last``, from the shared velocities: the step ``k-1 -> k``), and a bound ``j =
+lead_jerk`` (m/s^3) on how fast its deceleration can grow. The continuation: the vehicle ahead
+decelerates during step ``k + i`` at ``c_i = min(lead_brake, b_0 + j dt (i + 1))``, ``b_0 =
+clip(-a_obs, 0, lead_brake)``, the ego at ``b_e`` as before::
+
+    w_m = max(0, v_l - dt sum_{i<m} c_i),   h_J(x; b_0) = min_m (s_m - tau e_m)
+
+(:func:`jerk_h`, :func:`jerk_cav_row`; ``a_obs = -inf`` for the head, a CAV ahead or a vehicle out
+of range: ``b_0 = lead_brake``, the braking barrier's ``h_B``).
+
+*Guaranteed.* (J1) ``h_B <= h_J <= h``. (J2) *Suffix*: one step on, with the vehicle ahead at
+the continuation's worst case (``v_l' = w_1``, observed deceleration ``b_0' = c_0``), the
+continuation of ``x_1`` is the suffix ``m >= 1`` of ``x``'s (its decelerations
+``min(lead_brake, c_0 + j dt (i + 1)) = c_{i+1}``), so ``h_J(x_1) >= h_J(x)``. (J3)
+*Monotonicity*: ``h_J`` is non-decreasing in ``v_l`` and non-increasing in ``b_0`` (``w_m`` is).
+So if the vehicle ahead keeps to the bound this step (``a_l >= -c_0``: then ``v_l' >= w_1`` and
+its next observed deceleration is ``<= c_0``), ``h_J(x_{k+1}; b_0') >= phi(u)``, ``phi`` built
+with ``(w_1, c_0)``, and the chord argument of section 2 carries over verbatim (the ego's part of
+every term is unchanged, so ``phi`` is concave and non-increasing in ``u``): the row holds at
+``u = a_min`` inside the set (no relaxation) and, with ``0 <= gamma dt <= 1``, ``h_J(x_{k+1})
+>= (1 - gamma dt) h_J(x_k)`` *across steps*, each step's ``h_J`` from that step's observation.
+Unlike section 4, this is forward invariance, under the stated bound on the vehicle ahead.
+*Not guaranteed*: a vehicle ahead whose deceleration grows faster than ``j`` (a step change: the
+head, the scenario's braking HDV 1; and, for ``j`` below 4.5 m/s^3, the paper drivers' own
+response to a head braking at 5 m/s^2); a noisy or delayed ``a_obs``; a CAV ahead (its command is
+decided in parallel, so ``lead_brake`` is assumed for it). Measured behaviour there (no relaxed
+step, no collision in 1000 brake episodes at the default ``j = 2``) is empirical, not a proof.
 
 References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
 Programs for Safety Critical Systems", IEEE TAC 62(8), 2017 (the adaptive-cruise-control barrier

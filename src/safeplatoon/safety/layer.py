@@ -102,7 +102,11 @@ enter the rows as ``gamma_j h_B,j`` only, exactly as for the paper's barrier
 deceleration of the vehicle ahead bounded per QP CAV and step by what the layer knows of it
 (:meth:`CBFLayer._lead_accel`): an HDV ahead in the window brakes no harder than its predicted
 acceleration minus the conformal bound (``a_hat - C``), anything else (the head, a CAV ahead, a
-vehicle out of range) at ``lead_brake``."""
+vehicle out of range) at ``lead_brake``.
+
+``"jerk"``: :class:`~.barriers.JerkBarrier`, the same with the deceleration of an HDV ahead in
+the window growing from its last observed value (``CAVView.a_last``) by at most
+``safety.lead_jerk`` (m/s^3); forward invariant while the vehicle ahead keeps to that bound."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:

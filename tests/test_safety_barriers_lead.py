@@ -1,0 +1,378 @@
+"""Tests of safety/barriers.py sections 4 and 5: the CAV barriers that bound the braking of the
+vehicle ahead by what is known of it (``"informed"``: ``a_hat - C``; ``"jerk"``: its last observed
+acceleration and a bound on how fast its deceleration grows), against the real simulator and
+behind the layer.
+
+* property (hypothesis): a state inside the set, a vehicle ahead that keeps to the barrier's
+  assumption this step, any gain with ``gamma dt <= 1`` and any ``u`` the row admits: the row holds
+  at ``a_min`` (no relaxation), and after the simulator's step ``h(x') >= (1 - gamma dt) h(x) >= 0``
+  -- for the jerk barrier with ``h(x')`` from the *next* observation (invariance across steps),
+  for the informed one with the same bound (its one-step guarantee only);
+* nothing known: the braking barrier (bit for bit for ``informed``); ``h_B <= h_I, h_J <= h``;
+* the room gained: states the braking barrier has to relax where the jerk row is feasible;
+* the layer reads the right vehicle (the HDV ahead in the window; the head or a CAV ahead:
+  ``lead_brake``), both paths agree to the last bit, the config field and its refusals;
+* scenario 1 behind the jerk layer with M5's policy: no relaxation, no collision, where the
+  paper's barrier collides.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from reference_layer import random_inputs
+from safeplatoon.config import ConfigError, PlatoonConfig, build_config
+from safeplatoon.loop.prediction import Prediction
+from safeplatoon.loop.view import make_view
+from safeplatoon.platoon.scenarios import HeadCommand
+from safeplatoon.platoon.simulator import PlatoonSimulator, PlatoonState
+from safeplatoon.safety import CBFLayer, SafetyConfig
+from safeplatoon.safety.barriers import (
+    InformedBarrier,
+    JerkBarrier,
+    braking_cav_row,
+    braking_h,
+    informed_cav_row,
+    informed_h,
+    jerk_cav_row,
+    jerk_h,
+)
+from safety_support import gather_slots
+
+D = torch.float64
+TAU, A_MIN, A_MAX, DT = 0.3, -5.0, 5.0, 0.1
+TOL = 1e-9
+INF = math.inf
+
+
+class _Head:
+    """The head (the vehicle ahead of CAV 1) applies ``a0 (B,)``, clipped by the simulator."""
+
+    def __init__(self, a0: torch.Tensor) -> None:
+        self.a0 = a0
+
+    def head(self, k: int, v0: torch.Tensor) -> HeadCommand:
+        return HeadCommand("accel", self.a0.to(v0.dtype))
+
+    def override(self, k: int, v: torch.Tensor) -> None:
+        return None
+
+
+def sim_step(s, v, v_l, u, a_l, *, dt=DT):
+    """One step of the real simulator for ``B`` platoons of (head, CAV 1, dummy CAV 2)."""
+    cfg = PlatoonConfig(n=2, cavs=[1, 2], dt=dt, a_min=A_MIN, a_max=A_MAX, tau=TAU)
+    B = s.shape[0]
+    sim = PlatoonSimulator(cfg, B)
+    zero = torch.zeros(B, dtype=D)
+    sim.state = PlatoonState(torch.stack([s, torch.full((B,), 100.0, dtype=D)], 1),
+                             torch.stack([v_l, v, v], 1), torch.zeros(B, 3, dtype=D), 0)
+    nxt = sim.step(torch.stack([u, zero], 1), _Head(a_l))
+    return nxt.s[:, 0], nxt.v[:, 1], nxt.v[:, 0]
+
+
+def kw(lead_brake=-A_MIN, dt=DT):
+    return {"tau": TAU, "a_min": A_MIN, "a_max": A_MAX, "lead_brake": lead_brake, "dt": dt}
+
+
+def hkw(lead_brake=-A_MIN, dt=DT):
+    return {"tau": TAU, "a_min": A_MIN, "lead_brake": lead_brake, "dt": dt}
+
+
+def t(x):
+    return torch.as_tensor(x, dtype=D)
+
+
+def u_upper(row, gamma):
+    return (-(row.Lf + gamma * row.h) / row.Lg).clamp(A_MIN, A_MAX)
+
+
+vel = st.one_of(st.just(0.0), st.floats(0.0, 30.0), st.sampled_from([0.25, 0.5, 1.5, 15.0, 30.0]))
+margin = st.one_of(st.just(0.0), st.floats(0.0, 1.0), st.floats(0.0, 20.0))
+accel = st.one_of(st.just(-INF), st.sampled_from([-5.0, -1.0, 0.0, 2.0]), st.floats(-8.0, 5.0))
+jerk = st.one_of(st.sampled_from([0.0, 2.0, 10.0]), st.floats(0.0, 50.0))
+
+
+@st.composite
+def inside(draw, barrier: str):
+    """A state inside the set of ``barrier``, the vehicle ahead keeping to the barrier's assumption
+    this step (``a_l >= -c_0`` with ``c_0`` its assumed deceleration of this step), a gain with
+    ``gamma dt <= 1`` and a fraction picking ``u`` in the row's admissible interval."""
+    lb = draw(st.one_of(st.just(5.0), st.floats(1.0, 10.0)))
+    dt = draw(st.sampled_from([0.1, 0.05, 0.2]))
+    v, v_l, mar, a = draw(vel), draw(vel), draw(margin), draw(accel)
+    j = draw(jerk)
+    b_0 = min(lb, max(0.0, -a))
+    c_0 = min(lb, b_0 + j * dt) if barrier == "jerk" else b_0
+    zero = t([0.0])
+    if barrier == "jerk":
+        S = -float(jerk_h(zero, t([v]), t([v_l]), t([a]), **hkw(lb, dt), lead_jerk=j))
+    else:
+        S = -float(informed_h(zero, t([v]), t([v_l]), t([a]), **hkw(lb, dt)))
+    a_l = draw(st.one_of(st.sampled_from([-c_0, A_MAX, 0.0]), st.floats(-c_0, A_MAX)))
+    gamma = draw(st.one_of(st.sampled_from([0.0, 1.0, 1.0 / dt]), st.floats(0.0, 1.0 / dt)))
+    frac = draw(st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0)))
+    return {"s": S + mar, "v": v, "v_l": v_l, "a": a, "j": j, "lb": lb, "dt": dt, "a_l": a_l,
+            "gamma": gamma, "frac": frac}
+
+
+@settings(max_examples=300, deadline=None)
+@given(inside("jerk"))
+def test_jerk_row_feasible_and_set_invariant_across_steps(c):
+    """(i) no relaxation at a_min inside the set; (ii) the next state, with the next step's
+    observed acceleration of the vehicle ahead, has h_J >= (1 - gamma dt) h_J >= 0; (iii) h >= 0."""
+    s, v, v_l, a = t([c["s"]]), t([c["v"]]), t([c["v_l"]]), t([c["a"]])
+    dt, g = c["dt"], c["gamma"]
+    row = jerk_cav_row(s, v, v_l, a, **kw(c["lb"], dt), lead_jerk=c["j"])
+    assert float(row.h) >= -TOL and float(row.Lg) < 0
+    assert float(row.Lf + row.Lg * A_MIN + g * row.h) >= -TOL
+    u = A_MIN + c["frac"] * (u_upper(row, g) - A_MIN)
+    s1, v1, vl1 = sim_step(s, v, v_l, u, t([c["a_l"]]), dt=dt)
+    a_obs = (vl1 - v_l) / dt  # what the layer sees next step (CAVView.a_last)
+    h1 = float(jerk_h(s1, v1, vl1, a_obs, **hkw(c["lb"], dt), lead_jerk=c["j"]))
+    assert h1 >= (1 - g * dt) * float(row.h) - TOL
+    assert h1 >= -TOL
+    assert float(s1 - TAU * v1) >= -TOL and float(s1) >= -TOL
+
+
+@settings(max_examples=300, deadline=None)
+@given(inside("informed"))
+def test_informed_row_one_step_guarantee(c):
+    """The informed row with the bound ``a_lo`` held: no relaxation inside, and if the vehicle ahead
+    accelerates by at least ``a_lo`` this step, h_I(x'; a_lo) >= (1 - gamma dt) h_I(x; a_lo) >= 0."""
+    s, v, v_l, a = t([c["s"]]), t([c["v"]]), t([c["v_l"]]), t([c["a"]])
+    dt, g = c["dt"], c["gamma"]
+    row = informed_cav_row(s, v, v_l, a, **kw(c["lb"], dt))
+    assert float(row.h) >= -TOL and float(row.Lg) < 0
+    assert float(row.Lf + row.Lg * A_MIN + g * row.h) >= -TOL
+    u = A_MIN + c["frac"] * (u_upper(row, g) - A_MIN)
+    s1, v1, vl1 = sim_step(s, v, v_l, u, t([c["a_l"]]), dt=dt)
+    h1 = float(informed_h(s1, v1, vl1, a, **hkw(c["lb"], dt)))
+    assert h1 >= (1 - g * dt) * float(row.h) - TOL and h1 >= -TOL
+    assert float(s1 - TAU * v1) >= -TOL
+
+
+def test_nothing_known_is_the_braking_barrier_and_the_order_of_the_sets():
+    """``a = -inf``: the informed row is the braking row bit for bit, the jerk row to rounding; any
+    ``a``: ``h_B <= h_I`` and ``h_B <= h_J <= h``, and the jerk barrier with ``lead_jerk = 0`` and
+    the informed one agree (a constant deceleration)."""
+    g = torch.Generator().manual_seed(2)
+    B = 5000
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=g, dtype=D)  # noqa: E731
+    v, v_l, s, a = r(0, 30), r(0, 30), r(0, 60), r(-8, 5)
+    v[:200] = 0.0
+    none = torch.full((B,), -INF, dtype=D)
+    ref = braking_cav_row(s, v, v_l, **kw())
+    for x, y in zip(informed_cav_row(s, v, v_l, none, **kw()), ref, strict=True):
+        assert torch.equal(x, y)
+    for x, y in zip(jerk_cav_row(s, v, v_l, none, **kw(), lead_jerk=3.0), ref, strict=True):
+        assert torch.allclose(x, y, atol=1e-9, rtol=0)
+    hB, h = braking_h(s, v, v_l, **hkw()), s - TAU * v
+    hI = informed_h(s, v, v_l, a, **hkw())
+    hJ = jerk_h(s, v, v_l, a, **hkw(), lead_jerk=2.0)
+    assert (hI >= hB - TOL).all() and (hJ >= hB - TOL).all()
+    assert (hI <= h + TOL).all() and (hJ <= h + TOL).all()
+    assert (hJ <= hI + TOL).all()  # a growing deceleration assumes more than a constant one
+    assert torch.allclose(jerk_h(s, v, v_l, a, **hkw(), lead_jerk=0.0), hI, atol=1e-9, rtol=0)
+    assert float((hJ - hB).max()) > 5.0  # and a cruising vehicle ahead leaves real room
+
+
+def test_room_the_braking_barrier_gives_up():
+    """CAV closing at 3 m/s on a cruising vehicle ahead (observed acceleration 0) with a few metres
+    over ``tau v``: outside the braking set (its row needs relaxation at a_min), inside the jerk
+    set with a feasible row, and the simulated step with the vehicle ahead at its worst admitted
+    deceleration stays inside."""
+    v, v_l = t([18.0]), t([15.0])
+    s = t([TAU * 18.0 + 3.0])
+    a = t([0.0])
+    gam = 1.0
+    b = braking_cav_row(s, v, v_l, **kw())
+    assert float(b.h) < 0 and float(b.Lf + b.Lg * A_MIN + gam * b.h) < 0
+    row = jerk_cav_row(s, v, v_l, a, **kw(), lead_jerk=2.0)
+    assert float(row.h) > 0 and float(row.Lf + row.Lg * A_MIN + gam * row.h) >= 0
+    u = u_upper(row, gam)
+    assert float(u) > A_MIN  # the ego need not brake fully
+    s1, v1, vl1 = sim_step(s, v, v_l, u, t([-2.0 * DT]))
+    h1 = jerk_h(s1, v1, vl1, (vl1 - v_l) / DT, **hkw(), lead_jerk=2.0)
+    assert float(h1) >= (1 - gam * DT) * float(row.h) - TOL
+
+
+def test_bad_input_is_refused_in_one_line():
+    x = t([1.0])
+    for fn, field in (
+        (lambda: jerk_h(x, x, x, x, **hkw(), lead_jerk=-1.0), "lead_jerk"),
+        (lambda: jerk_h(x, x, x, x, **hkw(), lead_jerk=INF), "lead_jerk"),
+        (lambda: jerk_cav_row(x, x, x, t([math.nan]), **kw(), lead_jerk=2.0), "lead_accel"),
+        (lambda: informed_h(x, x, x, t([math.nan]), **hkw()), "lead_accel"),
+        (lambda: informed_h(x, t([-1.0]), x, x, **hkw()), "'v'"),
+        (lambda: JerkBarrier(TAU, A_MIN, A_MAX, 5.0, -2.0, DT), "lead_jerk"),
+    ):
+        with pytest.raises(ValueError) as ei:
+            fn()
+        assert field in str(ei.value) and "\n" not in str(ei.value)
+    empty = torch.zeros(0, dtype=D)
+    assert jerk_cav_row(empty, empty, empty, empty, **kw(), lead_jerk=2.0).h.shape == (0,)
+
+
+# ----------------------------------------------------------------------------- behind the layer
+def _state(pc: PlatoonConfig, B: int, seed: int) -> PlatoonState:
+    gen = torch.Generator().manual_seed(seed)
+    v = 5.0 + 20.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D)
+    s = 5.0 + 30.0 * torch.rand(B, pc.n, generator=gen, dtype=D)
+    a = -4.0 + 8.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D)
+    return PlatoonState(s, v, a, 3)
+
+
+@pytest.mark.parametrize("pckw", [{}, {"n": 6, "cavs": [1, 2, 5], "comm_ahead": 1, "comm_behind": 2}])
+@pytest.mark.parametrize("name", ["jerk", "informed"])
+def test_layer_reads_the_vehicle_ahead_of_each_qp_cav(pckw: dict, name: str) -> None:
+    """Every QP's CAV rows are the barrier's rows with, for the vehicle ahead, ``a_last`` (jerk) or
+    ``a_hat - C`` (informed) where it is an HDV in that QP's window, ``-inf`` (``lead_brake``) where
+    it is the head, a CAV, or out of range."""
+    pc = PlatoonConfig(**pckw)
+    layer = CBFLayer(pc, SafetyConfig(mode="coop-cp", cav_barrier=name))
+    assert isinstance(layer.barrier, JerkBarrier if name == "jerk" else InformedBarrier)
+    B = 30
+    state = _state(pc, B, 1)
+    view = make_view(layer.layout, state, pc.dt)
+    gen = torch.Generator().manual_seed(9)
+    a_full = -4.0 + 8.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D)
+    bound = 0.3 * torch.rand(B, layer.layout.m, generator=gen, dtype=D)
+    pred = Prediction(gather_slots(layer.layout, a_full), bound)
+    with torch.no_grad():
+        T = layer.cbf_terms(torch.zeros(B, layer.layout.m, dtype=D), view, pred)
+    st_ = layer.structure
+    lay = layer.layout
+    for k in range(lay.m):
+        for c in range(st_.NC):
+            if not bool(st_.cav_ok[k, c]):
+                continue
+            sl = int(st_.cav_slot[k, c])
+            veh = int(lay.idx[k, sl])
+            ahead = veh - 1
+            in_window = sl >= 1 and bool(lay.mask[k, sl - 1])
+            known = ahead >= 1 and ahead not in pc.cavs and in_window
+            if not known:
+                lead = torch.full((B,), -INF, dtype=D)
+            elif name == "jerk":
+                lead = state.a[:, ahead]
+            else:
+                lead = a_full[:, ahead] - bound[:, k]
+            sv, vv, vl = state.s[:, veh - 1], state.v[:, veh], state.v[:, ahead]
+            if name == "jerk":
+                want = jerk_h(sv, vv, vl, lead, **hkw(), lead_jerk=2.0)
+            else:
+                want = informed_h(sv, vv, vl, lead, **hkw())
+            assert torch.equal(T.h[:, k, c], want), (k, c)
+    if not pckw:  # CAV 2's own lead is HDV 1 (known); CAV 4's lead HDV 3 (known)
+        assert not torch.equal(T.h[:, 0, 0], braking_h(state.s[:, 1], state.v[:, 2], state.v[:, 1], **hkw()))
+
+
+@pytest.mark.parametrize("name", ["jerk", "informed"])
+@pytest.mark.parametrize("grad", [False, True])
+def test_fused_and_tensor_paths_agree_exactly(name: str, grad: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp", k_rule="scale", cav_barrier=name))
+    u, view, pred = random_inputs(layer, 60, seed=5)
+    assert layer._fusable(u, view, pred, None)
+
+    def run() -> tuple[object, tuple[torch.Tensor, ...]]:
+        x = u.detach().clone().requires_grad_(grad)
+        with contextlib.nullcontext() if grad else torch.no_grad():
+            out = layer(x, view, pred)
+        if not grad:
+            return out, ()
+        w = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=D)
+        return out, torch.autograd.grad((out.u * w).sum(), (x, layer.gamma_cav_raw, layer.gamma_hdv_raw))
+
+    a, ga = run()
+    monkeypatch.setattr(CBFLayer, "_fusable", lambda *args: False)
+    b, gb = run()
+    for f in ("u", "w", "delta", "slack", "qp_status", "relaxed"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.equal(x, y)
+
+
+def test_inside_the_jerk_set_the_layer_never_relaxes() -> None:
+    """Default platoon, states with every CAV inside its jerk set (HDV leads with their observed
+    accelerations), arbitrary nominal actions and predictions: no QP relaxes a CAV row; after the
+    simulator's step (paper drivers, the head within ``[a_min, a_max]``) every CAV whose vehicle
+    ahead kept to the jerk bound is still inside, and every CAV has the paper's h >= 0."""
+    pc = PlatoonConfig()
+    sc = SafetyConfig(mode="coop-cp", cav_barrier="jerk")
+    layer = CBFLayer(pc, sc)
+    B = 400
+    state = _state(pc, B, 4)
+    j = torch.tensor(pc.cavs)
+    gen = torch.Generator().manual_seed(5)
+    lead_a = state.a[:, j - 1]  # HDV 1 and HDV 3: observed accelerations (known)
+    S = -jerk_h(torch.zeros(B, 2, dtype=D), state.v[:, j], state.v[:, j - 1], lead_a, **hkw(),
+                lead_jerk=sc.lead_jerk)
+    s = state.s.clone()
+    pad = 2.0 * torch.rand(B, 2, generator=gen, dtype=D) * (torch.rand(B, 2, generator=gen) < 0.7)
+    s[:, j - 1] = S + pad
+    state = PlatoonState(s, state.v, state.a, 3)
+    view = make_view(layer.layout, state, pc.dt)
+    a_hat = gather_slots(layer.layout, -4.0 + 8.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D))
+    pred = Prediction(a_hat, 0.2 * torch.ones(B, 2, dtype=D))
+    u_nom = -6.0 + 12.0 * torch.rand(B, 2, generator=gen, dtype=D)
+    with torch.no_grad():
+        out = layer(u_nom, view, pred)
+    assert bool((out.qp_status == 0).all()) and not bool(out.relaxed.any())
+    a0 = -5.0 + 10.0 * torch.rand(B, generator=gen, dtype=D)
+    sim = PlatoonSimulator(pc, B)
+    sim.reset(state)
+    new = sim.step(out.u, _Head(a0))
+    c_0 = ((-lead_a).clamp(0.0, 5.0) + sc.lead_jerk * pc.dt).clamp_max(5.0)
+    a_new = (new.v[:, j - 1] - state.v[:, j - 1]) / pc.dt
+    within = a_new >= -c_0 - 1e-12
+    h1 = jerk_h(new.s[:, j - 1], new.v[:, j], new.v[:, j - 1], a_new, **hkw(), lead_jerk=sc.lead_jerk)
+    assert int(within.sum()) > B  # most leads kept to it (the paper drivers' FVD)
+    assert bool((h1[within] >= -TOL).all())
+    assert bool((new.s[:, j - 1] - pc.tau * new.v[:, j] >= -TOL)[within].all())
+
+
+def test_config_field_and_refusals() -> None:
+    cfg = build_config({})
+    assert cfg.safety.cav_barrier == "paper" and cfg.safety.lead_jerk == 2.0
+    got = build_config({"safety": {"mode": "coop", "cav_barrier": "jerk", "lead_jerk": 4}}).safety
+    assert (got.cav_barrier, got.lead_jerk) == ("jerk", 4.0)
+    layer = CBFLayer(PlatoonConfig(), got)
+    assert layer.barrier == JerkBarrier(0.3, -5.0, 5.0, 5.0, 4.0, 0.1)
+    assert layer.barrier.gamma_max == pytest.approx(10.0)
+    for bad, field in (({"lead_jerk": -1}, "safety.lead_jerk"),
+                       ({"lead_jerk": float("nan")}, "safety.lead_jerk"),
+                       ({"cav_barrier": "jerky"}, "safety.cav_barrier")):
+        with pytest.raises(ConfigError, match=rf"^field '{field}'") as e:
+            build_config({"safety": bad})
+        assert "\n" not in str(e.value)
+
+
+def test_scenario1_behind_the_jerk_layer_with_m5s_policy(tmp_path: Path) -> None:
+    """The head brakes at 5 m/s^2 for 4 s (the stress range's hardest): M5's policy behind the
+    paper barrier relaxes and collides; behind the jerk barrier (``--controller m5 --cav-barrier
+    jerk``: m5-jerk) it does neither."""
+    from cli_helpers import safeplatoon_inprocess as cli
+
+    met = {}
+    for ctrl, flag in (("m5", []), ("m5-jerk", ["--cav-barrier", "jerk"])):
+        out = tmp_path / ctrl
+        res = cli("simulate", "--scenario", "brake", "--magnitude", "5", "--duration", "4", "--start", "1",
+                  "--vehicle", "0", "--steps", "150", "--controller", "m5", *flag, "--out", str(out))
+        assert res.returncode == 0, res.stderr
+        met[ctrl] = json.loads((out / "metrics.json").read_text())
+    assert met["m5"]["collision"] and met["m5"]["relaxed_steps"] > 0
+    j = met["m5-jerk"]
+    got = (j["controller"], j["cav_barrier"], j["relaxed_steps"], j["collision"])
+    assert got == ("m5-jerk", "jerk", 0, False)
+    assert j["min_h"] >= -1e-9
+    bad = cli("stress", "--controllers", "m5", "--cav-barrier", "nope", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "'paper', 'braking', 'informed', 'jerk'" in bad.stderr
+    assert bad.stderr.startswith("safeplatoon: error: ") and not (tmp_path / "x").exists()
