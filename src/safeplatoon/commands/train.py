@@ -21,7 +21,7 @@ from ..config import ConfigError, build_config
 from ..evaluation.sweep import run_config
 from ..marl.checkpoint import load_checkpoint
 from ..marl.mappo import TrainingDivergedError, prepare_run_dir, train
-from ..methods import get_method, resolve_method
+from ..methods import BARRIER_VARIANTS, REGISTRY, get_method, resolve_method
 from ..runtime.io import check_unlocked
 from .common import check_barrier_applies, check_train_size
 from .exits import EXIT_DIVERGED, CommandError
@@ -44,6 +44,12 @@ def train_command(
     # m5-braking, methods.resolve_method)
     m = resolve_method(method, cav_barrier)
     check_barrier_applies(cav_barrier, [m])  # m2 has no layer: the flag would do nothing
+    if not m.trainable:  # m5 + informed / jerk: a variant that runs m5's own policy
+        have = sorted({REGISTRY[v].cav_barrier for (b, _), v in BARRIER_VARIANTS.items()
+                       if b == method and REGISTRY[v].trainable})
+        raise ConfigError(
+            f"field 'safety.cav_barrier': {m.id} runs {m.policy}'s policy behind the {m.cav_barrier} "
+            f"barrier; no policy is trained with it; allowed for {method}: {', '.join(have)}")
     if out.strip():  # another process trains into out now (train() itself holds the lock)
         check_unlocked(out)
     plan = prepare_run_dir(out, resume)  # the raw string: "" is refused, not read as "."
