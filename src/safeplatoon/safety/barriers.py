@@ -1,5 +1,6 @@
-r"""CAV barrier functions for the safety layer: the paper's ``h = s - tau v`` and a braking-aware
-barrier that keeps the CAV constraint feasible for the discrete-time dynamics as simulated.
+r"""CAV barrier functions for the safety layer: the paper's ``h = s - tau v``, a braking-aware
+barrier that keeps the CAV constraint feasible for the discrete-time dynamics as simulated, and
+two variants of it that bound the vehicle ahead's braking by what is known of it (sections 4, 5).
 
 Both return one CAV constraint row in the layer's form (paper Eq. cbf_CAV, SPEC.md section 6)
 
@@ -137,6 +138,63 @@ for the CAVs ahead (``h_suf,i >= 0`` and ``h_j >= 0`` give ``h_i >= k sum h_j >=
 ``h_j >= h_B,j >= 0`` now holds at every step without relaxation; (c) at equilibrium with
 ``b_l = b_e`` the two barriers coincide, so nothing changes there. The HDV rows keep their slack;
 only the CAV rows are hard, and the braking row is the one that is never infeasible inside the set.
+
+4. The informed barrier (``"informed"``)
+----------------------------------------
+The braking barrier's continuation with the vehicle ahead braking at a per-element, per-step
+``b_l = clip(-a_lo, 0, lead_brake)`` instead of ``lead_brake``, ``a_lo`` a lower bound on its
+acceleration this step: ``a_hat - C`` (its prediction minus the conformal bound) for an HDV ahead
+in the window, ``-inf`` (``b_l = lead_brake``) for the head, a CAV ahead or a vehicle out of
+range (:meth:`safeplatoon.safety.layer.CBFLayer._lead_accel`)::
+
+    h_I(x; b_l) = min_m (s_m - tau e_m),   w_m = max(0, v_l - m b_l dt)
+
+(:func:`informed_h`, :func:`informed_cav_row`: the chord row of section 2 with this ``b_l``).
+Horizon: once the ego has stopped (``m >= K_e = ceil(v / (b_e dt))``) every term is non-decreasing
+(``s_{m+1} - s_m = dt w_m >= 0``), so ``m = 0..K_e`` suffice whatever ``b_l`` (0 included).
+
+*Guaranteed* (the proofs of section 2 with ``b_l`` fixed): (I1) ``h_B <= h_I <= h`` (``w_m`` is
+non-increasing in ``b_l``; the ``m = 0`` term); (I2) if ``h_I(x_k; b_l) >= 0`` the row holds at
+``u = a_min`` (no relaxation); (I3) if the vehicle ahead accelerates by at least ``-b_l`` this
+step, the row with ``0 <= gamma dt <= 1`` gives ``h_I(x_{k+1}; b_l) >= (1 - gamma dt) h_I(x_k;
+b_l)``; (I4) with ``b_l = lead_brake`` the row is the braking row, bit for bit.
+*Not guaranteed*: invariance across steps. ``b_l`` is re-read every step and ``h_I`` decreases
+when it grows, so ``h_I(x_{k+1}; b_{l,k+1})`` may be negative even where (I3) holds; nor does the
+conformal bound cover emergencies: the shipped predictor's HDV net sees ``(s, v, v_prev)`` only
+and, behind a head braking at 5 m/s^2, predicts about -0.5 m/s^2 for HDV 1 while it brakes at
+-4.9 (``a_hat - C`` about -0.5). Measured (stress brake, 1000 episodes, M5's policy): no safer
+than the paper's barrier (README, "Lead-bounded CAV barriers").
+
+5. The jerk-bounded barrier (``"jerk"``)
+----------------------------------------
+What is known of the vehicle ahead without a model: its last observed acceleration ``a_obs``
+(``CAVView.a_last``, from the shared velocities: the step ``k-1 -> k``), and a bound ``j =
+lead_jerk`` (m/s^3) on how fast its deceleration can grow. The continuation: the vehicle ahead
+decelerates during step ``k + i`` at ``c_i = min(lead_brake, b_0 + j dt (i + 1))``, ``b_0 =
+clip(-a_obs, 0, lead_brake)``, the ego at ``b_e`` as before::
+
+    w_m = max(0, v_l - dt sum_{i<m} c_i),   h_J(x; b_0) = min_m (s_m - tau e_m)
+
+(:func:`jerk_h`, :func:`jerk_cav_row`; ``a_obs = -inf`` for the head, a CAV ahead or a vehicle out
+of range: ``b_0 = lead_brake``, the braking barrier's ``h_B``).
+
+*Guaranteed.* (J1) ``h_B <= h_J <= h``. (J2) *Suffix*: one step on, with the vehicle ahead at
+the continuation's worst case (``v_l' = w_1``, observed deceleration ``b_0' = c_0``), the
+continuation of ``x_1`` is the suffix ``m >= 1`` of ``x``'s (its decelerations
+``min(lead_brake, c_0 + j dt (i + 1)) = c_{i+1}``), so ``h_J(x_1) >= h_J(x)``. (J3)
+*Monotonicity*: ``h_J`` is non-decreasing in ``v_l`` and non-increasing in ``b_0`` (``w_m`` is).
+So if the vehicle ahead keeps to the bound this step (``a_l >= -c_0``: then ``v_l' >= w_1`` and
+its next observed deceleration is ``<= c_0``), ``h_J(x_{k+1}; b_0') >= phi(u)``, ``phi`` built
+with ``(w_1, c_0)``, and the chord argument of section 2 carries over verbatim (the ego's part of
+every term is unchanged, so ``phi`` is concave and non-increasing in ``u``): the row holds at
+``u = a_min`` inside the set (no relaxation) and, with ``0 <= gamma dt <= 1``, ``h_J(x_{k+1})
+>= (1 - gamma dt) h_J(x_k)`` *across steps*, each step's ``h_J`` from that step's observation.
+Unlike section 4, this is forward invariance, under the stated bound on the vehicle ahead.
+*Not guaranteed*: a vehicle ahead whose deceleration grows faster than ``j`` (a step change: the
+head, the scenario's braking HDV 1; and, for ``j`` below 4.5 m/s^3, the paper drivers' own
+response to a head braking at 5 m/s^2); a noisy or delayed ``a_obs``; a CAV ahead (its command is
+decided in parallel, so ``lead_brake`` is assumed for it). Measured behaviour there (no relaxed
+step, no collision in 1000 brake episodes at the default ``j = 2``) is empirical, not a proof.
 
 References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
 Programs for Safety Critical Systems", IEEE TAC 62(8), 2017 (the adaptive-cruise-control barrier
@@ -347,6 +405,232 @@ class BrakingBarrier:
     def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor) -> _CAVRows:
         r = braking_cav_row(s, v, v_prev, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
                             lead_brake=self.lead_brake, dt=self.dt)
+        return _CAVRows(r.h, r.Lf, r.Lg)
+
+
+def _lead_bound(lead_accel_lo: Tensor, lead_brake: float) -> Tensor:
+    """``b_l = clip(-lead_accel_lo, 0, lead_brake)``: the deceleration of the vehicle ahead that
+    the informed barrier's continuation assumes (module docstring, section 4); ``-inf`` (nothing
+    known) gives ``lead_brake``. NaN is refused."""
+    if bool(torch.isnan(lead_accel_lo).any()):
+        raise ValueError("field 'lead_accel_lo': NaN; allowed: a number or -inf (nothing known)")
+    return (-lead_accel_lo).clamp(0.0, lead_brake)
+
+
+def _offsets_b(v: Tensor, v_l: Tensor, b_l: Tensor, *, tau: float, b_e: float, dt: float, M: int) -> Tensor:
+    """:func:`_offsets` with a per-element deceleration ``b_l`` of the vehicle ahead (same shape
+    as ``v``): the same operations, so with ``b_l = lead_brake`` everywhere the same numbers."""
+    m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
+    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
+    w = (v_l[..., None] - m * (b_l[..., None] * dt)).clamp_min(0.0)
+    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
+    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
+    return D - tau * e
+
+
+def _ego_horizon(v_e: Tensor, b_e: float, dt: float) -> int:
+    """``K_e + 1``, ``K_e`` the step by which the ego's continuation has stopped: from there on
+    every term of the minimum is non-decreasing (``s_{m+1} - s_m = dt w_m >= 0``, ``e_m = 0``),
+    whatever the vehicle ahead does, so ``m = 0..K_e`` suffice (section 4)."""
+    if v_e.numel() == 0:
+        return 1
+    hi, lo = torch.stack([v_e.amax(), v_e.amin()]).tolist()
+    if not (math.isfinite(hi) and lo >= 0):
+        raise ValueError("field 'v': velocities must be finite and >= 0 (the simulator's floor)")
+    K = max(math.ceil(hi / (b_e * dt)), 0)
+    if K + 1 > MAX_HORIZON:
+        raise ValueError(f"field 'v': braking horizon {K + 1} steps exceeds {MAX_HORIZON}")
+    return K + 1
+
+
+def informed_h(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel_lo: Tensor, *, tau: float, a_min: float,
+    lead_brake: float, dt: float,
+) -> Tensor:
+    """Informed barrier ``h_I = min_m (s_m - tau e_m)`` (module docstring, section 4): the braking
+    barrier's continuation with the vehicle ahead braking at ``b_l = clip(-lead_accel_lo, 0,
+    lead_brake)`` per element (``lead_accel_lo``: a lower bound on its acceleration this step,
+    ``-inf`` where nothing is known). ``h_B <= h_I <= s - tau v``."""
+    _check(tau, a_min, None, lead_brake, dt)
+    s, v, v_l, lo = torch.broadcast_tensors(s, v, v_l, lead_accel_lo)
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_l = _lead_bound(lo.to(v.dtype), lead_brake)
+    M = _ego_horizon(v, -a_min, dt)
+    return s + _offsets_b(v, v_l, b_l, tau=tau, b_e=-a_min, dt=dt, M=M).amin(-1)
+
+
+def informed_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel_lo: Tensor, *, tau: float, a_min: float,
+    a_max: float, lead_brake: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_I, Lf, Lg)`` of the informed barrier (module docstring, section 4): the chord row
+    of :func:`braking_cav_row` (``gamma=None``) with the vehicle ahead's deceleration ``b_l`` of
+    :func:`informed_h` per element. If the vehicle ahead accelerates by at least ``-b_l`` this
+    step, ``Lf + Lg u + gamma h_I >= 0`` with ``u`` in ``[a_min, a_max]`` and ``0 <= gamma dt <= 1``
+    implies ``h_I(x_{k+1}; b_l) >= (1 - gamma dt) h_I(x_k; b_l)``, and at every state with
+    ``h_I >= 0`` the row holds at ``u = a_min``. Where ``b_l = lead_brake`` it is
+    :func:`braking_cav_row`'s chord row."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    s, v, v_l, lo = torch.broadcast_tensors(s, v, v_l, lead_accel_lo)
+    b_e = -a_min
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_l = _lead_bound(lo.to(v.dtype), lead_brake)
+    v_hi = (v + dt * a_max).clamp_min(0.0)
+    w_1 = (v_l - b_l * dt).clamp_min(0.0)
+    M = _ego_horizon(v_hi, b_e, dt)  # v_hi >= v: covers x_k's continuation too
+    f0 = _offsets_b(v, v_l, b_l, tau=tau, b_e=b_e, dt=dt, M=M)
+    min_all = f0.amin(-1)
+    h = s + min_all
+    u_0 = (-v / dt).clamp_min(a_min)
+    ds = dt * (v_l - v)
+    vu = (v + dt * a_max).clamp_min(0.0)
+    phi_hi = ds + _offsets_b(vu, w_1, b_l, tau=tau, b_e=b_e, dt=dt, M=M).amin(-1)
+    phi_lo = f0[..., 1:].amin(-1)
+    slope = (phi_hi - phi_lo) / (a_max - u_0)
+    Lf = (phi_lo - u_0 * slope - min_all) / dt
+    return CAVRow(h, Lf, slope / dt)
+
+
+@dataclass(frozen=True)
+class InformedBarrier:
+    """The informed barrier as the layer's CAV barrier: ``(s_j, v_j, v_{j-1}, lead_accel_lo) ->
+    CAVRows`` of :func:`informed_cav_row`. ``lead_input = "prediction"``: the layer passes, per QP CAV, a
+    lower bound on the acceleration of the vehicle ahead this step (:meth:`CBFLayer._lead_accel
+    <safeplatoon.safety.layer.CBFLayer._lead_accel>`: ``a_hat - C`` of an HDV ahead in the
+    window, ``-inf`` for the head, a CAV ahead or a vehicle out of range). ``gamma_max = 1 / dt``
+    as for :class:`BrakingBarrier`."""
+
+    tau: float
+    a_min: float
+    a_max: float
+    lead_brake: float
+    dt: float
+    name: str = "informed"
+    lead_input: str = "prediction"
+
+    def __post_init__(self) -> None:
+        _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
+
+    @property
+    def gamma_max(self) -> float:
+        return 1.0 / self.dt
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel_lo: Tensor | None = None) -> _CAVRows:
+        lo = torch.full_like(s, -math.inf) if lead_accel_lo is None else lead_accel_lo
+        r = informed_cav_row(s, v, v_prev, lo, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                             lead_brake=self.lead_brake, dt=self.dt)
+        return _CAVRows(r.h, r.Lf, r.Lg)
+
+
+def _jerk_lead(v_l: Tensor, b_0: Tensor, *, lead_brake: float, lead_jerk: float, dt: float, M: int) -> Tensor:
+    """``w_0..w_{M+1}`` ``(..., M+2)``: the vehicle ahead's velocities along the jerk-bounded
+    continuation (section 5), its deceleration during step ``i`` (from ``k + i`` to ``k + i + 1``)
+    ``c_i = min(lead_brake, b_0 + lead_jerk dt (i + 1))``, ``w_m = max(0, v_l - dt sum_{i<m} c_i)``
+    (the floored recursion in closed form, every decrement being >= 0)."""
+    i = torch.arange(1, M + 2, dtype=v_l.dtype, device=v_l.device)
+    c = (b_0[..., None] + (lead_jerk * dt) * i).clamp_max(lead_brake) * dt
+    drop = torch.cat([torch.zeros_like(c[..., :1]), torch.cumsum(c, dim=-1)], dim=-1)
+    return (v_l[..., None] - drop[..., : M + 2]).clamp_min(0.0)
+
+
+def _offsets_w(v: Tensor, w: Tensor, *, tau: float, b_e: float, dt: float) -> Tensor:
+    """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` with the vehicle ahead's velocities ``w``
+    ``(..., M+1)`` given and the ego braking at ``b_e``."""
+    M = w.shape[-1] - 1
+    m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
+    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
+    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
+    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
+    return D - tau * e
+
+
+def _check_jerk(lead_jerk: float) -> None:
+    if not (math.isfinite(lead_jerk) and lead_jerk >= 0):
+        raise ValueError(f"field 'lead_jerk': got {lead_jerk!r}; allowed: finite >= 0")
+
+
+def jerk_h(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, *, tau: float, a_min: float,
+    lead_brake: float, lead_jerk: float, dt: float,
+) -> Tensor:
+    """Jerk-bounded barrier ``h_J = min_m (s_m - tau e_m)`` (module docstring, section 5): the
+    braking barrier's continuation with the vehicle ahead's deceleration growing from
+    ``b_0 = clip(-lead_accel, 0, lead_brake)`` (``lead_accel``: its last observed acceleration,
+    ``-inf`` where unknown) by at most ``lead_jerk`` (m/s^3) up to ``lead_brake``.
+    ``h_B <= h_J <= s - tau v``."""
+    _check(tau, a_min, None, lead_brake, dt)
+    _check_jerk(lead_jerk)
+    s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    M = _ego_horizon(v, -a_min, dt)
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
+    return s + _offsets_w(v, w[..., : M + 1], tau=tau, b_e=-a_min, dt=dt).amin(-1)
+
+
+def jerk_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, *, tau: float, a_min: float,
+    a_max: float, lead_brake: float, lead_jerk: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_J, Lf, Lg)`` of the jerk-bounded barrier (module docstring, section 5): the chord
+    of ``phi(u) = h_J(x_{k+1})`` through ``u_0 = max(a_min, -v / dt)`` and ``a_max``, the vehicle
+    ahead at its continuation's worst case (``v_l' = w_1``, observed deceleration
+    ``min(lead_brake, b_0 + lead_jerk dt)`` at ``k + 1``). If the vehicle ahead keeps to that
+    bound this step, ``Lf + Lg u + gamma h_J >= 0`` with ``u`` in ``[a_min, a_max]`` and
+    ``0 <= gamma dt <= 1`` implies ``h_J(x_{k+1}) >= (1 - gamma dt) h_J(x_k)`` (the next step's
+    ``h_J`` from the next observation), and at every state with ``h_J >= 0`` the row holds at
+    ``u = a_min``."""
+    _check(tau, a_min, a_max, lead_brake, dt)
+    _check_jerk(lead_jerk)
+    s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
+    b_e = -a_min
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    v_hi = (v + dt * a_max).clamp_min(0.0)
+    M = _ego_horizon(v_hi, b_e, dt)  # v_hi >= v: covers x_k's continuation too
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
+    f0 = _offsets_w(v, w[..., : M + 1], tau=tau, b_e=b_e, dt=dt)
+    min_all = f0.amin(-1)
+    h = s + min_all
+    u_0 = (-v / dt).clamp_min(a_min)
+    ds = dt * (v_l - v)
+    phi_hi = ds + _offsets_w(v_hi, w[..., 1:], tau=tau, b_e=b_e, dt=dt).amin(-1)  # the suffix lead
+    phi_lo = f0[..., 1:].amin(-1)
+    slope = (phi_hi - phi_lo) / (a_max - u_0)
+    Lf = (phi_lo - u_0 * slope - min_all) / dt
+    return CAVRow(h, Lf, slope / dt)
+
+
+@dataclass(frozen=True)
+class JerkBarrier:
+    """The jerk-bounded barrier as the layer's CAV barrier: ``(s_j, v_j, v_{j-1}, lead_accel) ->
+    CAVRows`` of :func:`jerk_cav_row`. ``lead_input = "observed"``: the layer passes, per QP CAV,
+    the last observed acceleration of the vehicle ahead where it is an HDV in the window, ``-inf``
+    (``lead_brake`` from the start) for the head, a CAV ahead or a vehicle out of range
+    (:meth:`CBFLayer._lead_accel <safeplatoon.safety.layer.CBFLayer._lead_accel>`).
+    ``gamma_max = 1 / dt`` as for :class:`BrakingBarrier`."""
+
+    tau: float
+    a_min: float
+    a_max: float
+    lead_brake: float
+    lead_jerk: float
+    dt: float
+    name: str = "jerk"
+    lead_input: str = "observed"
+
+    def __post_init__(self) -> None:
+        _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
+        _check_jerk(self.lead_jerk)
+
+    @property
+    def gamma_max(self) -> float:
+        return 1.0 / self.dt
+
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel: Tensor | None = None) -> _CAVRows:
+        a = torch.full_like(s, -math.inf) if lead_accel is None else lead_accel
+        r = jerk_cav_row(s, v, v_prev, a, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                         lead_brake=self.lead_brake, lead_jerk=self.lead_jerk, dt=self.dt)
         return _CAVRows(r.h, r.Lf, r.Lg)
 
 
