@@ -80,3 +80,24 @@ def test_reproduce_rows_with_the_flag(tmp_path: Path) -> None:
         ids = Plan(False, tmp_path, cav_barrier=flag).row_ids()
         assert ids == {m: m for m in ("m1", "m2", "m3", "m4", "m5")}
     assert BRAKING == ("m4-braking", "m5-braking") and set(BRAKING) <= set(RETRAINED)
+
+
+def test_a_variant_row_runs_the_retrained_policy_it_borrows(tmp_path: Path) -> None:
+    """``reproduce --retrain --cav-barrier jerk``: the M5 row is m5-jerk, which runs m5's policy;
+    with m5 retrained it runs the retrained weights, not the shipped m5.pt."""
+    import torch
+
+    from safeplatoon.config import build_config
+    from safeplatoon.report.plan import Plan
+
+    other = Path(__file__).resolve().parents[1] / "src/safeplatoon/data/policies/seeds/m5/seed1.pt"
+    cfg = build_config({})
+    shipped = Plan(False, tmp_path, cav_barrier="jerk").controller("m5-jerk", cfg)
+    plan = Plan(False, tmp_path, checkpoints={"m5": str(other)}, cav_barrier="jerk")
+    retrained = plan.controller("m5-jerk", cfg)
+    want = torch.load(other, map_location="cpu", weights_only=True)
+    got = dict(retrained.actor.state_dict())  # type: ignore[attr-defined]
+    assert all(torch.equal(got[k], want["actor"][k]) for k in want["actor"])
+    base = shipped.actor.state_dict()  # type: ignore[attr-defined]
+    assert any(not torch.equal(base[k], got[k]) for k in got)
+    assert retrained.method.id == "m5-jerk"  # type: ignore[attr-defined]

@@ -73,8 +73,10 @@ class Plan:
     def controller(self, name: str, cfg: Config) -> Controller:
         """The controller of the registered method ``name`` (the report's names enter here: one
         lookup, then a :class:`~safeplatoon.methods.Method`), its retrained policy if any."""
-        path = self.checkpoints.get(name)
-        return make_controller(get_method(name), cfg, check_checkpoint(path) if path is not None else None)
+        method = get_method(name)
+        # a variant that runs another method's policy (m5-jerk runs m5's) runs its retrained one
+        path = self.checkpoints.get(name, self.checkpoints.get(method.policy or name))
+        return make_controller(method, cfg, check_checkpoint(path) if path is not None else None)
 
     def row_ids(self) -> dict[str, str]:
         """The registry id behind each M1-M5 row: with ``--cav-barrier`` a method's registered
