@@ -367,8 +367,9 @@ def test_layered_controllers_cope_with_every_v2v_setting(v2v: dict[str, float], 
 
 
 def test_cli_stress_braking_barrier_with_velocity_noise_completes(tmp_path: Path) -> None:
-    """``stress --controllers m5-braking`` with ``v2v.noise_std_v: 0.5`` on episodes where the
-    platoon comes to a standstill (so noisy velocity readings go below 0): exit 0, results."""
+    """``stress --controllers m5-braking,m5-jerk,m5-informed`` (the barriers that read the
+    velocities' braking distances) with ``v2v.noise_std_v: 0.5`` on episodes where the platoon
+    comes to a standstill (so noisy velocity readings go below 0): exit 0, results."""
     cfgf = tmp_path / "c.yaml"
     cfgf.write_text(
         "stress:\n  scenario: brake\n  steps: 60\n  bootstrap: 100\n  onset: [1.0, 1.0]\n"
@@ -376,13 +377,13 @@ def test_cli_stress_braking_barrier_with_velocity_noise_completes(tmp_path: Path
         "v2v:\n  noise_std_v: 0.5\n"
     )
     out = tmp_path / "out"
-    res = safeplatoon("stress", "--controllers", "m5-braking", "--episodes", "3", "--config", str(cfgf),
-                      "--out", str(out))
+    res = safeplatoon("stress", "--controllers", "m5-braking,m5-jerk,m5-informed", "--episodes", "3",
+                      "--config", str(cfgf), "--out", str(out))
     assert res.returncode == 0, res.stderr[-2000:]
     assert "Traceback" not in res.stderr
     import json
 
-    got = json.loads((out / "stress.json").read_text())["m5-braking"]
-    assert got["episodes"] == 3
+    for name in ("m5-braking", "m5-jerk", "m5-informed"):
+        assert json.loads((out / "stress.json").read_text())[name]["episodes"] == 3, name
     rows = (out / "stress.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3, rows
+    assert len(rows) == 1 + 3 * 3, rows  # a row per episode and controller
