@@ -31,7 +31,7 @@ The factories (functions that build an :class:`EpisodeSet`): the region grids
 (:func:`~.stress_draws.stress_episodes`), the held-out braking cases and the equilibrium gap
 (:func:`~.braking.held_out_episodes`, :func:`~.braking.gap_episodes`), the randomized SUMO
 evaluation (:func:`~.sumo_drivers.randomized_episodes`), the coverage rollouts
-(:func:`~.uncertainty.coverage_episodes`) and the head-velocity profiles
+(:func:`~.coverage.coverage_episodes`) and the head-velocity profiles
 (:func:`~.cycles.cycle_episodes`).
 """
 

@@ -21,17 +21,14 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import torch
-
 from ..config import Config, StressConfig
 from ..conformal import ConformalPredictor, load_predictor
-from ..conformal.coverage import CoverageProbe, conformal_predictor_of
+from ..conformal.coverage import conformal_predictor_of
 from ..loop.controllers import Controller
-from ..loop.view import Layout
 from ..methods import M5, M5_NO_ECON, REGISTRY
 from ..presets import with_drivers
 from .controllers import make_controller
-from .experiment import EpisodeSet, run_experiment
+from .coverage import own_coverage
 from .statistics import mcnemar_p
 from .stress import stress_test
 from .stress_results import StressRun
@@ -49,6 +46,9 @@ REPRODUCE_EPISODES, QUICK_EPISODES = 1000, 8
 # [ours] coverage rollouts of M5 under the training disturbance (fresh seed, not a calibration one)
 COVERAGE_ENVS, COVERAGE_STEPS, COVERAGE_SEED = 16, 1000, 777
 QUICK_COVERAGE = (2, 100)
+# the keys of own_coverage that deployed_coverage reports (the section's published fields)
+DEPLOYED_KEYS = ("coverage", "n", "rollout_sd", "rollouts", "steps", "seed", "mean_bound",
+                 "threshold_C", "eps", "adaptive", "collided_rollouts")
 
 
 def _separated(a: list[float], b: list[float]) -> int:
@@ -137,12 +137,6 @@ def coverage_tolerance(
     return max(steps, 3 * rollout_sd * math.sqrt(1 / max(rollouts, 1) + 1 / max(cal_rollouts, 1)))
 
 
-def coverage_episodes(cfg: Config, *, envs: int, steps: int, seed: int) -> EpisodeSet:
-    """``envs`` fresh rollouts of ``steps`` steps from seed ``seed`` under ``cfg``'s scenario and
-    drivers (the scenario drawn by the simulator), on the native simulator."""
-    return EpisodeSet(cfg.scenario, envs, from_simulator=True, seed=seed, steps=steps, backend="native")
-
-
 def deployed_coverage(
     cfg: Config,
     controller: Controller,
@@ -157,30 +151,11 @@ def deployed_coverage(
     behind its layer: the behaviour the bound is deployed with), :func:`coverage_episodes`.
     Returns the coverage ``P(R <= C)`` over (step, CAV) pairs
     (:class:`~safeplatoon.conformal.coverage.CoverageProbe`), ``n``, the spread over rollouts,
-    the mean bound and the rollouts that collided."""
+    the mean bound and the rollouts that collided: the keys :data:`DEPLOYED_KEYS` of
+    :func:`~safeplatoon.evaluation.coverage.own_coverage` (which also has the Wilson interval)."""
 
-    def probe_of(ctrl: Controller, layout: Layout) -> CoverageProbe:
-        return CoverageProbe(ctrl, predictor, layout, adaptive=adaptive)
-
-    eps = coverage_episodes(cfg, envs=envs, steps=steps, seed=seed)
-    run = run_experiment(cfg, {"controller": controller}, eps, probe_of)["controller"]
-    probe = run.probe
-    assert isinstance(probe, CoverageProbe)
-    n = int(probe.scored.sum())
-    per = probe.covered.to(torch.float64) / probe.scored.clamp_min(1).to(torch.float64)
-    return {
-        "coverage": int(probe.covered.sum()) / n if n else None,
-        "n": n,
-        "rollout_sd": float(per.std()) if envs > 1 else 0.0,
-        "rollouts": envs,
-        "steps": steps,
-        "seed": seed,
-        "mean_bound": float(probe.bound_sum.sum()) / n if n else None,
-        "threshold_C": float(predictor.threshold),
-        "eps": float(predictor.eps),
-        "adaptive": adaptive,
-        "collided_rollouts": int(run.metrics["collision_any_vehicle"].sum()),
-    }
+    rep = own_coverage(cfg, controller, predictor, envs=envs, steps=steps, seed=seed, adaptive=adaptive)
+    return {k: rep[k] for k in DEPLOYED_KEYS}
 
 
 def under_uncertainty(
