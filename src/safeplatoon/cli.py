@@ -36,13 +36,15 @@ from pydantic import BaseModel
 from .backends import BACKENDS
 from .commands.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, CommandError
 from .config import REGION_SCENARIOS, SAFETY_MODES, SCENARIOS, STRESS_SCENARIOS, Config, ConfigError
+from .config.cocalibration import CocalibrationConfig
 from .config.drivers import POPULATIONS
 from .config.train_mix import TRAIN_MIXES
-from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE
+from .methods import CAV_BARRIER_NAMES, METHOD_IDS, TRAINABLE, UNLAYERED
 from .runtime import threads
 from .runtime.progress import progress_enabled
 
 INTERRUPTED = "safeplatoon: interrupted"
+LAYERED_TRAINABLE = tuple(k for k in TRAINABLE if k not in UNLAYERED)
 
 
 def _cav_barrier_option(f: Any) -> Any:
@@ -110,6 +112,8 @@ class Number(click.ParamType):
 def _field_info(path: str) -> Any:
     model: type[BaseModel] = Config
     *sections, name = path.split(".")
+    if sections[:1] == ["cocalibration"]:  # the settings of cocalibrate, a model of their own
+        model, sections = CocalibrationConfig, sections[1:]
     for sec in sections:
         ann = model.model_fields[sec].annotation
         assert isinstance(ann, type) and issubclass(ann, BaseModel), path
@@ -306,6 +310,44 @@ def calibrate(**kw: Any) -> None:
     from .commands.calibrate import calibrate_command  # deferred (module docstring)
 
     calibrate_command(**kw)
+
+
+@cli.command()
+@click.option("--method", type=click.Choice(LAYERED_TRAINABLE), required=True,
+              help="Layered method whose policy the predictor protects (m3, m4, m5 or a variant).")
+@click.option("--rounds", type=(_t := config_number("cocalibration.rounds", int)), default=None,
+              help=_num("Rounds after round 0, each: calibrate on the last policy, retrain (default 3).", _t))
+@click.option("--rel-tol", "rel_tol", default=None,
+              type=(_t := config_number("cocalibration.rel_tol", float)),
+              help=_num("Stop once C changes by less than this fraction between rounds (default 0.05).", _t))
+@click.option("--refit/--recalibrate-only", "refit", default=None,
+              help="Refit the predictor nets each round (default), or keep them and recalibrate C only.")
+@click.option("--coverage-envs", "coverage_envs", default=None,
+              type=(_t := config_number("cocalibration.coverage_envs", int)),
+              help=_num("Fresh rollouts each round's coverage is measured on (default 40).", _t))
+@click.option("--coverage-steps", "coverage_steps", default=None,
+              type=(_t := config_number("cocalibration.coverage_steps", int)),
+              help=_num("Steps of those rollouts (default platoon.steps).", _t))
+@click.option("--episodes", type=(_t := config_number("mappo.episodes", int)), default=None,
+              help=_num("Training episodes per round (default 450, paper IV-A).", _t))
+@click.option("--envs", type=(_t := config_number("mappo.envs", int)), default=None,
+              help=_num("Parallel training environments.", _t))
+@click.option("--seed", type=(_t := config_number("seed", int)), default=None, help=_num("Seed.", _t))
+@click.option("--checkpoint", type=str, default=None,
+              help="Round 0's policy, trained with the config's predictor (default: train it in round 0).")
+@click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
+@click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
+              help="HDV driver population (default: from --config, else paper).")
+@_cav_barrier_option
+@click.option("--quick", is_flag=True, help="The calibrate command's tiny predictor budget (smoke runs).")
+@click.option("--resume", is_flag=True, help="Continue the interrupted run in --out.")
+@click.option("--out", type=str, required=True, help="Output folder (rounds.json, round-<r>/).")
+def cocalibrate(**kw: Any) -> None:
+    """Closed-loop conformal calibration: calibrate on the deployed policy, retrain, repeat until C
+    settles; writes rounds.json."""
+    from .commands.cocalibrate import cocalibrate_command  # deferred (module docstring)
+
+    cocalibrate_command(**kw)
 
 
 @cli.command()

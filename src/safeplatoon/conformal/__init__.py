@@ -18,6 +18,7 @@ from .calibrate import (
     coverage_report,
     fit_predictor,
     recalibrate_for_controller,
+    recalibrate_threshold,
 )
 from .config import ConformalConfig
 from .data import RolloutData, VehicleSet, collect_rollouts, split_envs
@@ -56,6 +57,7 @@ __all__ = [
     "nonconformity_scores",
     "population_predictor_path",
     "recalibrate_for_controller",
+    "recalibrate_threshold",
     "split_envs",
     "threshold_at_levels",
     "window_gather",

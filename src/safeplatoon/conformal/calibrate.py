@@ -4,6 +4,8 @@
   :class:`~safeplatoon.conformal.predictor.ConformalPredictor` and its held-out coverage report.
 - :func:`recalibrate_for_controller`: the same with fresh data from a *changed* CAV controller
   (e.g. the MAPPO nominal policy after training), warm-starting from the previous predictor.
+- :func:`recalibrate_threshold`: only ``C`` recalibrated on fresh data from a changed controller,
+  the nets kept.
 - :func:`coverage_report`: empirical coverage on held-out rollouts (SPEC 8).
 - :func:`bound_trace`: ``C`` over time in a closed-loop run (static vs adaptive conformal).
 """
@@ -197,6 +199,49 @@ def recalibrate_for_controller(
       not valid for a new behaviour). ``previous`` warm-starts the nets.
     """
     return fit_predictor(cfg, controller, ccfg, init=previous)
+
+
+def recalibrate_threshold(
+    cfg: Config,
+    controller: Controller,
+    previous: ConformalPredictor,
+    ccfg: ConformalConfig | None = None,
+) -> CalibrationResult:
+    """Keep ``previous``'s nets and recalibrate only ``C`` on fresh rollouts of ``controller``
+    (paper Eq. prediction error regions on a new ``D_cal``).
+
+    The nets never saw these rollouts, so every split but the test one is calibration data
+    (``train``, ``val`` and ``cal`` of :func:`~.data.split_envs` pooled); coverage is measured on
+    the test rollouts as in :func:`fit_predictor`. Cheaper than a refit (no training), but the
+    point predictions stay those of the behaviour ``previous`` was fitted on."""
+    ccfg = ccfg or cfg.conformal
+    with limited(ccfg.threads):
+        seed = _seed(cfg, ccfg)
+        gen = torch_generator(seed)
+        t0 = time.perf_counter()
+        data = collect_rollouts(cfg, controller, ccfg, seed=seed)
+        t1 = time.perf_counter()
+        splits = split_envs(data.E, ccfg, gen)
+        cal = torch.cat([splits["train"], splits["val"], splits["cal"]]).sort().values
+        scores = calibration_scores(previous, data, cal)
+        prov = dict(previous.provenance)
+        prov.update({
+            "recalibrated": True,
+            "seed": seed,
+            "controller": data.provenance["controller"],
+            "data": dict(data.provenance),
+            "rollouts": {"cal": int(cal.numel()), "test": int(splits["test"].numel())},
+            "n_cal_scores": int(scores.numel()),
+        })
+        pred = ConformalPredictor(
+            cfg.platoon, previous.hdv_net, previous.cav_net, previous.share, scores, ccfg.eps,
+            adaptive=ccfg.adaptive, aci_gamma=ccfg.aci_gamma, aci_max_bound=ccfg.aci_max_bound,
+            provenance=prov,
+        )
+        t2 = time.perf_counter()
+        cov = coverage_report(pred, data, splits["test"])
+        secs = {"collect": t1 - t0, "train": 0.0, "calibrate": t2 - t1, "test": time.perf_counter() - t2}
+        return CalibrationResult(pred, cov, data, {"cal": cal, "test": splits["test"]}, secs)
 
 
 def coverage_report(pred: ConformalPredictor, data: RolloutData, envs: Tensor) -> dict[str, Any]:
