@@ -56,7 +56,7 @@ OPTIONS = options()
 def test_the_walk_found_every_command_and_the_numeric_flags() -> None:
     names = {(c, o.opts[0]) for c, o in OPTIONS}
     assert {c for c, _ in names} == {"simulate", "regions", "train", "calibrate", "reproduce", "stress",
-                                         "sweep"}
+                                         "sweep", "cocalibrate"}
     numeric = {(c, o.opts[0]) for c, o in OPTIONS if isinstance(o.type, Number)}
     assert {("simulate", "--magnitude"), ("simulate", "--steps"), ("simulate", "--seed"), ("simulate", "--n"),
             ("simulate", "--vehicle"), ("regions", "--grid"), ("regions", "--steps"), ("train", "--episodes"),
@@ -79,6 +79,8 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
         "stress": ["--controllers", "m1", "--episodes", "2", "--config", str(root / "tiny.yaml")],
         "sweep": ["--methods", "m2", "--seeds", "0", "--episodes", "4", "--envs", "2",
                   "--config", str(root / "tiny.yaml")],
+        "cocalibrate": ["--method", "m5", "--rounds", "1", "--episodes", "4", "--envs", "2",
+                        "--coverage-envs", "2", "--config", str(root / "tiny.yaml")],
     }[cmd]
     if cmd == "simulate":
         args += {"--magnitude": ["--scenario", "brake"], "--duration": ["--scenario", "brake"],
@@ -91,7 +93,7 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
         args = ["--scenario", "brake", "--controllers", "m1"]
     if opt == "--cav-barrier":  # the barrier matters only where a controller has a safety layer
         flag = {"simulate": "--controller", "regions": "--controllers", "stress": "--controllers",
-                "train": "--method", "sweep": "--methods"}.get(cmd)
+                "train": "--method", "sweep": "--methods", "cocalibrate": "--method"}.get(cmd)
         if flag in args:
             args[args.index(flag) + 1] = "m4"
         elif flag is not None:
@@ -222,7 +224,8 @@ class ReachedWork(BaseException):  # (not an Exception: nothing in the command m
 
 # where each command's work starts, after every check of its flags and config (commands/<cmd>.py)
 WORK_STARTS = {"simulate": "staged_output", "regions": "staged_output", "calibrate": "staged_output",
-               "stress": "staged_output", "reproduce": "staged_output", "train": "train", "sweep": "sweep"}
+               "stress": "staged_output", "reproduce": "staged_output", "train": "train", "sweep": "sweep",
+               "cocalibrate": "run_cocalibration"}
 
 
 def good_value(cmd: str, opt: click.Option, root: Path) -> str:
@@ -239,6 +242,8 @@ def good_value(cmd: str, opt: click.Option, root: Path) -> str:
             "predictor": str(default_predictor_path()),
             "trace": str(trace), "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2",
             "methods": "m2", "seeds": "0", "address": "127.0.0.1:6379", "n": "7"}
+    if cmd == "cocalibrate" and opt.name == "checkpoint":  # round 0's policy: the base line's m5
+        return str(shipped_policy_path(get_method("m5")))
     t = opt.type
     given = opt.default if isinstance(opt.default, str | int | float) else None  # (click's UNSET: none)
     if opt.name in good:

@@ -35,6 +35,7 @@ class CocalibrationConfig(BaseModel):
     # [ours] fresh rollouts the coverage of each round is measured on: the measurement of
     # data/predictors/README.md ("coverage on M5": 40 x 1000 steps of the training disturbance)
     coverage_envs: int = Field(40, ge=1, le=10_000)
-    coverage_steps: int | None = Field(None, ge=2)  # None = platoon.steps
+    # None = platoon.steps; at most 100 x the paper's 1000 steps [ours, as regions' MAX_REGION_STEPS]
+    coverage_steps: int | None = Field(None, ge=2, le=100_000)
     # [ours] their seed: evaluation.uncertainty.COVERAGE_SEED, never a calibration seed
     coverage_seed: int = Field(777, ge=0, le=2**63 - 1)
