@@ -54,5 +54,6 @@ def cocalibrate_command(
     # ---- everything validated: work starts here
     rec = run_cocalibration(plan, progress=progress)
     fin = rec["final"]
-    print(f"{m.id}: {rec['status']} after round {fin['round']}: C = {fin['C']:.4g}, own coverage "
-          f"{fin['coverage']} -> {plan.out}")
+    cov = "none scored" if fin["coverage"] is None else f"{fin['coverage']:.4f}"
+    print(f"{m.id}: {rec['status']} after round {fin['round']}: C = {fin['C']:.4g}, own coverage {cov} "
+          f"-> {plan.out}")
