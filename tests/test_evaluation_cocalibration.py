@@ -32,6 +32,7 @@ TINY = ("platoon:\n  steps: 8\nmappo:\n  batch_size: 16\n  minibatches: 1\n  epo
         "  tensorboard: false\n")
 M5 = get_method("m5")
 SHIPPED = shipped_policy_path(M5)
+REAL_TRAIN = cc.train
 
 
 def test_the_stopping_rule_is_a_relative_change_below_the_tolerance() -> None:
@@ -72,7 +73,7 @@ class FakeFit:
 class CountTrain:
     def __init__(self) -> None:
         self.dirs: list[str] = []
-        self.real = cc.train
+        self.real = REAL_TRAIN
 
     def __call__(self, cfg: Any, mcfg: Any, method: Any, seed: int, out: Any, **kw: Any) -> Path:
         self.dirs.append(Path(out).parent.name)
@@ -155,3 +156,24 @@ def test_at_most_K_rounds_then_a_killed_run_resumes_from_its_last_finished_round
     # a finished run resumed again does nothing
     again = _run(_plan(tmp_path, out, rounds=3, resume=True), FakeFit([]), train, monkeypatch)
     assert again == rec and len(train.dirs) == 3
+
+
+def test_a_run_killed_in_training_keeps_its_round_calibration(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "run"
+
+    class KillTrain(CountTrain):
+        def __call__(self, cfg: Any, mcfg: Any, method: Any, seed: int, o: Any, **kw: Any) -> Path:
+            self.dirs.append(Path(o).parent.name)
+            raise KeyboardInterrupt
+
+    fit = FakeFit([0.5])
+    with pytest.raises(KeyboardInterrupt):
+        _run(_plan(tmp_path, out, rounds=1), fit, KillTrain(), monkeypatch)
+    saved = cc.sha256_of(out / "round-1" / "predictor.pt")
+    assert fit.calls == 1 and json.loads((out / cc.ROUNDS_FILE).read_text())["rounds"][0]["round"] == 0
+    fit2, train = FakeFit([]), CountTrain()  # no fit left: the round's calibration must be reused
+    rec = _run(_plan(tmp_path, out, rounds=1, resume=True), fit2, train, monkeypatch)
+    assert fit2.calls == 0 and train.dirs == ["round-1"]
+    assert rec["rounds"][1]["predictor"]["sha256"] == saved and rec["rounds"][1]["C"] == pytest.approx(0.5)
