@@ -209,7 +209,7 @@ def test_a_sweep_run_is_configured_as_train_configures_it() -> None:
         cell_config(None, get_method("m2-robust"), 0, train_mix="paper")
 
 
-def test_run_count_limit_and_estimate() -> None:
+def test_run_count_limit_and_estimate(tmp_path: Path) -> None:
     assert MAX_SWEEP_RUNS == 1000
     assert len(parse_seeds(f"0-{MAX_SWEEP_RUNS - 1}")) == MAX_SWEEP_RUNS
     for text in (f"0-{MAX_SWEEP_RUNS}", "5-100000000", ",".join(str(k) for k in range(MAX_SWEEP_RUNS + 1))):
@@ -222,6 +222,13 @@ def test_run_count_limit_and_estimate() -> None:
     assert estimate_seconds(cells[:1]) == pytest.approx(56 + RUN_EVAL_S)
     assert estimate_seconds(cells[1:2]) == pytest.approx(90 + RUN_EVAL_S)
     assert estimate_seconds(cells[2:]) == pytest.approx(RUN_EVAL_S)  # finished: evaluation only
+    # the candidate preset's 320 gradient steps per update (8x the paper's 40): the measured ~3x
+    (tmp_path / "c.yaml").write_text("mappo:\n  preset: candidate\n")
+    cand = [Cell(get_method(m), 0, "unused", "fresh",
+                 cell_config(str(tmp_path / "c.yaml"), get_method(m), 0).model_dump(mode="json"))
+            for m in ("m2", "m5")]
+    assert estimate_seconds(cand[:1]) == pytest.approx(56 * 3 + RUN_EVAL_S)
+    assert estimate_seconds(cand[1:]) == pytest.approx(90 * 3 + RUN_EVAL_S)
 
 
 @pytest.mark.slow

@@ -77,6 +77,12 @@ RUN_STEP_S = {"none": 56 / 450_000, "layer": 90 / 450_000}
 # [measured, same sweep] seconds per run besides training (its evaluation, Ray's start, the task):
 # 942 s of wall on 2 cores (1884 CPU-s) less 1578 s of training, over 20 runs
 RUN_EVAL_S = 15.0
+# [measured, README "the presets' speed": benchmarks/train_speed.py --presets, CPU per update of
+# the candidate preset (32 minibatches x 10 epochs = 320 gradient steps) against the paper's 40:
+# 2.98x for M2, 3.07x for M5] the share of a paper-preset run's time that grows with the gradient
+# steps per update: (3.0 - 1) / (320 / 40 - 1), the rest (rollouts, the per-sample work) fixed
+GRAD_STEP_SHARE = 2.0 / 7.0
+PAPER_GRAD_STEPS = 40  # [SPEC default / ours] 10 epochs x 4 minibatches, the runs RUN_STEP_S timed
 METRICS: tuple[str, ...] = (
     "train_return", "unseen_return", "unseen_time_headway", "unseen_collisions",
     "sine_sin_time_headway", "sine_sin_max_spacing", "sine_sin_collision",
@@ -119,13 +125,15 @@ def check_sweep_size(n_methods: int, n_seeds: int, seeds_text: str | None = None
 def estimate_seconds(cells: Sequence[Cell]) -> float:
     """CPU-seconds the cells should take (:data:`RUN_STEP_S` per environment step of a run still to
     train, resumed ones counted whole, plus :data:`RUN_EVAL_S` each): the estimate ``sweep`` prints
-    before Ray starts."""
+    before Ray starts. More gradient steps per update than the paper preset's scale a run by
+    :data:`GRAD_STEP_SHARE` of it per extra multiple (the candidate preset: 3x)."""
     total = 0.0
     for c in cells:
         cfg = build_config(c.config)
         if c.state != "done":
             cost = RUN_STEP_S["none" if c.method.safety == "none" else "layer"]
-            total += cfg.mappo.episodes * cfg.platoon.steps * cost
+            grad = cfg.mappo.epochs * cfg.mappo.minibatches / PAPER_GRAD_STEPS
+            total += cfg.mappo.episodes * cfg.platoon.steps * cost * (1 + GRAD_STEP_SHARE * (grad - 1))
         total += RUN_EVAL_S
     return total
 
