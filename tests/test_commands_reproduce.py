@@ -150,32 +150,6 @@ def test_reproduce_quick_report_starts_with_a_summary_of_every_claim(quick_resul
             assert float(row.split("|")[7]) > 0, row
 
 
-# Real jobs of the quick plan that touch each kind of state a process could carry from one job to
-# the next: libsumo (a SUMO run), the learned policies with the QP layer and its compiled kernels
-# (the seeds' regions, the clairvoyant reference with the braking barrier), the drive cycles.
-SAME_ON_RAY = ("sumo:sumo-idm", "sumo:native-fvd", "seeds_regions:brake", "reference", "cycles")
-
-
-@pytest.mark.slow
-def test_real_jobs_same_results_in_process_and_on_ray(tmp_path: Path) -> None:
-    """``--workers 1`` runs every job in the command's own process, one after the other; the
-    default runs them as Ray tasks side by side. The typed results (hence every file and report
-    line built from them) of these real jobs are equal either way, for jobs that run after other
-    jobs in the same process as much as for the first."""
-    from safeplatoon.report.plan import Plan
-    from safeplatoon.report.reproduction import jobs
-    from safeplatoon.report.runner import run_jobs
-
-    pick = [j for j in jobs() if j.name in SAME_ON_RAY]
-    assert sorted(j.name for j in pick) == sorted(SAME_ON_RAY)
-    plan = Plan(True, tmp_path)
-    plan.fig_dir.mkdir()
-    one, ray = run_jobs(plan, 1, pick), run_jobs(plan, 2, pick)
-    assert list(one) == list(ray) == [j.name for j in pick]
-    for name in one:
-        assert one[name][0] == ray[name][0], name
-
-
 def test_reproduce_refuses_a_file_as_output(tmp_path: Path) -> None:
     f = tmp_path / "file"
     f.write_text("x")
@@ -188,7 +162,7 @@ def test_reproduce_quick_retrain_uses_its_own_predictor(tmp_path: Path) -> None:
 
     out = tmp_path / "results"
     # --workers 1: the trainings and the jobs in this process (the default's Ray tasks give the
-    # same results: test_real_jobs_same_results_in_process_and_on_ray, test_report_jobs)
+    # same results: test_report_jobs.test_run_jobs_same_results_in_process_and_on_ray)
     res = safeplatoon("reproduce", "--quick", "--retrain", "--workers", "1", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert json.loads((out / "cases.json").read_text())["timings_s"]["workers"] == 1

@@ -50,22 +50,42 @@ def _refuse(plan: Plan) -> None:
     raise ConfigError("field 'demo': refused in a job")
 
 
+# Real jobs of the quick plan that touch each kind of state a process could carry from one job to
+# the next: libsumo (a SUMO run), the learned policies with the QP layer and its compiled kernels
+# (the seeds' regions, the clairvoyant reference with the braking barrier), the drive cycles.
+SAME_ON_RAY = ("sumo:sumo-idm", "sumo:native-fvd", "seeds_regions:brake", "reference", "cycles")
+
+
 @pytest.mark.slow
 def test_run_jobs_same_results_in_process_and_on_ray(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--workers 1`` runs every job in the command's own process, one after the other; the
+    default runs them as Ray tasks side by side. Toy jobs and real jobs of the quick plan give equal
+    typed results (hence every file and report line built from them) either way, for jobs that run
+    after other jobs in the same process as much as for the first; a job's error is itself."""
+    from safeplatoon.runtime.distributed import ray_session
+
     # the Ray workers import this test module to unpickle its functions: put tests/ on their path
     here = str(Path(__file__).resolve().parent)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p))
     plan = Plan(True, tmp_path)
+    plan.fig_dir.mkdir()
     todo = [Job(f"sq{k}", _square, (k,)) for k in range(3)]
-    serial = run_jobs(plan, 1, todo)
-    parallel = run_jobs(plan, 2, todo)
+    pick = [j for j in jobs() if j.name in SAME_ON_RAY]
+    assert sorted(j.name for j in pick) == sorted(SAME_ON_RAY)
+    serial, real_one = run_jobs(plan, 1, todo), run_jobs(plan, 1, pick)
+    with ray_session(num_cpus=2):  # one session (its workers started once) for every call below
+        parallel, real_ray = run_jobs(plan, 2, todo), run_jobs(plan, 2, pick)
+        with pytest.raises(ConfigError, match="field 'demo'"):  # a job's own error, not Ray's wrapper
+            run_jobs(plan, 2, [Job("ok", _square, (1,)), Job("bad", _refuse)])
+    with pytest.raises(ConfigError, match="field 'demo'"):
+        run_jobs(plan, 1, [Job("ok", _square, (1,)), Job("bad", _refuse)])
     assert list(serial) == list(parallel) == ["sq0", "sq1", "sq2"]
     expected = [(0, True), (1, True), (4, True)]
     assert [r for r, _ in serial.values()] == [r for r, _ in parallel.values()] == expected
     assert all(s >= 0 for _, s in parallel.values())
-    for workers in (1, 2):  # a job's own error comes back as itself (one line), not wrapped by Ray
-        with pytest.raises(ConfigError, match="field 'demo'"):
-            run_jobs(plan, workers, [Job("ok", _square, (1,)), Job("bad", _refuse)])
+    assert list(real_one) == list(real_ray) == [j.name for j in pick]
+    for name in real_one:
+        assert real_one[name][0] == real_ray[name][0], name
 
 
 def test_reproduce_rows_with_the_flag(tmp_path: Path) -> None:
