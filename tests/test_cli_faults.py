@@ -132,7 +132,8 @@ def test_reproduce_quick_under_a_fault_keeps_the_earlier_result(tmp_path: Path) 
     (out / "claims.json").write_text("[]\n")
     earlier = _snapshot(out)
     sig = rng.choice([signal.SIGINT, signal.SIGKILL])
-    _fault(["reproduce", "--quick", "--out", str(out)], sig, rng.uniform(0, 20))
+    # a moment within its first 10 s (the run takes 40 s or more: Ray's start, then the jobs)
+    _fault(["reproduce", "--quick", "--out", str(out)], sig, rng.uniform(0, 10))
     _check_staged(out, earlier, REPRO_FILES)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -250,3 +251,30 @@ def test_address_where_nothing_listens_refused_fast(tmp_path: Path) -> None:
     assert_refused(res, "field 'address'", f"no Ray head at 127.0.0.1:{port}", "Connection refused")
     assert not out.exists()
     assert time.monotonic() - t0 < 90
+
+
+def test_a_local_sweep_starts_no_more_cpus_than_runs_to_do(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each CPU of a local Ray starts a worker process: one run to do gets one, whatever
+    ``--num-cpus``; a cluster (``address``) gets none from the sweep (its machines declare theirs)."""
+    import contextlib
+
+    import safeplatoon.evaluation.sweep as sw
+
+    seen: list[tuple[str | None, int | None]] = []
+
+    @contextlib.contextmanager
+    def fake_session(address: str | None = None, num_cpus: int | None = None):  # type: ignore[no-untyped-def]
+        seen.append((address, num_cpus))
+        yield None
+
+    monkeypatch.setattr(sw, "ray_session", fake_session)
+    monkeypatch.setattr(sw, "map_tasks", lambda fn, args, **kw: [RuntimeError("not run")] * len(args))
+    cells = [Cell(get_method("m2"), s, str(tmp_path / f"s{s}"), "fresh",
+                  cell_config(None, get_method("m2"), s).model_dump(mode="json")) for s in (1, 2, 3)]
+    for todo, kw, want in ((cells[:1], {"num_cpus": 2}, (None, 1)), (cells, {"num_cpus": 2}, (None, 2)),
+                           (cells[:2], {}, (None, min(2, os.cpu_count() or 1))),
+                           (cells, {"address": "h:1"}, ("h:1", None))):
+        sw.sweep(todo, tmp_path / "root", {}, progress=False, **kw)
+        assert seen[-1] == want, (len(todo), kw)

@@ -42,6 +42,7 @@ import csv
 import hashlib
 import json
 import math
+import os
 import re
 import time
 from collections.abc import Sequence
@@ -364,7 +365,10 @@ def sweep(
 
     failures: list[str] = []
     if todo:
-        with ray_session(address=address, num_cpus=num_cpus):
+        # a local Ray of no more CPUs than runs to do: each CPU starts a worker process (torch and
+        # the package imported), which a resumed single run would start for nothing
+        cpus = None if address is not None else min(num_cpus or os.cpu_count() or 1, len(todo))
+        with ray_session(address=address, num_cpus=cpus):
             res = map_tasks(run_cell, [(c,) for c in todo], desc=f"sweep ({len(todo)} runs)",
                             on_result=finished, return_exceptions=True, progress=progress)
         failures = [f"{c.method.id}/seed{c.seed}: {type(r).__name__}: {r}".replace("\n", " ")
