@@ -266,11 +266,8 @@ def _horizon(v_e: Tensor, v_l: Tensor, b_e: float, b_l: float, dt: float) -> int
 def _offsets(v: Tensor, v_l: Tensor, *, tau: float, b_e: float, b_l: float, dt: float, M: int) -> Tensor:
     """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` along the worst-case continuation, ``(..., M+1)``."""
     m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
-    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
     w = (v_l[..., None] - m * (b_l * dt)).clamp_min(0.0)
-    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
-    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
-    return D - tau * e
+    return _offsets_w(v, w, tau=tau, b_e=b_e, dt=dt)
 
 
 def braking_spacing(
@@ -421,11 +418,8 @@ def _offsets_b(v: Tensor, v_l: Tensor, b_l: Tensor, *, tau: float, b_e: float, d
     """:func:`_offsets` with a per-element deceleration ``b_l`` of the vehicle ahead (same shape
     as ``v``): the same operations, so with ``b_l = lead_brake`` everywhere the same numbers."""
     m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
-    e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
     w = (v_l[..., None] - m * (b_l[..., None] * dt)).clamp_min(0.0)
-    gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
-    D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
-    return D - tau * e
+    return _offsets_w(v, w, tau=tau, b_e=b_e, dt=dt)
 
 
 def _ego_horizon(v_e: Tensor, b_e: float, dt: float) -> int:
