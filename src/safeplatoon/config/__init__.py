@@ -293,6 +293,18 @@ class SafetyConfig(_Strict):
     # to 0.45 m/s^2 per 0.1 s step (4.5 m/s^3), so there the barrier's invariance proof does not
     # apply (safety/barriers.py, section 5).
     lead_jerk: float = Field(2.0, ge=0)
+    # [ours] "jerk" barrier only (ignored by the others): under V2V imperfections write its CAV row
+    # for the worst current state consistent with the readings (safety/barriers.py, section 6): the
+    # ego's own current spacing and velocity (its own sensors: no V2V delay, never lost), the
+    # vehicle ahead propagated from its stale sample along the jerk-bounded continuation over the
+    # sample's age (delay + steps since its last received packet). Off by default: every result
+    # stays the plain jerk barrier's; with perfect communication both are the same bit for bit.
+    v2v_aware: bool = False
+    # [ours] noise margin of the v2v_aware row in sensor-noise stds (v2v.noise_std_s / _v): s - z
+    # std_s, the ego's v + z std_v, the vehicle ahead's v - z std_v. 3: each reading is below (above)
+    # the truth's side of the margin with probability Phi(3) = 0.99865 (one-sided), i.e. one reading
+    # in about 740 beyond it; 0 disables the margin.
+    v2v_noise_z: float = Field(3.0, ge=0)
 
     @property
     def enabled(self) -> bool:

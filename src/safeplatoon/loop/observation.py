@@ -33,6 +33,14 @@ Model (decisions)
 - Random numbers come from the filter's own generator (seed ``derive_seed(seed, "v2v")``); the
   simulator's generator is never touched, so the truth does not depend on the filter.
 
+What the filter also knows, for a layer that copes with it (:class:`Readings`,
+``safety.v2v_aware``): the *age* of every vehicle's values (steps since the truth they hold:
+``min(k, d)`` for a packet received at episode step ``k``, one more per step while that vehicle's
+packets are lost), and each vehicle's *own* readings of its own spacing and velocity: its own
+sensors, current (no V2V delay, never lost), with the same sensor noise drawn from a generator
+of their own (seed ``derive_seed(seed, "v2v-own")``), so the packets' draws, and with them every
+observed value, are the same whether or not anything reads them.
+
 Counters (per environment, over every observation the filter produced since it was built):
 ``v2v_delayed_steps`` observations delayed (``d > 0``), ``v2v_dropped`` lost packets,
 ``v2v_noisy`` received packets carrying sensor noise, ``v2v_clamped`` received velocity readings
@@ -42,6 +50,7 @@ that the noise took below 0 (read as 0).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -49,6 +58,21 @@ from torch import Tensor
 from ..config.drivers import V2VConfig
 from ..platoon.population import derive_seed
 from ..platoon.simulator import PlatoonState
+
+
+@dataclass(frozen=True)
+class Readings:
+    """What is known of the observed values besides the values (module docstring), full platoon
+    columns: ``age (B, n+1)`` steps since the truth each vehicle's observed values hold,
+    ``own_s (B, n)`` / ``own_v (B, n+1)`` each vehicle's own current sensor readings of its spacing
+    and velocity (noisy with the sensor noise, never delayed or lost; velocities ``>= 0``), and the
+    configured noise stds ``std_s`` (m) and ``std_v`` (m/s) of every reading."""
+
+    age: Tensor
+    own_s: Tensor
+    own_v: Tensor
+    std_s: float
+    std_v: float
 
 
 class ObservationFilter:
@@ -67,12 +91,17 @@ class ObservationFilter:
         self.replicas = replicas
         self.d = int(cfg.delay_steps)
         self.generator = torch.Generator().manual_seed(derive_seed(seed, "v2v"))
+        self.own_generator = torch.Generator().manual_seed(derive_seed(seed, "v2v-own"))
         L = self.d + 1
         self._s = torch.zeros(L, batch, n, dtype=dtype)
         self._v = torch.zeros(L, batch, n + 1, dtype=dtype)
         self._a = torch.zeros(L, batch, n + 1, dtype=dtype)
         self._ptr = 0
         self.observed: PlatoonState | None = None
+        self.t = torch.zeros(batch, dtype=torch.long)  # steps since each environment's reset
+        self.age = torch.zeros(batch, n + 1, dtype=torch.long)
+        self.own_s = torch.zeros(batch, n, dtype=dtype)
+        self.own_v = torch.zeros(batch, n + 1, dtype=dtype)
         self.delayed_steps = torch.zeros(batch, dtype=torch.long)
         self.dropped = torch.zeros(batch, dtype=torch.long)
         self.noisy = torch.zeros(batch, dtype=torch.long)
@@ -86,6 +115,9 @@ class ObservationFilter:
             self._v[:] = state.v
             self._a[:] = state.a
             self.observed = state.clone()
+            self.t = torch.zeros_like(self.t)
+            self.age = torch.zeros_like(self.age)
+            self.own_s, self.own_v = state.s.clone(), state.v.clone()
             return self.observed
         m1 = mask[:, None]
         self._s = torch.where(m1, state.s, self._s)
@@ -98,6 +130,10 @@ class ObservationFilter:
             torch.where(m1, state.a, ob.a),
             state.k,
         )
+        self.t = torch.where(mask, 0, self.t)
+        self.age = torch.where(m1, 0, self.age)
+        self.own_s = torch.where(m1, state.s, self.own_s)
+        self.own_v = torch.where(m1, state.v, self.own_v)
         return self.observed
 
     def observe(self, state: PlatoonState) -> PlatoonState:
@@ -113,6 +149,8 @@ class ObservationFilter:
         s, v, a = self._s[old].clone(), self._v[old].clone(), self._a[old].clone()
         if self.d > 0:
             self.delayed_steps += 1
+        self.t = self.t + 1
+        fresh_age = self.t.clamp_max(self.d)[:, None].expand_as(self.age)  # min(k, d)
         noised = cfg.noise_std_s > 0 or cfg.noise_std_v > 0
         if cfg.noise_std_s > 0:
             s = s + cfg.noise_std_s * self._draw(torch.randn, s.shape[1])
@@ -126,6 +164,7 @@ class ObservationFilter:
             u = self._draw(torch.rand, self.n + 1)
             got = u >= cfg.loss_prob
             self.dropped += (~got).sum(dim=1)
+            self.age = torch.where(got, fresh_age, self.age + 1)
             s = torch.where(got[:, 1:], s, ob.s)
             v = torch.where(got, v, ob.v)
             a = torch.where(got, a, ob.a)
@@ -135,14 +174,36 @@ class ObservationFilter:
                 below = below & got
         elif noised:
             self.noisy += self.n + 1
+        if cfg.loss_prob == 0:
+            self.age = fresh_age.clone()
         if below is not None:
             self.clamped += below.sum(dim=1)
         self.observed = PlatoonState(s, v, a, state.k)
+        self._own(state)
         return self.observed
 
-    def _draw(self, fn: Callable[..., Tensor], cols: int) -> Tensor:
-        """``(B, cols)`` draws of ``fn`` (``torch.randn`` / ``torch.rand``), one copy repeated."""
-        x = fn((self.B // self.replicas, cols), generator=self.generator, dtype=self.dtype)
+    def _own(self, state: PlatoonState) -> None:
+        """Each vehicle's own current readings (module docstring): the truth plus sensor noise
+        from :attr:`own_generator`, a velocity below 0 read as 0 (not counted in ``v2v_clamped``,
+        which counts the packets' readings)."""
+        cfg = self.cfg
+        s, v = state.s.clone(), state.v.clone()
+        if cfg.noise_std_s > 0:
+            s = s + cfg.noise_std_s * self._draw(torch.randn, s.shape[1], self.own_generator)
+        if cfg.noise_std_v > 0:
+            v = (v + cfg.noise_std_v * self._draw(torch.randn, v.shape[1], self.own_generator)).clamp_min(0.0)
+        self.own_s, self.own_v = s, v
+
+    def readings(self) -> Readings:
+        """What is known of the current observed values (:class:`Readings`)."""
+        return Readings(self.age.clone(), self.own_s, self.own_v, float(self.cfg.noise_std_s),
+                        float(self.cfg.noise_std_v))
+
+    def _draw(self, fn: Callable[..., Tensor], cols: int, generator: torch.Generator | None = None) -> Tensor:
+        """``(B, cols)`` draws of ``fn`` (``torch.randn`` / ``torch.rand``) from ``generator`` (the
+        packets' by default), one copy repeated."""
+        gen = self.generator if generator is None else generator
+        x = fn((self.B // self.replicas, cols), generator=gen, dtype=self.dtype)
         return x if self.replicas == 1 else x.repeat(self.replicas, 1)
 
     def counts(self) -> dict[str, Tensor]:
@@ -162,6 +223,8 @@ class ObservationFilter:
             "observed": None if ob is None else (ob.s.clone(), ob.v.clone(), ob.a.clone(), ob.k),
             "generator": self.generator.get_state(),
             "counts": self.counts(),
+            "readings": {"t": self.t.clone(), "age": self.age.clone(), "own_s": self.own_s.clone(),
+                         "own_v": self.own_v.clone(), "generator": self.own_generator.get_state()},
         }
 
     def load_state_dict(self, sd: dict[str, object]) -> None:
@@ -176,6 +239,11 @@ class ObservationFilter:
         self.noisy = c["v2v_noisy"]  # type: ignore[index]
         # (a state saved before the counter existed: none counted yet)
         self.clamped = c.get("v2v_clamped", torch.zeros_like(self.noisy))  # type: ignore[attr-defined]
+        r = sd.get("readings")
+        if r is not None:  # (a state saved before the readings existed: they start afresh)
+            self.t, self.age = r["t"], r["age"]  # type: ignore[index]
+            self.own_s, self.own_v = r["own_s"], r["own_v"]  # type: ignore[index]
+            self.own_generator.set_state(r["generator"])  # type: ignore[index]
 
 
 def make_observation_filter(

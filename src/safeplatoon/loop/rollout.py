@@ -163,7 +163,8 @@ def closed_loop(
             if seen is None:
                 u = controller.act(make_view(layout, st, pc.dt))
             else:
-                u = controller.act(make_view(layout, seen, pc.dt))
+                assert filt is not None
+                u = controller.act(make_view(layout, seen, pc.dt, filt.readings()))
                 if record:
                     rec.observed.append((seen.s, seen.v, seen.a))
             if record:

@@ -4,18 +4,25 @@ Each CAV ``j`` sees a fixed-size window of slots with offsets ``-R_ahead..R_behi
 itself (vehicle ``j + offset``); slots outside ``1..n`` are padded and masked. For every valid
 slot it knows the shared spacing ``s``, velocity ``v``, the velocity of that vehicle's
 predecessor ``v_prev`` and the last observed acceleration ``a_last`` (from the shared
-velocities, ``(v(k) - v(k-1)) / dt``). Never the HDV model or its parameters.
+velocities, ``(v(k) - v(k-1)) / dt``). Never the HDV model or its parameters. Under V2V
+imperfections (:mod:`~safeplatoon.loop.observation`) a view may also carry :class:`SlotReadings`:
+the age of each slot's values and of its predecessor's, and each slot's own current sensor
+readings (what a ``safety.v2v_aware`` layer reads).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from ..config import ConfigError, PlatoonConfig
 from ..platoon.simulator import PlatoonState
+
+if TYPE_CHECKING:
+    from .observation import Readings
 
 KIND_PAD, KIND_CAV, KIND_HDV = -1, 1, 2
 
@@ -60,6 +67,25 @@ class Layout:
         return cls(n, tuple(cfg.cavs), ahead, behind, idx, mask, kind, ahead)
 
 
+@dataclass(frozen=True)
+class SlotReadings:
+    """Per-CAV window readings ``(B, m, W)`` beside a view's values (padded slots 0): ``age`` steps
+    since the truth that slot's ``s``, ``v``, ``a_last`` hold, ``age_prev`` the same for its
+    ``v_prev`` (the predecessor's packet), ``own_s`` / ``own_v`` the slot vehicle's own current
+    readings of its spacing and velocity; ``std_s``, ``std_v`` the sensor noise stds."""
+
+    age: Tensor
+    age_prev: Tensor
+    own_s: Tensor
+    own_v: Tensor
+    std_s: float
+    std_v: float
+
+    def batch_slice(self, lo: int, hi: int) -> SlotReadings:
+        return SlotReadings(self.age[lo:hi], self.age_prev[lo:hi], self.own_s[lo:hi], self.own_v[lo:hi],
+                            self.std_s, self.std_v)
+
+
 @dataclass
 class CAVView:
     """Per-CAV observations, each ``(B, m, W)``; padded slots hold zeros."""
@@ -71,11 +97,14 @@ class CAVView:
     a_last: Tensor
     k: int
     dt: float
+    readings: SlotReadings | None = None  # V2V on: what is known of the values (None: the truth)
 
     def batch_slice(self, lo: int, hi: int) -> CAVView:
         """The views of environments ``lo..hi-1``."""
+        r = None if self.readings is None else self.readings.batch_slice(lo, hi)
         return CAVView(
-            self.layout, self.s[lo:hi], self.v[lo:hi], self.v_prev[lo:hi], self.a_last[lo:hi], self.k, self.dt
+            self.layout, self.s[lo:hi], self.v[lo:hi], self.v_prev[lo:hi], self.a_last[lo:hi], self.k,
+            self.dt, r,
         )
 
     @property
@@ -85,8 +114,10 @@ class CAVView:
         return self.s[..., e], self.v[..., e], self.v_prev[..., e]
 
 
-def make_view(layout: Layout, state: PlatoonState, dt: float) -> CAVView:
-    """Gather the window of every CAV from the full state (one gather, no loops)."""
+def make_view(layout: Layout, state: PlatoonState, dt: float, readings: Readings | None = None) -> CAVView:
+    """Gather the window of every CAV from the full state (one gather, no loops); with the
+    filter's ``readings`` (:meth:`ObservationFilter.readings
+    <safeplatoon.loop.observation.ObservationFilter.readings>`) gathered into the same slots."""
     B = state.s.shape[0]
     zero = torch.zeros(B, 1, dtype=state.s.dtype)
     s_full = torch.cat([zero, state.s], dim=1)  # column i = vehicle i, column 0 unused
@@ -97,4 +128,13 @@ def make_view(layout: Layout, state: PlatoonState, dt: float) -> CAVView:
     def gather(x: Tensor) -> Tensor:
         return x[:, flat].reshape(B, layout.m, layout.W) * mask
 
-    return CAVView(layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt)
+    slots = None
+    if readings is not None:
+        age = readings.age.to(state.s.dtype)
+        slots = SlotReadings(
+            gather(age), gather(torch.cat([zero, age[:, :-1]], dim=1)),
+            gather(torch.cat([zero, readings.own_s.to(state.s.dtype)], dim=1)),
+            gather(readings.own_v.to(state.s.dtype)), readings.std_s, readings.std_v,
+        )
+    return CAVView(layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt,
+                   slots)

@@ -196,6 +196,38 @@ response to a head braking at 5 m/s^2); a noisy or delayed ``a_obs``; a CAV ahea
 decided in parallel, so ``lead_brake`` is assumed for it). Measured behaviour there (no relaxed
 step, no collision in 1000 brake episodes at the default ``j = 2``) is empirical, not a proof.
 
+6. The jerk barrier on stale and noisy readings (``safety.v2v_aware``)
+---------------------------------------------------------------------
+Under V2V imperfections (:mod:`safeplatoon.loop.observation`) the layer's values are not the
+state: the vehicle ahead's ``(v_l, a_obs)`` arrive ``a_l`` steps old (the delay, plus the steps
+since its last received packet), and every reading carries sensor noise. Read as the truth (the
+plain ``"jerk"`` barrier) the row is written for a state ``a_l`` steps in the past, and the ego's
+own stale ``(s, v)`` close a delayed feedback loop. With ``v2v_aware`` (:func:`v2v_aware_inputs`)
+the row is written for the worst current state consistent with what is known:
+
+- the ego's own spacing and velocity from its own sensors, current (``Readings.own_s/own_v``: no
+  V2V delay, never lost), ``s - z std_s`` and ``v + z std_v``;
+- the vehicle ahead propagated from its stale sample with the continuation of section 5 over its
+  age: ``v_l <- w_{a_l}`` (from ``v_l - z std_v``), ``b_0 <- min(lead_brake, b_0 + j dt a_l)``
+  (its deceleration during the step ``k-1 -> k`` along that continuation);
+- the row of another CAV in the QP (its command is its own QP's; nothing of it is known fresher
+  than its packet) on its stale values as in section 5, with the noise margins.
+
+*Guaranteed* (no noise, ``z`` irrelevant; the vehicle ahead keeps to the jerk bound from its
+sample on; the ego row): (V1) the true current state dominates the estimate (``s`` exact,
+``v`` exact, ``v_l >= w_{a_l}``, its true deceleration ``<= c_{a_l - 1}``), so by (J3)
+``h_J(true) >= h_J(estimate)``; (V2) *age zero* is section 5 bit for bit (``w_0 = v_l``,
+``b_0 + 0 = b_0``); (V3) one step on, the same sample one step older gives exactly the
+continuation's suffix (``w_{a+1}``, ``c_a``), and a newer sample of a vehicle that kept to the
+bound gives no less (the continuation is monotone in its start), while the ego's new readings are
+exact; so the chord argument of section 2 holds for the estimates: no relaxation inside the set
+and ``h_J(est_{k+1}) >= (1 - gamma dt) h_J(est_k) >= 0``, hence ``h >= 0`` at the truth, *whatever
+the delay and the losses*. *Not guaranteed*: sensor noise (each step's readings are fresh draws:
+a margin of ``z`` stds keeps the estimate below the truth with probability ``Phi(z)`` per reading,
+but two steps' estimates are not ordered, so near the boundary a noisy estimate can leave the set
+and the row then relaxes); the rows of other CAVs when their packets and their vehicle ahead's
+are of different ages; a vehicle ahead above the jerk bound (as in section 5).
+
 References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
 Programs for Safety Critical Systems", IEEE TAC 62(8), 2017 (the adaptive-cruise-control barrier
 with the braking distance, compatible with the input bound); A. Alan, T. G. Molnar, A. D. Ames,
@@ -612,10 +644,16 @@ class JerkBarrier:
     dt: float
     name: str = "jerk"
     lead_input: str = "observed"
+    # section 6: the layer writes the row for the worst current state given the readings' ages and
+    # noise (safety.v2v_aware) with a noise margin of noise_z stds (safety.v2v_noise_z)
+    v2v_aware: bool = False
+    noise_z: float = 3.0
 
     def __post_init__(self) -> None:
         _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
         _check_jerk(self.lead_jerk)
+        if not (math.isfinite(self.noise_z) and self.noise_z >= 0):
+            raise ValueError(f"field 'safety.v2v_noise_z': got {self.noise_z!r}; allowed: finite >= 0")
 
     @property
     def gamma_max(self) -> float:
@@ -626,6 +664,62 @@ class JerkBarrier:
         r = jerk_cav_row(s, v, v_prev, a, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
                          lead_brake=self.lead_brake, lead_jerk=self.lead_jerk, dt=self.dt)
         return _CAVRows(r.h, r.Lf, r.Lg)
+
+
+def jerk_propagate(v_l: Tensor, b_0: Tensor, age: Tensor, *, lead_brake: float, lead_jerk: float,
+                   dt: float) -> tuple[Tensor, Tensor]:
+    """The vehicle ahead ``age`` steps along the jerk-bounded continuation (section 5) from its
+    sample ``(v_l, b_0)``: ``(w_age, min(lead_brake, b_0 + lead_jerk dt age))``, its lowest
+    velocity now and its highest deceleration during the last step (section 6). ``age`` (integer
+    steps, ``>= 0``, the shape of ``v_l``); at ``age = 0`` ``(v_l, b_0)`` exactly."""
+    _check_jerk(lead_jerk)
+    if age.numel() and int(age.min()) < 0:
+        raise ValueError("field 'age': must be >= 0 steps")
+    A = int(age.max()) if age.numel() else 0
+    i = torch.arange(1, A + 1, dtype=v_l.dtype, device=v_l.device)
+    c = (b_0[..., None] + (lead_jerk * dt) * i).clamp_max(lead_brake) * dt
+    drop = torch.cat([torch.zeros_like(v_l[..., None]), torch.cumsum(c, dim=-1)], dim=-1)
+    w = (v_l - drop.gather(-1, age.long()[..., None]).squeeze(-1)).clamp_min(0.0)
+    b = (b_0 + (lead_jerk * dt) * age.to(v_l.dtype)).clamp_max(lead_brake)
+    return w, b
+
+
+class AwareInputs(NamedTuple):
+    """The jerk row's inputs for the worst current state (section 6)."""
+
+    s: Tensor
+    v: Tensor
+    v_l: Tensor
+    lead_accel: Tensor
+
+
+def v2v_aware_inputs(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, age_l: Tensor, own_s: Tensor, own_v: Tensor,
+    ego: Tensor, *, std_s: float, std_v: float, z: float, lead_brake: float, lead_jerk: float, dt: float,
+) -> AwareInputs:
+    """Section 6: ``(s, v, v_l, lead_accel)`` of :func:`jerk_cav_row` written for the worst current
+    state consistent with the readings. ``s, v, v_l, lead_accel``: the observed values (stale);
+    ``age_l``: the age in steps of the vehicle ahead's ``(v_l, lead_accel)``; ``own_s, own_v``: the
+    CAV's own current readings, used where ``ego`` (bool, broadcastable) is true; ``std_s, std_v``:
+    the sensor noise stds, ``z`` the margin in stds. Where ``ego`` the vehicle ahead is propagated
+    over ``age_l`` (:func:`jerk_propagate`); elsewhere its stale values are kept. With no noise,
+    age 0 and own readings equal to the observed ones, the inputs come back unchanged."""
+    if not (math.isfinite(z) and z >= 0):
+        raise ValueError(f"field 'safety.v2v_noise_z': got {z!r}; allowed: finite >= 0")
+    s, v, v_l, lead_accel, age_l, own_s, own_v, ego = torch.broadcast_tensors(
+        s, v, v_l, lead_accel, age_l, own_s, own_v, ego)
+    b_0 = _lead_bound(lead_accel.to(v.dtype), lead_brake)
+    s_e = torch.where(ego, own_s, s)
+    v_e = torch.where(ego, own_v, v)
+    if std_s > 0:
+        s_e = s_e - z * std_s
+    if std_v > 0:
+        v_e = v_e + z * std_v
+        v_l = (v_l - z * std_v).clamp_min(0.0)
+    age = torch.where(ego, age_l, torch.zeros_like(age_l)).round().long()
+    w, b = jerk_propagate(v_l, b_0, age, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt)
+    # b_0 is in [0, lead_brake]: -b reads back as b through _lead_bound, bit for bit
+    return AwareInputs(s_e, v_e, w, torch.where(ego, -b, lead_accel.to(v.dtype)))
 
 
 CAV_ROWS: dict[str, CAVRowFn] = {"paper": paper_cav_row, "braking": braking_cav_row}

@@ -54,7 +54,7 @@ from ..loop.prediction import Prediction
 from ..loop.view import KIND_HDV, CAVView, Layout
 from ..qp import STATUS_OPTIMAL, solve_qp
 from . import cbf, fused
-from .barriers import BrakingBarrier, InformedBarrier, JerkBarrier
+from .barriers import BrakingBarrier, InformedBarrier, JerkBarrier, v2v_aware_inputs
 from .cbf import CAVBarrier, CAVRows, PaperBarrier, e_con
 from .config import SafetyConfig
 from .structure import QPStructure, build_structure, linear_form
@@ -72,6 +72,8 @@ CAV_BARRIERS: dict[str, BarrierFactory] = {
     "jerk": lambda platoon, safety: JerkBarrier(
         float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
         safety.lead_brake_for(platoon.a_min), float(safety.lead_jerk), float(platoon.dt),
+        v2v_aware=bool(getattr(safety, "v2v_aware", False)),
+        noise_z=float(getattr(safety, "v2v_noise_z", 3.0)),
     ),
     "informed": lambda platoon, safety: InformedBarrier(
         float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
@@ -353,7 +355,10 @@ class CBFLayer(nn.Module):
         s, v, vp = (t.to(dt).gather(2, idx) for t in (view.s, view.v, view.v_prev))
         lead_input = getattr(self.barrier, "lead_input", None)
         if lead_input is not None:
-            r = self.barrier(s, v, vp, self._lead_accel(view, pred, lead_input))  # type: ignore[call-arg]
+            a_l = self._lead_accel(view, pred, lead_input)
+            if getattr(self.barrier, "v2v_aware", False) and view.readings is not None:
+                s, v, vp, a_l = self._aware_inputs(view, idx, s, v, vp, a_l)
+            r = self.barrier(s, v, vp, a_l)  # type: ignore[call-arg]
         else:
             r = self.barrier(s, v, vp)
         ok = self._cav_okf
@@ -368,6 +373,22 @@ class CBFLayer(nn.Module):
         if bool(((lg_t.detach() >= 0) & self._cav_ok).any()):
             raise ValueError(f"CBFLayer: CAV barrier {name!r} gave L_g h_j >= 0; it must be < 0")
         return rows
+
+    def _aware_inputs(self, view: CAVView, idx: Tensor, s: Tensor, v: Tensor, vp: Tensor,
+                      a_l: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The jerk row's inputs for the worst current state (``safety.v2v_aware``;
+        :func:`~.barriers.v2v_aware_inputs`): the QP's own CAV from its own current readings, its
+        vehicle ahead propagated over the age of its sample; other CAVs' rows on their stale values."""
+        r = view.readings
+        assert r is not None
+        dt = self.dtype
+        b = self.barrier
+        age_l, own_s, own_v = (x.to(dt).gather(2, idx) for x in (r.age_prev, r.own_s, r.own_v))
+        ego = self._cav_is_ego.expand_as(s)
+        out = v2v_aware_inputs(s, v, vp, a_l, age_l, own_s, own_v, ego, std_s=r.std_s, std_v=r.std_v,
+                               z=b.noise_z, lead_brake=b.lead_brake,  # type: ignore[attr-defined]
+                               lead_jerk=b.lead_jerk, dt=b.dt)  # type: ignore[attr-defined]
+        return out.s, out.v, out.v_l, out.lead_accel
 
     def _lead_accel(self, view: CAVView, pred: Prediction, lead_input: str) -> Tensor:
         """``(B, m, NC)``: what is known of the acceleration of the vehicle ahead of each QP CAV,
