@@ -342,15 +342,18 @@ class _Recording:
         return self.inner.stats()  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize("barrier", ["paper", "braking"])
+@pytest.mark.parametrize("barrier", ["paper", "braking", "jerk-aware"])
 @pytest.mark.parametrize("v2v", _V2V_SETTINGS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()))
 def test_layered_controllers_cope_with_every_v2v_setting(v2v: dict[str, float], barrier: str) -> None:
-    """M5 behind its layer (``m5-braking`` with the braking barrier) on episodes where the head
-    brakes to a standstill: nothing raises and every action the layer outputs is finite and
-    within the actuator bounds."""
+    """M5 behind its layer (``m5-braking`` with the braking barrier, ``m5-jerk`` with
+    ``safety.v2v_aware``) on episodes where the head brakes to a standstill: nothing raises and
+    every action the layer outputs is finite and within the actuator bounds."""
     from safeplatoon.evaluation.controllers import make_controller
 
-    cfg = build_config({"v2v": v2v, "safety": {"cav_barrier": barrier}, "platoon": {"steps": 60},
+    safety: dict[str, object] = {"cav_barrier": barrier}
+    if barrier == "jerk-aware":
+        barrier, safety = "jerk", {"cav_barrier": "jerk", "v2v_aware": True}
+    cfg = build_config({"v2v": v2v, "safety": safety, "platoon": {"steps": 60},
                         "scenario": {"name": "brake", "magnitude": 5.0, "duration": 6.0, "start": 1.0}})
     ctrl = _Recording(make_controller(resolve_method("m5", barrier), cfg))
     res = run(cfg, ctrl, batch_size=4, steps=60, seed=2, record=True)
@@ -387,3 +390,67 @@ def test_cli_stress_braking_barrier_with_velocity_noise_completes(tmp_path: Path
         assert json.loads((out / "stress.json").read_text())[name]["episodes"] == 3, name
     rows = (out / "stress.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * 3, rows  # a row per episode and controller
+
+
+@settings(max_examples=15, deadline=None)
+@given(d=st.integers(0, 6), p=st.sampled_from([0.0, 0.3, 0.9]))
+def test_readings_age_and_own_values(d: int, p: float) -> None:
+    """The filter's :class:`Readings`: a received value is ``min(k, d)`` steps old, a held one a
+    step older each step; each vehicle's own readings are its current truth (no noise set); at a
+    masked reset both restart for those environments only."""
+    T, B, n = 25, 4, 5
+    states = _random_states(T, B, n, seed=2)
+    f = ObservationFilter(V2VConfig(delay_steps=d, loss_prob=p), B, n, seed=1)
+    f.reset(states[0])
+    r = f.readings()
+    assert torch.equal(r.age, torch.zeros(B, n + 1, dtype=torch.long)) and (r.std_s, r.std_v) == (0.0, 0.0)
+    age = torch.zeros(B, n + 1, dtype=torch.long)
+    for k in range(1, T):
+        ob = f.observe(states[k])
+        got = ob.v == states[max(k - d, 0)].v  # continuous random states: equal only if received
+        if d > 0 and k - d > 0:
+            assert not bool((ob.v == states[k].v).any())  # nothing fresher than d steps arrives
+        age = torch.where(got, min(k, d), age + 1)
+        r = f.readings()
+        assert torch.equal(r.age, age), k
+        assert torch.equal(r.own_s, states[k].s) and torch.equal(r.own_v, states[k].v)
+    mask = torch.tensor([True, False, True, False])
+    f.reset(states[0], mask=mask)
+    r = f.readings()
+    assert torch.equal(r.age[mask], torch.zeros(2, n + 1, dtype=torch.long))
+    assert torch.equal(r.age[~mask], age[~mask]) and torch.equal(r.own_v[mask], states[0].v[mask])
+    f.observe(states[1])
+    assert torch.equal(f.readings().age[mask], torch.full((2, n + 1), min(1, d)).where(
+        f.observed.v[mask] == states[0].v[mask] if d else f.observed.v[mask] == states[1].v[mask],
+        torch.ones(2, n + 1, dtype=torch.long)))
+
+
+def test_own_readings_are_noisy_fresh_and_leave_the_packets_draws_alone() -> None:
+    """Own readings carry the sensor noise (std within chi-square bounds, independent of the
+    packets' noise, velocities >= 0) from their own generator: the packets' observed values are
+    those of a filter whose readings nobody reads."""
+    B, n, T, sv, ss = 300, 6, 20, 0.5, 1.0
+    states = _random_states(T, B, n, seed=5)
+    cfg = V2VConfig(delay_steps=2, loss_prob=0.2, noise_std_s=ss, noise_std_v=sv)
+    f, g = ObservationFilter(cfg, B, n, seed=9), ObservationFilter(cfg, B, n, seed=9)
+    f.reset(states[0]), g.reset(states[0])
+    es, ev, pv = [], [], []
+    for k in range(1, T):
+        ob, og = f.observe(states[k]), g.observe(states[k])
+        r = f.readings()
+        assert torch.equal(ob.s, og.s) and torch.equal(ob.v, og.v) and torch.equal(ob.a, og.a)
+        assert bool((r.own_v >= 0).all()) and (r.std_s, r.std_v) == (ss, sv)
+        es.append(r.own_s - states[k].s)
+        keep = states[k].v > 5 * sv  # away from the floor at 0
+        ev.append((r.own_v - states[k].v)[keep])
+    for e, std in ((torch.cat([x.reshape(-1) for x in es]), ss), (torch.cat(ev), sv)):
+        N = e.numel()
+        lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], N)
+        assert lo <= float((e**2).sum()) / std**2 <= hi
+    h = ObservationFilter(V2VConfig(noise_std_v=sv), B, n, seed=9)  # no delay, no loss
+    h.reset(states[0])
+    for k in range(1, T):
+        keep = states[k].v > 5 * sv
+        pv.append(((h.observe(states[k]).v - states[k].v) * (h.readings().own_v - states[k].v))[keep])
+    prod = torch.cat(pv)
+    assert abs(float(prod.mean())) < 6 * sv * sv / math.sqrt(prod.numel())  # uncorrelated draws

@@ -376,3 +376,119 @@ def test_scenario1_behind_the_jerk_layer_with_m5s_policy(tmp_path: Path) -> None
     bad = cli("stress", "--controllers", "m5", "--cav-barrier", "nope", "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "'paper', 'braking', 'informed', 'jerk'" in bad.stderr
     assert bad.stderr.startswith("safeplatoon: error: ") and not (tmp_path / "x").exists()
+
+
+# --- section 6: the jerk barrier on stale readings (safety.v2v_aware) ---------------------------
+
+
+def _aware_row(s, v, v_l, a_obs, age, *, lb, j, dt, z=0.0, std_v=0.0):
+    """The ego's aware row from its own exact ``(s, v)`` and the vehicle ahead's sample of ``age``."""
+    from safeplatoon.safety.barriers import v2v_aware_inputs
+
+    x = v2v_aware_inputs(s, v, v_l, a_obs, age, s, v, torch.ones_like(s, dtype=torch.bool), std_s=0.0,
+                         std_v=std_v, z=z, lead_brake=lb, lead_jerk=j, dt=dt)
+    return jerk_cav_row(x.s, x.v, x.v_l, x.lead_accel, **kw(lb, dt), lead_jerk=j)
+
+
+def _delayed_episode(c, aware: bool):
+    """Closed loop of the real simulator: the vehicle ahead keeps to the jerk bound (deceleration
+    growing by at most ``j dt`` per step from its previous one), the ego reads its own ``(s, v)``
+    exactly and the vehicle ahead's ``(v_l, a_obs)`` of ``age`` steps ago (delay ``d``, and one step
+    older per lost packet, as the filter does), and applies a ``u`` the row admits. Returns per
+    step: the row's value at ``a_min`` (>= 0: no relaxation), the true ``h = s - tau v`` and the
+    jerk barrier at the true state (true ``a_obs``)."""
+    lb, j, dt, d, g = c["lb"], c["j"], c["dt"], c["d"], c["gamma"]
+    v_l, v, a_prev = t([c["v_l"]]), t([c["v"]]), t([c["a"]])
+    S = -float(jerk_h(t([0.0]), v, v_l, a_prev, **hkw(lb, dt), lead_jerk=j))
+    s = t([S + c["margin"]])
+    hist = [(v_l, a_prev)]  # the vehicle ahead's (v_l, a_obs) per step
+    age, out = 0, []
+    for k, (frac_l, frac_u, lost) in enumerate(c["steps"]):
+        age = age + 1 if (lost and k > 0) else min(k, d)
+        vl_s, a_s = hist[k - age]
+        if aware:
+            row = _aware_row(s, v, vl_s, a_s, t([float(age)]), lb=lb, j=j, dt=dt)
+        else:  # the plain jerk barrier reading the stale sample as the truth
+            row = jerk_cav_row(s, v, vl_s, a_s, **kw(lb, dt), lead_jerk=j)
+        out.append((float(row.Lf + row.Lg * A_MIN + g * row.h), float(s - TAU * v),
+                    float(jerk_h(s, v, v_l, a_prev, **hkw(lb, dt), lead_jerk=j))))
+        u = A_MIN + frac_u * (u_upper(row, g) - A_MIN)
+        c_0 = min(lb, max(0.0, -float(a_prev)) + j * dt)
+        a_l = t([-c_0 + frac_l * (A_MAX + c_0)])
+        s1, v1, vl1 = sim_step(s, v, v_l, u, a_l, dt=dt)
+        a_prev = (vl1 - v_l) / dt
+        s, v, v_l = s1, v1, vl1
+        hist.append((v_l, a_prev))
+    return out
+
+
+step = st.tuples(st.one_of(st.just(0.0), st.floats(0.0, 1.0)), st.one_of(st.just(1.0), st.floats(0.0, 1.0)),
+                 st.booleans())
+
+
+@st.composite
+def delayed(draw):
+    return {"lb": draw(st.one_of(st.just(5.0), st.floats(1.0, 5.0))),
+            "dt": draw(st.sampled_from([0.1, 0.05])),
+            "j": draw(st.one_of(st.just(2.0), st.floats(0.0, 10.0))), "d": draw(st.integers(0, 8)),
+            "v": draw(st.floats(0.0, 30.0)), "v_l": draw(st.floats(0.0, 30.0)),
+            "a": draw(st.one_of(st.just(0.0), st.floats(-5.0, 5.0))),
+            "margin": draw(st.one_of(st.just(0.0), st.floats(0.0, 5.0))),
+            "gamma": draw(st.one_of(st.sampled_from([1.0, 10.0]), st.floats(0.0, 10.0))),
+            "steps": draw(st.lists(step, min_size=5, max_size=40))}
+
+
+@settings(max_examples=150, deadline=None)
+@given(delayed())
+def test_aware_jerk_row_keeps_h_nonnegative_under_delay_and_loss(c):
+    """Section 6 (V1, V3): whatever the delay and the losses, with the vehicle ahead keeping to the
+    jerk bound and the ego reading itself exactly, the aware row never needs the relaxation and
+    the true state stays in the jerk set, hence ``h = s - tau v >= 0``, at every step."""
+    for ok, h, hJ in _delayed_episode(c, aware=True):
+        assert ok >= -1e-7 and h >= -1e-7 and hJ >= -1e-7
+
+
+def test_stale_values_read_as_the_truth_leave_the_set():
+    """The same loop with the plain jerk row on the 0.5 s old sample: the vehicle ahead brakes as
+    hard as the bound allows from a cruise, the ego takes the largest admitted ``u``: the row needs
+    the relaxation and the true ``h`` goes negative; the aware row does neither."""
+    c = {"lb": 5.0, "dt": 0.1, "j": 2.0, "d": 5, "v": 15.0, "v_l": 15.0, "a": 0.0, "margin": 0.0,
+         "gamma": 1.0, "steps": [(0.0, 1.0, False)] * 40}
+    plain = _delayed_episode(c, aware=False)
+    assert min(ok for ok, _, _ in plain) < -1e-3 and min(hJ for _, _, hJ in plain) < -1e-3
+    aware = _delayed_episode(c, aware=True)
+    assert min(ok for ok, _, _ in aware) >= -1e-9 and min(h for _, h, _ in aware) >= -1e-9
+
+
+def test_aware_inputs_at_age_zero_are_the_jerk_row_bit_for_bit():
+    """(V2): age 0, no noise, own readings equal to the observed ones: the inputs come back as they
+    went in (the lead's acceleration as the bound the row reads) and the row is
+    :func:`jerk_cav_row`'s exactly; a positive age only lowers ``h``
+    (V1's estimate is a worst case) and another CAV's row (``ego`` false) ignores the age."""
+    from safeplatoon.safety.barriers import jerk_propagate, v2v_aware_inputs
+
+    g = torch.Generator().manual_seed(4)
+    B = 3000
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=g, dtype=D)  # noqa: E731
+    s, v, v_l, a = r(0, 60), r(0, 30), r(0, 30), r(-8, 5)
+    a[:300] = -INF
+    ego = torch.rand(B, generator=g) < 0.5
+    zero = torch.zeros(B, dtype=D)
+    common = {"std_s": 0.0, "std_v": 0.0, "z": 3.0, "lead_brake": 5.0, "lead_jerk": 2.0, "dt": DT}
+    x = v2v_aware_inputs(s, v, v_l, a, zero, s, v, ego, **common)
+    for got, ref in zip(x[:3], (s, v, v_l), strict=True):
+        assert torch.equal(got, ref)
+    # the ego's lead_accel comes back as -clip(-a, 0, lead_brake), which the row reads the same
+    assert torch.equal(x.lead_accel, torch.where(ego, -(-a).clamp(0.0, 5.0), a))
+    ref = jerk_cav_row(s, v, v_l, a, **kw(), lead_jerk=2.0)
+    for p, q in zip(jerk_cav_row(*x, **kw(), lead_jerk=2.0), ref, strict=True):
+        assert torch.equal(p, q)
+    age = torch.randint(0, 12, (B,), generator=g).to(D)
+    y = v2v_aware_inputs(s, v, v_l, a, age, s, v, ego, **common)
+    h0, h1 = jerk_h(s, v, v_l, a, **hkw(), lead_jerk=2.0), jerk_h(*y, **hkw(), lead_jerk=2.0)
+    assert bool((h1 <= h0 + TOL).all()) and bool((h1[~ego] == h0[~ego]).all())
+    assert float((h0 - h1)[ego & (age > 3) & (v_l > 10)].max()) > 1.0  # a real worst case
+    w, b = jerk_propagate(t([15.0]), t([0.0]), torch.tensor([5]), lead_brake=5.0, lead_jerk=2.0, dt=0.1)
+    # decelerations 0.2, 0.4, ..., 1.0 m/s^2 over five 0.1 s steps: 0.3 m/s lost, 1.0 m/s^2 reached
+    assert float(w) == pytest.approx(15.0 - 0.1 * (0.2 + 0.4 + 0.6 + 0.8 + 1.0))
+    assert float(b) == pytest.approx(1.0)

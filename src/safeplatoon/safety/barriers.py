@@ -702,8 +702,9 @@ def v2v_aware_inputs(
     ``age_l``: the age in steps of the vehicle ahead's ``(v_l, lead_accel)``; ``own_s, own_v``: the
     CAV's own current readings, used where ``ego`` (bool, broadcastable) is true; ``std_s, std_v``:
     the sensor noise stds, ``z`` the margin in stds. Where ``ego`` the vehicle ahead is propagated
-    over ``age_l`` (:func:`jerk_propagate`); elsewhere its stale values are kept. With no noise,
-    age 0 and own readings equal to the observed ones, the inputs come back unchanged."""
+    over ``age_l`` (:func:`jerk_propagate`) and its acceleration comes back as ``-b`` (the bound
+    the row reads); elsewhere its stale values are kept. With no noise, age 0 and own readings
+    equal to the observed ones, the row is :func:`jerk_cav_row`'s bit for bit."""
     if not (math.isfinite(z) and z >= 0):
         raise ValueError(f"field 'safety.v2v_noise_z': got {z!r}; allowed: finite >= 0")
     s, v, v_l, lead_accel, age_l, own_s, own_v, ego = torch.broadcast_tensors(
