@@ -425,32 +425,77 @@ def test_readings_age_and_own_values(d: int, p: float) -> None:
         torch.ones(2, n + 1, dtype=torch.long)))
 
 
-def test_own_readings_are_noisy_fresh_and_leave_the_packets_draws_alone() -> None:
-    """Own readings carry the sensor noise (std within chi-square bounds, independent of the
-    packets' noise, velocities >= 0) from their own generator: the packets' observed values are
-    those of a filter whose readings nobody reads."""
+def test_own_readings_spacing_noisy_speed_exact_packets_draws_unchanged() -> None:
+    """Own spacing readings carry the sensor noise (std within chi-square bounds, independent of
+    the packets' noise) from their own generator, own speeds are exact: the packets' observed
+    values are those of a filter whose readings nobody reads."""
     B, n, T, sv, ss = 300, 6, 20, 0.5, 1.0
     states = _random_states(T, B, n, seed=5)
     cfg = V2VConfig(delay_steps=2, loss_prob=0.2, noise_std_s=ss, noise_std_v=sv)
     f, g = ObservationFilter(cfg, B, n, seed=9), ObservationFilter(cfg, B, n, seed=9)
     f.reset(states[0]), g.reset(states[0])
-    es, ev, pv = [], [], []
+    es = []
     for k in range(1, T):
         ob, og = f.observe(states[k]), g.observe(states[k])
         r = f.readings()
         assert torch.equal(ob.s, og.s) and torch.equal(ob.v, og.v) and torch.equal(ob.a, og.a)
-        assert bool((r.own_v >= 0).all()) and (r.std_s, r.std_v) == (ss, sv)
-        es.append(r.own_s - states[k].s)
-        keep = states[k].v > 5 * sv  # away from the floor at 0
-        ev.append((r.own_v - states[k].v)[keep])
-    for e, std in ((torch.cat([x.reshape(-1) for x in es]), ss), (torch.cat(ev), sv)):
-        N = e.numel()
-        lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], N)
-        assert lo <= float((e**2).sum()) / std**2 <= hi
-    h = ObservationFilter(V2VConfig(noise_std_v=sv), B, n, seed=9)  # no delay, no loss
+        assert torch.equal(r.own_v, states[k].v) and (r.std_s, r.std_v) == (ss, sv)
+        es.append((r.own_s - states[k].s).reshape(-1))
+    e = torch.cat(es)
+    lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], e.numel())
+    assert lo <= float((e**2).sum()) / ss**2 <= hi
+    h = ObservationFilter(V2VConfig(noise_std_s=ss), B, n, seed=9)  # no delay, no loss
     h.reset(states[0])
+    prod = torch.cat([((h.observe(st_).s - st_.s) * (h.readings().own_s - st_.s)).reshape(-1)
+                      for st_ in states[1:]])
+    assert abs(float(prod.mean())) < 6 * ss * ss / math.sqrt(prod.numel())  # uncorrelated draws
+
+
+def _consistent_states(T: int, B: int, n: int, dt: float, seed: int = 0) -> list[PlatoonState]:
+    """States whose ``a`` is the velocity increment over ``dt`` (as the simulator's), v >= 10."""
+    g = torch.Generator().manual_seed(seed)
+    v = 15.0 + torch.rand((B, n + 1), generator=g, dtype=D) * 5
+    out = [PlatoonState(torch.rand((B, n), generator=g, dtype=D) * 30, v, torch.zeros(B, n + 1, dtype=D), 0)]
     for k in range(1, T):
-        keep = states[k].v > 5 * sv
-        pv.append(((h.observe(states[k]).v - states[k].v) * (h.readings().own_v - states[k].v))[keep])
-    prod = torch.cat(pv)
-    assert abs(float(prod.mean())) < 6 * sv * sv / math.sqrt(prod.numel())  # uncorrelated draws
+        a = torch.randn((B, n + 1), generator=g, dtype=D)
+        v = v + dt * a
+        out.append(PlatoonState(torch.rand((B, n), generator=g, dtype=D) * 30, v, a, k))
+    return out
+
+
+@pytest.mark.parametrize("d", [0, 3])
+def test_velocity_estimate_fuses_consecutive_samples_and_restarts_after_a_loss(d: int) -> None:
+    """``v_hat``: exact (std 0) from the noise-free reset while no packet is lost; after a loss it
+    restarts at the reading (std ``std_v``) and its std shrinks as ``std_v / sqrt(N)`` over ``N``
+    consecutive samples; its normalised errors are standard normal (chi-square bounds)."""
+    dt, sv, T, B, n = 0.1, 0.5, 40, 200, 4
+    states = _consistent_states(T, B, n, dt, seed=3)
+    f = ObservationFilter(V2VConfig(delay_steps=d, noise_std_v=sv), B, n, seed=2, dt=dt)
+    f.reset(states[0])
+    for k in range(1, T):
+        f.observe(states[k])
+        r = f.readings()
+        truth = states[max(k - d, 0)].v
+        assert float((r.v_hat - truth).abs().max()) < 1e-9 and float(r.v_sd.max()) == 0.0
+    f = ObservationFilter(V2VConfig(delay_steps=d, noise_std_v=sv, loss_prob=0.3), B, n, seed=2, dt=dt)
+    f.reset(states[0])
+    ts = torch.zeros(B, n + 1, dtype=torch.long)
+    run = torch.full((B, n + 1), -1, dtype=torch.long)  # -1: exact since the reset
+    z2, cnt = 0.0, 0
+    for k in range(1, T):
+        f.observe(states[k])
+        r = f.readings()
+        new_ts = k - r.age
+        got = new_ts != ts
+        follows = new_ts == ts + 1
+        run = torch.where(got & follows & (run >= 0), run + 1, run)
+        run = torch.where(got & ~follows, 1, run)
+        ts = new_ts
+        exp_sd = torch.where(run < 0, 0.0, sv / run.clamp_min(1).to(D).sqrt())
+        assert torch.allclose(r.v_sd, exp_sd, rtol=1e-9, atol=1e-12), k
+        truth = torch.stack([states[int(t_)].v[b] for b, t_ in enumerate(ts[:, 0])])[:, 0]
+        sel = run[:, 0] > 0
+        z2 += float((((r.v_hat[:, 0] - truth) / r.v_sd[:, 0])[sel] ** 2).sum())
+        cnt += int(sel.sum())
+    lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], cnt)
+    assert cnt > 1000 and lo <= z2 <= hi

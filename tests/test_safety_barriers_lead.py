@@ -385,8 +385,8 @@ def _aware_row(s, v, v_l, a_obs, age, *, lb, j, dt, z=0.0, std_v=0.0):
     """The ego's aware row from its own exact ``(s, v)`` and the vehicle ahead's sample of ``age``."""
     from safeplatoon.safety.barriers import v2v_aware_inputs
 
-    x = v2v_aware_inputs(s, v, v_l, a_obs, age, s, v, torch.ones_like(s, dtype=torch.bool), std_s=0.0,
-                         std_v=std_v, z=z, lead_brake=lb, lead_jerk=j, dt=dt)
+    x = v2v_aware_inputs(s, v, v_l, a_obs, age, s, v, torch.ones_like(s, dtype=torch.bool), sd_v=0.0,
+                         sd_l=std_v, std_s=0.0, z=z, lead_brake=lb, lead_jerk=j, dt=dt)
     return jerk_cav_row(x.s, x.v, x.v_l, x.lead_accel, **kw(lb, dt), lead_jerk=j)
 
 
@@ -474,7 +474,7 @@ def test_aware_inputs_at_age_zero_are_the_jerk_row_bit_for_bit():
     a[:300] = -INF
     ego = torch.rand(B, generator=g) < 0.5
     zero = torch.zeros(B, dtype=D)
-    common = {"std_s": 0.0, "std_v": 0.0, "z": 3.0, "lead_brake": 5.0, "lead_jerk": 2.0, "dt": DT}
+    common = {"sd_v": 0.0, "sd_l": 0.0, "std_s": 0.0, "z": 3.0, "lead_brake": 5.0, "lead_jerk": 2.0, "dt": DT}
     x = v2v_aware_inputs(s, v, v_l, a, zero, s, v, ego, **common)
     for got, ref in zip(x[:3], (s, v, v_l), strict=True):
         assert torch.equal(got, ref)
@@ -492,3 +492,9 @@ def test_aware_inputs_at_age_zero_are_the_jerk_row_bit_for_bit():
     # decelerations 0.2, 0.4, ..., 1.0 m/s^2 over five 0.1 s steps: 0.3 m/s lost, 1.0 m/s^2 reached
     assert float(w) == pytest.approx(15.0 - 0.1 * (0.2 + 0.4 + 0.6 + 0.8 + 1.0))
     assert float(b) == pytest.approx(1.0)
+    # margins: the ego's own speed is exact (none), another CAV's v + z sd, the lead's v - z sd
+    m = v2v_aware_inputs(t([30.0, 30.0]), t([15.0, 15.0]), t([14.0, 14.0]), t([0.0, 0.0]), t([0.0, 0.0]),
+                         t([29.0, 29.0]), t([15.5, 15.5]), torch.tensor([True, False]), sd_v=t([0.2, 0.2]),
+                         sd_l=t([0.1, 0.1]), std_s=0.5, z=3.0, lead_brake=5.0, lead_jerk=2.0, dt=DT)
+    assert m.s.tolist() == pytest.approx([27.5, 28.5]) and m.v.tolist() == pytest.approx([15.5, 15.6])
+    assert m.v_l.tolist() == pytest.approx([13.7, 13.7])

@@ -36,10 +36,25 @@ Model (decisions)
 What the filter also knows, for a layer that copes with it (:class:`Readings`,
 ``safety.v2v_aware``): the *age* of every vehicle's values (steps since the truth they hold:
 ``min(k, d)`` for a packet received at episode step ``k``, one more per step while that vehicle's
-packets are lost), and each vehicle's *own* readings of its own spacing and velocity: its own
-sensors, current (no V2V delay, never lost), with the same sensor noise drawn from a generator
-of their own (seed ``derive_seed(seed, "v2v-own")``), so the packets' draws, and with them every
-observed value, are the same whether or not anything reads them.
+packets are lost), each vehicle's *own* readings of its own spacing and velocity (its own
+sensors, current: no V2V delay, never lost), and the receiver's estimate of every vehicle's
+velocity at its sample time with that estimate's std:
+
+- own spacing: the truth plus the sensor noise ``noise_std_s``, drawn from a generator of its own
+  (seed ``derive_seed(seed, "v2v-own")``), so the packets' draws, and with them every observed
+  value, are the same whether or not anything reads them;
+- own velocity: exact. A vehicle's speed is its own odometry, not a V2V reading; in this model a
+  CAV knows its initial speed (the reset is noise-free) and every acceleration it applied, so it
+  knows its speed exactly;
+- the velocity estimate ``v_hat`` (std ``v_sd``), needs ``dt``: a packet also carries the
+  vehicle's applied acceleration ``a`` without noise, and ``v(t) = v(t-1) + dt a(t)`` exactly (the
+  simulator's ``a`` is ``(v(t) - v(t-1)) / dt``), so consecutive samples of a vehicle are fused by
+  the Kalman update of a known-increment state (no process noise): prior ``v_hat + dt a`` with
+  the same variance, posterior variance ``var std_v^2 / (var + std_v^2)`` (a repeated sample:
+  no increment). A sample that does not follow the last one (a lost packet in between: its
+  increment is unknown) restarts the estimate at the reading, std ``std_v``; the noise-free reset
+  starts it exact (std 0). Without velocity noise, or without ``dt``, ``v_hat`` is the reading
+  (std ``std_v``, 0 without noise). A reading clamped at 0 is fused as it is.
 
 Counters (per environment, over every observation the filter produced since it was built):
 ``v2v_delayed_steps`` observations delayed (``d > 0``), ``v2v_dropped`` lost packets,
@@ -64,13 +79,16 @@ from ..platoon.simulator import PlatoonState
 class Readings:
     """What is known of the observed values besides the values (module docstring), full platoon
     columns: ``age (B, n+1)`` steps since the truth each vehicle's observed values hold,
-    ``own_s (B, n)`` / ``own_v (B, n+1)`` each vehicle's own current sensor readings of its spacing
-    and velocity (noisy with the sensor noise, never delayed or lost; velocities ``>= 0``), and the
-    configured noise stds ``std_s`` (m) and ``std_v`` (m/s) of every reading."""
+    ``own_s (B, n)`` / ``own_v (B, n+1)`` each vehicle's own current readings of its spacing (with
+    the sensor noise) and velocity (exact), ``v_hat`` / ``v_sd (B, n+1)`` the estimate of each
+    vehicle's velocity at its sample time and its std, and the configured noise stds ``std_s``
+    (m) and ``std_v`` (m/s) of every reading."""
 
     age: Tensor
     own_s: Tensor
     own_v: Tensor
+    v_hat: Tensor
+    v_sd: Tensor
     std_s: float
     std_v: float
 
@@ -80,7 +98,7 @@ class ObservationFilter:
 
     def __init__(
         self, cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64,
-        replicas: int = 1,
+        replicas: int = 1, dt: float | None = None,
     ) -> None:
         if replicas < 1 or batch % replicas:
             raise ValueError(f"replicas {replicas} must be >= 1 and divide the batch {batch}")
@@ -102,6 +120,10 @@ class ObservationFilter:
         self.age = torch.zeros(batch, n + 1, dtype=torch.long)
         self.own_s = torch.zeros(batch, n, dtype=dtype)
         self.own_v = torch.zeros(batch, n + 1, dtype=dtype)
+        self.dt = dt  # the step (s) the velocity estimate propagates with; None: no fusion
+        self.v_hat = torch.zeros(batch, n + 1, dtype=dtype)
+        self.v_var = torch.zeros(batch, n + 1, dtype=dtype)
+        self._ts = torch.zeros(batch, n + 1, dtype=torch.long)  # sample time of the held values
         self.delayed_steps = torch.zeros(batch, dtype=torch.long)
         self.dropped = torch.zeros(batch, dtype=torch.long)
         self.noisy = torch.zeros(batch, dtype=torch.long)
@@ -118,6 +140,8 @@ class ObservationFilter:
             self.t = torch.zeros_like(self.t)
             self.age = torch.zeros_like(self.age)
             self.own_s, self.own_v = state.s.clone(), state.v.clone()
+            self.v_hat, self.v_var = state.v.clone(), torch.zeros_like(state.v)
+            self._ts = torch.zeros_like(self._ts)
             return self.observed
         m1 = mask[:, None]
         self._s = torch.where(m1, state.s, self._s)
@@ -134,6 +158,9 @@ class ObservationFilter:
         self.age = torch.where(m1, 0, self.age)
         self.own_s = torch.where(m1, state.s, self.own_s)
         self.own_v = torch.where(m1, state.v, self.own_v)
+        self.v_hat = torch.where(m1, state.v, self.v_hat)
+        self.v_var = torch.where(m1, 0.0, self.v_var)
+        self._ts = torch.where(m1, 0, self._ts)
         return self.observed
 
     def observe(self, state: PlatoonState) -> PlatoonState:
@@ -172,10 +199,12 @@ class ObservationFilter:
                 self.noisy += got.sum(dim=1)
             if below is not None:
                 below = below & got
+            self._fuse(v, a, got)
         elif noised:
             self.noisy += self.n + 1
         if cfg.loss_prob == 0:
             self.age = fresh_age.clone()
+            self._fuse(v, a, None)
         if below is not None:
             self.clamped += below.sum(dim=1)
         self.observed = PlatoonState(s, v, a, state.k)
@@ -183,21 +212,40 @@ class ObservationFilter:
         return self.observed
 
     def _own(self, state: PlatoonState) -> None:
-        """Each vehicle's own current readings (module docstring): the truth plus sensor noise
-        from :attr:`own_generator`, a velocity below 0 read as 0 (not counted in ``v2v_clamped``,
-        which counts the packets' readings)."""
-        cfg = self.cfg
-        s, v = state.s.clone(), state.v.clone()
-        if cfg.noise_std_s > 0:
-            s = s + cfg.noise_std_s * self._draw(torch.randn, s.shape[1], self.own_generator)
-        if cfg.noise_std_v > 0:
-            v = (v + cfg.noise_std_v * self._draw(torch.randn, v.shape[1], self.own_generator)).clamp_min(0.0)
-        self.own_s, self.own_v = s, v
+        """Each vehicle's own current readings (module docstring): its spacing with sensor noise
+        from :attr:`own_generator`, its velocity exact."""
+        s = state.s.clone()
+        if self.cfg.noise_std_s > 0:
+            s = s + self.cfg.noise_std_s * self._draw(torch.randn, s.shape[1], self.own_generator)
+        self.own_s, self.own_v = s, state.v.clone()
+
+    def _fuse(self, v: Tensor, a: Tensor, got: Tensor | None) -> None:
+        """The velocity estimate (module docstring) after this step's packets: ``v``, ``a`` the
+        readings of the received ones (``got``; ``None``: all received)."""
+        sd = float(self.cfg.noise_std_v)
+        ts = (self.t - self.d).clamp_min(0)[:, None].expand_as(self._ts)  # sample time sent now
+        rec = torch.ones_like(self._ts, dtype=torch.bool) if got is None else got
+        if sd == 0 or self.dt is None:
+            self.v_hat = torch.where(rec, v, self.v_hat)
+            self.v_var = torch.where(rec, sd * sd, self.v_var)
+        else:
+            nxt = ts == self._ts + 1
+            same = ts == self._ts
+            prior = torch.where(nxt, self.v_hat + self.dt * a, self.v_hat)
+            var = self.v_var
+            R = sd * sd
+            gain = var / (var + R)
+            post = prior + gain * (v - prior)
+            post_var = var * R / (var + R)
+            known = nxt | same
+            self.v_hat = torch.where(rec, torch.where(known, post, v), self.v_hat)
+            self.v_var = torch.where(rec, torch.where(known, post_var, torch.full_like(var, R)), self.v_var)
+        self._ts = torch.where(rec, ts, self._ts)
 
     def readings(self) -> Readings:
         """What is known of the current observed values (:class:`Readings`)."""
-        return Readings(self.age.clone(), self.own_s, self.own_v, float(self.cfg.noise_std_s),
-                        float(self.cfg.noise_std_v))
+        return Readings(self.age.clone(), self.own_s, self.own_v, self.v_hat, self.v_var.sqrt(),
+                        float(self.cfg.noise_std_s), float(self.cfg.noise_std_v))
 
     def _draw(self, fn: Callable[..., Tensor], cols: int, generator: torch.Generator | None = None) -> Tensor:
         """``(B, cols)`` draws of ``fn`` (``torch.randn`` / ``torch.rand``) from ``generator`` (the
@@ -224,7 +272,8 @@ class ObservationFilter:
             "generator": self.generator.get_state(),
             "counts": self.counts(),
             "readings": {"t": self.t.clone(), "age": self.age.clone(), "own_s": self.own_s.clone(),
-                         "own_v": self.own_v.clone(), "generator": self.own_generator.get_state()},
+                         "own_v": self.own_v.clone(), "generator": self.own_generator.get_state(),
+                         "v_hat": self.v_hat.clone(), "v_var": self.v_var.clone(), "ts": self._ts.clone()},
         }
 
     def load_state_dict(self, sd: dict[str, object]) -> None:
@@ -244,13 +293,14 @@ class ObservationFilter:
             self.t, self.age = r["t"], r["age"]  # type: ignore[index]
             self.own_s, self.own_v = r["own_s"], r["own_v"]  # type: ignore[index]
             self.own_generator.set_state(r["generator"])  # type: ignore[index]
+            self.v_hat, self.v_var, self._ts = r["v_hat"], r["v_var"], r["ts"]  # type: ignore[index]
 
 
 def make_observation_filter(
     cfg: V2VConfig, batch: int, n: int, *, seed: int = 0, dtype: torch.dtype = torch.float64,
-    replicas: int = 1,
+    replicas: int = 1, dt: float | None = None,
 ) -> ObservationFilter | None:
     """The filter for ``cfg`` (``cfg = Config.v2v``), or ``None`` when every imperfection is off."""
     if not cfg.active:
         return None
-    return ObservationFilter(cfg, batch, n, seed=seed, dtype=dtype, replicas=replicas)
+    return ObservationFilter(cfg, batch, n, seed=seed, dtype=dtype, replicas=replicas, dt=dt)

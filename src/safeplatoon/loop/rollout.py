@@ -215,7 +215,8 @@ def run(
     sim = PlatoonSimulator(pc, batch_size, seed=seed, drivers=cfg.drivers, replicas=replicas)
     scen = scenario or make_scenario(cfg.scenario, pc, batch_size, generator=sim.generator, dtype=sim.dtype)
     sim.reset(v0=scen.initial_head_velocity())
-    filt = make_observation_filter(cfg.v2v, batch_size, pc.n, seed=seed, dtype=sim.dtype, replicas=replicas)
+    filt = make_observation_filter(cfg.v2v, batch_size, pc.n, seed=seed, dtype=sim.dtype, replicas=replicas,
+                                   dt=pc.dt)
     bar = progress_bar(T, progress, unit="step", leave=False) if progress is not None else None
     if bar is not None and bar.disable:
         bar = None

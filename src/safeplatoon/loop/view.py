@@ -72,18 +72,25 @@ class SlotReadings:
     """Per-CAV window readings ``(B, m, W)`` beside a view's values (padded slots 0): ``age`` steps
     since the truth that slot's ``s``, ``v``, ``a_last`` hold, ``age_prev`` the same for its
     ``v_prev`` (the predecessor's packet), ``own_s`` / ``own_v`` the slot vehicle's own current
-    readings of its spacing and velocity; ``std_s``, ``std_v`` the sensor noise stds."""
+    readings of its spacing and velocity, ``v_hat`` / ``v_sd`` the estimate of the slot vehicle's
+    velocity at its sample time and its std, ``v_hat_prev`` / ``v_sd_prev`` the predecessor's;
+    ``std_s``, ``std_v`` the sensor noise stds."""
 
     age: Tensor
     age_prev: Tensor
     own_s: Tensor
     own_v: Tensor
+    v_hat: Tensor
+    v_sd: Tensor
+    v_hat_prev: Tensor
+    v_sd_prev: Tensor
     std_s: float
     std_v: float
 
     def batch_slice(self, lo: int, hi: int) -> SlotReadings:
         return SlotReadings(self.age[lo:hi], self.age_prev[lo:hi], self.own_s[lo:hi], self.own_v[lo:hi],
-                            self.std_s, self.std_v)
+                            self.v_hat[lo:hi], self.v_sd[lo:hi], self.v_hat_prev[lo:hi],
+                            self.v_sd_prev[lo:hi], self.std_s, self.std_v)
 
 
 @dataclass
@@ -130,11 +137,16 @@ def make_view(layout: Layout, state: PlatoonState, dt: float, readings: Readings
 
     slots = None
     if readings is not None:
-        age = readings.age.to(state.s.dtype)
+        dt_ = state.s.dtype
+        age, v_hat, v_sd = (x.to(dt_) for x in (readings.age, readings.v_hat, readings.v_sd))
+
+        def prev(x: Tensor) -> Tensor:
+            return torch.cat([zero, x[:, :-1]], dim=1)  # column i: vehicle i - 1's
+
         slots = SlotReadings(
-            gather(age), gather(torch.cat([zero, age[:, :-1]], dim=1)),
-            gather(torch.cat([zero, readings.own_s.to(state.s.dtype)], dim=1)),
-            gather(readings.own_v.to(state.s.dtype)), readings.std_s, readings.std_v,
+            gather(age), gather(prev(age)), gather(torch.cat([zero, readings.own_s.to(dt_)], dim=1)),
+            gather(readings.own_v.to(dt_)), gather(v_hat), gather(v_sd), gather(prev(v_hat)),
+            gather(prev(v_sd)), readings.std_s, readings.std_v,
         )
     return CAVView(layout, gather(s_full), gather(state.v), gather(v_prev_full), gather(state.a), state.k, dt,
                    slots)

@@ -206,12 +206,15 @@ own stale ``(s, v)`` close a delayed feedback loop. With ``v2v_aware`` (:func:`v
 the row is written for the worst current state consistent with what is known:
 
 - the ego's own spacing and velocity from its own sensors, current (``Readings.own_s/own_v``: no
-  V2V delay, never lost), ``s - z std_s`` and ``v + z std_v``;
+  V2V delay, never lost), ``s - z std_s`` and ``v`` (its own speed is exact);
 - the vehicle ahead propagated from its stale sample with the continuation of section 5 over its
-  age: ``v_l <- w_{a_l}`` (from ``v_l - z std_v``), ``b_0 <- min(lead_brake, b_0 + j dt a_l)``
-  (its deceleration during the step ``k-1 -> k`` along that continuation);
+  age: ``v_l <- w_{a_l}`` (from ``v_hat_l - z v_sd_l``, the receiver's estimate of its velocity at
+  the sample time and that estimate's std, :class:`~safeplatoon.loop.observation.Readings`),
+  ``b_0 <- min(lead_brake, b_0 + j dt a_l)`` (its deceleration during the step ``k-1 -> k``
+  along that continuation);
 - the row of another CAV in the QP (its command is its own QP's; nothing of it is known fresher
-  than its packet) on its stale values as in section 5, with the noise margins.
+  than its packet) on its stale values as in section 5, its velocity ``v_hat + z v_sd``, its
+  vehicle ahead's ``v_hat_l - z v_sd_l``, its spacing ``s - z std_s``.
 
 *Guaranteed* (no noise, ``z`` irrelevant; the vehicle ahead keeps to the jerk bound from its
 sample on; the ego row): (V1) the true current state dominates the estimate (``s`` exact,
@@ -222,10 +225,11 @@ continuation's suffix (``w_{a+1}``, ``c_a``), and a newer sample of a vehicle th
 bound gives no less (the continuation is monotone in its start), while the ego's new readings are
 exact; so the chord argument of section 2 holds for the estimates: no relaxation inside the set
 and ``h_J(est_{k+1}) >= (1 - gamma dt) h_J(est_k) >= 0``, hence ``h >= 0`` at the truth, *whatever
-the delay and the losses*. *Not guaranteed*: sensor noise (each step's readings are fresh draws:
-a margin of ``z`` stds keeps the estimate below the truth with probability ``Phi(z)`` per reading,
-but two steps' estimates are not ordered, so near the boundary a noisy estimate can leave the set
-and the row then relaxes); the rows of other CAVs when their packets and their vehicle ahead's
+the delay and the losses*. *Not guaranteed*: sensor noise (a margin of ``z`` stds keeps each
+estimate on the safe side of the truth with probability ``Phi(z)``, but two steps' estimates are
+not ordered, so near the boundary a noisy estimate can leave the set and the row then relaxes;
+the velocity estimate's fusion shrinks its std, and with it the step-to-step jitter, between
+losses); the rows of other CAVs when their packets and their vehicle ahead's
 are of different ages; a vehicle ahead above the jerk bound (as in section 5).
 
 References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
@@ -695,13 +699,16 @@ class AwareInputs(NamedTuple):
 
 def v2v_aware_inputs(
     s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, age_l: Tensor, own_s: Tensor, own_v: Tensor,
-    ego: Tensor, *, std_s: float, std_v: float, z: float, lead_brake: float, lead_jerk: float, dt: float,
+    ego: Tensor, *, sd_v: Tensor | float, sd_l: Tensor | float, std_s: float, z: float, lead_brake: float,
+    lead_jerk: float, dt: float,
 ) -> AwareInputs:
     """Section 6: ``(s, v, v_l, lead_accel)`` of :func:`jerk_cav_row` written for the worst current
-    state consistent with the readings. ``s, v, v_l, lead_accel``: the observed values (stale);
+    state consistent with the readings. ``s, v, v_l, lead_accel``: the observed values (stale;
+    the velocities as estimated, :class:`~safeplatoon.loop.observation.Readings` ``v_hat``);
     ``age_l``: the age in steps of the vehicle ahead's ``(v_l, lead_accel)``; ``own_s, own_v``: the
-    CAV's own current readings, used where ``ego`` (bool, broadcastable) is true; ``std_s, std_v``:
-    the sensor noise stds, ``z`` the margin in stds. Where ``ego`` the vehicle ahead is propagated
+    CAV's own current readings, used where ``ego`` (bool, broadcastable) is true (its velocity
+    exact: no margin); ``sd_v, sd_l``: the stds of ``v`` and ``v_l``, ``std_s`` the spacing's
+    sensor noise std, ``z`` the margin in stds. Where ``ego`` the vehicle ahead is propagated
     over ``age_l`` (:func:`jerk_propagate`) and its acceleration comes back as ``-b`` (the bound
     the row reads); elsewhere its stale values are kept. With no noise, age 0 and own readings
     equal to the observed ones, the row is :func:`jerk_cav_row`'s bit for bit."""
@@ -711,12 +718,10 @@ def v2v_aware_inputs(
         s, v, v_l, lead_accel, age_l, own_s, own_v, ego)
     b_0 = _lead_bound(lead_accel.to(v.dtype), lead_brake)
     s_e = torch.where(ego, own_s, s)
-    v_e = torch.where(ego, own_v, v)
     if std_s > 0:
         s_e = s_e - z * std_s
-    if std_v > 0:
-        v_e = v_e + z * std_v
-        v_l = (v_l - z * std_v).clamp_min(0.0)
+    v_e = torch.where(ego, own_v, v + z * torch.as_tensor(sd_v, dtype=v.dtype))
+    v_l = (v_l - z * torch.as_tensor(sd_l, dtype=v.dtype)).clamp_min(0.0)
     age = torch.where(ego, age_l, torch.zeros_like(age_l)).round().long()
     w, b = jerk_propagate(v_l, b_0, age, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt)
     # b_0 is in [0, lead_brake]: -b reads back as b through _lead_bound, bit for bit

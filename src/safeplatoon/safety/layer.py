@@ -383,10 +383,12 @@ class CBFLayer(nn.Module):
         assert r is not None
         dt = self.dtype
         b = self.barrier
-        age_l, own_s, own_v = (x.to(dt).gather(2, idx) for x in (r.age_prev, r.own_s, r.own_v))
+        age_l, own_s, own_v, v_hat, v_sd, vp_hat, vp_sd = (
+            x.to(dt).gather(2, idx) for x in (r.age_prev, r.own_s, r.own_v, r.v_hat, r.v_sd, r.v_hat_prev,
+                                              r.v_sd_prev))
         ego = self._cav_is_ego.expand_as(s)
-        out = v2v_aware_inputs(s, v, vp, a_l, age_l, own_s, own_v, ego, std_s=r.std_s, std_v=r.std_v,
-                               z=b.noise_z, lead_brake=b.lead_brake,  # type: ignore[attr-defined]
+        out = v2v_aware_inputs(s, v_hat, vp_hat, a_l, age_l, own_s, own_v, ego, sd_v=v_sd, sd_l=vp_sd,
+                               std_s=r.std_s, z=b.noise_z, lead_brake=b.lead_brake,  # type: ignore[attr-defined]
                                lead_jerk=b.lead_jerk, dt=b.dt)  # type: ignore[attr-defined]
         return out.s, out.v, out.v_l, out.lead_accel
 
