@@ -452,22 +452,28 @@ def test_own_readings_spacing_noisy_speed_exact_packets_draws_unchanged() -> Non
 
 
 def _consistent_states(T: int, B: int, n: int, dt: float, seed: int = 0) -> list[PlatoonState]:
-    """States whose ``a`` is the velocity increment over ``dt`` (as the simulator's), v >= 10."""
+    """States whose ``a`` (slowly changing) is the velocity increment over ``dt`` (as the
+    simulator's), v >= 10 throughout."""
     g = torch.Generator().manual_seed(seed)
     v = 15.0 + torch.rand((B, n + 1), generator=g, dtype=D) * 5
     out = [PlatoonState(torch.rand((B, n), generator=g, dtype=D) * 30, v, torch.zeros(B, n + 1, dtype=D), 0)]
+    a = torch.zeros(B, n + 1, dtype=D)
     for k in range(1, T):
-        a = torch.randn((B, n + 1), generator=g, dtype=D)
+        a = (a + 0.3 * torch.randn((B, n + 1), generator=g, dtype=D)).clamp(-3.0, 3.0)  # slowly changing
         v = v + dt * a
         out.append(PlatoonState(torch.rand((B, n), generator=g, dtype=D) * 30, v, a, k))
     return out
 
 
 @pytest.mark.parametrize("d", [0, 3])
-def test_velocity_estimate_fuses_consecutive_samples_and_restarts_after_a_loss(d: int) -> None:
-    """``v_hat``: exact (std 0) from the noise-free reset while no packet is lost; after a loss it
-    restarts at the reading (std ``std_v``) and its std shrinks as ``std_v / sqrt(N)`` over ``N``
-    consecutive samples; its normalised errors are standard normal (chi-square bounds)."""
+def test_velocity_estimate_fuses_samples_and_bridges_losses(d: int) -> None:
+    """``v_hat``: exact (std 0) from the noise-free reset while no packet is lost; across lost
+    packets its variance grows by ``(dt GAP_ACCEL_STD)^2`` per lost increment and every received
+    sample shrinks it by the Kalman update ``var R / (var + R)``; with accelerations that change
+    slowly (interpolation errors below ``GAP_ACCEL_STD``) its normalised errors are no larger
+    than standard normal ones (chi-square upper bound) and it beats the raw readings."""
+    from safeplatoon.loop.observation import GAP_ACCEL_STD
+
     dt, sv, T, B, n = 0.1, 0.5, 40, 200, 4
     states = _consistent_states(T, B, n, dt, seed=3)
     f = ObservationFilter(V2VConfig(delay_steps=d, noise_std_v=sv), B, n, seed=2, dt=dt)
@@ -477,25 +483,25 @@ def test_velocity_estimate_fuses_consecutive_samples_and_restarts_after_a_loss(d
         r = f.readings()
         truth = states[max(k - d, 0)].v
         assert float((r.v_hat - truth).abs().max()) < 1e-9 and float(r.v_sd.max()) == 0.0
-    f = ObservationFilter(V2VConfig(delay_steps=d, noise_std_v=sv, loss_prob=0.3), B, n, seed=2, dt=dt)
-    f.reset(states[0])
+    f = ObservationFilter(V2VConfig(delay_steps=d, noise_std_v=sv, loss_prob=0.5), B, n, seed=2, dt=dt)
+    ob = f.reset(states[0])
     ts = torch.zeros(B, n + 1, dtype=torch.long)
-    run = torch.full((B, n + 1), -1, dtype=torch.long)  # -1: exact since the reset
-    z2, cnt = 0.0, 0
+    var = torch.zeros(B, n + 1, dtype=D)
+    z2, cnt, raw2, est2 = 0.0, 0, 0.0, 0.0
     for k in range(1, T):
-        f.observe(states[k])
+        ob = f.observe(states[k])
         r = f.readings()
         new_ts = k - r.age
         got = new_ts != ts
-        follows = new_ts == ts + 1
-        run = torch.where(got & follows & (run >= 0), run + 1, run)
-        run = torch.where(got & ~follows, 1, run)
+        pri = var + (new_ts - ts - 1).clamp_min(0).to(D) * (dt * GAP_ACCEL_STD) ** 2
+        var = torch.where(got, pri * sv**2 / (pri + sv**2), var)
         ts = new_ts
-        exp_sd = torch.where(run < 0, 0.0, sv / run.clamp_min(1).to(D).sqrt())
-        assert torch.allclose(r.v_sd, exp_sd, rtol=1e-9, atol=1e-12), k
+        assert torch.allclose(r.v_sd, var.sqrt(), rtol=1e-9, atol=1e-12), k
         truth = torch.stack([states[int(t_)].v[b] for b, t_ in enumerate(ts[:, 0])])[:, 0]
-        sel = run[:, 0] > 0
+        sel = var[:, 0] > 0
         z2 += float((((r.v_hat[:, 0] - truth) / r.v_sd[:, 0])[sel] ** 2).sum())
         cnt += int(sel.sum())
-    lo, hi = stats.chi2.ppf([1e-6, 1 - 1e-6], cnt)
-    assert cnt > 1000 and lo <= z2 <= hi
+        est2 += float(((r.v_hat[:, 0] - truth)[sel] ** 2).sum())
+        raw2 += float(((ob.v[:, 0] - truth)[sel] ** 2).sum())
+    assert cnt > 1000 and z2 <= stats.chi2.ppf(1 - 1e-6, cnt)
+    assert est2 < 0.5 * raw2  # the fused estimate's error is well below the readings'

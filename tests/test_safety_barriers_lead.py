@@ -498,3 +498,22 @@ def test_aware_inputs_at_age_zero_are_the_jerk_row_bit_for_bit():
                          sd_l=t([0.1, 0.1]), std_s=0.5, z=3.0, lead_brake=5.0, lead_jerk=2.0, dt=DT)
     assert m.s.tolist() == pytest.approx([27.5, 28.5]) and m.v.tolist() == pytest.approx([15.5, 15.6])
     assert m.v_l.tolist() == pytest.approx([13.7, 13.7])
+
+
+def test_stress_under_delay_the_aware_layer_never_relaxes(tmp_path: Path) -> None:
+    """Through the filter, the view and the layer (``stress``, mixed, a 0.5 s V2V delay, the same
+    episodes): the plain jerk barrier relaxes, the ``v2v_aware`` one does not."""
+    from cli_helpers import safeplatoon_inprocess as cli
+
+    got = {}
+    for name, extra in (("plain", ""), ("aware", "safety:\n  v2v_aware: true\n")):
+        cfgf = tmp_path / f"{name}.yaml"
+        cfgf.write_text("v2v:\n  delay_steps: 5\n" + extra)
+        out = tmp_path / name
+        res = cli("stress", "--controllers", "m5-jerk", "--scenario", "mixed", "--episodes", "60",
+                  "--config", str(cfgf), "--out", str(out))
+        assert res.returncode == 0, res.stderr[-2000:]
+        rows = (out / "stress.csv").read_text().splitlines()
+        col = rows[0].split(",").index("relaxed_steps")
+        got[name] = sum(int(r.split(",")[col]) for r in rows[1:])
+    assert got["plain"] > 0 and got["aware"] == 0, got

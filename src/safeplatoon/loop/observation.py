@@ -51,10 +51,14 @@ velocity at its sample time with that estimate's std:
   simulator's ``a`` is ``(v(t) - v(t-1)) / dt``), so consecutive samples of a vehicle are fused by
   the Kalman update of a known-increment state (no process noise): prior ``v_hat + dt a`` with
   the same variance, posterior variance ``var std_v^2 / (var + std_v^2)`` (a repeated sample:
-  no increment). A sample that does not follow the last one (a lost packet in between: its
-  increment is unknown) restarts the estimate at the reading, std ``std_v``; the noise-free reset
-  starts it exact (std 0). Without velocity noise, or without ``dt``, ``v_hat`` is the reading
-  (std ``std_v``, 0 without noise). A reading clamped at 0 is fused as it is.
+  no increment). Across ``g - 1`` lost packets the lost increments are taken with the
+  accelerations interpolated between the held and the new packet's, and the variance grows by
+  ``(dt GAP_ACCEL_STD)^2`` per lost increment (not a bound: an HDV whose acceleration jumps
+  within a gap is estimated worse than that std says). The noise-free reset starts it exact
+  (std 0). Without velocity noise, or without ``dt``, ``v_hat`` is the reading (std ``std_v``,
+  0 without noise). A reading clamped at 0 is fused as it is.
+  In this model the packets' accelerations carry no noise, so between losses the estimate is
+  exact; a real accelerometer's noise and bias would enter as process noise.
 
 Counters (per environment, over every observation the filter produced since it was built):
 ``v2v_delayed_steps`` observations delayed (``d > 0``), ``v2v_dropped`` lost packets,
@@ -91,6 +95,14 @@ class Readings:
     v_sd: Tensor
     std_s: float
     std_v: float
+
+
+# [ours] std (m/s^2) of the error of an acceleration a lost packet carried, interpolated between
+# the held and the next received one, in the velocity estimate's prior (module docstring). 1.0:
+# twice the largest step-to-step change of the paper drivers' acceleration behind a head braking
+# at 5 m/s^2 (0.45 m/s^2 per step, config SafetyConfig.lead_jerk); not tuned (one value tried:
+# 300 mixed episodes, all three imperfections, M5-jerk v2v_aware: relaxed steps 576 -> 29).
+GAP_ACCEL_STD = 1.0
 
 
 class ObservationFilter:
@@ -199,12 +211,12 @@ class ObservationFilter:
                 self.noisy += got.sum(dim=1)
             if below is not None:
                 below = below & got
-            self._fuse(v, a, got)
+            self._fuse(v, a, ob.a, got)
         elif noised:
             self.noisy += self.n + 1
         if cfg.loss_prob == 0:
             self.age = fresh_age.clone()
-            self._fuse(v, a, None)
+            self._fuse(v, a, ob.a, None)
         if below is not None:
             self.clamped += below.sum(dim=1)
         self.observed = PlatoonState(s, v, a, state.k)
@@ -219,9 +231,10 @@ class ObservationFilter:
             s = s + self.cfg.noise_std_s * self._draw(torch.randn, s.shape[1], self.own_generator)
         self.own_s, self.own_v = s, state.v.clone()
 
-    def _fuse(self, v: Tensor, a: Tensor, got: Tensor | None) -> None:
+    def _fuse(self, v: Tensor, a: Tensor, a_held: Tensor, got: Tensor | None) -> None:
         """The velocity estimate (module docstring) after this step's packets: ``v``, ``a`` the
-        readings of the received ones (``got``; ``None``: all received)."""
+        readings of the received ones (``got``; ``None``: all received), ``a_held`` the
+        accelerations held before them."""
         sd = float(self.cfg.noise_std_v)
         ts = (self.t - self.d).clamp_min(0)[:, None].expand_as(self._ts)  # sample time sent now
         rec = torch.ones_like(self._ts, dtype=torch.bool) if got is None else got
@@ -229,17 +242,17 @@ class ObservationFilter:
             self.v_hat = torch.where(rec, v, self.v_hat)
             self.v_var = torch.where(rec, sd * sd, self.v_var)
         else:
-            nxt = ts == self._ts + 1
-            same = ts == self._ts
-            prior = torch.where(nxt, self.v_hat + self.dt * a, self.v_hat)
-            var = self.v_var
+            # g = steps from the held sample to the new one: g - 1 increments were lost (their
+            # accelerations interpolated between the held one and the new one, each with an error
+            # of std GAP_ACCEL_STD), the last is the new packet's own a
+            g = (ts - self._ts).clamp_min(0).to(self.dtype)
+            miss = (g - 1).clamp_min(0)
+            prior = self.v_hat + self.dt * (g.clamp_max(1) * a + miss * 0.5 * (a_held + a))
+            var = self.v_var + miss * (self.dt * GAP_ACCEL_STD) ** 2
             R = sd * sd
             gain = var / (var + R)
-            post = prior + gain * (v - prior)
-            post_var = var * R / (var + R)
-            known = nxt | same
-            self.v_hat = torch.where(rec, torch.where(known, post, v), self.v_hat)
-            self.v_var = torch.where(rec, torch.where(known, post_var, torch.full_like(var, R)), self.v_var)
+            self.v_hat = torch.where(rec, prior + gain * (v - prior), self.v_hat)
+            self.v_var = torch.where(rec, var * R / (var + R), self.v_var)
         self._ts = torch.where(rec, ts, self._ts)
 
     def readings(self) -> Readings:
