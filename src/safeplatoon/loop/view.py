@@ -105,13 +105,15 @@ class CAVView:
     k: int
     dt: float
     readings: SlotReadings | None = None  # V2V on: what is known of the values (None: the truth)
+    observed: CAVView | None = None  # an estimate's source: the observed view it was made from
 
     def batch_slice(self, lo: int, hi: int) -> CAVView:
         """The views of environments ``lo..hi-1``."""
         r = None if self.readings is None else self.readings.batch_slice(lo, hi)
+        o = None if self.observed is None else self.observed.batch_slice(lo, hi)
         return CAVView(
             self.layout, self.s[lo:hi], self.v[lo:hi], self.v_prev[lo:hi], self.a_last[lo:hi], self.k,
-            self.dt, r,
+            self.dt, r, o,
         )
 
     @property

@@ -374,6 +374,30 @@ class CBFLayer(nn.Module):
             raise ValueError(f"CBFLayer: CAV barrier {name!r} gave L_g h_j >= 0; it must be < 0")
         return rows
 
+    def _current_view(self, view: CAVView) -> CAVView:
+        """``safety.v2v_aware``: the layer's estimate of the current state, for every term but the
+        CAV rows (the paper's ``h``, ``L_f h`` in the table: the HDV rows and their ``h_j``): each
+        slot's values extrapolated over their age at the last acceleration known of them
+        (``v + dt age a``, the spacing by the same extrapolation of both vehicles, velocities from
+        the fused estimate ``v_hat``), the QP's own CAV from its own readings (its spacing, its
+        speed, and the speed its follower closes on). An estimate, not a bound: the CAV rows keep
+        the observed values (``observed``) and their worst case (barriers.py, section 6).
+        Age 0 without noise: the observed values exactly."""
+        r = view.readings
+        assert r is not None
+        dt, a = view.dt, view.a_last
+        a_p = torch.cat([torch.zeros_like(a[..., :1]), a[..., :-1]], dim=-1)  # the predecessor's
+        age, age_p = r.age, r.age_prev
+        v = (r.v_hat + dt * age * a).clamp_min(0.0)
+        vp = (r.v_hat_prev + dt * age_p * a_p).clamp_min(0.0)
+        s = view.s + dt * age * (r.v_hat_prev - r.v_hat) + (dt * dt / 2) * (a_p - a) * age * (age - 1)
+        e = self.layout.ego_slot
+        s[..., e], v[..., e] = r.own_s[..., e], r.own_v[..., e]
+        if e + 1 < vp.shape[-1]:
+            vp[..., e + 1] = r.own_v[..., e]
+        mk = self.layout.mask.to(s.dtype)
+        return CAVView(view.layout, s * mk, v * mk, vp * mk, a, view.k, dt, r, view)
+
     def _aware_inputs(self, view: CAVView, idx: Tensor, s: Tensor, v: Tensor, vp: Tensor,
                       a_l: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The jerk row's inputs for the worst current state (``safety.v2v_aware``;
@@ -381,6 +405,8 @@ class CBFLayer(nn.Module):
         vehicle ahead propagated over the age of its sample; other CAVs' rows on their stale values."""
         r = view.readings
         assert r is not None
+        if view.observed is not None:  # the rows' worst case starts from the observed spacing
+            s = view.observed.s.to(self.dtype).gather(2, idx)
         dt = self.dtype
         b = self.barrier
         age_l, own_s, own_v, v_hat, v_sd, vp_hat, vp_sd = (
@@ -706,6 +732,8 @@ class CBFLayer(nn.Module):
         if e_con is not None and e_con.shape != (B, m, NH):
             self._check_values(u_nom, view, pred, None)  # a bad input is reported first
             raise ValueError(f"CBFLayer: e_con must be finite with shape ({B}, {m}, {NH})")
+        if getattr(self.barrier, "v2v_aware", False) and view.readings is not None and view.observed is None:
+            view = self._current_view(view)
         res = None
         if self._fusable(u_nom, view, pred, e_con):
             res = self._forward_fused(u_nom, view, pred, e_con)
