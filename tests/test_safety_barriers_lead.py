@@ -517,3 +517,59 @@ def test_stress_under_delay_the_aware_layer_never_relaxes(tmp_path: Path) -> Non
         col = rows[0].split(",").index("relaxed_steps")
         got[name] = sum(int(r.split(",")[col]) for r in rows[1:])
     assert got["plain"] > 0 and got["aware"] == 0, got
+
+
+def test_aware_layer_at_age_zero_is_the_jerk_layer_bit_for_bit() -> None:
+    """With readings of age 0, no noise and own readings equal to the observed ones (the filter
+    right after a reset), the ``v2v_aware`` layer's output is the plain jerk layer's exactly."""
+    from safeplatoon.config.drivers import V2VConfig
+    from safeplatoon.loop.observation import ObservationFilter
+
+    pc = PlatoonConfig()
+    aware = CBFLayer(pc, SafetyConfig(mode="coop-cp", cav_barrier="jerk", v2v_aware=True))
+    plain = CBFLayer(pc, SafetyConfig(mode="coop-cp", cav_barrier="jerk"))
+    assert aware.barrier.v2v_aware and not plain.barrier.v2v_aware
+    B = 200
+    state = _state(pc, B, 7)
+    f = ObservationFilter(V2VConfig(delay_steps=3), B, pc.n, dt=pc.dt)
+    seen = f.reset(state)
+    gen = torch.Generator().manual_seed(3)
+    a_hat = -2.0 + 4.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D)
+    pred = Prediction(gather_slots(aware.layout, a_hat), 0.2 * torch.ones(B, 2, dtype=D))
+    u_nom = -6.0 + 12.0 * torch.rand(B, 2, generator=gen, dtype=D)
+    with torch.no_grad():
+        a = aware(u_nom, make_view(aware.layout, seen, pc.dt, f.readings()), pred)
+        p = plain(u_nom, make_view(plain.layout, seen, pc.dt), pred)
+    assert torch.equal(a.u, p.u) and torch.equal(a.delta, p.delta)
+
+
+@pytest.mark.parametrize("d", [1, 5])
+def test_current_view_recovers_constant_accelerations_exactly(d: int) -> None:
+    """The layer's current-state estimate (``_current_view``) from ``d``-step old packets: where
+    every vehicle keeps a constant acceleration (the head none), every slot's spacing and
+    velocities are the true current ones (Euler, no floor), the ego slot its own readings."""
+    from safeplatoon.config.drivers import V2VConfig
+    from safeplatoon.loop.observation import ObservationFilter
+
+    pc = PlatoonConfig()
+    layer = CBFLayer(pc, SafetyConfig(mode="coop-cp", cav_barrier="jerk", v2v_aware=True))
+    B, dt = 20, pc.dt
+    gen = torch.Generator().manual_seed(1)
+    acc = 0.5 * torch.randn(B, pc.n + 1, generator=gen, dtype=D)
+    acc[:, 0] = 0.0
+    v = 15.0 + 2.0 * torch.rand(B, pc.n + 1, generator=gen, dtype=D)
+    s = 20.0 + 5.0 * torch.rand(B, pc.n, generator=gen, dtype=D)
+    states = [PlatoonState(s, v, acc.clone(), 0)]
+    for k in range(1, 12):
+        s = s + dt * (v[:, :-1] - v[:, 1:])
+        v = v + dt * acc
+        states.append(PlatoonState(s, v, acc.clone(), k))
+    f = ObservationFilter(V2VConfig(delay_steps=d), B, pc.n, dt=dt)
+    f.reset(states[0])
+    for k in range(1, 12):
+        seen = f.observe(states[k])
+    cur = layer._current_view(make_view(layer.layout, seen, dt, f.readings()))
+    ref = make_view(layer.layout, states[-1], dt)
+    for x, y in ((cur.s, ref.s), (cur.v, ref.v), (cur.v_prev, ref.v_prev)):
+        assert torch.allclose(x, y, atol=1e-9, rtol=0)
+    assert not torch.allclose(make_view(layer.layout, seen, dt).s, ref.s, atol=1e-3)  # stale is off
