@@ -505,3 +505,24 @@ def test_velocity_estimate_fuses_samples_and_bridges_losses(d: int) -> None:
         raw2 += float(((ob.v[:, 0] - truth)[sel] ** 2).sum())
     assert cnt > 1000 and z2 <= stats.chi2.ppf(1 - 1e-6, cnt)
     assert est2 < 0.5 * raw2  # the fused estimate's error is well below the readings'
+
+
+def test_velocity_estimate_is_never_negative_through_a_standstill() -> None:
+    """Vehicles braking at 5 m/s^2 to a standstill (the floor: ``a`` jumps to 0), noisy readings,
+    lost packets: the interpolated prior overshoots below 0, the estimate reads as 0 (no vehicle
+    moves backwards), so a barrier reading it never sees a negative velocity."""
+    dt, B, n, T = 0.1, 300, 3, 40
+    g = torch.Generator().manual_seed(4)
+    v = 1.0 + 2.0 * torch.rand(B, n + 1, generator=g, dtype=D)
+    states = [PlatoonState(torch.full((B, n), 20.0, dtype=D), v, torch.zeros(B, n + 1, dtype=D), 0)]
+    for k in range(1, T):
+        v_new = (v - 5.0 * dt).clamp_min(0.0)
+        states.append(PlatoonState(torch.full((B, n), 20.0, dtype=D), v_new, (v_new - v) / dt, k))
+        v = v_new
+    f = ObservationFilter(V2VConfig(noise_std_v=0.5, loss_prob=0.5), B, n, seed=1, dt=dt)
+    f.reset(states[0])
+    lowest = math.inf
+    for st_ in states[1:]:
+        f.observe(st_)
+        lowest = min(lowest, float(f.readings().v_hat.min()))
+    assert lowest == 0.0

@@ -492,12 +492,13 @@ def test_aware_inputs_at_age_zero_are_the_jerk_row_bit_for_bit():
     # decelerations 0.2, 0.4, ..., 1.0 m/s^2 over five 0.1 s steps: 0.3 m/s lost, 1.0 m/s^2 reached
     assert float(w) == pytest.approx(15.0 - 0.1 * (0.2 + 0.4 + 0.6 + 0.8 + 1.0))
     assert float(b) == pytest.approx(1.0)
-    # margins: the ego's own speed is exact (none), another CAV's v + z sd, the lead's v - z sd
+    # margins on the ego's row only: its own speed exact (none), its lead's v - z sd, s - z std_s;
+    # another CAV's row takes the estimates as they are
     m = v2v_aware_inputs(t([30.0, 30.0]), t([15.0, 15.0]), t([14.0, 14.0]), t([0.0, 0.0]), t([0.0, 0.0]),
                          t([29.0, 29.0]), t([15.5, 15.5]), torch.tensor([True, False]), sd_v=t([0.2, 0.2]),
                          sd_l=t([0.1, 0.1]), std_s=0.5, z=3.0, lead_brake=5.0, lead_jerk=2.0, dt=DT)
-    assert m.s.tolist() == pytest.approx([27.5, 28.5]) and m.v.tolist() == pytest.approx([15.5, 15.6])
-    assert m.v_l.tolist() == pytest.approx([13.7, 13.7])
+    assert m.s.tolist() == pytest.approx([27.5, 30.0]) and m.v.tolist() == pytest.approx([15.5, 15.0])
+    assert m.v_l.tolist() == pytest.approx([13.7, 14.0])
 
 
 def test_stress_under_delay_the_aware_layer_never_relaxes(tmp_path: Path) -> None:

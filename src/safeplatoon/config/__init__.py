@@ -297,13 +297,15 @@ class SafetyConfig(_Strict):
     # for the worst current state consistent with the readings (safety/barriers.py, section 6): the
     # ego's own current spacing and velocity (its own sensors: no V2V delay, never lost), the
     # vehicle ahead propagated from its stale sample along the jerk-bounded continuation over the
-    # sample's age (delay + steps since its last received packet). Off by default: every result
-    # stays the plain jerk barrier's; with perfect communication both are the same bit for bit.
+    # sample's age (delay + steps since its last received packet); the layer's other terms (HDV
+    # rows) read its estimate of the current state (loop/observation.py Readings, layer
+    # _current_view). Off by default: every result stays the plain jerk barrier's; with perfect
+    # communication both are the same bit for bit.
     v2v_aware: bool = False
-    # [ours] noise margin of the v2v_aware row in sensor-noise stds (v2v.noise_std_s / _v): s - z
-    # std_s, the ego's v + z std_v, the vehicle ahead's v - z std_v. 3: each reading is below (above)
-    # the truth's side of the margin with probability Phi(3) = 0.99865 (one-sided), i.e. one reading
-    # in about 740 beyond it; 0 disables the margin.
+    # [ours] noise margin of the v2v_aware row of a QP's own CAV, in stds: its spacing s - z
+    # v2v.noise_std_s, its vehicle ahead's velocity v_hat - z v_sd (the filter's fused estimate and
+    # its std; its own speed is exact). 3: each is on the safe side of the truth with probability
+    # Phi(3) = 0.99865 (one-sided), i.e. one estimate in about 740 beyond it; 0 disables the margin.
     v2v_noise_z: float = Field(3.0, ge=0)
 
     @property

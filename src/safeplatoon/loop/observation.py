@@ -251,7 +251,8 @@ class ObservationFilter:
             var = self.v_var + miss * (self.dt * GAP_ACCEL_STD) ** 2
             R = sd * sd
             gain = var / (var + R)
-            self.v_hat = torch.where(rec, prior + gain * (v - prior), self.v_hat)
+            # no vehicle moves backwards: an estimate below 0 (a prior through a floor) reads as 0
+            self.v_hat = torch.where(rec, (prior + gain * (v - prior)).clamp_min(0.0), self.v_hat)
             self.v_var = torch.where(rec, var * R / (var + R), self.v_var)
         self._ts = torch.where(rec, ts, self._ts)
 

@@ -213,8 +213,11 @@ the row is written for the worst current state consistent with what is known:
   ``b_0 <- min(lead_brake, b_0 + j dt a_l)`` (its deceleration during the step ``k-1 -> k``
   along that continuation);
 - the row of another CAV in the QP (its command is its own QP's; nothing of it is known fresher
-  than its packet) on its stale values as in section 5, its velocity ``v_hat + z v_sd``, its
-  vehicle ahead's ``v_hat_l - z v_sd_l``, its spacing ``s - z std_s``.
+  than its packet) on its stale values as in section 5, the velocities as estimated
+  (``v_hat``), without margins: that CAV's own QP enforces its row from its exact readings, so
+  here the row certifies nothing and a margin would only push the estimate out of the set
+  (measured, 1000 mixed episodes, all three imperfections: relaxed steps 33 with the margins,
+  2 without, the collision rate 0.127 both).
 
 *Guaranteed* (no noise, ``z`` irrelevant; the vehicle ahead keeps to the jerk bound from its
 sample on; the ego row): (V1) the true current state dominates the estimate (``s`` exact,
@@ -708,7 +711,9 @@ def v2v_aware_inputs(
     ``age_l``: the age in steps of the vehicle ahead's ``(v_l, lead_accel)``; ``own_s, own_v``: the
     CAV's own current readings, used where ``ego`` (bool, broadcastable) is true (its velocity
     exact: no margin); ``sd_v, sd_l``: the stds of ``v`` and ``v_l``, ``std_s`` the spacing's
-    sensor noise std, ``z`` the margin in stds. Where ``ego`` the vehicle ahead is propagated
+    sensor noise std, ``z`` the margin in stds, applied to the ego's row only (``sd_v`` is kept
+    for the interface: another CAV's row takes the estimates as they are, section 6). Where
+    ``ego`` the vehicle ahead is propagated
     over ``age_l`` (:func:`jerk_propagate`) and its acceleration comes back as ``-b`` (the bound
     the row reads); elsewhere its stale values are kept. With no noise, age 0 and own readings
     equal to the observed ones, the row is :func:`jerk_cav_row`'s bit for bit."""
@@ -719,9 +724,9 @@ def v2v_aware_inputs(
     b_0 = _lead_bound(lead_accel.to(v.dtype), lead_brake)
     s_e = torch.where(ego, own_s, s)
     if std_s > 0:
-        s_e = s_e - z * std_s
-    v_e = torch.where(ego, own_v, v + z * torch.as_tensor(sd_v, dtype=v.dtype))
-    v_l = (v_l - z * torch.as_tensor(sd_l, dtype=v.dtype)).clamp_min(0.0)
+        s_e = torch.where(ego, s_e - z * std_s, s_e)
+    v_e = torch.where(ego, own_v, v)
+    v_l = torch.where(ego, (v_l - z * torch.as_tensor(sd_l, dtype=v.dtype)).clamp_min(0.0), v_l)
     age = torch.where(ego, age_l, torch.zeros_like(age_l)).round().long()
     w, b = jerk_propagate(v_l, b_0, age, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt)
     # b_0 is in [0, lead_brake]: -b reads back as b through _lead_bound, bit for bit
