@@ -347,7 +347,14 @@ def test_config_field_and_refusals() -> None:
     layer = CBFLayer(PlatoonConfig(), got)
     assert layer.barrier == JerkBarrier(0.3, -5.0, 5.0, 5.0, 4.0, 0.1)
     assert layer.barrier.gamma_max == pytest.approx(10.0)
+    assert (cfg.safety.v2v_aware, cfg.safety.v2v_noise_z) == (False, 3.0)
+    got2 = build_config({"safety": {"mode": "coop", "cav_barrier": "jerk", "v2v_aware": True,
+                                    "v2v_noise_z": 1.5}}).safety
+    b2 = CBFLayer(PlatoonConfig(), got2).barrier
+    assert (b2.v2v_aware, b2.noise_z) == (True, 1.5)
     for bad, field in (({"lead_jerk": -1}, "safety.lead_jerk"),
+                       ({"v2v_noise_z": -0.5}, "safety.v2v_noise_z"),
+                       ({"v2v_aware": "maybe"}, "safety.v2v_aware"),
                        ({"lead_jerk": float("nan")}, "safety.lead_jerk"),
                        ({"cav_barrier": "jerky"}, "safety.cav_barrier")):
         with pytest.raises(ConfigError, match=rf"^field '{field}'") as e:

@@ -422,7 +422,8 @@ def _episode(cfg: Config, sim: SumoPlatoon, controller: Controller, scen: Scenar
     the first collision (``episode_steps``: the steps simulated)."""
     pc = cfg.platoon
     sim.begin(params_row(params, b), s0, v0, sumo_seed(seed, b))
-    filt = make_observation_filter(cfg.v2v, 1, pc.n, seed=derive_seed(seed, "sumo-v2v", b), dtype=sim.dtype)
+    filt = make_observation_filter(cfg.v2v, 1, pc.n, seed=derive_seed(seed, "sumo-v2v", b), dtype=sim.dtype,
+                                   dt=pc.dt)
     acc, rec = closed_loop(cfg, sim, controller, scen, filt, batch_size=1, steps=T, record=record,
                            stop=lambda: sim.collided)
     final = sim.state

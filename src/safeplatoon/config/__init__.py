@@ -300,7 +300,9 @@ class SafetyConfig(_Strict):
     # sample's age (delay + steps since its last received packet); the layer's other terms (HDV
     # rows) read its estimate of the current state (loop/observation.py Readings, layer
     # _current_view). Off by default: every result stays the plain jerk barrier's; with perfect
-    # communication both are the same bit for bit.
+    # communication both are the same bit for bit. Read where a rollout hands the layer the V2V
+    # filter's readings (simulate, stress, regions, evaluation, either backend); the training
+    # environment's views carry none, so there the row is the plain jerk row.
     v2v_aware: bool = False
     # [ours] noise margin of the v2v_aware row of a QP's own CAV, in stds: its spacing s - z
     # v2v.noise_std_s, its vehicle ahead's velocity v_hat - z v_sd (the filter's fused estimate and

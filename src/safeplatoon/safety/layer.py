@@ -108,7 +108,11 @@ vehicle out of range) at ``lead_brake``.
 
 ``"jerk"``: :class:`~.barriers.JerkBarrier`, the same with the deceleration of an HDV ahead in
 the window growing from its last observed value (``CAVView.a_last``) by at most
-``safety.lead_jerk`` (m/s^3); forward invariant while the vehicle ahead keeps to that bound."""
+``safety.lead_jerk`` (m/s^3); forward invariant while the vehicle ahead keeps to that bound.
+With ``safety.v2v_aware`` and a view that carries the V2V filter's readings, the QP's own CAV row
+is written for the worst current state given their ages (:func:`~.barriers.v2v_aware_inputs`,
+barriers.py section 6) and every other term reads the layer's estimate of the current state
+(:meth:`CBFLayer._current_view`)."""
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
