@@ -254,7 +254,8 @@ def test_a_preset_survives_a_dump_and_reload() -> None:
 @pytest.mark.parametrize(("yaml_line", "field", "allowed"), [
     ("mappo: {preset: fast}", "mappo.preset", "'paper' or 'candidate'"),
     ("mappo: {preset: [candidate]}", "mappo.preset", "'paper' or 'candidate'"),
-    ("mappo: {observation: absolute}", "mappo.observation", "'paper', 'relative' or 'predecessor'"),
+    ("mappo: {observation: absolute}", "mappo.observation",
+     "'paper', 'relative', 'predecessor' or 'neighbours'"),
     ("mappo: {relative_headway: 0}", "mappo.relative_headway", "greater than 0"),
 ])
 def test_bad_preset_or_observation_refused(

@@ -16,7 +16,7 @@ from safeplatoon.loop.metrics import cbf_h
 from safeplatoon.loop.rollout import run
 from safeplatoon.loop.view import Layout, make_view
 from safeplatoon.marl import PolicyController, load_policy, shipped_log_path, shipped_policy_path
-from safeplatoon.methods import TRAINABLE as METHODS
+from safeplatoon.methods import SHIPPED as METHODS
 from safeplatoon.methods import get_method
 from safeplatoon.platoon.scenarios import make_scenario
 from safeplatoon.platoon.simulator import PlatoonSimulator

@@ -20,6 +20,7 @@ from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_che
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
 from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
 from safeplatoon.methods import get_method
+from safeplatoon.platoon.simulator import PlatoonState
 from safeplatoon.rl.env import PlatoonVecEnv
 
 
@@ -588,3 +589,70 @@ def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_w
     back = MAPPOTrainer(cfg, mc, get_method("m5"), 0)
     back.load_state_dict(b)
     assert all(g["fused"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)
+
+
+# ------------------------------------------------------------------------ any layout (neighbours)
+def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layouts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """m2-any trains over drawn layouts with the pooled critic; an interrupted run resumed ends where
+    an uninterrupted one ends; its policy acts on layouts it never saw (n = 20, three CAVs), giving a
+    CAV the same action wherever the same neighbourhood sits; a paper run's checkpoint holds none of
+    the new fields."""
+    m = get_method("m2-any")
+    base, _ = tiny(episodes=6)
+    cfg = m.training_config(base)
+    mc = cfg.mappo
+    assert mc.observation == "neighbours" and mc.layouts is not None and mc.layouts.groups == 4
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(cfg, mc, m, 3, a, progress=False)
+    real = MAPPOTrainer.iterate
+    calls = {"n": 0}
+
+    def interrupted(self: MAPPOTrainer) -> dict[str, float]:
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(MAPPOTrainer, "iterate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, mc, m, 3, b, progress=False)
+    monkeypatch.setattr(MAPPOTrainer, "iterate", real)
+    train(cfg, mc, m, 3, b, resume=True, progress=False)
+    wa, wb = _weights(a / "checkpoint.pt"), _weights(b / "checkpoint.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wb[k])]
+    ck = load_checkpoint(a / "checkpoint.pt", kind="train")
+    assert len(ck["layouts"]) == 4 and ck["mappo"]["observation"] == "neighbours"
+    assert "critic.phi.0.0.weight" in wa and float(ck["state_rms"]["count"]) < 1  # pooled, unnormalised
+    pol = load_checkpoint(a / "policy.pt", kind="policy")
+    assert pol["layouts"] == ck["layouts"]
+    # unseen layouts: the neighbourhood of CAV 4 in n=7 (CAVs 2, 4) is that of CAV 14 in n=20 (12, 14)
+    c7 = build_config({"platoon": {"cavs": [2, 4]}})
+    c20 = build_config({"platoon": {"n": 20, "cavs": [3, 12, 14]}})
+    g = torch.Generator().manual_seed(0)
+    s7 = 20 + torch.randn(2, 7, generator=g, dtype=torch.float64)
+    v7 = 15 + torch.randn(2, 8, generator=g, dtype=torch.float64)
+    s20 = torch.full((2, 20), 20.0, dtype=torch.float64)
+    v20 = torch.full((2, 21), 15.0, dtype=torch.float64)
+    s20[:, 10:17], v20[:, 10:18] = s7, v7
+    acts = []
+    for c, (s, v) in ((c7, (s7, v7)), (c20, (s20, v20))):
+        ctrl = PolicyController(pol, c, m)
+        st = PlatoonState(s, v, torch.zeros_like(v), 0)
+        acts.append(ctrl.act(make_view(ctrl.layout, st, 0.1)))
+    assert acts[0].shape == (2, 2) and acts[1].shape == (2, 3) and bool(torch.isfinite(acts[1]).all())
+    # the same input (bit for bit: tests/test_rl_neighbours.py); a batch of another size rounds ~1e-9
+    torch.testing.assert_close(acts[0][:, 1], acts[1][:, 2], rtol=0, atol=1e-7)
+    assert float((acts[1][:, 0] - acts[1][:, 2]).abs().max()) > 1e-7  # other neighbourhoods, other actions
+    with pytest.raises(ConfigError, match=r"platoon.dt=0.1, the config has 0.2 \(a layout-agnostic policy"):
+        PolicyController(pol, build_config({"platoon": {"dt": 0.2, "n": 20, "cavs": [3]}}), m)
+    paper = MAPPOTrainer(*tiny(), get_method("m2"), 0).state_dict()
+    assert "layouts" not in paper and not {"neighbours", "layouts"} & set(paper["mappo"])
+    assert not {"neighbours", "layouts"} & set(paper["config"]["mappo"])
+
+
+def test_layouts_with_a_layered_method_are_refused() -> None:
+    cfg = get_method("m2-any").training_config(tiny()[0])
+    with pytest.raises(ConfigError, match=r"^field 'mappo.layouts': .* m4 has the coop layer; allowed"):
+        MAPPOTrainer(cfg, cfg.mappo, get_method("m4"), 0)

@@ -24,6 +24,7 @@ from safeplatoon.methods import (
     PAPER_LEARNED,
     REGISTRY,
     ROBUST,
+    SHIPPED,
     TRAINABLE,
     UNLAYERED,
     Method,
@@ -41,12 +42,14 @@ def test_registry_is_the_spec_table() -> None:
     assert BENCHMARK == tuple(spec) and METHOD_IDS[:5] == tuple(spec)
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
     # the paper's learned methods, the braking-barrier variants, the robust-mix ones
-    assert TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-robust")
+    assert TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-robust",
+                         "m2-any")
+    assert SHIPPED == TRAINABLE[:-1]  # the any-layout policy is not shipped
     # the E_con ablation and the lead-bounded barrier variants run m4's / m5's policies
     lead = ("m4-informed", "m5-informed", "m4-jerk", "m5-jerk")
     assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:6], *lead, *TRAINABLE[6:])
     assert M1.label == "M1 pure car-following" and M5.label == "M5 safe-MARL with CP"
-    for m in TRAINABLE:
+    for m in SHIPPED:
         mt = get_method(m)
         assert shipped_policy_path(mt).name == f"{m}.pt" and shipped_log_path(mt).name == f"{m}.log.csv"
 
@@ -171,7 +174,7 @@ def test_named_sets_live_in_the_registry() -> None:
 
     assert PAPER_LEARNED == ("m2", "m3", "m4", "m5") and BRAKING == ("m4-braking", "m5-braking")
     assert ROBUST == ("m2-robust", "m5-robust") and BENCHMARK_WITH_LINEAR == (*BENCHMARK, "linear")
-    assert UNLAYERED == ("m1", "m2", "m2-robust", "linear")
+    assert UNLAYERED == ("m1", "m2", "m2-robust", "m2-any", "linear")
     assert seeds.SEED_METHODS is PAPER_LEARNED and plan.METHODS is BENCHMARK
     assert reproduce.BRAKING is BRAKING and reproduce.PAPER_LEARNED is PAPER_LEARNED
     assert tuple(m.id for m in sumo_drivers.METHODS) == BENCHMARK_WITH_LINEAR

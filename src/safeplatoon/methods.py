@@ -22,6 +22,7 @@ Variants are not part of the paper's benchmark set (:data:`BENCHMARK`, the M1-M5
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass
 from typing import Literal
@@ -60,6 +61,9 @@ class Method:
     cav_barrier: str = "paper"
     train_mix: str | None = None  # training mix of its policy (None: the config's)
     display: str | None = None  # label, when not "ID name"
+    # [ours] a policy for any platoon layout: trained with the layout-agnostic observation
+    # (mappo.observation neighbours) over drawn layouts (mappo.layouts; ANY_LAYOUT_GROUPS by default)
+    any_layout: bool = False
 
     def __post_init__(self) -> None:
         if self.safety not in SAFETY_MODES:
@@ -109,6 +113,8 @@ class Method:
         if self.layer is not None and cfg.safety.cav_barrier != self.cav_barrier:
             safety = cfg.safety.model_copy(update={"cav_barrier": self.cav_barrier})
             cfg = cfg.model_copy(update={"safety": safety})
+        if self.any_layout:
+            cfg = _any_layout_config(cfg)
         if self.train_mix is None:
             return cfg
         if explicit_mix is not None and explicit_mix != self.train_mix:
@@ -145,6 +151,28 @@ M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix",
 M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
                        display="M5-robust safe-MARL with CP, robust training mix",
                        train_mix="robust")
+# M2 for any platoon layout (safeplatoon.rl.neighbours): one policy whose input exists for every n and
+# CAV set. Only the unlayered M2: the predictors of M3-M5 are keyed by absolute vehicle index.
+M2_ANY = M2.variant("m2-any", name="MARL w/o safety, any layout", policy="m2-any", any_layout=True,
+                    display="M2-any MARL w/o safety, any layout")
+# [ours] layout groups an any-layout method trains over when the config sets no mappo.layouts:
+# 4 placements of the config's CAV count in its n (a few groups keep the step's loop short)
+ANY_LAYOUT_GROUPS = 4
+
+
+def _any_layout_config(cfg: Config) -> Config:
+    """``cfg`` with ``mappo.observation: neighbours`` and, where unset, ``mappo.layouts`` of the
+    config's ``n`` and CAV count in :data:`ANY_LAYOUT_GROUPS` groups (fewer where fewer exist)."""
+    pc, mc = cfg.platoon, cfg.mappo
+    upd: dict[str, object] = {"observation": "neighbours"}
+    if mc.layouts is None:
+        groups = min(ANY_LAYOUT_GROUPS, math.comb(pc.n, len(pc.cavs)))
+        while mc.envs % groups:
+            groups -= 1
+        upd["layouts"] = {"n": pc.n, "cavs": len(pc.cavs), "groups": groups}
+    return build_config(cfg.model_dump(mode="json"), {"mappo": upd})
+
+
 # The classical CAV baseline (safeplatoon.config.linear): alone and behind each safety layer.
 LINEAR_LABEL = "CTH-ACC (Milanés & Shladover 2014)"
 LINEAR = Method("linear", "CTH-ACC", "none", "linear", display=LINEAR_LABEL)
@@ -183,13 +211,16 @@ M5_JERK = M5.variant("m5-jerk", name="M5 policy + jerk-bounded barrier", cav_bar
 REGISTRY: dict[str, Method] = _index(
     M1, M2, M3, M4, M5, M5_NO_ECON, M4_BRAKING, M5_BRAKING, M4_INFORMED, M5_INFORMED, M4_JERK,
     M5_JERK, M2_ROBUST,
-    M5_ROBUST, LINEAR, *LINEAR_VARIANTS
+    M5_ROBUST, M2_ANY, LINEAR, *LINEAR_VARIANTS
 )
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)
 BENCHMARK: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.benchmark)
 LEARNED: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.learned)
 TRAINABLE: tuple[str, ...] = tuple(k for k, m in REGISTRY.items() if m.trainable)
+# the trainable methods whose policies ship (data/policies/<id>.pt) and reproduce --retrain trains:
+# all but the any-layout ones (none is shipped yet)
+SHIPPED: tuple[str, ...] = tuple(k for k in TRAINABLE if not REGISTRY[k].any_layout)
 
 
 def _barrier_variants() -> dict[tuple[str, str], str]:

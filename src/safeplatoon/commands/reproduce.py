@@ -28,7 +28,7 @@ from ..conformal import fit_predictor
 from ..conformal.config import QUICK
 from ..loop.controllers import CarFollowingController
 from ..marl.mappo import TrainingDivergedError, train
-from ..methods import BRAKING, PAPER_LEARNED, REGISTRY, TRAINABLE, Method
+from ..methods import BRAKING, PAPER_LEARNED, REGISTRY, SHIPPED, Method
 from ..report.plan import METHODS, Plan
 from ..report.reproduction import reproduce
 from ..report.runner import default_workers, run_local
@@ -38,8 +38,8 @@ from .exits import EXIT_DIVERGED, CommandError
 __all__ = ["BRAKING", "METHODS", "PAPER_LEARNED", "RETRAINED", "reproduce_command", "retrain_all"]
 
 # retrained by --retrain: M2-M5 and the registry's trainable variants (m4/m5-braking; m2/m5-robust,
-# each with its own training mix, Method.training_config)
-RETRAINED = TRAINABLE
+# each with its own training mix, Method.training_config); not the unshipped any-layout ones
+RETRAINED = SHIPPED
 # [ours] --retrain --quick: the robust mix's event onsets span the first half of the quick budget's
 # 30 s episodes (the mix's default onset range, 0-30 s, is for 100 s episodes)
 QUICK_MIX_ONSET_FRACTION = 0.5

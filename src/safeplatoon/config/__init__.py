@@ -20,6 +20,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .drivers import DriversConfig, V2VConfig
+from .layouts import LayoutsConfig
 from .linear import LinearConfig
 from .sumo import SumoConfig
 from .train_mix import TrainMixConfig
@@ -392,9 +393,10 @@ MAPPOPreset = Literal["paper", "candidate"]
 # What the actor and the critic see (safeplatoon.rl.env.observation / global_state): "paper" =
 # deviations from the fixed equilibrium (s*, v*) [SPEC 5 default]; "relative" [ours] = deviations
 # from the current traffic state (the window's mean velocity and the spacing the CAV's own CTH rule
-# wants at it), the same at every cruise speed.
-ObservationKind = Literal["paper", "relative", "predecessor"]
-OBSERVATION_KINDS: tuple[str, ...] = ("paper", "relative", "predecessor")
+# wants at it), the same at every cruise speed; "neighbours" [ours] = a fixed window of relative
+# slots around the CAV, the same input for any platoon layout (safeplatoon.rl.neighbours).
+ObservationKind = Literal["paper", "relative", "predecessor", "neighbours"]
+OBSERVATION_KINDS: tuple[str, ...] = ("paper", "relative", "predecessor", "neighbours")
 
 
 class MAPPOConfig(_Strict):
@@ -409,6 +411,12 @@ class MAPPOConfig(_Strict):
     # with the linear baseline's time gap (section linear, Milanes & Shladover 2014: 1.1 s,
     # standstill 3.5 m); the CAV never reads the HDV model (paper Sec. II-A)
     relative_headway: float = Field(1.1, gt=0)
+    # [ours] "neighbours": slots ahead and behind the CAV (r each side, 2 + 8 r actor inputs);
+    # 3 covers the predecessor's predecessor and the CAV's platoon segment in the paper layout
+    # (CAVs 2 and 4 of 7 see each other and the vehicles between)
+    neighbours: int = Field(3, ge=1, le=199)
+    # [ours] platoon layouts training draws (safeplatoon.config.layouts); None = platoon.cavs only
+    layouts: LayoutsConfig | None = None
     # ---- budget and data collection
     episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see above)
     envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
@@ -480,6 +488,15 @@ class MAPPOConfig(_Strict):
             raise ValueError(f"minibatches: at most batch_size ({self.batch_size})")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError("hidden: a non-empty list of positive layer widths")
+        if self.layouts is not None:
+            if self.observation != "neighbours":
+                raise ValueError(
+                    f"layouts: training over layouts needs observation 'neighbours' (the one input that "
+                    f"exists for every layout), got {self.observation!r}; allowed: neighbours")
+            if self.envs % self.layouts.groups:
+                raise ValueError(
+                    f"layouts: {self.layouts.groups} groups do not divide envs {self.envs}; allowed: "
+                    "layouts.groups a divisor of envs")
         return self
 
     @property

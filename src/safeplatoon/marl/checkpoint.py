@@ -32,7 +32,7 @@ _REQUIRED = {
               "value_norm", "actor_opt", "critic_opt", "progress", "env", "sample_generator", "log"),
 }
 _POLICY_KEYS = ("method", "seed", "config", "mappo", "predictor", "dims", "actor", "safety", "obs_rms",
-                "progress", "torch_version")
+                "progress", "torch_version", "layouts")  # layouts: only a layout-mix run holds it
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any], kind: str) -> None:

@@ -73,6 +73,8 @@ from ..loop.view import CAVView
 from ..methods import Method, require_method
 from ..platoon.simulator import PlatoonState
 from ..rl.env import PlatoonVecEnv
+from ..rl.layouts import LayoutMixEnv
+from ..rl.neighbours import STATE_FEATURES
 from ..runtime.io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
 from ..runtime.progress import progress_bar
 from ..runtime.seeding import torch_generator
@@ -81,7 +83,7 @@ from .buffer import Minibatch, PPOBatch, Rollout, compute_gae
 from .checkpoint import export_policy, load_checkpoint, save_checkpoint
 from .config import MAPPOConfig
 from .logs import write_log_csv
-from .networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
+from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
 from .safety_head import SafetyHead
 
@@ -234,7 +236,7 @@ def _unpack_inf(obj: Any) -> Any:
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: MAPPOConfig.model_fields[k].default
-    for k in ("preset", "observation", "relative_headway", "adam_fused")
+    for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts")
 }
 
 
@@ -257,17 +259,28 @@ class MAPPOTrainer:
         self.cfg, self.mcfg, self.seed = cfg, mcfg, int(seed)
         self.method = require_method(method, "MAPPOTrainer")
         pc = cfg.platoon
-        self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
-                                 headway=mcfg.relative_headway)
+        if mcfg.layouts is not None and self.method.layer is not None:
+            raise ConfigError(
+                f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
+                f"reads one layout per batch); {self.method.id} has the {self.method.layer} layer; "
+                "allowed: a method without a layer (m2, m2-any) or no mappo.layouts")
+        self.env: PlatoonVecEnv | LayoutMixEnv = (
+            PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
+                          headway=mcfg.relative_headway) if mcfg.layouts is None else
+            LayoutMixEnv(cfg, mcfg.envs, seed=self.seed, layouts=mcfg.layouts, observation=mcfg.observation,
+                         headway=mcfg.relative_headway))
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
+        self.pooled = mcfg.observation == "neighbours"  # the critic for any layout (PooledCritic)
         self.T = mcfg.rollout_steps
         self.num_updates = mcfg.num_updates(pc.steps)
         init_gen = torch_generator(self.seed, 1)
         self.sample_gen = torch_generator(self.seed, 2)
         self.actor = Actor(self.obs_dim, mcfg.hidden, mcfg.activation, mcfg.init_log_std, init_gen)
-        self.critic = Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen)
+        self.critic: Critic | PooledCritic = (
+            PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
+            else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
         self.head = SafetyHead(method, cfg)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
@@ -281,7 +294,10 @@ class MAPPOTrainer:
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
               "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, **self.adam_flags)
         self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
-        self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
+        # the pooled critic reads its rows as they are [ours]: a per-column normaliser would give each
+        # vehicle index its own statistics and move the padding rows (and the mask) away from 0
+        self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip,
+                                        enabled=mcfg.obs_norm and not self.pooled)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
         self.named_params: list[tuple[str, Tensor]] = [
             *((f"actor.{k}", p) for k, p in self.actor.named_parameters()),
@@ -546,6 +562,8 @@ class MAPPOTrainer:
         }
         # the drawn drivers, V2V filter and training-mix state (PlatoonVecEnv.extra_state); only when
         # there is any, so that a default run's checkpoint keeps its bytes
+        if isinstance(self.env, LayoutMixEnv):  # the placements trained on (only then: paper bytes stay)
+            sd["layouts"] = [list(c) for c in self.env.layouts]
         extra = self.env.extra_state()
         if extra.get("drivers") or extra.get("v2v") is not None or "train_mix" in extra:
             sd["env"]["extra"] = _pack_inf(extra)

@@ -5,6 +5,14 @@
   layer) and holds a state-independent log standard deviation.
 - :class:`Critic`: ``V_phi(x)`` on the full platoon state (paper Eq. (critic loss)); it predicts
   the *normalised* value when value normalisation is on.
+- :class:`PooledCritic` [ours] (``mappo.observation: neighbours``): the same value from one row per
+  vehicle, padded to any number of vehicles: a shared encoder ``phi`` per row, a masked mean and a
+  masked max over the present rows, and ``rho`` on the two. Padding rows change nothing, and the
+  network has no size tied to ``n`` or to the CAV positions (the rows say which vehicle is a CAV
+  and carry its relative speed to its predecessor, so order enters through the features). Chosen
+  over an MLP on the padded vector: that one would give every index its own weights, so a vehicle
+  would mean something else at another position and the value of a platoon would depend on the
+  padding length.
 
 Orthogonal initialisation as in MAPPO / CleanRL: gain ``sqrt(2)`` on hidden layers, ``0.01`` on
 the actor's output (the initial policy is close to ``u_RL = 0``), ``1`` on the critic's output.
@@ -71,3 +79,29 @@ def gaussian_log_prob(a: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
 def gaussian_entropy(log_std: Tensor) -> Tensor:
     """Entropy of ``N(., exp(log_std)^2)``: ``0.5 log(2 pi e) + log_std``."""
     return 0.5 * math.log(2 * math.pi * math.e) + log_std
+
+
+class PooledCritic(nn.Module):
+    """Critic over per-vehicle rows: ``state (B, N * features)`` -> ``V (B,)`` (module docstring).
+
+    Column 0 of each row is its presence mask (1: a vehicle, 0: padding); ``N`` is read from the
+    input, so one critic takes any padding."""
+
+    def __init__(
+        self, features: int, hidden: list[int], activation: str, generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        self.features = features
+        h = hidden[0]
+        self.phi = nn.Sequential(
+            mlp([features, *hidden], activation, math.sqrt(2), generator), _ACT[activation]())
+        self.rho = mlp([2 * hidden[-1], h, 1], activation, 1.0, generator)
+
+    def forward(self, state: Tensor) -> Tensor:
+        rows = state.reshape(*state.shape[:-1], -1, self.features)
+        present = rows[..., :1] > 0.5  # (B, N, 1)
+        z = self.phi(rows)
+        w = present.to(z.dtype)
+        mean = (z * w).sum(-2) / w.sum(-2).clamp_min(1.0)
+        mx = torch.where(present, z, torch.full_like(z, -torch.inf)).amax(-2)
+        return self.rho(torch.cat([mean, mx], dim=-1)).squeeze(-1)

@@ -27,6 +27,10 @@ from .safety_head import SafeAction, SafetyHead
 
 # Platoon fields a policy depends on: a different value changes what the actor sees.
 _LAYOUT_FIELDS = ("n", "cavs", "comm_ahead", "comm_behind", "s_star", "v_star", "dt")
+# ... and those a layout-agnostic policy (observation "neighbours") depends on: its input exists for
+# any n, CAV set and communication range (safeplatoon.rl.neighbours), but its deviations are
+# measured from the CTH rule through (s*, v*) and it acts every dt
+_ANY_LAYOUT_FIELDS = ("s_star", "v_star", "dt")
 
 
 def _shipped(name: str) -> Path:
@@ -74,13 +78,17 @@ class PolicyController:
         m = get_method(got, "checkpoint") if method is None else require_method(method, "PolicyController")
         if m.policy != got:
             raise ConfigError(f"field 'checkpoint': the checkpoint holds a {got} policy, not {m.id}")
-        check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon)
+        mcfg = MAPPOConfig.from_checkpoint(ck["mappo"])
+        check_layout(PlatoonConfig.model_validate(ck["config"]["platoon"]), cfg.platoon,
+                     any_layout=mcfg.observation == "neighbours")
         self.method = m
         self.name = m.id
         self.cfg = cfg
-        mcfg = MAPPOConfig.from_checkpoint(ck["mappo"])
-        check_observation(mcfg, cfg.mappo)
+        # an any-layout method runs on its own observation (the method is defined by it)
+        check_observation(mcfg, cfg.mappo.model_copy(update={"observation": "neighbours"})
+                          if m.any_layout else cfg.mappo)
         self.obs_kind, self.headway = mcfg.observation, mcfg.relative_headway
+        self.neighbours = mcfg.neighbours
         self.layout = Layout.from_config(cfg.platoon)
         dims = ck["dims"]
         self.actor = Actor(
@@ -112,7 +120,8 @@ class PolicyController:
     @torch.no_grad()
     def act(self, view: CAVView) -> Tensor:
         pc = self.cfg.platoon
-        obs = observation(self.layout, view, pc.s_star, pc.v_star, self.obs_kind, self.headway)
+        obs = observation(
+            self.layout, view, pc.s_star, pc.v_star, self.obs_kind, self.headway, self.neighbours)
         u_rl = self.actor(self.obs_rms.normalize(obs))
         out = self.head(u_rl.to(view.s.dtype), view, self.head.predict(view))
         if self._relaxed.shape[0] != u_rl.shape[0]:
@@ -126,13 +135,18 @@ class PolicyController:
         return {"relaxed_steps": self._relaxed.clone(), "interventions": self._interv.clone()}
 
 
-def check_layout(trained: PlatoonConfig, now: PlatoonConfig) -> None:
-    """Refuse a policy trained on another platoon layout (its observations would not fit)."""
-    for f in _LAYOUT_FIELDS:
+def check_layout(trained: PlatoonConfig, now: PlatoonConfig, any_layout: bool = False) -> None:
+    """Refuse a policy trained on another platoon layout (its observations would not fit).
+    ``any_layout`` (a ``neighbours`` policy): any ``n``, CAV set and communication range is
+    accepted; only ``s_star``, ``v_star`` and ``dt`` must be the training's."""
+    for f in _ANY_LAYOUT_FIELDS if any_layout else _LAYOUT_FIELDS:
         a, b = getattr(trained, f), getattr(now, f)
         if a != b:
+            what = (" (a layout-agnostic policy runs on any n, CAV positions and communication range, "
+                    f"at the training's {', '.join('platoon.' + x for x in _ANY_LAYOUT_FIELDS)})"
+                    if any_layout else "")
             raise ConfigError(
-                f"field 'checkpoint': policy was trained with platoon.{f}={a!r}, the config has {b!r}"
+                f"field 'checkpoint': policy was trained with platoon.{f}={a!r}, the config has {b!r}{what}"
             )
 
 

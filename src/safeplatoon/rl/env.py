@@ -28,6 +28,10 @@ velocity ``v_{j-1} - v_ref``, and a one-hot agent id. The centralised critic's s
   followers, so on a slow-down the reference lags behind the predecessor by the followers' speed
   (measured: the candidate M2 settled about 1 m/s above its predecessor on a 3 m/s ramp down and
   closed in on it); the predecessor's velocity has no such feedback.
+- ``neighbours`` [ours]: the reference of ``predecessor``, but a fixed window of ``r`` relative
+  slots ahead and behind (present, CAV/HDV, spacing and velocity deviations) instead of the whole
+  window, and no agent id; the critic reads one row per vehicle through a masked pooling. The same
+  input exists for any ``n`` and any CAV positions (:mod:`safeplatoon.rl.neighbours`).
 
 Driver populations (``cfg.drivers``) are redrawn by the simulator at every episode reset; with
 ``cfg.v2v`` on, the actors' observations and the views (safety layer, predictors) come from the
@@ -60,6 +64,8 @@ from ..loop.view import CAVView, Layout, make_view
 from ..platoon.scenarios import Scenario, make_scenario
 from ..platoon.simulator import DTYPES, PlatoonSimulator, PlatoonState
 from .mixture import MixtureScenario, build_training_mix
+from .neighbours import STATE_FEATURES, neighbour_observation, neighbour_state
+from .neighbours import obs_dim as neighbour_obs_dim
 
 
 @dataclass
@@ -85,9 +91,13 @@ def equilibrium_spacing(v: Tensor, s_star: float, v_star: float, headway: float)
 
 def observation(
     layout: Layout, view: CAVView, s_star: float, v_star: float, kind: ObservationKind = "paper",
-    headway: float = 1.1,
+    headway: float = 1.1, neighbours: int = 3,
 ) -> Tensor:
-    """Actor observations ``(B, m, 2W + W + 1 + m)`` of ``kind`` (see module docstring)."""
+    """Actor observations ``(B, m, 2W + W + 1 + m)`` of ``kind`` (see module docstring);
+    ``(B, m, 2 + 8 neighbours)`` for ``neighbours``
+    (:func:`~safeplatoon.rl.neighbours.neighbour_observation`)."""
+    if kind == "neighbours":
+        return neighbour_observation(layout, view, s_star, v_star, headway, neighbours)
     mask = layout.mask.to(view.s.dtype).expand_as(view.s)
     e = layout.ego_slot
     if kind == "paper":
@@ -111,9 +121,16 @@ def observation(
 
 
 def global_state(
-    st: PlatoonState, s_star: float, v_star: float, kind: ObservationKind = "paper", headway: float = 1.1
+    st: PlatoonState, s_star: float, v_star: float, kind: ObservationKind = "paper", headway: float = 1.1,
+    is_cav: Tensor | None = None, pad: int | None = None,
 ) -> Tensor:
-    """The critic's state ``(B, 2n + 1)`` of ``kind`` (see module docstring)."""
+    """The critic's state ``(B, 2n + 1)`` of ``kind`` (see module docstring); for ``neighbours``
+    ``(B, 5 pad)`` rows of the vehicles ``is_cav (n,)`` describes, padded to ``pad`` (default n)
+    (:func:`~safeplatoon.rl.neighbours.neighbour_state`)."""
+    if kind == "neighbours":
+        if is_cav is None:
+            raise ValueError("the neighbours state needs is_cav")
+        return neighbour_state(st, is_cav, s_star, v_star, headway, st.s.shape[1] if pad is None else pad)
     if kind == "paper":
         return torch.cat([st.s - s_star, st.v - v_star], dim=1).float()
     if kind not in ("relative", "predecessor"):
@@ -156,8 +173,15 @@ class PlatoonVecEnv:
         self._mix = mix
         self.layout = Layout.from_config(self.pc)
         self.m = self.layout.m
-        self.obs_dim = 3 * self.layout.W + 1 + self.m
-        self.state_dim = 2 * self.pc.n + 1
+        self.neighbours = cfg.mappo.neighbours
+        # the critic's padding (neighbours): a layout group pads to the largest n of its training run
+        self.state_pad = self.pc.n
+        if self.obs_kind == "neighbours":
+            self.obs_dim = neighbour_obs_dim(self.neighbours)
+            self.state_dim = STATE_FEATURES * self.state_pad
+        else:
+            self.obs_dim = 3 * self.layout.W + 1 + self.m
+            self.state_dim = 2 * self.pc.n + 1
         self.t = torch.zeros(num_envs, dtype=torch.long)
         self.first = self.pc.first_cav
 
@@ -168,8 +192,8 @@ class PlatoonVecEnv:
         view = make_view(self.layout, seen, self.pc.dt)
         pc, kind, h = self.pc, self.obs_kind, self.headway
         return (
-            observation(self.layout, view, pc.s_star, pc.v_star, kind, h),
-            global_state(st, pc.s_star, pc.v_star, kind, h),
+            observation(self.layout, view, pc.s_star, pc.v_star, kind, h, self.neighbours),
+            global_state(st, pc.s_star, pc.v_star, kind, h, self.sim.is_cav, self.state_pad),
             view,
         )
 

@@ -1,0 +1,159 @@
+"""Training over platoon layouts (``mappo.layouts``, :mod:`safeplatoon.config.layouts`) [ours].
+
+:func:`draw_layouts` draws ``groups`` distinct CAV placements (uniform over the positions
+``1..n``, from the run's seed); :class:`LayoutMixEnv` runs one batched
+:class:`~safeplatoon.rl.env.PlatoonVecEnv` per placement, ``mappo.envs / groups`` environments
+each, and presents them to the trainer as one environment of ``mappo.envs``: every tensor is the
+groups' tensors concatenated along the batch, in group order. The one Python loop of a step is
+over the (few) groups; inside a group everything is batched. The simulator holds one CAV set per
+batch, which is why a layout belongs to a group and not to each environment.
+
+The views of the groups are concatenated too, under the layout of group 0: valid for the
+unlayered method only (no safety layer reads them; the trainer refuses a layered method with
+``mappo.layouts``). Group ``g``'s environment is seeded ``derive_seed(seed, "layouts", g)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..config import Config, ObservationKind
+from ..config.layouts import LayoutsConfig
+from ..loop.view import CAVView
+from ..platoon.population import derive_seed
+from ..platoon.simulator import PlatoonState
+from .env import EnvStep, PlatoonVecEnv
+
+_MAX_TRIES = 10_000  # draws of a placement before giving up on finding a new distinct one
+
+
+def draw_layouts(lc: LayoutsConfig, seed: int) -> list[list[int]]:
+    """``lc.groups`` distinct sorted CAV placements of ``lc.cavs`` in ``1..lc.n``, uniform."""
+    gen = torch.Generator().manual_seed(derive_seed(seed, "layouts"))
+    out: list[list[int]] = []
+    for _ in range(_MAX_TRIES):
+        pick = sorted(int(i) + 1 for i in torch.randperm(lc.n, generator=gen)[: lc.cavs])
+        if pick not in out:
+            out.append(pick)
+            if len(out) == lc.groups:
+                return out
+    raise RuntimeError(f"found {len(out)} of {lc.groups} distinct layouts")  # the config forbids this
+
+
+class _Generators:
+    """The groups' generators as one: ``get_state`` stacks their states, ``set_state`` splits."""
+
+    def __init__(self, envs: list[PlatoonVecEnv]) -> None:
+        self._envs = envs
+
+    def get_state(self) -> Tensor:
+        return torch.stack([e.sim.generator.get_state() for e in self._envs])
+
+    def set_state(self, state: Tensor) -> None:
+        for e, s in zip(self._envs, state, strict=True):
+            e.sim.generator.set_state(s.clone())
+
+
+class _Sims:
+    """What the trainer reads of ``env.sim``: the concatenated state, the generators, the dtype."""
+
+    def __init__(self, envs: list[PlatoonVecEnv]) -> None:
+        self._envs = envs
+        self.generator = _Generators(envs)
+        self.dtype = envs[0].sim.dtype
+
+    @property
+    def state(self) -> PlatoonState:
+        sts = [e.sim.state for e in self._envs]
+        return PlatoonState(torch.cat([s.s for s in sts]), torch.cat([s.v for s in sts]),
+                            torch.cat([s.a for s in sts]), sts[0].k)
+
+    @state.setter
+    def state(self, st: PlatoonState) -> None:
+        for e, lo, hi in _spans(self._envs):
+            e.sim.state = PlatoonState(st.s[lo:hi].clone(), st.v[lo:hi].clone(), st.a[lo:hi].clone(), st.k)
+
+
+def _spans(envs: list[PlatoonVecEnv]) -> list[tuple[PlatoonVecEnv, int, int]]:
+    out, lo = [], 0
+    for e in envs:
+        out.append((e, lo, lo + e.E))
+        lo += e.E
+    return out
+
+
+def _cat_view(views: list[CAVView]) -> CAVView:
+    v0 = views[0]
+    s, v, vp, a = (torch.cat([getattr(x, f) for x in views]) for f in ("s", "v", "v_prev", "a_last"))
+    return CAVView(v0.layout, s, v, vp, a, v0.k, v0.dt)
+
+
+class LayoutMixEnv:
+    """``num_envs`` platoons in ``groups`` layout groups (module docstring)."""
+
+    def __init__(
+        self, cfg: Config, num_envs: int, seed: int = 0, layouts: LayoutsConfig | None = None,
+        observation: ObservationKind | None = None, headway: float | None = None,
+    ) -> None:
+        """``layouts`` / ``observation`` / ``headway``: default the config's ``mappo`` fields."""
+        lc = cfg.mappo.layouts if layouts is None else layouts
+        if lc is None:
+            raise ValueError("LayoutMixEnv needs mappo.layouts")
+        self.layouts = draw_layouts(lc, seed)
+        per = num_envs // lc.groups
+        self.envs: list[PlatoonVecEnv] = []
+        for g, cavs in enumerate(self.layouts):
+            pc = cfg.platoon.model_copy(update={"n": lc.n, "cavs": cavs, "hdv_params": {}})
+            gcfg = cfg.model_copy(update={"platoon": pc})
+            env = PlatoonVecEnv(gcfg, per, seed=derive_seed(seed, "layouts", g), observation=observation,
+                                headway=headway)
+            env.state_pad = lc.n
+            self.envs.append(env)
+        e0 = self.envs[0]
+        self.cfg, self.E, self.pc = cfg, num_envs, e0.pc
+        self.obs_kind, self.layout, self.m = e0.obs_kind, e0.layout, e0.m
+        self.obs_dim, self.state_dim = e0.obs_dim, e0.state_dim
+        self.sim = _Sims(self.envs)
+
+    @property
+    def t(self) -> Tensor:
+        return torch.cat([e.t for e in self.envs])
+
+    @t.setter
+    def t(self, t: Tensor) -> None:
+        for e, lo, hi in _spans(self.envs):
+            e.t = t[lo:hi].clone()
+
+    def _join(self, parts: list[tuple[Tensor, Tensor, CAVView]]) -> tuple[Tensor, Tensor, CAVView]:
+        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+                _cat_view([p[2] for p in parts]))
+
+    def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
+        parts = []
+        for e, lo, hi in _spans(self.envs):
+            parts.append(e._obs(PlatoonState(st.s[lo:hi], st.v[lo:hi], st.a[lo:hi], st.k)))
+        return self._join(parts)
+
+    def reset(self) -> tuple[Tensor, Tensor, CAVView]:
+        return self._join([e.reset() for e in self.envs])
+
+    def step(self, u: Tensor) -> EnvStep:
+        steps = [e.step(u[lo:hi]) for e, lo, hi in _spans(self.envs)]
+        fields = [f for f in EnvStep.__dataclass_fields__ if f != "view"]
+        cat = {f: torch.cat([getattr(s, f) for s in steps]) for f in fields}
+        return EnvStep(view=_cat_view([s.view for s in steps]), **cat)
+
+    def extra_state(self) -> dict[str, object]:
+        """The groups' :meth:`PlatoonVecEnv.extra_state` under ``drivers.groups`` when any holds
+        something (the trainer stores ``extra`` only then), else the empty default."""
+        per = [e.extra_state() for e in self.envs]
+        if any(x.get("drivers") or x.get("v2v") is not None or "train_mix" in x for x in per):
+            return {"drivers": {"groups": {str(g): x for g, x in enumerate(per)}}, "v2v": None}
+        return {"drivers": {}, "v2v": None}
+
+    def load_extra_state(self, sd: dict[str, object]) -> None:
+        groups = (sd.get("drivers") or {}).get("groups")  # type: ignore[union-attr]
+        if groups:
+            for g, e in enumerate(self.envs):
+                e.load_extra_state(groups[str(g)])
