@@ -140,3 +140,25 @@ def test_plain_regions_keeps_its_default_grid(cli: Runner, tmp_path: Path) -> No
     assert res.returncode == 0, res.stderr
     d = json.loads((out / "regions.json").read_text())
     assert "reference" not in d["m1"] and d["m1"]["cells"] == 625  # 25 x 25 without --grid
+
+
+def test_regions_and_stress_run_an_any_layout_policy_on_another_platoon(cli: Runner, tmp_path: Path) -> None:
+    """m2-any (its file from ``mappo.policy_files``) on 12 vehicles with CAVs 3, 7, 10 in both
+    commands, beside M1; the paper's m2 on that platoon is refused before any output."""
+    from test_evaluation_controllers import _any_layout_policy
+
+    pol = _any_layout_policy(tmp_path / "any.pt")
+    yml = tmp_path / "c.yaml"
+    yml.write_text(f"platoon:\n  n: 12\n  cavs: [3, 7, 10]\nmappo:\n  policy_files: {{m2-any: {pol}}}\n")
+    res = cli("regions", "--scenario", "brake", "--controllers", "m1,m2-any", "--grid", "2", "--steps", "100",
+              "--config", str(yml), "--out", str(tmp_path / "r"))
+    assert res.returncode == 0, res.stderr
+    d = json.loads((tmp_path / "r" / "regions.json").read_text())
+    assert set(d) == {"m1", "m2-any"} and len(d["m2-any"]["safe"]) == 2
+    res = cli("stress", "--controllers", "m2-any", "--episodes", "4", "--config", str(yml),
+              "--out", str(tmp_path / "s"))
+    assert res.returncode == 0, res.stderr
+    assert set(json.loads((tmp_path / "s" / "stress.json").read_text())) == {"m2-any"}
+    assert_refused(cli("regions", "--scenario", "brake", "--controllers", "m2", "--grid", "2", "--config",
+                       str(yml), "--out", str(tmp_path / "r2")), "policy was trained with platoon.n=7")
+    assert not (tmp_path / "r2").exists()

@@ -456,6 +456,10 @@ class MAPPOConfig(_Strict):
     # conformal predictor file for M3-M5; None = the shipped default (data/predictors/default.pt)
     # [ours: `reproduce --retrain` trains its own and points here]
     predictor_file: str | None = None
+    # [ours] policy file per learned policy id (e.g. {m2-any: runs/any/policy.pt}): what every command
+    # that takes --controller (simulate, regions, stress, ...) runs instead of the shipped
+    # data/policies/<id>.pt; simulate's --checkpoint still wins. Empty = the shipped files.
+    policy_files: dict[str, str] = {}
     # ---- bookkeeping
     checkpoint_every: int = Field(10, ge=1)  # [ours] updates between checkpoints
     # [ours] torch and numba QP-pool threads of the training loop (safeplatoon.runtime.threads.limited):

@@ -7,8 +7,11 @@ from typing import Any
 
 from ..config import Config, ConfigError
 from ..loop.controllers import CarFollowingController, Controller, LinearController
-from ..methods import Method, require_method
+from ..methods import REGISTRY, Method, require_method
 from ..runtime.io import load_torch_file
+
+# the policy ids a learned method runs (the keys mappo.policy_files takes)
+LEARNED_POLICIES: tuple[str, ...] = tuple(dict.fromkeys(m.policy for m in REGISTRY.values() if m.policy))
 
 
 def check_checkpoint(path: str | None) -> dict[str, Any] | None:
@@ -51,5 +54,13 @@ def make_controller(method: Method, cfg: Config, checkpoint: dict[str, Any] | No
     # deferred: the MAPPO stack (and the numba QP solver behind its layer) loads only for a learned
     # method, so an m1 command starts ~0.15 s faster
     from ..marl.policy import PolicyController, load_policy
+
+    files = cfg.mappo.policy_files
+    bad = sorted(k for k in files if k not in LEARNED_POLICIES)
+    if bad:
+        raise ConfigError(f"field 'mappo.policy_files': unknown policy {bad[0]!r}; allowed keys: "
+                          f"{', '.join(LEARNED_POLICIES)}")
+    if checkpoint is None and method.policy in files:
+        checkpoint = check_checkpoint(files[method.policy])
 
     return PolicyController(checkpoint if checkpoint is not None else load_policy(method), cfg, method)

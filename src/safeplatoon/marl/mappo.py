@@ -236,7 +236,8 @@ def _unpack_inf(obj: Any) -> Any:
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: MAPPOConfig.model_fields[k].default
-    for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts")
+    for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts",
+              "policy_files")
 }
 
 
