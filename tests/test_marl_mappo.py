@@ -592,15 +592,17 @@ def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_w
 
 
 # ------------------------------------------------------------------------ any layout (neighbours)
+@pytest.mark.parametrize("layouts", [None, {"n": 5, "n_max": 9, "cavs": 2, "groups": 4}])
 def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layouts(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, layouts: dict[str, int] | None
 ) -> None:
     """m2-any trains over drawn layouts with the pooled critic; an interrupted run resumed ends where
     an uninterrupted one ends; its policy acts on layouts it never saw (n = 20, three CAVs), giving a
     CAV the same action wherever the same neighbourhood sits; a paper run's checkpoint holds none of
     the new fields."""
     m = get_method("m2-any")
-    base, _ = tiny(episodes=6)
+    base, _ = tiny(episodes=6) if layouts is None else tiny(
+        episodes=6, observation="neighbours", layouts=layouts)
     cfg = m.training_config(base)
     mc = cfg.mappo
     assert mc.observation == "neighbours" and mc.layouts is not None and mc.layouts.groups == 4
@@ -624,6 +626,8 @@ def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layou
     assert all(torch.equal(wa[k], wb[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wb[k])]
     ck = load_checkpoint(a / "checkpoint.pt", kind="train")
     assert len(ck["layouts"]) == 4 and ck["mappo"]["observation"] == "neighbours"
+    sizes = {d["n"] for d in ck["layouts"]}
+    assert sizes == {7} if layouts is None else (len(sizes) > 1 and sizes <= set(range(5, 10)))
     assert "critic.phi.0.0.weight" in wa and float(ck["state_rms"]["count"]) < 1  # pooled, unnormalised
     pol = load_checkpoint(a / "policy.pt", kind="policy")
     assert pol["layouts"] == ck["layouts"]

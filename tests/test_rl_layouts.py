@@ -16,8 +16,11 @@ from safeplatoon.rl.neighbours import STATE_FEATURES, obs_dim
 def test_draw_layouts_distinct_sorted_and_seeded() -> None:
     lc = LayoutsConfig(n=7, cavs=2, groups=21)
     got = draw_layouts(lc, 0)
-    assert len(got) == 21 and len({tuple(c) for c in got}) == 21  # all 21 placements of 2 in 7
-    assert all(c == sorted(c) and 1 <= c[0] < c[1] <= 7 for c in got)
+    assert len(got) == 21 and len({tuple(c) for _, c in got}) == 21  # all 21 placements of 2 in 7
+    assert all(n == 7 and c == sorted(c) and 1 <= c[0] < c[1] <= 7 for n, c in got)
+    sized = draw_layouts(LayoutsConfig(n=4, n_max=12, cavs=2, groups=20), 0)
+    ns = [n for n, _ in sized]
+    assert min(ns) >= 4 and max(ns) <= 12 and len(set(ns)) >= 5 and all(max(c) <= n for n, c in sized)
     assert draw_layouts(LayoutsConfig(n=7, cavs=2, groups=4), 0) == draw_layouts(LayoutsConfig(groups=4), 0)
     assert draw_layouts(LayoutsConfig(groups=4), 0) != draw_layouts(LayoutsConfig(groups=4), 1)
 
@@ -29,6 +32,9 @@ def test_draw_layouts_distinct_sorted_and_seeded() -> None:
     ({"observation": "neighbours", "layouts": {"groups": 3}}, "mappo.layouts"),  # 3 does not divide 16
     ({"layouts": {"groups": 4}}, "mappo.layouts"),  # the paper observation exists for one layout only
     ({"observation": "neighbours", "layouts": {"share": 0.2}}, "mappo.layouts.share"),
+    ({"observation": "neighbours", "layouts": {"n": 7, "n_max": 5}}, "mappo.layouts.n_max"),
+    ({"observation": "neighbours", "layouts": {"n": 2, "n_max": 3, "cavs": 2, "groups": 8}},
+     "mappo.layouts.groups"),  # 1 + 3 layouts of 2 CAVs in 2..3 vehicles
 ])
 def test_bad_layouts_are_refused_naming_the_field(mappo: dict[str, object], field: str) -> None:
     with pytest.raises(ConfigError, match=rf"^field '{field}': .*(allowed|unknown field|greater)"):
@@ -44,8 +50,8 @@ def test_layout_mix_env_concatenates_its_groups() -> None:
     obs, state, view = mix.reset()
     assert obs.shape == (4, 2, obs_dim(3)) and state.shape == (4, 7 * STATE_FEATURES)
     assert view.s.shape == (4, 2, 13)
-    assert [e.pc.cavs for e in mix.envs] == mix.layouts and mix.layouts[0] != mix.layouts[1]
-    pc1 = cfg.platoon.model_copy(update={"cavs": mix.layouts[1]})
+    assert [(e.pc.n, e.pc.cavs) for e in mix.envs] == mix.layouts and mix.layouts[0] != mix.layouts[1]
+    pc1 = cfg.platoon.model_copy(update={"cavs": mix.layouts[1][1]})
     alone = PlatoonVecEnv(cfg.model_copy(update={"platoon": pc1}), 2, seed=derive_seed(5, "layouts", 1))
     alone.reset()
     u = torch.linspace(-2, 2, 8).reshape(4, 2)
@@ -62,3 +68,32 @@ def test_layout_mix_env_concatenates_its_groups() -> None:
     assert mix.t.tolist() == [5, 5, 5, 5]
     mix.t = torch.tensor([1, 2, 3, 4])
     assert mix.envs[1].t.tolist() == [3, 4]
+
+
+def test_layout_mix_env_of_several_sizes_pads_views_and_critic_rows() -> None:
+    """Groups of 5 and 9 vehicles: one critic state of 9 rows each (zero rows past a group's n),
+    views padded to the 17-slot window of 9 vehicles with the ego in column 8, and the padded
+    simulator state round-trips (a resume)."""
+    cfg = build_config({"platoon": {"steps": 20}, "mappo": {
+        "observation": "neighbours", "envs": 4, "batch_size": 64,
+        "layouts": {"n": 5, "n_max": 9, "cavs": 2, "groups": 2}}})
+    mix = LayoutMixEnv(cfg, 4, seed=0)
+    while len({n for n, _ in mix.layouts}) < 2:  # a seed whose two groups differ in size
+        mix = LayoutMixEnv(cfg, 4, seed=int(torch.randint(1, 10**6, (1,))))
+    obs, state, view = mix.reset()
+    big = max(n for n, _ in mix.layouts)
+    assert obs.shape == (4, 2, obs_dim(3)) and state.shape == (4, big * STATE_FEATURES)
+    assert view.s.shape == (4, 2, 2 * big - 1) and mix.layout.ego_slot == big - 1
+    rows = state.reshape(4, big, STATE_FEATURES)
+    for g, (n, _) in enumerate(mix.layouts):
+        assert rows[2 * g : 2 * g + 2, :n, 0].eq(1).all() and rows[2 * g : 2 * g + 2, n:].abs().sum() == 0
+        torch.testing.assert_close(view.s[2 * g : 2 * g + 2, :, big - 1], mix.envs[g].sim.state.s[:, [
+            c - 1 for c in mix.envs[g].pc.cavs]].float().to(view.s.dtype), rtol=0, atol=0)
+    for _ in range(3):
+        mix.step(torch.ones(4, 2))
+    saved = mix.sim.state.clone()
+    before = mix._obs(saved)[0]
+    for _ in range(3):
+        mix.step(torch.ones(4, 2))
+    mix.sim.state = saved
+    torch.testing.assert_close(mix._obs(mix.sim.state)[0], before, rtol=0, atol=0)

@@ -564,7 +564,7 @@ class MAPPOTrainer:
         # the drawn drivers, V2V filter and training-mix state (PlatoonVecEnv.extra_state); only when
         # there is any, so that a default run's checkpoint keeps its bytes
         if isinstance(self.env, LayoutMixEnv):  # the placements trained on (only then: paper bytes stay)
-            sd["layouts"] = [list(c) for c in self.env.layouts]
+            sd["layouts"] = [{"n": n, "cavs": list(c)} for n, c in self.env.layouts]
         extra = self.env.extra_state()
         if extra.get("drivers") or extra.get("v2v") is not None or "train_mix" in extra:
             sd["env"]["extra"] = _pack_inf(extra)

@@ -1,15 +1,16 @@
 """Training over platoon layouts (``mappo.layouts``, :mod:`safeplatoon.config.layouts`) [ours].
 
-:func:`draw_layouts` draws ``groups`` distinct CAV placements (uniform over the positions
-``1..n``, from the run's seed); :class:`LayoutMixEnv` runs one batched
+:func:`draw_layouts` draws ``groups`` distinct layouts (``n`` uniform in ``n..n_max``, the CAV
+positions uniform over ``1..n``, from the run's seed); :class:`LayoutMixEnv` runs one batched
 :class:`~safeplatoon.rl.env.PlatoonVecEnv` per placement, ``mappo.envs / groups`` environments
 each, and presents them to the trainer as one environment of ``mappo.envs``: every tensor is the
 groups' tensors concatenated along the batch, in group order. The one Python loop of a step is
 over the (few) groups; inside a group everything is batched. The simulator holds one CAV set per
 batch, which is why a layout belongs to a group and not to each environment.
 
-The views of the groups are concatenated too, under the layout of group 0: valid for the
-unlayered method only (no safety layer reads them; the trainer refuses a layered method with
+The views of the groups are concatenated too, each padded with zero slots to the window of the
+largest ``n`` (the ego in the same column), under the layout of a platoon of that size: valid
+for the unlayered method only (no safety layer reads them; the trainer refuses a layered method with
 ``mappo.layouts``). Group ``g``'s environment is seeded ``derive_seed(seed, "layouts", g)``.
 """
 
@@ -20,20 +21,23 @@ from torch import Tensor
 
 from ..config import Config, ObservationKind
 from ..config.layouts import LayoutsConfig
-from ..loop.view import CAVView
+from ..loop.view import CAVView, Layout
 from ..platoon.population import derive_seed
 from ..platoon.simulator import PlatoonState
 from .env import EnvStep, PlatoonVecEnv
+from .neighbours import STATE_FEATURES
 
 _MAX_TRIES = 10_000  # draws of a placement before giving up on finding a new distinct one
 
 
-def draw_layouts(lc: LayoutsConfig, seed: int) -> list[list[int]]:
-    """``lc.groups`` distinct sorted CAV placements of ``lc.cavs`` in ``1..lc.n``, uniform."""
+def draw_layouts(lc: LayoutsConfig, seed: int) -> list[tuple[int, list[int]]]:
+    """``lc.groups`` distinct layouts ``(n, sorted CAV positions)``: ``n`` uniform in
+    ``lc.n..lc.largest``, ``lc.cavs`` positions uniform in ``1..n``."""
     gen = torch.Generator().manual_seed(derive_seed(seed, "layouts"))
-    out: list[list[int]] = []
+    out: list[tuple[int, list[int]]] = []
     for _ in range(_MAX_TRIES):
-        pick = sorted(int(i) + 1 for i in torch.randperm(lc.n, generator=gen)[: lc.cavs])
+        n = lc.n if lc.n_max is None else int(torch.randint(lc.n, lc.n_max + 1, (1,), generator=gen))
+        pick = (n, sorted(int(i) + 1 for i in torch.randperm(n, generator=gen)[: lc.cavs]))
         if pick not in out:
             out.append(pick)
             if len(out) == lc.groups:
@@ -56,7 +60,8 @@ class _Generators:
 
 
 class _Sims:
-    """What the trainer reads of ``env.sim``: the concatenated state, the generators, the dtype."""
+    """What the trainer reads of ``env.sim``: the concatenated state (each group's vehicles padded
+    with zero columns to the largest ``n``), the generators, the dtype."""
 
     def __init__(self, envs: list[PlatoonVecEnv]) -> None:
         self._envs = envs
@@ -66,13 +71,23 @@ class _Sims:
     @property
     def state(self) -> PlatoonState:
         sts = [e.sim.state for e in self._envs]
-        return PlatoonState(torch.cat([s.s for s in sts]), torch.cat([s.v for s in sts]),
-                            torch.cat([s.a for s in sts]), sts[0].k)
+        n = max(s.s.shape[1] for s in sts)
+
+        def cat(xs: list[Tensor], width: int) -> Tensor:
+            return torch.cat([torch.nn.functional.pad(x, (0, width - x.shape[1])) for x in xs])
+
+        return PlatoonState(cat([s.s for s in sts], n), cat([s.v for s in sts], n + 1),
+                            cat([s.a for s in sts], n + 1), sts[0].k)
 
     @state.setter
     def state(self, st: PlatoonState) -> None:
         for e, lo, hi in _spans(self._envs):
-            e.sim.state = PlatoonState(st.s[lo:hi].clone(), st.v[lo:hi].clone(), st.a[lo:hi].clone(), st.k)
+            e.sim.state = _rows(st, lo, hi, e.pc.n).clone()
+
+
+def _rows(st: PlatoonState, lo: int, hi: int, n: int) -> PlatoonState:
+    """Environments ``lo..hi-1`` of a padded state, cropped to their ``n`` vehicles."""
+    return PlatoonState(st.s[lo:hi, :n], st.v[lo:hi, : n + 1], st.a[lo:hi, : n + 1], st.k)
 
 
 def _spans(envs: list[PlatoonVecEnv]) -> list[tuple[PlatoonVecEnv, int, int]]:
@@ -83,10 +98,17 @@ def _spans(envs: list[PlatoonVecEnv]) -> list[tuple[PlatoonVecEnv, int, int]]:
     return out
 
 
-def _cat_view(views: list[CAVView]) -> CAVView:
-    v0 = views[0]
-    s, v, vp, a = (torch.cat([getattr(x, f) for x in views]) for f in ("s", "v", "v_prev", "a_last"))
-    return CAVView(v0.layout, s, v, vp, a, v0.k, v0.dt)
+def _cat_view(views: list[CAVView], layout: Layout) -> CAVView:
+    """The views concatenated along the batch, each padded with zero slots to ``layout``'s window
+    (the ego slot in one column)."""
+
+    def pad(x: Tensor, lay: Layout) -> Tensor:
+        left, right = layout.ahead - lay.ahead, layout.behind - lay.behind
+        return torch.nn.functional.pad(x, (left, right)) if left or right else x
+
+    fields = ("s", "v", "v_prev", "a_last")
+    s, v, vp, a = (torch.cat([pad(getattr(x, f), x.layout) for x in views]) for f in fields)
+    return CAVView(layout, s, v, vp, a, views[0].k, views[0].dt)
 
 
 class LayoutMixEnv:
@@ -103,16 +125,19 @@ class LayoutMixEnv:
         self.layouts = draw_layouts(lc, seed)
         per = num_envs // lc.groups
         self.envs: list[PlatoonVecEnv] = []
-        for g, cavs in enumerate(self.layouts):
-            pc = cfg.platoon.model_copy(update={"n": lc.n, "cavs": cavs, "hdv_params": {}})
+        for g, (n, cavs) in enumerate(self.layouts):
+            pc = cfg.platoon.model_copy(update={"n": n, "cavs": cavs, "hdv_params": {}})
             gcfg = cfg.model_copy(update={"platoon": pc})
             env = PlatoonVecEnv(gcfg, per, seed=derive_seed(seed, "layouts", g), observation=observation,
                                 headway=headway)
-            env.state_pad = lc.n
+            env.state_pad = lc.largest  # every group's critic rows padded to the largest n
+            env.state_dim = STATE_FEATURES * lc.largest
             self.envs.append(env)
         e0 = self.envs[0]
         self.cfg, self.E, self.pc = cfg, num_envs, e0.pc
-        self.obs_kind, self.layout, self.m = e0.obs_kind, e0.layout, e0.m
+        self.obs_kind, self.m = e0.obs_kind, e0.m
+        # the window of the largest platoon: the views' common shape
+        self.layout = Layout.from_config(cfg.platoon.model_copy(update={"n": lc.largest, "cavs": e0.pc.cavs}))
         self.obs_dim, self.state_dim = e0.obs_dim, e0.state_dim
         self.sim = _Sims(self.envs)
 
@@ -127,12 +152,12 @@ class LayoutMixEnv:
 
     def _join(self, parts: list[tuple[Tensor, Tensor, CAVView]]) -> tuple[Tensor, Tensor, CAVView]:
         return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
-                _cat_view([p[2] for p in parts]))
+                _cat_view([p[2] for p in parts], self.layout))
 
     def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
         parts = []
         for e, lo, hi in _spans(self.envs):
-            parts.append(e._obs(PlatoonState(st.s[lo:hi], st.v[lo:hi], st.a[lo:hi], st.k)))
+            parts.append(e._obs(_rows(st, lo, hi, e.pc.n)))
         return self._join(parts)
 
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
@@ -142,7 +167,7 @@ class LayoutMixEnv:
         steps = [e.step(u[lo:hi]) for e, lo, hi in _spans(self.envs)]
         fields = [f for f in EnvStep.__dataclass_fields__ if f != "view"]
         cat = {f: torch.cat([getattr(s, f) for s in steps]) for f in fields}
-        return EnvStep(view=_cat_view([s.view for s in steps]), **cat)
+        return EnvStep(view=_cat_view([s.view for s in steps], self.layout), **cat)
 
     def extra_state(self) -> dict[str, object]:
         """The groups' :meth:`PlatoonVecEnv.extra_state` under ``drivers.groups`` when any holds
