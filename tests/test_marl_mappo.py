@@ -656,7 +656,15 @@ def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layou
     assert not {"neighbours", "layouts"} & set(paper["config"]["mappo"])
 
 
-def test_layouts_with_a_layered_method_are_refused() -> None:
+def test_layouts_with_a_layered_method_or_another_observation_are_refused() -> None:
+    """Refused before any work; a config with layouts but no observation is fine for m2-any,
+    which sets its observation itself."""
     cfg = get_method("m2-any").training_config(tiny()[0])
     with pytest.raises(ConfigError, match=r"^field 'mappo.layouts': .* m4 has the coop layer; allowed"):
         MAPPOTrainer(cfg, cfg.mappo, get_method("m4"), 0)
+    paper, mc = tiny(layouts={"groups": 2})
+    with pytest.raises(ConfigError, match=r"^field 'mappo.layouts': training over layouts needs observation "
+                                          r"'neighbours' .* got 'paper'; allowed"):
+        MAPPOTrainer(paper, mc, get_method("m2"), 0)
+    any_cfg = get_method("m2-any").training_config(paper)
+    assert any_cfg.mappo.observation == "neighbours" and any_cfg.mappo.layouts.groups == 2

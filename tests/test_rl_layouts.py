@@ -30,7 +30,6 @@ def test_draw_layouts_distinct_sorted_and_seeded() -> None:
     ({"observation": "neighbours", "layouts": {"n": 3, "cavs": 1, "groups": 4}}, "mappo.layouts.groups"),
     ({"observation": "neighbours", "layouts": {"n": 1}}, "mappo.layouts.n"),
     ({"observation": "neighbours", "layouts": {"groups": 3}}, "mappo.layouts"),  # 3 does not divide 16
-    ({"layouts": {"groups": 4}}, "mappo.layouts"),  # the paper observation exists for one layout only
     ({"observation": "neighbours", "layouts": {"share": 0.2}}, "mappo.layouts.share"),
     ({"observation": "neighbours", "layouts": {"n": 7, "n_max": 5}}, "mappo.layouts.n_max"),
     ({"observation": "neighbours", "layouts": {"n": 2, "n_max": 3, "cavs": 2, "groups": 8}},

@@ -493,10 +493,7 @@ class MAPPOConfig(_Strict):
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError("hidden: a non-empty list of positive layer widths")
         if self.layouts is not None:
-            if self.observation != "neighbours":
-                raise ValueError(
-                    f"layouts: training over layouts needs observation 'neighbours' (the one input that "
-                    f"exists for every layout), got {self.observation!r}; allowed: neighbours")
+            # (the observation is checked by the trainer: an any-layout method sets it itself)
             if self.envs % self.layouts.groups:
                 raise ValueError(
                     f"layouts: {self.layouts.groups} groups do not divide envs {self.envs}; allowed: "

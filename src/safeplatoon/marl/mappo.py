@@ -260,6 +260,11 @@ class MAPPOTrainer:
         self.cfg, self.mcfg, self.seed = cfg, mcfg, int(seed)
         self.method = require_method(method, "MAPPOTrainer")
         pc = cfg.platoon
+        if mcfg.layouts is not None and mcfg.observation != "neighbours":
+            raise ConfigError(
+                f"field 'mappo.layouts': training over layouts needs observation 'neighbours' (the one "
+                f"input that exists for every layout), got {mcfg.observation!r}; allowed: "
+                "mappo.observation: neighbours, or the method m2-any")
         if mcfg.layouts is not None and self.method.layer is not None:
             raise ConfigError(
                 f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
