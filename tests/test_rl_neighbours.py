@@ -116,3 +116,22 @@ def test_critic_state_rows_and_value_unchanged_by_padding() -> None:
 def test_neighbours_config_is_refused_out_of_range() -> None:
     with pytest.raises(ConfigError, match=r"field 'mappo.neighbours'"):
         build_config({"mappo": {"observation": "neighbours", "neighbours": 0}})
+
+
+def test_flags_reach_the_actor_as_zero_or_one_after_normalisation() -> None:
+    """A slot kind never seen by the normaliser (a CAV two slots ahead) is read as 1, not as the
+    clip value; the deviations are normalised as before."""
+    from safeplatoon.marl.normalizers import RunningMeanStd
+    from safeplatoon.rl.neighbours import flag_features
+
+    g = torch.Generator().manual_seed(4)
+    seen = _obs(7, [4, 5], _state(7, g, B=50))  # CAV 5's slot -1 is a CAV, no slot -2 ever is
+    rms = RunningMeanStd(obs_dim(3), raw=flag_features(3))
+    plain = RunningMeanStd(obs_dim(3))
+    for r in (rms, plain):
+        r.update(seen)
+    new = _obs(7, [2, 4], _state(7, g, B=1))[:, 1]  # CAV 4: CAV 2 in slot -2
+    cav_m2 = 2 + 2 * 3 + 1  # the cav flag of slot -2
+    assert float(new[0, cav_m2]) == 1.0
+    assert float(rms.normalize(new)[0, cav_m2]) == 1.0 and float(plain.normalize(new)[0, cav_m2]) == 10.0
+    torch.testing.assert_close(rms.normalize(new)[:, 14:], plain.normalize(new)[:, 14:], rtol=0, atol=0)

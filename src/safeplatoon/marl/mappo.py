@@ -74,7 +74,7 @@ from ..methods import Method, require_method
 from ..platoon.simulator import PlatoonState
 from ..rl.env import PlatoonVecEnv
 from ..rl.layouts import LayoutMixEnv
-from ..rl.neighbours import STATE_FEATURES
+from ..rl.neighbours import STATE_FEATURES, flag_features
 from ..runtime.io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
 from ..runtime.progress import progress_bar
 from ..runtime.seeding import torch_generator
@@ -299,7 +299,8 @@ class MAPPOTrainer:
         self.critic_opt = torch.optim.Adam(
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
               "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, **self.adam_flags)
-        self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
+        self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm,
+                                      raw=flag_features(mcfg.neighbours) if self.pooled else None)
         # the pooled critic reads its rows as they are [ours]: a per-column normaliser would give each
         # vehicle index its own statistics and move the padding rows (and the mask) away from 0
         self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip,

@@ -19,8 +19,14 @@ from torch import Tensor
 class RunningMeanStd:
     """Per-feature running mean and variance over all samples seen so far."""
 
-    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True) -> None:
+    def __init__(
+        self, dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True,
+        raw: Tensor | None = None,
+    ) -> None:
+        """``raw (dim,)`` bool: features passed through as they are (0/1 flags: a flag constant over
+        training has variance ~0, and one that turns up later would be read as ``clip``)."""
         self.dim = dim
+        self.raw = raw
         self.clip = clip
         self.eps = eps
         self.enabled = enabled
@@ -48,7 +54,10 @@ class RunningMeanStd:
         if not self.enabled:
             return x.float()
         y = (x.to(torch.float64) - self.mean) / torch.sqrt(self.var + self.eps)
-        return y.clamp(-self.clip, self.clip).float()
+        y = y.clamp(-self.clip, self.clip)
+        if self.raw is not None:
+            y = torch.where(self.raw, x.to(torch.float64), y)
+        return y.float()
 
     def state_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count.clone()}

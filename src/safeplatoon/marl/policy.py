@@ -19,6 +19,7 @@ from ..config import Config, ConfigError, PlatoonConfig
 from ..loop.view import CAVView, Layout
 from ..methods import LEARNED, Method, get_method, require_method
 from ..rl.env import observation
+from ..rl.neighbours import flag_features
 from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
 from .networks import Actor
@@ -99,7 +100,8 @@ class PolicyController:
         try:
             self.actor.load_state_dict(ck["actor"])
             self.head.load_state_dict(ck["safety"])
-            self.obs_rms = RunningMeanStd(dims["obs_dim"], mcfg.obs_clip, enabled=mcfg.obs_norm)
+            raw = flag_features(mcfg.neighbours) if mcfg.observation == "neighbours" else None
+            self.obs_rms = RunningMeanStd(dims["obs_dim"], mcfg.obs_clip, enabled=mcfg.obs_norm, raw=raw)
             self.obs_rms.load_state_dict(ck["obs_rms"])
         except (RuntimeError, ValueError, KeyError) as exc:
             one = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

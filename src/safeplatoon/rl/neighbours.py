@@ -46,6 +46,15 @@ def obs_dim(r: int) -> int:
     return 2 + 8 * r
 
 
+def flag_features(r: int) -> Tensor:
+    """``(2 + 8 r,)`` bool: the ``present`` and ``cav`` inputs, which the actor's normaliser leaves
+    as 0/1 (:class:`~safeplatoon.marl.normalizers.RunningMeanStd` ``raw``): a slot kind never seen
+    in training (a CAV two slots ahead, say) would otherwise reach the actor as the clip value."""
+    out = torch.zeros(obs_dim(r), dtype=torch.bool)
+    out[2 : 2 + 4 * r] = True
+    return out
+
+
 def _slots(layout: Layout, r: int) -> tuple[Tensor, Tensor, Tensor]:
     """Window columns of the slots ``o = -r..-1, 1..r`` (clamped into the window), whether each holds
     a vehicle (``(m, 2r)`` bool) and whether that vehicle is a CAV (``(m, 2r)`` bool)."""
