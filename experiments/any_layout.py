@@ -3,7 +3,8 @@
 Nothing is trained here (train first: ``safeplatoon train --method m2-any`` and, for the
 specialist, ``safeplatoon train --method m2`` at the same ``--episodes``). On every layout of
 ``--layouts`` (``n7x2``: the 21 placements of 2 CAVs in the 7-vehicle platoon; ``n20``: 20
-vehicles at 20 % penetration, CAVs at 3, 8, 13, 18) it runs the unseen training-disturbance
+vehicles at 20 % penetration, CAVs at 3, 8, 13, 18; ``n100``: 100 vehicles, CAVs at 3, 8, ..,
+98) it runs the unseen training-disturbance
 episodes (:func:`safeplatoon.evaluation.robustness.unseen_training_many`: seeds 1001.. x 10
 environments, ``--seeds`` of them, deterministic mean) of the any-layout policy and of M1 (CAVs
 driving the HDV model), and on the specialist's own layout (platoon.cavs of its checkpoint) the
@@ -31,6 +32,7 @@ from safeplatoon.evaluation.robustness import UNSEEN_SEEDS, summarise, unseen_tr
 from safeplatoon.methods import M1, get_method
 
 N20_CAVS = [3, 8, 13, 18]  # 20 % of 20, evenly spread, the first behind two HDVs [ours]
+N100_CAVS = list(range(3, 101, 5))  # 20 % of 100, the same pattern
 
 
 def layouts(names: list[str]) -> list[tuple[int, list[int]]]:
@@ -40,8 +42,10 @@ def layouts(names: list[str]) -> list[tuple[int, list[int]]]:
             out += [(7, list(c)) for c in itertools.combinations(range(1, 8), 2)]
         elif name == "n20":
             out.append((20, N20_CAVS))
+        elif name == "n100":
+            out.append((100, N100_CAVS))
         else:
-            raise SystemExit(f"--layouts: got {name!r}; allowed: n7x2, n20")
+            raise SystemExit(f"--layouts: got {name!r}; allowed: n7x2, n20, n100")
     return out
 
 
