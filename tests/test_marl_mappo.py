@@ -592,7 +592,8 @@ def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_w
 
 
 # ------------------------------------------------------------------------ any layout (neighbours)
-@pytest.mark.parametrize("layouts", [None, {"n": 5, "n_max": 9, "cavs": 2, "groups": 4}])
+@pytest.mark.parametrize("layouts", [None, {"n": 5, "n_max": 9, "cavs": 2, "groups": 4},
+                                     {"n": 5, "n_max": 9, "cavs": 1, "cavs_max": 3, "groups": 4}])
 def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layouts(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, layouts: dict[str, int] | None
 ) -> None:
@@ -668,3 +669,22 @@ def test_layouts_with_a_layered_method_or_another_observation_are_refused() -> N
         MAPPOTrainer(paper, mc, get_method("m2"), 0)
     any_cfg = get_method("m2-any").training_config(paper)
     assert any_cfg.mappo.observation == "neighbours" and any_cfg.mappo.layouts.groups == 2
+
+
+def test_padded_agents_do_not_enter_the_surrogate_or_the_normaliser() -> None:
+    """Groups of 1..3 CAVs: the policy loss of a minibatch is the same whatever the padded agents'
+    stored actions, and the observation normaliser counts only real agents."""
+    cfg, mc = tiny(observation="neighbours", layouts={"n": 7, "cavs": 1, "cavs_max": 3, "groups": 4})
+    with reproducible(1), torch.no_grad():
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        assert tr.agent_mask is not None and not bool(tr.agent_mask.all())
+        assert float(tr.obs_rms.count) == pytest.approx(1e-4 + int(tr.agent_mask.sum()))
+        buf, _ = tr.collect()
+        batch = tr.prepare(buf)
+        idx = torch.arange(batch.adv.shape[0])
+        agents = tr.agent_mask[idx % mc.envs]
+        mb = batch.minibatch(idx)
+        pg = tr.minibatch_loss(mb, agents).pg
+        garbage = mb._replace(action=torch.where(agents, mb.action, torch.full_like(mb.action, 50.0)))
+        assert float(tr.minibatch_loss(garbage, agents).pg) == float(pg)
+        assert float(tr.minibatch_loss(garbage).pg) != float(pg)  # unmasked, the padding would count

@@ -96,3 +96,33 @@ def test_layout_mix_env_of_several_sizes_pads_views_and_critic_rows() -> None:
         mix.step(torch.ones(4, 2))
     mix.sim.state = saved
     torch.testing.assert_close(mix._obs(mix.sim.state)[0], before, rtol=0, atol=0)
+
+
+def test_layout_mix_env_of_several_cav_counts_pads_the_agents() -> None:
+    """Groups of 1..3 CAVs: observations and views padded to the largest count with zero agents,
+    ``agent_mask`` says which are real, and a group's step only reads its own agents' actions."""
+    cfg = build_config({"platoon": {"steps": 20}, "mappo": {
+        "observation": "neighbours", "envs": 6, "batch_size": 60,
+        "layouts": {"n": 7, "cavs": 1, "cavs_max": 3, "groups": 3}}})
+    seed = 0
+    mix = LayoutMixEnv(cfg, 6, seed=seed)
+    while len({len(c) for _, c in mix.layouts}) < 2:  # a seed whose groups differ in count
+        seed += 1
+        mix = LayoutMixEnv(cfg, 6, seed=seed)
+    counts = [len(c) for _, c in mix.layouts]
+    m = max(counts)
+    obs, _, view = mix.reset()
+    assert mix.m == m and obs.shape == (6, m, obs_dim(3)) and view.s.shape == (6, m, 13)
+    want = torch.tensor([[j < c for j in range(m)] for c in counts for _ in range(2)])
+    assert torch.equal(mix.agent_mask, want)
+    assert obs[~want].abs().sum() == 0 and view.v[~want].abs().sum() == 0
+    u = torch.zeros(6, m)
+    u[~want] = 5.0  # actions of padded agents must not move anything
+    es = mix.step(u)
+    assert es.obs.shape == (6, m, obs_dim(3)) and es.final_obs[~want].abs().sum() == 0
+    torch.testing.assert_close(es.state, mix._obs(mix.sim.state)[1], rtol=0, atol=0)
+    for e in mix.envs:  # every real CAV applied its 0 (the padded agents' 5 m/s^2 went nowhere)
+        assert float(e.sim.state.a[:, e.pc.cavs].abs().max()) == 0.0
+    with pytest.raises(ConfigError,
+                       match=r"^field 'mappo.layouts.cavs_max': 9 outside cavs..n; allowed: 1..7"):
+        build_config({"mappo": {"observation": "neighbours", "layouts": {"n": 7, "cavs": 1, "cavs_max": 9}}})

@@ -277,6 +277,9 @@ class MAPPOTrainer:
                          headway=mcfg.relative_headway))
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
+        # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
+        am = getattr(self.env, "agent_mask", None)
+        self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
         self.pooled = mcfg.observation == "neighbours"  # the critic for any layout (PooledCritic)
         self.T = mcfg.rollout_steps
@@ -334,7 +337,7 @@ class MAPPOTrainer:
 
     def _observe(self, obs: Tensor, state: Tensor, view: CAVView) -> None:
         """Fold the observations the policy acts on next into the normalisers; normalise them."""
-        self.obs_rms.update(obs)
+        self.obs_rms.update(obs if self.agent_mask is None else obs[self.agent_mask])
         self.state_rms.update(state)
         self.obs_n = self.obs_rms.normalize(obs)
         self.state_n = self.state_rms.normalize(state)
@@ -368,7 +371,7 @@ class MAPPOTrainer:
             buf.view_s[t], buf.view_v[t] = view.s, view.v
             buf.view_v_prev[t], buf.view_a_last[t] = view.v_prev, view.a_last
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
-            n_int += int((out.u_safe.abs() > tol).sum())
+            n_int += int((out.u_safe.abs() > tol).sum())  # (no layer with padded agents: 0 there)
             n_rel += int(out.relaxed.sum())
 
             es = self.env.step(a)
@@ -415,12 +418,13 @@ class MAPPOTrainer:
                 g["lr"] = g["lr0"] * frac
         return float(self.actor_opt.param_groups[0]["lr"])
 
-    def minibatch_loss(self, mb: Minibatch) -> PPOLoss:
+    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None) -> PPOLoss:
         """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
 
         The mean is recomputed through the safety layer on the stored inputs and the stored action
         is scored under it, so ``ratio`` compares the same action under the new and the old policy.
-        Works in the dtype of the actor's weights (tests run it in float64).
+        Works in the dtype of the actor's weights (tests run it in float64). ``agents (B, m)`` bool:
+        the real agents of each row (padded ones are left out of the surrogate); None: all.
         """
         mc = self.mcfg
         wdt = self.actor.log_std.dtype
@@ -433,7 +437,12 @@ class MAPPOTrainer:
         log_ratio = logp - mb.log_prob.to(wdt)
         ratio = log_ratio.exp()
         a_mb = mb.adv[:, None].to(wdt)  # team advantage, shared by the agents of an env step
-        pg = -torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb).mean()
+        surr = torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb)
+        if agents is None:
+            pg = -surr.mean()
+        else:
+            w = agents.to(wdt)
+            pg = -(surr * w).sum() / w.sum()
         ent = gaussian_entropy(log_std).mean()
         v = self.critic(mb.state.to(next(self.critic.parameters()).dtype)).to(wdt)
         ret = mb.ret_n.to(wdt)
@@ -480,7 +489,10 @@ class MAPPOTrainer:
             # permuted once was measured to change the critic's rounding where its rows do not start
             # on a 64-byte boundary (the linear layers' vector kernels depend on the alignment)
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
-                L = self.minibatch_loss(batch.minibatch(idx))
+                # flat rows are t * E + e: environment idx % E (its agents' mask)
+                agents = None if self.agent_mask is None else self.agent_mask[idx % self.mcfg.envs]
+                L = (self.minibatch_loss(batch.minibatch(idx)) if agents is None
+                     else self.minibatch_loss(batch.minibatch(idx), agents))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
@@ -514,8 +526,10 @@ class MAPPOTrainer:
                     sums["pg_loss"] += float(L.pg)
                     sums["value_loss"] += float(L.value)
                     sums["entropy"] += float(L.entropy)
-                    sums["approx_kl"] += float(((L.ratio - 1) - L.log_ratio).mean())
-                    sums["clipfrac"] += float(((L.ratio - 1).abs() > mc.clip).float().mean())
+                    ratio, log_ratio = (L.ratio, L.log_ratio) if agents is None else (
+                        L.ratio[agents], L.log_ratio[agents])
+                    sums["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
+                    sums["clipfrac"] += float(((ratio - 1).abs() > mc.clip).float().mean())
                 count += 1
         return UpdateInfo(**{k: v / count for k, v in sums.items()}, explained_var=batch.explained_var)
 

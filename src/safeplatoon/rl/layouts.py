@@ -32,12 +32,15 @@ _MAX_TRIES = 10_000  # draws of a placement before giving up on finding a new di
 
 def draw_layouts(lc: LayoutsConfig, seed: int) -> list[tuple[int, list[int]]]:
     """``lc.groups`` distinct layouts ``(n, sorted CAV positions)``: ``n`` uniform in
-    ``lc.n..lc.largest``, ``lc.cavs`` positions uniform in ``1..n``."""
+    ``lc.n..lc.largest``, a count uniform in ``lc.cavs..lc.most_cavs``, positions uniform in
+    ``1..n``."""
     gen = torch.Generator().manual_seed(derive_seed(seed, "layouts"))
     out: list[tuple[int, list[int]]] = []
     for _ in range(_MAX_TRIES):
         n = lc.n if lc.n_max is None else int(torch.randint(lc.n, lc.n_max + 1, (1,), generator=gen))
-        pick = (n, sorted(int(i) + 1 for i in torch.randperm(n, generator=gen)[: lc.cavs]))
+        m = (lc.cavs if lc.cavs_max is None
+             else int(torch.randint(lc.cavs, lc.cavs_max + 1, (1,), generator=gen)))
+        pick = (n, sorted(int(i) + 1 for i in torch.randperm(n, generator=gen)[:m]))
         if pick not in out:
             out.append(pick)
             if len(out) == lc.groups:
@@ -98,13 +101,21 @@ def _spans(envs: list[PlatoonVecEnv]) -> list[tuple[PlatoonVecEnv, int, int]]:
     return out
 
 
+def _pad_agents(x: Tensor, m: int) -> Tensor:
+    """``x (B, m_g, ...)`` with zero agents appended up to ``m``."""
+    if x.shape[1] == m:
+        return x
+    return torch.cat([x, x.new_zeros(x.shape[0], m - x.shape[1], *x.shape[2:])], dim=1)
+
+
 def _cat_view(views: list[CAVView], layout: Layout) -> CAVView:
     """The views concatenated along the batch, each padded with zero slots to ``layout``'s window
-    (the ego slot in one column)."""
+    (the ego slot in one column) and with zero agents to its ``m``."""
 
     def pad(x: Tensor, lay: Layout) -> Tensor:
         left, right = layout.ahead - lay.ahead, layout.behind - lay.behind
-        return torch.nn.functional.pad(x, (left, right)) if left or right else x
+        x = torch.nn.functional.pad(x, (left, right)) if left or right else x
+        return _pad_agents(x, layout.m)
 
     fields = ("s", "v", "v_prev", "a_last")
     s, v, vp, a = (torch.cat([pad(getattr(x, f), x.layout) for x in views]) for f in fields)
@@ -135,9 +146,13 @@ class LayoutMixEnv:
             self.envs.append(env)
         e0 = self.envs[0]
         self.cfg, self.E, self.pc = cfg, num_envs, e0.pc
-        self.obs_kind, self.m = e0.obs_kind, e0.m
-        # the window of the largest platoon: the views' common shape
-        self.layout = Layout.from_config(cfg.platoon.model_copy(update={"n": lc.largest, "cavs": e0.pc.cavs}))
+        self.obs_kind = e0.obs_kind
+        self.m = max(e.m for e in self.envs)  # agents padded to the largest count
+        # which agents of each environment are CAVs (the rest is padding), (E, m)
+        self.agent_mask = torch.cat([(torch.arange(self.m) < e.m).expand(e.E, self.m) for e in self.envs])
+        # the window of the largest platoon and the largest count: the views' common shape
+        self.layout = Layout.from_config(
+            cfg.platoon.model_copy(update={"n": lc.largest, "cavs": list(range(1, self.m + 1))}))
         self.obs_dim, self.state_dim = e0.obs_dim, e0.state_dim
         self.sim = _Sims(self.envs)
 
@@ -151,7 +166,7 @@ class LayoutMixEnv:
             e.t = t[lo:hi].clone()
 
     def _join(self, parts: list[tuple[Tensor, Tensor, CAVView]]) -> tuple[Tensor, Tensor, CAVView]:
-        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+        return (torch.cat([_pad_agents(p[0], self.m) for p in parts]), torch.cat([p[1] for p in parts]),
                 _cat_view([p[2] for p in parts], self.layout))
 
     def _obs(self, st: PlatoonState) -> tuple[Tensor, Tensor, CAVView]:
@@ -164,9 +179,11 @@ class LayoutMixEnv:
         return self._join([e.reset() for e in self.envs])
 
     def step(self, u: Tensor) -> EnvStep:
-        steps = [e.step(u[lo:hi]) for e, lo, hi in _spans(self.envs)]
+        steps = [e.step(u[lo:hi, : e.m]) for e, lo, hi in _spans(self.envs)]
         fields = [f for f in EnvStep.__dataclass_fields__ if f != "view"]
-        cat = {f: torch.cat([getattr(s, f) for s in steps]) for f in fields}
+        padded = ("obs", "final_obs")
+        cat = {f: torch.cat([_pad_agents(getattr(s, f), self.m) if f in padded else getattr(s, f)
+                             for s in steps]) for f in fields}
         return EnvStep(view=_cat_view([s.view for s in steps], self.layout), **cat)
 
     def extra_state(self) -> dict[str, object]:
