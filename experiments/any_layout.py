@@ -2,7 +2,8 @@
 
 Nothing is trained here (train first: ``safeplatoon train --method m2-any`` and, for the
 specialist, ``safeplatoon train --method m2`` at the same ``--episodes``). On every layout of
-``--layouts`` (``n7x2``: the 21 placements of 2 CAVs in the 7-vehicle platoon; ``n20``: 20
+``--layouts`` (``n7x2``: the 21 placements of 2 CAVs in the 7-vehicle platoon, ``n7x1`` / ``n7x3``
+the 7 / 35 of 1 / 3 CAVs; ``n20``: 20
 vehicles at 20 % penetration, CAVs at 3, 8, 13, 18; ``n100``: 100 vehicles, CAVs at 3, 8, ..,
 98) it runs the unseen training-disturbance
 episodes (:func:`safeplatoon.evaluation.robustness.unseen_training_many`: seeds 1001.. x 10
@@ -38,14 +39,14 @@ N100_CAVS = list(range(3, 101, 5))  # 20 % of 100, the same pattern
 def layouts(names: list[str]) -> list[tuple[int, list[int]]]:
     out: list[tuple[int, list[int]]] = []
     for name in names:
-        if name == "n7x2":
-            out += [(7, list(c)) for c in itertools.combinations(range(1, 8), 2)]
+        if name in ("n7x1", "n7x2", "n7x3"):
+            out += [(7, list(c)) for c in itertools.combinations(range(1, 8), int(name[-1]))]
         elif name == "n20":
             out.append((20, N20_CAVS))
         elif name == "n100":
             out.append((100, N100_CAVS))
         else:
-            raise SystemExit(f"--layouts: got {name!r}; allowed: n7x2, n20, n100")
+            raise SystemExit(f"--layouts: got {name!r}; allowed: n7x1, n7x2, n7x3, n20, n100")
     return out
 
 
