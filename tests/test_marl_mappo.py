@@ -688,3 +688,20 @@ def test_padded_agents_do_not_enter_the_surrogate_or_the_normaliser() -> None:
         garbage = mb._replace(action=torch.where(agents, mb.action, torch.full_like(mb.action, 50.0)))
         assert float(tr.minibatch_loss(garbage, agents).pg) == float(pg)
         assert float(tr.minibatch_loss(garbage).pg) != float(pg)  # unmasked, the padding would count
+
+
+def test_advantages_normalised_per_layout_group() -> None:
+    """``mappo.layouts.adv_norm: group``: within each layout group the advantages have mean 0 and
+    std 1; ``batch`` (default) normalises over the whole batch, where the groups' means differ."""
+    out = {}
+    for how in ("batch", "group"):
+        cfg, mc = tiny(observation="neighbours", layouts={"n": 7, "cavs": 2, "groups": 2, "adv_norm": how})
+        with reproducible(1), torch.no_grad():
+            tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+            buf, _ = tr.collect()
+            out[how] = tr.prepare(buf).adv.reshape(tr.T, mc.envs)
+    g = out["group"]
+    for cols in (slice(0, 2), slice(2, 4)):
+        assert abs(float(g[:, cols].mean())) < 1e-6 and abs(float(g[:, cols].std()) - 1) < 1e-5
+    b = out["batch"]
+    assert abs(float(b.mean())) < 1e-6 and abs(float(b[:, :2].mean() - b[:, 2:].mean())) > 1e-3

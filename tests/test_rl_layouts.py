@@ -32,6 +32,7 @@ def test_draw_layouts_distinct_sorted_and_seeded() -> None:
     ({"observation": "neighbours", "layouts": {"groups": 3}}, "mappo.layouts"),  # 3 does not divide 16
     ({"observation": "neighbours", "layouts": {"share": 0.2}}, "mappo.layouts.share"),
     ({"observation": "neighbours", "layouts": {"n": 7, "n_max": 5}}, "mappo.layouts.n_max"),
+    ({"observation": "neighbours", "layouts": {"adv_norm": "env"}}, "mappo.layouts.adv_norm"),
     ({"observation": "neighbours", "layouts": {"n": 2, "n_max": 3, "cavs": 2, "groups": 8}},
      "mappo.layouts.groups"),  # 1 + 3 layouts of 2 CAVs in 2..3 vehicles
 ])

@@ -15,6 +15,7 @@ the largest window.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -30,6 +31,10 @@ class LayoutsConfig(BaseModel):
     cavs_max: int | None = Field(None, ge=1)  # [ours] the largest CAV count drawn; None = cavs
     # [ours] layout groups, each a batched env (the one Python loop of a step is over them)
     groups: int = Field(4, ge=1, le=64)
+    # [ours] advantage normalisation over the whole batch (MAPPO's) or within each layout group:
+    # layouts differ in their return scale (a CAV right behind the head: ~16x lower, measured with
+    # M1 on the 21 two-CAV placements of n = 7), so one normalisation lets them dominate the update
+    adv_norm: Literal["batch", "group"] = "batch"
 
     @property
     def largest(self) -> int:

@@ -278,6 +278,10 @@ class MAPPOTrainer:
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
         # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
+        # environments per layout group, where advantages are normalised per group
+        self.adv_groups: list[int] | None = (
+            [e.E for e in self.env.envs] if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
+            and mcfg.layouts.adv_norm == "group" else None)
         am = getattr(self.env, "agent_mask", None)
         self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
@@ -468,8 +472,10 @@ class MAPPOTrainer:
             self.value_norm.update(returns)
             ret_n = self.value_norm.normalize(returns).reshape(-1)
             old_v_n = self.value_norm.normalize(values).reshape(-1)
+            if mc.adv_norm and self.adv_groups is not None:  # per layout group (mappo.layouts.adv_norm)
+                adv = torch.cat([(a - a.mean()) / (a.std() + 1e-8) for a in adv.split(self.adv_groups, 1)], 1)
             adv = adv.reshape(-1)
-            if mc.adv_norm:
+            if mc.adv_norm and self.adv_groups is None:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
         return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
