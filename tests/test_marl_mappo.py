@@ -20,6 +20,7 @@ from safeplatoon.marl.checkpoint import export_policy, load_checkpoint, save_che
 from safeplatoon.marl.mappo import LOG_COLUMNS, reproducible
 from safeplatoon.marl.normalizers import RunningMeanStd, ValueNorm
 from safeplatoon.methods import get_method
+from safeplatoon.platoon.simulator import PlatoonState
 from safeplatoon.rl.env import PlatoonVecEnv
 
 
@@ -588,3 +589,119 @@ def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_w
     back = MAPPOTrainer(cfg, mc, get_method("m5"), 0)
     back.load_state_dict(b)
     assert all(g["fused"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)
+
+
+# ------------------------------------------------------------------------ any layout (neighbours)
+@pytest.mark.parametrize("layouts", [None, {"n": 5, "n_max": 9, "cavs": 2, "groups": 4},
+                                     {"n": 5, "n_max": 9, "cavs": 1, "cavs_max": 3, "groups": 4}])
+def test_any_layout_training_resumes_exactly_and_its_policy_runs_on_unseen_layouts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, layouts: dict[str, int] | None
+) -> None:
+    """m2-any trains over drawn layouts with the pooled critic; an interrupted run resumed ends where
+    an uninterrupted one ends; its policy acts on layouts it never saw (n = 20, three CAVs), giving a
+    CAV the same action wherever the same neighbourhood sits; a paper run's checkpoint holds none of
+    the new fields."""
+    m = get_method("m2-any")
+    base, _ = tiny(episodes=6) if layouts is None else tiny(
+        episodes=6, observation="neighbours", layouts=layouts)
+    cfg = m.training_config(base)
+    mc = cfg.mappo
+    assert mc.observation == "neighbours" and mc.layouts is not None and mc.layouts.groups == 4
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(cfg, mc, m, 3, a, progress=False)
+    real = MAPPOTrainer.iterate
+    calls = {"n": 0}
+
+    def interrupted(self: MAPPOTrainer) -> dict[str, float]:
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(MAPPOTrainer, "iterate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, mc, m, 3, b, progress=False)
+    monkeypatch.setattr(MAPPOTrainer, "iterate", real)
+    train(cfg, mc, m, 3, b, resume=True, progress=False)
+    wa, wb = _weights(a / "checkpoint.pt"), _weights(b / "checkpoint.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wb[k])]
+    ck = load_checkpoint(a / "checkpoint.pt", kind="train")
+    assert len(ck["layouts"]) == 4 and ck["mappo"]["observation"] == "neighbours"
+    sizes = {d["n"] for d in ck["layouts"]}
+    assert sizes == {7} if layouts is None else (len(sizes) > 1 and sizes <= set(range(5, 10)))
+    assert "critic.phi.0.0.weight" in wa and float(ck["state_rms"]["count"]) < 1  # pooled, unnormalised
+    pol = load_checkpoint(a / "policy.pt", kind="policy")
+    assert pol["layouts"] == ck["layouts"]
+    # unseen layouts: the neighbourhood of CAV 4 in n=7 (CAVs 2, 4) is that of CAV 14 in n=20 (12, 14)
+    c7 = build_config({"platoon": {"cavs": [2, 4]}})
+    c20 = build_config({"platoon": {"n": 20, "cavs": [3, 12, 14]}})
+    g = torch.Generator().manual_seed(0)
+    s7 = 20 + torch.randn(2, 7, generator=g, dtype=torch.float64)
+    v7 = 15 + torch.randn(2, 8, generator=g, dtype=torch.float64)
+    s20 = torch.full((2, 20), 20.0, dtype=torch.float64)
+    v20 = torch.full((2, 21), 15.0, dtype=torch.float64)
+    s20[:, 10:17], v20[:, 10:18] = s7, v7
+    acts = []
+    for c, (s, v) in ((c7, (s7, v7)), (c20, (s20, v20))):
+        ctrl = PolicyController(pol, c, m)
+        st = PlatoonState(s, v, torch.zeros_like(v), 0)
+        acts.append(ctrl.act(make_view(ctrl.layout, st, 0.1)))
+    assert acts[0].shape == (2, 2) and acts[1].shape == (2, 3) and bool(torch.isfinite(acts[1]).all())
+    # the same input (bit for bit: tests/test_rl_neighbours.py); a batch of another size rounds ~1e-9
+    torch.testing.assert_close(acts[0][:, 1], acts[1][:, 2], rtol=0, atol=1e-7)
+    assert float((acts[1][:, 0] - acts[1][:, 2]).abs().max()) > 1e-7  # other neighbourhoods, other actions
+    with pytest.raises(ConfigError, match=r"platoon.dt=0.1, the config has 0.2 \(a layout-agnostic policy"):
+        PolicyController(pol, build_config({"platoon": {"dt": 0.2, "n": 20, "cavs": [3]}}), m)
+    paper = MAPPOTrainer(*tiny(), get_method("m2"), 0).state_dict()
+    assert "layouts" not in paper and not {"neighbours", "layouts"} & set(paper["mappo"])
+    assert not {"neighbours", "layouts"} & set(paper["config"]["mappo"])
+
+
+def test_layouts_with_a_layered_method_or_another_observation_are_refused() -> None:
+    """Refused before any work; a config with layouts but no observation is fine for m2-any,
+    which sets its observation itself."""
+    cfg = get_method("m2-any").training_config(tiny()[0])
+    with pytest.raises(ConfigError, match=r"^field 'mappo.layouts': .* m4 has the coop layer; allowed"):
+        MAPPOTrainer(cfg, cfg.mappo, get_method("m4"), 0)
+    paper, mc = tiny(layouts={"groups": 2})
+    with pytest.raises(ConfigError, match=r"^field 'mappo.layouts': training over layouts needs observation "
+                                          r"'neighbours' .* got 'paper'; allowed"):
+        MAPPOTrainer(paper, mc, get_method("m2"), 0)
+    any_cfg = get_method("m2-any").training_config(paper)
+    assert any_cfg.mappo.observation == "neighbours" and any_cfg.mappo.layouts.groups == 2
+
+
+def test_padded_agents_do_not_enter_the_surrogate_or_the_normaliser() -> None:
+    """Groups of 1..3 CAVs: the policy loss of a minibatch is the same whatever the padded agents'
+    stored actions, and the observation normaliser counts only real agents."""
+    cfg, mc = tiny(observation="neighbours", layouts={"n": 7, "cavs": 1, "cavs_max": 3, "groups": 4})
+    with reproducible(1), torch.no_grad():
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        assert tr.agent_mask is not None and not bool(tr.agent_mask.all())
+        assert float(tr.obs_rms.count) == pytest.approx(1e-4 + int(tr.agent_mask.sum()))
+        buf, _ = tr.collect()
+        batch = tr.prepare(buf)
+        idx = torch.arange(batch.adv.shape[0])
+        agents = tr.agent_mask[idx % mc.envs]
+        mb = batch.minibatch(idx)
+        pg = tr.minibatch_loss(mb, agents).pg
+        garbage = mb._replace(action=torch.where(agents, mb.action, torch.full_like(mb.action, 50.0)))
+        assert float(tr.minibatch_loss(garbage, agents).pg) == float(pg)
+        assert float(tr.minibatch_loss(garbage).pg) != float(pg)  # unmasked, the padding would count
+
+
+def test_advantages_normalised_per_layout_group() -> None:
+    """``mappo.layouts.adv_norm: group``: within each layout group the advantages have mean 0 and
+    std 1; ``batch`` (default) normalises over the whole batch, where the groups' means differ."""
+    out = {}
+    for how in ("batch", "group"):
+        cfg, mc = tiny(observation="neighbours", layouts={"n": 7, "cavs": 2, "groups": 2, "adv_norm": how})
+        with reproducible(1), torch.no_grad():
+            tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+            buf, _ = tr.collect()
+            out[how] = tr.prepare(buf).adv.reshape(tr.T, mc.envs)
+    g = out["group"]
+    for cols in (slice(0, 2), slice(2, 4)):
+        assert abs(float(g[:, cols].mean())) < 1e-6 and abs(float(g[:, cols].std()) - 1) < 1e-5
+    b = out["batch"]
+    assert abs(float(b.mean())) < 1e-6 and abs(float(b[:, :2].mean() - b[:, 2:].mean())) > 1e-3

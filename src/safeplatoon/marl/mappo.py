@@ -73,6 +73,8 @@ from ..loop.view import CAVView
 from ..methods import Method, require_method
 from ..platoon.simulator import PlatoonState
 from ..rl.env import PlatoonVecEnv
+from ..rl.layouts import LayoutMixEnv
+from ..rl.neighbours import STATE_FEATURES, flag_features
 from ..runtime.io import RUN_COMPLETE, check_output_folder, find_nonfinite, folder_lock, write_json
 from ..runtime.progress import progress_bar
 from ..runtime.seeding import torch_generator
@@ -81,7 +83,7 @@ from .buffer import Minibatch, PPOBatch, Rollout, compute_gae
 from .checkpoint import export_policy, load_checkpoint, save_checkpoint
 from .config import MAPPOConfig
 from .logs import write_log_csv
-from .networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
+from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
 from .safety_head import SafetyHead
 
@@ -234,7 +236,8 @@ def _unpack_inf(obj: Any) -> Any:
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: MAPPOConfig.model_fields[k].default
-    for k in ("preset", "observation", "relative_headway", "adam_fused")
+    for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts",
+              "policy_files")
 }
 
 
@@ -257,17 +260,40 @@ class MAPPOTrainer:
         self.cfg, self.mcfg, self.seed = cfg, mcfg, int(seed)
         self.method = require_method(method, "MAPPOTrainer")
         pc = cfg.platoon
-        self.env = PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
-                                 headway=mcfg.relative_headway)
+        if mcfg.layouts is not None and mcfg.observation != "neighbours":
+            raise ConfigError(
+                f"field 'mappo.layouts': training over layouts needs observation 'neighbours' (the one "
+                f"input that exists for every layout), got {mcfg.observation!r}; allowed: "
+                "mappo.observation: neighbours, or the method m2-any")
+        if mcfg.layouts is not None and self.method.layer is not None:
+            raise ConfigError(
+                f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
+                f"reads one layout per batch); {self.method.id} has the {self.method.layer} layer; "
+                "allowed: a method without a layer (m2, m2-any) or no mappo.layouts")
+        self.env: PlatoonVecEnv | LayoutMixEnv = (
+            PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
+                          headway=mcfg.relative_headway) if mcfg.layouts is None else
+            LayoutMixEnv(cfg, mcfg.envs, seed=self.seed, layouts=mcfg.layouts, observation=mcfg.observation,
+                         headway=mcfg.relative_headway))
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
+        # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
+        # environments per layout group, where advantages are normalised per group
+        self.adv_groups: list[int] | None = (
+            [e.E for e in self.env.envs] if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
+            and mcfg.layouts.adv_norm == "group" else None)
+        am = getattr(self.env, "agent_mask", None)
+        self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
+        self.pooled = mcfg.observation == "neighbours"  # the critic for any layout (PooledCritic)
         self.T = mcfg.rollout_steps
         self.num_updates = mcfg.num_updates(pc.steps)
         init_gen = torch_generator(self.seed, 1)
         self.sample_gen = torch_generator(self.seed, 2)
         self.actor = Actor(self.obs_dim, mcfg.hidden, mcfg.activation, mcfg.init_log_std, init_gen)
-        self.critic = Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen)
+        self.critic: Critic | PooledCritic = (
+            PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
+            else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
         self.head = SafetyHead(method, cfg)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
@@ -280,8 +306,12 @@ class MAPPOTrainer:
         self.critic_opt = torch.optim.Adam(
             [{"params": list(self.critic.parameters()), "lr": mcfg.critic_lr, "name": "critic",
               "lr0": mcfg.critic_lr}], eps=mcfg.adam_eps, **self.adam_flags)
-        self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
-        self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip, enabled=mcfg.obs_norm)
+        self.obs_rms = RunningMeanStd(self.obs_dim, mcfg.obs_clip, enabled=mcfg.obs_norm,
+                                      raw=flag_features(mcfg.neighbours) if self.pooled else None)
+        # the pooled critic reads its rows as they are [ours]: a per-column normaliser would give each
+        # vehicle index its own statistics and move the padding rows (and the mask) away from 0
+        self.state_rms = RunningMeanStd(self.state_dim, mcfg.obs_clip,
+                                        enabled=mcfg.obs_norm and not self.pooled)
         self.value_norm = ValueNorm(mcfg.value_norm_beta, enabled=mcfg.value_norm)
         self.named_params: list[tuple[str, Tensor]] = [
             *((f"actor.{k}", p) for k, p in self.actor.named_parameters()),
@@ -311,7 +341,7 @@ class MAPPOTrainer:
 
     def _observe(self, obs: Tensor, state: Tensor, view: CAVView) -> None:
         """Fold the observations the policy acts on next into the normalisers; normalise them."""
-        self.obs_rms.update(obs)
+        self.obs_rms.update(obs if self.agent_mask is None else obs[self.agent_mask])
         self.state_rms.update(state)
         self.obs_n = self.obs_rms.normalize(obs)
         self.state_n = self.state_rms.normalize(state)
@@ -345,7 +375,7 @@ class MAPPOTrainer:
             buf.view_s[t], buf.view_v[t] = view.s, view.v
             buf.view_v_prev[t], buf.view_a_last[t] = view.v_prev, view.a_last
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
-            n_int += int((out.u_safe.abs() > tol).sum())
+            n_int += int((out.u_safe.abs() > tol).sum())  # (no layer with padded agents: 0 there)
             n_rel += int(out.relaxed.sum())
 
             es = self.env.step(a)
@@ -392,12 +422,13 @@ class MAPPOTrainer:
                 g["lr"] = g["lr0"] * frac
         return float(self.actor_opt.param_groups[0]["lr"])
 
-    def minibatch_loss(self, mb: Minibatch) -> PPOLoss:
+    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None) -> PPOLoss:
         """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
 
         The mean is recomputed through the safety layer on the stored inputs and the stored action
         is scored under it, so ``ratio`` compares the same action under the new and the old policy.
-        Works in the dtype of the actor's weights (tests run it in float64).
+        Works in the dtype of the actor's weights (tests run it in float64). ``agents (B, m)`` bool:
+        the real agents of each row (padded ones are left out of the surrogate); None: all.
         """
         mc = self.mcfg
         wdt = self.actor.log_std.dtype
@@ -410,7 +441,12 @@ class MAPPOTrainer:
         log_ratio = logp - mb.log_prob.to(wdt)
         ratio = log_ratio.exp()
         a_mb = mb.adv[:, None].to(wdt)  # team advantage, shared by the agents of an env step
-        pg = -torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb).mean()
+        surr = torch.min(ratio * a_mb, ratio.clamp(1 - mc.clip, 1 + mc.clip) * a_mb)
+        if agents is None:
+            pg = -surr.mean()
+        else:
+            w = agents.to(wdt)
+            pg = -(surr * w).sum() / w.sum()
         ent = gaussian_entropy(log_std).mean()
         v = self.critic(mb.state.to(next(self.critic.parameters()).dtype)).to(wdt)
         ret = mb.ret_n.to(wdt)
@@ -436,8 +472,10 @@ class MAPPOTrainer:
             self.value_norm.update(returns)
             ret_n = self.value_norm.normalize(returns).reshape(-1)
             old_v_n = self.value_norm.normalize(values).reshape(-1)
+            if mc.adv_norm and self.adv_groups is not None:  # per layout group (mappo.layouts.adv_norm)
+                adv = torch.cat([(a - a.mean()) / (a.std() + 1e-8) for a in adv.split(self.adv_groups, 1)], 1)
             adv = adv.reshape(-1)
-            if mc.adv_norm:
+            if mc.adv_norm and self.adv_groups is None:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
         return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
@@ -457,7 +495,10 @@ class MAPPOTrainer:
             # permuted once was measured to change the critic's rounding where its rows do not start
             # on a 64-byte boundary (the linear layers' vector kernels depend on the alignment)
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
-                L = self.minibatch_loss(batch.minibatch(idx))
+                # flat rows are t * E + e: environment idx % E (its agents' mask)
+                agents = None if self.agent_mask is None else self.agent_mask[idx % self.mcfg.envs]
+                L = (self.minibatch_loss(batch.minibatch(idx)) if agents is None
+                     else self.minibatch_loss(batch.minibatch(idx), agents))
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
@@ -491,8 +532,10 @@ class MAPPOTrainer:
                     sums["pg_loss"] += float(L.pg)
                     sums["value_loss"] += float(L.value)
                     sums["entropy"] += float(L.entropy)
-                    sums["approx_kl"] += float(((L.ratio - 1) - L.log_ratio).mean())
-                    sums["clipfrac"] += float(((L.ratio - 1).abs() > mc.clip).float().mean())
+                    ratio, log_ratio = (L.ratio, L.log_ratio) if agents is None else (
+                        L.ratio[agents], L.log_ratio[agents])
+                    sums["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
+                    sums["clipfrac"] += float(((ratio - 1).abs() > mc.clip).float().mean())
                 count += 1
         return UpdateInfo(**{k: v / count for k, v in sums.items()}, explained_var=batch.explained_var)
 
@@ -546,6 +589,8 @@ class MAPPOTrainer:
         }
         # the drawn drivers, V2V filter and training-mix state (PlatoonVecEnv.extra_state); only when
         # there is any, so that a default run's checkpoint keeps its bytes
+        if isinstance(self.env, LayoutMixEnv):  # the placements trained on (only then: paper bytes stay)
+            sd["layouts"] = [{"n": n, "cavs": list(c)} for n, c in self.env.layouts]
         extra = self.env.extra_state()
         if extra.get("drivers") or extra.get("v2v") is not None or "train_mix" in extra:
             sd["env"]["extra"] = _pack_inf(extra)
