@@ -588,3 +588,58 @@ def test_adam_fused_is_torchs_fused_kernel_close_to_the_loop_and_recorded_only_w
     back = MAPPOTrainer(cfg, mc, get_method("m5"), 0)
     back.load_state_dict(b)
     assert all(g["fused"] is True for o in (back.actor_opt, back.critic_opt) for g in o.param_groups)
+
+
+# ------------------------------------------------------------ advantage normalisation groups
+def test_normalize_advantages_per_group_by_hand() -> None:
+    """``batch``: the MAPPO formula over every row; with groups: each group's rows on their own
+    mean 0 / std 1 (a group of one row gets 0), whatever the other groups' scale."""
+    from safeplatoon.marl.mappo import normalize_advantages
+
+    adv = torch.tensor([1.0, 2.0, 3.0, -100.0, 100.0, 7.0])
+    torch.testing.assert_close(normalize_advantages(adv), (adv - adv.mean()) / (adv.std() + 1e-8))
+    out = normalize_advantages(adv, torch.tensor([0, 0, 0, 4, 4, 2]))
+    torch.testing.assert_close(out[:3], torch.tensor([-1.0, 0.0, 1.0]))  # std of 1, 2, 3 is 1
+    s = math.sqrt(2.0) * 100.0
+    torch.testing.assert_close(out[3:5], torch.tensor([-100.0 / (s + 1e-8), 100.0 / (s + 1e-8)]))
+    assert float(out[5]) == 0.0
+
+
+@needs_layer
+def test_component_advantage_groups_follow_the_training_mix() -> None:
+    """``mappo.adv_norm_groups = component``: the rollout records each transition's mix component
+    (the env's, step by step) and the update normalises the advantages within each component; under
+    the paper mix it is the batch normalisation bit for bit; a checkpoint records the field only
+    when it is not ``batch``."""
+    mix = {"name": "robust", "w_paper": 0.5, "w_brake": 0.0, "w_sine": 0.0, "w_hdv_accel": 0.0,
+           "w_cruise": 0.5, "population_weights": {"paper": 1.0}, "onset": [0.0, 0.5]}
+    cfg = build_config({"platoon": {"steps": 8}, "train_mix": mix,
+                        "mappo": {**TINY, "adv_norm_groups": "component"}})
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, cfg.mappo, get_method("m2"), 0)
+        buf, _ = tr.collect()
+        batch = tr.prepare(buf)
+    g = buf.group.reshape(-1)
+    assert set(g.tolist()) == {0, 4}  # paper and cruise episodes, episodes of 8 steps redrawn
+    for c in (0, 4):
+        a = batch.adv[g == c]
+        assert abs(float(a.mean())) < 1e-5 and abs(float(a.std()) - 1.0) < 1e-4
+    assert tr.state_dict()["mappo"]["adv_norm_groups"] == "component"
+    out = {}
+    for groups in ("batch", "component"):
+        cfg_p, mc_p = tiny(adv_norm_groups=groups)
+        with reproducible(1):
+            trp = MAPPOTrainer(cfg_p, mc_p, get_method("m2"), 0)
+            trp.iterate()
+        out[groups] = trp.state_dict()
+    assert "adv_norm_groups" not in out["batch"]["mappo"]
+    assert "adv_norm_groups" not in out["batch"]["config"]["mappo"]
+    for k in out["batch"]["actor"]:
+        assert torch.equal(out["batch"]["actor"][k], out["component"]["actor"][k]), k
+
+
+def test_adv_norm_groups_refuses_an_unknown_value() -> None:
+    assert Config().mappo.adv_norm_groups == "batch"
+    assert build_config({"mappo": {"adv_norm_groups": "component"}}).mappo.adv_norm_groups == "component"
+    with pytest.raises(ConfigError, match="adv_norm_groups"):
+        build_config({"mappo": {"adv_norm_groups": "episode"}})

@@ -197,3 +197,21 @@ def test_env_uses_the_configured_observation() -> None:
     env_p = PlatoonVecEnv(Config(), 1, seed=0)
     pap = env_p._obs(shifted)
     assert float(rel[0][..., :26].abs().max()) < 1e-5 and float(pap[0][..., :26].abs().max()) > 1.0
+
+
+def test_env_component_is_the_mix_component_of_each_episode() -> None:
+    """``PlatoonVecEnv.component``: 0 (paper) for every environment without a robust mix; under it
+    the component each environment's current episode drew, redrawn at its reset."""
+    env = PlatoonVecEnv(build_config({"platoon": {"steps": 5}}), num_envs=3, seed=0)
+    env.reset()
+    assert env.component().tolist() == [0, 0, 0]
+    mix = {"name": "robust", "w_paper": 0.0, "w_brake": 0.0, "w_sine": 1.0, "w_hdv_accel": 0.0,
+           "w_cruise": 1.0, "population_weights": {"paper": 1.0}, "onset": [0.0, 0.2]}
+    env = PlatoonVecEnv(build_config({"platoon": {"steps": 5}, "train_mix": mix}), num_envs=64, seed=0)
+    env.reset()
+    c = env.component()
+    assert set(c.tolist()) == {2, 4}  # sine and cruise only
+    assert torch.equal(c, env.scenario.params["component"])
+    for _ in range(5):
+        env.step(torch.zeros(64, env.m))
+    assert not torch.equal(env.component(), c)  # every episode ended after 5 steps and redrew

@@ -428,6 +428,10 @@ class MAPPOConfig(_Strict):
     value_norm: bool = True  # [MAPPO] ValueNorm (running mean/std of returns, debiased EMA)
     value_norm_beta: float = Field(0.99999, gt=0, lt=1)  # [MAPPO] ValueNorm EMA factor
     adv_norm: bool = True  # [MAPPO] advantage normalisation over the batch
+    # [ours] the rows adv_norm normalises together: "batch" [MAPPO] the whole batch; "component"
+    # each robust-mix component's transitions apart (marl.mappo.normalize_advantages; the same as
+    # "batch" under the paper mix, where every transition is one component)
+    adv_norm_groups: Literal["batch", "component"] = "batch"
     entropy_coef: float = Field(0.01, ge=0)  # [MAPPO] entropy bonus
     value_coef: float = Field(1.0, gt=0)  # [MAPPO] value_loss_coef
     value_clip: float | None = Field(0.2, gt=0)  # [MAPPO] value clipping (= clip); None = off

@@ -65,6 +65,9 @@ class Rollout:
     view_a_last: Tensor
     pred_a_hat: Tensor  # (T, E, m, W)
     pred_bound: Tensor  # (T, E, m)
+    # (T, E) long: the training-mix component of each transition (rl.mixture: PAPER, BRAKE, ...;
+    # 0 under the paper mix); only ``mappo.adv_norm_groups = component`` reads it
+    group: Tensor
 
     @classmethod
     def allocate(cls, T: int, E: int, m: int, obs_dim: int, S: int, W: int, vdtype: torch.dtype) -> Rollout:
@@ -84,6 +87,7 @@ class Rollout:
             view_a_last=torch.zeros(T, E, m, W, dtype=vdtype),
             pred_a_hat=torch.zeros(T, E, m, W, dtype=vdtype),
             pred_bound=torch.zeros(T, E, m, dtype=vdtype),
+            group=torch.zeros(T, E, dtype=torch.long),
         )
 
     def flat(self) -> dict[str, Tensor]:

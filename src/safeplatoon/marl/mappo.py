@@ -199,6 +199,22 @@ def _grad_norm(params: list[Tensor]) -> Tensor:
     return torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
 
 
+def normalize_advantages(adv: Tensor, group: Tensor | None = None) -> Tensor:
+    """``(A - mean) / (std + 1e-8)`` over the batch (MAPPO), or, with ``group (N,)`` given, within
+    each group's rows (``mappo.adv_norm_groups = component``: each training-mix component's
+    transitions on the same unit scale, so that the rare catastrophic components do not set the
+    scale of the others). A group of one row gets advantage 0 (its std is undefined)."""
+    if group is None:
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    out = torch.zeros_like(adv)
+    for g in torch.unique(group).tolist():  # at most len(COMPONENTS) groups
+        sel = group == g
+        if int(sel.sum()) > 1:
+            a = adv[sel]
+            out[sel] = (a - a.mean()) / (a.std() + 1e-8)
+    return out
+
+
 def _where(update: int, epoch: int, mb: int) -> str:
     """Where in the run a PPO step is, for a divergence message (built only when one is raised)."""
     return f"update {update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
@@ -234,7 +250,7 @@ def _unpack_inf(obj: Any) -> Any:
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: MAPPOConfig.model_fields[k].default
-    for k in ("preset", "observation", "relative_headway", "adam_fused")
+    for k in ("preset", "observation", "relative_headway", "adam_fused", "adv_norm_groups")
 }
 
 
@@ -347,6 +363,7 @@ class MAPPOTrainer:
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
             n_int += int((out.u_safe.abs() > tol).sum())
             n_rel += int(out.relaxed.sum())
+            buf.group[t] = self.env.component()
 
             es = self.env.step(a)
             buf.reward[t] = es.reward
@@ -438,7 +455,8 @@ class MAPPOTrainer:
             old_v_n = self.value_norm.normalize(values).reshape(-1)
             adv = adv.reshape(-1)
             if mc.adv_norm:
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                group = buf.group.reshape(-1) if mc.adv_norm_groups == "component" else None
+                adv = normalize_advantages(adv, group)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
         return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
 

@@ -173,6 +173,13 @@ class PlatoonVecEnv:
             view,
         )
 
+    def component(self) -> Tensor:
+        """``(E,)`` long: the training-mix component of each environment's current episode
+        (:data:`safeplatoon.rl.mixture.PAPER`, ``BRAKE``, ...; all 0 = ``PAPER`` without a robust mix)."""
+        if isinstance(self.scenario, MixtureScenario):
+            return self.scenario.params["component"].clone()
+        return torch.zeros(self.E, dtype=torch.long)
+
     def extra_state(self) -> dict[str, object]:
         """What a resume needs beyond the simulator's state and generator: the drawn drivers and
         the observation filter (both empty / None by default)."""
