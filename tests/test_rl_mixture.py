@@ -264,6 +264,10 @@ def test_resume_from_extra_state_is_exact() -> None:
     ({"train_mix": {"name": "robust", "w_paper": 0, "w_brake": 0, "w_sine": 0, "w_hdv_accel": 0,
                     "w_cruise": 0}}, "field 'train_mix.w_paper'"),
     ({"train_mix": {"name": "fancy"}}, "field 'train_mix.name'"),
+    ({"train_mix": {"name": "robust", "start_prob": 0.5, "start_spacing": 20.0}},
+     "field 'train_mix.start_spacing'"),
+    ({"train_mix": {"name": "robust", "start_prob": 0.5, "start_velocity": 15.0}},
+     "field 'train_mix.start_velocity'"),
 ])
 def test_bad_mixes_are_refused_with_one_line(data: dict, needle: str) -> None:
     with pytest.raises(ConfigError, match=needle.replace(".", r"\.")) as err:
@@ -290,3 +294,48 @@ def test_cli_train_with_the_robust_mix_is_reproducible_and_refuses_bad_input(tmp
     assert_refused(safeplatoon("train", "--method", "m2", "--config", str(bad), "--out", str(tmp_path / "x")),
                    "scenario.name")
     assert not (tmp_path / "x").exists()
+
+
+# ------------------------------------------------------------------ off-equilibrium starts
+def _start_env(B: int, **tm: object) -> PlatoonVecEnv:
+    mix = {"name": "robust", "w_paper": 1.0, "w_brake": 0.0, "w_sine": 0.0, "w_hdv_accel": 0.0,
+           "w_cruise": 0.0, "population_weights": {"paper": 1.0}, "onset": [0.0, 0.2], **tm}
+    return PlatoonVecEnv(build_config({"platoon": {"steps": 5}, "train_mix": mix}), B, seed=3)
+
+
+def test_off_equilibrium_starts_are_drawn_per_episode_within_their_ranges() -> None:
+    """``train_mix.start_prob``: that share of the episodes starts with every follower's spacing in
+    ``s* +- start_spacing`` and speed in ``v_0 +- start_velocity`` (the head at ``v*``), the others
+    at the equilibrium; a masked reset moves only the environments that reset; the same seed gives
+    the same starts; ``start_prob = 0`` (default) starts every episode at the equilibrium and the
+    episodes are those of a mix without the field."""
+    pc = build_config({}).platoon
+    env = _start_env(400, start_prob=0.5, start_spacing=6.0, start_velocity=1.5)
+    env.reset()
+    st = env.sim.state.clone()
+    moved = (st.s != pc.s_star).any(dim=1)
+    assert 150 < int(moved.sum()) < 250  # Binomial(400, 0.5)
+    assert bool((st.s - pc.s_star).abs().max() <= 6.0) and float((st.s - pc.s_star).abs().max()) > 5.5
+    assert bool((st.v[:, 1:] - pc.v_star).abs().max() <= 1.5) and bool((st.v[:, 0] == pc.v_star).all())
+    assert bool((st.v[~moved] == pc.v_star).all()) and bool((st.v[moved, 1:] != pc.v_star).all())
+    again = _start_env(400, start_prob=0.5, start_spacing=6.0, start_velocity=1.5)
+    again.reset()
+    assert torch.equal(again.sim.state.s, st.s) and torch.equal(again.sim.state.v, st.v)
+    # a masked reset: only the environments that reset get a new start
+    env.sim.state.s[:2] += 100.0  # mark rows 0, 1: they must keep their (marked) state
+    done = torch.zeros(400, dtype=torch.bool)
+    done[2:] = True
+    env.sim.reset(mask=done, v0=env.scenario.initial_head_velocity())
+    env.scenario.begin_episodes(done, env.sim.state.k)
+    before = env.sim.state.s[:2].clone()
+    env.scenario.start_episodes(env.sim.state, done)
+    assert torch.equal(env.sim.state.s[:2], before) and bool((before > 100).all())
+    assert not torch.equal(env.sim.state.s[2:], st.s[2:])  # redrawn
+    plain, off = _start_env(8), _start_env(8, start_prob=0.0, start_spacing=6.0)
+    for e in (plain, off):
+        e.reset()
+        assert bool((e.sim.state.s == pc.s_star).all())
+    u = torch.full((8, 2), 0.2)
+    for _ in range(12):  # through two resets
+        a, b = plain.step(u), off.step(u)
+        assert torch.equal(a.reward, b.reward) and torch.equal(plain.sim.state.s, off.sim.state.s)

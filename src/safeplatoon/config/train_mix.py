@@ -25,6 +25,12 @@ cruise      the platoon's cruise speed changes: from ``t_on`` the head ramps at 
             ``v* + dv`` and holds it; ``dv ~ cruise_delta``, ``r ~ cruise_rate``
 ==========  ==================================================================================
 
+Off-equilibrium starts (independent of the component): with probability ``start_prob`` an
+episode starts with every follower's spacing ``s* + U(-start_spacing, start_spacing)`` and speed
+``v_0 + U(-start_velocity, start_velocity)`` instead of the equilibrium, so that the CAVs meet
+steady gap errors and closing speeds, which the paper's disturbance (zero-mean white noise on the
+head's speed) never holds for long. ``start_prob = 0`` (default) draws nothing.
+
 ``t_on ~ onset`` for every event component. Held out (so that evaluation stays unseen): draws
 never fall within the open boxes ``|a - 3| < holdout_magnitude_radius and |d - 4| < holdout_duration_radius``
 (brake; scenario 1's case study), ``|a - 2.5| < ... and |d - 4.5| < ...`` (hdv_accel, any HDV;
@@ -78,6 +84,13 @@ class TrainMixConfig(BaseModel):
     # shift (A T / 2 pi) with margin; ramps of 0.5-2 m/s^2 (comfortable to firm)
     cruise_delta: Range = (-4.0, 5.0)  # m/s
     cruise_rate: Range = (0.5, 2.0)  # m/s^2
+    # ---- off-equilibrium starts (module docstring) [ours]: 0 = every episode starts at the
+    # equilibrium, as the paper's. +-8 m keeps every initial spacing >= 12 m at s* = 20; +-2 m/s
+    # covers the ~1 m/s steady closing speed at which the predecessor-observation M2 rear-ended its
+    # predecessor on the cruise-speed ramp down (experiments/README.md)
+    start_prob: float = Field(0.0, ge=0, le=1)
+    start_spacing: float = Field(8.0, ge=0)  # m
+    start_velocity: float = Field(2.0, ge=0)  # m/s
     # ---- held-out neighbourhoods of the evaluation tuples (open boxes, module docstring) [ours]
     holdout_magnitude_radius: float = Field(0.25, gt=0)  # m/s^2 (brake, hdv_accel)
     holdout_duration_radius: float = Field(0.25, gt=0)  # s (brake, hdv_accel)

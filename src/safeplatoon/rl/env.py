@@ -201,6 +201,8 @@ class PlatoonVecEnv:
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
         st = self.sim.reset(v0=self.scenario.initial_head_velocity())
         self.scenario.begin_episodes(None, st.k)
+        if isinstance(self.scenario, MixtureScenario):
+            self.scenario.start_episodes(st, None)  # off-equilibrium starts (train_mix.start_prob)
         if self.obs_filter is not None:
             self.obs_filter.reset(st)
         self.t.zero_()
@@ -221,6 +223,8 @@ class PlatoonVecEnv:
         if bool(done.any()):
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
             self.scenario.begin_episodes(done, self.sim.state.k)
+            if isinstance(self.scenario, MixtureScenario):
+                self.scenario.start_episodes(self.sim.state, done)
             if self.obs_filter is not None:
                 self.obs_filter.reset(self.sim.state, mask=done)
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)

@@ -35,6 +35,7 @@ from ..config.train_mix import COMPONENTS, TrainMixConfig
 from ..platoon.models import CarFollowingParams, build_params
 from ..platoon.population import build_hdv_params, check_drivers, derive_seed
 from ..platoon.scenarios import HeadCommand, Scenario, track_velocity
+from ..platoon.simulator import PlatoonState
 
 PAPER, BRAKE, SINE, HDV_ACCEL, CRUISE = range(len(COMPONENTS))
 # columns of the one uniform draw per episode
@@ -106,6 +107,16 @@ def check_train_mix(cfg: Config) -> None:
     if pc.v_star + tm.cruise_delta[0] <= 0:
         raise ConfigError(
             f"field 'train_mix.cruise_delta': lower bound {tm.cruise_delta[0]} must exceed -v* = {-pc.v_star}"
+        )
+    if tm.start_prob > 0 and tm.start_spacing >= pc.s_star:
+        raise ConfigError(
+            f"field 'train_mix.start_spacing': {tm.start_spacing} must be below s* = {pc.s_star} "
+            "(an initial spacing would be <= 0)"
+        )
+    if tm.start_prob > 0 and tm.start_velocity >= pc.v_star:
+        raise ConfigError(
+            f"field 'train_mix.start_velocity': {tm.start_velocity} must be below v* = {pc.v_star} "
+            "(an initial speed would be <= 0)"
         )
     if tm.w_hdv_accel > 0 and not pc.hdvs:
         raise ConfigError("field 'train_mix.w_hdv_accel': the platoon has no HDV; set it to 0")
@@ -216,6 +227,33 @@ class MixtureScenario(Scenario):
             "cruise_rate": _uniform(tm.cruise_rate, c["cruise_rate"]),
         }
         return {k: (v.to(dt) if v.is_floating_point() else v) for k, v in out.items()}
+
+    def start_offsets(self, j: int) -> tuple[Tensor, Tensor]:
+        """Draw number ``j``'s off-equilibrium start (``train_mix.start_*``): the followers' spacing
+        and speed offsets ``(B, n)`` each, zero in the environments that start at the equilibrium
+        (all of them when ``start_prob = 0``; then nothing is drawn). Its own generator
+        (``derive_seed(seed, "train_mix.start", j)``), so the other draws do not change."""
+        tm, B, n = self.tm, self.B, self.p.n
+        zero = torch.zeros((B, n), dtype=self.dtype)
+        if tm.start_prob <= 0:
+            return zero, zero.clone()
+        g = torch.Generator().manual_seed(derive_seed(self.seed, "train_mix.start", j))
+        U = torch.rand((B, 1 + 2 * n), generator=g, dtype=torch.float64)
+        on = (U[:, :1] < tm.start_prob).to(self.dtype)
+        ds = on * (2 * U[:, 1 : 1 + n].to(self.dtype) - 1) * tm.start_spacing
+        dv = on * (2 * U[:, 1 + n :].to(self.dtype) - 1) * tm.start_velocity
+        return ds, dv
+
+    def start_episodes(self, st: PlatoonState, mask: Tensor | None) -> None:
+        """Move the equilibrium state ``st`` of the environments that just reset (``mask``; all if
+        None) to the off-equilibrium start of their episode (:meth:`start_offsets` of the draw
+        :meth:`begin_episodes` just made), in place. A no-op when ``start_prob = 0``."""
+        if self.tm.start_prob <= 0:
+            return
+        ds, dv = self.start_offsets(self._draws)
+        m = torch.ones(self.B, dtype=torch.bool) if mask is None else mask
+        st.s = torch.where(m[:, None], st.s + ds, st.s)
+        st.v = torch.where(m[:, None], torch.cat([st.v[:, :1], st.v[:, 1:] + dv], dim=1), st.v)
 
     def begin_episodes(self, mask: Tensor | None, k: int) -> None:
         """New episodes start at simulator step ``k`` in the environments where ``mask`` is True
