@@ -643,3 +643,22 @@ def test_adv_norm_groups_refuses_an_unknown_value() -> None:
     assert build_config({"mappo": {"adv_norm_groups": "component"}}).mappo.adv_norm_groups == "component"
     with pytest.raises(ConfigError, match="adv_norm_groups"):
         build_config({"mappo": {"adv_norm_groups": "episode"}})
+
+
+def test_checkpoint_stores_the_start_fields_only_when_set() -> None:
+    """``train_mix.start_*`` are newer than the shipped policies: a run that leaves them at their
+    defaults stores none of them (its checkpoint keeps the old bytes); one that sets some stores
+    those it sets, and its config reads back equal."""
+    cfg, mc = tiny()
+    with reproducible(1):
+        sd = MAPPOTrainer(cfg, mc, get_method("m2"), 0).state_dict()
+    for k in ("start_prob", "start_spacing", "start_velocity"):
+        assert k not in sd["config"]["train_mix"], k
+    assert build_config(sd["config"]).model_dump() == cfg.model_dump()
+    mix = {"name": "robust", "population_weights": {"paper": 1.0}, "onset": [0.0, 1.0], "start_prob": 0.25}
+    cfg_s = build_config({"platoon": {"steps": 50}, "train_mix": mix, "mappo": TINY})
+    with reproducible(1):
+        sd_s = MAPPOTrainer(cfg_s, cfg_s.mappo, get_method("m2"), 0).state_dict()
+    assert sd_s["config"]["train_mix"]["start_prob"] == 0.25
+    assert "start_spacing" not in sd_s["config"]["train_mix"]  # its default: read back as 8 m
+    assert build_config(sd_s["config"]).model_dump() == cfg_s.model_dump()

@@ -68,6 +68,7 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError
+from ..config.train_mix import TrainMixConfig
 from ..loop.prediction import Prediction
 from ..loop.view import CAVView
 from ..methods import Method, require_method
@@ -260,9 +261,18 @@ def _mappo_dump(mcfg: MAPPOConfig) -> dict[str, Any]:
     return {k: v for k, v in d.items() if not (k in _NEWER_MAPPO_FIELDS and v == _NEWER_MAPPO_FIELDS[k])}
 
 
+# The same for the train_mix section: its off-equilibrium start fields, newer than the shipped
+# policies, are stored only where they differ from their defaults (start_prob 0: no start drawn).
+_NEWER_TRAIN_MIX_FIELDS: dict[str, object] = {
+    k: TrainMixConfig.model_fields[k].default for k in ("start_prob", "start_spacing", "start_velocity")
+}
+
+
 def _config_dump(cfg: Config) -> dict[str, Any]:
     d = cfg.model_dump(mode="json")
     d["mappo"] = _mappo_dump(cfg.mappo)
+    d["train_mix"] = {k: v for k, v in d["train_mix"].items()
+                      if not (k in _NEWER_TRAIN_MIX_FIELDS and v == _NEWER_TRAIN_MIX_FIELDS[k])}
     return d
 
 
