@@ -705,3 +705,86 @@ def test_advantages_normalised_per_layout_group() -> None:
         assert abs(float(g[:, cols].mean())) < 1e-6 and abs(float(g[:, cols].std()) - 1) < 1e-5
     b = out["batch"]
     assert abs(float(b.mean())) < 1e-6 and abs(float(b[:, :2].mean() - b[:, 2:].mean())) > 1e-3
+
+
+# ------------------------------------------------------------ advantage normalisation groups
+def test_normalize_advantages_per_group_by_hand() -> None:
+    """``batch``: the MAPPO formula over every row; with groups: each group's rows on their own
+    mean 0 / std 1 (a group of one row gets 0), whatever the other groups' scale."""
+    from safeplatoon.marl.mappo import normalize_advantages
+
+    adv = torch.tensor([1.0, 2.0, 3.0, -100.0, 100.0, 7.0])
+    torch.testing.assert_close(normalize_advantages(adv), (adv - adv.mean()) / (adv.std() + 1e-8))
+    out = normalize_advantages(adv, torch.tensor([0, 0, 0, 4, 4, 2]))
+    torch.testing.assert_close(out[:3], torch.tensor([-1.0, 0.0, 1.0]))  # std of 1, 2, 3 is 1
+    s = math.sqrt(2.0) * 100.0
+    torch.testing.assert_close(out[3:5], torch.tensor([-100.0 / (s + 1e-8), 100.0 / (s + 1e-8)]))
+    assert float(out[5]) == 0.0
+
+
+@needs_layer
+def test_component_advantage_groups_follow_the_training_mix() -> None:
+    """``mappo.adv_norm_groups = component``: the rollout records each transition's mix component
+    (the env's, step by step) and the update normalises the advantages within each component; under
+    the paper mix it is the batch normalisation bit for bit; a checkpoint records the field only
+    when it is not ``batch``."""
+    mix = {"name": "robust", "w_paper": 0.5, "w_brake": 0.0, "w_sine": 0.0, "w_hdv_accel": 0.0,
+           "w_cruise": 0.5, "population_weights": {"paper": 1.0}, "onset": [0.0, 0.5]}
+    cfg = build_config({"platoon": {"steps": 8}, "train_mix": mix,
+                        "mappo": {**TINY, "adv_norm_groups": "component"}})
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, cfg.mappo, get_method("m2"), 0)
+        buf, _ = tr.collect()
+        batch = tr.prepare(buf)
+    g = buf.group.reshape(-1)
+    assert set(g.tolist()) == {0, 4}  # paper and cruise episodes, episodes of 8 steps redrawn
+    for c in (0, 4):
+        a = batch.adv[g == c]
+        assert abs(float(a.mean())) < 1e-5 and abs(float(a.std()) - 1.0) < 1e-4
+    assert tr.state_dict()["mappo"]["adv_norm_groups"] == "component"
+    out = {}
+    for groups in ("batch", "component"):
+        cfg_p, mc_p = tiny(adv_norm_groups=groups)
+        with reproducible(1):
+            trp = MAPPOTrainer(cfg_p, mc_p, get_method("m2"), 0)
+            trp.iterate()
+        out[groups] = trp.state_dict()
+    assert "adv_norm_groups" not in out["batch"]["mappo"]
+    assert "adv_norm_groups" not in out["batch"]["config"]["mappo"]
+    for k in out["batch"]["actor"]:
+        assert torch.equal(out["batch"]["actor"][k], out["component"]["actor"][k]), k
+
+
+def test_adv_norm_groups_refuses_an_unknown_value() -> None:
+    assert Config().mappo.adv_norm_groups == "batch"
+    assert build_config({"mappo": {"adv_norm_groups": "component"}}).mappo.adv_norm_groups == "component"
+    with pytest.raises(ConfigError, match="adv_norm_groups"):
+        build_config({"mappo": {"adv_norm_groups": "episode"}})
+
+
+def test_checkpoint_stores_the_start_fields_only_when_set() -> None:
+    """``train_mix.start_*`` are newer than the shipped policies: a run that leaves them at their
+    defaults stores none of them (its checkpoint keeps the old bytes); one that sets some stores
+    those it sets, and its config reads back equal."""
+    cfg, mc = tiny()
+    with reproducible(1):
+        sd = MAPPOTrainer(cfg, mc, get_method("m2"), 0).state_dict()
+    for k in ("start_prob", "start_spacing", "start_velocity"):
+        assert k not in sd["config"]["train_mix"], k
+    assert build_config(sd["config"]).model_dump() == cfg.model_dump()
+    mix = {"name": "robust", "population_weights": {"paper": 1.0}, "onset": [0.0, 1.0], "start_prob": 0.25}
+    cfg_s = build_config({"platoon": {"steps": 50}, "train_mix": mix, "mappo": TINY})
+    with reproducible(1):
+        sd_s = MAPPOTrainer(cfg_s, cfg_s.mappo, get_method("m2"), 0).state_dict()
+    assert sd_s["config"]["train_mix"]["start_prob"] == 0.25
+    assert "start_spacing" not in sd_s["config"]["train_mix"]  # its default: read back as 8 m
+    assert build_config(sd_s["config"]).model_dump() == cfg_s.model_dump()
+
+
+def test_component_and_layout_group_advantage_splits_are_refused_together() -> None:
+    """Two ways of splitting the advantages: one config takes one of them, never both silently."""
+    msg = r"^field 'mappo.adv_norm_groups': 'component' and layouts.adv_norm 'group' .*allowed: one of them"
+    with pytest.raises(ConfigError, match=msg):
+        tiny(observation="neighbours", adv_norm_groups="component",
+             layouts={"n": 7, "cavs": 2, "groups": 2, "adv_norm": "group"})
+    tiny(observation="neighbours", adv_norm_groups="component", layouts={"n": 7, "cavs": 2, "groups": 2})

@@ -127,3 +127,20 @@ def test_layout_mix_env_of_several_cav_counts_pads_the_agents() -> None:
     with pytest.raises(ConfigError,
                        match=r"^field 'mappo.layouts.cavs_max': 9 outside cavs..n; allowed: 1..7"):
         build_config({"mappo": {"observation": "neighbours", "layouts": {"n": 7, "cavs": 1, "cavs_max": 9}}})
+
+
+def test_layout_mix_env_component_is_its_groups_components_in_order() -> None:
+    """``LayoutMixEnv.component`` (read by ``mappo.adv_norm_groups = component``): each group env's
+    own mix components, in the batch's order; all 0 without a robust mix."""
+    mix_cfg = {"name": "robust", "w_paper": 0.0, "w_brake": 0.0, "w_sine": 1.0, "w_hdv_accel": 0.0,
+               "w_cruise": 1.0, "population_weights": {"paper": 1.0}, "onset": [0.0, 0.2]}
+    mappo = {"observation": "neighbours", "envs": 32, "batch_size": 64, "layouts": {"groups": 2}}
+    plain = LayoutMixEnv(build_config({"platoon": {"steps": 5}, "mappo": mappo}), 32, seed=3)
+    plain.reset()
+    assert plain.component().tolist() == [0] * 32
+    cfg = build_config({"platoon": {"steps": 5}, "mappo": mappo, "train_mix": mix_cfg})
+    mix = LayoutMixEnv(cfg, 32, seed=3)
+    mix.reset()
+    c = mix.component()
+    assert c.shape == (32,) and set(c.tolist()) == {2, 4}  # sine and cruise only
+    assert torch.equal(c, torch.cat([e.scenario.params["component"] for e in mix.envs]))

@@ -156,7 +156,9 @@ M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix
 M2_ANY = M2.variant("m2-any", name="MARL w/o safety, any layout", policy="m2-any", any_layout=True,
                     display="M2-any MARL w/o safety, any layout")
 # [ours] layout groups an any-layout method trains over when the config sets no mappo.layouts:
-# 4 placements of the config's CAV count in its n (a few groups keep the step's loop short)
+# 4 placements of the config's CAV count in its n (a few groups keep the step's loop short). Not
+# chosen by measurement: 4 groups at 80 episodes collided on 9 unseen placements, 8 groups at 200
+# and 450 episodes on none (budget and groups changed together; README "Any layout").
 ANY_LAYOUT_GROUPS = 4
 
 

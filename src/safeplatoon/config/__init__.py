@@ -452,6 +452,10 @@ class MAPPOConfig(_Strict):
     value_norm: bool = True  # [MAPPO] ValueNorm (running mean/std of returns, debiased EMA)
     value_norm_beta: float = Field(0.99999, gt=0, lt=1)  # [MAPPO] ValueNorm EMA factor
     adv_norm: bool = True  # [MAPPO] advantage normalisation over the batch
+    # [ours] the rows adv_norm normalises together: "batch" [MAPPO] the whole batch; "component"
+    # each robust-mix component's transitions apart (marl.mappo.normalize_advantages; the same as
+    # "batch" under the paper mix, where every transition is one component)
+    adv_norm_groups: Literal["batch", "component"] = "batch"
     entropy_coef: float = Field(0.01, ge=0)  # [MAPPO] entropy bonus
     value_coef: float = Field(1.0, gt=0)  # [MAPPO] value_loss_coef
     value_clip: float | None = Field(0.2, gt=0)  # [MAPPO] value clipping (= clip); None = off
@@ -514,6 +518,10 @@ class MAPPOConfig(_Strict):
                 raise ValueError(
                     f"layouts: {self.layouts.groups} groups do not divide envs {self.envs}; allowed: "
                     "layouts.groups a divisor of envs")
+            if self.layouts.adv_norm == "group" and self.adv_norm_groups == "component":
+                raise ValueError(
+                    "adv_norm_groups: 'component' and layouts.adv_norm 'group' both split the "
+                    "advantages; allowed: one of them")
         return self
 
     @property

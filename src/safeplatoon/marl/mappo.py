@@ -68,6 +68,7 @@ import torch
 from torch import Tensor
 
 from ..config import Config, ConfigError
+from ..config.train_mix import TrainMixConfig
 from ..loop.prediction import Prediction
 from ..loop.view import CAVView
 from ..methods import Method, require_method
@@ -201,6 +202,22 @@ def _grad_norm(params: list[Tensor]) -> Tensor:
     return torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
 
 
+def normalize_advantages(adv: Tensor, group: Tensor | None = None) -> Tensor:
+    """``(A - mean) / (std + 1e-8)`` over the batch (MAPPO), or, with ``group (N,)`` given, within
+    each group's rows (``mappo.adv_norm_groups = component``: each training-mix component's
+    transitions on the same unit scale, so that the rare catastrophic components do not set the
+    scale of the others). A group of one row gets advantage 0 (its std is undefined)."""
+    if group is None:
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    out = torch.zeros_like(adv)
+    for g in torch.unique(group).tolist():  # at most len(COMPONENTS) groups
+        sel = group == g
+        if int(sel.sum()) > 1:
+            a = adv[sel]
+            out[sel] = (a - a.mean()) / (a.std() + 1e-8)
+    return out
+
+
 def _where(update: int, epoch: int, mb: int) -> str:
     """Where in the run a PPO step is, for a divergence message (built only when one is raised)."""
     return f"update {update + 1}, epoch {epoch + 1}, minibatch {mb + 1}"
@@ -237,7 +254,7 @@ def _unpack_inf(obj: Any) -> Any:
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: MAPPOConfig.model_fields[k].default
     for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts",
-              "policy_files")
+              "policy_files", "adv_norm_groups")
 }
 
 
@@ -247,9 +264,18 @@ def _mappo_dump(mcfg: MAPPOConfig) -> dict[str, Any]:
     return {k: v for k, v in d.items() if not (k in _NEWER_MAPPO_FIELDS and v == _NEWER_MAPPO_FIELDS[k])}
 
 
+# The same for the train_mix section: its off-equilibrium start fields, newer than the shipped
+# policies, are stored only where they differ from their defaults (start_prob 0: no start drawn).
+_NEWER_TRAIN_MIX_FIELDS: dict[str, object] = {
+    k: TrainMixConfig.model_fields[k].default for k in ("start_prob", "start_spacing", "start_velocity")
+}
+
+
 def _config_dump(cfg: Config) -> dict[str, Any]:
     d = cfg.model_dump(mode="json")
     d["mappo"] = _mappo_dump(cfg.mappo)
+    d["train_mix"] = {k: v for k, v in d["train_mix"].items()
+                      if not (k in _NEWER_TRAIN_MIX_FIELDS and v == _NEWER_TRAIN_MIX_FIELDS[k])}
     return d
 
 
@@ -377,6 +403,7 @@ class MAPPOTrainer:
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
             n_int += int((out.u_safe.abs() > tol).sum())  # (no layer with padded agents: 0 there)
             n_rel += int(out.relaxed.sum())
+            buf.group[t] = self.env.component()
 
             es = self.env.step(a)
             buf.reward[t] = es.reward
@@ -476,7 +503,8 @@ class MAPPOTrainer:
                 adv = torch.cat([(a - a.mean()) / (a.std() + 1e-8) for a in adv.split(self.adv_groups, 1)], 1)
             adv = adv.reshape(-1)
             if mc.adv_norm and self.adv_groups is None:
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                group = buf.group.reshape(-1) if mc.adv_norm_groups == "component" else None
+                adv = normalize_advantages(adv, group)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
         return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
 

@@ -197,6 +197,13 @@ class PlatoonVecEnv:
             view,
         )
 
+    def component(self) -> Tensor:
+        """``(E,)`` long: the training-mix component of each environment's current episode
+        (:data:`safeplatoon.rl.mixture.PAPER`, ``BRAKE``, ...; all 0 = ``PAPER`` without a robust mix)."""
+        if isinstance(self.scenario, MixtureScenario):
+            return self.scenario.params["component"].clone()
+        return torch.zeros(self.E, dtype=torch.long)
+
     def extra_state(self) -> dict[str, object]:
         """What a resume needs beyond the simulator's state and generator: the drawn drivers and
         the observation filter (both empty / None by default)."""
@@ -218,6 +225,8 @@ class PlatoonVecEnv:
     def reset(self) -> tuple[Tensor, Tensor, CAVView]:
         st = self.sim.reset(v0=self.scenario.initial_head_velocity())
         self.scenario.begin_episodes(None, st.k)
+        if isinstance(self.scenario, MixtureScenario):
+            self.scenario.start_episodes(st, None)  # off-equilibrium starts (train_mix.start_prob)
         if self.obs_filter is not None:
             self.obs_filter.reset(st)
         self.t.zero_()
@@ -238,6 +247,8 @@ class PlatoonVecEnv:
         if bool(done.any()):
             self.sim.reset(mask=done, v0=self.scenario.initial_head_velocity())
             self.scenario.begin_episodes(done, self.sim.state.k)
+            if isinstance(self.scenario, MixtureScenario):
+                self.scenario.start_episodes(self.sim.state, done)
             if self.obs_filter is not None:
                 self.obs_filter.reset(self.sim.state, mask=done)
             self.t = torch.where(done, torch.zeros_like(self.t), self.t)

@@ -186,6 +186,10 @@ class LayoutMixEnv:
                              for s in steps]) for f in fields}
         return EnvStep(view=_cat_view([s.view for s in steps], self.layout), **cat)
 
+    def component(self) -> Tensor:
+        """``(E,)`` long: :meth:`PlatoonVecEnv.component` of every group's environments, in order."""
+        return torch.cat([e.component() for e in self.envs])
+
     def extra_state(self) -> dict[str, object]:
         """The groups' :meth:`PlatoonVecEnv.extra_state` under ``drivers.groups`` when any holds
         something (the trainer stores ``extra`` only then), else the empty default."""
