@@ -487,11 +487,11 @@ def test_candidate_preset_trains_with_its_minibatches() -> None:
         n = 0
         real = tr.minibatch_loss
 
-        def counting(mb: Any) -> Any:
+        def counting(mb: Any, *rest: Any) -> Any:
             nonlocal n
             n += 1
             assert mb.adv.shape[0] == 2  # 64 transitions / 32 minibatches
-            return real(mb)
+            return real(mb, *rest)
 
         tr.minibatch_loss = counting  # type: ignore[method-assign]
         tr.iterate()

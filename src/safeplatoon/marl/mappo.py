@@ -206,11 +206,12 @@ def normalize_advantages(adv: Tensor, group: Tensor | None = None) -> Tensor:
     """``(A - mean) / (std + 1e-8)`` over the batch (MAPPO), or, with ``group (N,)`` given, within
     each group's rows (``mappo.adv_norm_groups = component``: each training-mix component's
     transitions on the same unit scale, so that the rare catastrophic components do not set the
-    scale of the others). A group of one row gets advantage 0 (its std is undefined)."""
+    scale of the others; ``mappo.layouts.adv_norm = group``: each layout group's). A group of one
+    row gets advantage 0 (its std is undefined)."""
     if group is None:
         return (adv - adv.mean()) / (adv.std() + 1e-8)
     out = torch.zeros_like(adv)
-    for g in torch.unique(group).tolist():  # at most len(COMPONENTS) groups
+    for g in torch.unique(group).tolist():  # a few groups: the mix components or the layout groups
         sel = group == g
         if int(sel.sum()) > 1:
             a = adv[sel]
@@ -303,11 +304,14 @@ class MAPPOTrainer:
                          headway=mcfg.relative_headway))
         self.layout = self.env.layout
         self.m, self.W = self.env.m, self.layout.W
-        # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
-        # environments per layout group, where advantages are normalised per group
-        self.adv_groups: list[int] | None = (
-            [e.E for e in self.env.envs] if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
+        # (E,) layout group of each environment, where advantages are normalised per group
+        # (mappo.layouts.adv_norm: group); None: not split by layout
+        self.env_group: Tensor | None = (
+            torch.repeat_interleave(torch.arange(len(self.env.envs)),
+                                    torch.tensor([e.E for e in self.env.envs]))
+            if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
             and mcfg.layouts.adv_norm == "group" else None)
+        # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
         am = getattr(self.env, "agent_mask", None)
         self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
         self.obs_dim, self.state_dim = self.env.obs_dim, self.env.state_dim
@@ -499,11 +503,10 @@ class MAPPOTrainer:
             self.value_norm.update(returns)
             ret_n = self.value_norm.normalize(returns).reshape(-1)
             old_v_n = self.value_norm.normalize(values).reshape(-1)
-            if mc.adv_norm and self.adv_groups is not None:  # per layout group (mappo.layouts.adv_norm)
-                adv = torch.cat([(a - a.mean()) / (a.std() + 1e-8) for a in adv.split(self.adv_groups, 1)], 1)
             adv = adv.reshape(-1)
-            if mc.adv_norm and self.adv_groups is None:
-                group = buf.group.reshape(-1) if mc.adv_norm_groups == "component" else None
+            if mc.adv_norm:  # rows t * E + e: per layout group, per mix component, or the whole batch
+                group = (self.env_group.expand(self.T, -1).reshape(-1) if self.env_group is not None
+                         else buf.group.reshape(-1) if mc.adv_norm_groups == "component" else None)
                 adv = normalize_advantages(adv, group)
             ev = 1.0 - float((returns - values).var() / returns.var().clamp_min(1e-12))
         return PPOBatch(buf.flat(), adv, ret_n, old_v_n, ev)
@@ -525,8 +528,7 @@ class MAPPOTrainer:
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
                 # flat rows are t * E + e: environment idx % E (its agents' mask)
                 agents = None if self.agent_mask is None else self.agent_mask[idx % self.mcfg.envs]
-                L = (self.minibatch_loss(batch.minibatch(idx)) if agents is None
-                     else self.minibatch_loss(batch.minibatch(idx), agents))
+                L = self.minibatch_loss(batch.minibatch(idx), agents)
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
