@@ -562,7 +562,7 @@ def _jerk_lead(v_l: Tensor, b_0: Tensor, *, lead_brake: float, lead_jerk: float,
     (the floored recursion in closed form, every decrement being >= 0)."""
     i = torch.arange(1, M + 2, dtype=v_l.dtype, device=v_l.device)
     c = (b_0[..., None] + (lead_jerk * dt) * i).clamp_max(lead_brake) * dt
-    drop = torch.cat([torch.zeros_like(c[..., :1]), torch.cumsum(c, dim=-1)], dim=-1)
+    drop = torch.cat([c.new_zeros((*c.shape[:-1], 1)), torch.cumsum(c, dim=-1)], dim=-1)
     return (v_l[..., None] - drop[..., : M + 2]).clamp_min(0.0)
 
 
@@ -683,10 +683,9 @@ def jerk_propagate(v_l: Tensor, b_0: Tensor, age: Tensor, *, lead_brake: float, 
     if age.numel() and int(age.min()) < 0:
         raise ValueError("field 'age': must be >= 0 steps")
     A = int(age.max()) if age.numel() else 0
-    i = torch.arange(1, A + 1, dtype=v_l.dtype, device=v_l.device)
-    c = (b_0[..., None] + (lead_jerk * dt) * i).clamp_max(lead_brake) * dt
-    drop = torch.cat([torch.zeros_like(v_l[..., None]), torch.cumsum(c, dim=-1)], dim=-1)
-    w = (v_l - drop.gather(-1, age.long()[..., None]).squeeze(-1)).clamp_min(0.0)
+    # w_0..w_A of the continuation (its M = A - 1), each element at its own age
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=A - 1)
+    w = w.gather(-1, age.long()[..., None]).squeeze(-1)
     b = (b_0 + (lead_jerk * dt) * age.to(v_l.dtype)).clamp_max(lead_brake)
     return w, b
 
