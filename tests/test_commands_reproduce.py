@@ -83,6 +83,13 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
     t = seeds["table"]["m2"]["avg_time_headway"]
     assert t["n"] == len(seeds["seeds"]) and t["mean"] == pytest.approx(sum(t["values"]) / t["n"])
     assert t["values"][0] == pytest.approx(float(rows[1]["avg_time_headway"]), abs=1e-6)  # seed 0 = table.csv
+    # the drive cycles' claims are checked on every shipped seed of M2 and M5 too (their own job)
+    for c in claims:
+        if c["id"].startswith("cycles_"):
+            assert [r["seed"] for r in c["per_seed"]] == seeds["seeds"], c["id"]
+    seed_rows = json.loads((out / "cycles.json").read_text())["seed_rows"]
+    want = sorted(f"{m}/seed{k}" for m in ("m2", "m5") for k in seeds["seeds"][1:])
+    assert sorted(seed_rows["urban"]) == want
     srows = list(csv.DictReader((out / "table_seeds.csv").open()))
     assert [r["method"] for r in srows] == ["m2", "m3", "m4", "m5"]
     extras = json.loads((out / "extras.json").read_text())

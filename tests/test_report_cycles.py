@@ -18,8 +18,11 @@ from safeplatoon.report.sections.cycles import (
     CLAIMS,
     CyclesEvidence,
     CyclesResult,
+    CyclesSeedsResult,
     cycles_key,
     job_cycles,
+    per_seed_evidence,
+    seed_rows,
 )
 
 OK = CycleRow(collision=False, first_collision_time=None, relaxed_steps=0, th_mean=1.4, th_max=2.2,
@@ -84,6 +87,46 @@ def test_finish_writes_cycles_json_and_the_table(tmp_path: Path) -> None:
     assert data["profiles"]["stop-and-go"] == sg
     table = [x for x in lines if x.startswith("| urban | M2 |")]
     assert table == ["| urban | M2 | at 17.6 | 0 | 1.40 / 2.20 | 3.0 / 30.0 | -500.00 | 0.500 | 1.200 |"]
+
+
+def test_claims_carry_every_seed_of_the_rows_they_read(tmp_path: Path) -> None:
+    plan = Plan(True, tmp_path)
+    rows = {p: {"m1": OK, "m2": OK, "m5": OK} for p in PROFILES}
+    # seed 2's M5 falls behind on the highway cycle, seed 1's M2 collides on cruise-down
+    seeds = {p: {"m2/seed1": CRASH if p == "cruise-down" else OK, "m5/seed1": OK,
+                 "m2/seed2": OK, "m5/seed2": FAR if p == "highway" else OK} for p in PROFILES}
+    ev = per_seed_evidence(seeds)
+    assert list(ev) == [1, 2] and ev[2].rows["highway"] == {"m2": OK, "m5": FAR}
+    results = {"cycles": CyclesResult(rows, 300), "cycles_seeds": CyclesSeedsResult(seeds)}
+    ctx = Context(plan, plan.config(), results, {"cycles": 1.5}, tmp_path, False)
+    lines = SECTIONS["cycles"].finish(ctx)
+    got = {c.id: c for c in ctx.claims}
+    assert {k: c.holds_in for k, c in got.items()} == {
+        "cycles_m5_no_collision": (3, 3), "cycles_m2_no_collision": (2, 3),
+        "cycles_m5_headway_below_2.5": (2, 3), "cycles_m2_headway_below_2.5": (3, 3),
+        "cycles_m5_h_nonnegative": (3, 3)}
+    rec = got["cycles_m5_headway_below_2.5"].to_json()
+    assert [r["seed"] for r in rec["per_seed"]] == [0, 1, 2] and rec["verdict"] == "holds in 2 of 3 seeds"
+    assert rec["per_seed"][2]["measured"]["highway"] == {"th_max": 36.5, "th_mean": 9.8}
+    assert rec["per_seed"][0]["measured"] == rec["measured"]  # seed 0: the record itself
+    data = json.loads((tmp_path / "cycles.json").read_text())
+    assert data["seed_rows"]["cruise-down"]["m2/seed1"]["first_collision_time"] == 17.6
+    assert "| cruise-down | M2 | 1 of 3 | 2.20, 2.20, 2.20 |" in lines
+    assert "| highway | M5 | 0 of 3 | 2.20, 2.20, 36.50 |" in lines
+
+
+def test_seed_rows_only_where_the_row_runs_the_seeds_policy(tmp_path: Path) -> None:
+    from safeplatoon.evaluation.seeds import shipped_seeds
+
+    ks = sorted(shipped_seeds())
+    assert ks == [1, 2, 3, 4]
+    assert sorted(seed_rows(Plan(True, tmp_path))) == sorted(f"{m}/seed{k}" for m in ("m2", "m5") for k in ks)
+    # m5-braking runs its own policy (seed 0 only); m5-jerk runs m5's, so m5's seeds
+    assert sorted(seed_rows(Plan(True, tmp_path, cav_barrier="braking"))) == [f"m2/seed{k}" for k in ks]
+    assert len(seed_rows(Plan(True, tmp_path, cav_barrier="jerk"))) == 8
+    # retrained: seed 0 is the new policy, the shipped seeds are not its seeds
+    retrained = Plan(True, tmp_path, {"m2": "x.pt"}, tmp_path / "p.pt", {})
+    assert retrained.retrain and seed_rows(retrained) == {}
 
 
 @pytest.mark.slow

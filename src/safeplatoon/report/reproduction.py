@@ -18,6 +18,7 @@ Jobs (seconds of each on the idle 2-core machine, full run, in :data:`JOB_SECOND
 ``seeds_cases``               every shipped extra seed: case studies and Table I
 ``seeds_regions:<scenario>``  every shipped extra seed: the M2/M5 regions of one scenario
 ``cycles``                    "Drive cycles": M1-M5 on every head-velocity profile, one batched run
+``cycles_seeds``              "Drive cycles": every shipped extra seed of M2 and M5 on the same profiles
 ============================  =======================================================================
 """
 
@@ -69,6 +70,8 @@ JOB_SECONDS: dict[str, float] = {
     # not measured idle: 81 s in a full run on a machine loaded about 9x (the other jobs ran 7-12x
     # their idle seconds there); its simulations alone took 9.4 CPU s
     "reference": 10.0,
+    # not measured idle: twice "cycles" in the same loaded run (the extra seeds' 8 M2/M5 controllers)
+    "cycles_seeds": 7.0,
     "cycles": 4.0,  # not on an idle machine: 1.7-2.3x sumo:native-fvd's time in the same loaded runs
     "sumo:native-idm": 3.8,
     "sumo:native-fvd": 1.9,

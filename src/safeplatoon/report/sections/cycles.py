@@ -3,22 +3,27 @@ down, a stop-and-go, the normalised ECE-15 urban and EUDC highway cycles;
 :mod:`safeplatoon.evaluation.cycles`), one batched run of :func:`~safeplatoon.evaluation.cycles.run_cycles`.
 Its claims are the expectations of a controller deployed beyond the paper's one cruise speed,
 declared over :class:`CyclesEvidence` and checked, not assumed (``paper``: not in the paper); its
-numbers go to ``cycles.json``."""
+numbers go to ``cycles.json``. Every claim is also checked on each shipped extra seed of the
+learned rows it reads (M2, M5: :data:`SEED_ROWS`; a job of their own, ``cycles_seeds``), so it
+carries ``per_seed`` and ``holds_in`` over the seeds like the paper's claims."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ...config import PROFILES, SCENARIO_DEFAULTS, RewardConfig
 from ...evaluation.claims import H_TOL, Claim
+from ...evaluation.controllers import check_checkpoint, make_controller
 from ...evaluation.cycles import CycleRow, run_cycles
+from ...evaluation.seeds import seed_name, shipped_seeds
+from ...methods import get_method
 from ...platoon.scenarios import CYCLES
 from .. import fmt
 from ..files import write_json
 from ..plan import Plan
 from ..runner import Job
-from ..section import ClaimRecord, Context, Section
+from ..section import ClaimRecord, Context, Section, SeedVerdict
 
 NOT_IN_PAPER = "not in the paper (our expectation)"
 # [ours] steps of each profile in the full report: 130 s covers both cruise steps and the
@@ -29,6 +34,8 @@ NOT_IN_PAPER = "not in the paper (our expectation)"
 CYCLE_STEPS = 1300
 # the reward's efficiency threshold (paper Sec. III-A: r_eff = -1 when TH >= 2.5 s)
 TH_LIMIT = RewardConfig().th_threshold
+# [ours] the learned rows the claims read, run per shipped extra seed (M3/M4 are in the table only)
+SEED_ROWS: tuple[str, ...] = ("m2", "m5")
 
 
 def cycle_steps(plan: Plan) -> int:
@@ -58,6 +65,53 @@ def job_cycles(plan: Plan) -> CyclesResult:
     cfg = plan.config()
     steps = cycle_steps(plan)
     return CyclesResult(run_cycles(cfg, plan.benchmark_rows(cfg), PROFILES, steps), steps)
+
+
+@dataclass(frozen=True)
+class CyclesSeedsResult:
+    """The ``cycles_seeds`` job's result: ``rows[profile][seed name]`` (``m5/seed1``,
+    :func:`~safeplatoon.evaluation.seeds.seed_name`)."""
+
+    rows: Mapping[str, Mapping[str, CycleRow]]
+
+
+def seed_rows(plan: Plan) -> dict[str, str]:
+    """``{seed name: policy file}`` of the :data:`SEED_ROWS` whose row runs that method's own
+    shipped seeds: none with ``--retrain`` (the extra seeds are shipped files, seed 0 retrained),
+    and none for a row whose ``--cav-barrier`` variant runs another policy (``m5-braking``)."""
+    if plan.retrain:
+        return {}
+    ids = plan.row_ids()
+    out = {}
+    for k, files in shipped_seeds().items():
+        for m in SEED_ROWS:
+            if (get_method(ids[m]).policy or ids[m]) == m:
+                out[seed_name(m, k)] = str(files[m][0])
+    return out
+
+
+def job_cycles_seeds(plan: Plan) -> CyclesSeedsResult | None:
+    """Every shipped extra seed of the :data:`SEED_ROWS` on every profile, one batched run
+    (``None``: no seed to run)."""
+    files = seed_rows(plan)
+    if not files:
+        return None
+    cfg = plan.config()
+    ids = plan.row_ids()
+    ctrls = {n: make_controller(get_method(ids[n.split("/")[0]]), cfg, check_checkpoint(f))
+             for n, f in files.items()}
+    return CyclesSeedsResult(run_cycles(cfg, ctrls, PROFILES, cycle_steps(plan)))
+
+
+def per_seed_evidence(rows: Mapping[str, Mapping[str, CycleRow]]) -> dict[int, CyclesEvidence]:
+    """One :class:`CyclesEvidence` per extra seed, its rows keyed by method (``m5``), from rows
+    keyed by seed name (``m5/seed1``)."""
+    out: dict[int, dict[str, dict[str, CycleRow]]] = {}
+    for p, rs in rows.items():
+        for name, r in rs.items():
+            m, seed = name.split("/")
+            out.setdefault(int(seed.removeprefix("seed")), {}).setdefault(p, {})[m] = r
+    return {k: CyclesEvidence(v) for k, v in sorted(out.items())}
 
 
 def _collisions(m: str) -> Claim[CyclesEvidence]:
@@ -118,7 +172,7 @@ class CyclesSection(Section):
     title = "Drive cycles"
 
     def jobs(self) -> list[Job[Plan]]:
-        return [Job("cycles", job_cycles)]
+        return [Job("cycles", job_cycles), Job("cycles_seeds", job_cycles_seeds)]
 
     def key_number(self, claim: ClaimRecord) -> str:
         return cycles_key(claim)
@@ -127,7 +181,18 @@ class CyclesSection(Section):
         res = ctx.result("cycles", CyclesResult)
         rows, steps = res.rows, res.steps
         ev = CyclesEvidence(rows)
-        ctx.claims += [ClaimRecord.of(c.check(ev), "cycles") for c in CLAIMS if c.applies(ev)]
+        seeds = ctx.results.get("cycles_seeds")
+        seed_rows_ = seeds.rows if isinstance(seeds, CyclesSeedsResult) else {}
+        seed_ev = per_seed_evidence(seed_rows_)
+        for c in CLAIMS:
+            if not c.applies(ev):
+                continue
+            rec = ClaimRecord.of(c.check(ev), "cycles")
+            more = [(k, c.check(e)) for k, e in seed_ev.items() if c.applies(e)]
+            if more:
+                rec = replace(rec, per_seed=(SeedVerdict(0, rec.measured, rec.reproduced),
+                                             *(SeedVerdict(k, r.measured, r.reproduced) for k, r in more)))
+            ctx.claims.append(rec)
         write_json(
             ctx.out_dir / "cycles.json",
             {
@@ -135,10 +200,11 @@ class CyclesSection(Section):
                 "dt": ctx.cfg.platoon.dt,
                 "profiles": {p: dict(SCENARIO_DEFAULTS[p]) for p in PROFILES},
                 "rows": {p: {m: r.to_json() for m, r in rs.items()} for p, rs in rows.items()},
+                "seed_rows": {p: {n: r.to_json() for n, r in rs.items()} for p, rs in seed_rows_.items()},
                 "seconds": ctx.seconds.get("cycles"),
             },
         )
-        return self.render(ctx, rows, steps)
+        return self.render(ctx, rows, steps) + self.render_seeds(rows, seed_rows_)
 
     def render(self, ctx: Context, rows: Mapping[str, Mapping[str, CycleRow]], steps: int) -> list[str]:
         pc = ctx.cfg.platoon
@@ -178,3 +244,23 @@ class CyclesSection(Section):
                 ])
         L += fmt.table(head, body)
         return [*L, ""]
+
+    def render_seeds(self, rows: Mapping[str, Mapping[str, CycleRow]],
+                     seed_rows_: Mapping[str, Mapping[str, CycleRow]]) -> list[str]:
+        """Per profile and seeded row: collisions and the largest CAV time headway over the seeds."""
+        if not seed_rows_:
+            return []
+        head = ["profile", "method", "seeds colliding", "largest CAV TH per seed (s)"]
+        body: list[Sequence[str]] = []
+        for p, rs in rows.items():
+            for m in SEED_ROWS:
+                if m not in rs:
+                    continue
+                per = [rs[m], *(r for n, r in seed_rows_.get(p, {}).items() if n.split("/")[0] == m)]
+                body.append([p, m.upper(), f"{sum(r.collision for r in per)} of {len(per)}",
+                             ", ".join(fmt.num(r.th_max, fmt.SECONDS) for r in per)])
+        return [
+            "Every shipped seed of the rows the claims read (seed 0 first; the claims' `holds_in`):\n",
+            *fmt.table(head, body),
+            "",
+        ]

@@ -240,8 +240,11 @@ class SeedsSection(Section):
         have = isinstance(runs, SeedCases) and all(isinstance(a, dict) for a in areas.values())
         seeds = shipped_seeds() if have else {}
         seed_ev = seed_evidence_from(seeds, base, runs.runs(), areas) if have else {}  # type: ignore[union-attr,arg-type]
-        records = across_seeds([c.to_json() for c in ctx.claims], seed_ev)  # type: ignore[misc]
-        ctx.claims[:] = [c.with_seeds(r) for c, r in zip(ctx.claims, records, strict=True)]
+        # the paper's claims on every seed; a section that checked its own claims per seed keeps them
+        todo = [i for i, c in enumerate(ctx.claims) if not c.per_seed]
+        records = across_seeds([ctx.claims[i].to_json() for i in todo], seed_ev)  # type: ignore[misc]
+        for i, r in zip(todo, records, strict=True):
+            ctx.claims[i] = ctx.claims[i].with_seeds(r)
         stats = seed_statistics({0: base, **seed_ev}, SEED_METHODS)
         write_json(
             ctx.out_dir / "extras.json",
