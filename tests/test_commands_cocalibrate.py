@@ -79,6 +79,7 @@ def test_cocalibrate_recalibrate_only_keeps_the_nets(tmp_path: Path, cli: Runner
         (["--rel-tol", "1"], None, "--rel-tol"),
         (["--rel-tol", "nan"], None, "--rel-tol"),
         (["--coverage-envs", "0"], None, "--coverage-envs"),
+        (["--update", "damped"], None, "--update"),
         (["--checkpoint", str(shipped_policy_path(get_method("m4")))], None, "field 'checkpoint'"),
         (["--checkpoint", "nope.pt"], None, "field 'checkpoint'"),
         (["--checkpoint", ""], None, "field 'checkpoint'"),

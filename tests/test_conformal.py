@@ -273,6 +273,30 @@ def test_save_load_predict_identical(fitted, tmp_path) -> None:
     assert ck["format"] == "safeplatoon.conformal_predictor" and ck["version"] == 1
 
 
+def test_a_threshold_floor_raises_C_only_below_it_and_survives_a_save(fitted, tmp_path) -> None:
+    cfg, _, pred = fitted
+    q = pred.threshold
+    assert pred.threshold_floor is None and "threshold_floor" not in pred.to_checkpoint()
+    hi, lo = pred.with_threshold_floor(q + 0.25), pred.with_threshold_floor(q / 2)
+    assert hi.threshold == q + 0.25 and lo.threshold == q  # max(quantile, floor)
+    assert pred.with_threshold_floor(1e6).threshold == pred.cap  # still capped at a_max - a_min
+    assert torch.equal(hi.cal_scores, pred.cal_scores)
+    hi.save(tmp_path / "hi.pt")
+    back = load_predictor(tmp_path / "hi.pt", cfg.platoon)
+    assert back.threshold == q + 0.25 and back.threshold_floor == q + 0.25
+    assert back.with_eps(0.1).threshold == max(pred.with_eps(0.1).threshold, q + 0.25)
+    sim = PlatoonSimulator(cfg.platoon, 3, seed=4)
+    got = back.predict(make_view(pred.layout, sim.state, cfg.platoon.dt))
+    assert torch.all(got.bound == q + 0.25)
+    # a predictor saved without a floor keeps its bytes (the key is written only where set)
+    pred.save(tmp_path / "a.pt")
+    pred.with_eps(pred.eps).save(tmp_path / "b.pt")
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="field 'threshold_floor'"):
+            pred.with_threshold_floor(bad)
+
+
 def _one_line_error(path, platoon=None) -> str:
     with pytest.raises(ConfigError) as ei:
         load_predictor(path, platoon)

@@ -129,6 +129,35 @@ def test_rounds_stop_once_C_settles_and_each_policy_is_trained_with_its_round_pr
     assert rec["settings"]["rel_tol"] == 0.05 and rec["settings"]["refit"] is True
 
 
+def test_the_ratchet_never_lowers_C_and_stops_once_the_quantile_stays_under_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "run"
+    # the measured oscillation of the plain iteration (C 0.556, 0.473, ...): here 0.5, then 0.4
+    fit, train = FakeFit([0.5, 0.4, 9.0]), CountTrain()
+    rec = _run(_plan(tmp_path, out, rounds=3, update="ratchet"), fit, train, monkeypatch)
+    rounds = rec["rounds"]
+    assert [r["C"] for r in rounds[1:]] == [pytest.approx(0.5), pytest.approx(0.5)]
+    cal = rounds[2]["predictor"]["calibration"]
+    assert cal["C_calibrated"] == pytest.approx(0.4) and cal["C_floor"] == pytest.approx(0.5)
+    assert cal["C"] == pytest.approx(0.5) and rounds[2]["converged"] and rec["status"] == "converged"
+    # the floored predictor is what round 2's policy was trained with and is measured with
+    p2 = load_predictor(out / rounds[2]["predictor"]["path"])
+    assert p2.threshold == pytest.approx(0.5) and p2.threshold_floor == pytest.approx(0.5)
+    assert rounds[2]["coverage"]["threshold_C"] == pytest.approx(0.5)
+    trained_with = load_checkpoint(out / rounds[2]["policy"]["path"])["predictor"]["sha256"]
+    assert trained_with == rounds[2]["predictor"]["sha256"]
+    # round 1 (from default.pt's C ~ 0.0015 up to 0.5) is the quantile itself: the floor is below it
+    assert rounds[1]["predictor"]["calibration"]["C_calibrated"] == pytest.approx(0.5)
+    assert rec["settings"]["update"] == "ratchet"
+    # the plain iteration on the same fits goes down to 0.4 and does not stop there
+    out2 = tmp_path / "run2"
+    rec2 = _run(_plan(tmp_path, out2, rounds=2), FakeFit([0.5, 0.4]), CountTrain(), monkeypatch)
+    assert [r["C"] for r in rec2["rounds"][1:]] == [pytest.approx(0.5), pytest.approx(0.4)]
+    assert rec2["status"] == "max_rounds"
+    assert "C_calibrated" not in rec2["rounds"][2]["predictor"]["calibration"]
+
+
 def test_at_most_K_rounds_then_a_killed_run_resumes_from_its_last_finished_round(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -325,6 +325,9 @@ def calibrate(**kw: Any) -> None:
               help=_num("Stop once C changes by less than this fraction between rounds (default 0.05).", _t))
 @click.option("--refit/--recalibrate-only", "refit", default=None,
               help="Refit the predictor nets each round (default), or keep them and recalibrate C only.")
+@click.option("--update", type=click.Choice(["replace", "ratchet"]), default=None,
+              help="A round's C: the quantile on the last policy (replace, default) or never below the "
+                   "last round's (ratchet).")
 @click.option("--coverage-envs", "coverage_envs", default=None,
               type=(_t := config_number("cocalibration.coverage_envs", int)),
               help=_num("Fresh rollouts each round's coverage is measured on (default 40).", _t))

@@ -26,16 +26,17 @@ from .common import check_barrier_applies, check_calibrate_size, check_train_siz
 
 
 def cocalibrate_command(
-    *, method: str, rounds: int | None, rel_tol: float | None, refit: bool | None, coverage_envs: int | None,
+    *, method: str, rounds: int | None, rel_tol: float | None, refit: bool | None,
+    coverage_envs: int | None,
     coverage_steps: int | None, episodes: int | None, envs: int | None, seed: int | None,
     checkpoint: str | None, config_file: str | None, drivers: str | None = None,
     cav_barrier: str | None = None, quick: bool = False, resume: bool = False, out: str,
-    progress: bool = True,
+    progress: bool = True, update: str | None = None,
 ) -> None:
     m = resolve_method(method, cav_barrier)
     check_barrier_applies(cav_barrier, [m])
     given = {"rounds": rounds, "rel_tol": rel_tol, "refit": refit, "coverage_envs": coverage_envs,
-             "coverage_steps": coverage_steps}
+             "coverage_steps": coverage_steps, "update": update}
     try:
         settings = CocalibrationConfig.model_validate({k: v for k, v in given.items() if v is not None})
     except ValidationError as exc:

@@ -9,6 +9,8 @@ change every one of them. The command records these settings in its ``rounds.jso
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 # [ours] the most rounds one run may plan (each trains a policy: about 90 s of CPU at the paper
@@ -32,6 +34,13 @@ class CocalibrationConfig(BaseModel):
     # predictor fitted on M1 CAVs predict a learned policy's CAVs badly, so C stays large without
     # it (the shipped default.pt's CAV nets on M5: measured in data/predictors/README.md).
     refit: bool = True
+    # [ours] how a round's C follows from its calibration: "replace" (C_r = the quantile on
+    # pi_{r-1}'s rollouts, plain iteration) or "ratchet" (C_r = max(C_{r-1}, that quantile): C never
+    # falls, so the sequence is monotone and bounded by a_max - a_min and stops once it rises by
+    # less than rel_tol). "replace" stays the default: measured on M5 at the paper budget it
+    # oscillated (C 0.556, 0.473, 0.563, 0.528, 0.562) and the policies trained after a fall were
+    # under-covered (0.970, 0.984), while every round whose C had risen covered >= 0.99
+    update: Literal["replace", "ratchet"] = "replace"
     # [ours] fresh rollouts the coverage of each round is measured on: the measurement of
     # data/predictors/README.md ("coverage on M5": 40 x 1000 steps of the training disturbance)
     coverage_envs: int = Field(40, ge=1, le=10_000)

@@ -67,6 +67,7 @@ class ConformalPredictor:
         aci_gamma: float = 0.005,
         aci_max_bound: float | None = None,
         provenance: dict[str, Any] | None = None,
+        threshold_floor: float | None = None,
     ) -> None:
         self.layout = Layout.from_config(platoon)
         self.signature = layout_signature(platoon)
@@ -84,7 +85,14 @@ class ConformalPredictor:
         self._cav_of = self._net_of(self._cav_cols)
         self.cal_scores = torch.sort(cal_scores.reshape(-1).to(torch.float64)).values
         self.eps = float(eps)
-        self.threshold = min(conformal_threshold(self.cal_scores, self.eps), self.cap)
+        # a floor under the calibrated quantile (closed-loop calibration's ratchet,
+        # safeplatoon.evaluation.cocalibration): C = min(max(quantile, floor), a_max - a_min)
+        if threshold_floor is not None and not (math.isfinite(threshold_floor) and threshold_floor >= 0):
+            raise ConfigError(
+                f"field 'threshold_floor': got {threshold_floor!r}; allowed: a finite number >= 0")
+        self.threshold_floor = None if threshold_floor is None else float(threshold_floor)
+        q = conformal_threshold(self.cal_scores, self.eps)
+        self.threshold = min(q if self.threshold_floor is None else max(q, self.threshold_floor), self.cap)
         self.adaptive = bool(adaptive)
         self.aci_gamma = float(aci_gamma)
         # Largest adaptive bound; None = the trivial bound a_max - a_min (Gibbs & Candes' whole space).
@@ -168,6 +176,15 @@ class ConformalPredictor:
             aci_gamma=self.aci_gamma,
             aci_max_bound=self.aci_max_bound,
             provenance=self.provenance,
+            threshold_floor=self.threshold_floor,
+        )
+
+    def with_threshold_floor(self, floor: float) -> ConformalPredictor:
+        """The same nets and calibration scores with ``C`` at least ``floor`` (m/s^2)."""
+        return ConformalPredictor(
+            self._platoon_stub(), self.hdv_net, self.cav_net, self.share, self.cal_scores, self.eps,
+            adaptive=self.adaptive, aci_gamma=self.aci_gamma, aci_max_bound=self.aci_max_bound,
+            provenance=self.provenance, threshold_floor=floor,
         )
 
     def _platoon_stub(self) -> PlatoonConfig:
@@ -197,6 +214,7 @@ class ConformalPredictor:
 
     # ------------------------------------------------------------------ checkpoint
     def to_checkpoint(self) -> dict[str, Any]:
+        floor = {} if self.threshold_floor is None else {"threshold_floor": self.threshold_floor}
         return {
             "format": FORMAT,
             "version": VERSION,
@@ -214,6 +232,7 @@ class ConformalPredictor:
             "n_cal": int(self.cal_scores.numel()),
             "adaptive": {"enabled": self.adaptive, "gamma": self.aci_gamma, "max_bound": self.aci_max_bound},
             "provenance": self.provenance,
+            **floor,  # only where set: every other predictor's bytes stay as they were
         }
 
     def save(self, path: str | Path) -> None:
@@ -276,6 +295,7 @@ class ConformalPredictor:
                 aci_gamma=float(ad["gamma"]) if aci_gamma is None else aci_gamma,
                 aci_max_bound=ad.get("max_bound") if aci_max_bound is None else aci_max_bound,
                 provenance=dict(ck["provenance"]),
+                threshold_floor=None if ck.get("threshold_floor") is None else float(ck["threshold_floor"]),
             )
         except ConfigError:
             raise

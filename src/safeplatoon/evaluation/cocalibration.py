@@ -18,6 +18,12 @@ trained with it (a given checkpoint, or trained in round 0):
 - stop once ``C`` changed by less than ``rel_tol`` between two rounds (:func:`c_converged`) or
   after ``rounds`` rounds.
 
+With ``update: ratchet`` a round's ``C`` is ``max(C_{r-1}, C_hat_r)``, ``C_hat_r`` the quantile
+calibrated on ``pi_{r-1}``'s rollouts (the predictor's ``threshold_floor``; both are recorded):
+``C`` never falls, so the rounds stop once ``C_hat_r <= (1 + rel_tol) C_{r-1}``, i.e. once the
+bound a policy was trained with also covers, up to ``rel_tol``, the policy trained with it, which
+the last round's coverage on its own fresh rollouts then measures.
+
 Files in ``out``: ``rounds.json`` (every finished round: ``C``, its change, the coverage with its
 Wilson interval, the sha256 of policy and predictor, returns; rewritten atomically after each
 round), ``round-<r>/predictor.pt`` and ``calibration.json`` (the fit's own held-out coverage),
@@ -181,9 +187,10 @@ def _policy(cfg: Config, method: Method, policy_dir: Path, progress: bool) -> Pa
 
 
 def _calibrate(cfg_prev: Config, method: Method, policy: Path, prev: ConformalPredictor, rdir: Path,
-               refit: bool) -> tuple[Path, dict[str, Any]]:
+               refit: bool, floor: float | None = None) -> tuple[Path, dict[str, Any]]:
     """``P_r`` from rollouts of the policy ``policy`` behind its layer with ``P_{r-1}`` (``cfg_prev``
-    points at it), saved in ``rdir`` with its own held-out coverage (``calibration.json``)."""
+    points at it), saved in ``rdir`` with its own held-out coverage (``calibration.json``); with
+    ``floor`` (the ratchet) its ``C`` is at least ``floor``."""
     path, info = rdir / "predictor.pt", rdir / "calibration.json"
     if path.is_file() and info.is_file():  # this round's calibration finished before a kill
         return path, json.loads(info.read_text())
@@ -191,18 +198,20 @@ def _calibrate(cfg_prev: Config, method: Method, policy: Path, prev: ConformalPr
     res = (fit_predictor(cfg_prev, ctrl, init=prev) if refit
            else recalibrate_threshold(cfg_prev, ctrl, prev))
     t = res.coverage["test"]
+    pred = res.predictor if floor is None else res.predictor.with_threshold_floor(floor)
     cal = {
         "refit": refit,
         "calibrated_on": {"policy_sha256": sha256_of(policy),
                           "predictor_sha256": sha256_of(str(cfg_prev.mappo.predictor_file))},
-        "C": res.predictor.threshold,
+        "C": pred.threshold,
+        **({} if floor is None else {"C_calibrated": res.predictor.threshold, "C_floor": floor}),
         "n_cal": res.coverage["n_cal"],
         "held_out": {"n": t["n"], "coverage": t["coverage"]},
         "collided_rollouts": res.data.provenance["collided_envs"],
         "seconds": {k: round(v, 3) for k, v in res.seconds.items()},
     }
     rdir.mkdir(parents=True, exist_ok=True)
-    res.predictor.save(path)
+    pred.save(path)
     write_json(info, cal)
     return path, cal
 
@@ -270,7 +279,8 @@ def run_cocalibration(plan: CocalPlan, *, progress: bool = False,
                 prev_pred, prev_policy = out / prev["predictor"]["path"], out / prev["policy"]["path"]
                 cfg_prev = _with_predictor(cfg, prev_pred)
                 p_prev = load_predictor(prev_pred, cfg.platoon)
-                p_path, cal = _calibrate(cfg_prev, m, prev_policy, p_prev, rdir, st.refit)
+                floor = prev["C"] if st.update == "ratchet" else None
+                p_path, cal = _calibrate(cfg_prev, m, prev_policy, p_prev, rdir, st.refit, floor)
                 cfg_r = _with_predictor(cfg, p_path)
                 policy, trained = _policy(cfg_r, m, rdir / "policy", progress), True
             t1 = time.perf_counter()
