@@ -107,7 +107,7 @@ def test_reproduce_quick_outputs(quick_results: Path) -> None:
     refr = json.loads((out / "reference_regions.json").read_text())
     assert refr["steps"] == 300 and "Against a clairvoyant reference" in report
     for scen, total in (("brake", 144), ("hdv-accel", 85)):
-        assert list(refr[scen]) == ["m1", "m5", "m5-braking"]
+        assert list(refr[scen]) == ["m1", "m5", "m5-braking", "m5-jerk"]
         for c in refr[scen].values():
             assert c["cells"] == 144 and c["reference_saved"] == total and c["outside_bound"] == []
             assert c["saved"] + len(c["missed"]) - len(c["beyond"]) == total

@@ -178,9 +178,11 @@ def test_reference_section_on_hand_made_comparisons(tmp_path: Path) -> None:
 
     comps = {
         "brake": {"m1": comp("brake", 144, 144, 0, 0, 0), "m5": comp("brake", 61, 144, 83, 0, 0),
-                  "m5-braking": comp("brake", 140, 144, 4, 0, 0)},
+                  "m5-braking": comp("brake", 140, 144, 4, 0, 0),
+                  "m5-jerk": comp("brake", 144, 144, 0, 0, 0)},
         "hdv-accel": {"m1": comp("hdv-accel", 37, 85, 48, 0, 0), "m5": comp("hdv-accel", 72, 85, 15, 2, 0),
-                      "m5-braking": comp("hdv-accel", 50, 85, 36, 0, 1)},
+                      "m5-braking": comp("hdv-accel", 50, 85, 36, 0, 1),
+                      "m5-jerk": comp("hdv-accel", 70, 85, 15, 0, 0)},
     }
     fig = tmp_path / "figures" / "reference_regions_brake.png"
     fig.parent.mkdir()
@@ -200,6 +202,7 @@ def test_reference_section_on_hand_made_comparisons(tmp_path: Path) -> None:
     assert rows[3] == "| M1 (CAVs drive FVD) | 144 | 0 | 0 | 37 | 48 | 0 | 0 |"
     assert rows[4] == "| M5 (paper barrier) | 61 | 83 | 0 | 72 | 15 | 2 | 0 |"
     assert rows[5] == "| M5-braking | 140 | 4 | 0 | 50 | 36 | 1 | 1 |"
+    assert rows[6] == "| M5-jerk (jerk barrier) | 144 | 0 | 0 | 70 | 15 | 0 | 0 |"
     assert "![saved cells over the reference, brake](figures/reference_regions_brake.png)\n" in lines
     assert ctx.claims == []  # numbers, no claims
     d = json.loads((tmp_path / "reference_regions.json").read_text())

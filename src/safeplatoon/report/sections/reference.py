@@ -1,6 +1,6 @@
 """Section "Against a clairvoyant reference": the cells of the reference's 12 x 12 grid
 (:mod:`safeplatoon.evaluation.reference_regions`, shipped in ``data/oracle-regions/``) that M1,
-M5 (paper barrier) and M5-braking save in each scenario, beside the reference's 144 (brake) and
+M5 (paper barrier), M5-braking and M5-jerk save in each scenario, beside the reference's 144 (brake) and
 85 (hdv-accel). The reference is a bound to compare with (a clairvoyant optimisation, each saved
 cell verified by exact simulation), not a controller; the section states numbers, no claims. Its
 file: ``reference_regions.json``; its figures: ``figures/reference_regions_<scenario>.png``."""
@@ -27,11 +27,13 @@ from ..plan import Plan
 from ..runner import Job
 from ..section import Context, Section
 
-# [ours] the rows: the car-following CAVs and today's two barriers behind M5. M4 and M4-braking
-# were measured to save the same cells as M5 and M5-braking on both grids (brake 65 / 144,
-# hdv-accel 70 / 53) at about 8 CPU s more for the full run, so they are left out.
-CONTROLLERS: tuple[str, ...] = ("m1", "m5", "m5-braking")
-LABELS = {"m1": "M1 (CAVs drive FVD)", "m5": "M5 (paper barrier)", "m5-braking": "M5-braking"}
+# [ours] the rows: the car-following CAVs and the barriers behind M5: the paper's, the braking
+# barrier, and the jerk barrier (safeplatoon.safety.barriers section 5; M5's policy behind it).
+# M4 and M4-braking were measured to save the same cells as M5 and M5-braking on both grids
+# (brake 65 / 144, hdv-accel 70 / 53) at about 8 CPU s more for the full run, so they are left out.
+CONTROLLERS: tuple[str, ...] = ("m1", "m5", "m5-braking", "m5-jerk")
+LABELS = {"m1": "M1 (CAVs drive FVD)", "m5": "M5 (paper barrier)", "m5-braking": "M5-braking",
+          "m5-jerk": "M5-jerk (jerk barrier)"}
 
 
 @dataclass(frozen=True)
