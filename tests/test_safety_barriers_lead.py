@@ -40,6 +40,8 @@ from safeplatoon.safety.barriers import (
     JerkBarrier,
     braking_cav_row,
     braking_h,
+    escape_cav_row,
+    escape_headway,
     informed_cav_row,
     informed_h,
     jerk_cav_row,
@@ -581,3 +583,139 @@ def test_current_view_recovers_constant_accelerations_exactly(d: int) -> None:
     for x, y in ((cur.s, ref.s), (cur.v, ref.v), (cur.v_prev, ref.v_prev)):
         assert torch.allclose(x, y, atol=1e-9, rtol=0)
     assert not torch.allclose(make_view(layer.layout, seen, dt).s, ref.s, atol=1e-3)  # stale is off
+
+
+# ----------------------------------------------------------------------------- escape headway (section 7)
+TAU_E = 0.05
+
+
+def _jh(s, v, v_l, a, tau, lb, dt, j):
+    return float(jerk_h(s, v, v_l, a, tau=tau, a_min=A_MIN, lead_brake=lb, dt=dt, lead_jerk=j))
+
+
+@st.composite
+def escape_episode(draw):
+    """A state inside ``{h_J(.; tau_e) >= 0}`` (anywhere between its boundary and 20 m beyond),
+    an arbitrary threat sequence, the vehicle ahead keeping to the jerk bound at every step, gains
+    with ``gamma dt <= 1`` and fractions picking ``u`` in each step's admissible interval."""
+    lb = draw(st.one_of(st.just(5.0), st.floats(1.0, 10.0)))
+    dt = draw(st.sampled_from([0.1, 0.05, 0.2]))
+    tau_e = draw(st.one_of(st.sampled_from([TAU_E, 0.01, TAU]), st.floats(0.01, TAU)))
+    v, v_l, mar, a = draw(vel), draw(vel), draw(margin), draw(accel)
+    j = draw(jerk)
+    S = -_jh(t([0.0]), t([v]), t([v_l]), t([a]), tau_e, lb, dt, j)
+    steps = 8
+    threat = draw(st.lists(st.booleans(), min_size=steps, max_size=steps))
+    lead = draw(st.lists(st.floats(0.0, 1.0), min_size=steps, max_size=steps))  # a_l within [-c_0, a_max]
+    gamma = draw(st.lists(st.one_of(st.sampled_from([0.0, 1.0 / dt]), st.floats(0.0, 1.0 / dt)),
+                          min_size=steps, max_size=steps))
+    frac = draw(st.lists(st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0)), min_size=steps,
+                         max_size=steps))
+    return {"s": S + mar, "v": v, "v_l": v_l, "a": a, "j": j, "lb": lb, "dt": dt, "tau_e": tau_e,
+            "threat": threat, "lead": lead, "gamma": gamma, "frac": frac}
+
+
+@settings(max_examples=150, deadline=None)
+@given(escape_episode())
+def test_escape_row_keeps_the_escape_set_whatever_the_threat(c):
+    """Section 7 against the real simulator, over 8 steps with the threat switching arbitrarily:
+    the row holds at ``a_min`` (no relaxation), ``h_J(.; tau_e)`` stays >= 0 and the spacing
+    >= ``tau_e v >= 0``, with the vehicle ahead within the jerk bound at every step."""
+    s, v, v_l, a = t([c["s"]]), t([c["v"]]), t([c["v_l"]]), t([c["a"]])
+    dt, lb, j, tau_e = c["dt"], c["lb"], c["j"], c["tau_e"]
+    for k in range(8):
+        threat = torch.tensor([c["threat"][k]])
+        row = escape_cav_row(s, v, v_l, a, threat, **kw(lb, dt), tau_e=tau_e, lead_jerk=j)
+        g = c["gamma"][k]
+        assert float(row.h) >= -TOL and float(row.Lg) < 0
+        assert float(row.Lf + row.Lg * A_MIN + g * row.h) >= -TOL
+        u = A_MIN + c["frac"][k] * (u_upper(row, g) - A_MIN)
+        b_0 = min(lb, max(0.0, -float(a)))
+        c_0 = min(lb, b_0 + j * dt)
+        a_l = t([-c_0 + c["lead"][k] * (A_MAX + c_0)])
+        s, v, vl1 = sim_step(s, v, v_l, u, a_l, dt=dt)
+        a, v_l = (vl1 - v_l) / dt, vl1
+        assert _jh(s, v, v_l, a, tau_e, lb, dt, j) >= -TOL
+        assert float(s - tau_e * v) >= -TOL and float(s) >= -TOL
+
+
+@settings(max_examples=200, deadline=None)
+@given(inside("jerk"), st.booleans())
+def test_escape_headway_and_its_plain_jerk_limit(c, threat):
+    """``tau_x = tau_e`` under a threat; without one, ``tau`` wherever ``h_J(.; tau) >= 0`` (the
+    row is then the plain jerk row bit for bit), else the headway with ``h_J = 0``; at
+    ``tau_e = tau`` every row is the jerk row whatever the threat."""
+    s, v, v_l, a = t([c["s"]]), t([c["v"]]), t([c["v_l"]]), t([c["a"]])
+    dt, lb, j = c["dt"], c["lb"], c["j"]
+    th = torch.tensor([threat])
+    plain = jerk_cav_row(s, v, v_l, a, **kw(lb, dt), lead_jerk=j)
+    same = escape_cav_row(s, v, v_l, a, th, **kw(lb, dt), tau_e=TAU, lead_jerk=j)
+    assert all(torch.equal(x, y) for x, y in zip(plain, same, strict=True))
+    for shift in (0.0, -0.5, -2.0):  # inside the tau set, then on its outside
+        s2 = s + shift
+        hk = {**hkw(lb, dt), "lead_jerk": j}
+        tau_x = float(escape_headway(s2, v, v_l, a, th, tau_e=TAU_E, **hk))
+        h_tau = _jh(s2, v, v_l, a, TAU, lb, dt, j)
+        if threat:
+            assert tau_x == TAU_E
+        elif h_tau >= 0:
+            assert tau_x == TAU
+            row = escape_cav_row(s2, v, v_l, a, th, **kw(lb, dt), tau_e=TAU_E, lead_jerk=j)
+            ref = jerk_cav_row(s2, v, v_l, a, **kw(lb, dt), lead_jerk=j)
+            assert all(torch.equal(x, y) for x, y in zip(ref, row, strict=True))
+        elif _jh(s2, v, v_l, a, TAU_E, lb, dt, j) >= 0:
+            assert TAU_E <= tau_x < TAU
+            assert abs(_jh(s2, v, v_l, a, tau_x, lb, dt, j)) <= 1e-7
+        else:  # outside every set: the headway only picks the row (tau_e where some e_m > 0 fails)
+            assert TAU_E <= tau_x <= TAU
+
+
+def test_escape_threat_of_each_qp_cav_and_the_config_field() -> None:
+    """Default platoon (CAVs 2 and 4): HDV 5 inside its headway threatens CAV 4 and, making room,
+    CAV 2, in both QPs; HDV 3 inside its headway threatens CAV 2 only; the field is off by
+    default, and a value outside (0, tau] is refused in one line naming it."""
+    pc = PlatoonConfig()
+    assert build_config({}).safety.escape_tau is None
+    sc = build_config({"safety": {"mode": "coop-cp", "cav_barrier": "jerk", "escape_tau": 0.05}}).safety
+    layer = CBFLayer(pc, sc)
+    assert layer.barrier.escape_tau == 0.05
+    assert CBFLayer(pc, SafetyConfig(mode="coop-cp", cav_barrier="jerk")).barrier.escape_tau is None
+    s = torch.full((3, pc.n), 20.0, dtype=D)
+    v = torch.full((3, pc.n + 1), 15.0, dtype=D)
+    s[1, 4], s[2, 2] = 4.0, 4.4  # HDV 5's spacing (4 m < 0.3 x 15 m/s); HDV 3's
+    view = make_view(layer.layout, PlatoonState(s, v, torch.zeros_like(v), 0), pc.dt)
+    th = layer._escape_threat(view)  # (B, m QPs, NC CAVs in window order: CAV 2, CAV 4)
+    assert th.tolist() == [[[False, False]] * 2, [[True, True]] * 2, [[True, False]] * 2]
+    for bad in (0.5, 0.31):
+        with pytest.raises(ConfigError, match=r"^field 'safety.escape_tau': got .*; allowed: null or 0 < "
+                                              r"escape_tau <= platoon.tau = 0.3$") as e:
+            CBFLayer(pc, sc.model_copy(update={"escape_tau": bad}))
+        assert "\n" not in str(e.value)
+    for bad in (0, -1, "x"):
+        with pytest.raises(ConfigError, match=r"^field 'safety.escape_tau'") as e:
+            build_config({"safety": {"escape_tau": bad}})
+        assert "\n" not in str(e.value)
+
+
+def test_escape_wins_two_hdv_accel_reference_cells_and_keeps_the_brake_cells() -> None:
+    """M5's policy behind the jerk layer collides in the reference grid's hdv-accel cells (3, 6)
+    and (4, 5), where the clairvoyant reference saves both; with ``escape_tau = 0.05`` it saves
+    them, relaxes nowhere, and still saves the brake grid's worst cells (magnitude 8, durations 1
+    and 8, and 4.18 x 4.18)."""
+    from safeplatoon.commands.regions import build_controllers
+    from safeplatoon.evaluation.reference_regions import load_reference
+    from safeplatoon.evaluation.regions import safety_regions
+    from safeplatoon.methods import resolve_method
+
+    ref = load_reference()
+    mags, durs = ref.magnitudes, ref.durations
+    got = {}
+    for tau_e in (None, 0.05):
+        cfg = build_config({"safety": {"cav_barrier": "jerk", "escape_tau": tau_e}})
+        ctrls = build_controllers([resolve_method("m5", "jerk", "controllers")], cfg)
+        r = safety_regions(cfg, ctrls, "hdv-accel", mags[[3, 4]], durs[[6, 5]])["m5-jerk"]
+        got[tau_e] = (r.safe.diagonal().tolist(), float(r.relaxed_steps.sum()))
+        if tau_e is not None:
+            b = safety_regions(cfg, ctrls, "brake", mags[[11, 5]], durs[[0, 11, 5]])["m5-jerk"]
+            assert bool(b.safe.all()) and float(b.relaxed_steps.sum()) == 0.0
+    assert got == {None: ([False, False], 0.0), 0.05: ([True, True], 0.0)}

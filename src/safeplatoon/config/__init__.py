@@ -310,6 +310,14 @@ class SafetyConfig(_Strict):
     # its std; its own speed is exact). 3: each is on the safe side of the truth with probability
     # Phi(3) = 0.99865 (one-sided), i.e. one estimate in about 740 beyond it; 0 disables the margin.
     v2v_noise_z: float = Field(3.0, ge=0)
+    # [ours] "jerk" barrier only (ignored by the others): the escape headway tau_e (s), 0 < tau_e <=
+    # platoon.tau (safety/barriers.py, section 7). None (default) = off, every result the plain jerk
+    # barrier's. Set, each QP CAV's jerk row takes the headway tau_e where the HDV directly behind it
+    # is inside its own headway (s_f < tau v_f) or a CAV behind it in the QP is, and elsewhere the
+    # largest headway in [tau_e, tau] its state allows; {h_J(tau_e) >= 0} stays forward invariant
+    # under the jerk bound. 0.05 measured (regions --grid-of reference, hdv-accel, M5's policy): 72
+    # of 144 cells for 0.01 and 0.05, 71 for 0.1 and 0.15, 70 for 0.3 (= the jerk barrier).
+    escape_tau: float | None = Field(None, gt=0)
 
     @property
     def enabled(self) -> bool:

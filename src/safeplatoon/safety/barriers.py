@@ -235,6 +235,36 @@ the velocity estimate's fusion shrinks its std, and with it the step-to-step jit
 losses); the rows of other CAVs when their packets and their vehicle ahead's
 are of different ages; a vehicle ahead above the jerk bound (as in section 5).
 
+7. The jerk barrier with an escape headway (``safety.escape_tau``)
+------------------------------------------------------------------
+In scenario 2 an HDV accelerates into the CAV ahead of it; the CAV can only escape forwards, into
+its own spacing, and the CAVs ahead of it make room the same way. Both stop at their barrier's
+headway ``tau v`` (4.5 m at 15 m/s) while the reference uses the spacings down to a few metres.
+With ``escape_tau = tau_e`` in ``(0, tau]`` the jerk row of a QP CAV is written at a
+state-dependent headway ``tau_x`` in ``[tau_e, tau]``:
+
+- ``tau_x = tau_e`` where the CAV is *threatened*: the vehicle directly behind it is an HDV in the
+  window inside its own headway (``h_f = s_f - tau v_f < 0``, the paper's candidate of the
+  follower), or a CAV behind it in the same QP is threatened (the CAVs ahead make room);
+- elsewhere ``tau_x = tau`` inside the jerk set (the plain jerk row) and outside it
+  ``tau_x = clip(tau_max(x), tau_e, tau)``, ``tau_max(x) = min_{m: e_m > 0}
+  (s + D_m) / e_m`` the largest headway with ``h_J(x; tau) >= 0`` (``h_J(x; tau) = s + min_m
+  (D_m - tau e_m)`` with ``D_m = s_m - s`` the continuation's spacing change, so ``h_J >= 0``
+  iff ``s + D_m >= tau e_m`` for every ``m``): the headway returns to ``tau`` as fast as the state
+  allows, never faster.
+
+*Guaranteed* (the vehicle ahead within the jerk bound, as in section 5). (E1) ``h_J(x; tau)`` is
+non-increasing in ``tau`` (``e_m >= 0``), so ``h_J(x; tau_e) >= 0`` implies ``h_J(x; tau_x) >= 0``
+(threatened: ``tau_x = tau_e``; otherwise ``h_J(x; tau) >= 0`` when ``tau_max >= tau``, and
+``h_J(x; tau_max) = 0`` by continuity when ``tau_e <= tau_max < tau``). (E2) The row at ``tau_x`` is
+section 5's row for the fixed headway ``tau_x`` (any ``tau > 0``): it holds at ``u = a_min`` where
+``h_J(x; tau_x) >= 0`` (no relaxation) and gives ``h_J(x_{k+1}; tau_x) >= (1 - gamma dt)
+h_J(x_k; tau_x) >= 0``; by (E1) again ``h_J(x_{k+1}; tau_e) >= h_J(x_{k+1}; tau_x) >= 0``. So the set
+``{h_J(.; tau_e) >= 0}`` is forward invariant, whatever the threat does from step to step, and
+inside it the spacing stays >= ``tau_e v >= 0`` (J1). *Not guaranteed*: the headway ``tau`` itself
+(the CAV trades it for the spacing behind it), and everything section 5 does not guarantee. At
+``tau_e = tau`` the rows are section 5's (``tau_x = tau`` everywhere).
+
 References: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control Barrier Function Based Quadratic
 Programs for Safety Critical Systems", IEEE TAC 62(8), 2017 (the adaptive-cruise-control barrier
 with the braking distance, compatible with the input bound); A. Alan, T. G. Molnar, A. D. Ames,
@@ -566,15 +596,23 @@ def _jerk_lead(v_l: Tensor, b_0: Tensor, *, lead_brake: float, lead_jerk: float,
     return (v_l[..., None] - drop[..., : M + 2]).clamp_min(0.0)
 
 
-def _offsets_w(v: Tensor, w: Tensor, *, tau: float, b_e: float, dt: float) -> Tensor:
-    """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` with the vehicle ahead's velocities ``w``
-    ``(..., M+1)`` given and the ego braking at ``b_e``."""
+def _gaps_w(v: Tensor, w: Tensor, *, b_e: float, dt: float) -> tuple[Tensor, Tensor]:
+    """``(D_m, e_m)`` for ``m = 0..M``: the spacing change ``D_m = s_m - s`` along the
+    continuation with the vehicle ahead's velocities ``w`` ``(..., M+1)`` given and the ego braking
+    at ``b_e``, and the ego's velocities ``e_m``."""
     M = w.shape[-1] - 1
     m = torch.arange(M + 1, dtype=v.dtype, device=v.device)
     e = (v[..., None] - m * (b_e * dt)).clamp_min(0.0)
     gap = torch.cumsum(dt * (w[..., :-1] - e[..., :-1]), dim=-1)
     D = torch.cat([torch.zeros_like(gap[..., :1]), gap], dim=-1)
-    return D - tau * e
+    return D, e
+
+
+def _offsets_w(v: Tensor, w: Tensor, *, tau: float | Tensor, b_e: float, dt: float) -> Tensor:
+    """``f_m = s_m - s - tau e_m`` for ``m = 0..M`` (:func:`_gaps_w`); ``tau`` a float or a tensor
+    of ``v``'s shape (a headway per element, section 7)."""
+    D, e = _gaps_w(v, w, b_e=b_e, dt=dt)
+    return D - (tau[..., None] if isinstance(tau, Tensor) else tau) * e
 
 
 def _check_jerk(lead_jerk: float) -> None:
@@ -616,9 +654,17 @@ def jerk_cav_row(
     _check(tau, a_min, a_max, lead_brake, dt)
     _check_jerk(lead_jerk)
     s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
-    b_e = -a_min
     _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
     b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    return _jerk_row(s, v, v_l, b_0, tau, a_min=a_min, a_max=a_max, lead_brake=lead_brake,
+                     lead_jerk=lead_jerk, dt=dt)
+
+
+def _jerk_row(s: Tensor, v: Tensor, v_l: Tensor, b_0: Tensor, tau: float | Tensor, *, a_min: float,
+              a_max: float, lead_brake: float, lead_jerk: float, dt: float) -> CAVRow:
+    """:func:`jerk_cav_row` from checked, broadcast inputs and ``b_0``; ``tau`` a float or a
+    headway per element (section 7)."""
+    b_e = -a_min
     v_hi = (v + dt * a_max).clamp_min(0.0)
     M = _ego_horizon(v_hi, b_e, dt)  # v_hi >= v: covers x_k's continuation too
     w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
@@ -632,6 +678,55 @@ def jerk_cav_row(
     slope = (phi_hi - phi_lo) / (a_max - u_0)
     Lf = (phi_lo - u_0 * slope - min_all) / dt
     return CAVRow(h, Lf, slope / dt)
+
+
+def _check_escape(escape_tau: float, tau: float) -> None:
+    if not (math.isfinite(escape_tau) and 0 < escape_tau <= tau):
+        raise ValueError(f"field 'safety.escape_tau': got {escape_tau!r}; allowed: 0 < escape_tau <= "
+                         f"platoon.tau = {tau:g}")
+
+
+def escape_headway(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, threat: Tensor, *, tau: float, tau_e: float,
+    a_min: float, lead_brake: float, lead_jerk: float, dt: float,
+) -> Tensor:
+    """The headway ``tau_x`` of the escape row (module docstring, section 7): ``tau_e`` where
+    ``threat``; elsewhere ``tau`` where ``h_J(x; tau) >= 0`` (so the row is the plain jerk row bit
+    for bit), else ``clip(tau_max(x), tau_e, tau)`` with ``tau_max(x) = min_{m: e_m > 0}
+    (s + D_m) / e_m`` the largest headway with ``h_J(x; tau_max) >= 0`` (``inf`` for a standing
+    ego)."""
+    _check(tau, a_min, None, lead_brake, dt)
+    _check_jerk(lead_jerk)
+    _check_escape(tau_e, tau)
+    s, v, v_l, a, threat = torch.broadcast_tensors(s, v, v_l, lead_accel, threat)
+    _horizon(v, v_l, 1.0, 1.0, dt)  # the velocity checks
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    M = _ego_horizon(v, -a_min, dt)
+    w = _jerk_lead(v_l, b_0, lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt, M=M)
+    D, e = _gaps_w(v, w[..., : M + 1], b_e=-a_min, dt=dt)
+    pos = e > 0
+    ratio = torch.where(pos, (s[..., None] + D) / torch.where(pos, e, torch.ones_like(e)),
+                        torch.full_like(e, math.inf))
+    inside = s + (D - tau * e).amin(-1) >= 0  # h_J(x; tau) >= 0: tau itself, not its rounded ratio
+    tau_x = torch.where(inside, torch.full_like(s, tau), ratio.amin(-1).clamp(tau_e, tau))
+    return torch.where(threat, torch.full_like(tau_x, tau_e), tau_x)
+
+
+def escape_cav_row(
+    s: Tensor, v: Tensor, v_l: Tensor, lead_accel: Tensor, threat: Tensor, *, tau: float, tau_e: float,
+    a_min: float, a_max: float, lead_brake: float, lead_jerk: float, dt: float,
+) -> CAVRow:
+    """Row ``(h_J, Lf, Lg)`` of the jerk barrier at the escape headway ``tau_x``
+    (:func:`escape_headway`; module docstring, section 7): :func:`jerk_cav_row` with ``tau_x``
+    per element. Where the vehicle ahead keeps to the jerk bound, ``h_J(.; tau_e) >= 0`` is forward
+    invariant and the row holds at ``u = a_min`` inside it, whatever ``threat`` is at each step."""
+    tau_x = escape_headway(s, v, v_l, lead_accel, threat, tau=tau, tau_e=tau_e, a_min=a_min,
+                           lead_brake=lead_brake, lead_jerk=lead_jerk, dt=dt)
+    _check(tau, a_min, a_max, lead_brake, dt)
+    s, v, v_l, a = torch.broadcast_tensors(s, v, v_l, lead_accel)
+    b_0 = _lead_bound(a.to(v.dtype), lead_brake)
+    return _jerk_row(s, v, v_l, b_0, tau_x, a_min=a_min, a_max=a_max, lead_brake=lead_brake,
+                     lead_jerk=lead_jerk, dt=dt)
 
 
 @dataclass(frozen=True)
@@ -655,21 +750,33 @@ class JerkBarrier:
     # noise (safety.v2v_aware) with a noise margin of noise_z stds (safety.v2v_noise_z)
     v2v_aware: bool = False
     noise_z: float = 3.0
+    # section 7: None = the plain jerk rows; tau_e in (0, tau]: the escape headway (safety.escape_tau),
+    # the layer passing each QP CAV's threat (CBFLayer._escape_threat)
+    escape_tau: float | None = None
 
     def __post_init__(self) -> None:
         _check(self.tau, self.a_min, self.a_max, self.lead_brake, self.dt)
         _check_jerk(self.lead_jerk)
         if not (math.isfinite(self.noise_z) and self.noise_z >= 0):
             raise ValueError(f"field 'safety.v2v_noise_z': got {self.noise_z!r}; allowed: finite >= 0")
+        if self.escape_tau is not None:
+            _check_escape(self.escape_tau, self.tau)
 
     @property
     def gamma_max(self) -> float:
         return 1.0 / self.dt
 
-    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel: Tensor | None = None) -> _CAVRows:
+    def __call__(self, s: Tensor, v: Tensor, v_prev: Tensor, lead_accel: Tensor | None = None,
+                 threat: Tensor | None = None) -> _CAVRows:
         a = torch.full_like(s, -math.inf) if lead_accel is None else lead_accel
-        r = jerk_cav_row(s, v, v_prev, a, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
-                         lead_brake=self.lead_brake, lead_jerk=self.lead_jerk, dt=self.dt)
+        if self.escape_tau is None:
+            r = jerk_cav_row(s, v, v_prev, a, tau=self.tau, a_min=self.a_min, a_max=self.a_max,
+                             lead_brake=self.lead_brake, lead_jerk=self.lead_jerk, dt=self.dt)
+        else:
+            th = torch.zeros_like(s, dtype=torch.bool) if threat is None else threat
+            r = escape_cav_row(s, v, v_prev, a, th, tau=self.tau, tau_e=self.escape_tau, a_min=self.a_min,
+                               a_max=self.a_max, lead_brake=self.lead_brake, lead_jerk=self.lead_jerk,
+                               dt=self.dt)
         return _CAVRows(r.h, r.Lf, r.Lg)
 
 

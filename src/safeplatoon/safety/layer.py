@@ -49,7 +49,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..config import PlatoonConfig
+from ..config import ConfigError, PlatoonConfig
 from ..loop.prediction import Prediction
 from ..loop.view import KIND_HDV, CAVView, Layout
 from ..qp import STATUS_OPTIMAL, solve_qp
@@ -74,6 +74,7 @@ CAV_BARRIERS: dict[str, BarrierFactory] = {
         safety.lead_brake_for(platoon.a_min), float(safety.lead_jerk), float(platoon.dt),
         v2v_aware=bool(getattr(safety, "v2v_aware", False)),
         noise_z=float(getattr(safety, "v2v_noise_z", 3.0)),
+        escape_tau=_escape_tau(platoon, safety),
     ),
     "informed": lambda platoon, safety: InformedBarrier(
         float(platoon.tau), float(platoon.a_min), float(platoon.a_max),
@@ -106,6 +107,10 @@ deceleration of the vehicle ahead bounded per QP CAV and step by what the layer 
 acceleration minus the conformal bound (``a_hat - C``), anything else (the head, a CAV ahead, a
 vehicle out of range) at ``lead_brake``.
 
+With ``safety.escape_tau`` (default ``None``: off) the jerk rows are written at a
+state-dependent headway in ``[escape_tau, tau]`` (barriers.py section 7; the threat per QP CAV
+from :meth:`CBFLayer._escape_threat`).
+
 ``"jerk"``: :class:`~.barriers.JerkBarrier`, the same with the deceleration of an HDV ahead in
 the window growing from its last observed value (``CAVView.a_last``) by at most
 ``safety.lead_jerk`` (m/s^3); forward invariant while the vehicle ahead keeps to that bound.
@@ -113,6 +118,17 @@ With ``safety.v2v_aware`` and a view that carries the V2V filter's readings, the
 is written for the worst current state given their ages (:func:`~.barriers.v2v_aware_inputs`,
 barriers.py section 6) and every other term reads the layer's estimate of the current state
 (:meth:`CBFLayer._current_view`)."""
+
+
+def _escape_tau(platoon: PlatoonConfig, safety: SafetyConfig) -> float | None:
+    """``safety.escape_tau`` (``None``: off), refused unless ``0 < escape_tau <= platoon.tau``."""
+    tau_e = getattr(safety, "escape_tau", None)
+    if tau_e is None:
+        return None
+    if not (math.isfinite(float(tau_e)) and 0 < float(tau_e) <= float(platoon.tau)):
+        raise ConfigError(f"field 'safety.escape_tau': got {tau_e!r}; allowed: null or 0 < escape_tau <= "
+                          f"platoon.tau = {float(platoon.tau):g}")
+    return float(tau_e)
 
 
 def cav_barrier(platoon: PlatoonConfig, safety: SafetyConfig) -> CAVBarrier:
@@ -362,7 +378,10 @@ class CBFLayer(nn.Module):
             a_l = self._lead_accel(view, pred, lead_input)
             if getattr(self.barrier, "v2v_aware", False) and view.readings is not None:
                 s, v, vp, a_l = self._aware_inputs(view, idx, s, v, vp, a_l)
-            r = self.barrier(s, v, vp, a_l)  # type: ignore[call-arg]
+            if getattr(self.barrier, "escape_tau", None) is not None:
+                r = self.barrier(s, v, vp, a_l, self._escape_threat(view))  # type: ignore[call-arg]
+            else:
+                r = self.barrier(s, v, vp, a_l)  # type: ignore[call-arg]
         else:
             r = self.barrier(s, v, vp)
         ok = self._cav_okf
@@ -377,6 +396,23 @@ class CBFLayer(nn.Module):
         if bool(((lg_t.detach() >= 0) & self._cav_ok).any()):
             raise ValueError(f"CBFLayer: CAV barrier {name!r} gave L_g h_j >= 0; it must be < 0")
         return rows
+
+    def _escape_threat(self, view: CAVView) -> Tensor:
+        """``(B, m, NC)`` bool, ``safety.escape_tau`` (barriers.py section 7): a QP CAV is
+        threatened where the vehicle directly behind it is an HDV in the window inside its own
+        headway (``s_f - tau v_f < 0``), or where a CAV behind it in the same QP is (the CAVs ahead
+        make room; the QP's CAVs are in window order, the front first)."""
+        B, m, _ = view.s.shape
+        NC = self.structure.NC
+        lay = self.layout
+        fol = (self._cav_slot + 1).clamp_max(lay.W - 1)  # (m, NC) window slot of the follower
+        rows = torch.arange(m)[:, None].expand_as(fol)
+        known = self._cav_ok & (self._cav_slot + 1 < lay.W) & lay.mask[rows, fol] & (lay.kind[rows, fol] == KIND_HDV)
+        idx = fol.expand(B, m, NC)
+        h_f = cbf.h(view.s.detach().gather(2, idx), view.v.detach().gather(2, idx), self.tau)
+        own = known & (h_f < 0)
+        behind = torch.cumsum(own.flip(-1).to(torch.long), dim=-1).flip(-1) > 0
+        return behind & self._cav_ok
 
     def _current_view(self, view: CAVView) -> CAVView:
         """``safety.v2v_aware``: the layer's estimate of the current state, for every term but the
