@@ -407,7 +407,8 @@ class CBFLayer(nn.Module):
         lay = self.layout
         fol = (self._cav_slot + 1).clamp_max(lay.W - 1)  # (m, NC) window slot of the follower
         rows = torch.arange(m)[:, None].expand_as(fol)
-        known = self._cav_ok & (self._cav_slot + 1 < lay.W) & lay.mask[rows, fol] & (lay.kind[rows, fol] == KIND_HDV)
+        known = (self._cav_ok & (self._cav_slot + 1 < lay.W) & lay.mask[rows, fol]
+                 & (lay.kind[rows, fol] == KIND_HDV))
         idx = fol.expand(B, m, NC)
         h_f = cbf.h(view.s.detach().gather(2, idx), view.v.detach().gather(2, idx), self.tau)
         own = known & (h_f < 0)
