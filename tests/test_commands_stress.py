@@ -312,3 +312,27 @@ def test_stress_cav_barrier_runs_the_braking_variants(tmp_path: Path) -> None:
     bad = safeplatoon("stress", "--controllers", "m5,m5-braking", "--episodes", "2", "--cav-barrier",
                       "braking", "--out", str(tmp_path / "t"))
     assert bad.returncode == 2 and "field 'controllers'" in bad.stderr and not (tmp_path / "t").exists()
+
+
+def test_stress_escape_tau_flag_and_its_refusals(tmp_path: Path) -> None:
+    """``--escape-tau`` sets ``safety.escape_tau`` for the controllers with the jerk barrier (two
+    brake episodes, no collision, no relaxed step); refused in one line, with nothing written,
+    where no controller has that barrier, above ``platoon.tau`` and at or below 0."""
+    out = tmp_path / "s"
+    res = safeplatoon_inprocess("stress", "--scenario", "brake", "--controllers", "m5", "--cav-barrier",
+                                "jerk", "--episodes", "2", "--escape-tau", "0.05", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    got = json.loads((out / "stress.json").read_text())["m5-jerk"]
+    assert (got["episodes"], got["collision_rate"], got["relaxed_rate"]) == (2, 0.0, 0.0)
+    for args, needle in (
+        (("--controllers", "m5"), "field 'safety.escape_tau': only the jerk barrier reads it"),
+        (("--controllers", "m1,m5-braking"), "(barriers: braking)"),
+        (("--controllers", "m5-jerk", "--escape-tau", "0.31"),
+         "allowed: null or 0 < escape_tau <= platoon.tau"),
+        (("--controllers", "m5-jerk", "--escape-tau", "0"), "'--escape-tau'"),
+    ):
+        extra = () if "--escape-tau" in args else ("--escape-tau", "0.05")
+        bad = tmp_path / "bad"
+        res = safeplatoon_inprocess("stress", "--episodes", "2", *args, *extra, "--out", str(bad))
+        assert_refused(res, needle)
+        assert not bad.exists()

@@ -60,6 +60,19 @@ def _cav_barrier_option(f: Any) -> Any:
     )(f)
 
 
+def _escape_tau_option(f: Any) -> Any:
+    """``--escape-tau`` (``safety.escape_tau``): the jerk barrier's escape headway (off by default;
+    safety/barriers.py section 7), for the controllers that run the jerk barrier."""
+    t = config_number("safety.escape_tau", float)
+    return click.option(
+        "--escape-tau", "escape_tau", type=t, default=None,
+        help=_num("Escape headway (s) of the jerk barrier (safety.escape_tau, default off): a CAV "
+                  "whose HDV behind is inside its headway, and the CAVs ahead of it, may close to "
+                  "this headway, at most platoon.tau; needs a controller with the jerk barrier "
+                  "(--cav-barrier jerk, m5-jerk, m4-jerk).", t),
+    )(f)
+
+
 def _fail(msg: str) -> None:
     click.echo(f"safeplatoon: error: {msg}", err=True)
     sys.exit(EXIT_BAD_INPUT)
@@ -197,6 +210,7 @@ def cli() -> None:
 @click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
               help="HDV driver population (default: from --config, else paper).")
 @_cav_barrier_option
+@_escape_tau_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def simulate(**kw: Any) -> None:
     """Simulate one platoon and write trajectory.csv and metrics.json."""
@@ -287,6 +301,7 @@ def sweep(**kw: Any) -> None:
 @click.option("--drivers", type=click.Choice(POPULATIONS), default=None,
               help="HDV driver population (default: from --config, else paper).")
 @_cav_barrier_option
+@_escape_tau_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def regions(**kw: Any) -> None:
     """Safety-guaranteed regions (paper Fig. 3) over a magnitude x duration grid."""
@@ -368,6 +383,7 @@ def cocalibrate(**kw: Any) -> None:
               help="Conformal predictor file (default: the one shipped for --drivers).")
 @click.option("--config", "config_file", type=str, default=None, help="YAML or TOML config.")
 @_cav_barrier_option
+@_escape_tau_option
 @click.option("--out", type=str, required=True, help="Output folder.")
 def stress(**kw: Any) -> None:
     """Randomized safety-critical episodes: rates with intervals per controller."""

@@ -137,6 +137,19 @@ def check_barrier_applies(
     )
 
 
+def check_escape_applies(cfg: Config, barriers: list[str]) -> None:
+    """Refuse ``safety.escape_tau`` (``--escape-tau`` or the config) where no controller of the
+    run has the jerk barrier, the only one that reads it; ``barriers``: the CAV barrier of each
+    controller's layer (none for a layer-less one)."""
+    if cfg.safety.escape_tau is None or "jerk" in barriers:
+        return
+    raise ConfigError(
+        f"field 'safety.escape_tau': only the jerk barrier reads it and no controller of the run has "
+        f"it (barriers: {', '.join(barriers) or 'no layer'}); allowed: with --cav-barrier jerk, m4-jerk "
+        f"or m5-jerk"
+    )
+
+
 def under_config(method: Method, cfg: Config) -> Method:
     """The method a command runs for ``method`` (resolved from the user's name and
     ``--cav-barrier``) under ``cfg``: its variant with the config's ``safety.cav_barrier`` where a

@@ -22,7 +22,7 @@ from ..loop.controllers import Controller
 from ..methods import METHOD_IDS, Method, resolve_method
 from ..presets import with_drivers
 from ..runtime.io import check_staged_output, staged_output, write_json
-from .common import check_barrier_applies, check_regions_size, resolve, under_config
+from .common import check_barrier_applies, check_escape_applies, check_regions_size, resolve, under_config
 
 DEFAULT_GRID = 25  # [ours] points per axis of --grid (25 x 25: about 25 s for five controllers)
 GRID_OF = ("reference",)  # --grid-of: the shipped reference's grid (data/oracle-regions)
@@ -59,6 +59,7 @@ def regions_command(
     backend: str | None = None,
     drivers: str | None = None,
     cav_barrier: str | None = None,
+    escape_tau: float | None = None,
     grid_of: str | None = None,
 ) -> None:
     """``--grid-of reference``: exactly the reference's 12 x 12 grid (magnitudes and durations
@@ -74,7 +75,8 @@ def regions_command(
         if given:
             raise ConfigError(f"field 'grid_of': --grid-of {grid_of} sets the grid ({REFERENCE_POINTS} x "
                               f"{REFERENCE_POINTS}, 1-8 on both axes); allowed: without {', '.join(given)}")
-    cfg = resolve(config_file, **{"platoon.steps": steps, "safety.cav_barrier": cav_barrier})
+    cfg = resolve(config_file, **{"platoon.steps": steps, "safety.cav_barrier": cav_barrier,
+                                  "safety.escape_tau": escape_tau})
     cfg = with_backend(with_drivers(cfg, drivers), backend)
     # --cav-barrier: m4/m5 run their variant trained with it (m5 -> m5-braking, the regions' keys)
     # the one lookup of each --controllers name (with --cav-barrier)
@@ -82,6 +84,7 @@ def regions_command(
     if len({m.id for m in methods}) != len(methods):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
     check_barrier_applies(cav_barrier, methods)  # none of them has a layer: the flag would do nothing
+    check_escape_applies(cfg, [m.cav_barrier for m in (under_config(x, cfg) for x in methods) if m.layer])
     ref = None
     if grid_of is not None:
         check_reference_setting(cfg)

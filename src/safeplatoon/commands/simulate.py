@@ -17,7 +17,7 @@ from ..methods import UNLAYERED, Method, resolve_method
 from ..platoon.scenarios import make_scenario
 from ..presets import with_drivers
 from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
-from .common import check_barrier_applies, check_simulate_size, resolve, under_config
+from .common import check_barrier_applies, check_escape_applies, check_simulate_size, resolve, under_config
 
 
 def metrics_to_json(res: RunResult, env: int = 0) -> dict[str, Any]:
@@ -69,7 +69,7 @@ def simulate_command(
     safety: str | None = None,
     n_vehicles: int | None, cavs: str | None, config_file: str | None, plot: bool, out: str,
     animate: bool = False, backend: str | None = None, drivers: str | None = None,
-    cav_barrier: str | None = None,
+    cav_barrier: str | None = None, escape_tau: float | None = None,
 ) -> None:
     # --cav-barrier: the layer's CAV barrier, and for m4/m5 their variant trained with it (registry)
     # the one lookup of the user's --controller (with --cav-barrier); below it a Method
@@ -83,7 +83,7 @@ def simulate_command(
             "platoon.steps": steps,
             "seed": seed, "platoon.n": n_vehicles,
             "platoon.cavs": parse_cavs(cavs) if cavs is not None else None,
-            "safety.mode": safety, "safety.cav_barrier": cav_barrier,
+            "safety.mode": safety, "safety.cav_barrier": cav_barrier, "safety.escape_tau": escape_tau,
         },
     )
     # refuses an unknown population, a missing SUMO extra or a bad sumo section now
@@ -96,6 +96,9 @@ def simulate_command(
             f"--safety applies to {', '.join(UNLAYERED)}"
         )
     check_barrier_applies(cav_barrier, [method], sc.mode)  # m1/m2 without a layer: refused
+    eff = under_config(method, cfg)
+    check_escape_applies(cfg, [eff.cav_barrier] if eff.layer
+                         else [sc.cav_barrier] if sc.mode != "none" else [])
     safety_mode = own or sc.mode
     ck = check_checkpoint(checkpoint)
     ctrl = make_controller(under_config(method, cfg), cfg, ck)

@@ -18,7 +18,7 @@ from ..methods import resolve_method
 from ..plotting import draw_stress_summary
 from ..presets import with_drivers
 from ..runtime.io import atomic_open, check_staged_output, staged_output, write_json
-from .common import check_barrier_applies, resolve
+from .common import check_barrier_applies, check_escape_applies, resolve, under_config
 from .regions import build_controllers, parse_controllers
 
 
@@ -47,6 +47,7 @@ def stress_command(
     out: str,
     backend: str | None = None,
     cav_barrier: str | None = None,
+    escape_tau: float | None = None,
     progress: bool = True,
 ) -> None:
     """Validate everything (controllers, population, backend, ranges, episode count, predictor
@@ -55,7 +56,7 @@ def stress_command(
         config_file,
         seed=seed,
         **{"stress.scenario": scenario, "stress.episodes": episodes, "mappo.predictor_file": predictor,
-           "safety.cav_barrier": cav_barrier},
+           "safety.cav_barrier": cav_barrier, "safety.escape_tau": escape_tau},
     )
     cfg = with_backend(with_drivers(cfg, drivers), backend)
     check_stress(cfg)
@@ -67,6 +68,7 @@ def stress_command(
     if len(set(names)) != len(names):
         raise ConfigError(f"field 'controllers': got {controllers!r}; names must be distinct")
     check_barrier_applies(cav_barrier, methods)  # none of them has a layer: the flag would do nothing
+    check_escape_applies(cfg, [m.cav_barrier for m in (under_config(x, cfg) for x in methods) if m.layer])
     if predictor is not None:
         load_predictor(predictor, cfg.platoon)  # refuses a missing / foreign / corrupt file now
     ctrls = build_controllers(methods, cfg)  # refuses unavailable controllers
