@@ -277,12 +277,16 @@ def test_layer_reads_the_vehicle_ahead_of_each_qp_cav(pckw: dict, name: str) -> 
         assert not torch.equal(T.h[:, 0, 0], braking_h(state.s[:, 1], state.v[:, 2], state.v[:, 1], **hkw()))
 
 
-@pytest.mark.parametrize("name", ["jerk", "informed"])
+@pytest.mark.parametrize("name", ["jerk", "informed", "jerk-escape"])
 @pytest.mark.parametrize("grad", [False, True])
 def test_fused_and_tensor_paths_agree_exactly(name: str, grad: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp", k_rule="scale", cav_barrier=name))
+    escape = {"cav_barrier": "jerk", "escape_tau": 0.05} if name == "jerk-escape" else {"cav_barrier": name}
+    layer = CBFLayer(PlatoonConfig(), SafetyConfig(mode="coop-cp", k_rule="scale", **escape))
     u, view, pred = random_inputs(layer, 60, seed=5)
     assert layer._fusable(u, view, pred, None)
+    if name == "jerk-escape":  # some QP CAVs threatened, some not
+        th = layer._escape_threat(view)
+        assert bool(th.any()) and not bool(th[layer._cav_ok.expand_as(th)].all())
 
     def run() -> tuple[object, tuple[torch.Tensor, ...]]:
         x = u.detach().clone().requires_grad_(grad)
