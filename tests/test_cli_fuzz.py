@@ -98,6 +98,12 @@ def base_args(cmd: str, opt: str, root: Path) -> list[str]:
             args[args.index(flag) + 1] = "m4"
         elif flag is not None:
             args += [flag, "m4"]
+    if opt == "--escape-tau":  # read by the jerk barrier only
+        flag = {"simulate": "--controller", "regions": "--controllers", "stress": "--controllers"}[cmd]
+        if flag in args:
+            args[args.index(flag) + 1] = "m5-jerk"
+        else:
+            args += [flag, "m5-jerk"]
     out = []
     skip = False
     for a in args:  # drop the option under test (and its value) from the base
@@ -241,7 +247,7 @@ def good_value(cmd: str, opt: click.Option, root: Path) -> str:
             "checkpoint": str(shipped_policy_path(get_method("m2"))),
             "predictor": str(default_predictor_path()),
             "trace": str(trace), "cavs": "2,4", "controllers": "m1", "magnitudes": "1:2", "durations": "1:2",
-            "methods": "m2", "seeds": "0", "address": "127.0.0.1:6379", "n": "7"}
+            "methods": "m2", "seeds": "0", "address": "127.0.0.1:6379", "n": "7", "escape_tau": "0.05"}
     if cmd == "cocalibrate" and opt.name == "checkpoint":  # round 0's policy: the base line's m5
         return str(shipped_policy_path(get_method("m5")))
     t = opt.type
