@@ -788,3 +788,103 @@ def test_component_and_layout_group_advantage_splits_are_refused_together() -> N
         tiny(observation="neighbours", adv_norm_groups="component",
              layouts={"n": 7, "cavs": 2, "groups": 2, "adv_norm": "group"})
     tiny(observation="neighbours", adv_norm_groups="component", layouts={"n": 7, "cavs": 2, "groups": 2})
+
+
+# ------------------------------------------------------------------ residual action (marl.residual)
+def _u_nom_by_hand(pc: Any, s: torch.Tensor, v: torch.Tensor, vp: torch.Tensor) -> torch.Tensor:
+    """The linear baseline's law at its defaults (0.23, 0.07, 1.1 s, s_0 = s* - 1.1 v*), unclipped."""
+    return 0.23 * (s - (pc.s_star - 1.1 * pc.v_star) - 1.1 * v) + 0.07 * (vp - v)
+
+
+def test_residual_log_prob_is_that_of_the_sampled_residual() -> None:
+    """Under ``action: residual`` the stored log-probability of each sampled command ``a`` is that
+    of the residual ``a - u_nom`` under ``N(actor(obs), std)`` (torch's Normal, with u_nom from the
+    stored view by hand), and the update recomputes the same mean: before any step every ratio is 1."""
+    cfg, mc = tiny(observation="predecessor", action="residual")
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        buf, _ = tr.collect()
+        e = tr.layout.ego_slot
+        u_nom = _u_nom_by_hand(cfg.platoon, buf.view_s[..., e], buf.view_v[..., e], buf.view_v_prev[..., e])
+        with torch.no_grad():
+            mu = tr.actor(buf.obs)
+            std = tr.actor.log_std.exp()
+            ref = torch.distributions.Normal(mu.double(), std.double()).log_prob(buf.action.double() - u_nom)
+            batch = tr.prepare(buf)
+            L = tr.minibatch_loss(batch.minibatch(torch.arange(batch.adv.shape[0])))
+    assert float(u_nom.abs().max()) > 0.05  # the prior acts during the rollout
+    torch.testing.assert_close(buf.log_prob.double(), ref, rtol=1e-5, atol=1e-5)
+    # the mean a is drawn around is u_nom + actor(obs) (M2: no layer), not actor(obs)
+    assert float((buf.action.double() - u_nom - mu.double()).abs().mean()) < 1.2 * float(std)
+    assert float(L.log_ratio.abs().max()) < 1e-5
+
+
+@needs_layer
+def test_residual_safety_layer_gets_the_full_command(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """M4 with a residual action: the layer's input is ``u_nom + actor(obs)``, in the trainer and in
+    the deployed policy."""
+    cfg, mc = tiny(observation="predecessor", action="residual")
+    seen: list[torch.Tensor] = []
+    with reproducible(1):
+        tr = MAPPOTrainer(cfg, mc, get_method("m4"), 0)
+        fwd = tr.head.forward
+        monkeypatch.setattr(tr.head, "forward",
+                            lambda u, *a: (seen.append(u.detach().clone()), fwd(u, *a))[1])
+        view = tr.view
+        with torch.no_grad():
+            tr.safe_mean(tr.obs_n, view, tr.head.predict(view))
+            mu = tr.actor(tr.obs_n)
+        monkeypatch.undo()
+        tr.iterate()
+    e = tr.layout.ego_slot
+    want = mu.double() + _u_nom_by_hand(cfg.platoon, view.s[..., e], view.v[..., e], view.v_prev[..., e])
+    torch.testing.assert_close(seen[0].double(), want, rtol=1e-5, atol=1e-5)
+    save_checkpoint(tmp_path / "pol.pt", export_policy(tr.state_dict()), kind="policy")
+    ctrl = PolicyController(load_checkpoint(tmp_path / "pol.pt", kind="policy"), cfg, get_method("m4"))
+    got: list[torch.Tensor] = []
+    pfwd = ctrl.head.forward
+    monkeypatch.setattr(ctrl.head, "forward", lambda u, *a: (got.append(u.detach().clone()), pfwd(u, *a))[1])
+    view = tr.view
+    ctrl.reset(view.s.shape[0])
+    ctrl.act(view)
+    with torch.no_grad():
+        mu = tr.actor(tr.obs_rms.normalize(tr.env._obs(tr.env.sim.state)[0]))
+    want = mu.double() + _u_nom_by_hand(cfg.platoon, view.s[..., e], view.v[..., e], view.v_prev[..., e])
+    torch.testing.assert_close(got[0], want, rtol=1e-5, atol=1e-5)
+
+
+def test_action_refuses_bad_values_before_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``mappo.action``: an unknown value, a ``nominal`` under the absolute action (it would not be
+    read) and a residual action over layouts are refused with one line naming the field."""
+    assert Config().mappo.action == "absolute"
+    out = tmp_path / "run"
+    yml = tmp_path / "c.yaml"
+    yml.write_text("mappo:\n  action: relative\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "field 'mappo.action'", "'absolute' or 'residual'")
+    yml.write_text("mappo:\n  nominal: {k_s: 0.5}\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "field 'mappo.nominal'", "action: residual")
+    yml.write_text("mappo:\n  action: residual\n  nominal: {k_s: -1}\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "mappo.nominal.k_s")
+    assert not out.exists()
+    cfg = get_method("m2-any").training_config(tiny(action="residual", layouts={"groups": 2})[0])
+    msg = r"^field 'mappo.action': a residual action .* allowed: action: absolute"
+    with pytest.raises(ConfigError, match=msg):
+        MAPPOTrainer(cfg, cfg.mappo, get_method("m2-any"), 0)
+
+
+def test_checkpoint_stores_the_action_fields_only_when_residual() -> None:
+    """``action`` and ``nominal`` are newer than the shipped policies: an absolute run stores
+    neither (its checkpoint keeps the old bytes), a residual one both, and its config reads back."""
+    cfg, mc = tiny()
+    cfg_r, mc_r = tiny(action="residual")
+    with reproducible(1):
+        sd = MAPPOTrainer(cfg, mc, get_method("m2"), 0).state_dict()
+        sd_r = MAPPOTrainer(cfg_r, mc_r, get_method("m2"), 0).state_dict()
+    for k in ("action", "nominal"):
+        assert k not in sd["mappo"] and k not in sd["config"]["mappo"], k
+    assert sd_r["mappo"]["action"] == "residual"
+    assert sd_r["mappo"]["nominal"] == {"k_s": 0.23, "k_v": 0.07, "time_headway": 1.1, "standstill": None}
+    assert build_config(sd_r["config"]).model_dump() == cfg_r.model_dump()

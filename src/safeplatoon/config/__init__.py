@@ -433,6 +433,16 @@ class MAPPOConfig(_Strict):
     neighbours: int = Field(3, ge=1, le=199)
     # [ours] platoon layouts training draws (safeplatoon.config.layouts); None = platoon.cavs only
     layouts: LayoutsConfig | None = None
+    # ---- action (safeplatoon.marl.residual)
+    # "absolute" [paper Sec. III-D]: the actor's output is the nominal action u_RL itself;
+    # "residual" [ours; residual RL: Silver et al. 2018, Johannink et al. 2019]: it is a correction
+    # added to a car-following prior, u_RL = u_nom + u_res, u_nom the CTH-ACC law of `nominal` on
+    # the CAV's own observed (s, v, v_prev); the safety layer and the action distribution see the sum
+    action: Literal["absolute", "residual"] = "absolute"
+    # [ours] the prior of action "residual": the linear baseline's law (section linear; gains of
+    # Milanes & Shladover 2014, k_s 0.23 s^-2, k_v 0.07 s^-1, T_h 1.1 s, s_0 = s* - T_h v*), before
+    # its clip (the simulator clips the sum). Read only under "residual".
+    nominal: LinearConfig = Field(default_factory=LinearConfig)
     # ---- budget and data collection
     episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see above)
     envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
@@ -512,6 +522,10 @@ class MAPPOConfig(_Strict):
             raise ValueError(f"minibatches: at most batch_size ({self.batch_size})")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError("hidden: a non-empty list of positive layer widths")
+        if self.action == "absolute" and self.nominal != LinearConfig():
+            raise ValueError(
+                "nominal: the prior of action 'residual'; with action 'absolute' it is not read; "
+                "allowed: action: residual, or no nominal")
         if self.layouts is not None:
             # (the observation is checked by the trainer: an any-layout method sets it itself)
             if self.envs % self.layouts.groups:

@@ -92,10 +92,14 @@ class LinearController:
     def reset(self, batch_size: int) -> None:
         return None
 
-    def act(self, view: CAVView) -> Tensor:
+    def feedback(self, view: CAVView) -> Tensor:
+        """The law before the clip, ``k_s (s - s_des(v)) + k_v (v_prev - v)`` ``(B, m)``: the
+        nominal a residual policy adds its correction to (:mod:`safeplatoon.marl.residual`)."""
         s, v, vp = view.ego
-        u = self.k_s * (s - self.desired_spacing(v)) + self.k_v * (vp - v)
-        return u.clamp(self.a_min, self.a_max)
+        return self.k_s * (s - self.desired_spacing(v)) + self.k_v * (vp - v)
+
+    def act(self, view: CAVView) -> Tensor:
+        return self.feedback(view).clamp(self.a_min, self.a_max)
 
     def stats(self) -> dict[str, Tensor]:
         return {}

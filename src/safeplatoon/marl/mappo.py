@@ -86,6 +86,7 @@ from .config import MAPPOConfig
 from .logs import write_log_csv
 from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
+from .residual import command, nominal_law
 from .safety_head import SafetyHead
 
 # Columns of log.csv, one row per update (see :meth:`MAPPOTrainer.iterate`).
@@ -252,17 +253,21 @@ def _unpack_inf(obj: Any) -> Any:
 # Fields of the mappo section newer than the shipped policies, with their paper values: a
 # checkpoint holds each only where it differs from that value, so that a paper run's checkpoint
 # keeps its bytes; a checkpoint without them reads as the paper's (MAPPOConfig defaults).
+_MAPPO_DEFAULTS = MAPPOConfig().model_dump(mode="json")  # the paper preset, as a checkpoint dumps it
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
-    k: MAPPOConfig.model_fields[k].default
+    k: _MAPPO_DEFAULTS[k]
     for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts",
-              "policy_files", "adv_norm_groups")
+              "policy_files", "adv_norm_groups", "action", "nominal")
 }
 
 
 def _mappo_dump(mcfg: MAPPOConfig) -> dict[str, Any]:
-    """``mcfg`` as a checkpoint stores it (see :data:`_NEWER_MAPPO_FIELDS`)."""
+    """``mcfg`` as a checkpoint stores it (see :data:`_NEWER_MAPPO_FIELDS`; a residual policy keeps
+    its prior's settings even at their defaults, so that it acts the same if those change)."""
     d = mcfg.model_dump(mode="json")
-    return {k: v for k, v in d.items() if not (k in _NEWER_MAPPO_FIELDS and v == _NEWER_MAPPO_FIELDS[k])}
+    keep = {"nominal"} if mcfg.action == "residual" else set()
+    return {k: v for k, v in d.items()
+            if k in keep or not (k in _NEWER_MAPPO_FIELDS and v == _NEWER_MAPPO_FIELDS[k])}
 
 
 # The same for the train_mix section: its off-equilibrium start fields, newer than the shipped
@@ -292,6 +297,10 @@ class MAPPOTrainer:
                 f"field 'mappo.layouts': training over layouts needs observation 'neighbours' (the one "
                 f"input that exists for every layout), got {mcfg.observation!r}; allowed: "
                 "mappo.observation: neighbours, or the method m2-any")
+        if mcfg.layouts is not None and mcfg.action == "residual":
+            raise ConfigError(
+                "field 'mappo.action': a residual action is not implemented for training over layouts "
+                "(mappo.layouts); allowed: action: absolute, or no mappo.layouts")
         if mcfg.layouts is not None and self.method.layer is not None:
             raise ConfigError(
                 f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
@@ -325,6 +334,7 @@ class MAPPOTrainer:
             PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
             else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
         self.head = SafetyHead(method, cfg)
+        self.nominal = nominal_law(pc, mcfg)  # the prior of a residual action (None: absolute)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
         cbf = list(self.head.parameters())
@@ -362,8 +372,9 @@ class MAPPOTrainer:
 
     # ------------------------------------------------------------------ policy
     def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
-        """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7)."""
-        return self._safe(self.actor(obs_n), view, pred)
+        """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7); under a residual action
+        ``layer(u_nom(view) + actor(obs), view, pred).u`` (:mod:`safeplatoon.marl.residual`)."""
+        return self._safe(command(self.actor(obs_n), self.nominal, view), view, pred)
 
     def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
         out = self.head(u_rl, view, pred)

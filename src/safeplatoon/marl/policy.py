@@ -1,7 +1,8 @@
 """A trained MAPPO policy as a :class:`~safeplatoon.loop.controllers.Controller` (benchmarks M2-M5).
 
 It acts with the deterministic mean through its own safety layer (SPEC.md section 7:
-evaluation uses the deterministic mean), ``u = layer(actor(norm(obs)), view, pred).u``, and
+evaluation uses the deterministic mean), ``u = layer(actor(norm(obs)), view, pred).u`` (a residual
+policy adds its prior to the actor's output first, :mod:`safeplatoon.marl.residual`), and
 counts per environment the steps where the layer intervened (``|u_safe| > intervention_tol``
 for some CAV) and where its QP had to be relaxed, in :meth:`PolicyController.stats`.
 """
@@ -24,6 +25,7 @@ from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
 from .networks import Actor
 from .normalizers import RunningMeanStd
+from .residual import command, nominal_law
 from .safety_head import SafeAction, SafetyHead
 
 # Platoon fields a policy depends on: a different value changes what the actor sees.
@@ -90,6 +92,8 @@ class PolicyController:
                           if m.any_layout else cfg.mappo)
         self.obs_kind, self.headway = mcfg.observation, mcfg.relative_headway
         self.neighbours = mcfg.neighbours
+        # the action form is the policy's (its checkpoint's mappo.action / nominal), not the config's
+        self.nominal = nominal_law(cfg.platoon, mcfg)
         self.layout = Layout.from_config(cfg.platoon)
         dims = ck["dims"]
         self.actor = Actor(
@@ -124,7 +128,7 @@ class PolicyController:
         pc = self.cfg.platoon
         obs = observation(
             self.layout, view, pc.s_star, pc.v_star, self.obs_kind, self.headway, self.neighbours)
-        u_rl = self.actor(self.obs_rms.normalize(obs))
+        u_rl = command(self.actor(self.obs_rms.normalize(obs)), self.nominal, view)
         out = self.head(u_rl.to(view.s.dtype), view, self.head.predict(view))
         if self._relaxed.shape[0] != u_rl.shape[0]:
             self.reset(u_rl.shape[0])
