@@ -796,27 +796,35 @@ def _u_nom_by_hand(pc: Any, s: torch.Tensor, v: torch.Tensor, vp: torch.Tensor) 
     return 0.23 * (s - (pc.s_star - 1.1 * pc.v_star) - 1.1 * v) + 0.07 * (vp - v)
 
 
-def test_residual_log_prob_is_that_of_the_sampled_residual() -> None:
+@pytest.mark.parametrize("bound", [None, 0.5])
+def test_residual_log_prob_is_that_of_the_sampled_residual(bound: float | None) -> None:
     """Under ``action: residual`` the stored log-probability of each sampled command ``a`` is that
-    of the residual ``a - u_nom`` under ``N(actor(obs), std)`` (torch's Normal, with u_nom from the
-    stored view by hand), and the update recomputes the same mean: before any step every ratio is 1."""
-    cfg, mc = tiny(observation="predecessor", action="residual")
+    of the residual ``a - u_nom`` under ``N(u_res, std)`` (torch's Normal, with u_nom from the
+    stored view by hand; ``u_res = actor(obs)``, or ``b tanh(actor(obs) / b)`` under
+    ``residual_bound b``), and the update recomputes the same mean: before any step every ratio is 1."""
+    cfg, mc = tiny(observation="predecessor", action="residual", residual_bound=bound)
     with reproducible(1):
         tr = MAPPOTrainer(cfg, mc, get_method("m2"), 0)
+        if bound is not None:  # an actor whose output often exceeds the bound
+            with torch.no_grad():
+                tr.actor.net[-1].weight.mul_(300.0)
         buf, _ = tr.collect()
         e = tr.layout.ego_slot
         u_nom = _u_nom_by_hand(cfg.platoon, buf.view_s[..., e], buf.view_v[..., e], buf.view_v_prev[..., e])
         with torch.no_grad():
-            mu = tr.actor(buf.obs)
-            std = tr.actor.log_std.exp()
-            ref = torch.distributions.Normal(mu.double(), std.double()).log_prob(buf.action.double() - u_nom)
+            mu = tr.actor(buf.obs).double()
+            u_res = mu if bound is None else bound * torch.tanh(mu / bound)
+            std = tr.actor.log_std.exp().double()
+            ref = torch.distributions.Normal(u_res, std).log_prob(buf.action.double() - u_nom)
             batch = tr.prepare(buf)
             L = tr.minibatch_loss(batch.minibatch(torch.arange(batch.adv.shape[0])))
     assert float(u_nom.abs().max()) > 0.05  # the prior acts during the rollout
     torch.testing.assert_close(buf.log_prob.double(), ref, rtol=1e-5, atol=1e-5)
-    # the mean a is drawn around is u_nom + actor(obs) (M2: no layer), not actor(obs)
-    assert float((buf.action.double() - u_nom - mu.double()).abs().mean()) < 1.2 * float(std)
+    # the mean a is drawn around is u_nom + u_res (M2: no layer), not actor(obs)
+    assert float((buf.action.double() - u_nom - u_res).abs().mean()) < 1.2 * float(std)
     assert float(L.log_ratio.abs().max()) < 1e-5
+    if bound is not None:
+        assert float((mu.abs() > 2 * bound).double().mean()) > 0.2 and float(u_res.abs().max()) <= bound
 
 
 @needs_layer
@@ -868,6 +876,12 @@ def test_action_refuses_bad_values_before_work(tmp_path: Path, capsys: pytest.Ca
     yml.write_text("mappo:\n  action: residual\n  nominal: {k_s: -1}\n")
     _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
              "mappo.nominal.k_s")
+    yml.write_text("mappo:\n  residual_bound: 1.0\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "field 'mappo.residual_bound'", "action: residual")
+    yml.write_text("mappo:\n  action: residual\n  residual_bound: 0\n")
+    _refused(_run_cli(capsys, "train", "--method", "m2", "--config", str(yml), "--out", str(out)),
+             "mappo.residual_bound", "greater than 0")
     assert not out.exists()
     cfg = get_method("m2-any").training_config(tiny(action="residual", layouts={"groups": 2})[0])
     msg = r"^field 'mappo.action': a residual action .* allowed: action: absolute"
@@ -876,15 +890,21 @@ def test_action_refuses_bad_values_before_work(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_checkpoint_stores_the_action_fields_only_when_residual() -> None:
-    """``action`` and ``nominal`` are newer than the shipped policies: an absolute run stores
-    neither (its checkpoint keeps the old bytes), a residual one both, and its config reads back."""
+    """``action``, ``nominal`` and ``residual_bound`` are newer than the shipped policies: an
+    absolute run stores none (its checkpoint keeps the old bytes), a residual one its action and
+    prior (and the bound when set), and its config reads back."""
     cfg, mc = tiny()
     cfg_r, mc_r = tiny(action="residual")
     with reproducible(1):
         sd = MAPPOTrainer(cfg, mc, get_method("m2"), 0).state_dict()
         sd_r = MAPPOTrainer(cfg_r, mc_r, get_method("m2"), 0).state_dict()
-    for k in ("action", "nominal"):
+    for k in ("action", "nominal", "residual_bound"):
         assert k not in sd["mappo"] and k not in sd["config"]["mappo"], k
-    assert sd_r["mappo"]["action"] == "residual"
+    assert sd_r["mappo"]["action"] == "residual" and "residual_bound" not in sd_r["mappo"]
     assert sd_r["mappo"]["nominal"] == {"k_s": 0.23, "k_v": 0.07, "time_headway": 1.1, "standstill": None}
     assert build_config(sd_r["config"]).model_dump() == cfg_r.model_dump()
+    cfg_b, mc_b = tiny(action="residual", residual_bound=0.75)
+    with reproducible(1):
+        sd_b = MAPPOTrainer(cfg_b, mc_b, get_method("m2"), 0).state_dict()
+    assert sd_b["mappo"]["residual_bound"] == 0.75 == sd_b["config"]["mappo"]["residual_bound"]
+    assert MAPPOConfig.from_checkpoint(sd_b["mappo"]) == mc_b

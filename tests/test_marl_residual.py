@@ -78,18 +78,20 @@ def test_a_zero_residual_acts_as_the_linear_controller(
 
 
 def test_checkpoint_keeps_the_priors_settings_and_the_policy_acts_like_the_trainer(tmp_path: Path) -> None:
-    """A residual run stores ``action`` and its ``nominal`` in the checkpoint (both the ``mappo``
-    entry and the config); its policy, loaded under a config that says nothing about the action,
-    adds that prior and commands what the trainer's mean is; a resumed trainer gets the same."""
-    tr, pol = _policy(tmp_path, nominal=NOMINAL)
+    """A residual run stores ``action``, its ``nominal`` and ``residual_bound`` in the checkpoint
+    (both the ``mappo`` entry and the config); its policy, loaded under a config that says nothing
+    about the action, adds that prior and commands what the trainer's mean is; a resumed trainer
+    gets the same."""
+    tr, pol = _policy(tmp_path, nominal=NOMINAL, residual_bound=0.3)
     sd = tr.state_dict()
     for m in (sd["mappo"], sd["config"]["mappo"], pol["mappo"]):
-        assert m["action"] == "residual" and m["nominal"] == NOMINAL
+        assert m["action"] == "residual" and m["nominal"] == NOMINAL and m["residual_bound"] == 0.3
     assert build_config(sd["config"]).mappo == tr.mcfg
     cfg = build_config({"mappo": {"observation": "predecessor"}})
     ctrl = PolicyController(pol, cfg, get_method("m2"))
-    nom = ctrl.nominal
+    nom = None if ctrl.residual is None else ctrl.residual.law
     assert nom is not None and (nom.k_s, nom.k_v, nom.s_0) == (0.4, 0.3, 2.0)
+    assert ctrl.residual is not None and ctrl.residual.bound == 0.3
     view = make_view(tr.layout, tr.env.sim.state, cfg.platoon.dt)
     with torch.no_grad():
         obs_n = tr.obs_rms.normalize(tr.env._obs(tr.env.sim.state)[0])
@@ -98,7 +100,7 @@ def test_checkpoint_keeps_the_priors_settings_and_the_policy_acts_like_the_train
     ctrl.reset(view.s.shape[0])
     torch.testing.assert_close(ctrl.act(view).float(), u_tr.float())
     lin = LinearController(cfg.platoon, LinearConfig(**NOMINAL))
-    torch.testing.assert_close(u_tr, u_abs + lin.feedback(view).float())
+    torch.testing.assert_close(u_tr, 0.3 * torch.tanh(u_abs / 0.3) + lin.feedback(view).float())
     assert float((u_tr - u_abs).abs().max()) > 1e-3  # the prior is really there
     save_checkpoint(tmp_path / "ck.pt", sd, kind="train")
     with reproducible(1):

@@ -443,6 +443,12 @@ class MAPPOConfig(_Strict):
     # Milanes & Shladover 2014, k_s 0.23 s^-2, k_v 0.07 s^-1, T_h 1.1 s, s_0 = s* - T_h v*), before
     # its clip (the simulator clips the sum). Read only under "residual".
     nominal: LinearConfig = Field(default_factory=LinearConfig)
+    # [ours] bound (m/s^2) of the residual's mean under action "residual": u_res = b tanh(net / b)
+    # (about the net's output while |net| << b). Behind a predecessor at constant speed the prior
+    # then settles at most b / k_s from its spacing rule, whatever the actor extrapolates to (measured
+    # without it: the actor cancels the prior's spacing feedback and a CAV held 1.5 m at 5 m/s).
+    # None = unbounded. Read only under "residual".
+    residual_bound: float | None = Field(None, gt=0)
     # ---- budget and data collection
     episodes: int = Field(450, ge=1)  # [paper IV-A] episodes over all envs (see above)
     envs: int = Field(16, ge=1, le=4096)  # [ours] parallel environments; must divide batch_size
@@ -522,10 +528,13 @@ class MAPPOConfig(_Strict):
             raise ValueError(f"minibatches: at most batch_size ({self.batch_size})")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError("hidden: a non-empty list of positive layer widths")
-        if self.action == "absolute" and self.nominal != LinearConfig():
-            raise ValueError(
-                "nominal: the prior of action 'residual'; with action 'absolute' it is not read; "
-                "allowed: action: residual, or no nominal")
+        if self.action == "absolute":
+            unset = {"nominal": self.nominal == LinearConfig(), "residual_bound": self.residual_bound is None}
+            for name, is_unset in unset.items():
+                if not is_unset:
+                    raise ValueError(
+                        f"{name}: a setting of action 'residual'; with action 'absolute' it is not read; "
+                        f"allowed: action: residual, or no {name}")
         if self.layouts is not None:
             # (the observation is checked by the trainer: an any-layout method sets it itself)
             if self.envs % self.layouts.groups:

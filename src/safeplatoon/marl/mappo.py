@@ -86,7 +86,7 @@ from .config import MAPPOConfig
 from .logs import write_log_csv
 from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
-from .residual import command, nominal_law
+from .residual import command, residual_action
 from .safety_head import SafetyHead
 
 # Columns of log.csv, one row per update (see :meth:`MAPPOTrainer.iterate`).
@@ -257,7 +257,7 @@ _MAPPO_DEFAULTS = MAPPOConfig().model_dump(mode="json")  # the paper preset, as 
 _NEWER_MAPPO_FIELDS: dict[str, object] = {
     k: _MAPPO_DEFAULTS[k]
     for k in ("preset", "observation", "relative_headway", "adam_fused", "neighbours", "layouts",
-              "policy_files", "adv_norm_groups", "action", "nominal")
+              "policy_files", "adv_norm_groups", "action", "nominal", "residual_bound")
 }
 
 
@@ -334,7 +334,7 @@ class MAPPOTrainer:
             PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
             else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
         self.head = SafetyHead(method, cfg)
-        self.nominal = nominal_law(pc, mcfg)  # the prior of a residual action (None: absolute)
+        self.residual = residual_action(pc, mcfg)  # a residual action's prior and bound (None: absolute)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
         cbf = list(self.head.parameters())
@@ -374,7 +374,7 @@ class MAPPOTrainer:
     def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
         """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7); under a residual action
         ``layer(u_nom(view) + actor(obs), view, pred).u`` (:mod:`safeplatoon.marl.residual`)."""
-        return self._safe(command(self.actor(obs_n), self.nominal, view), view, pred)
+        return self._safe(command(self.actor(obs_n), self.residual, view), view, pred)
 
     def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
         out = self.head(u_rl, view, pred)

@@ -25,7 +25,7 @@ from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
 from .networks import Actor
 from .normalizers import RunningMeanStd
-from .residual import command, nominal_law
+from .residual import command, residual_action
 from .safety_head import SafeAction, SafetyHead
 
 # Platoon fields a policy depends on: a different value changes what the actor sees.
@@ -93,7 +93,7 @@ class PolicyController:
         self.obs_kind, self.headway = mcfg.observation, mcfg.relative_headway
         self.neighbours = mcfg.neighbours
         # the action form is the policy's (its checkpoint's mappo.action / nominal), not the config's
-        self.nominal = nominal_law(cfg.platoon, mcfg)
+        self.residual = residual_action(cfg.platoon, mcfg)
         self.layout = Layout.from_config(cfg.platoon)
         dims = ck["dims"]
         self.actor = Actor(
@@ -128,7 +128,7 @@ class PolicyController:
         pc = self.cfg.platoon
         obs = observation(
             self.layout, view, pc.s_star, pc.v_star, self.obs_kind, self.headway, self.neighbours)
-        u_rl = command(self.actor(self.obs_rms.normalize(obs)), self.nominal, view)
+        u_rl = command(self.actor(self.obs_rms.normalize(obs)), self.residual, view)
         out = self.head(u_rl.to(view.s.dtype), view, self.head.predict(view))
         if self._relaxed.shape[0] != u_rl.shape[0]:
             self.reset(u_rl.shape[0])
