@@ -358,6 +358,10 @@ class ConformalConfig(_Strict):
     # [ours] largest adaptive bound (m/s^2); None = a_max - a_min, the trivial bound that covers
     # every outcome (Gibbs & Candes' "whole space" when alpha_t <= 0).
     aci_max_bound: float | None = Field(None, gt=0)
+    # ---- any layout [ours]: calibrate one type-shared predictor (share: type) on the pooled data of
+    # these drawn layouts (safeplatoon.rl.layouts.draw_layouts, from ``seed``; ``envs`` rollouts
+    # each) instead of the platoon's one layout; None = the platoon's layout only
+    layouts: LayoutsConfig | None = None
     # ---- figure (paper Fig. 2)
     plot_vehicle: int = Field(1, ge=1)  # [paper Fig. 2] HDV 1
     plot_seconds: float = Field(30.0, gt=0)  # [ours] time span shown
@@ -374,6 +378,10 @@ class ConformalConfig(_Strict):
         total = self.train_frac + self.val_frac + self.cal_frac + self.test_frac
         if abs(total - 1.0) > 1e-6:
             raise ValueError(f"train_frac: train/val/cal/test fractions sum to {total:g}; they must sum to 1")
+        if self.layouts is not None and self.share != "type":
+            raise ValueError(
+                f"layouts: a predictor for several layouts shares its nets by type; got share "
+                f"{self.share!r}; allowed: share: type (or no layouts)")
         return self
 
 

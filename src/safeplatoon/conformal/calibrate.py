@@ -6,6 +6,8 @@
   (e.g. the MAPPO nominal policy after training), warm-starting from the previous predictor.
 - :func:`recalibrate_threshold`: only ``C`` recalibrated on fresh data from a changed controller,
   the nets kept.
+- :func:`fit_predictor_layouts`: one type-shared predictor (``share: type``) for any layout, fitted
+  and calibrated on the pooled rollouts of several layouts, its coverage reported per layout.
 - :func:`coverage_report`: empirical coverage on held-out rollouts (SPEC 8).
 - :func:`bound_trace`: ``C`` over time in a closed-loop run (static vs adaptive conformal).
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,16 +26,17 @@ from torch import Tensor
 
 from .. import __version__
 from ..backends.dispatch import run_backend
-from ..config import Config, ScenarioConfig
+from ..config import Config, ConfigError, PlatoonConfig, ScenarioConfig
 from ..loop.controllers import Controller
 from ..loop.view import CAVView, Layout
+from ..platoon.population import derive_seed
 from ..plotting import draw_conformal
 from ..runtime.seeding import torch_generator
 from ..runtime.threads import limited
 from .config import ConformalConfig
 from .data import CAV_INPUTS, HDV_INPUTS, RolloutData, VehicleSet, collect_rollouts, split_envs
 from .nets import EnsembleMLP, TrainData, train_ensemble
-from .predictor import ConformalPredictor
+from .predictor import LAYOUT_AGNOSTIC_SHARE, ConformalPredictor
 from .threshold import conformal_index, nonconformity_scores, window_gather
 
 
@@ -174,6 +178,120 @@ def _fit(
     }
     secs = {"collect": t1 - t0, "train": t2 - t1, "calibrate": t3 - t2, "test": time.perf_counter() - t3}
     return CalibrationResult(pred, cov, data, splits, secs)
+
+
+@dataclass
+class LayoutsCalibration:
+    """:func:`fit_predictor_layouts`' result: the predictor (for the config's platoon; any other
+    through :meth:`~.predictor.ConformalPredictor.for_layout`), the coverage (pooled and per
+    layout), and per layout its data and splits."""
+
+    predictor: ConformalPredictor
+    coverage: dict[str, Any]
+    data: list[RolloutData]
+    splits: list[dict[str, Tensor]]
+    seconds: dict[str, float]
+
+
+def pooled_coverage(per_layout: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Coverage of the pooled test scores from each layout's ``coverage_report(...)["test"]``:
+    ``sum_l n_l cov_l / sum_l n_l`` (each layout's covered count is ``n_l cov_l``), with the
+    binomial standard deviation of that many scores at the reports' ``eps``."""
+    n = sum(int(r["test"]["n"]) for r in per_layout)
+    covered = sum(int(r["test"]["n"]) * r["test"]["coverage"] for r in per_layout if r["test"]["n"])
+    eps = float(per_layout[0]["eps"]) if per_layout else math.nan
+    return {"n": n, "coverage": covered / n if n else math.nan,
+            "binomial_std": math.sqrt(eps * (1 - eps) / max(n, 1)),
+            "min_layout_coverage": min((r["test"]["coverage"] for r in per_layout if r["test"]["n"]),
+                                       default=math.nan)}
+
+
+def fit_predictor_layouts(
+    cfg: Config,
+    controllers: Sequence[tuple[PlatoonConfig, Controller]],
+    ccfg: ConformalConfig | None = None,
+) -> LayoutsCalibration:
+    """One predictor for any layout: ``ccfg.envs`` rollouts on each ``(platoon, controller)`` of
+    ``controllers`` (one batched run per layout: the only loop is over the few layouts; layout
+    ``l`` seeded ``derive_seed(seed, "calibrate-layout", l)``), each split by rollout, one HDV net
+    and one CAV net (``share: type``) trained on the pooled training rows of every layout, ``C``
+    calibrated on the pooled calibration scores ``D_cal = U_l D_l,cal`` (paper Sec. III-C.2 pools
+    over CAVs; here also over layouts), coverage on each layout's test rollouts (``per_layout``) and
+    pooled (``test``). The predictor is built for ``cfg.platoon``."""
+    ccfg = ccfg or cfg.conformal
+    if ccfg.share != LAYOUT_AGNOSTIC_SHARE:
+        raise ConfigError(
+            f"field 'conformal.share': a predictor for several layouts shares its nets by type; got "
+            f"{ccfg.share!r}; allowed: {LAYOUT_AGNOSTIC_SHARE}")
+    if not controllers:
+        raise ConfigError("field 'conformal.layouts': no layout to calibrate on")
+    with limited(ccfg.threads):
+        seed = _seed(cfg, ccfg)
+        gen = torch_generator(seed)
+        t0 = time.perf_counter()
+        datas, splits, lays = [], [], []
+        for i, (pc, ctrl) in enumerate(controllers):
+            d = collect_rollouts(cfg.model_copy(update={"platoon": pc}), ctrl, ccfg,
+                                 seed=derive_seed(seed, "calibrate-layout", i))
+            datas.append(d)
+            splits.append(split_envs(d.E, ccfg, gen))
+            lay = Layout.from_config(pc)
+            lays.append((lay, VehicleSet.from_layout(lay)))
+        t1 = time.perf_counter()
+        nets: dict[str, EnsembleMLP | None] = {"hdv": None, "cav": None}
+        reports: dict[str, Any] = {}
+        for kind, d_in in (("hdv", HDV_INPUTS), ("cav", CAV_INPUTS)):
+            parts: dict[str, list[Tensor]] = {"xt": [], "yt": [], "xv": [], "yv": []}
+            for data, sp, (lay, vs) in zip(datas, splits, lays, strict=True):
+                cols = vs.hdv_cols if kind == "hdv" else vs.cav_cols
+                if cols.numel() == 0:
+                    continue
+                for tag, part in (("t", "train"), ("v", "val")):
+                    x, y = _xy(data, lay, vs, sp[part], cols, d_in, LAYOUT_AGNOSTIC_SHARE)
+                    parts["x" + tag].append(x)
+                    parts["y" + tag].append(y)
+            if not parts["xt"]:
+                continue
+            xt, yt, xv, yv = (torch.cat(parts[k]) for k in ("xt", "yt", "xv", "yv"))
+            net = EnsembleMLP(1, d_in, ccfg.hidden, ccfg.activation, generator=gen)
+            rep = train_ensemble(net, TrainData(xt, yt, xv, yv), lr=ccfg.lr, batch_size=ccfg.batch_size,
+                                 max_epochs=ccfg.max_epochs, patience=ccfg.patience, generator=gen,
+                                 progress=f"calibrate: fit {kind} net")
+            nets[kind] = net
+            reports[kind] = {"epochs": rep.epochs, "val_mse_normalised": rep.best_val_mse.tolist(),
+                             "train_rows": int(xt.shape[0])}
+        t2 = time.perf_counter()
+        scores = torch.cat([
+            calibration_scores(ConformalPredictor(pc, nets["hdv"], nets["cav"], LAYOUT_AGNOSTIC_SHARE,
+                                                  torch.zeros(0), ccfg.eps), data, sp["cal"])
+            for (pc, _), data, sp in zip(controllers, datas, splits, strict=True)])
+        eff = cfg.model_dump(mode="json")
+        eff["conformal"] = ccfg.model_dump(mode="json")
+        layouts = [{"n": pc.n, "cavs": list(pc.cavs)} for pc, _ in controllers]
+        prov = {
+            "config": eff, "seed": seed, "controller": datas[0].provenance["controller"],
+            "layouts": layouts,
+            "data": [dict(d.provenance) for d in datas],
+            "n_cal_scores": int(scores.numel()), "training": reports,
+            "safeplatoon_version": __version__, "torch_version": str(torch.__version__),
+        }
+        pred = ConformalPredictor(cfg.platoon, nets["hdv"], nets["cav"], LAYOUT_AGNOSTIC_SHARE, scores,
+                                  ccfg.eps, adaptive=ccfg.adaptive, aci_gamma=ccfg.aci_gamma,
+                                  aci_max_bound=ccfg.aci_max_bound, provenance=prov)
+        t3 = time.perf_counter()
+        per = [coverage_report(pred.for_layout(pc), data, sp["test"])
+               for (pc, _), data, sp in zip(controllers, datas, splits, strict=True)]
+        n_cal = int(scores.numel())
+        cov = {
+            "eps": pred.eps, "target_coverage": 1 - pred.eps, "threshold": pred.threshold, "n_cal": n_cal,
+            "rank_p": conformal_index(n_cal, pred.eps),
+            "threshold_infinite": conformal_index(n_cal, pred.eps) > n_cal,
+            "test": pooled_coverage(per),
+            "per_layout": [{**lay, "test": r["test"], "per_type": r["per_type"]}
+                           for lay, r in zip(layouts, per, strict=True)],
+        }
+        secs = {"collect": t1 - t0, "train": t2 - t1, "calibrate": t3 - t2, "test": time.perf_counter() - t3}
+        return LayoutsCalibration(pred, cov, datas, splits, secs)
 
 
 def recalibrate_for_controller(

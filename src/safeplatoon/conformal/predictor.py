@@ -16,6 +16,18 @@ xi_i(y_i^{t-1})`` of every window slot (the ego's own slot included, padded slot
   step ``k`` is read at step ``k+1`` from the view's ``a_last`` (shared velocities), so nothing
   outside the CAV's view is used. Call :meth:`predict` once per simulated step.
 
+Any layout [ours]: an HDV's acceleration (FVD, paper Sec. II-B) is a function of its own
+``(s, v, v_prev)`` only, and a CAV's of its own observation, so a net shared by every HDV and one
+by every CAV (``conformal.share: type``) does not depend on where the vehicle sits nor on how many
+vehicles there are. :meth:`ConformalPredictor.for_layout` serves such a predictor on any layout
+(the vehicle map rebuilt, the nets and the threshold ``C`` kept); a ``share: vehicle`` predictor
+(one net per absolute vehicle index, the shipped ``default.pt``) serves its own layout only and is
+refused. Type sharing was chosen over a net per relative role (an HDV right behind a CAV, or
+behind an HDV) by measurement (README "Any layout"): the role-keyed nets were no more accurate on
+held-out layouts, and a role key fixes a partition that a new layout (a CAV platoon of 100) may
+populate differently. The threshold of such a predictor is calibrated on the pooled scores of
+several layouts (:func:`safeplatoon.conformal.calibrate.fit_predictor_layouts`).
+
 Checkpoints are one ``torch.save`` file of plain tensors / dicts (``weights_only=True``), with
 deterministic bytes (serialised in memory under a fixed archive name,
 :func:`safeplatoon.runtime.io.save_torch_file`); a file holding a non-finite tensor is refused on load and
@@ -43,6 +55,8 @@ from .threshold import conformal_threshold, nonconformity_scores, threshold_at_l
 FORMAT = "safeplatoon.conformal_predictor"
 VERSION = 1
 DEFAULT_PREDICTOR = "data/predictors/default.pt"  # inside the safeplatoon package
+# the sharing under which one predictor serves every layout (module docstring, "Any layout")
+LAYOUT_AGNOSTIC_SHARE = "type"
 
 
 def layout_signature(cfg: PlatoonConfig) -> dict[str, Any]:
@@ -78,7 +92,8 @@ class ConformalPredictor:
         for net, cols, name in ((hdv_net, self._hdv_cols, "HDV"), (cav_net, self._cav_cols, "CAV")):
             need = 0 if cols.numel() == 0 else (cols.numel() if share == "vehicle" else 1)
             have = 0 if net is None else net.K
-            if have != need:
+            # a type-shared net may serve a layout without vehicles of its type (an all-CAV window)
+            if have != need and not (share == LAYOUT_AGNOSTIC_SHARE and need == 0 and have == 1):
                 raise ConfigError(f"field 'predictor': {have} {name} nets, the layout needs {need}")
         self._hdv_of = self._net_of(self._hdv_cols)
         self._cav_of = self._net_of(self._cav_cols)
@@ -106,7 +121,7 @@ class ConformalPredictor:
             (self.hdv_net, self._hdv_cols, self._hdv_of, HDV_INPUTS),
             (self.cav_net, self._cav_cols, self._cav_of, CAV_INPUTS),
         ):
-            if net is not None:
+            if net is not None and cols.numel():
                 x = feats[:, cols, :d].transpose(0, 1).to(torch.float32)  # (V_type, B, d)
                 out[:, cols] = net(x, of).transpose(0, 1).to(feats.dtype)
         return out.clamp(self.a_min, self.a_max)
@@ -170,6 +185,36 @@ class ConformalPredictor:
             provenance=self.provenance,
         )
 
+    @property
+    def layout_agnostic(self) -> bool:
+        """Its nets are keyed by vehicle type, not by vehicle index: :meth:`for_layout` serves it on
+        any layout."""
+        return self.share == LAYOUT_AGNOSTIC_SHARE
+
+    def for_layout(self, platoon: PlatoonConfig) -> ConformalPredictor:
+        """The same nets and calibration scores (hence the same ``C``) serving ``platoon``'s layout
+        (any ``n``, CAV set and communication range; the step ``dt`` and the acceleration bounds
+        must be the calibration's). Refused, one :class:`ConfigError` line, for a ``share: vehicle``
+        predictor (its nets are keyed by absolute vehicle index)."""
+        if not self.layout_agnostic:
+            raise ConfigError(
+                f"field 'conformal.share': this predictor has share {self.share!r} (one net per vehicle "
+                f"index of {_describe(self.signature)}) and serves that layout only; allowed for any "
+                f"layout: share {LAYOUT_AGNOSTIC_SHARE!r} (safeplatoon calibrate with "
+                f"conformal.share: {LAYOUT_AGNOSTIC_SHARE})")
+        have = (self.signature["dt"], self.a_min, self.a_max)
+        want = (float(platoon.dt), float(platoon.a_min), float(platoon.a_max))
+        if have != want:
+            raise ConfigError(
+                f"field 'predictor': calibrated at dt={have[0]:g}, a=[{have[1]:g}, {have[2]:g}]; this "
+                f"platoon has dt={want[0]:g}, a=[{want[1]:g}, {want[2]:g}]: recalibrate for it")
+        prov = {**self.provenance,
+                "calibrated_layout": self.provenance.get("calibrated_layout", self.signature)}
+        return ConformalPredictor(
+            platoon, self.hdv_net, self.cav_net, self.share, self.cal_scores, self.eps,
+            adaptive=self.adaptive, aci_gamma=self.aci_gamma, aci_max_bound=self.aci_max_bound,
+            provenance=prov)
+
     def _platoon_stub(self) -> PlatoonConfig:
         s = self.signature
         return PlatoonConfig(
@@ -190,9 +235,12 @@ class ConformalPredictor:
             self.layout.ahead,
             self.layout.behind,
         ):
+            hint = (" (serve another layout with for_layout)" if self.layout_agnostic else
+                    f" (share {self.share!r} serves its own layout only; share "
+                    f"{LAYOUT_AGNOSTIC_SHARE!r} serves any)")
             raise ConfigError(
                 f"field 'predictor': made for {_describe(self.signature)}, got a view of "
-                f"n={lay.n}, cavs={list(lay.cavs)}, range ahead={lay.ahead} behind={lay.behind}"
+                f"n={lay.n}, cavs={list(lay.cavs)}, range ahead={lay.ahead} behind={lay.behind}{hint}"
             )
 
     # ------------------------------------------------------------------ checkpoint
@@ -231,11 +279,13 @@ class ConformalPredictor:
         adaptive: bool | None = None,
         aci_gamma: float | None = None,
         aci_max_bound: float | None = None,
+        any_layout: bool = False,
     ) -> ConformalPredictor:
         """Rebuild a predictor; refuse another format, a malformed file or another layout.
 
         ``adaptive`` / ``aci_gamma`` / ``aci_max_bound``: override the stored ACI settings (None
-        keeps what the checkpoint says)."""
+        keeps what the checkpoint says). ``any_layout``: serve ``platoon``'s layout through
+        :meth:`for_layout` instead of refusing another one (a ``share: vehicle`` file is refused)."""
         where = f"field 'predictor': {source}"
         if not isinstance(ck, dict) or ck.get("format") != FORMAT:
             got = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
@@ -287,6 +337,11 @@ class ConformalPredictor:
             pred.threshold, min(float(ck["threshold"]), pred.cap), rel_tol=1e-6, abs_tol=1e-9
         ):
             raise ConfigError(f"{where} is inconsistent (vehicles or threshold do not match its data)")
+        if platoon is not None and any_layout:
+            try:
+                return pred.for_layout(platoon)
+            except ConfigError as exc:
+                raise ConfigError(f"{where}: {str(exc).removeprefix('field ')}") from None
         if platoon is not None:
             want = layout_signature(platoon)
             if want != sig or [platoon.a_min, platoon.a_max] != [a_min, a_max]:
@@ -310,13 +365,16 @@ def load_predictor(
     adaptive: bool | None = None,
     aci_gamma: float | None = None,
     aci_max_bound: float | None = None,
+    any_layout: bool = False,
 ) -> ConformalPredictor:
     """Load a checkpoint written by :meth:`ConformalPredictor.save` (``weights_only=True``); a
-    missing, unreadable or non-finite file is refused (:func:`safeplatoon.runtime.io.load_torch_file`)."""
+    missing, unreadable or non-finite file is refused (:func:`safeplatoon.runtime.io.load_torch_file`).
+    ``any_layout``: see :meth:`ConformalPredictor.from_checkpoint`."""
     p = Path(path)
     ck = load_torch_file(p, field="predictor")
     return ConformalPredictor.from_checkpoint(
-        ck, platoon, source=repr(str(p)), adaptive=adaptive, aci_gamma=aci_gamma, aci_max_bound=aci_max_bound
+        ck, platoon, source=repr(str(p)), adaptive=adaptive, aci_gamma=aci_gamma, aci_max_bound=aci_max_bound,
+        any_layout=any_layout,
     )
 
 

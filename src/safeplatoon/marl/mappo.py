@@ -277,6 +277,8 @@ def _config_dump(cfg: Config) -> dict[str, Any]:
     d["mappo"] = _mappo_dump(cfg.mappo)
     d["train_mix"] = {k: v for k, v in d["train_mix"].items()
                       if not (k in _NEWER_TRAIN_MIX_FIELDS and v == _NEWER_TRAIN_MIX_FIELDS[k])}
+    if d["conformal"].get("layouts") is None:  # newer than the shipped policies: only where set
+        d["conformal"].pop("layouts", None)
     return d
 
 
