@@ -114,7 +114,7 @@ class Method:
             safety = cfg.safety.model_copy(update={"cav_barrier": self.cav_barrier})
             cfg = cfg.model_copy(update={"safety": safety})
         if self.any_layout:
-            cfg = _any_layout_config(cfg)
+            cfg = _any_layout_config(cfg, self.layer is not None)
         if self.train_mix is None:
             return cfg
         if explicit_mix is not None and explicit_mix != self.train_mix:
@@ -151,10 +151,17 @@ M2_ROBUST = M2.variant("m2-robust", name="MARL w/o safety, robust training mix",
 M5_ROBUST = M5.variant("m5-robust", name="safe-MARL with CP, robust training mix", policy="m5-robust",
                        display="M5-robust safe-MARL with CP, robust training mix",
                        train_mix="robust")
-# M2 for any platoon layout (safeplatoon.rl.neighbours): one policy whose input exists for every n and
-# CAV set. Only the unlayered M2: the predictors of M3-M5 are keyed by absolute vehicle index.
+# M2-M5 for any platoon layout (safeplatoon.rl.neighbours): one policy whose input exists for every n
+# and CAV set. The layered ones share one CAV and one HDV gain over all vehicles and run a type-shared
+# predictor (conformal.share: type, mappo.predictor_file) on every layout (marl.safety_head).
 M2_ANY = M2.variant("m2-any", name="MARL w/o safety, any layout", policy="m2-any", any_layout=True,
                     display="M2-any MARL w/o safety, any layout")
+M3_ANY = M3.variant("m3-any", name="safe-MARL non-cooperative, any layout", policy="m3-any",
+                    any_layout=True, display="M3-any safe-MARL non-cooperative, any layout")
+M4_ANY = M4.variant("m4-any", name="safe-MARL w/o CP, any layout", policy="m4-any", any_layout=True,
+                    display="M4-any safe-MARL w/o CP, any layout")
+M5_ANY = M5.variant("m5-any", name="safe-MARL with CP, any layout", policy="m5-any", any_layout=True,
+                    display="M5-any safe-MARL with CP, any layout")
 # [ours] layout groups an any-layout method trains over when the config sets no mappo.layouts:
 # 4 placements of the config's CAV count in its n (a few groups keep the step's loop short). Not
 # chosen by measurement: 4 groups at 80 episodes collided on 9 unseen placements, 8 groups at 200
@@ -162,9 +169,10 @@ M2_ANY = M2.variant("m2-any", name="MARL w/o safety, any layout", policy="m2-any
 ANY_LAYOUT_GROUPS = 4
 
 
-def _any_layout_config(cfg: Config) -> Config:
+def _any_layout_config(cfg: Config, layered: bool = False) -> Config:
     """``cfg`` with ``mappo.observation: neighbours`` and, where unset, ``mappo.layouts`` of the
-    config's ``n`` and CAV count in :data:`ANY_LAYOUT_GROUPS` groups (fewer where fewer exist)."""
+    config's ``n`` and CAV count in :data:`ANY_LAYOUT_GROUPS` groups (fewer where fewer exist);
+    ``layered``: also ``safety.k_rule: scale`` (any CAV count ahead of an HDV, SPEC 6)."""
     pc, mc = cfg.platoon, cfg.mappo
     upd: dict[str, object] = {"observation": "neighbours"}
     if mc.layouts is None:
@@ -172,7 +180,10 @@ def _any_layout_config(cfg: Config) -> Config:
         while mc.envs % groups:
             groups -= 1
         upd["layouts"] = {"n": pc.n, "cavs": len(pc.cavs), "groups": groups}
-    return build_config(cfg.model_dump(mode="json"), {"mappo": upd})
+    over: dict[str, object] = {"mappo": upd}
+    if layered:  # the layer the head runs (marl.safety_head.ANY_LAYOUT_K_RULE), recorded in the config
+        over["safety"] = {"k_rule": "scale"}
+    return build_config(cfg.model_dump(mode="json"), over)
 
 
 # The classical CAV baseline (safeplatoon.config.linear): alone and behind each safety layer.
@@ -213,7 +224,7 @@ M5_JERK = M5.variant("m5-jerk", name="M5 policy + jerk-bounded barrier", cav_bar
 REGISTRY: dict[str, Method] = _index(
     M1, M2, M3, M4, M5, M5_NO_ECON, M4_BRAKING, M5_BRAKING, M4_INFORMED, M5_INFORMED, M4_JERK,
     M5_JERK, M2_ROBUST,
-    M5_ROBUST, M2_ANY, LINEAR, *LINEAR_VARIANTS
+    M5_ROBUST, M2_ANY, M3_ANY, M4_ANY, M5_ANY, LINEAR, *LINEAR_VARIANTS
 )
 
 METHOD_IDS: tuple[str, ...] = tuple(REGISTRY)

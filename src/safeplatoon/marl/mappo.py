@@ -86,7 +86,7 @@ from .config import MAPPOConfig
 from .logs import write_log_csv
 from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
-from .safety_head import SafetyHead
+from .safety_head import make_safety_head
 
 # Columns of log.csv, one row per update (see :meth:`MAPPOTrainer.iterate`).
 LOG_COLUMNS: tuple[str, ...] = (
@@ -294,11 +294,12 @@ class MAPPOTrainer:
                 f"field 'mappo.layouts': training over layouts needs observation 'neighbours' (the one "
                 f"input that exists for every layout), got {mcfg.observation!r}; allowed: "
                 "mappo.observation: neighbours, or the method m2-any")
-        if mcfg.layouts is not None and self.method.layer is not None:
+        if mcfg.layouts is not None and self.method.layer is not None and not self.method.any_layout:
             raise ConfigError(
-                f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
-                f"reads one layout per batch); {self.method.id} has the {self.method.layer} layer; "
-                "allowed: a method without a layer (m2, m2-any) or no mappo.layouts")
+                f"field 'mappo.layouts': training over layouts runs a layer per layout group only for the "
+                f"any-layout methods (their gains and predictor are not keyed by vehicle index); "
+                f"{self.method.id} has the {self.method.layer} layer; allowed: m2, m2-any, m3-any, "
+                "m4-any, m5-any, or no mappo.layouts")
         self.env: PlatoonVecEnv | LayoutMixEnv = (
             PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
                           headway=mcfg.relative_headway) if mcfg.layouts is None else
@@ -313,6 +314,11 @@ class MAPPOTrainer:
                                     torch.tensor([e.E for e in self.env.envs]))
             if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
             and mcfg.layouts.adv_norm == "group" else None)
+        # (E,) layout group of each environment, for the layer of each group (None: one layout)
+        self.layer_group: Tensor | None = (
+            torch.repeat_interleave(torch.arange(len(self.env.envs)),
+                                    torch.tensor([e.E for e in self.env.envs]))
+            if isinstance(self.env, LayoutMixEnv) else None)
         # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
         am = getattr(self.env, "agent_mask", None)
         self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
@@ -326,7 +332,8 @@ class MAPPOTrainer:
         self.critic: Critic | PooledCritic = (
             PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
             else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
-        self.head = SafetyHead(method, cfg)
+        self.head = make_safety_head(method, cfg, [e.pc for e in self.env.envs]
+                                     if isinstance(self.env, LayoutMixEnv) else None)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
         cbf = list(self.head.parameters())
@@ -363,12 +370,15 @@ class MAPPOTrainer:
         self._observe(obs, state, view)
 
     # ------------------------------------------------------------------ policy
-    def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
-        """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7)."""
-        return self._safe(self.actor(obs_n), view, pred)
+    def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction,
+                  group: Tensor | None = None) -> tuple[Tensor, Any]:
+        """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7); ``group (B,)``: each row's
+        layout group (an any-layout method's layer per group), None: one layout."""
+        return self._safe(self.actor(obs_n), view, pred, group)
 
-    def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
-        out = self.head(u_rl, view, pred)
+    def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction,
+              group: Tensor | None = None) -> tuple[Tensor, Any]:
+        out = self.head(u_rl, view, pred) if group is None else self.head(u_rl, view, pred, group)
         return out.u, out
 
     def _observe(self, obs: Tensor, state: Tensor, view: CAVView) -> None:
@@ -392,8 +402,9 @@ class MAPPOTrainer:
         log_std = self.actor.log_std
         for t in range(T):
             view = self.view
-            pred = self.head.predict(view)
-            mean, out = self.safe_mean(self.obs_n, view, pred)
+            lg = self.layer_group
+            pred = self.head.predict(view) if lg is None else self.head.predict(view, lg)
+            mean, out = self.safe_mean(self.obs_n, view, pred, lg)
             noise = torch.randn((E, m), generator=self.sample_gen)
             a = mean + log_std.exp() * noise
             if not bool(torch.isfinite(a).all()):
@@ -407,7 +418,7 @@ class MAPPOTrainer:
             buf.view_s[t], buf.view_v[t] = view.s, view.v
             buf.view_v_prev[t], buf.view_a_last[t] = view.v_prev, view.a_last
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
-            n_int += int((out.u_safe.abs() > tol).sum())  # (no layer with padded agents: 0 there)
+            n_int += int((out.u_safe.abs() > tol).sum())  # (padded agents: u_safe 0)
             n_rel += int(out.relaxed.sum())
             buf.group[t] = self.env.component()
 
@@ -455,20 +466,22 @@ class MAPPOTrainer:
                 g["lr"] = g["lr0"] * frac
         return float(self.actor_opt.param_groups[0]["lr"])
 
-    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None) -> PPOLoss:
+    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None,
+                       group: Tensor | None = None) -> PPOLoss:
         """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
 
         The mean is recomputed through the safety layer on the stored inputs and the stored action
         is scored under it, so ``ratio`` compares the same action under the new and the old policy.
         Works in the dtype of the actor's weights (tests run it in float64). ``agents (B, m)`` bool:
         the real agents of each row (padded ones are left out of the surrogate); None: all.
+        ``group (B,)``: each row's layout group (the layer of an any-layout method); None: one layout.
         """
         mc = self.mcfg
         wdt = self.actor.log_std.dtype
         view = CAVView(self.layout, mb.view_s, mb.view_v, mb.view_v_prev, mb.view_a_last, 0,
                        self.cfg.platoon.dt)
         pred = Prediction(mb.pred_a_hat, mb.pred_bound)
-        mean, _ = self.safe_mean(mb.obs.to(wdt), view, pred)
+        mean, _ = self.safe_mean(mb.obs.to(wdt), view, pred, group)
         log_std = self.actor.log_std
         logp = gaussian_log_prob(mb.action.to(wdt), mean, log_std)
         log_ratio = logp - mb.log_prob.to(wdt)
@@ -530,7 +543,8 @@ class MAPPOTrainer:
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
                 # flat rows are t * E + e: environment idx % E (its agents' mask)
                 agents = None if self.agent_mask is None else self.agent_mask[idx % self.mcfg.envs]
-                L = self.minibatch_loss(batch.minibatch(idx), agents)
+                group = None if self.layer_group is None else self.layer_group[idx % self.mcfg.envs]
+                L = self.minibatch_loss(batch.minibatch(idx), agents, group)
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value

@@ -24,7 +24,7 @@ from .checkpoint import load_checkpoint, validate_checkpoint
 from .config import MAPPOConfig
 from .networks import Actor
 from .normalizers import RunningMeanStd
-from .safety_head import SafeAction, SafetyHead
+from .safety_head import SafeAction, make_safety_head
 
 # Platoon fields a policy depends on: a different value changes what the actor sees.
 _LAYOUT_FIELDS = ("n", "cavs", "comm_ahead", "comm_behind", "s_star", "v_star", "dt")
@@ -96,7 +96,7 @@ class PolicyController:
             dims["obs_dim"], mcfg.hidden, mcfg.activation, mcfg.init_log_std, torch.Generator()
         )
         # the layer is built for the *current* config (scenario, safety settings) with the trained gains
-        self.head = SafetyHead(m, cfg)
+        self.head = make_safety_head(m, cfg)  # an any-layout method's: on this config's layout
         try:
             self.actor.load_state_dict(ck["actor"])
             self.head.load_state_dict(ck["safety"])
