@@ -45,6 +45,11 @@ def test_calibrate_quick_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
         ([], "conformal:\n  unknown_field: 3\n", "conformal.unknown_field"),
         ([], "conformal:\n  plot_vehicle: 12\n", "conformal.plot_vehicle"),
         ([], "conformal:\n  scenario:\n    name: hdv-accel\n    vehicle: 30\n", "scenario.vehicle"),
+        ([], "conformal:\n  layouts: {n: 5, groups: 2}\n", "share: type"),
+        ([], "conformal:\n  share: type\n  plot_vehicle: 7\n  layouts: {n: 5, groups: 2}\n",
+         "conformal.plot_vehicle"),
+        (["--controller", "m2"], "conformal:\n  share: type\n  layouts: {n: 5, groups: 2}\n",
+         "policy was trained with platoon.n=7"),
     ],
 )
 def test_calibrate_bad_input_exit_2_one_line_no_folder(
