@@ -43,8 +43,8 @@ def test_registry_is_the_spec_table() -> None:
     assert {k: (REGISTRY[k].safety, REGISTRY[k].learned) for k in BENCHMARK} == spec
     # the paper's learned methods, the braking-barrier variants, the robust-mix ones
     assert TRAINABLE == ("m2", "m3", "m4", "m5", "m4-braking", "m5-braking", "m2-robust", "m5-robust",
-                         "m2-any")
-    assert SHIPPED == TRAINABLE[:-1]  # the any-layout policy is not shipped
+                         "m2-any", "m3-any", "m4-any", "m5-any")
+    assert SHIPPED == TRAINABLE[:-4]  # the any-layout policies are not shipped
     # the E_con ablation and the lead-bounded barrier variants run m4's / m5's policies
     lead = ("m4-informed", "m5-informed", "m4-jerk", "m5-jerk")
     assert LEARNED == (*TRAINABLE[:4], "m5-no-econ", *TRAINABLE[4:6], *lead, *TRAINABLE[6:])
