@@ -9,9 +9,11 @@ over the (few) groups; inside a group everything is batched. The simulator holds
 batch, which is why a layout belongs to a group and not to each environment.
 
 The views of the groups are concatenated too, each padded with zero slots to the window of the
-largest ``n`` (the ego in the same column), under the layout of a platoon of that size: valid
-for the unlayered method only (no safety layer reads them; the trainer refuses a layered method with
-``mappo.layouts``). Group ``g``'s environment is seeded ``derive_seed(seed, "layouts", g)``.
+largest ``n`` (the ego in the same column), under the layout of a platoon of that size: no layer
+reads them as they are; the layer of a layered any-layout method
+(:class:`~safeplatoon.marl.safety_head.AnyLayoutSafetyHead`) crops each group's rows back to its own
+window and CAVs (the trainer refuses a layered paper method with ``mappo.layouts``). Group ``g``'s
+environment is seeded ``derive_seed(seed, "layouts", g)``.
 """
 
 from __future__ import annotations
