@@ -87,7 +87,7 @@ from .logs import write_log_csv
 from .networks import Actor, Critic, PooledCritic, gaussian_entropy, gaussian_log_prob
 from .normalizers import RunningMeanStd, ValueNorm
 from .residual import command, residual_action
-from .safety_head import SafetyHead
+from .safety_head import make_safety_head
 
 # Columns of log.csv, one row per update (see :meth:`MAPPOTrainer.iterate`).
 LOG_COLUMNS: tuple[str, ...] = (
@@ -282,6 +282,8 @@ def _config_dump(cfg: Config) -> dict[str, Any]:
     d["mappo"] = _mappo_dump(cfg.mappo)
     d["train_mix"] = {k: v for k, v in d["train_mix"].items()
                       if not (k in _NEWER_TRAIN_MIX_FIELDS and v == _NEWER_TRAIN_MIX_FIELDS[k])}
+    if d["conformal"].get("layouts") is None:  # newer than the shipped policies: only where set
+        d["conformal"].pop("layouts", None)
     return d
 
 
@@ -301,11 +303,12 @@ class MAPPOTrainer:
             raise ConfigError(
                 "field 'mappo.action': a residual action is not implemented for training over layouts "
                 "(mappo.layouts); allowed: action: absolute, or no mappo.layouts")
-        if mcfg.layouts is not None and self.method.layer is not None:
+        if mcfg.layouts is not None and self.method.layer is not None and not self.method.any_layout:
             raise ConfigError(
-                f"field 'mappo.layouts': training over layouts runs without a safety layer (the layer "
-                f"reads one layout per batch); {self.method.id} has the {self.method.layer} layer; "
-                "allowed: a method without a layer (m2, m2-any) or no mappo.layouts")
+                f"field 'mappo.layouts': training over layouts runs a layer per layout group only for the "
+                f"any-layout methods (their gains and predictor are not keyed by vehicle index); "
+                f"{self.method.id} has the {self.method.layer} layer; allowed: m2, m2-any, m3-any, "
+                "m4-any, m5-any, or no mappo.layouts")
         self.env: PlatoonVecEnv | LayoutMixEnv = (
             PlatoonVecEnv(cfg, mcfg.envs, seed=self.seed, observation=mcfg.observation,
                           headway=mcfg.relative_headway) if mcfg.layouts is None else
@@ -320,6 +323,11 @@ class MAPPOTrainer:
                                     torch.tensor([e.E for e in self.env.envs]))
             if isinstance(self.env, LayoutMixEnv) and mcfg.layouts is not None
             and mcfg.layouts.adv_norm == "group" else None)
+        # (E,) layout group of each environment, for the layer of each group (None: one layout)
+        self.layer_group: Tensor | None = (
+            torch.repeat_interleave(torch.arange(len(self.env.envs)),
+                                    torch.tensor([e.E for e in self.env.envs]))
+            if isinstance(self.env, LayoutMixEnv) else None)
         # (E, m) bool where layout groups of several CAV counts pad the agents; None: every agent real
         am = getattr(self.env, "agent_mask", None)
         self.agent_mask: Tensor | None = None if am is None or bool(am.all()) else am
@@ -333,7 +341,8 @@ class MAPPOTrainer:
         self.critic: Critic | PooledCritic = (
             PooledCritic(STATE_FEATURES, mcfg.hidden, mcfg.activation, init_gen) if self.pooled
             else Critic(self.state_dim, mcfg.hidden, mcfg.activation, init_gen))
-        self.head = SafetyHead(method, cfg)
+        self.head = make_safety_head(method, cfg, [e.pc for e in self.env.envs]
+                                     if isinstance(self.env, LayoutMixEnv) else None)
         self.residual = residual_action(pc, mcfg)  # a residual action's prior and bound (None: absolute)
         groups: list[dict[str, Any]] = [{"params": list(self.actor.parameters()), "lr": mcfg.actor_lr,
                                          "name": "actor", "lr0": mcfg.actor_lr}]
@@ -371,13 +380,17 @@ class MAPPOTrainer:
         self._observe(obs, state, view)
 
     # ------------------------------------------------------------------ policy
-    def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
+    def safe_mean(self, obs_n: Tensor, view: CAVView, pred: Prediction,
+                  group: Tensor | None = None) -> tuple[Tensor, Any]:
         """``mean = layer(actor(obs), view, pred).u`` (SPEC.md section 7); under a residual action
-        ``layer(u_nom(view) + actor(obs), view, pred).u`` (:mod:`safeplatoon.marl.residual`)."""
-        return self._safe(command(self.actor(obs_n), self.residual, view), view, pred)
+        ``layer(u_nom(view) + actor(obs), view, pred).u`` (:mod:`safeplatoon.marl.residual`).
+        ``group (B,)``: each row's layout group (an any-layout method's layer per group), None: one
+        layout."""
+        return self._safe(command(self.actor(obs_n), self.residual, view), view, pred, group)
 
-    def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction) -> tuple[Tensor, Any]:
-        out = self.head(u_rl, view, pred)
+    def _safe(self, u_rl: Tensor, view: CAVView, pred: Prediction,
+              group: Tensor | None = None) -> tuple[Tensor, Any]:
+        out = self.head(u_rl, view, pred) if group is None else self.head(u_rl, view, pred, group)
         return out.u, out
 
     def _observe(self, obs: Tensor, state: Tensor, view: CAVView) -> None:
@@ -401,8 +414,9 @@ class MAPPOTrainer:
         log_std = self.actor.log_std
         for t in range(T):
             view = self.view
-            pred = self.head.predict(view)
-            mean, out = self.safe_mean(self.obs_n, view, pred)
+            lg = self.layer_group
+            pred = self.head.predict(view) if lg is None else self.head.predict(view, lg)
+            mean, out = self.safe_mean(self.obs_n, view, pred, lg)
             noise = torch.randn((E, m), generator=self.sample_gen)
             a = mean + log_std.exp() * noise
             if not bool(torch.isfinite(a).all()):
@@ -416,7 +430,7 @@ class MAPPOTrainer:
             buf.view_s[t], buf.view_v[t] = view.s, view.v
             buf.view_v_prev[t], buf.view_a_last[t] = view.v_prev, view.a_last
             buf.pred_a_hat[t], buf.pred_bound[t] = pred.a_hat, pred.bound
-            n_int += int((out.u_safe.abs() > tol).sum())  # (no layer with padded agents: 0 there)
+            n_int += int((out.u_safe.abs() > tol).sum())  # (padded agents: u_safe 0)
             n_rel += int(out.relaxed.sum())
             buf.group[t] = self.env.component()
 
@@ -464,20 +478,22 @@ class MAPPOTrainer:
                 g["lr"] = g["lr0"] * frac
         return float(self.actor_opt.param_groups[0]["lr"])
 
-    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None) -> PPOLoss:
+    def minibatch_loss(self, mb: Minibatch, agents: Tensor | None = None,
+                       group: Tensor | None = None) -> PPOLoss:
         """Clipped surrogate (paper Eq. L^clip), entropy and clipped value loss of one minibatch.
 
         The mean is recomputed through the safety layer on the stored inputs and the stored action
         is scored under it, so ``ratio`` compares the same action under the new and the old policy.
         Works in the dtype of the actor's weights (tests run it in float64). ``agents (B, m)`` bool:
         the real agents of each row (padded ones are left out of the surrogate); None: all.
+        ``group (B,)``: each row's layout group (the layer of an any-layout method); None: one layout.
         """
         mc = self.mcfg
         wdt = self.actor.log_std.dtype
         view = CAVView(self.layout, mb.view_s, mb.view_v, mb.view_v_prev, mb.view_a_last, 0,
                        self.cfg.platoon.dt)
         pred = Prediction(mb.pred_a_hat, mb.pred_bound)
-        mean, _ = self.safe_mean(mb.obs.to(wdt), view, pred)
+        mean, _ = self.safe_mean(mb.obs.to(wdt), view, pred, group)
         log_std = self.actor.log_std
         logp = gaussian_log_prob(mb.action.to(wdt), mean, log_std)
         log_ratio = logp - mb.log_prob.to(wdt)
@@ -539,7 +555,8 @@ class MAPPOTrainer:
             for mb, idx in enumerate(perm.chunk(mc.minibatches)):
                 # flat rows are t * E + e: environment idx % E (its agents' mask)
                 agents = None if self.agent_mask is None else self.agent_mask[idx % self.mcfg.envs]
-                L = self.minibatch_loss(batch.minibatch(idx), agents)
+                group = None if self.layer_group is None else self.layer_group[idx % self.mcfg.envs]
+                L = self.minibatch_loss(batch.minibatch(idx), agents, group)
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss = L.pg - mc.entropy_coef * L.entropy + mc.value_coef * L.value
