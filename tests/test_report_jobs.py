@@ -24,7 +24,7 @@ def test_every_experiment_is_one_job_started_longest_first() -> None:
     names = [j.name for j in jobs()]
     assert len(names) == len(set(names))
     assert set(names) == {"paper", "braking", "uncertainty", "extra_controllers", "robust", "seeds_cases",
-                          "cycles", *(f"sumo:{s}" for s in SETTINGS),
+                          "cycles", "cycles_seeds", *(f"sumo:{s}" for s in SETTINGS),
                           *(f"seeds_regions:{s}" for s in SCENARIOS), "reference"}
     secs = [JOB_SECONDS.get(n, 0.0) for n in names]
     assert secs == sorted(secs, reverse=True)
