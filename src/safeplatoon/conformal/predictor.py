@@ -178,29 +178,25 @@ class ConformalPredictor:
         self._prev_C = torch.zeros(0)
         self._last_k: int | None = None
 
+    def _rebuild(self, **changes: Any) -> ConformalPredictor:
+        """The same nets and calibration scores with ``changes`` to the other constructor
+        arguments (``platoon``, ``eps``, ``adaptive``, ``provenance``, ``threshold_floor``, ...)."""
+        args: dict[str, Any] = {
+            "platoon": self._platoon_stub(), "eps": self.eps, "adaptive": self.adaptive,
+            "aci_gamma": self.aci_gamma, "aci_max_bound": self.aci_max_bound,
+            "provenance": self.provenance, "threshold_floor": self.threshold_floor,
+        }
+        args.update(changes)
+        return ConformalPredictor(hdv_net=self.hdv_net, cav_net=self.cav_net, share=self.share,
+                                  cal_scores=self.cal_scores, **args)
+
     def with_eps(self, eps: float, adaptive: bool | None = None) -> ConformalPredictor:
         """The same nets recalibrated for another ``eps`` from the stored calibration scores."""
-        return ConformalPredictor(
-            self._platoon_stub(),
-            self.hdv_net,
-            self.cav_net,
-            self.share,
-            self.cal_scores,
-            eps,
-            adaptive=self.adaptive if adaptive is None else adaptive,
-            aci_gamma=self.aci_gamma,
-            aci_max_bound=self.aci_max_bound,
-            provenance=self.provenance,
-            threshold_floor=self.threshold_floor,
-        )
+        return self._rebuild(eps=eps, adaptive=self.adaptive if adaptive is None else adaptive)
 
     def with_threshold_floor(self, floor: float) -> ConformalPredictor:
         """The same nets and calibration scores with ``C`` at least ``floor`` (m/s^2)."""
-        return ConformalPredictor(
-            self._platoon_stub(), self.hdv_net, self.cav_net, self.share, self.cal_scores, self.eps,
-            adaptive=self.adaptive, aci_gamma=self.aci_gamma, aci_max_bound=self.aci_max_bound,
-            provenance=self.provenance, threshold_floor=floor,
-        )
+        return self._rebuild(threshold_floor=floor)
 
     @property
     def layout_agnostic(self) -> bool:
@@ -227,10 +223,7 @@ class ConformalPredictor:
                 f"platoon has dt={want[0]:g}, a=[{want[1]:g}, {want[2]:g}]: recalibrate for it")
         prov = {**self.provenance,
                 "calibrated_layout": self.provenance.get("calibrated_layout", self.signature)}
-        return ConformalPredictor(
-            platoon, self.hdv_net, self.cav_net, self.share, self.cal_scores, self.eps,
-            adaptive=self.adaptive, aci_gamma=self.aci_gamma, aci_max_bound=self.aci_max_bound,
-            provenance=prov, threshold_floor=self.threshold_floor)
+        return self._rebuild(platoon=platoon, provenance=prov)
 
     def _platoon_stub(self) -> PlatoonConfig:
         s = self.signature
