@@ -21,8 +21,9 @@ from safeplatoon.report.sections.cycles import (
     CyclesSeedsResult,
     cycles_key,
     job_cycles,
+    job_cycles_seeds,
     per_seed_evidence,
-    seed_rows,
+    seed_methods,
 )
 
 OK = CycleRow(collision=False, first_collision_time=None, relaxed_steps=0, th_mean=1.4, th_max=2.2,
@@ -115,18 +116,18 @@ def test_claims_carry_every_seed_of_the_rows_they_read(tmp_path: Path) -> None:
     assert "| highway | M5 | 0 of 3 | 2.20, 2.20, 36.50 |" in lines
 
 
-def test_seed_rows_only_where_the_row_runs_the_seeds_policy(tmp_path: Path) -> None:
+def test_seed_methods_only_where_the_row_runs_the_seeds_policy(tmp_path: Path) -> None:
     from safeplatoon.evaluation.seeds import shipped_seeds
 
-    ks = sorted(shipped_seeds())
-    assert ks == [1, 2, 3, 4]
-    assert sorted(seed_rows(Plan(True, tmp_path))) == sorted(f"{m}/seed{k}" for m in ("m2", "m5") for k in ks)
+    assert sorted(shipped_seeds()) == [1, 2, 3, 4]
+    assert seed_methods(Plan(True, tmp_path)) == ("m2", "m5")
     # m5-braking runs its own policy (seed 0 only); m5-jerk runs m5's, so m5's seeds
-    assert sorted(seed_rows(Plan(True, tmp_path, cav_barrier="braking"))) == [f"m2/seed{k}" for k in ks]
-    assert len(seed_rows(Plan(True, tmp_path, cav_barrier="jerk"))) == 8
+    assert seed_methods(Plan(True, tmp_path, cav_barrier="braking")) == ("m2",)
+    assert seed_methods(Plan(True, tmp_path, cav_barrier="jerk")) == ("m2", "m5")
     # retrained: seed 0 is the new policy, the shipped seeds are not its seeds
     retrained = Plan(True, tmp_path, {"m2": "x.pt"}, tmp_path / "p.pt", {})
-    assert retrained.retrain and seed_rows(retrained) == {}
+    assert retrained.retrain and seed_methods(retrained) == ()
+    assert job_cycles_seeds(retrained) is None
 
 
 @pytest.mark.slow

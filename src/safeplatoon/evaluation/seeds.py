@@ -61,9 +61,14 @@ def seed_name(method: str, seed: int) -> str:
 SeedFiles = Mapping[int, Mapping[str, tuple[Path, Path]]]
 
 
-def seed_controllers(cfg: Config, seeds: SeedFiles) -> dict[str, Controller]:
-    return {seed_name(m, k): make_controller(REGISTRY[m], cfg, check_checkpoint(str(files[m][0])))
-            for k, files in seeds.items() for m in SEED_METHODS}
+def seed_controllers(cfg: Config, seeds: SeedFiles, methods: Sequence[str] = SEED_METHODS,
+                     rows: Mapping[str, str] | None = None) -> dict[str, Controller]:
+    """The controllers of ``methods`` for every extra seed, by :func:`seed_name`; ``rows`` maps a
+    method to the registry id its seeds' policies run as (a variant with another barrier that
+    runs the method's policy: ``m5 -> m5-jerk``), default the method itself."""
+    ids = rows or {}
+    return {seed_name(m, k): make_controller(REGISTRY[ids.get(m, m)], cfg, check_checkpoint(str(files[m][0])))
+            for k, files in seeds.items() for m in methods}
 
 
 def seed_case_runs(cfg: Config, seeds: SeedFiles, focus: tuple[int, int]) -> dict[str, Any]:

@@ -14,9 +14,8 @@ from dataclasses import dataclass, replace
 
 from ...config import PROFILES, SCENARIO_DEFAULTS, RewardConfig
 from ...evaluation.claims import H_TOL, Claim
-from ...evaluation.controllers import check_checkpoint, make_controller
 from ...evaluation.cycles import CycleRow, run_cycles
-from ...evaluation.seeds import seed_name, shipped_seeds
+from ...evaluation.seeds import seed_controllers, shipped_seeds
 from ...methods import get_method
 from ...platoon.scenarios import CYCLES
 from .. import fmt
@@ -75,31 +74,25 @@ class CyclesSeedsResult:
     rows: Mapping[str, Mapping[str, CycleRow]]
 
 
-def seed_rows(plan: Plan) -> dict[str, str]:
-    """``{seed name: policy file}`` of the :data:`SEED_ROWS` whose row runs that method's own
-    shipped seeds: none with ``--retrain`` (the extra seeds are shipped files, seed 0 retrained),
-    and none for a row whose ``--cav-barrier`` variant runs another policy (``m5-braking``)."""
+def seed_methods(plan: Plan) -> tuple[str, ...]:
+    """The :data:`SEED_ROWS` whose row runs that method's own shipped seeds: none with
+    ``--retrain`` (the extra seeds are shipped files, seed 0 retrained), and none whose
+    ``--cav-barrier`` variant runs another policy (``m5-braking``)."""
     if plan.retrain:
-        return {}
+        return ()
     ids = plan.row_ids()
-    out = {}
-    for k, files in shipped_seeds().items():
-        for m in SEED_ROWS:
-            if (get_method(ids[m]).policy or ids[m]) == m:
-                out[seed_name(m, k)] = str(files[m][0])
-    return out
+    return tuple(m for m in SEED_ROWS if (get_method(ids[m]).policy or ids[m]) == m)
 
 
 def job_cycles_seeds(plan: Plan) -> CyclesSeedsResult | None:
-    """Every shipped extra seed of the :data:`SEED_ROWS` on every profile, one batched run
+    """Every shipped extra seed of the :func:`seed_methods` on every profile, one batched run
     (``None``: no seed to run)."""
-    files = seed_rows(plan)
-    if not files:
+    methods = seed_methods(plan)
+    seeds = shipped_seeds() if methods else {}
+    if not seeds:
         return None
     cfg = plan.config()
-    ids = plan.row_ids()
-    ctrls = {n: make_controller(get_method(ids[n.split("/")[0]]), cfg, check_checkpoint(f))
-             for n, f in files.items()}
+    ctrls = seed_controllers(cfg, seeds, methods, plan.row_ids())
     return CyclesSeedsResult(run_cycles(cfg, ctrls, PROFILES, cycle_steps(plan)))
 
 
